@@ -1,0 +1,37 @@
+"""mtr_kinematic: stochastic kinematic motion-decoder heads for the Motion Transformer (MTR).
+
+Layout (data flows one way: kinematics <- heads <- backbone/registry <- engine <- tools):
+
+- :mod:`mtr_kinematic.kinematics`: Gaussian rollouts of F1-F4 and the DKM baselines (pure tensor math).
+- :mod:`mtr_kinematic.heads`: the kinematic decoder adapter that produces MTR's 7-channel output.
+- :mod:`mtr_kinematic.backbone`: a portable, pure-PyTorch MTR (encoder, decoder, model).
+- :mod:`mtr_kinematic.config`: MTR-style YAML configs (``_BASE_CONFIG_``, ``--set``).
+- :mod:`mtr_kinematic.data`: WOMD preprocessing, dataset, intention points, synthetic scenarios.
+
+Importing the package never imports TensorFlow; it registers the kinematic decoder through
+:func:`register` (idempotent), into the portable registry and, when upstream ``mtr`` is importable,
+into upstream's decoder registry too.
+"""
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+__all__ = ["__version__", "register"]
+
+
+def register() -> None:
+    """Register the kinematic decoder heads (idempotent).
+
+    Puts ``KinematicMTRDecoder`` into the portable backend's decoder registry and, when upstream
+    MTR's ``mtr.models.motion_decoder`` is importable, a subclass of upstream's ``MTRDecoder`` into
+    its ``__all__`` dict. Safe to call any number of times.
+    """
+    import importlib
+    import importlib.util
+
+    if importlib.util.find_spec("mtr_kinematic.registry") is None:
+        return
+    importlib.import_module("mtr_kinematic.registry").register_all()
+
+
+register()

@@ -1,0 +1,1 @@
+"""Small shared utilities (registries) with no model or data dependencies."""
