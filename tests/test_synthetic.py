@@ -1,0 +1,335 @@
+"""Tests for the synthetic WOMD generator (mtr_kinematic.data.synthetic, tools/make_synthetic_womd.py)."""
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from waymo_open_dataset.protos import scenario_pb2
+
+from mtr_kinematic.data import synthetic as syn
+from mtr_kinematic.data.tfrecord import iter_tfrecord
+
+REPO = Path(__file__).resolve().parents[1]
+SEED = 11
+N_SCEN = 10
+VEHICLE, PEDESTRIAN, CYCLIST = 1, 2, 3
+
+
+@pytest.fixture(scope="module")
+def scenarios():
+    return [syn.generate_scenario(SEED, i) for i in range(N_SCEN)]
+
+
+def _states(track) -> np.ndarray:
+    """(91, 10) = x, y, z, length, width, height, heading, vx, vy, valid."""
+    return np.array([[s.center_x, s.center_y, s.center_z, s.length, s.width, s.height, s.heading,
+                      s.velocity_x, s.velocity_y, float(s.valid)] for s in track.states])
+
+
+def _polyline(feature) -> np.ndarray:
+    kind = feature.WhichOneof("feature_data")
+    msg = getattr(feature, kind)
+    pts = msg.polyline if kind in ("lane", "road_line", "road_edge") else msg.polygon
+    return np.array([[p.x, p.y, p.z] for p in pts])
+
+
+def _wrap(a):
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+# ------------------------------------------------------------------ determinism and I/O
+
+
+def test_same_seed_same_bytes_and_indices_differ():
+    a = syn.generate_scenario(3, 7).SerializeToString()
+    b = syn.generate_scenario(3, 7).SerializeToString()
+    assert a == b
+    assert syn.generate_scenario(3, 8).SerializeToString() != a
+    assert syn.generate_scenario(4, 7).SerializeToString() != a
+
+
+def test_shards_identical_across_worker_counts_and_round_trip(tmp_path):
+    one = syn.write_synthetic_shards(tmp_path / "w1", 5, num_shards=2, seed=SEED, workers=1)
+    two = syn.write_synthetic_shards(tmp_path / "w2", 5, num_shards=2, seed=SEED, workers=2)
+    assert [p.name for p in one] == ["training.tfrecord-00000-of-00002", "training.tfrecord-00001-of-00002"]
+    assert [p.read_bytes() for p in one] == [p.read_bytes() for p in two]
+    # Contiguous blocks of indices, 3 + 2, each record equal to the directly generated scenario.
+    got = [[rec for _, rec in iter_tfrecord(p)] for p in one]
+    assert [len(g) for g in got] == [3, 2]
+    flat = got[0] + got[1]
+    for i, rec in enumerate(flat):
+        assert scenario_pb2.Scenario.FromString(rec) == syn.generate_scenario(SEED, i)
+    assert sorted(x.name for x in (tmp_path / "w1").iterdir()) == [p.name for p in one]  # no temp files
+
+
+def test_scenario_ids_unique_hex16(scenarios):
+    ids = [s.scenario_id for s in scenarios]
+    assert all(re.fullmatch(r"[0-9a-f]{16}", i) for i in ids)
+    assert len(set(ids)) == len(ids)
+    assert len({syn.scenario_id_for(s, i) for s in range(3) for i in range(200)}) == 600
+
+
+def test_bad_arguments_have_clear_errors(tmp_path):
+    with pytest.raises(ValueError, match="split='train' is not one of"):
+        syn.generate_scenario(0, 0, split="train")
+    with pytest.raises(ValueError, match="seed and index must be >= 0"):
+        syn.generate_scenario(0, -1)
+    with pytest.raises(ValueError, match="num_shards must be >= 1"):
+        syn.write_synthetic_shards(tmp_path, 3, num_shards=0)
+
+
+# ------------------------------------------------------------------ proto validity
+
+
+def test_time_axis_and_tracks(scenarios):
+    for sc in scenarios:
+        assert list(sc.timestamps_seconds) == pytest.approx([t / 10 for t in range(91)], abs=1e-9)
+        assert sc.current_time_index == 10
+        assert len(sc.tracks) >= 5
+        ids = [t.id for t in sc.tracks]
+        assert len(set(ids)) == len(ids)
+        for tr in sc.tracks:
+            assert len(tr.states) == 91
+            assert tr.object_type in (VEHICLE, PEDESTRIAN, CYCLIST)
+            st = _states(tr)
+            invalid = st[:, 9] == 0
+            assert np.all(st[invalid, :9] == 0), "invalid states must be all-zero"
+            valid = ~invalid
+            if valid.any():
+                assert np.all(np.abs(st[valid, 6]) <= np.pi + 1e-6), "heading wrapped to [-pi, pi]"
+                assert np.all(st[valid, 3:6] > 0.2)
+        sdc = sc.tracks[sc.sdc_track_index]
+        assert sdc.object_type == VEHICLE
+        assert all(s.valid for s in sdc.states)
+
+
+def test_box_dimensions_per_type(scenarios):
+    dims = {VEHICLE: [], PEDESTRIAN: [], CYCLIST: []}
+    for sc in scenarios:
+        for tr in sc.tracks:
+            st = _states(tr)
+            dims[tr.object_type].append(st[st[:, 9] > 0, 3:6])
+    veh, ped, cyc = (np.concatenate(dims[k]) for k in (VEHICLE, PEDESTRIAN, CYCLIST))
+    assert 3.5 < np.median(veh[:, 0]) < 6.0 and 1.7 < np.median(veh[:, 1]) < 2.5
+    assert np.all(ped[:, 0] < 1.3) and np.all(ped[:, 2] > 1.3)
+    assert np.all((cyc[:, 0] > 1.4) & (cyc[:, 0] < 2.1))
+
+
+def test_tracks_to_predict_and_objects_of_interest(scenarios):
+    ttp_types = set()
+    for sc in scenarios:
+        n = len(sc.tracks)
+        idx = [r.track_index for r in sc.tracks_to_predict]
+        assert 1 <= len(idx) <= 8 and len(set(idx)) == len(idx)
+        for r in sc.tracks_to_predict:
+            assert 0 <= r.track_index < n
+            assert r.difficulty in (1, 2)
+            st = _states(sc.tracks[r.track_index])
+            assert st[10, 9] == 1, "tracks to predict are valid at the current step"
+            assert st[11:, 9].mean() >= 0.5, "tracks to predict have a future"
+            ttp_types.add(sc.tracks[r.track_index].object_type)
+        track_ids = {t.id for t in sc.tracks}
+        assert set(sc.objects_of_interest) <= track_ids
+        assert len(sc.objects_of_interest) in (0, 2)
+    assert ttp_types == {VEHICLE, PEDESTRIAN, CYCLIST}, f"types to predict not mixed: {ttp_types}"
+    assert any(len(sc.objects_of_interest) == 2 for sc in scenarios)
+
+
+def test_validity_gaps_occur(scenarios):
+    kinds = {"late": 0, "early": 0, "gap": 0}
+    for sc in scenarios:
+        for tr in sc.tracks:
+            v = _states(tr)[:, 9] > 0
+            if not v.any():
+                continue
+            first, last = np.argmax(v), 90 - np.argmax(v[::-1])
+            kinds["late"] += first > 0
+            kinds["early"] += last < 90
+            kinds["gap"] += not v[first: last + 1].all()
+    assert all(c > 0 for c in kinds.values()), kinds
+
+
+def test_map_features_consistent(scenarios):
+    for sc in scenarios:
+        feats = {f.id: f for f in sc.map_features}
+        assert len(feats) == len(sc.map_features), "map feature ids unique"
+        kinds = {fid: f.WhichOneof("feature_data") for fid, f in feats.items()}
+        lanes = {fid for fid, k in kinds.items() if k == "lane"}
+        lines_edges = {fid for fid, k in kinds.items() if k in ("road_line", "road_edge")}
+        assert lanes and any(k == "road_edge" for k in kinds.values())
+        for fid, f in feats.items():
+            kind = kinds[fid]
+            if kind == "stop_sign":
+                assert set(f.stop_sign.lane) <= lanes and len(f.stop_sign.lane) >= 1
+                continue
+            pts = _polyline(f)
+            if kind in ("crosswalk", "speed_bump"):
+                assert len(pts) == 4
+                continue
+            step = np.linalg.norm(np.diff(pts[:, :2], axis=0), axis=1)
+            assert len(pts) >= 2
+            assert step.max() <= 0.5 + 1e-6, f"{kind} {fid}: spacing {step.max():.3f} m > 0.5 m"
+            assert step.min() > 0.2, f"{kind} {fid}: duplicate points"
+            if kind != "lane":
+                continue
+            lane = f.lane
+            assert lane.speed_limit_mph > 0 and lane.type in (1, 2, 3)
+            for e in lane.exit_lanes:
+                assert e in lanes and fid in feats[e].lane.entry_lanes
+                assert np.linalg.norm(pts[-1, :2] - _polyline(feats[e])[0, :2]) < 0.05, "exit lane starts at the end"
+            for e in lane.entry_lanes:
+                assert e in lanes and fid in feats[e].lane.exit_lanes
+            for nb in list(lane.left_neighbors) + list(lane.right_neighbors):
+                assert nb.feature_id in lanes
+                assert 0 <= nb.self_start_index <= nb.self_end_index < len(pts)
+                assert nb.neighbor_end_index < len(feats[nb.feature_id].lane.polyline)
+            for b in list(lane.left_boundaries) + list(lane.right_boundaries):
+                assert b.boundary_feature_id in lines_edges
+                assert 0 <= b.lane_start_index <= b.lane_end_index < len(pts)
+        assert len(sc.dynamic_map_states) == 91
+        for dms in sc.dynamic_map_states:
+            for ls in dms.lane_states:
+                assert ls.lane in lanes and 1 <= ls.state <= 8
+
+
+def test_map_spacing_matches_real_womd(scenarios, womd_scenario_path):
+    """Median point spacing of lane centres is WOMD-like (the real file has ~0.5 m)."""
+    from waymo_open_dataset.protos import scenario_pb2 as pb
+
+    real = pb.Scenario.FromString(next(iter_tfrecord(womd_scenario_path))[1])
+
+    def median_spacing(sc):
+        steps = [np.linalg.norm(np.diff(_polyline(f)[:, :2], axis=0), axis=1) for f in sc.map_features
+                 if f.WhichOneof("feature_data") == "lane" and len(f.lane.polyline) > 1]
+        return float(np.median(np.concatenate(steps)))
+
+    real_med = median_spacing(real)
+    assert 0.45 < real_med <= 0.5
+    for sc in scenarios[:3]:
+        assert abs(median_spacing(sc) - real_med) < 0.05
+
+
+def test_layout_variety():
+    """Across a few scenarios: intersections (connectors), curved roads, lights, stop signs, crosswalks."""
+    seen = {"connector": False, "curved": False, "signal": False, "stop_sign": False, "crosswalk": False,
+            "speed_bump": False, "lane_change_neighbors": False}
+    for i in range(16):
+        sc = syn.generate_scenario(SEED + 1, i)
+        for f in sc.map_features:
+            k = f.WhichOneof("feature_data")
+            if k in ("stop_sign", "crosswalk", "speed_bump"):
+                seen[k] = True
+            if k == "lane":
+                if f.lane.entry_lanes and f.lane.exit_lanes:
+                    seen["connector"] = True
+                if f.lane.left_neighbors:
+                    seen["lane_change_neighbors"] = True
+                p = _polyline(f)[:, :2]
+                if len(p) > 60:
+                    h = np.arctan2(*np.diff(p, axis=0).T[::-1])
+                    if abs(_wrap(h[-1] - h[0])) > np.deg2rad(20):
+                        seen["curved"] = True
+        if any(len(d.lane_states) for d in sc.dynamic_map_states):
+            seen["signal"] = True
+    assert all(seen.values()), seen
+
+
+# ------------------------------------------------------------------ kinematics
+
+
+def test_vehicle_kinematics_plausible(scenarios):
+    n_checked = 0
+    for sc in scenarios:
+        for tr in sc.tracks:
+            if tr.object_type not in (VEHICLE, CYCLIST):
+                continue
+            st = _states(tr)
+            v = st[:, 9] > 0
+            both = v[1:] & v[:-1]
+            speed = np.hypot(st[:, 7], st[:, 8])
+            assert speed[v].max() < 35.0
+            if tr.object_type == CYCLIST:
+                assert speed[v].max() < 10.0
+            acc = np.diff(speed) / 0.1
+            assert np.all(acc[both] <= syn.MAX_ACCEL + 1e-3) and np.all(acc[both] >= -syn.MAX_DECEL - 1e-3)  # float32 fields
+            yaw_rate = _wrap(np.diff(st[:, 6])) / 0.1
+            assert np.all(np.abs(yaw_rate[both]) < 1.0)
+            lat_acc = np.abs(yaw_rate * 0.5 * (speed[1:] + speed[:-1]))
+            assert np.all(lat_acc[both] < 5.0), f"lateral acceleration {lat_acc[both].max():.1f} m/s^2"
+            moving = v & (speed > 1.0)
+            if moving.any():
+                err = _wrap(np.arctan2(st[moving, 8], st[moving, 7]) - st[moving, 6])
+                assert np.degrees(np.abs(err)).max() < 1.0, "heading follows the velocity direction"
+            # Positions integrate the velocities (trapezoid, dt = 0.1 s).
+            disp = np.diff(st[:, :2], axis=0)
+            pred = 0.05 * (st[1:, 7:9] + st[:-1, 7:9])
+            assert np.abs(disp - pred)[both].max() < 0.1
+            n_checked += 1
+    assert n_checked > 50
+
+
+def test_pedestrians_walk(scenarios):
+    speeds = []
+    for sc in scenarios:
+        for tr in sc.tracks:
+            if tr.object_type == PEDESTRIAN:
+                st = _states(tr)
+                speeds.append(np.hypot(st[st[:, 9] > 0, 7], st[st[:, 9] > 0, 8]))
+    speeds = np.concatenate(speeds)
+    assert speeds.max() < 3.0
+    assert np.median(speeds[speeds > 0.3]) == pytest.approx(1.25, abs=0.5)
+
+
+def test_traffic_is_moving_and_stopping(scenarios):
+    """Speed changes: some vehicles brake to a stop or accelerate by >= 3 m/s within the scenario."""
+    changes = []
+    for sc in scenarios:
+        for tr in sc.tracks:
+            if tr.object_type == VEHICLE:
+                st = _states(tr)
+                sp = np.hypot(st[st[:, 9] > 0, 7], st[st[:, 9] > 0, 8])
+                if len(sp) > 20:
+                    changes.append(sp.max() - sp.min())
+    changes = np.array(changes)
+    assert (changes > 3.0).sum() >= 10
+
+
+# ------------------------------------------------------------------ testing split and tool
+
+
+def test_testing_split_has_no_future():
+    train = syn.generate_scenario(SEED, 2, split="training")
+    test = syn.generate_scenario(SEED, 2, split="testing")
+    assert test.scenario_id == train.scenario_id
+    for a, b in zip(train.tracks, test.tracks):
+        assert len(b.states) == 91
+        assert not any(s.valid for s in b.states[11:])
+        assert list(b.states[:11]) == list(a.states[:11])
+    assert list(test.tracks_to_predict) == list(train.tracks_to_predict)
+    assert all(len(d.lane_states) == 0 for d in test.dynamic_map_states[11:])
+
+
+def test_tool_runs_from_any_directory(tmp_path):
+    out = tmp_path / "out"
+    res = subprocess.run(
+        [sys.executable, str(REPO / "tools" / "make_synthetic_womd.py"), str(out), "--num-scenarios", "3",
+         "--num-shards", "2", "--split", "testing", "--workers", "1", "--no-progress"],
+        cwd=tmp_path, capture_output=True, text=True, check=True)
+    assert "wrote 3 testing scenarios" in res.stdout
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["testing.tfrecord-00000-of-00002", "testing.tfrecord-00001-of-00002"]
+    recs = [scenario_pb2.Scenario.FromString(r) for n in names for _, r in iter_tfrecord(out / n)]
+    assert len(recs) == 3
+    assert recs[0] == syn.generate_scenario(2, 0, split="testing")  # testing default seed is 2
+    bad = subprocess.run([sys.executable, str(REPO / "tools" / "make_synthetic_womd.py"), str(out),
+                          "--num-shards", "0"], cwd=tmp_path, capture_output=True, text=True)
+    assert bad.returncode != 0 and "--num-shards must be >= 1" in bad.stderr
+
+
+def test_import_does_not_load_tensorflow():
+    code = "import sys, mtr_kinematic.data.synthetic; assert 'tensorflow' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
