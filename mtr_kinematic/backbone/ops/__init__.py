@@ -1,0 +1,25 @@
+"""Pure-PyTorch replacements for MTR's two compiled CUDA ops (kNN and local attention)."""
+from .knn import batch_offsets_from_counts, knn_batch_mlogk, knn_dense, knn_stacked
+from .local_attention import (
+    DENSE_RATIO,
+    LocalAttentionKernel,
+    attention_value_computation,
+    attention_weight_computation,
+    choose_kernel,
+    local_attention_values,
+    local_attention_weights,
+)
+
+__all__ = [
+    "DENSE_RATIO",
+    "LocalAttentionKernel",
+    "attention_value_computation",
+    "attention_weight_computation",
+    "batch_offsets_from_counts",
+    "choose_kernel",
+    "knn_batch_mlogk",
+    "knn_dense",
+    "knn_stacked",
+    "local_attention_values",
+    "local_attention_weights",
+]

@@ -1,0 +1,378 @@
+"""Pure-PyTorch kNN / local attention / attention layers against brute-force references written here."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from mtr_kinematic.backbone.layers import (
+    MultiheadAttention,
+    MultiheadAttentionLocal,
+    build_mlps,
+    gen_sineembed_for_position,
+)
+from mtr_kinematic.backbone.ops import (
+    attention_value_computation,
+    attention_weight_computation,
+    batch_offsets_from_counts,
+    choose_kernel,
+    knn_batch_mlogk,
+    knn_dense,
+    knn_stacked,
+    local_attention_values,
+    local_attention_weights,
+)
+
+KERNELS = ("gather", "dense")
+
+
+# ----------------------------------------------------------------------------- references
+def brute_knn(points: torch.Tensor, k: int) -> list[list[int]]:
+    """k nearest (3-D squared distance) of every point among ``points``, python loops, -1 padded."""
+    out = []
+    n = points.shape[0]
+    for i in range(n):
+        d = [(float(((points[i] - points[j]) ** 2).sum()), j) for j in range(n)]
+        d.sort()
+        row = [j for _, j in d[:k]]
+        out.append(row + [-1] * (k - len(row)))
+    return out
+
+
+def random_stacked_layout(counts, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    pts = [torch.rand(c, 3, generator=g) * torch.tensor([50.0, 50.0, 20.0]) for c in counts]
+    return pts, g
+
+
+def ref_local_weights(q, k, index_pair, qbatch, key_cnt):
+    offsets = [0]
+    for c in key_cnt.tolist():
+        offsets.append(offsets[-1] + c)
+    out = torch.zeros(index_pair.shape[0], index_pair.shape[1], q.shape[1], dtype=q.dtype)
+    for i in range(index_pair.shape[0]):
+        for j in range(index_pair.shape[1]):
+            idx = int(index_pair[i, j])
+            if idx == -1:
+                continue
+            out[i, j] = (q[i] * k[offsets[int(qbatch[i])] + idx]).sum(-1)
+    return out
+
+
+def ref_local_values(w, v, index_pair, qbatch, key_cnt):
+    offsets = [0]
+    for c in key_cnt.tolist():
+        offsets.append(offsets[-1] + c)
+    out = torch.zeros(index_pair.shape[0], v.shape[1], v.shape[2], dtype=v.dtype)
+    for i in range(index_pair.shape[0]):
+        for j in range(index_pair.shape[1]):
+            idx = int(index_pair[i, j])
+            if idx == -1:
+                continue
+            out[i] += w[i, j][:, None] * v[offsets[int(qbatch[i])] + idx]
+    return out
+
+
+def make_local_problem(key_counts, q_counts, list_len, h=2, d=4, dv=3, seed=0, shuffle_queries=True,
+                       duplicates=False, dtype=torch.float64):
+    """Random stacked q/k/v and index lists with -1 entries, samples of different sizes."""
+    g = torch.Generator().manual_seed(seed)
+    key_cnt = torch.tensor(key_counts, dtype=torch.int32)
+    qbatch = torch.cat([torch.full((c,), b, dtype=torch.int32) for b, c in enumerate(q_counts)])
+    if shuffle_queries:
+        qbatch = qbatch[torch.randperm(qbatch.numel(), generator=g)]
+    rows = []
+    for b in qbatch.tolist():
+        n = key_counts[b]
+        if duplicates:
+            row = torch.randint(0, n, (list_len,), generator=g)
+        else:
+            perm = torch.randperm(n, generator=g)[:list_len]
+            row = torch.full((list_len,), -1, dtype=torch.long)
+            row[: perm.numel()] = perm
+        drop = torch.rand(list_len, generator=g) < 0.25
+        row = torch.where(drop, torch.full_like(row, -1), row)
+        rows.append(row)
+    index_pair = torch.stack(rows).int()
+    q = torch.randn(qbatch.numel(), h, d, generator=g, dtype=dtype)
+    k = torch.randn(int(key_cnt.sum()), h, d, generator=g, dtype=dtype)
+    v = torch.randn(int(key_cnt.sum()), h, dv, generator=g, dtype=dtype)
+    return q, k, v, index_pair, qbatch, key_cnt
+
+
+# ----------------------------------------------------------------------------- kNN
+def test_knn_dense_matches_brute_force_with_padding_and_small_samples():
+    counts = [7, 1, 3, 12, 0]  # includes a one-token sample, fewer tokens than k, and an empty row
+    n, k = 12, 5
+    pts, g = random_stacked_layout(counts, seed=1)
+    pos = torch.rand(len(counts), n, 3, generator=g) * 100  # garbage at invalid slots
+    mask = torch.zeros(len(counts), n, dtype=torch.bool)
+    for b, c in enumerate(counts):
+        slots = torch.randperm(n, generator=g)[:c].sort().values  # valid tokens scattered among invalid ones
+        pos[b, slots] = pts[b]
+        mask[b, slots] = True
+    idx = knn_dense(pos, mask, k)
+    assert idx.shape == (len(counts), n, k) and idx.dtype == torch.long
+    for b, c in enumerate(counts):
+        ref = brute_knn(pts[b], k)
+        got = idx[b][mask[b]].tolist()
+        assert len(got) == c
+        for r_row, g_row in zip(ref, got):
+            assert r_row == g_row  # sorted by distance, no ties with random floats; -1 padded
+        assert (idx[b][~mask[b]] == -1).all()
+
+
+def test_knn_uses_3d_distance():
+    # xy-nearest is token 1, xyz-nearest is token 2
+    pos = torch.tensor([[[0.0, 0.0, 0.0], [1.0, 0.0, 10.0], [0.0, 3.0, 0.0]]])
+    mask = torch.ones(1, 3, dtype=torch.bool)
+    assert knn_dense(pos, mask, 2)[0, 0].tolist() == [0, 2]
+
+
+@pytest.mark.parametrize("k", [1, 4, 20])
+def test_knn_stacked_and_upstream_wrapper_match_brute_force(k):
+    counts = [9, 2, 15]
+    pts, g = random_stacked_layout(counts, seed=2)
+    xyz = torch.cat(pts)
+    batch = torch.cat([torch.full((c,), b) for b, c in enumerate(counts)]).int()
+    offsets = batch_offsets_from_counts(torch.tensor(counts, dtype=torch.int32))
+    perm = torch.randperm(xyz.shape[0], generator=g)  # queries in any order
+    got = knn_stacked(xyz[perm], batch[perm], xyz, offsets, k)
+    up = knn_batch_mlogk(xyz, xyz, batch, offsets, k)
+    assert up.dtype == torch.int32
+    refs = [brute_knn(p, k) for p in pts]
+    local = torch.cat([torch.arange(c) for c in counts])
+    for row, i in enumerate(perm.tolist()):
+        assert got[row].tolist() == refs[int(batch[i])][int(local[i])]
+        assert up[i].tolist() == refs[int(batch[i])][int(local[i])]
+
+
+def test_knn_validates_inputs():
+    with pytest.raises(ValueError, match="mask must be a bool"):
+        knn_dense(torch.zeros(1, 3, 3), torch.ones(1, 3), 2)
+    with pytest.raises(ValueError, match="base_offsets"):
+        knn_stacked(torch.zeros(2, 3), torch.zeros(2, dtype=torch.long), torch.zeros(2, 3), torch.tensor([0, 3]), 1)
+
+
+# ----------------------------------------------------------------------------- local attention products
+@pytest.mark.parametrize("kernel", KERNELS)
+@pytest.mark.parametrize("duplicates", [False, True])
+@pytest.mark.parametrize("shuffle", [False, True])
+def test_local_products_match_loop_reference(kernel, duplicates, shuffle):
+    q, k, v, ip, qb, kc = make_local_problem([6, 2, 9], [4, 3, 5], list_len=5, duplicates=duplicates,
+                                             shuffle_queries=shuffle)
+    w = local_attention_weights(q, k, ip, qb, kc, kernel=kernel)
+    torch.testing.assert_close(w, ref_local_weights(q, k, ip, qb, kc))
+    probs = torch.rand(w.shape, dtype=w.dtype)
+    out = local_attention_values(probs, v, ip, qb, kc, kernel=kernel)
+    torch.testing.assert_close(out, ref_local_values(probs, v, ip, qb, kc))
+    # upstream argument order
+    torch.testing.assert_close(attention_weight_computation(None, kc, qb, ip, q, k, kernel=kernel), w)
+    torch.testing.assert_close(attention_value_computation(None, kc, qb, ip, probs, v, kernel=kernel), out)
+
+
+def test_local_products_equal_key_counts_fast_path():
+    # the map decoder layout: every sample has the same number of keys and of (sorted) queries
+    q, k, v, ip, qb, kc = make_local_problem([8, 8, 8], [3, 3, 3], list_len=6, shuffle_queries=False)
+    for kernel in KERNELS:
+        torch.testing.assert_close(local_attention_weights(q, k, ip, qb, kc, kernel=kernel),
+                                   ref_local_weights(q, k, ip, qb, kc))
+
+
+def test_auto_kernel_choice():
+    assert choose_kernel("auto", 16, torch.tensor([900, 850])) == "gather"
+    assert choose_kernel("auto", 384, torch.tensor([768, 768])) == "dense"
+    with pytest.raises(ValueError, match="'auto', 'gather' or 'dense'"):
+        choose_kernel("fast", 3, torch.tensor([3]))
+
+
+def dense_masked_reference(query, key, value, index_pair, qbatch, key_cnt, num_heads, attn: MultiheadAttentionLocal):
+    """Per query: ordinary softmax attention over the keys of its sample, with unlisted keys masked."""
+    e = attn.embed_dim
+    if attn.without_weight:
+        q, kk, vv = query, key, value
+    else:
+        w, b = attn.in_proj_weight, attn.in_proj_bias
+        q, kk, vv = query @ w[:e].T + b[:e], key @ w[e:2 * e].T + b[e:2 * e], value @ w[2 * e:].T + b[2 * e:]
+    hd, vd = e // num_heads, vv.shape[1] // num_heads
+    offsets = torch.cumsum(key_cnt.long(), 0) - key_cnt.long()
+    outs = []
+    for i in range(query.shape[0]):
+        b = int(qbatch[i])
+        lo, n = int(offsets[b]), int(key_cnt[b])
+        listed = torch.zeros(n, dtype=torch.bool)
+        for idx in index_pair[i].tolist():
+            if idx >= 0:
+                listed[idx] = True
+        head_out = []
+        for hh in range(num_heads):
+            qi = q[i, hh * hd:(hh + 1) * hd]
+            ki = kk[lo:lo + n, hh * hd:(hh + 1) * hd]
+            vi = vv[lo:lo + n, hh * vd:(hh + 1) * vd]
+            logits = (ki @ qi) / math.sqrt(hd)
+            if listed.any():
+                p = torch.softmax(logits.masked_fill(~listed, float("-inf")), 0)
+                head_out.append(p @ vi)
+            else:
+                head_out.append(vi.new_zeros(vd))
+        outs.append(torch.cat(head_out))
+    out = torch.stack(outs)
+    return out @ attn.out_proj.weight.T + attn.out_proj.bias
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+@pytest.mark.parametrize("without_weight", [False, True])
+def test_local_attention_module_and_gradients_match_dense_masked_reference(kernel, without_weight):
+    torch.manual_seed(0)
+    h, e = 2, 8
+    vdim = 6 if without_weight else e
+    _, _, _, ip, qb, kc = make_local_problem([5, 1, 7], [3, 2, 4], list_len=4)
+    ip[0] = -1  # a query without any key
+    nq, nk = ip.shape[0], int(kc.sum())
+    attn = MultiheadAttentionLocal(e, h, dropout=0.0, without_weight=without_weight, vdim=vdim, kernel=kernel)
+    attn = attn.double()
+    with torch.no_grad():
+        attn.out_proj.bias.normal_()
+        if not without_weight:
+            attn.in_proj_bias.normal_()
+    query = torch.randn(nq, e, dtype=torch.float64, requires_grad=True)
+    key = torch.randn(nk, e, dtype=torch.float64, requires_grad=True)
+    value = torch.randn(nk, vdim, dtype=torch.float64, requires_grad=True)
+    out, weights = attn(query, key, value, index_pair=ip, query_batch_cnt=None, key_batch_cnt=kc,
+                        index_pair_batch=qb, vdim=vdim if without_weight else None)
+    ref = dense_masked_reference(query, key, value, ip, qb, kc, h, attn)
+    torch.testing.assert_close(out, ref)
+    assert weights.shape == ip.shape and torch.isfinite(weights).all()
+    torch.testing.assert_close(weights[0], torch.zeros_like(weights[0]))
+    listed = ip >= 0
+    torch.testing.assert_close(weights.sum(1)[listed.any(1)], torch.ones(int(listed.any(1).sum()), dtype=torch.float64))
+    g = torch.randn_like(out)
+    grads = torch.autograd.grad((out * g).sum(), (query, key, value))
+    grads_ref = torch.autograd.grad((ref * g).sum(), (query, key, value))
+    for a, b in zip(grads, grads_ref):
+        assert torch.isfinite(a).all()
+        torch.testing.assert_close(a, b)
+
+
+def test_local_attention_attn_mask_blocks_entries():
+    torch.manual_seed(1)
+    _, _, _, ip, qb, kc = make_local_problem([6, 6], [2, 2], list_len=4, shuffle_queries=False)
+    attn = MultiheadAttentionLocal(4, 2).double().eval()
+    x = torch.randn(int(kc.sum()), 4, dtype=torch.float64)
+    q = torch.randn(ip.shape[0], 4, dtype=torch.float64)
+    block = torch.zeros_like(ip, dtype=torch.bool)
+    block[:, 0] = True
+    out_masked = attn(q, x, x, ip, None, kc, qb, attn_mask=block)[0]
+    out_dropped = attn(q, x, x, torch.where(block, torch.full_like(ip, -1), ip), None, kc, qb)[0]
+    torch.testing.assert_close(out_masked, out_dropped)
+
+
+# ----------------------------------------------------------------------------- dense attention
+def test_multihead_attention_matches_torch_nn():
+    torch.manual_seed(0)
+    e, h, L, S, N = 8, 2, 3, 5, 4
+    ours = MultiheadAttention(e, h, dropout=0.0)
+    ref = torch.nn.MultiheadAttention(e, h, dropout=0.0)
+    assert set(ours.state_dict()) == set(ref.state_dict())
+    with torch.no_grad():
+        ours.in_proj_bias.normal_()
+        ours.out_proj.bias.normal_()
+    ref.load_state_dict(ours.state_dict())
+    q, k, v = torch.randn(L, N, e), torch.randn(S, N, e), torch.randn(S, N, e)
+    kpm = torch.zeros(N, S, dtype=torch.bool)
+    kpm[1, :3] = True
+    am = torch.zeros(L, S, dtype=torch.bool)
+    am[0, 4] = True
+    o1, w1 = ours(q, k, v, key_padding_mask=kpm, attn_mask=am)
+    o2, w2 = ref(q, k, v, key_padding_mask=kpm, attn_mask=am)
+    torch.testing.assert_close(o1, o2)
+    torch.testing.assert_close(w1, w2)
+    bf = MultiheadAttention(e, h, batch_first=True)
+    bf.load_state_dict(ours.state_dict())
+    o3, _ = bf(q.transpose(0, 1), k.transpose(0, 1), v.transpose(0, 1), key_padding_mask=kpm, attn_mask=am)
+    torch.testing.assert_close(o3.transpose(0, 1), o2)
+
+
+def test_multihead_attention_without_weight_and_vdim():
+    """DAB-DETR cross-attention layout: q/k of width 2d, values of width d, no in-projection."""
+    torch.manual_seed(0)
+    e, vdim, h, L, S, N = 8, 4, 2, 3, 5, 2
+    attn = MultiheadAttention(e, h, vdim=vdim, without_weight=True)
+    assert sorted(attn.state_dict()) == ["out_proj.bias", "out_proj.weight"]
+    assert attn.out_proj.weight.shape == (vdim, vdim) and (attn.out_proj.bias == 0).all()
+    q, k, v = torch.randn(L, N, e), torch.randn(S, N, e), torch.randn(S, N, vdim)
+    kpm = torch.zeros(N, S, dtype=torch.bool)
+    kpm[0, -2:] = True
+    out, _ = attn(q, k, v, key_padding_mask=kpm)
+    hd, vd = e // h, vdim // h
+    ref = torch.zeros(L, N, vdim)
+    for n in range(N):
+        for hh in range(h):
+            logits = q[:, n, hh * hd:(hh + 1) * hd] @ k[:, n, hh * hd:(hh + 1) * hd].T / math.sqrt(hd)
+            p = torch.softmax(logits.masked_fill(kpm[n][None], float("-inf")), -1)
+            ref[:, n, hh * vd:(hh + 1) * vd] = p @ v[:, n, hh * vd:(hh + 1) * vd]
+    ref = ref @ attn.out_proj.weight.T + attn.out_proj.bias
+    torch.testing.assert_close(out, ref)
+
+
+def test_attention_parameter_layout():
+    assert set(MultiheadAttention(6, 2, kdim=4, vdim=4).state_dict()) == {
+        "q_proj_weight", "k_proj_weight", "v_proj_weight", "in_proj_bias", "out_proj.weight", "out_proj.bias"}
+    local = MultiheadAttentionLocal(8, 2)
+    assert {k: tuple(v.shape) for k, v in local.state_dict().items()} == {
+        "in_proj_weight": (24, 8), "in_proj_bias": (24,), "out_proj.weight": (8, 8), "out_proj.bias": (8,)}
+    assert sorted(MultiheadAttentionLocal(16, 2, without_weight=True, vdim=8).state_dict()) == [
+        "out_proj.bias", "out_proj.weight"]
+    with pytest.raises(ValueError, match="multiple of num_heads"):
+        MultiheadAttention(6, 4)
+
+
+# ----------------------------------------------------------------------------- small layers
+@pytest.mark.parametrize("hidden_dim", [16, 64])
+def test_sine_embedding_matches_formula(hidden_dim):
+    pos = torch.randn(3, 4, 4) * 10
+    half = hidden_dim // 2
+
+    def embed(u):
+        cols = []
+        for i in range(half):
+            t = 10000 ** (2 * (i // 2) / half)
+            a = u * 2 * math.pi / t
+            cols.append(torch.sin(a) if i % 2 == 0 else torch.cos(a))
+        return torch.stack(cols, -1)
+
+    got2 = gen_sineembed_for_position(pos[..., :2], hidden_dim)
+    torch.testing.assert_close(got2, torch.cat([embed(pos[..., 1]), embed(pos[..., 0])], -1))
+    got4 = gen_sineembed_for_position(pos, hidden_dim)
+    ref4 = torch.cat([embed(pos[..., 1]), embed(pos[..., 0]), embed(pos[..., 2]), embed(pos[..., 3])], -1)
+    torch.testing.assert_close(got4, ref4)
+    torch.testing.assert_close(gen_sineembed_for_position(pos[0, :, :2], hidden_dim), got2[0])  # any leading dims
+    with pytest.raises(ValueError, match="must be 2"):
+        gen_sineembed_for_position(pos[..., :3], hidden_dim)
+
+
+def test_build_mlps_layout():
+    m = build_mlps(5, [7, 7, 3], ret_before_act=True)
+    assert [type(x).__name__ for x in m] == ["Linear", "BatchNorm1d", "ReLU"] * 2 + ["Linear"]
+    assert m[0].bias is None and m[6].bias is not None
+    m = build_mlps(5, [7, 3], without_norm=True)
+    assert [type(x).__name__ for x in m] == ["Linear", "ReLU", "Linear", "ReLU"]
+    assert sorted(m.state_dict()) == ["0.bias", "0.weight", "2.bias", "2.weight"]
+    assert m(torch.randn(4, 5)).shape == (4, 3)
+    with pytest.raises(ValueError, match="at least one"):
+        build_mlps(5, [])
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_local_products_sample_without_keys(kernel):
+    # sample 1 has no keys: its queries list only -1 and get zero weights/values
+    q, k, v, ip, qb, kc = make_local_problem([4, 0, 3], [2, 2, 2], list_len=3, shuffle_queries=False)
+    ip[qb == 1] = -1
+    w = local_attention_weights(q, k, ip, qb, kc, kernel=kernel)
+    torch.testing.assert_close(w, ref_local_weights(q, k, ip, qb, kc))
+    out = local_attention_values(torch.rand_like(w), v, ip, qb, kc, kernel=kernel)
+    assert (out[qb == 1] == 0).all()
+    empty = local_attention_values(w[:, :, :], v[:0], torch.full_like(ip, -1), qb, torch.zeros_like(kc), kernel=kernel)
+    assert empty.shape == (ip.shape[0], v.shape[1], v.shape[2]) and (empty == 0).all()

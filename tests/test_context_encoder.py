@@ -1,0 +1,272 @@
+"""MTREncoder: parameter counts, forward/backward, local vs global paths, validation, upstream parity."""
+from __future__ import annotations
+
+import copy
+import json
+import sys
+import types
+from pathlib import Path
+
+import pytest
+import torch
+from easydict import EasyDict
+
+from mtr_kinematic.backbone.context_encoder import ENCODER_CONFIG_KEYS, MTREncoder
+from mtr_kinematic.testing import make_random_batch
+
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
+
+FULL = dict(
+    NAME="MTREncoder", NUM_OF_ATTN_NEIGHBORS=16, NUM_INPUT_ATTR_AGENT=29, NUM_INPUT_ATTR_MAP=9,
+    NUM_CHANNEL_IN_MLP_AGENT=256, NUM_CHANNEL_IN_MLP_MAP=64, NUM_LAYER_IN_MLP_AGENT=3, NUM_LAYER_IN_MLP_MAP=5,
+    NUM_LAYER_IN_PRE_MLP_MAP=3, D_MODEL=256, NUM_ATTN_LAYERS=6, NUM_ATTN_HEAD=8, DROPOUT_OF_ATTN=0.1,
+    USE_LOCAL_ATTN=True,
+)
+SMALL_2M = dict(FULL, D_MODEL=128, NUM_ATTN_LAYERS=2, NUM_ATTN_HEAD=2, NUM_CHANNEL_IN_MLP_AGENT=128)
+CONFIGS = {"full": (FULL, 5_118_464), "2M": (SMALL_2M, 517_504)}
+OUT_KEYS = ("center_objects_feature", "obj_feature", "map_feature", "obj_mask", "map_mask", "obj_pos", "map_pos")
+
+
+def cfg(base, **overrides):
+    return EasyDict(dict(base, **overrides))
+
+
+def small_batch(seed=0, **kw):
+    kw.setdefault("num_objects", 10)
+    kw.setdefault("num_polylines", 24)
+    kw.setdefault("num_points", 6)
+    return make_random_batch(num_scenes=2, centers_per_scene=(2, 1), seed=seed, **kw)
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_parameter_count_is_exact(name):
+    config, expected = CONFIGS[name]
+    assert sum(p.numel() for p in MTREncoder(cfg(config)).parameters()) == expected
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_forward_backward_contract(name):
+    config, _ = CONFIGS[name]
+    torch.manual_seed(0)
+    enc = MTREncoder(cfg(config)).train()
+    batch = small_batch()
+    inp = batch["input_dict"]
+    out = enc(batch)
+    n, a = inp["obj_trajs"].shape[:2]
+    p = inp["map_polylines"].shape[1]
+    d = config["D_MODEL"]
+    assert out["obj_feature"].shape == (n, a, d) and out["map_feature"].shape == (n, p, d)
+    assert out["center_objects_feature"].shape == (n, d)
+    torch.testing.assert_close(out["center_objects_feature"],
+                               out["obj_feature"][torch.arange(n), inp["track_index_to_predict"]])
+    torch.testing.assert_close(out["obj_mask"], inp["obj_trajs_mask"].any(-1))
+    torch.testing.assert_close(out["map_mask"], inp["map_polylines_mask"].any(-1))
+    assert (out["obj_feature"][~out["obj_mask"]] == 0).all() and (out["map_feature"][~out["map_mask"]] == 0).all()
+    assert (~out["obj_mask"]).any() and (~out["map_mask"]).any()  # the batch really has padding
+    loss = out["obj_feature"].pow(2).mean() + out["map_feature"].pow(2).mean()
+    loss.backward()
+    for pname, prm in enc.named_parameters():
+        assert prm.grad is not None and torch.isfinite(prm.grad).all(), pname
+        assert prm.grad.abs().sum() > 0, pname
+
+
+def test_local_attention_with_k_covering_every_token_equals_global_attention():
+    """With k >= tokens per sample the kNN lists every token (-1 padded), so local == dense attention.
+
+    The two variants have the same state_dict keys, so one set of weights serves both.
+    """
+    torch.manual_seed(0)
+    batch = small_batch(num_objects=6, num_polylines=10)
+    tokens = batch["input_dict"]["obj_trajs"].shape[1] + batch["input_dict"]["map_polylines"].shape[1]
+    local = MTREncoder(cfg(SMALL_2M, NUM_OF_ATTN_NEIGHBORS=tokens + 3)).eval()
+    dense = MTREncoder(cfg(SMALL_2M, USE_LOCAL_ATTN=False)).eval()
+    dense.load_state_dict(local.state_dict(), strict=True)
+    with torch.no_grad():
+        a = local(copy.deepcopy(batch))
+        b = dense(copy.deepcopy(batch))
+    for k in ("obj_feature", "map_feature", "center_objects_feature"):
+        torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5)
+    # and a small k really restricts the attention
+    narrow = MTREncoder(cfg(SMALL_2M, NUM_OF_ATTN_NEIGHBORS=2)).eval()
+    narrow.load_state_dict(local.state_dict())
+    with torch.no_grad():
+        c = narrow(copy.deepcopy(batch))
+    assert (c["map_feature"] - a["map_feature"]).abs().max() > 1e-3
+
+
+def test_permuting_agents_permutes_features():
+    torch.manual_seed(0)
+    enc = MTREncoder(cfg(SMALL_2M)).eval()
+    batch = small_batch()
+    inp = batch["input_dict"]
+    perm = torch.randperm(inp["obj_trajs"].shape[1])
+    pb = copy.deepcopy(batch)
+    for k in ("obj_trajs", "obj_trajs_mask", "obj_trajs_last_pos"):
+        pb["input_dict"][k] = inp[k][:, perm]
+    pb["input_dict"]["track_index_to_predict"] = torch.argsort(perm)[inp["track_index_to_predict"]]
+    with torch.no_grad():
+        a, b = enc(copy.deepcopy(batch)), enc(pb)
+    torch.testing.assert_close(b["obj_feature"], a["obj_feature"][:, perm], rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(b["center_objects_feature"], a["center_objects_feature"], rtol=1e-4, atol=1e-5)
+
+
+def test_inputs_follow_the_model_dtype_and_device():
+    enc = MTREncoder(cfg(SMALL_2M)).double().eval()
+    out = enc(small_batch())  # float32 CPU inputs are moved/cast to the parameters
+    assert out["obj_feature"].dtype == torch.float64
+    assert out["obj_feature"].device == next(enc.parameters()).device
+
+
+@pytest.mark.parametrize("kernel", ["gather", "dense", "auto"])
+def test_local_attention_kernels_agree(kernel):
+    torch.manual_seed(0)
+    ref = MTREncoder(cfg(SMALL_2M, LOCAL_ATTN_KERNEL="gather")).eval()
+    other = MTREncoder(cfg(SMALL_2M, LOCAL_ATTN_KERNEL=kernel)).eval()
+    other.load_state_dict(ref.state_dict())
+    batch = small_batch()
+    with torch.no_grad():
+        torch.testing.assert_close(other(copy.deepcopy(batch))["obj_feature"],
+                                   ref(copy.deepcopy(batch))["obj_feature"], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "overrides, exc, match",
+    [
+        ({"NUM_ATTN_HEADS": 8}, KeyError, "unknown key.*NUM_ATTN_HEADS"),
+        ({"D_MODEL": None}, ValueError, "D_MODEL must be a positive integer"),
+        ({"NUM_ATTN_HEAD": 3}, ValueError, "D_MODEL=256 must be a multiple of NUM_ATTN_HEAD=3"),
+        ({"USE_LOCAL_ATTN": "yes"}, TypeError, "USE_LOCAL_ATTN must be true or false"),
+        ({"DROPOUT_OF_ATTN": 1.5}, ValueError, "DROPOUT_OF_ATTN"),
+        ({"NUM_LAYER_IN_PRE_MLP_MAP": 5}, ValueError, "NUM_LAYER_IN_PRE_MLP_MAP=5 must be smaller"),
+        ({"NUM_OF_ATTN_NEIGHBORS": 0}, ValueError, "NUM_OF_ATTN_NEIGHBORS"),
+        ({"LOCAL_ATTN_KERNEL": "cuda"}, ValueError, "LOCAL_ATTN_KERNEL"),
+    ],
+)
+def test_config_errors_name_the_key(overrides, exc, match):
+    with pytest.raises(exc, match=match):
+        MTREncoder(cfg(FULL, **overrides))
+
+
+def test_config_missing_keys_and_defaults():
+    c = dict(FULL)
+    del c["D_MODEL"]
+    with pytest.raises(KeyError, match="D_MODEL"):
+        MTREncoder(EasyDict(c))
+    c = dict(SMALL_2M)
+    del c["NUM_OF_ATTN_NEIGHBORS"]
+    with pytest.raises(KeyError, match="NUM_OF_ATTN_NEIGHBORS is required"):
+        MTREncoder(EasyDict(c))
+    for k in ("USE_LOCAL_ATTN", "NUM_OF_ATTN_NEIGHBORS", "DROPOUT_OF_ATTN"):
+        c.pop(k, None)
+    enc = MTREncoder(EasyDict(c))  # upstream defaults: global attention, dropout 0.1
+    assert not enc.use_local_attn and enc.self_attn_layers[0].dropout.p == 0.1
+    assert set(FULL) <= set(ENCODER_CONFIG_KEYS)
+
+
+def test_input_errors_name_the_field():
+    enc = MTREncoder(cfg(SMALL_2M))
+    batch = small_batch()
+    bad = copy.deepcopy(batch)
+    bad["input_dict"]["obj_trajs_mask"] = bad["input_dict"]["obj_trajs_mask"].float()
+    with pytest.raises(TypeError, match="obj_trajs_mask"):
+        enc(bad)
+    bad = copy.deepcopy(batch)
+    bad["input_dict"]["map_polylines"] = bad["input_dict"]["map_polylines"][..., :7]
+    with pytest.raises(ValueError, match="map_polylines.*NUM_INPUT_ATTR_MAP"):
+        enc(bad)
+    bad = copy.deepcopy(batch)
+    del bad["input_dict"]["map_polylines_center"]
+    with pytest.raises(KeyError, match="map_polylines_center"):
+        enc(bad)
+    bad = copy.deepcopy(batch)
+    bad["input_dict"]["obj_trajs_mask"][0] = False
+    bad["input_dict"]["map_polylines_mask"][0] = False
+    with pytest.raises(ValueError, match=r"rows \[0\] have no valid"):
+        enc(bad)
+
+
+@pytest.mark.parametrize("name, stem", [("full", "full"), ("2M", "2m")])
+def test_state_dict_matches_upstream_manifest(name, stem):
+    """Keys and shapes equal upstream's (manifest of upstream's own model); built from its own config."""
+    manifest = FIXTURES / f"upstream_manifest_{stem}.json"
+    if not manifest.is_file():
+        pytest.skip(f"{manifest.name} not present")
+    data = json.loads(manifest.read_text())
+    prefix = "context_encoder."
+    expected = {k[len(prefix):]: tuple(v) for k, v in data["state_dict"].items() if k.startswith(prefix)}
+    enc = MTREncoder(EasyDict(data["model_config"]["CONTEXT_ENCODER"]))
+    assert {k: tuple(v.shape) for k, v in enc.state_dict().items()} == expected
+    assert sum(p.numel() for p in enc.parameters()) == data["num_parameters"]["context_encoder"]
+    assert data["num_parameters"]["context_encoder"] == CONFIGS[name][1]
+
+
+# ----------------------------------------------------------------------------- upstream (MTR_ROOT)
+def _ref_knn(xyz, query_xyz, batch_idxs, offsets, k):
+    """Reference stand-in for knn_cuda: per sample, argsort of 3-D squared distances, -1 padded."""
+    out = torch.full((xyz.shape[0], k), -1, dtype=torch.int32)
+    for b in range(offsets.numel() - 1):
+        rows = (batch_idxs == b).nonzero().flatten()
+        base = query_xyz[int(offsets[b]):int(offsets[b + 1])]
+        d = ((xyz[rows][:, None, :] - base[None, :, :]) ** 2).sum(-1)
+        order = torch.argsort(d, dim=1)[:, :k]
+        out[rows, : order.shape[1]] = order.int()
+    return out
+
+
+def _ref_offsets(key_batch_cnt, index_pair_batch, index_pair):
+    starts = torch.cumsum(key_batch_cnt.long(), 0) - key_batch_cnt.long()
+    absolute = starts[index_pair_batch.long()][:, None] + index_pair.long()
+    valid = index_pair >= 0
+    return torch.where(valid, absolute, torch.zeros_like(absolute)), valid
+
+
+def _ref_attn_weight(query_batch_cnt, key_batch_cnt, index_pair_batch, index_pair, q, k):
+    idx, valid = _ref_offsets(key_batch_cnt, index_pair_batch, index_pair)
+    w = (q[:, None] * k[idx]).sum(-1)
+    return w * valid[..., None]
+
+
+def _ref_attn_value(query_batch_cnt, key_batch_cnt, index_pair_batch, index_pair, w, v):
+    idx, valid = _ref_offsets(key_batch_cnt, index_pair_batch, index_pair)
+    w = torch.where(valid[..., None], w, torch.zeros_like(w))
+    return (w[..., None] * v[idx]).sum(1)
+
+
+@pytest.fixture
+def upstream_encoder_module(mtr_root, monkeypatch):
+    """Upstream's mtr_encoder module on CPU: compiled ops replaced by the references above."""
+    for name in ("mtr.ops.knn.knn_cuda", "mtr.ops.attention.attention_cuda"):
+        if name not in sys.modules:
+            monkeypatch.setitem(sys.modules, name, types.ModuleType(name))
+    monkeypatch.syspath_prepend(str(mtr_root))
+    from mtr.models.context_encoder import mtr_encoder
+    from mtr.ops.attention import attention_utils_v2
+    from mtr.ops.knn import knn_utils
+
+    monkeypatch.setattr(knn_utils, "knn_batch_mlogk", _ref_knn)
+    monkeypatch.setattr(attention_utils_v2, "attention_weight_computation", _ref_attn_weight)
+    monkeypatch.setattr(attention_utils_v2, "attention_value_computation", _ref_attn_value)
+    monkeypatch.setattr(torch.Tensor, "cuda", lambda self, *a, **k: self)
+    return mtr_encoder
+
+
+@pytest.mark.upstream
+@pytest.mark.parametrize("name", ["2M", pytest.param("full", marks=pytest.mark.slow)])
+def test_state_dict_and_outputs_match_upstream(upstream_encoder_module, name):
+    config = cfg(CONFIGS[name][0], DROPOUT_OF_ATTN=0.0)
+    torch.manual_seed(0)
+    theirs = upstream_encoder_module.MTREncoder(config)
+    ours = MTREncoder(config)
+    assert {k: v.shape for k, v in ours.state_dict().items()} == {k: v.shape for k, v in theirs.state_dict().items()}
+    theirs.load_state_dict(ours.state_dict(), strict=True)
+    batch = small_batch(seed=3)
+    for mode in ("eval", "train"):
+        getattr(ours, mode)()
+        getattr(theirs, mode)()
+        a, b = ours(copy.deepcopy(batch)), theirs(copy.deepcopy(batch))
+        for k in OUT_KEYS:
+            torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5, msg=f"{mode} {k}")
+        ga = torch.autograd.grad(a["obj_feature"].sum() + a["map_feature"].sum(), list(ours.parameters()))
+        gb = torch.autograd.grad(b["obj_feature"].sum() + b["map_feature"].sum(), list(theirs.parameters()))
+        for (pname, _), x, y in zip(ours.named_parameters(), ga, gb):
+            torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-4, msg=f"{mode} grad {pname}")
