@@ -1,0 +1,8 @@
+# Kinematic head F4 (acceleration and steering, bicycle model), 100% of the WOMD training split, 30 epochs.
+_BASE_CONFIG_: _base_/mtr_2m.yaml
+MODEL:
+    MOTION_DECODER:
+        NAME: KinematicMTRDecoder
+        KINEMATICS:
+            FORMULATION: F4
+            VARIANCE: paper

@@ -1,0 +1,94 @@
+"""``KinematicMTRDecoder``: MTR's motion decoder with kinematic reg heads.
+
+:class:`KinematicDecoderMixin` changes exactly three things of whichever ``MTRDecoder`` it is mixed
+into (the portable one, upstream's, or a fork's that keeps upstream's method names):
+
+- ``build_motion_head``: each reg head MLP outputs F * P raw kinematic channels and ends in a
+  parameterless :class:`~mtr_kinematic.heads.adapter.KinematicAdapter` that turns them into the 7
+  channels; the cls heads are untouched.
+- ``build_dense_future_prediction_layers`` (only with ``KINEMATICS.DENSE_HEAD: True``): the same for
+  the dense future head, rolled out from each object's own last valid state.
+- ``forward``: reads the initial states from ``input_dict`` and hands them to the adapters, then runs
+  the base decoder unchanged, so the decoder loop, the next layer's dynamic query centre (the
+  kinematic 8 s endpoint), map collection, losses and NMS stay the base class's.
+"""
+from __future__ import annotations
+
+import copy
+from functools import cached_property
+
+from torch import nn
+
+from mtr_kinematic.heads.adapter import KinematicAdapter
+from mtr_kinematic.heads.config import KinematicsConfig, parse_kinematics_config
+from mtr_kinematic.heads.initial_state import center_initial_state, dense_initial_state
+
+
+def _kinematic_mlp(mlp: nn.Sequential, adapter: KinematicAdapter) -> nn.Sequential:
+    """Return ``mlp`` (its last layer a Linear to F * 7) rebuilt to output F * P, with the adapter appended."""
+    layers = list(mlp)
+    last = layers[-1]
+    if not isinstance(last, nn.Linear):
+        raise TypeError(f"expected the head MLP to end in nn.Linear, got {type(last).__name__}")
+    layers[-1] = nn.Linear(last.in_features, adapter.out_channels, bias=last.bias is not None)
+    return nn.Sequential(*layers, adapter)
+
+
+class KinematicDecoderMixin:
+    """Mix into an ``MTRDecoder`` class (``class K(KinematicDecoderMixin, MTRDecoder)``); see the module doc."""
+
+    #: extra ``MOTION_DECODER`` keys this subclass reads (the portable decoder's config check honours it)
+    CONFIG_KEYS = ("KINEMATICS",)
+
+    @cached_property
+    def kinematics(self) -> KinematicsConfig:
+        """The validated ``MODEL.MOTION_DECODER.KINEMATICS`` block (parsed on first use, at build time)."""
+        return parse_kinematics_config(self.model_cfg.get("KINEMATICS"))
+
+    def build_motion_head(self, in_channels, hidden_size, num_decoder_layers):
+        reg_heads, cls_heads, vel_heads = super().build_motion_head(
+            in_channels=in_channels, hidden_size=hidden_size, num_decoder_layers=num_decoder_layers
+        )
+        if vel_heads is not None:
+            raise NotImplementedError("separate velocity heads are not supported by the kinematic decoder")
+        adapter = KinematicAdapter(self.kinematics, self.num_future_frames)
+        head = _kinematic_mlp(reg_heads[0], adapter)
+        reg_heads = nn.ModuleList([copy.deepcopy(head) for _ in range(num_decoder_layers)])
+        return reg_heads, cls_heads, vel_heads
+
+    def build_dense_future_prediction_layers(self, hidden_dim, num_future_frames):
+        super().build_dense_future_prediction_layers(hidden_dim=hidden_dim, num_future_frames=num_future_frames)
+        if self.kinematics.dense_head:
+            adapter = KinematicAdapter(self.kinematics, num_future_frames)
+            self.dense_future_head = _kinematic_mlp(self.dense_future_head, adapter)
+
+    def _adapters(self):
+        for head in self.motion_reg_heads:
+            yield head[-1], "center"
+        if self.kinematics.dense_head:
+            yield self.dense_future_head[-1], "dense"
+
+    def forward(self, batch_dict):
+        input_dict = batch_dict["input_dict"]
+        feature = batch_dict["obj_feature"]
+        center = center_initial_state(input_dict, self.kinematics, feature.device, feature.dtype)
+        dense = None
+        if self.kinematics.dense_head:
+            dense = dense_initial_state(input_dict, batch_dict["obj_mask"], self.kinematics, feature.dtype)
+        for adapter, kind in self._adapters():
+            adapter.set_initial_state(center if kind == "center" else dense)
+        try:
+            return super().forward(batch_dict)
+        finally:
+            for adapter, _ in self._adapters():
+                adapter.set_initial_state(None)
+
+
+def make_kinematic_decoder(base: type) -> type:
+    """Return ``KinematicMTRDecoder``, a subclass of ``base`` (an ``MTRDecoder`` class) with kinematic heads."""
+    return type(
+        "KinematicMTRDecoder",
+        (KinematicDecoderMixin, base),
+        {"__doc__": f"{base.__module__}.{base.__qualname__} with kinematic reg heads (see mtr_kinematic.heads).",
+         "__module__": __name__},
+    )
