@@ -22,6 +22,8 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
+from mtr_kinematic.data.collate import collate_batch
+
 __all__ = [
     "WOMD_PREDICTED_TYPES",
     "MAP_TYPE_IDS",
@@ -48,12 +50,6 @@ _TYPE_PROFILE = {
 }
 _DT = 0.1
 
-# keys padded along dim 1 by the dataset's collate; keys concatenated as numpy arrays
-_PADDED_KEYS = (
-    "obj_trajs", "obj_trajs_mask", "map_polylines", "map_polylines_mask", "map_polylines_center",
-    "obj_trajs_pos", "obj_trajs_last_pos", "obj_trajs_future_state", "obj_trajs_future_mask",
-)
-_NUMPY_KEYS = ("scenario_id", "obj_types", "obj_ids", "center_objects_type", "center_objects_id")
 
 
 def num_agent_attributes(num_past: int = 11) -> int:
@@ -264,35 +260,6 @@ def _agent_frame_map(polylines: np.ndarray, mask: np.ndarray, centers_world: np.
     return {"map_polylines": out32, "map_polylines_mask": m, "map_polylines_center": center.astype(np.float32)}
 
 
-def _pad_dim1(arrays: list[np.ndarray]) -> torch.Tensor:
-    """Zero-pad numpy arrays along dim 1 to the largest and concatenate along dim 0."""
-    width = max(a.shape[1] for a in arrays)
-    padded = []
-    for a in arrays:
-        out = np.zeros((a.shape[0], width) + a.shape[2:], dtype=a.dtype)
-        out[:, : a.shape[1]] = a
-        padded.append(torch.from_numpy(out))
-    return torch.cat(padded, dim=0)
-
-
-def _collate(scenes: list[dict[str, np.ndarray]]) -> dict[str, Any]:
-    """Collate per-scene dicts the way MTR's ``DatasetTemplate.collate_batch`` does."""
-    input_dict: dict[str, Any] = {}
-    for key in scenes[0]:
-        values = [s[key] for s in scenes]
-        if key in _PADDED_KEYS:
-            input_dict[key] = _pad_dim1(values)
-        elif key in _NUMPY_KEYS:
-            input_dict[key] = np.concatenate(values, axis=0)
-        else:
-            input_dict[key] = torch.cat([torch.from_numpy(np.ascontiguousarray(v)) for v in values], dim=0)
-    return {
-        "batch_size": len(scenes),
-        "input_dict": input_dict,
-        "batch_sample_count": [len(s["track_index_to_predict"]) for s in scenes],
-    }
-
-
 def make_random_batch(
     num_scenes: int = 2,
     centers_per_scene: int | Sequence[int] = (2, 3),
@@ -396,4 +363,4 @@ def make_random_batch(
         scene["center_objects_id"] = obj_ids[center_idx]
         scene["center_objects_type"] = types[center_idx]
         scenes.append(scene)
-    return _collate(scenes)
+    return collate_batch(scenes)  # the dataset's own collate (padding, numpy keys)

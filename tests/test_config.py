@@ -97,6 +97,17 @@ def test_upstream_100pct_yaml_loads_as_upstream_does(mtr_root, monkeypatch, tmp_
     assert cfg.MODEL.CONTEXT_ENCODER.D_MODEL == 256 and cfg.MODEL.MOTION_DECODER.MAP_D_MODEL == 256
 
 
+@pytest.mark.upstream
+def test_upstream_100pct_yaml_builds_the_portable_model(mtr_root, upstream_intention_points_path, monkeypatch, tmp_path):
+    from mtr_kinematic.backbone import MotionTransformer
+
+    monkeypatch.chdir(tmp_path)
+    cfg = C.load_config(mtr_root / "tools" / "cfgs" / "waymo" / "mtr+100_percent_data.yaml")
+    cfg.MODEL.MOTION_DECODER.INTENTION_POINTS_FILE = str(upstream_intention_points_path)
+    model = MotionTransformer(cfg.MODEL)
+    assert sum(p.numel() for p in model.parameters()) == 65_781_334
+
+
 def test_bases_relative_nested_and_leaf_override(tmp_path, monkeypatch):
     _write(tmp_path / "cfgs" / "_base_" / "root.yaml", "A: {x: 1, y: 2}\nB: [1, 2]\nC: keep\n")
     _write(tmp_path / "cfgs" / "_base_" / "mid.yaml", "_BASE_CONFIG_: root.yaml\nA: {y: 20, z: 30}\n")
