@@ -150,10 +150,9 @@ def import_upstream_mtr(mtr_root: str | os.PathLike, intention_points_file: str 
     def _is_mtr(name: str) -> bool:
         return name == "mtr" or name.startswith("mtr.")
 
-    clashing = [n for n in sys.modules if _is_mtr(n)]
-    if clashing:
-        raise RuntimeError(f"an 'mtr' package is already imported ({sorted(clashing)[:3]} ...); "
-                           "import_upstream_mtr needs a clean interpreter state")
+    # another test may have imported parts of upstream without the stand-ins: set them aside for the
+    # duration (a fresh import is needed so that the stand-ins and patches take effect), restore on exit
+    saved_modules = {n: sys.modules.pop(n) for n in [n for n in sys.modules if _is_mtr(n)]}
     saved_path = list(sys.path)
     saved_tensor_cuda, saved_module_cuda = torch.Tensor.cuda, torch.nn.Module.cuda
     restores: list[tuple[Any, str, Any]] = []
@@ -203,6 +202,7 @@ def import_upstream_mtr(mtr_root: str | os.PathLike, intention_points_file: str 
         sys.path[:] = saved_path
         for name in [n for n in sys.modules if _is_mtr(n)]:
             del sys.modules[name]
+        sys.modules.update(saved_modules)
         tmp.cleanup()
 
 
