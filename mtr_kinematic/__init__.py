@@ -26,12 +26,9 @@ def register() -> None:
     MTR's ``mtr.models.motion_decoder`` is importable, a subclass of upstream's ``MTRDecoder`` into
     its ``__all__`` dict. Safe to call any number of times.
     """
-    import importlib
-    import importlib.util
+    from mtr_kinematic.registry import register_all
 
-    if importlib.util.find_spec("mtr_kinematic.registry") is None:
-        return
-    importlib.import_module("mtr_kinematic.registry").register_all()
+    register_all()
 
 
 register()

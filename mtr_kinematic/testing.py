@@ -169,6 +169,17 @@ def _invalidate_steps(rng: np.random.Generator, tracks: np.ndarray, center_idx: 
         tracks[a, ~valid] = 0.0
 
 
+def _last_true(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index of the last True along the last axis of ``mask`` ``(..., T)`` and whether there is one.
+
+    Returns ``(index (...) int64, any (...) bool)``; the index is 0 where the row has no True.
+    """
+    num = mask.shape[-1]
+    from_end = np.argmax(mask[..., ::-1], axis=-1)
+    has = mask.any(axis=-1)
+    return np.where(has, num - 1 - from_end, 0).astype(np.int64), has
+
+
 def _agent_frame_scene(
     tracks: np.ndarray, types: np.ndarray, center_idx: np.ndarray, sdc_idx: int, num_past: int,
     timestamps: np.ndarray,
@@ -207,10 +218,9 @@ def _agent_frame_scene(
     attrs[..., 16 + num_past: 18 + num_past] = acc
     attrs[~past_valid] = 0.0
 
-    last_pos = np.zeros((num_centers, num_agents, 3))
-    for t in range(num_past):
-        m = past_valid[:, :, t]
-        last_pos[m] = attrs[:, :, t, 0:3][m]
+    last_t, has_past = _last_true(past_valid)  # (C, A)
+    last_pos = np.take_along_axis(attrs[..., 0:3], last_t[..., None, None], axis=2)[:, :, 0]
+    last_pos[~has_past] = 0.0
 
     future = rel[:, :, num_past:]
     future_valid = valid[:, :, num_past:]
@@ -219,9 +229,7 @@ def _agent_frame_scene(
     rows = np.arange(num_centers)
     gt = future_state[rows, center_idx]
     gt_mask = future_valid[rows, center_idx].astype(np.float32)
-    final_idx = np.zeros(num_centers, dtype=np.float32)
-    for k in range(gt_mask.shape[1]):
-        final_idx[gt_mask[:, k] > 0] = k
+    final_idx = _last_true(gt_mask > 0)[0].astype(np.float32)  # 0 where no step is valid
 
     attrs32 = attrs.astype(np.float32)
     return {

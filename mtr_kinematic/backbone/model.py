@@ -83,8 +83,32 @@ class MotionTransformer(nn.Module):
         """The decoder's loss of the last training forward."""
         return self.motion_decoder.get_loss()
 
-    def _device(self) -> torch.device:
-        return next(self.parameters()).device
+    def _open(self, filename: Union[str, os.PathLike], to_cpu: bool, weights_only: bool,
+              logger: logging.Logger) -> Dict[str, Any]:
+        """Read a checkpoint onto the CPU (``to_cpu``) or this model's device, logging where and which version."""
+        location = torch.device("cpu") if to_cpu else next(self.parameters()).device
+        checkpoint = load_checkpoint(filename, map_location=location, weights_only=weights_only)
+        logger.info("reading checkpoint %s (%d model entries) onto %s%s", filename, len(checkpoint["model_state"]),
+                    location, "" if checkpoint.get("version") is None else f", written by {checkpoint['version']}")
+        return checkpoint
+
+    @staticmethod
+    def _progress(checkpoint: Mapping[str, Any]) -> Tuple[float, int]:
+        """``(it, epoch)`` of a checkpoint, 0.0 and -1 when it does not record them."""
+        return checkpoint.get("it", 0.0), checkpoint.get("epoch", -1)
+
+    def _compatible_entries(self, disk_state: Mapping[str, Tensor], logger: logging.Logger) -> Dict[str, Tensor]:
+        """The entries of ``disk_state`` whose name and shape this model has; every other one is logged."""
+        own_shapes = {name: value.shape for name, value in self.state_dict().items()}
+        unknown = [name for name in disk_state if name not in own_shapes]
+        reshaped = [name for name in disk_state if name in own_shapes and own_shapes[name] != disk_state[name].shape]
+        for name in unknown:
+            logger.info("skipped (not found in model): %s %s", name, tuple(disk_state[name].shape))
+        for name in reshaped:
+            logger.info("skipped (shape does not match): %s, checkpoint %s vs model %s", name,
+                        tuple(disk_state[name].shape), tuple(own_shapes[name]))
+        dropped = set(unknown) | set(reshaped)
+        return {name: value for name, value in disk_state.items() if name not in dropped}
 
     def load_params_with_optimizer(
         self, filename: Union[str, os.PathLike], to_cpu: bool = False, optimizer: Optional[torch.optim.Optimizer] = None,
@@ -99,19 +123,15 @@ class MotionTransformer(nn.Module):
             ``(it, epoch)`` from the checkpoint (defaults 0.0 and -1).
         """
         logger = logger or _LOG
-        location = torch.device("cpu") if to_cpu else self._device()
-        logger.info("==> Loading parameters from checkpoint %s to %s", filename, location)
-        checkpoint = load_checkpoint(filename, map_location=location, weights_only=weights_only)
+        checkpoint = self._open(filename, to_cpu, weights_only, logger)
+        if optimizer is not None and "optimizer_state" not in checkpoint:
+            raise KeyError(f"checkpoint {filename} has no 'optimizer_state'; load it without an optimizer")
         self.load_state_dict(checkpoint["model_state"], strict=True)
         if optimizer is not None:
-            if "optimizer_state" not in checkpoint:
-                raise KeyError(f"checkpoint {filename} has no 'optimizer_state'; load it without an optimizer")
-            logger.info("==> Loading optimizer parameters from checkpoint %s", filename)
             optimizer.load_state_dict(checkpoint["optimizer_state"])
-        if "version" in checkpoint:
-            logger.info("==> Checkpoint trained from version: %s", checkpoint["version"])
-        logger.info("==> Done (loaded %d/%d)", len(checkpoint["model_state"]), len(checkpoint["model_state"]))
-        return checkpoint.get("it", 0.0), checkpoint.get("epoch", -1)
+        logger.info("restored all %d model entries%s", len(checkpoint["model_state"]),
+                    " and the optimizer state" if optimizer is not None else "")
+        return self._progress(checkpoint)
 
     def load_params_from_file(
         self, filename: Union[str, os.PathLike], logger: Optional[logging.Logger] = None, to_cpu: bool = False,
@@ -123,28 +143,9 @@ class MotionTransformer(nn.Module):
             ``(it, epoch)`` from the checkpoint (defaults 0.0 and -1).
         """
         logger = logger or _LOG
-        location = torch.device("cpu") if to_cpu else self._device()
-        logger.info("==> Loading parameters from checkpoint %s to %s", filename, location)
-        checkpoint = load_checkpoint(filename, map_location=location, weights_only=weights_only)
-        disk_state = checkpoint["model_state"]
-        if checkpoint.get("version") is not None:
-            logger.info("==> Checkpoint trained from version: %s", checkpoint["version"])
-        logger.info("The number of disk ckpt keys: %d", len(disk_state))
-        own_state = self.state_dict()
-        usable = {}
-        for key, value in disk_state.items():
-            if key not in own_state:
-                logger.info("Ignore key in disk (not found in model): %s, shape=%s", key, tuple(value.shape))
-            elif own_state[key].shape != value.shape:
-                logger.info(
-                    "Ignore key in disk (shape does not match): %s, load_shape=%s, model_shape=%s",
-                    key, tuple(value.shape), tuple(own_state[key].shape),
-                )
-            else:
-                usable[key] = value
-        missing, unexpected = self.load_state_dict(usable, strict=False)
-        logger.info("Missing keys: %s", missing)
-        logger.info("The number of missing keys: %d", len(missing))
-        logger.info("The number of unexpected keys: %d", len(unexpected))
-        logger.info("==> Done (total keys %d)", len(own_state))
-        return checkpoint.get("it", 0.0), checkpoint.get("epoch", -1)
+        checkpoint = self._open(filename, to_cpu, weights_only, logger)
+        usable = self._compatible_entries(checkpoint["model_state"], logger)
+        missing = self.load_state_dict(usable, strict=False).missing_keys  # nothing unexpected after the filter
+        logger.info("loaded %d of the model's %d entries; %d left at their initial values: %s",
+                    len(usable), len(usable) + len(missing), len(missing), missing)
+        return self._progress(checkpoint)

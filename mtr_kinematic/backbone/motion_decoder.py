@@ -35,7 +35,7 @@ from torch import Tensor, nn
 
 from . import losses, motion_utils
 from .layers.decoder_layer import TransformerDecoderLayer
-from .layers.mlp import build_mlps
+from .layers.mlp import apply_to_valid, build_mlps
 from .layers.position_encoding import gen_sineembed_for_position
 
 __all__ = ["MTRDecoder", "load_intention_points"]
@@ -44,6 +44,9 @@ __all__ = ["MTRDecoder", "load_intention_points"]
 _FAR_AWAY = 10000000.0
 #: Target size (elements) of one chunk of the (rows, Q, P, T) waypoint-distance tensor.
 _MAP_COLLECTION_CHUNK_ELEMS = 1 << 24
+#: ``input_dict`` ground truth a training forward stashes in ``forward_ret_dict`` for :meth:`MTRDecoder.get_loss`.
+_GT_KEYS = ("center_gt_trajs", "center_gt_trajs_mask", "center_gt_final_valid_idx", "obj_trajs_future_state",
+            "obj_trajs_future_mask")
 
 
 def _resolve_intention_file(value: Any) -> Path:
@@ -457,65 +460,84 @@ class MTRDecoder(nn.Module):
             collected = collected.masked_fill(repeated, -1)
         return collected.int(), base_map_idxs
 
+    def _fuse_queries(self, layer_idx: int, center_feature: Tensor, obj_query_feature: Tensor,
+                      map_query_feature: Tensor) -> Tensor:
+        """``(Q, N, D)``, ``(Q, N, D)``, ``(Q, N, C_map)`` -> next query content ``(Q, N, D)``."""
+        num_query, num_center, _ = center_feature.shape
+        stacked = torch.cat([center_feature, obj_query_feature, map_query_feature], dim=-1).flatten(0, 1)
+        return self.query_feature_fusion_layers[layer_idx](stacked).view(num_query, num_center, -1)
+
+    def _predict_modes(self, layer_idx: int, query_content: Tensor) -> Tuple[Tensor, Tensor]:
+        """Heads of decoder layer ``layer_idx``.
+
+        Args:
+            query_content: ``(Q, N, D)``.
+
+        Returns:
+            ``(pred_scores (N, Q) logits, pred_trajs (N, Q, F, 7))``; the heads see the rows centre-major
+            (``N * Q``), and a separate velocity head (when built) supplies channels 5:7.
+        """
+        num_query, num_center, _ = query_content.shape
+        rows = query_content.transpose(0, 1).reshape(num_center * num_query, -1)
+        reg_channels = 7 if self.motion_vel_heads is None else 5
+        pred_scores = self.motion_cls_heads[layer_idx](rows).view(num_center, num_query)
+        pred_trajs = self.motion_reg_heads[layer_idx](rows).view(num_center, num_query, self.num_future_frames, reg_channels)
+        if self.motion_vel_heads is not None:
+            vel = self.motion_vel_heads[layer_idx](rows).view(num_center, num_query, self.num_future_frames, 2)
+            pred_trajs = torch.cat([pred_trajs, vel], dim=-1)
+        return pred_scores, pred_trajs
+
     def apply_transformer_decoder(
         self, center_objects_feature: Tensor, center_objects_type: Sequence[str], obj_feature: Tensor, obj_mask: Tensor,
         obj_pos: Tensor, map_feature: Tensor, map_mask: Tensor, map_pos: Tensor,
     ) -> List[List[Tensor]]:
         """Run the decoder layers.
 
+        Every layer's queries are anchored at a point (layer 0: the intention points; later: the previous
+        layer's predicted endpoints, ``(Q, N, 2)``) and collect the map polylines near the previous
+        layer's waypoints (layer 0: near the intention points).
+
         Returns:
             ``pred_list``: one ``[pred_scores (N, Q) logits, pred_trajs (N, Q, F, 7)]`` per layer.
         """
         intention_query, intention_points = self.get_motion_query(center_objects_type)
-        num_query, num_center, _ = intention_query.shape
+        num_query = intention_query.shape[0]
         self.forward_ret_dict["intention_points"] = intention_points.transpose(0, 1)  # (N, Q, 2)
-        query_content = torch.zeros_like(intention_query)
         center_feature = center_objects_feature[None].expand(num_query, -1, -1)  # (Q, N, D)
+        map_collection = {
+            "base_region_offset": self.model_cfg.CENTER_OFFSET_OF_MAP,
+            "num_waypoint_polylines": self.model_cfg.NUM_WAYPOINT_MAP_POLYLINES,
+            "num_base_polylines": self.model_cfg.NUM_BASE_MAP_POLYLINES,
+            "num_query": num_query,
+        }
 
-        base_map_idxs = None
-        pred_waypoints = intention_points.transpose(0, 1)[:, :, None, :]  # (N, Q, 1, 2)
-        dynamic_query_center = intention_points  # (Q, N, 2)
+        query_content = torch.zeros_like(intention_query)
+        anchors = intention_points  # (Q, N, 2)
+        waypoints = intention_points.transpose(0, 1)[:, :, None, :]  # (N, Q, T', 2)
+        base_map_idxs = None  # (N, Q, num_base), fixed after the first layer
         pred_list: List[List[Tensor]] = []
         for layer_idx in range(self.num_decoder_layers):
+            queries = {"query_content": query_content, "query_embed": intention_query,
+                       "dynamic_query_center": anchors, "layer_idx": layer_idx}
             obj_query_feature = self.apply_cross_attention(
-                kv_feature=obj_feature, kv_mask=obj_mask, kv_pos=obj_pos, query_content=query_content,
-                query_embed=intention_query, attention_layer=self.obj_decoder_layers[layer_idx],
-                dynamic_query_center=dynamic_query_center, layer_idx=layer_idx,
+                kv_feature=obj_feature, kv_mask=obj_mask, kv_pos=obj_pos,
+                attention_layer=self.obj_decoder_layers[layer_idx], **queries,
             )
-            collected_idxs, base_map_idxs = self.apply_dynamic_map_collection(
-                map_pos=map_pos, map_mask=map_mask, pred_waypoints=pred_waypoints,
-                base_region_offset=self.model_cfg.CENTER_OFFSET_OF_MAP,
-                num_waypoint_polylines=self.model_cfg.NUM_WAYPOINT_MAP_POLYLINES,
-                num_base_polylines=self.model_cfg.NUM_BASE_MAP_POLYLINES,
-                base_map_idxs=base_map_idxs, num_query=num_query,
+            map_idxs, base_map_idxs = self.apply_dynamic_map_collection(
+                map_pos=map_pos, map_mask=map_mask, pred_waypoints=waypoints, base_map_idxs=base_map_idxs,
+                **map_collection,
             )
-            content_mlp = None if self.map_query_content_mlps is None else self.map_query_content_mlps[layer_idx]
             map_query_feature = self.apply_cross_attention(
-                kv_feature=map_feature, kv_mask=map_mask, kv_pos=map_pos, query_content=query_content,
-                query_embed=intention_query, attention_layer=self.map_decoder_layers[layer_idx],
-                layer_idx=layer_idx, dynamic_query_center=dynamic_query_center, use_local_attn=True,
-                query_index_pair=collected_idxs, query_content_pre_mlp=content_mlp,
-                query_embed_pre_mlp=self.map_query_embed_mlps,
+                kv_feature=map_feature, kv_mask=map_mask, kv_pos=map_pos,
+                attention_layer=self.map_decoder_layers[layer_idx], use_local_attn=True, query_index_pair=map_idxs,
+                query_content_pre_mlp=None if self.map_query_content_mlps is None else self.map_query_content_mlps[layer_idx],
+                query_embed_pre_mlp=self.map_query_embed_mlps, **queries,
             )
-
-            fused_in = torch.cat([center_feature, obj_query_feature, map_query_feature], dim=-1)
-            query_content = self.query_feature_fusion_layers[layer_idx](fused_in.flatten(0, 1)).view(num_query, num_center, -1)
-
-            # heads on rows ordered centre-major (N * Q)
-            query_content_t = query_content.transpose(0, 1).reshape(num_center * num_query, -1)
-            pred_scores = self.motion_cls_heads[layer_idx](query_content_t).view(num_center, num_query)
-            if self.motion_vel_heads is not None:
-                gauss = self.motion_reg_heads[layer_idx](query_content_t).view(num_center, num_query, self.num_future_frames, 5)
-                vel = self.motion_vel_heads[layer_idx](query_content_t).view(num_center, num_query, self.num_future_frames, 2)
-                pred_trajs = torch.cat([gauss, vel], dim=-1)
-            else:
-                pred_trajs = self.motion_reg_heads[layer_idx](query_content_t).view(
-                    num_center, num_query, self.num_future_frames, 7
-                )
+            query_content = self._fuse_queries(layer_idx, center_feature, obj_query_feature, map_query_feature)
+            pred_scores, pred_trajs = self._predict_modes(layer_idx, query_content)
             pred_list.append([pred_scores, pred_trajs])
-
-            pred_waypoints = pred_trajs[..., 0:2]
-            dynamic_query_center = pred_trajs[:, :, -1, 0:2].transpose(0, 1).contiguous()  # (Q, N, 2)
+            waypoints = pred_trajs[..., 0:2]
+            anchors = pred_trajs[:, :, -1, 0:2].transpose(0, 1).contiguous()
         return pred_list
 
     # -------------------------------------------------------------------------------- losses
@@ -525,10 +547,7 @@ class MTRDecoder(nn.Module):
     def _gt(self, key: str, like: Tensor) -> Tensor:
         """A stashed ground-truth tensor on ``like``'s device (floats in ``like``'s dtype)."""
         value = self.forward_ret_dict[key]
-        if not torch.is_tensor(value):
-            value = torch.as_tensor(np.asarray(value))
-        dtype = like.dtype if value.is_floating_point() else None
-        return value.to(device=like.device, dtype=dtype)
+        return value.to(device=like.device, dtype=like.dtype if value.is_floating_point() else None)
 
     def get_decoder_loss(self, tb_pre_tag: str = "") -> Tuple[Tensor, Dict[str, float], Dict[str, float]]:
         """Per-layer GMM NLL + velocity L1 + classification CE, averaged over layers.
@@ -541,7 +560,7 @@ class MTRDecoder(nn.Module):
         like = pred_list[0][1]
         gt = self._gt("center_gt_trajs", like)
         gt_mask = self._gt("center_gt_trajs_mask", like)
-        final_idx = self.forward_ret_dict["center_gt_final_valid_idx"].to(like.device).long()
+        final_idx = self._gt("center_gt_final_valid_idx", like).long()
         if gt.shape[-1] != 4:
             raise ValueError(f"center_gt_trajs must be (N, F, 4) [x, y, vx, vy], got {tuple(gt.shape)}")
         intention_points = self.forward_ret_dict["intention_points"]  # (N, Q, 2)
@@ -647,22 +666,16 @@ class MTRDecoder(nn.Module):
         Reads ``obj_feature (N, A, C)``, ``obj_mask``, ``obj_pos``, ``map_feature (N, P, C)``,
         ``map_mask``, ``map_pos``, ``center_objects_feature (N, C)`` and ``input_dict`` from
         ``batch_dict``. In eval mode writes ``pred_scores (N, K)`` and ``pred_trajs (N, K, F, 7)``; in
-        training mode stashes the ground truth (moved to the model's device) for :meth:`get_loss`.
+        training mode stashes the ground truth (moved to the model's device) for :meth:`get_loss`; an eval
+        forward drops it again, so :meth:`get_loss` after it raises instead of scoring stale ground truth.
         ``self.forward_ret_dict`` always holds ``pred_list``, ``pred_dense_trajs`` and ``intention_points``.
         """
         input_dict = batch_dict["input_dict"]
-        obj_feature, obj_mask, obj_pos = batch_dict["obj_feature"], batch_dict["obj_mask"], batch_dict["obj_pos"]
-        map_feature, map_mask, map_pos = batch_dict["map_feature"], batch_dict["map_mask"], batch_dict["map_pos"]
-        num_center, num_obj, _ = obj_feature.shape
-        num_poly = map_feature.shape[1]
-
+        obj_mask, obj_pos = batch_dict["obj_mask"], batch_dict["obj_pos"]
+        map_mask, map_pos = batch_dict["map_mask"], batch_dict["map_pos"]
         center_objects_feature = self.in_proj_center_obj(batch_dict["center_objects_feature"])
-        obj_valid = self.in_proj_obj(obj_feature[obj_mask])
-        obj_feature = obj_feature.new_zeros(num_center, num_obj, obj_valid.shape[-1])
-        obj_feature[obj_mask] = obj_valid
-        map_valid = self.in_proj_map(map_feature[map_mask])
-        map_feature = map_feature.new_zeros(num_center, num_poly, map_valid.shape[-1])
-        map_feature[map_mask] = map_valid
+        obj_feature = apply_to_valid(self.in_proj_obj, batch_dict["obj_feature"], obj_mask)  # (N, A, D)
+        map_feature = apply_to_valid(self.in_proj_map, batch_dict["map_feature"], map_mask)  # (N, P, C_map)
 
         obj_feature, _ = self.apply_dense_future_prediction(obj_feature=obj_feature, obj_mask=obj_mask, obj_pos=obj_pos)
         pred_list = self.apply_transformer_decoder(
@@ -673,13 +686,13 @@ class MTRDecoder(nn.Module):
         self.forward_ret_dict["pred_list"] = pred_list
 
         if not self.training:
+            for key in _GT_KEYS + ("center_objects_type",):  # a later get_loss() must not pair them with these preds
+                self.forward_ret_dict.pop(key, None)
             pred_scores, pred_trajs = self.generate_final_prediction(pred_list=pred_list, batch_dict=batch_dict)
             batch_dict["pred_scores"] = pred_scores
             batch_dict["pred_trajs"] = pred_trajs
         else:
-            device = obj_feature.device
-            for key in ("center_gt_trajs", "center_gt_trajs_mask", "center_gt_final_valid_idx",
-                        "obj_trajs_future_state", "obj_trajs_future_mask"):
-                self.forward_ret_dict[key] = input_dict[key].to(device)
+            for key in _GT_KEYS:
+                self.forward_ret_dict[key] = torch.as_tensor(input_dict[key], device=obj_feature.device)
             self.forward_ret_dict["center_objects_type"] = input_dict["center_objects_type"]
         return batch_dict

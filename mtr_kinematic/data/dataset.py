@@ -182,6 +182,33 @@ def rotate_xy(points: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
     return torch.matmul(points, rot)
 
 
+def _world_to_agent_(
+    x: torch.Tensor, centers: torch.Tensor, vector_channel: int, heading_channel: int | None = None
+) -> torch.Tensor:
+    """Move ``x`` into each row's centre-object frame, in place.
+
+    Args:
+        x: ``(N, A, B, C)`` float32 world-frame values whose row ``n`` belongs to centre object ``n``;
+            channels 0:3 are a position, ``vector_channel:vector_channel + 2`` an xy vector.
+        centers: ``(N, 10)`` float32 world state ``[x, y, z, l, w, h, heading, vx, vy, valid]``.
+        vector_channel: first channel of the xy vector (rotated, not translated).
+        heading_channel: channel of an angle to express relative to the centre heading (or None).
+
+    Returns:
+        ``x`` itself: position minus the centre xyz, then position xy and the vector rotated by
+        ``-heading_c``; ``heading_channel`` minus ``heading_c``; all other channels untouched.
+    """
+    n = x.shape[0]
+    heading = centers[:, 6]
+    x[..., 0:3] -= centers[:, None, None, 0:3]
+    for c in (0, vector_channel):
+        pair = x[..., c:c + 2]
+        x[..., c:c + 2] = rotate_xy(pair.reshape(n, -1, 2), -heading).view(pair.shape)
+    if heading_channel is not None:
+        x[..., heading_channel] -= heading[:, None, None]
+    return x
+
+
 def tracks_to_agent_frame(tracks: torch.Tensor, centers: torch.Tensor) -> torch.Tensor:
     """Express world tracks in each centre object's frame.
 
@@ -193,15 +220,8 @@ def tracks_to_agent_frame(tracks: torch.Tensor, centers: torch.Tensor) -> torch.
         ``(N, M, T, 10)``: xyz relative to the centre and xy rotated by ``-heading_c``; heading minus
         ``heading_c``; velocity rotated by ``-heading_c``; sizes and validity unchanged.
     """
-    num_obj, num_t, num_attr = tracks.shape
-    n = centers.shape[0]
-    heading = centers[:, 6]
-    out = tracks.clone().view(1, num_obj, num_t, num_attr).repeat(n, 1, 1, 1)
-    out[..., 0:3] -= centers[:, None, None, 0:3]
-    out[..., 0:2] = rotate_xy(out[..., 0:2].reshape(n, -1, 2), -heading).view(n, num_obj, num_t, 2)
-    out[..., 6] -= heading[:, None, None]
-    out[..., 7:9] = rotate_xy(out[..., 7:9].reshape(n, -1, 2), -heading).view(n, num_obj, num_t, 2)
-    return out
+    per_center = tracks.unsqueeze(0).repeat(centers.shape[0], 1, 1, 1)
+    return _world_to_agent_(per_center, centers, vector_channel=7, heading_channel=6)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -237,28 +257,35 @@ def build_agent_features(
     if num_t + 18 != len(AGENT_ATTRIBUTES):
         raise ValueError(f"build_agent_features: expected {len(AGENT_ATTRIBUTES) - 18} history steps, got {num_t}")
     local = tracks_to_agent_frame(torch.from_numpy(past).float(), torch.from_numpy(centers).float())
+    col = AGENT_ATTRIBUTES.index
+    feats = torch.zeros((n, num_obj, num_t, len(AGENT_ATTRIBUTES)))
 
-    flags = torch.zeros((n, num_obj, num_t, 5))
-    flags[:, obj_types == "TYPE_VEHICLE", :, 0] = 1
-    pedestrian_name = "TYPE_PEDESTRIAN" if fix_pedestrian_flag else "TYPE_PEDESTRAIN"  # upstream's spelling
-    flags[:, obj_types == pedestrian_name, :, 1] = 1
-    flags[:, obj_types == "TYPE_CYCLIST", :, 2] = 1
-    flags[torch.arange(n), torch.as_tensor(center_indices, dtype=torch.long), :, 3] = 1
-    flags[:, sdc_index, :, 4] = 1
+    feats[..., col("x"):col("height") + 1] = local[..., 0:6]
+    # upstream tests the misspelt 'TYPE_PEDESTRAIN', so its pedestrian flag never fires
+    type_flags = {
+        "is_vehicle": "TYPE_VEHICLE",
+        "is_pedestrian": "TYPE_PEDESTRIAN" if fix_pedestrian_flag else "TYPE_PEDESTRAIN",
+        "is_cyclist": "TYPE_CYCLIST",
+    }
+    for name, type_name in type_flags.items():
+        feats[:, torch.from_numpy(np.asarray(obj_types == type_name)), :, col(name)] = 1
+    feats[torch.arange(n), torch.as_tensor(center_indices, dtype=torch.long), :, col("is_center")] = 1
+    feats[:, sdc_index, :, col("is_sdc")] = 1
 
-    steps = torch.arange(num_t)
-    time_code = torch.zeros((n, num_obj, num_t, num_t + 1))
-    time_code[:, :, steps, steps] = 1
-    time_code[:, :, steps, -1] = torch.from_numpy(np.asarray(timestamps, dtype=np.float32))
+    first_onehot = col("time_onehot_0")
+    feats[..., first_onehot:first_onehot + num_t] = torch.eye(num_t)
+    feats[..., col("timestamp")] = torch.from_numpy(np.asarray(timestamps, dtype=np.float32))
 
     rel_heading = local[..., 6].numpy()
-    heading_code = torch.from_numpy(np.stack((np.sin(rel_heading), np.cos(rel_heading)), axis=-1))
+    feats[..., col("sin_heading")] = torch.from_numpy(np.sin(rel_heading))
+    feats[..., col("cos_heading")] = torch.from_numpy(np.cos(rel_heading))
 
     vel = local[..., 7:9]
-    acc = (vel - torch.roll(vel, shifts=1, dims=2)) / DT
-    acc[:, :, 0] = acc[:, :, 1]  # no previous step: repeat the first difference
+    feats[..., col("vx"):col("vy") + 1] = vel
+    acc = feats[..., col("ax"):col("ay") + 1]
+    acc[:, :, 1:] = (vel[:, :, 1:] - vel[:, :, :-1]) / DT  # backward difference
+    acc[:, :, 0] = acc[:, :, 1]  # step 0 has no predecessor: reuse the first difference
 
-    feats = torch.cat((local[..., 0:6], flags, time_code, heading_code, vel, acc), dim=-1)
     valid = local[..., 9]
     feats[valid == 0] = 0
     return feats.numpy(), valid.numpy()
@@ -282,12 +309,12 @@ def build_future_states(centers: np.ndarray, future: np.ndarray) -> tuple[np.nda
 
 
 def last_valid_positions(pos: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """``(N, M, T, 3)``, ``(N, M, T)`` -> ``(N, M, 3)`` position at the last valid step (0 if none)."""
-    last = np.zeros(pos.shape[:2] + (pos.shape[-1],), dtype=np.float32)
-    for t in range(pos.shape[2]):
-        sel = mask[:, :, t] > 0
-        last[sel] = pos[:, :, t][sel]
-    return last
+    """``(N, M, T, 3)``, ``(N, M, T)`` -> ``(N, M, 3)`` float32 position at the last step with
+    ``mask > 0`` (0 where no step is valid)."""
+    valid = mask > 0
+    last = pos.shape[2] - 1 - np.argmax(valid[:, :, ::-1], axis=2)  # (N, M)
+    picked = np.take_along_axis(pos, last[:, :, None, None], axis=2)[:, :, 0]
+    return np.where(valid.any(axis=2)[..., None], picked, np.float32(0)).astype(np.float32)
 
 
 def last_valid_index(mask: np.ndarray) -> np.ndarray:
@@ -358,27 +385,45 @@ def build_map_features(
     seg_t, mask_t = torch.from_numpy(seg), torch.from_numpy(seg_mask)
     ctr = torch.from_numpy(centers)
     if len(seg_t) > cfg.num_src_polylines:
-        centroid = seg_t[:, :, 0:2].sum(dim=1) / torch.clamp_min(mask_t.sum(dim=1).float()[:, None], min=1.0)
-        offset = torch.tensor(cfg.center_offset, dtype=torch.float32)[None, :].repeat(n, 1)
-        anchor = ctr[:, 0:2] + rotate_xy(offset.view(n, 1, 2), ctr[:, 6]).view(n, 2)
-        dist = (anchor[:, None, :] - centroid[None, :, :]).norm(dim=-1)
-        _, idx = dist.topk(k=cfg.num_src_polylines, dim=-1, largest=False)
-        polys, mask = seg_t[idx], mask_t[idx]
+        chosen = _nearest_segments(seg_t, mask_t, ctr, cfg.center_offset, cfg.num_src_polylines)
     else:
-        polys = seg_t[None].repeat(n, 1, 1, 1)
-        mask = mask_t[None].repeat(n, 1, 1)
-    num_s, num_p = polys.shape[1], polys.shape[2]
-    polys[..., 0:3] -= ctr[:, None, None, 0:3]
-    polys[..., 0:2] = rotate_xy(polys[..., 0:2].reshape(n, -1, 2), -ctr[:, 6]).view(n, num_s, num_p, 2)
-    polys[..., 3:5] = rotate_xy(polys[..., 3:5].reshape(n, -1, 2), -ctr[:, 6]).view(n, num_s, num_p, 2)
-    prev = torch.roll(polys[..., 0:2], shifts=1, dims=-2)
-    prev[:, :, 0] = prev[:, :, 1]  # the first point has no predecessor: use itself
+        chosen = torch.arange(len(seg_t)).expand(n, -1)
+    polys = _world_to_agent_(seg_t[chosen], ctr, vector_channel=3)  # (N, S, P_seg, 7), a fresh tensor
+    mask = mask_t[chosen]
+    xy = polys[..., 0:2]
+    prev = torch.cat((xy[:, :, :1], xy[:, :, :-1]), dim=2)  # predecessor; the first point is its own
     polys = torch.cat((polys, prev), dim=-1)
     polys[mask == 0] = 0
-    center = (polys[..., 0:3] * mask[..., None].float()).sum(dim=-2) / torch.clamp_min(
-        mask.sum(dim=-1).float()[..., None], min=1.0
-    )
-    return polys.numpy(), mask.numpy() > 0, center.numpy()
+    return polys.numpy(), mask.numpy() > 0, _mean_of_valid(polys[..., 0:3], mask).numpy()
+
+
+def _mean_of_valid(points: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``(..., P, D)`` zero-padded points, ``(..., P)`` mask -> ``(..., D)`` mean of the valid points
+    (0 where there are none)."""
+    count = mask.sum(dim=-1, keepdim=True).float().clamp_min(1.0)
+    return points.sum(dim=-2) / count
+
+
+def _nearest_segments(
+    seg: torch.Tensor, seg_mask: torch.Tensor, centers: torch.Tensor, center_offset: Sequence[float], k: int
+) -> torch.Tensor:
+    """``(N, k)`` indices of the ``k`` segments whose centroid is nearest to each map centre.
+
+    Args:
+        seg: ``(S, P_seg, C)`` world segments (zero padded); seg_mask: ``(S, P_seg)``.
+        centers: ``(N, 10)`` world state of the centre objects.
+        center_offset: ``(dx, dy)`` metres in the centre object's frame; the map centre is
+            ``center_xy + R(heading) @ center_offset`` (world frame).
+
+    Returns:
+        int64 ``(N, k)``, each row ordered by increasing distance.
+    """
+    n = centers.shape[0]
+    centroid = _mean_of_valid(seg[:, :, 0:2], seg_mask)  # (S, 2)
+    offset = torch.tensor(center_offset, dtype=torch.float32).expand(n, 2).reshape(n, 1, 2)
+    anchor = centers[:, 0:2] + rotate_xy(offset, centers[:, 6]).view(n, 2)
+    dist = (anchor[:, None, :] - centroid[None, :, :]).norm(dim=-1)  # (N, S)
+    return dist.topk(k=k, dim=-1, largest=False).indices
 
 
 # --------------------------------------------------------------------------------------------------
@@ -450,14 +495,13 @@ def build_scene_sample(
     )
     fut_state, fut_mask = build_future_states(centers, future)
     rows = np.arange(len(centers_idx))
-    center_gt = fut_state[rows, centers_idx]
+    center_gt = fut_state[rows, centers_idx]  # zero where invalid already (build_future_states)
     center_gt_mask = fut_mask[rows, centers_idx]
-    center_gt[center_gt_mask == 0] = 0
 
-    keep = np.logical_not(past[:, :, -1].sum(axis=-1) == 0)  # agents with at least one valid history step
-    feats, past_mask = feats[:, keep], past_mask[:, keep]
-    fut_state, fut_mask = fut_state[:, keep], fut_mask[:, keep]
-    new_index = keep.cumsum(axis=0)[centers_idx] - 1
+    kept = np.flatnonzero((past[:, :, 9] != 0).any(axis=1))  # agents with at least one valid history step
+    feats, past_mask = feats[:, kept], past_mask[:, kept]
+    fut_state, fut_mask = fut_state[:, kept], fut_mask[:, kept]
+    new_index = np.searchsorted(kept, centers_idx)  # centres are valid now, hence among the kept
     pos = feats[..., 0:3]
 
     sample: dict[str, np.ndarray] = {
@@ -467,8 +511,8 @@ def build_scene_sample(
         "track_index_to_predict": new_index,
         "obj_trajs_pos": pos,
         "obj_trajs_last_pos": last_valid_positions(pos, past_mask),
-        "obj_types": obj_types[keep],
-        "obj_ids": obj_ids[keep],
+        "obj_types": obj_types[kept],
+        "obj_ids": obj_ids[kept],
         "center_objects_world": centers,
         "center_objects_id": np.array(tracks["object_id"])[centers_idx],
         "center_objects_type": np.array(tracks["object_type"])[centers_idx],
@@ -636,7 +680,7 @@ class WaymoDataset(torch_data.Dataset):
             )
         self.info_path = info_path
         self.infos = self.get_all_infos(info_path)
-        self.logger.info(f"Total scenes after filters: {len(self.infos)}")
+        self.logger.info("%s: %d scenes after the info filters", info_path, len(self.infos))
 
     @property
     def mode(self) -> str:
@@ -645,13 +689,13 @@ class WaymoDataset(torch_data.Dataset):
 
     def get_all_infos(self, info_path: Path) -> list[dict]:
         """Load the info list, stride it by ``SAMPLE_INTERVAL[mode]``, then apply ``INFO_FILTER_DICT``."""
-        self.logger.info(f"Start to load infos from {info_path}")
+        self.logger.info("reading the info list %s", info_path)
         with open(info_path, "rb") as f:
             src = pickle.load(f)
         if not isinstance(src, list):
             raise TypeError(f"{info_path}: an info file must hold a list of per-scenario dicts, got {type(src).__name__}")
         infos = src[:: self.sample_interval]
-        self.logger.info(f"Total scenes before filters: {len(infos)}")
+        self.logger.info("%d of %d scenes kept by SAMPLE_INTERVAL.%s = %d", len(infos), len(src), self.mode, self.sample_interval)
         for name, arg in self.info_filters.items():
             infos = getattr(self, name)(infos, arg)
         return infos
@@ -659,7 +703,7 @@ class WaymoDataset(torch_data.Dataset):
     def filter_info_by_object_type(self, infos: Sequence[dict], valid_object_types: Sequence[str]) -> list[dict]:
         """``INFO_FILTER_DICT.filter_info_by_object_type``: see :func:`filter_infos_by_object_type`."""
         out = filter_infos_by_object_type(infos, valid_object_types)
-        self.logger.info(f"Total scenes after filter_info_by_object_type: {len(out)}")
+        self.logger.info("filter_info_by_object_type %s: %d of %d scenes kept", list(valid_object_types), len(out), len(infos))
         return out
 
     def merge_all_iters_to_one_epoch(self, merge: bool = True, epochs: int | None = None) -> None:

@@ -56,7 +56,6 @@ import glob
 import multiprocessing
 import os
 import pickle
-import struct
 import tempfile
 import time
 from collections import Counter
@@ -67,7 +66,7 @@ from typing import Any, Dict, Iterable, Iterator, List, Mapping, Optional, Seque
 
 import numpy as np
 
-from mtr_kinematic.data.tfrecord import TFRecordError, iter_tfrecord, masked_crc32c
+from mtr_kinematic.data.tfrecord import TFRecordError, iter_tfrecord_checked
 from mtr_kinematic.data.waymo_types import (
     LANE_TYPE,
     OBJECT_TYPE,
@@ -103,8 +102,6 @@ NUM_STEPS = 91
 PICKLE_PROTOCOL = 4
 MANIFEST_DIR = ".preprocess_manifests"
 _MANIFEST_VERSION = 1
-# TFRecord framing: uint64 length + uint32 masked CRC of it, then the data, then uint32 masked CRC of the data.
-_RECORD_HEADER_BYTES = 12
 
 _STATE_FIELDS = attrgetter(
     "center_x", "center_y", "center_z", "length", "width", "height", "heading", "velocity_x", "velocity_y", "valid"
@@ -471,34 +468,13 @@ def _load_manifest(path: Path, source: Path, out_dir: Path) -> Optional[Dict[str
 
 def _scan_records(source: Path) -> Iterator[Tuple[int, Optional[bytes], Optional[str]]]:
     """Yield ``(index, payload, None)`` per good record and ``(index, None, message)`` per record whose
-    data CRC fails.
-
-    A bad data CRC leaves the framing intact (lengths have their own CRC), so reading goes on after
-    it: the file is rescanned without the data check and each later record's stored CRC is compared
-    here. A framing error (truncation, bad length CRC) raises :class:`TFRecordError` at that record.
-    """
-    try:
-        for index, payload in iter_tfrecord(source):
+    data CRC fails (the framing survives that, so reading goes on). A framing error (truncation, bad
+    length CRC) raises :class:`TFRecordError` at that record."""
+    for index, payload, crc_ok in iter_tfrecord_checked(source):
+        if crc_ok:
             yield index, payload, None
-        return
-    except TFRecordError as exc:
-        if exc.reason != "bad data crc":
-            raise
-        yield exc.index, None, str(exc)
-        bad = exc.index
-    offset = 0
-    with open(source, "rb") as fh:
-        for index, payload in iter_tfrecord(source, verify=False):
-            crc_at = offset + _RECORD_HEADER_BYTES + len(payload)
-            offset = crc_at + 4
-            if index <= bad:
-                continue
-            fh.seek(crc_at)
-            (stored,) = struct.unpack("<I", fh.read(4))
-            if masked_crc32c(payload) == stored:
-                yield index, payload, None
-            else:
-                yield index, None, str(TFRecordError(source, index, "bad data crc"))
+        else:
+            yield index, None, str(TFRecordError(source, index, "bad data crc"))
 
 
 def preprocess_file(

@@ -16,6 +16,7 @@ Public API
 ----------
 - :func:`write_tfrecord` -- write records atomically (temp file in the same folder, then rename).
 - :func:`iter_tfrecord` -- yield ``(index, payload)`` for every record, checking both CRCs.
+- :func:`iter_tfrecord_checked` -- the same, but reports a bad data CRC per record and reads on.
 - :func:`count_tfrecord` -- number of records (framing checked, payload CRC optionally skipped).
 - :class:`TFRecordError` -- raised for truncated or corrupt input; names the file and record index.
 """
@@ -29,7 +30,7 @@ from typing import BinaryIO, Iterable, Iterator, Tuple, Union
 
 import google_crc32c
 
-__all__ = ["TFRecordError", "masked_crc32c", "write_tfrecord", "iter_tfrecord", "count_tfrecord"]
+__all__ = ["TFRecordError", "masked_crc32c", "write_tfrecord", "iter_tfrecord", "iter_tfrecord_checked", "count_tfrecord"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -128,7 +129,12 @@ def _read_exact(fh: BinaryIO, n: int) -> bytes:
     return b"".join(chunks)
 
 
-def _iter_frames(path: Path, verify_data: bool) -> Iterator[Tuple[int, bytes]]:
+def _iter_frames(path: Path, check_data: bool) -> Iterator[Tuple[int, bytes, bool]]:
+    """Yield ``(index, payload, data_crc_ok)``; ``data_crc_ok`` is True when ``check_data`` is off.
+
+    A bad data CRC leaves the framing intact (the length has its own CRC), so it is reported and
+    reading goes on; framing errors (truncation, bad length CRC, GZIP) raise :class:`TFRecordError`.
+    """
     with open(path, "rb") as fh:
         index = 0
         while True:
@@ -151,12 +157,16 @@ def _iter_frames(path: Path, verify_data: bool) -> Iterator[Tuple[int, bytes]]:
                     path, index, f"short read: {len(body)} of {length + _FOOTER.size} data+crc bytes"
                 )
             data = body[:length]
-            if verify_data:
-                (data_crc,) = _FOOTER.unpack(body[length:])
-                if masked_crc32c(data) != data_crc:
-                    raise TFRecordError(path, index, "bad data crc")
-            yield index, data
+            ok = not check_data or masked_crc32c(data) == _FOOTER.unpack(body[length:])[0]
+            yield index, data, ok
             index += 1
+
+
+def _existing(path: PathLike) -> Path:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"TFRecord file not found: {path}")
+    return path
 
 
 def iter_tfrecord(path: PathLike, verify: bool = True) -> Iterator[Tuple[int, bytes]]:
@@ -172,10 +182,17 @@ def iter_tfrecord(path: PathLike, verify: bool = True) -> Iterator[Tuple[int, by
         TFRecordError: at the first truncated or corrupt record, naming the file and the record
             index; the records before it have already been yielded.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"TFRecord file not found: {path}")
-    yield from _iter_frames(path, verify_data=verify)
+    path = _existing(path)
+    for index, data, ok in _iter_frames(path, check_data=verify):
+        if not ok:
+            raise TFRecordError(path, index, "bad data crc")
+        yield index, data
+
+
+def iter_tfrecord_checked(path: PathLike) -> Iterator[Tuple[int, bytes, bool]]:
+    """Like :func:`iter_tfrecord`, but a record whose data CRC fails is yielded with ``False``
+    (``(index, payload, data_crc_ok)``) and reading continues; framing errors still raise."""
+    yield from _iter_frames(_existing(path), check_data=True)
 
 
 def count_tfrecord(path: PathLike, verify: bool = False) -> int:

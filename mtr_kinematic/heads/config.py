@@ -10,7 +10,8 @@ YAML block (every key optional except ``FORMULATION``; defaults shown)::
         DT: 0.1                  # seconds per future step (WOMD: 10 Hz)
         WHEELBASE_RULE: length   # F4 only: length (L = box length) | scaled (L = WHEELBASE_VALUE * length)
                                  #          | fixed (L = WHEELBASE_VALUE metres for every agent)
-        WHEELBASE_VALUE: 1.0     # the factor (scaled) or the metres (fixed); ignored for length
+        WHEELBASE_VALUE: 1.0     # the factor (scaled) or the metres (fixed); ignored for length.
+                                 # Whatever the rule, L is floored at kinematics.MIN_LENGTH (1 m).
         STEER_BOUND: null        # F4 only: |steering| bound in rad; null = the kinematic core's default
         DENSE_HEAD: False        # also make the dense future head kinematic (off in the paper)
 """

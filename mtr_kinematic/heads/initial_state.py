@@ -38,12 +38,12 @@ def center_initial_state(
     Velocity is the centre's (vx, vy) in its own agent frame (not assumed aligned with the box);
     heading is 0 by construction of the frame; length follows ``cfg.wheelbase_rule``.
     """
-    obj_trajs = input_dict["obj_trajs"]
-    track = input_dict["track_index_to_predict"]
-    if isinstance(track, np.ndarray):
-        track = torch.from_numpy(track)
-    rows = torch.arange(obj_trajs.shape[0])
-    cur = obj_trajs[rows, track.long(), -1]  # (N, 29), still on the dataset's device
+    obj_trajs = input_dict["obj_trajs"]  # (N, N_obj, T_past, 29)
+    if isinstance(obj_trajs, np.ndarray):
+        obj_trajs = torch.from_numpy(obj_trajs)
+    track = torch.as_tensor(input_dict["track_index_to_predict"]).to(obj_trajs.device).long()  # (N,)
+    rows = torch.arange(obj_trajs.shape[0], device=obj_trajs.device)
+    cur = obj_trajs[rows, track, -1]  # (N, 29), gathered where the data lives, then moved
     cur = _as_tensor(cur, device, dtype)
     return InitialState(
         vx0=cur[:, _VX],

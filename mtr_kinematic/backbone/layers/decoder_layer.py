@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .attention import MultiheadAttention, MultiheadAttentionLocal
+from .mlp import apply_to_valid
 
 __all__ = ["TransformerDecoderLayer"]
 
@@ -32,15 +33,6 @@ def _interleave_heads(first: Tensor, second: Tensor, nhead: int) -> Tensor:
     a = first.reshape(*lead, nhead, width // nhead)
     b = second.reshape(*lead, nhead, width // nhead)
     return torch.cat([a, b], dim=-1).reshape(*lead, 2 * width)
-
-
-def _project_rows(layer: nn.Linear, x: Tensor, valid: Optional[Tensor]) -> Tensor:
-    """``layer(x)`` on the rows where ``valid`` (others zero, bias not added); all rows when ``valid`` is None."""
-    if valid is None:
-        return layer(x)
-    out = x.new_zeros(x.shape[0], layer.out_features)
-    out[valid] = layer(x[valid])
-    return out
 
 
 class TransformerDecoderLayer(nn.Module):
@@ -179,15 +171,13 @@ class TransformerDecoderLayer(nn.Module):
         else:
             valid = None
 
+        def keys(layer: nn.Linear, x: Tensor) -> Tensor:  # invalid local keys: zero, not the bias
+            return layer(x) if valid is None else apply_to_valid(layer, x, valid)
+
         q_content = self.ca_qcontent_proj(tgt)
-        if valid is not None:
-            k_content = _project_rows(self.ca_kcontent_proj, memory, valid)
-            v = _project_rows(self.ca_v_proj, memory, valid)
-            k_pos = _project_rows(self.ca_kpos_proj, pos, valid)
-        else:
-            k_content = self.ca_kcontent_proj(memory)
-            v = self.ca_v_proj(memory)
-            k_pos = self.ca_kpos_proj(pos)
+        k_content = keys(self.ca_kcontent_proj, memory)
+        v = keys(self.ca_v_proj, memory)
+        k_pos = keys(self.ca_kpos_proj, pos)
 
         if is_first or self.keep_query_pos:
             q = q_content + self.ca_qpos_proj(query_pos)

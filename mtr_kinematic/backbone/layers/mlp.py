@@ -9,9 +9,27 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import torch
 import torch.nn as nn
 
-__all__ = ["build_mlps"]
+__all__ = ["build_mlps", "apply_to_valid"]
+
+
+def apply_to_valid(module: nn.Module, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Run ``module`` on the rows ``x[mask]`` only (BatchNorm statistics see valid rows only); zeros elsewhere.
+
+    Args:
+        module: maps ``(M, C)`` to ``(M, C_out)``.
+        x: ``(*mask.shape, C)``.
+        mask: bool, the leading dims of ``x``.
+
+    Returns:
+        ``(*mask.shape, C_out)``, same dtype/device as ``x``; rows outside ``mask`` are 0 (no bias added).
+    """
+    valid_out = module(x[mask])
+    out = x.new_zeros(*mask.shape, valid_out.shape[-1])
+    out[mask] = valid_out
+    return out
 
 
 def _hidden_block(c_in: int, c_out: int, without_norm: bool) -> list[nn.Module]:

@@ -6,20 +6,9 @@ from typing import Optional
 import torch
 import torch.nn as nn
 
-from .mlp import build_mlps
+from .mlp import apply_to_valid, build_mlps
 
 __all__ = ["PointNetPolylineEncoder"]
-
-
-def _apply_to_valid(mlp: nn.Module, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Run ``mlp`` on the rows ``x[mask]`` only (so BatchNorm sees valid rows only); zeros elsewhere.
-
-    ``x`` is ``(*mask.shape, C)``; the result is ``(*mask.shape, C_out)``.
-    """
-    out_valid = mlp(x[mask])
-    out = x.new_zeros(*mask.shape, out_valid.shape[-1])
-    out[mask] = out_valid
-    return out
 
 
 class PointNetPolylineEncoder(nn.Module):
@@ -70,12 +59,12 @@ class PointNetPolylineEncoder(nn.Module):
                 f"{tuple(polylines.shape[:3])}, got {polylines_mask.dtype} {tuple(polylines_mask.shape)}"
             )
         num_points = polylines.shape[2]
-        point_feat = _apply_to_valid(self.pre_mlps, polylines, polylines_mask)  # (B, P, N, H)
+        point_feat = apply_to_valid(self.pre_mlps, polylines, polylines_mask)  # (B, P, N, H)
         pooled = point_feat.max(dim=2).values  # (B, P, H)
         point_feat = torch.cat([point_feat, pooled[:, :, None, :].expand(-1, -1, num_points, -1)], dim=-1)
-        point_feat = _apply_to_valid(self.mlps, point_feat, polylines_mask)  # (B, P, N, H)
+        point_feat = apply_to_valid(self.mlps, point_feat, polylines_mask)  # (B, P, N, H)
         poly_feat = point_feat.max(dim=2).values  # (B, P, H)
         if self.out_mlps is not None:
             poly_valid = polylines_mask.any(dim=-1)
-            poly_feat = _apply_to_valid(self.out_mlps, poly_feat, poly_valid)
+            poly_feat = apply_to_valid(self.out_mlps, poly_feat, poly_valid)
         return poly_feat

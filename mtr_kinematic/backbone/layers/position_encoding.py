@@ -15,9 +15,9 @@ import torch
 __all__ = ["gen_sineembed_for_position"]
 
 
-def _embed_coordinate(u: torch.Tensor, inv_freq_div: torch.Tensor, even_slot: torch.Tensor) -> torch.Tensor:
-    """``u`` (...,) -> (..., half): sine in even slots, cosine in odd slots."""
-    angles = (u * (2.0 * math.pi))[..., None] / inv_freq_div
+def _embed_coordinate(u: torch.Tensor, freq_div: torch.Tensor, even_slot: torch.Tensor) -> torch.Tensor:
+    """``u (...)``, divisors ``t_i (half,)``, ``even_slot (half,) bool`` -> ``(..., half)``: sin in even, cos in odd slots."""
+    angles = (u * (2.0 * math.pi))[..., None] / freq_div
     return torch.where(even_slot, angles.sin(), angles.cos())
 
 
