@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import copy
 import os
-import pickle
 import resource
 import statistics
 import sys
@@ -32,7 +31,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
@@ -40,7 +38,7 @@ sys.path.insert(0, str(REPO))
 
 from mtr_kinematic.backbone import MotionTransformer  # noqa: E402
 from mtr_kinematic.config import load_config, resolve_path  # noqa: E402
-from mtr_kinematic.testing import make_random_batch  # noqa: E402
+from mtr_kinematic.testing import make_random_batch, write_random_intention_points  # noqa: E402
 
 
 def _rss_bytes() -> int:
@@ -57,11 +55,8 @@ def _intention_points(path_in_cfg: str, object_types) -> tuple[str, str]:
     path = resolve_path(path_in_cfg)
     if path.is_file():
         return str(path), f"{path}"
-    rng = np.random.default_rng(0)
-    table = {t: np.stack([rng.uniform(-10, 120, 64), rng.uniform(-40, 40, 64)], -1) for t in object_types}
-    tmp = Path(tempfile.mkdtemp()) / "synthetic_intention_points.pkl"
-    with open(tmp, "wb") as f:
-        pickle.dump(table, f)
+    tmp = write_random_intention_points(Path(tempfile.mkdtemp()) / "synthetic_intention_points.pkl",
+                                        object_types=object_types, x_range=(-10, 120), y_range=(-40, 40))
     return str(tmp), f"synthetic (config's {path} is absent)"
 
 

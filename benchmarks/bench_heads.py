@@ -10,30 +10,19 @@ mtr_base. Figures only, no assertions.
 from __future__ import annotations
 
 import argparse
-import pickle
 import statistics
 import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from mtr_kinematic.backbone import MotionTransformer
 from mtr_kinematic.config import load_config
-from mtr_kinematic.testing import make_random_batch
+from mtr_kinematic.testing import make_random_batch, write_random_intention_points
 
 REPO = Path(__file__).resolve().parents[1]
 METHODS = ("base", "dkm_uniform", "dkm_learnable", "f1", "f2", "f3", "f4")
-
-
-def _intention_points(folder: Path) -> Path:
-    rng = np.random.default_rng(0)
-    pts = {t: np.stack([rng.uniform(-5, 60, 64), rng.uniform(-20, 20, 64)], -1)
-           for t in ("TYPE_VEHICLE", "TYPE_PEDESTRIAN", "TYPE_CYCLIST")}
-    path = folder / "cluster_64_center_dict.pkl"
-    path.write_bytes(pickle.dumps(pts))
-    return path
 
 
 def _sync(device: torch.device) -> None:
@@ -78,7 +67,7 @@ def main() -> None:
     batch = make_random_batch(num_scenes=args.scenes, centers_per_scene=(args.centers,) * args.scenes,
                               num_objects=args.objects, num_polylines=args.polylines, seed=0)
     with tempfile.TemporaryDirectory() as tmp:
-        ip = _intention_points(Path(tmp))
+        ip = write_random_intention_points(Path(tmp) / "cluster_64_center_dict.pkl")
         models = {m: build(m, ip, device) for m in METHODS}
         times: dict[str, list[float]] = {m: [] for m in METHODS}
         # interleave the methods in every round, so drifting machine load hits all of them alike

@@ -17,17 +17,21 @@ Everything is deterministic in ``seed`` and lives on the CPU; nothing here impor
 """
 from __future__ import annotations
 
+import os
+from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 import torch
 
 from mtr_kinematic.data.collate import collate_batch
+from mtr_kinematic.data.intention_points import save_intention_points
 
 __all__ = [
     "WOMD_PREDICTED_TYPES",
     "MAP_TYPE_IDS",
     "make_random_batch",
+    "write_random_intention_points",
     "num_agent_attributes",
 ]
 
@@ -372,3 +376,18 @@ def make_random_batch(
         scene["center_objects_type"] = types[center_idx]
         scenes.append(scene)
     return collate_batch(scenes)  # the dataset's own collate (padding, numpy keys)
+
+
+def write_random_intention_points(
+    path: str | os.PathLike, seed: int = 0, object_types: Sequence[str] = WOMD_PREDICTED_TYPES,
+    num_points: int = 64, x_range: tuple[float, float] = (-5.0, 60.0), y_range: tuple[float, float] = (-20.0, 20.0),
+) -> Path:
+    """Write a well-formed intention-points pickle (upstream's format) and return its path.
+
+    ``{type: float64 (num_points, 2)}`` goal points drawn uniformly in ``x_range`` x ``y_range`` (agent frame,
+    metres), deterministic in ``seed``; for building models in tests and benchmarks without real data.
+    """
+    rng = np.random.default_rng(seed)
+    points = {t: np.stack([rng.uniform(*x_range, num_points), rng.uniform(*y_range, num_points)], axis=-1)
+              for t in object_types}
+    return save_intention_points(points, path)

@@ -2,26 +2,21 @@
 from __future__ import annotations
 
 import copy
-import pickle
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
 from mtr_kinematic.backbone import MotionTransformer
 from mtr_kinematic.config import ROOT_DIR, load_config
-from mtr_kinematic.testing import make_random_batch
+from mtr_kinematic.testing import make_random_batch, write_random_intention_points
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 
 
 @pytest.mark.parametrize("method", ["base", "f3", "f4"])
 def test_cuda_matches_cpu(method, tmp_path: Path):
-    rng = np.random.default_rng(0)
-    ip = tmp_path / "ip.pkl"
-    ip.write_bytes(pickle.dumps({t: np.stack([rng.uniform(-5, 60, 64), rng.uniform(-20, 20, 64)], -1)
-                                 for t in ("TYPE_VEHICLE", "TYPE_PEDESTRIAN", "TYPE_CYCLIST")}))
+    ip = write_random_intention_points(tmp_path / "ip.pkl")
     cfg = load_config(ROOT_DIR / "cfgs" / "waymo" / f"mtr_{method}_100pct.yaml")
     cfg.MODEL.MOTION_DECODER.INTENTION_POINTS_FILE = str(ip)
     torch.manual_seed(0)

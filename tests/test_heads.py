@@ -1,10 +1,8 @@
 """Kinematic decoder heads: config validation, the 14 paper configs, adapter == core, data flow."""
 from __future__ import annotations
 
-import pickle
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
@@ -54,21 +52,13 @@ def test_config_errors_name_key_and_allowed_values(block, match):
 backbone = pytest.importorskip("mtr_kinematic.backbone")
 from mtr_kinematic import kinematics  # noqa: E402
 from mtr_kinematic.config import load_config  # noqa: E402
-from mtr_kinematic.testing import make_random_batch  # noqa: E402
+from mtr_kinematic.testing import make_random_batch, write_random_intention_points  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def intention_points_file(tmp_path_factory) -> Path:
     """A well-formed intention-points pickle (64 goal points per type, agent frame, metres)."""
-    rng = np.random.default_rng(0)
-    points = {
-        t: np.stack([rng.uniform(-5, 60, 64), rng.uniform(-20, 20, 64)], axis=-1).astype(np.float64)
-        for t in ("TYPE_VEHICLE", "TYPE_PEDESTRIAN", "TYPE_CYCLIST")
-    }
-    path = tmp_path_factory.mktemp("ip") / "cluster_64_center_dict.pkl"
-    with open(path, "wb") as f:
-        pickle.dump(points, f)
-    return path
+    return write_random_intention_points(tmp_path_factory.mktemp("ip") / "cluster_64_center_dict.pkl")
 
 
 def _load(name: str, intention_points_file: Path):

@@ -4,7 +4,6 @@ from __future__ import annotations
 import copy
 import json
 import logging
-import pickle
 import subprocess
 import sys
 from pathlib import Path
@@ -17,7 +16,7 @@ from torch import nn
 
 from mtr_kinematic.backbone import ENCODERS, MotionTransformer, MTREncoder, build_context_encoder
 from mtr_kinematic.config import ROOT_DIR, load_config
-from mtr_kinematic.testing import make_random_batch
+from mtr_kinematic.testing import make_random_batch, write_random_intention_points
 
 TYPES = ["TYPE_VEHICLE", "TYPE_PEDESTRIAN", "TYPE_CYCLIST"]
 FIXTURES = Path(__file__).parent / "fixtures"
@@ -26,12 +25,7 @@ BASE_2M = ROOT_DIR / "cfgs" / "waymo" / "_base_" / "mtr_2m.yaml"
 
 @pytest.fixture
 def intention_file(tmp_path: Path) -> Path:
-    rng = np.random.default_rng(11)
-    table = {t: np.stack([rng.uniform(-10, 60, 64), rng.uniform(-20, 20, 64)], axis=-1) for t in TYPES}
-    path = tmp_path / "intention.pkl"
-    with open(path, "wb") as f:
-        pickle.dump(table, f)
-    return path
+    return write_random_intention_points(tmp_path / "intention.pkl", seed=11, object_types=TYPES, x_range=(-10, 60))
 
 
 @pytest.fixture

@@ -19,7 +19,7 @@ from torch import nn
 
 from mtr_kinematic.backbone import DECODERS, MTRDecoder, build_motion_decoder
 from mtr_kinematic.backbone import losses, motion_utils
-from mtr_kinematic.testing import make_random_batch
+from mtr_kinematic.testing import make_random_batch, write_random_intention_points
 
 TYPES = ["TYPE_VEHICLE", "TYPE_PEDESTRIAN", "TYPE_CYCLIST"]
 FIXTURES = Path(__file__).parent / "fixtures"
@@ -29,12 +29,7 @@ FIXTURES = Path(__file__).parent / "fixtures"
 @pytest.fixture
 def intention_file(tmp_path: Path) -> Path:
     """A synthetic intention-point pickle with upstream's structure: {type: (64, 2) float64}."""
-    rng = np.random.default_rng(7)
-    table = {t: np.stack([rng.uniform(-10, 60, 64), rng.uniform(-20, 20, 64)], axis=-1) for t in TYPES}
-    path = tmp_path / "intention.pkl"
-    with open(path, "wb") as f:
-        pickle.dump(table, f)
-    return path
+    return write_random_intention_points(tmp_path / "intention.pkl", seed=7, object_types=TYPES, x_range=(-10, 60))
 
 
 def decoder_cfg(path: Path, size: str = "2m", **overrides) -> EasyDict:
