@@ -1,0 +1,131 @@
+"""Reading and checking ``result.pkl`` prediction dicts (upstream MTR's schema, ours adds ``pred_covs``).
+
+A result file is a list over scenes of lists of per-object dicts (or a flat list of such dicts), each::
+
+    scenario_id: str
+    pred_trajs:  (K, 80, 2) float, world-frame xy (m) at the 80 future steps 11..90 (10 Hz)
+    pred_scores: (K,) float, the decoder's mode scores (not normalised)
+    object_id:   int, the WOMD track id
+    object_type: str, one of OBJECT_TYPE_IDS
+    gt_trajs:    (91, 10) float, world-frame track [x, y, z, length, width, height, heading, vx, vy, valid]
+    pred_covs:   optional (K, 80, 2, 2) float32, world-frame position covariance (m^2), ours only
+
+Nothing here imports TensorFlow.
+"""
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+OBJECT_TYPE_IDS: dict[str, int] = {
+    "TYPE_UNSET": 0,
+    "TYPE_VEHICLE": 1,
+    "TYPE_PEDESTRIAN": 2,
+    "TYPE_CYCLIST": 3,
+    "TYPE_OTHER": 4,
+}
+"""WOMD ``Track.ObjectType`` values by name (the op's ``object_type`` input)."""
+
+REQUIRED_KEYS: tuple[str, ...] = ("scenario_id", "pred_trajs", "pred_scores", "object_id", "object_type", "gt_trajs")
+CURRENT_STEP = 10
+"""Index of the current (last observed) step in the 91-step track."""
+
+
+def load_result_file(path: str | Path) -> list:
+    """Load a ``result.pkl`` (a pickle of the list described in the module docstring)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"result file {path} does not exist")
+    with path.open("rb") as f:
+        data = pickle.load(f)
+    if not isinstance(data, (list, tuple)):
+        raise ValueError(f"{path}: expected a list of per-scene lists of prediction dicts, got {type(data).__name__}")
+    return list(data)
+
+
+def flatten_predictions(pred_dicts: Sequence[Any]) -> list[Mapping[str, Any]]:
+    """Flatten per-scene lists into one list of per-object dicts (a flat list passes through).
+
+    Checks that every element carries :data:`REQUIRED_KEYS` and raises ``ValueError`` naming the
+    element (its position and scenario) and the missing key otherwise.
+    """
+    if isinstance(pred_dicts, Mapping):
+        raise ValueError("pred_dicts must be a list (over scenes) of lists of per-object dicts, got a single dict")
+    flat: list[Mapping[str, Any]] = []
+    for i, item in enumerate(pred_dicts):
+        items: Iterable = item if isinstance(item, (list, tuple)) else (item,)
+        for j, obj in enumerate(items):
+            if not isinstance(obj, Mapping):
+                raise ValueError(f"pred_dicts[{i}][{j}] is a {type(obj).__name__}, expected a dict")
+            missing = [k for k in REQUIRED_KEYS if k not in obj]
+            if missing:
+                raise ValueError(
+                    f"pred_dicts[{i}][{j}] (scenario {obj.get('scenario_id', '?')}) lacks key(s) {missing}; "
+                    f"a prediction dict needs {list(REQUIRED_KEYS)}"
+                )
+            flat.append(obj)
+    if not flat:
+        raise ValueError("pred_dicts holds no prediction dicts")
+    return flat
+
+
+def group_by_scenario(flat: Sequence[Mapping[str, Any]]) -> list[list[Mapping[str, Any]]]:
+    """Regroup per-object dicts by ``scenario_id``: scenes in order of first appearance, objects in file order.
+
+    Upstream's ``waymo_eval`` regroups the same way, so objects of one scenario that appear in several
+    places of the file (e.g. a distributed sampler's padding duplicates) end up in one scene.
+    """
+    scenes: dict[str, list[Mapping[str, Any]]] = {}
+    for obj in flat:
+        scenes.setdefault(str(obj["scenario_id"]), []).append(obj)
+    return list(scenes.values())
+
+
+def object_type_id(obj: Mapping[str, Any]) -> int:
+    """The WOMD type id of a prediction dict's ``object_type`` (ValueError naming the allowed values)."""
+    name = obj["object_type"]
+    if name not in OBJECT_TYPE_IDS:
+        raise ValueError(
+            f"scenario {obj['scenario_id']} object {obj['object_id']}: object_type {name!r} is not one of "
+            f"{list(OBJECT_TYPE_IDS)}"
+        )
+    return OBJECT_TYPE_IDS[name]
+
+
+def check_object_arrays(obj: Mapping[str, Any], num_future: int = 80) -> None:
+    """Check one prediction dict's array shapes; ValueError naming the scenario, object and key."""
+    where = f"scenario {obj['scenario_id']} object {obj['object_id']}"
+    trajs = np.asarray(obj["pred_trajs"])
+    scores = np.asarray(obj["pred_scores"])
+    gt = np.asarray(obj["gt_trajs"])
+    if trajs.ndim != 3 or trajs.shape[1] < num_future or trajs.shape[2] != 2:
+        raise ValueError(f"{where}: pred_trajs must be (K, {num_future}, 2), got {trajs.shape}")
+    if scores.shape != (trajs.shape[0],):
+        raise ValueError(f"{where}: pred_scores must be ({trajs.shape[0]},) to match pred_trajs, got {scores.shape}")
+    if gt.ndim != 2 or gt.shape[0] < CURRENT_STEP + 1 + num_future or gt.shape[1] != 10:
+        raise ValueError(f"{where}: gt_trajs must be ({CURRENT_STEP + 1 + num_future}, 10), got {gt.shape}")
+    if not np.isfinite(trajs).all():
+        raise ValueError(f"{where}: pred_trajs has non-finite values")
+    if not np.isfinite(scores).all() or (scores < 0).any():
+        raise ValueError(f"{where}: pred_scores must be finite and >= 0, got {scores.tolist()}")
+    if "pred_covs" in obj and obj["pred_covs"] is not None:
+        covs = np.asarray(obj["pred_covs"])
+        if covs.shape != (trajs.shape[0], trajs.shape[1], 2, 2):
+            raise ValueError(f"{where}: pred_covs must be ({trajs.shape[0]}, {trajs.shape[1]}, 2, 2), got {covs.shape}")
+
+
+def has_future_ground_truth(flat: Sequence[Mapping[str, Any]]) -> bool:
+    """Whether any object has a valid ground-truth state after the current step (False on the testing split)."""
+    for obj in flat:
+        gt = np.asarray(obj["gt_trajs"])
+        if (gt[CURRENT_STEP + 1:, -1] > 0).any():
+            return True
+    return False
+
+
+def sorted_modes(obj: Mapping[str, Any]) -> np.ndarray:
+    """Mode indices by descending score, ordered as upstream's ``argsort()[::-1]`` (ties: later index first)."""
+    return np.asarray(obj["pred_scores"]).argsort()[::-1]
