@@ -29,14 +29,14 @@ Modes (see ``docs/kinematics.md`` for the derivations):
 """
 from __future__ import annotations
 
-from typing import Optional
+from typing import Optional, Tuple
 
 import torch
 from torch import Tensor
 
 from .means import MeanPath, shift_right
 
-Moments = tuple[Tensor, Optional[Tensor]]
+Moments = Tuple[Tensor, Optional[Tensor]]  # typing.Tuple: a runtime alias must work on Python 3.8
 
 
 def _csum(x: Tensor) -> Tensor:

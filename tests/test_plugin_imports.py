@@ -1,0 +1,96 @@
+"""The plugin path installs into an old MTR environment: Python 3.8 syntax, only torch/numpy/easydict/pyyaml.
+
+The plugin path is what an MTR checkout or fork uses: ``import mtr_kinematic`` (which registers the heads),
+:mod:`mtr_kinematic.kinematics`, :mod:`mtr_kinematic.heads`, :mod:`mtr_kinematic.registry`,
+:mod:`mtr_kinematic.config`, :mod:`mtr_kinematic.utils`, the op fallbacks of patch 0001
+(:mod:`mtr_kinematic.compat.upstream_ops`) and the patch tool (:mod:`mtr_kinematic.patches`).
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+PLUGIN_MODULES = (
+    "mtr_kinematic",
+    "mtr_kinematic.kinematics",
+    "mtr_kinematic.heads",
+    "mtr_kinematic.registry",
+    "mtr_kinematic.config",
+    "mtr_kinematic.utils",
+    "mtr_kinematic.utils.registry",
+    "mtr_kinematic.compat.upstream_ops",
+    "mtr_kinematic.patches",
+    "mtr_kinematic.patches.__main__",
+)
+REQUIRED = {"torch", "numpy", "easydict", "yaml"}
+OPTIONAL = {"tensorflow", "waymo_open_dataset", "matplotlib", "tensorboardX", "tqdm", "google", "keras"}
+MIN_PYTHON = (3, 8)
+
+_PROBE = r"""
+import json, sys
+import torch, numpy, easydict, yaml                      # the declared dependencies, loaded first
+before = set(sys.modules)
+import importlib
+for name in json.loads(sys.argv[1]):
+    importlib.import_module(name)
+import mtr_kinematic
+mtr_kinematic.register()
+after = set(sys.modules)
+new_top = sorted({m.split('.')[0] for m in after - before})
+files = sorted({getattr(sys.modules[m], '__file__', None) or '' for m in after if m.startswith('mtr_kinematic')})
+print(json.dumps({"new_top": new_top, "files": [f for f in files if f]}))
+"""
+
+
+@pytest.fixture(scope="module")
+def probe() -> dict:
+    """Import the plugin path in a fresh interpreter; what it added to sys.modules and which files it loaded."""
+    proc = subprocess.run([sys.executable, "-c", _PROBE, json.dumps(PLUGIN_MODULES)], cwd=str(REPO_ROOT),
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def test_plugin_path_imports_no_optional_dependency(probe: dict) -> None:
+    pulled = sorted(set(probe["new_top"]) & OPTIONAL)
+    assert not pulled, f"importing the plugin path pulled in optional dependencies: {pulled}"
+
+
+def test_plugin_path_imports_only_stdlib_and_declared_dependencies(probe: dict) -> None:
+    stdlib = set(sys.stdlib_module_names)
+    foreign = [m for m in probe["new_top"]
+               if m not in stdlib and m not in REQUIRED and m != "mtr_kinematic" and not m.startswith("_")]
+    assert not foreign, f"the plugin path imports undeclared packages: {foreign}"
+
+
+def test_plugin_path_needs_at_most_python_3_8(probe: dict) -> None:
+    """vermin over every file the plugin path actually loads (annotations too where they are evaluated)."""
+    vermin = pytest.importorskip("vermin", reason="vermin is in requirements/lock.txt (bash scripts/setup_env.sh)")
+    del vermin
+    files = [Path(f) for f in probe["files"]]
+    assert any(f.name == "decoder.py" and f.parent.name == "heads" for f in files), files
+    lazy = [f for f in files if "from __future__ import annotations" in f.read_text(encoding="utf-8")]
+    eager = [f for f in files if f not in lazy]  # annotations evaluated at import: check them as code too
+    target = f"-t={MIN_PYTHON[0]}.{MIN_PYTHON[1]}-"
+    for group, extra in ((lazy, []), (eager, ["--eval-annotations"])):
+        if not group:
+            continue
+        proc = subprocess.run([sys.executable, "-c", "import sys, vermin; sys.exit(vermin.main())", target, "--no-tips", "--violations", *extra,
+                               *map(str, group)], capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, f"vermin {target} failed:\n{proc.stdout}\n{proc.stderr}"
+
+
+def test_setup_py_declares_the_plugin_dependencies_only() -> None:
+    text = (REPO_ROOT / "setup.py").read_text(encoding="utf-8")
+    assert 'python_requires=">=3.8"' in text
+    start = text.index("install_requires=[")
+    block = text[start:text.index("]", start)]
+    names = {line.strip().strip('",').split(">")[0].split("=")[0].split("<")[0].strip()
+             for line in block.splitlines()[1:] if line.strip().startswith('"')}
+    assert names == {"torch", "numpy", "easydict", "pyyaml"}, names
