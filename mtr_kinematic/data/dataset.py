@@ -582,7 +582,37 @@ def _validate_filters(filters: Any) -> dict[str, Any]:
 # prediction export
 
 
-def generate_prediction_dicts(batch_dict: Mapping[str, Any], output_path: Any = None) -> list[list[dict]]:
+LOG_STD_CLAMP: tuple[float, float] = (-1.609, 5.0)
+"""Bounds of the exported ``pred_covs``' log sigma (MTR's GMM loss clamps the same way: sigma in [0.2, 148] m)."""
+RHO_CLAMP: float = 0.5
+"""Bound of the exported ``pred_covs``' correlation (MTR's GMM loss: rho in [-0.5, 0.5])."""
+
+
+def prediction_covariances(trajs: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
+    """World-frame position covariances from the 7-channel predictions.
+
+    Args:
+        trajs: ``(N, K, T, 7)`` agent-frame predictions; channels 2:5 are log sigma_x, log sigma_y, rho.
+        heading: ``(N,)`` the centre objects' world heading (rad).
+
+    Returns:
+        ``(N, K, T, 2, 2)`` float32, m^2: ``R Sigma R^T`` with ``Sigma`` built from the clamped channels
+        (log sigma to :data:`LOG_STD_CLAMP`, rho to +-:data:`RHO_CLAMP`, as MTR's loss) and ``R`` the
+        rotation by ``heading``.
+    """
+    sx = torch.exp(trajs[..., 2].float().clamp(*LOG_STD_CLAMP))
+    sy = torch.exp(trajs[..., 3].float().clamp(*LOG_STD_CLAMP))
+    rho = trajs[..., 4].float().clamp(-RHO_CLAMP, RHO_CLAMP)
+    cxy = rho * sx * sy
+    sigma = torch.stack((torch.stack((sx * sx, cxy), -1), torch.stack((cxy, sy * sy), -1)), -2)
+    c, s = torch.cos(heading.float()), torch.sin(heading.float())
+    rot = torch.stack((torch.stack((c, -s), -1), torch.stack((s, c), -1)), -2)[:, None, None]
+    return rot @ sigma @ rot.transpose(-1, -2)
+
+
+def generate_prediction_dicts(
+    batch_dict: Mapping[str, Any], output_path: Any = None, with_covs: bool = False
+) -> list[list[dict]]:
     """Convert the model's eval output into upstream's ``result.pkl`` elements (a list per scene).
 
     Args:
@@ -590,6 +620,9 @@ def generate_prediction_dicts(batch_dict: Mapping[str, Any], output_path: Any = 
             ``pred_trajs (N, K, T, 7)`` (agent frame) and ``input_dict`` / ``batch_size`` /
             ``batch_sample_count`` from :func:`~mtr_kinematic.data.collate.collate_batch`.
         output_path: unused (kept for upstream's signature).
+        with_covs: also export ``pred_covs`` ``(K, T, 2, 2)`` float32, the world-frame position
+            covariance in m^2 (see :func:`prediction_covariances`), which the calibration metrics read.
+            Off by default so that the dicts keep upstream's keys; about 2x the size of ``pred_trajs``.
 
     Returns:
         ``[[{scenario_id, pred_trajs (K, T, 2) float32 world xy, pred_scores (K,), object_id,
@@ -616,6 +649,7 @@ def generate_prediction_dicts(batch_dict: Mapping[str, Any], output_path: Any = 
     counts = list(batch_dict["batch_sample_count"])
     if sum(counts) != n or len(counts) != batch_dict["batch_size"]:
         raise ValueError(f"generate_prediction_dicts: batch_sample_count {counts} does not add up to {n} rows")
+    covs = prediction_covariances(trajs, world[:, 6]).detach().cpu().numpy() if with_covs else None
     out: list[list[dict]] = []
     start = 0
     for count in counts:
@@ -630,6 +664,8 @@ def generate_prediction_dicts(batch_dict: Mapping[str, Any], output_path: Any = 
                 "gt_trajs": inp["center_gt_trajs_src"][i].cpu().numpy(),
                 "track_index_to_predict": inp["track_index_to_predict"][i].cpu().numpy(),
             })
+            if covs is not None:
+                scene[-1]["pred_covs"] = covs[i]
         out.append(scene)
         start += count
     return out
@@ -737,6 +773,8 @@ class WaymoDataset(torch_data.Dataset):
     collate_batch: Callable[..., dict[str, Any]] = staticmethod(_collate_batch)  # type: ignore[assignment]
 
     @staticmethod
-    def generate_prediction_dicts(batch_dict: Mapping[str, Any], output_path: Any = None) -> list[list[dict]]:
+    def generate_prediction_dicts(
+        batch_dict: Mapping[str, Any], output_path: Any = None, with_covs: bool = False
+    ) -> list[list[dict]]:
         """See :func:`generate_prediction_dicts`."""
-        return generate_prediction_dicts(batch_dict, output_path)
+        return generate_prediction_dicts(batch_dict, output_path, with_covs=with_covs)

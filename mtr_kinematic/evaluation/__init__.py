@@ -3,7 +3,7 @@
 Importing this package imports neither TensorFlow nor the Waymo package; they load when a metric or
 the submission writer is first called. Public names (resolved lazily):
 
-* :func:`waymo_metrics` (``waymo_metrics.py``): upstream-compatible result dict and table;
+* :func:`waymo_metrics` (``official_metrics.py``): upstream-compatible result dict and table;
 * :func:`calibration_metrics` (``calibration.py``): NLL and sigma-ellipse coverage from ``pred_covs``;
 * :func:`evaluate_predictions` (``report.py``): both, merged, plus the text block tools print;
 * :func:`write_submission`, :func:`load_meta` (``submission.py``): ``MotionChallengeSubmission`` tar.gz.
@@ -14,8 +14,8 @@ import importlib
 from typing import Any
 
 _EXPORTS = {
-    "waymo_metrics": "mtr_kinematic.evaluation.waymo_metrics",
-    "compute_waymo_metrics": "mtr_kinematic.evaluation.waymo_metrics",
+    "waymo_metrics": "mtr_kinematic.evaluation.official_metrics",
+    "compute_waymo_metrics": "mtr_kinematic.evaluation.official_metrics",
     "calibration_metrics": "mtr_kinematic.evaluation.calibration",
     "evaluate_predictions": "mtr_kinematic.evaluation.report",
     "write_eval_json": "mtr_kinematic.evaluation.report",

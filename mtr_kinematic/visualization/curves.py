@@ -1,0 +1,80 @@
+"""The paper's training-curve figure: eval minADE (and mAP) and the training loss of several runs.
+
+Scalars come from the tensorboard event files anywhere under each run folder (``tensorboard/`` holds
+``train/loss`` per iteration and the in-training ``eval/<key>`` per epoch; ``eval/**/tensorboard_val/``
+the after-training evaluations), read with tensorboard's ``EventAccumulator``. When several files hold a
+tag at the same step, the newest file wins. Eval scalars are logged per epoch: give ``iters_per_epoch``
+to put them on the iteration axis of the loss.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+DEFAULT_EVAL_KEYS: tuple[str, ...] = ("eval/minADE", "eval/mAP")
+DEFAULT_TRAIN_KEY = "train/loss"
+
+
+def read_scalars(run_dir: str | Path) -> dict[str, list[tuple[int, float]]]:
+    """``tag -> [(step, value), ...]`` (sorted by step) from every event file under ``run_dir``."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"run folder {run_dir} does not exist")
+    files = sorted(run_dir.rglob("events.out.tfevents.*"), key=lambda p: p.stat().st_mtime)
+    merged: dict[str, dict[int, float]] = {}
+    for path in files:
+        acc = EventAccumulator(str(path), size_guidance={"scalars": 0})
+        acc.Reload()
+        for tag in acc.Tags().get("scalars", []):
+            for ev in acc.Scalars(tag):
+                merged.setdefault(tag, {})[int(ev.step)] = float(ev.value)
+    return {tag: sorted(steps.items()) for tag, steps in merged.items()}
+
+
+def plot_training_curves(
+    run_dirs: Sequence[str | Path],
+    out_path: str | Path,
+    names: Sequence[str] | None = None,
+    eval_keys: Sequence[str] = DEFAULT_EVAL_KEYS,
+    train_key: str = DEFAULT_TRAIN_KEY,
+    iters_per_epoch: int | None = None,
+) -> Path:
+    """Write one PNG with a panel per eval key and one for the training loss, a line per run.
+
+    Raises ``ValueError`` when no run has any of the requested scalars (naming the tags it found).
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    names = list(names) if names else [Path(r).name for r in run_dirs]
+    if len(names) != len(run_dirs):
+        raise ValueError(f"{len(names)} names for {len(run_dirs)} runs")
+    data = [read_scalars(r) for r in run_dirs]
+    keys = [*eval_keys, train_key]
+    if not any(k in d for d in data for k in keys):
+        found = sorted({t for d in data for t in d})
+        raise ValueError(f"none of the tags {keys} in the runs' event files; found {found}")
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig = Figure(figsize=(5.0 * len(keys), 4.2), dpi=110)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, len(keys), squeeze=False)[0]
+    for ax, key in zip(axes, keys):
+        is_eval = key != train_key
+        for name, d in zip(names, data):
+            if key not in d:
+                continue
+            steps, values = zip(*d[key])
+            if is_eval and iters_per_epoch:
+                steps = [s * iters_per_epoch for s in steps]
+            ax.plot(steps, values, marker="o" if is_eval else None, ms=3, lw=1.2, label=name)
+        ax.set_title(key)
+        ax.set_xlabel("iteration" if (not is_eval or iters_per_epoch) else "epoch")
+        ax.grid(True, lw=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out)
+    return out
