@@ -16,6 +16,7 @@ import pytest
 from mtr_kinematic.evaluation import evaluate_predictions, waymo_metrics
 from mtr_kinematic.evaluation import official_metrics as wm
 from mtr_kinematic.evaluation.synthetic_results import synthetic_result
+from evaluation_support import SCORES, real_predictions
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -41,9 +42,6 @@ def obj(track: np.ndarray, trajs: np.ndarray, scores, sid: str = "s0", oid: int 
 def lateral(track: np.ndarray) -> np.ndarray:
     h = float(track[10, 6])
     return np.array([-math.sin(h), math.cos(h)])
-
-
-SCORES = [0.5, 0.2, 0.12, 0.09, 0.06, 0.03]
 
 
 def breakdown(result: dict, metric: str, type_: str = "VEHICLE") -> list[float]:
@@ -189,42 +187,8 @@ def test_import_does_not_load_tensorflow():
     subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO)
 
 
-def _real_predictions(womd_scenario_path: Path, tmp_path: Path, with_covs: bool = True):
-    import torch
-    from easydict import EasyDict
-
-    from mtr_kinematic.data.collate import collate_batch
-    from mtr_kinematic.data.dataset import WaymoDataset
-    from mtr_kinematic.data.preprocess import preprocess_dataset
-
-    raw = tmp_path / "raw" / "validation"
-    raw.mkdir(parents=True)
-    (raw / womd_scenario_path.name).symlink_to(womd_scenario_path)
-    preprocess_dataset(tmp_path / "raw", tmp_path / "out", splits=["validation"], workers=1, progress=False)
-    cfg = EasyDict({
-        "DATASET": "WaymoDataset", "DATA_ROOT": str(tmp_path / "out"),
-        "SPLIT_DIR": {"train": "processed_scenarios_validation", "test": "processed_scenarios_validation"},
-        "INFO_FILE": {"train": "processed_scenarios_val_infos.pkl", "test": "processed_scenarios_val_infos.pkl"},
-        "SAMPLE_INTERVAL": {"train": 1, "test": 1},
-        "INFO_FILTER_DICT": {"filter_info_by_object_type": ["TYPE_VEHICLE", "TYPE_PEDESTRIAN", "TYPE_CYCLIST"]},
-        "POINT_SAMPLED_INTERVAL": 1, "NUM_POINTS_EACH_POLYLINE": 20, "VECTOR_BREAK_DIST_THRESH": 1.0,
-        "NUM_OF_SRC_POLYLINES": 768, "CENTER_OFFSET_OF_MAP": [30.0, 0],
-    })
-    ds = WaymoDataset(cfg, training=False)
-    batch = collate_batch([ds[0]])
-    gt = batch["input_dict"]["center_gt_trajs"]  # (N, 80, 4) agent frame
-    n = gt.shape[0]
-    pred = torch.zeros(n, 6, 80, 7)
-    pred[:, :, :, 0:2] = gt[:, None, :, 0:2]
-    pred[:, 1:, :, 1] += 8.0 * torch.arange(1, 6)[:, None].float()  # other modes: 8 m, 16 m, ... to the left
-    pred[:, :, :, 2:4] = math.log(0.5)
-    batch["pred_trajs"] = pred
-    batch["pred_scores"] = torch.tensor(SCORES).repeat(n, 1)
-    return ds, ds.generate_prediction_dicts(batch, with_covs=with_covs), tmp_path / "out"
-
-
 def test_real_scenario_end_to_end(womd_scenario_path, tmp_path):
-    _, pred_dicts, _ = _real_predictions(womd_scenario_path, tmp_path)
+    _, pred_dicts, _ = real_predictions(womd_scenario_path, tmp_path)
     result, text = evaluate_predictions(pred_dicts, batch_size=1)
     types = {o["object_type"].replace("TYPE_", "") for s in pred_dicts for o in s}
     assert types
@@ -269,7 +233,7 @@ def test_equal_to_upstream_waymo_eval(mtr_root, eval_second, monkeypatch):
 @pytest.mark.upstream
 def test_real_scenario_equal_to_upstream(mtr_root, womd_scenario_path, tmp_path, monkeypatch):
     upstream = _upstream_waymo_eval(mtr_root, monkeypatch)
-    _, pred_dicts, _ = _real_predictions(womd_scenario_path, tmp_path, with_covs=False)
+    _, pred_dicts, _ = real_predictions(womd_scenario_path, tmp_path, with_covs=False)
     for scene in pred_dicts:  # give the non-GT modes scores that make the mAP informative
         for o in scene:
             o["pred_scores"] = np.array([0.1, 0.5, 0.2, 0.1, 0.05, 0.05], np.float32)
