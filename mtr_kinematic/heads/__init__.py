@@ -5,21 +5,32 @@
   ``input_dict``.
 - :mod:`.adapter`: :class:`KinematicAdapter`, the parameterless last module of a reg head.
 - :mod:`.decoder`: :class:`KinematicDecoderMixin` and :func:`make_kinematic_decoder`, which turn any
-  ``MTRDecoder`` class (portable, upstream, a fork) into ``KinematicMTRDecoder``.
+  decoder class that keeps MTR's method names (portable, upstream, a fork) into ``KinematicMTRDecoder``;
+  a fork with another agent-feature layout sets ``KINEMATICS.INITIAL_STATE`` (see docs/upstream.md).
 
 This package imports no backbone: the concrete classes are made in :mod:`mtr_kinematic.registry`
 (``mtr_kinematic.registry.KinematicMTRDecoder`` for the portable backend).
 """
 from .adapter import KinematicAdapter
-from .config import FORMULATIONS, VARIANCE_MODES, WHEELBASE_RULES, KinematicsConfig, KinematicsConfigError, parse_kinematics_config
-from .decoder import KinematicDecoderMixin, make_kinematic_decoder
+from .config import (
+    FORMULATIONS,
+    VARIANCE_MODES,
+    WHEELBASE_RULES,
+    InitialStateConfig,
+    KinematicsConfig,
+    KinematicsConfigError,
+    parse_kinematics_config,
+)
+from .decoder import REQUIRED_METHODS, KinematicDecoderMixin, make_kinematic_decoder
 
 __all__ = [
+    "InitialStateConfig",
     "KinematicAdapter",
     "KinematicDecoderMixin",
     "KinematicsConfig",
     "KinematicsConfigError",
     "FORMULATIONS",
+    "REQUIRED_METHODS",
     "VARIANCE_MODES",
     "WHEELBASE_RULES",
     "make_kinematic_decoder",

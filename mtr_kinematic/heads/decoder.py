@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 from functools import cached_property
+from typing import Dict, Tuple
 
 from torch import nn
 
@@ -70,7 +71,9 @@ class KinematicDecoderMixin:
 
     def forward(self, batch_dict):
         input_dict = batch_dict["input_dict"]
-        feature = batch_dict["obj_feature"]
+        feature = batch_dict.get("obj_feature")
+        if feature is None:  # a fork that names the encoder output differently: follow the parameters
+            feature = next(self.parameters())
         center = center_initial_state(input_dict, self.kinematics, feature.device, feature.dtype)
         dense = None
         if self.kinematics.dense_head:
@@ -84,11 +87,48 @@ class KinematicDecoderMixin:
                 adapter.set_initial_state(None)
 
 
-def make_kinematic_decoder(base: type) -> type:
-    """Return ``KinematicMTRDecoder``, a subclass of ``base`` (an ``MTRDecoder`` class) with kinematic heads."""
-    return type(
-        "KinematicMTRDecoder",
-        (KinematicDecoderMixin, base),
-        {"__doc__": f"{base.__module__}.{base.__qualname__} with kinematic reg heads (see mtr_kinematic.heads).",
-         "__module__": __name__},
-    )
+#: what a base decoder must define (MTR's names) for the mixin to work
+REQUIRED_METHODS = ("build_motion_head", "build_dense_future_prediction_layers", "forward")
+_MADE: Dict[Tuple[type, str], type] = {}
+
+
+def make_kinematic_decoder(base: type, name: str = "KinematicMTRDecoder") -> type:
+    """A subclass of ``base`` (any decoder class that keeps MTR's method names) with kinematic reg heads.
+
+    The documented way to put the heads into a fork's decoder, whether or not it is built through
+    upstream's registry. ``base`` must provide what upstream's ``MTRDecoder`` does:
+
+    - ``__init__`` sets ``self.model_cfg`` (a mapping holding the ``KINEMATICS`` block) and
+      ``self.num_future_frames`` (F) before it calls ``build_motion_head``;
+    - ``build_motion_head(in_channels, hidden_size, num_decoder_layers)`` returns ``(reg_heads, cls_heads,
+      vel_heads)`` with ``reg_heads[l]`` an ``nn.Sequential`` ending in ``nn.Linear(..., F * 7)`` whose
+      output the decoder reads as (N * Q, F * 7) rows, centre-major, and ``vel_heads`` None;
+    - ``build_dense_future_prediction_layers(hidden_dim, num_future_frames)`` sets
+      ``self.dense_future_head`` (only used with ``KINEMATICS.DENSE_HEAD: True``);
+    - ``forward(batch_dict)`` with ``batch_dict['input_dict']`` holding the agent features
+      (``obj_trajs`` unless ``KINEMATICS.INITIAL_STATE`` says otherwise) and ``track_index_to_predict``.
+
+    A fork with another agent-feature layout configures the channels (or a function) under
+    ``KINEMATICS.INITIAL_STATE`` (:mod:`mtr_kinematic.heads.config`). Calling this twice with the same
+    ``base`` and ``name`` returns the same class; a class that already is kinematic is returned as is.
+
+    Raises:
+        TypeError: ``base`` is not a class, or lacks one of :data:`REQUIRED_METHODS` (named).
+    """
+    if not isinstance(base, type):
+        raise TypeError(f"make_kinematic_decoder expects a decoder class, got {base!r}")
+    if issubclass(base, KinematicDecoderMixin):
+        return base
+    missing = [m for m in REQUIRED_METHODS if not callable(getattr(base, m, None))]
+    if missing:
+        raise TypeError(f"{base.__module__}.{base.__qualname__} lacks {missing}: make_kinematic_decoder needs a "
+                        f"decoder with MTR's method names {list(REQUIRED_METHODS)}")
+    key = (base, name)
+    if key not in _MADE:
+        _MADE[key] = type(
+            name,
+            (KinematicDecoderMixin, base),
+            {"__doc__": f"{base.__module__}.{base.__qualname__} with kinematic reg heads (see mtr_kinematic.heads).",
+             "__module__": __name__, "__qualname__": name},
+        )
+    return _MADE[key]

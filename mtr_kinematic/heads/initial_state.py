@@ -1,18 +1,23 @@
 """Initial kinematic states read from MTR's ``input_dict`` (agent-centric frame of each row's centre).
 
-Attribute channels of ``obj_trajs`` (N, N_obj, T_past, 29) used here (see the dataset docs):
-3 = box length (m), 23/24 = sin/cos of the heading relative to the centre's heading,
-25/26 = (vx, vy) in the centre's frame (m/s). The current step is the last past step (index -1).
+Which ``obj_trajs`` (N, N_obj, T_past, C) channels hold what is configurable under
+``KINEMATICS.INITIAL_STATE`` (:class:`~mtr_kinematic.heads.config.InitialStateConfig`); the defaults
+are upstream MTR's 29 attributes: 3 = box length (m), 23/24 = sin/cos of the heading relative to the
+centre's heading, 25/26 = (vx, vy) in the centre's frame (m/s). The current step is the last past step
+(index -1). ``INITIAL_STATE.FUNCTION`` replaces the channel reader for the centre agents.
 """
 from __future__ import annotations
+
+from typing import Any, Mapping
 
 import numpy as np
 import torch
 
-from mtr_kinematic.heads.config import KinematicsConfig
+from mtr_kinematic.heads.config import CONFIG_PATH, InitialStateConfig, KinematicsConfig
 from mtr_kinematic.kinematics import InitialState
 
-_LENGTH, _SIN, _COS, _VX, _VY = 3, 23, 24, 25, 26
+_FIELDS = ("vx0", "vy0", "heading0", "length")
+_WHERE = CONFIG_PATH + ".INITIAL_STATE"
 
 
 def _wheelbase(box_length: torch.Tensor, cfg: KinematicsConfig) -> torch.Tensor:
@@ -27,34 +32,76 @@ def _wheelbase(box_length: torch.Tensor, cfg: KinematicsConfig) -> torch.Tensor:
 def _as_tensor(x, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
     if isinstance(x, np.ndarray):
         x = torch.from_numpy(x)
-    return x.to(device=device, dtype=dtype)
+    return torch.as_tensor(x).to(device=device, dtype=dtype)
+
+
+def _agent_features(input_dict: Mapping[str, Any], spec: InitialStateConfig, heading: bool) -> torch.Tensor:
+    """``input_dict[TRAJS_KEY]`` as a tensor (N, N_obj, T, C), the channels it will read checked."""
+    if spec.trajs_key not in input_dict:
+        raise KeyError(f"input_dict has no {spec.trajs_key!r} (set by {_WHERE}.TRAJS_KEY); "
+                       f"its keys: {sorted(input_dict)}")
+    trajs = input_dict[spec.trajs_key]
+    if isinstance(trajs, np.ndarray):
+        trajs = torch.from_numpy(trajs)
+    if trajs.dim() != 4:
+        raise ValueError(f"input_dict[{spec.trajs_key!r}] must be (N, N_obj, T, C), got shape {tuple(trajs.shape)}")
+    channels = trajs.shape[-1]
+    checks = [("VELOCITY_CHANNELS", spec.velocity_channels), ("LENGTH_CHANNEL", (spec.length_channel,))]
+    if heading:
+        checks.append(("HEADING_CHANNELS", spec.heading_channels))
+    for key, used in checks:
+        if max(used) >= channels:
+            raise ValueError(f"{_WHERE}.{key}={list(used) if len(used) > 1 else used[0]} is out of range: "
+                             f"input_dict[{spec.trajs_key!r}] has {channels} channels; set {_WHERE}.{key} "
+                             "to your layout's channels")
+    return trajs
+
+
+def _from_function(input_dict: Mapping[str, Any], cfg: KinematicsConfig, device: torch.device,
+                   dtype: torch.dtype) -> InitialState:
+    spec = cfg.initial_state
+    out = spec.function(input_dict)
+    fields = {f: getattr(out, f) for f in _FIELDS} if isinstance(out, InitialState) else out
+    if not isinstance(fields, Mapping) or any(f not in fields for f in _FIELDS):
+        raise TypeError(f"{_WHERE}.FUNCTION={spec.function_path!r} must return an InitialState or a mapping "
+                        f"with {list(_FIELDS)}, got {type(out).__name__}")
+    values = {f: _as_tensor(fields[f], device, dtype) for f in _FIELDS}
+    n = values["vx0"].shape
+    bad = [f for f in _FIELDS if values[f].shape != n or values[f].dim() != 1]
+    if bad:
+        raise ValueError(f"{_WHERE}.FUNCTION={spec.function_path!r}: {bad} must be 1-D of the same length "
+                         f"(one value per centre agent), got {[tuple(values[f].shape) for f in _FIELDS]}")
+    values["length"] = _wheelbase(values["length"], cfg)
+    return InitialState(**values)
 
 
 def center_initial_state(
-    input_dict: dict, cfg: KinematicsConfig, device: torch.device, dtype: torch.dtype = torch.float32
+    input_dict: Mapping[str, Any], cfg: KinematicsConfig, device: torch.device, dtype: torch.dtype = torch.float32
 ) -> InitialState:
     """State of each row's centre object at the current step, fields of shape (N,).
 
     Velocity is the centre's (vx, vy) in its own agent frame (not assumed aligned with the box);
     heading is 0 by construction of the frame; length follows ``cfg.wheelbase_rule``.
     """
-    obj_trajs = input_dict["obj_trajs"]  # (N, N_obj, T_past, 29)
-    if isinstance(obj_trajs, np.ndarray):
-        obj_trajs = torch.from_numpy(obj_trajs)
+    spec = cfg.initial_state
+    if spec.function is not None:
+        return _from_function(input_dict, cfg, device, dtype)
+    obj_trajs = _agent_features(input_dict, spec, heading=False)  # (N, N_obj, T_past, C)
     track = torch.as_tensor(input_dict["track_index_to_predict"]).to(obj_trajs.device).long()  # (N,)
     rows = torch.arange(obj_trajs.shape[0], device=obj_trajs.device)
-    cur = obj_trajs[rows, track, -1]  # (N, 29), gathered where the data lives, then moved
+    cur = obj_trajs[rows, track, -1]  # (N, C), gathered where the data lives, then moved
     cur = _as_tensor(cur, device, dtype)
+    vx, vy = spec.velocity_channels
     return InitialState(
-        vx0=cur[:, _VX],
-        vy0=cur[:, _VY],
-        heading0=torch.zeros_like(cur[:, _VX]),
-        length=_wheelbase(cur[:, _LENGTH], cfg),
+        vx0=cur[:, vx],
+        vy0=cur[:, vy],
+        heading0=torch.zeros_like(cur[:, vx]),
+        length=_wheelbase(cur[:, spec.length_channel], cfg),
     )
 
 
 def dense_initial_state(
-    input_dict: dict,
+    input_dict: Mapping[str, Any],
     obj_mask: torch.Tensor,
     cfg: KinematicsConfig,
     dtype: torch.dtype = torch.float32,
@@ -62,19 +109,22 @@ def dense_initial_state(
     """State of every valid object at its last valid past step, fields of shape (M,).
 
     Rows follow ``obj_feature[obj_mask]`` (the dense head's order): M = ``obj_mask.sum()``. All in the
-    centre's agent frame: velocity channels 25/26, heading ``atan2(sin, cos)`` of channels 23/24.
+    centre's agent frame: the velocity channels, heading ``atan2(sin, cos)`` of the heading channels.
     """
+    spec = cfg.initial_state
     device = obj_mask.device
-    obj_trajs = _as_tensor(input_dict["obj_trajs"], device, dtype)  # (N, N_obj, T, 29)
+    obj_trajs = _as_tensor(_agent_features(input_dict, spec, heading=True), device, dtype)  # (N, N_obj, T, C)
     mask = _as_tensor(input_dict["obj_trajs_mask"], device, torch.bool)  # (N, N_obj, T)
     steps = torch.arange(mask.shape[-1], device=device)
     last = torch.where(mask, steps, torch.full_like(steps, -1)).amax(dim=-1).clamp(min=0)  # (N, N_obj)
     state = torch.gather(
         obj_trajs, 2, last[..., None, None].expand(-1, -1, 1, obj_trajs.shape[-1])
-    ).squeeze(2)[obj_mask]  # (M, 29)
+    ).squeeze(2)[obj_mask]  # (M, C)
+    vx, vy = spec.velocity_channels
+    sin, cos = spec.heading_channels
     return InitialState(
-        vx0=state[:, _VX],
-        vy0=state[:, _VY],
-        heading0=torch.atan2(state[:, _SIN], state[:, _COS]),
-        length=_wheelbase(state[:, _LENGTH], cfg),
+        vx0=state[:, vx],
+        vy0=state[:, vy],
+        heading0=torch.atan2(state[:, sin], state[:, cos]),
+        length=_wheelbase(state[:, spec.length_channel], cfg),
     )
