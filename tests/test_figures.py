@@ -1,0 +1,91 @@
+"""Figures: the per-scenario prediction PNG (real scenario with its map) and the training curves from
+tensorboardX event files; both are written and are valid, non-blank PNGs."""
+from __future__ import annotations
+
+import importlib.util
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mtr_kinematic.evaluation.synthetic_results import synthetic_result
+from mtr_kinematic.visualization.curves import plot_training_curves, read_scalars
+from mtr_kinematic.visualization.scenario import plot_result_file, plot_scenario
+from evaluation_support import real_predictions
+
+REPO = Path(__file__).resolve().parents[1]
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def assert_png(path: Path, min_colours: int = 5) -> np.ndarray:
+    from matplotlib.image import imread
+
+    assert path.is_file() and path.read_bytes()[:8] == PNG_MAGIC
+    img = imread(str(path))
+    assert img.ndim == 3 and img.shape[0] > 200 and img.shape[1] > 200
+    colours = np.unique((img[..., :3] * 255).astype(np.uint8).reshape(-1, 3), axis=0)
+    assert len(colours) >= min_colours  # not blank
+    return img
+
+
+def test_real_scenario_figure_with_map(womd_scenario_path, tmp_path):
+    ds, pred_dicts, root = real_predictions(womd_scenario_path, tmp_path)
+    scene = ds.load_scene(0)
+    out = plot_scenario(pred_dicts[0], tmp_path / "fig" / "real.png", scene=scene, num_modes=3)
+    img = assert_png(out, min_colours=50)
+    # the figure draws map polylines (several greys) and the mode colours
+    assert img.shape[:2] == (990, 990)
+    paths = plot_result_file(pred_dicts, tmp_path / "fig2", root / "processed_scenarios_validation", num=1)
+    assert [p.name for p in paths] == [f"{pred_dicts[0][0]['scenario_id']}.png"]
+    assert_png(paths[0], min_colours=50)
+
+
+def tool(name: str):
+    spec = importlib.util.spec_from_file_location(f"tool_{name}", REPO / "tools" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_figures_without_scene_pickles_and_cli(tmp_path, monkeypatch, capsys):
+    result = synthetic_result(3, seed=8)
+    (tmp_path / "result.pkl").write_bytes(pickle.dumps(result))
+    (tmp_path / "scenes").mkdir()
+    monkeypatch.chdir(tmp_path)
+    assert tool("plot_predictions").main(["result.pkl", "--scenes", "scenes", "--out", "figs", "--num", "2"]) == 0
+    written = sorted((tmp_path / "figs").glob("*.png"))
+    assert len(written) == 2 and capsys.readouterr().out.count("wrote") == 2
+    for path in written:
+        assert_png(path)
+
+
+def _write_run(root: Path, loss_scale: float, ade0: float) -> Path:
+    from tensorboardX import SummaryWriter
+
+    with SummaryWriter(log_dir=str(root / "tensorboard")) as tb:
+        for it in range(0, 200, 10):
+            tb.add_scalar("train/loss", loss_scale * (1.0 + 5.0 / (1 + it / 20)), it)
+        tb.add_scalar("eval/minADE", ade0, 1)
+        tb.add_scalar("eval/mAP", 0.1, 1)
+    with SummaryWriter(log_dir=str(root / "eval" / "eval_with_train" / "tensorboard_val")) as tb:
+        for epoch in (2, 3, 4):
+            tb.add_scalar("eval/minADE", ade0 / epoch, epoch)
+            tb.add_scalar("eval/mAP", 0.1 * epoch, epoch)
+    return root
+
+
+def test_training_curves(tmp_path, monkeypatch, capsys):
+    a = _write_run(tmp_path / "mtr", 1.0, 2.0)
+    b = _write_run(tmp_path / "f3", 0.8, 1.6)
+    scalars = read_scalars(a)
+    assert [s for s, _ in scalars["eval/minADE"]] == [1, 2, 3, 4]
+    assert scalars["eval/minADE"][-1][1] == pytest.approx(0.5) and len(scalars["train/loss"]) == 20
+    out = plot_training_curves([a, b], tmp_path / "curves.png", names=["MTR", "F3"], iters_per_epoch=50)
+    assert_png(out, min_colours=20)
+    with pytest.raises(ValueError, match=r"none of the tags \['eval/brierFDE'.*found \['eval/mAP'"):
+        plot_training_curves([a], tmp_path / "x.png", eval_keys=["eval/brierFDE"], train_key="train/nothing")
+    monkeypatch.chdir(tmp_path)
+    assert tool("plot_curves").main(["mtr", "f3", "--out", "c2.png"]) == 0
+    assert "wrote c2.png" in capsys.readouterr().out
+    assert_png(tmp_path / "c2.png", min_colours=20)
