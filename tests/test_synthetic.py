@@ -10,7 +10,10 @@ import numpy as np
 import pytest
 from waymo_open_dataset.protos import scenario_pb2
 
+from mtr_kinematic.data import stats as scene_stats
 from mtr_kinematic.data import synthetic as syn
+from mtr_kinematic.data.preprocess import scenario_to_sample
+from mtr_kinematic.data.synthetic_city import SCENE_RANGES, MotionRealism
 from mtr_kinematic.data.tfrecord import iter_tfrecord
 
 REPO = Path(__file__).resolve().parents[1]
@@ -21,7 +24,8 @@ VEHICLE, PEDESTRIAN, CYCLIST = 1, 2, 3
 
 @pytest.fixture(scope="module")
 def scenarios():
-    return [syn.generate_scenario(SEED, i) for i in range(N_SCEN)]
+    """Scenes of the ``simple`` preset (one road or intersection, bicycle model, no noise)."""
+    return [syn.generate_scenario(SEED, i, preset="simple") for i in range(N_SCEN)]
 
 
 def _states(track) -> np.ndarray:
@@ -80,6 +84,12 @@ def test_bad_arguments_have_clear_errors(tmp_path):
         syn.generate_scenario(0, -1)
     with pytest.raises(ValueError, match="num_shards must be >= 1"):
         syn.write_synthetic_shards(tmp_path, 3, num_shards=0)
+    with pytest.raises(ValueError, match="preset='city' is not one of"):
+        syn.generate_scenario(0, 0, preset="city")
+    with pytest.raises(ValueError, match="realism='high' is not one of"):
+        syn.generate_scenario(0, 0, realism="high")
+    with pytest.raises(ValueError, match="MotionRealism.lane_change_prob must be"):
+        MotionRealism(lane_change_prob=-0.1)
 
 
 # ------------------------------------------------------------------ proto validity
@@ -214,11 +224,11 @@ def test_map_spacing_matches_real_womd(scenarios, womd_scenario_path):
 
 
 def test_layout_variety():
-    """Across a few scenarios: intersections (connectors), curved roads, lights, stop signs, crosswalks."""
+    """simple preset, across a few scenarios: intersections (connectors), curved roads, lights, stop signs, crosswalks."""
     seen = {"connector": False, "curved": False, "signal": False, "stop_sign": False, "crosswalk": False,
             "speed_bump": False, "lane_change_neighbors": False}
     for i in range(16):
-        sc = syn.generate_scenario(SEED + 1, i)
+        sc = syn.generate_scenario(SEED + 1, i, preset="simple")
         for f in sc.map_features:
             k = f.WhichOneof("feature_data")
             if k in ("stop_sign", "crosswalk", "speed_bump"):
@@ -333,3 +343,177 @@ def test_tool_runs_from_any_directory(tmp_path):
 def test_import_does_not_load_tensorflow():
     code = "import sys, mtr_kinematic.data.synthetic; assert 'tensorflow' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+# ------------------------------------------------------------------ default preset: WOMD-like city scenes
+
+CITY_SEED = 21
+N_CITY = 4
+
+
+@pytest.fixture(scope="module")
+def city():
+    """A handful of default-preset scenes with their preprocessed samples and statistics."""
+    protos = [syn.generate_scenario(CITY_SEED, i) for i in range(N_CITY)]
+    samples = [scenario_to_sample(p)[0] for p in protos]
+    return protos, samples, [scene_stats.scene_stats(s) for s in samples]
+
+
+def test_city_statistics_inside_documented_ranges(city):
+    """Every per-scene statistic of docs/synthetic.md's range table (SCENE_RANGES) holds for every scene."""
+    _, _, stats = city
+    for st in stats:
+        for name, (lo, hi) in SCENE_RANGES.items():
+            if name in st.scalars:
+                value = st.scalars[name]
+            else:  # a pooled statistic: its median over the scene
+                values = st.pooled[name]
+                assert len(values), f"{st.scenario_id}: no values for {name}"
+                value = float(np.median(values))
+            assert lo <= value <= hi, f"{st.scenario_id}: {name} = {value:.4g} outside [{lo}, {hi}]"
+
+
+def test_city_scenes_are_womd_sized(city):
+    """Many static tracks, several intersections' worth of map, the 768-polyline budget exceeded somewhere."""
+    protos, _, stats = city
+    assert max(st.scalars["polylines_20"] for st in stats) > 768
+    assert all(st.scalars["static_vehicle"] >= 1 for st in stats)
+    kinds = set()
+    for sc in protos:
+        kinds |= {f.WhichOneof("feature_data") for f in sc.map_features}
+        n_junction = sum(1 for f in sc.map_features if f.WhichOneof("feature_data") == "lane"
+                         and len(f.lane.entry_lanes) == 1 and len(f.lane.exit_lanes) == 1
+                         and abs(_heading_change(f)) > np.deg2rad(60))
+        assert n_junction >= 2, "turn connectors at the intersections"
+    assert {"lane", "road_line", "road_edge", "crosswalk"} <= kinds
+    assert kinds & {"stop_sign", "driveway", "speed_bump"}
+
+
+def _heading_change(feature) -> float:
+    p = _polyline(feature)[:, :2]
+    h = np.arctan2(*np.diff(p, axis=0).T[::-1])
+    return float(_wrap(h[-1] - h[0]))
+
+
+def test_city_vehicles_stay_on_the_mapped_network(city):
+    """Every valid state of a moving vehicle is within 2.5 m of a lane centre point; the SDC is on the map
+    for all 91 steps."""
+    protos, samples, _ = city
+    for sc, sample in zip(protos, samples):
+        mp = sample["map_infos"]
+        lane_xy = np.concatenate([mp["all_polylines"][a:b, :2] for a, b in (e["polyline_index"] for e in mp["lane"])])
+        trajs = sample["track_infos"]["trajs"]
+        checked = 0
+        for i, kind in enumerate(sample["track_infos"]["object_type"]):
+            v = trajs[i, :, 9] > 0
+            xy = trajs[i, v, :2].astype(np.float64)
+            if kind != "TYPE_VEHICLE" or np.hypot(*(xy.max(0) - xy.min(0))) < 2.0:
+                continue
+            d = np.sqrt(((xy[:, None, :] - lane_xy[None, ::2, :]) ** 2).sum(-1)).min(axis=1)
+            assert d.max() < 2.5, f"{sc.scenario_id} track {i}: {d.max():.2f} m from the nearest lane"
+            checked += 1
+        assert checked >= 5
+        assert trajs[sc.sdc_track_index, :, 9].all() and sample["track_infos"]["object_type"][sc.sdc_track_index] == \
+            "TYPE_VEHICLE"
+
+
+def test_city_tracks_to_predict_like_womd(city):
+    protos, samples, stats = city
+    types = set()
+    for sc, sample, st in zip(protos, samples, stats):
+        idx = [r.track_index for r in sc.tracks_to_predict]
+        assert 1 <= len(idx) <= 8 and len(set(idx)) == len(idx)
+        trajs = sample["track_infos"]["trajs"]
+        for i in idx:
+            assert trajs[i, 10, 9] == 1 and trajs[i, 11:, 9].mean() >= 0.5
+        assert st.scalars["ttp_moving_share"] >= 0.5
+        types |= {sc.tracks[i].object_type for i in idx}
+        assert set(sc.objects_of_interest) <= {sc.tracks[i].id for i in idx}
+    assert len(types) >= 2, f"tracks to predict of one type only: {types}"
+
+
+def test_city_traffic_lights_consistent_with_motion(city):
+    """Signal lanes are connector lanes; no vehicle enters a connector while its light is red."""
+    protos, samples, _ = city
+    n_signal_scenes = 0
+    for sc, sample in zip(protos, samples):
+        feats = {f.id: f for f in sc.map_features}
+        states = {}
+        for t, dms in enumerate(sc.dynamic_map_states):
+            for ls in dms.lane_states:
+                assert feats[ls.lane].lane.entry_lanes and feats[ls.lane].lane.exit_lanes
+                states.setdefault(ls.lane, np.zeros(91, dtype=int))[t] = ls.state
+        if not states:
+            continue
+        n_signal_scenes += 1
+        trajs = sample["track_infos"]["trajs"]
+        for lane_id, st in states.items():
+            assert set(np.unique(st)) <= {4, 5, 6}  # STOP, CAUTION, GO
+            start = _polyline(feats[lane_id])[0, :2]
+            entry_heading = np.arctan2(*np.diff(_polyline(feats[lane_id])[:2, :2], axis=0)[0][::-1])
+            direction = np.array([np.cos(entry_heading), np.sin(entry_heading)])
+            for i, kind in enumerate(sample["track_infos"]["object_type"]):
+                if kind != "TYPE_VEHICLE":
+                    continue
+                v = trajs[i, :, 9] > 0
+                rel = trajs[i, :, :2] - start
+                along = rel @ direction
+                lateral = np.abs(rel @ np.array([-direction[1], direction[0]]))
+                near = v & (lateral < 1.0)
+                cross = np.flatnonzero(near[:-1] & near[1:] & (along[:-1] < -0.5) & (along[1:] >= -0.5))
+                for t in cross:  # the front of the box would have crossed long before: only the centre is checked
+                    assert st[t] != 4, f"{sc.scenario_id}: vehicle {i} crosses the stop line of {lane_id} on red at {t}"
+    assert n_signal_scenes >= 1
+
+
+def test_city_preprocessing_and_dataset_accept_every_scene(tmp_path):
+    from mtr_kinematic.data.dataset import WaymoDataset
+    from mtr_kinematic.data.preprocess import preprocess_dataset
+    from easydict import EasyDict
+
+    syn.write_synthetic_shards(tmp_path / "raw" / "training", 3, num_shards=1, seed=CITY_SEED + 1)
+    (report,) = preprocess_dataset(tmp_path / "raw", tmp_path / "out", splits=["training"], progress=False)
+    assert report.errors == [] and report.written == 3
+    cfg = EasyDict({
+        "DATASET": "WaymoDataset", "DATA_ROOT": str(tmp_path / "out"),
+        "SPLIT_DIR": {"train": "processed_scenarios_training", "test": "processed_scenarios_training"},
+        "INFO_FILE": {"train": "processed_scenarios_training_infos.pkl",
+                      "test": "processed_scenarios_training_infos.pkl"},
+        "SAMPLE_INTERVAL": {"train": 1, "test": 1},
+        "INFO_FILTER_DICT": {"filter_info_by_object_type": ["TYPE_VEHICLE", "TYPE_PEDESTRIAN", "TYPE_CYCLIST"]},
+        "POINT_SAMPLED_INTERVAL": 1, "NUM_POINTS_EACH_POLYLINE": 20, "VECTOR_BREAK_DIST_THRESH": 1.0,
+        "NUM_OF_SRC_POLYLINES": 768, "CENTER_OFFSET_OF_MAP": [30.0, 0],
+    })
+    ds = WaymoDataset(cfg, training=True)
+    assert len(ds) == 3
+    for k in range(3):
+        item = ds[k]
+        n = len(item["center_objects_type"])
+        assert item["obj_trajs"].shape[0] == n and item["obj_trajs"].shape[2:] == (11, 29)
+        assert item["map_polylines"].shape[0] == n and item["map_polylines"].shape[2:] == (20, 9)
+        assert item["map_polylines"].shape[1] <= 768
+        assert np.isfinite(item["obj_trajs"]).all() and np.isfinite(item["map_polylines"]).all()
+
+
+def test_city_deterministic_and_realism_knobs():
+    a = syn.generate_scenario(CITY_SEED, 7).SerializeToString(deterministic=True)
+    assert a == syn.generate_scenario(CITY_SEED, 7).SerializeToString(deterministic=True)
+    assert a != syn.generate_scenario(CITY_SEED, 8).SerializeToString(deterministic=True)
+    # The same scene at three realism levels: the noise knobs order the measured jitter (second differences
+    # also hold the true accelerations, ~0.01 m at 1 m/s^2, hence no zero for "clean").
+    jitter = {}
+    for level in ("clean", "womd", "noisy"):
+        st = scene_stats.scene_stats(scenario_to_sample(syn.generate_scenario(CITY_SEED, 3, realism=level))[0])
+        jitter[level] = float(np.median(st.pooled["jitter_moving_vehicle"]))
+    assert jitter["clean"] < 0.75 * jitter["womd"] and jitter["womd"] < 0.75 * jitter["noisy"], jitter
+    clean = syn.generate_scenario(CITY_SEED, 3, realism=MotionRealism.clean())
+    checked = 0
+    for tr in clean.tracks:
+        st = _states(tr)
+        moving = (st[:, 9] > 0) & (np.hypot(st[:, 7], st[:, 8]) > 2.0)
+        if tr.object_type != VEHICLE or not moving.any():
+            continue
+        err = _wrap(np.arctan2(st[moving, 8], st[moving, 7]) - st[moving, 6])
+        assert np.degrees(np.abs(err)).max() < 3.0, "without noise the heading follows the velocity"
+        checked += 1
+    assert checked >= 5

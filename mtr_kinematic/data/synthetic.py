@@ -45,7 +45,7 @@ import multiprocessing as mp
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, Iterator, List, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 from waymo_open_dataset.protos import map_pb2, scenario_pb2
@@ -57,6 +57,7 @@ __all__ = [
     "CURRENT_TIME_INDEX",
     "DT",
     "SPLITS",
+    "PRESETS",
     "generate_scenario",
     "write_synthetic_shards",
     "shard_file_names",
@@ -66,6 +67,7 @@ NUM_STEPS = 91
 CURRENT_TIME_INDEX = 10
 DT = 0.1
 SPLITS = ("training", "validation", "testing")
+PRESETS = ("womd", "simple")
 POINT_SPACING = 0.5  # metres between map polyline points (upper bound)
 MAX_TRACKS_TO_PREDICT = 8
 
@@ -240,6 +242,7 @@ class _MapBuilder:
         self.edges: List[Tuple[int, int, np.ndarray]] = []
         self.crosswalks: List[Tuple[int, np.ndarray]] = []
         self.speed_bumps: List[Tuple[int, np.ndarray]] = []
+        self.driveways: List[Tuple[int, np.ndarray]] = []  # polygons (WOMD >= v1.2; preprocessing drops them)
         self.stop_signs: List[Tuple[int, List[int], np.ndarray]] = []
         self.sidewalks: List[np.ndarray] = []  # pedestrian paths (not map features in WOMD)
         self.crossings: List[np.ndarray] = []  # crosswalk centre lines, kerb to kerb
@@ -868,7 +871,24 @@ def _check_split(split: str) -> None:
         raise ValueError(f"split={split!r} is not one of {SPLITS}")
 
 
-def generate_scenario(seed: int, index: int, split: str = "training") -> scenario_pb2.Scenario:
+def _check_preset(preset: str, realism: Any) -> Any:
+    if preset not in PRESETS:
+        raise ValueError(f"preset={preset!r} is not one of {PRESETS}")
+    from mtr_kinematic.data.synthetic_city import REALISM_LEVELS, MotionRealism
+
+    if realism is None:
+        return REALISM_LEVELS["womd"]
+    if isinstance(realism, str):
+        if realism not in REALISM_LEVELS:
+            raise ValueError(f"realism={realism!r} is not one of {tuple(REALISM_LEVELS)}")
+        return REALISM_LEVELS[realism]
+    if not isinstance(realism, MotionRealism):
+        raise TypeError(f"realism must be None, a name in REALISM_LEVELS or a MotionRealism, got {type(realism)}")
+    return realism
+
+
+def generate_scenario(seed: int, index: int, split: str = "training", preset: str = "womd",
+                      realism: Any = None) -> scenario_pb2.Scenario:
     """One synthetic WOMD scenario.
 
     Args:
@@ -877,14 +897,25 @@ def generate_scenario(seed: int, index: int, split: str = "training") -> scenari
         split: ``"training"`` / ``"validation"`` (full 91-step tracks) or ``"testing"`` (the same
             91 states per track, but every state after ``current_time_index`` 10 is invalid and zeroed,
             as in WOMD's test set, whose future is withheld).
+        preset: ``"womd"`` (default: city networks, WOMD-like density, parked traffic and observation
+            noise, :mod:`mtr_kinematic.data.synthetic_city`) or ``"simple"`` (one road or intersection,
+            bicycle-model vehicles, no noise; small and fast, for tests).
+        realism: motion/observation knobs of the ``"womd"`` preset: None (the default level), a name of
+            ``synthetic_city.REALISM_LEVELS`` (``"clean"``, ``"womd"``, ``"noisy"``) or a
+            ``synthetic_city.MotionRealism``; ignored by ``"simple"``.
 
     Returns:
         A ``scenario_pb2.Scenario`` in a world frame (metres, rad), see the module docstring.
     """
     _check_split(split)
+    realism = _check_preset(preset, realism)
     if index < 0 or seed < 0:
         raise ValueError(f"seed and index must be >= 0, got seed={seed}, index={index}")
     rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, int(seed) >> 32, int(index)])
+    if preset == "womd":
+        from mtr_kinematic.data.synthetic_city import generate_city_scenario
+
+        return generate_city_scenario(seed, index, split, rng, realism)
     layout = _build_intersection(rng) if rng.random() < 0.6 else _build_road(rng)
     mb = layout.map
 
@@ -928,6 +959,73 @@ def generate_scenario(seed: int, index: int, split: str = "training") -> scenari
     if not chosen:
         chosen = [sdc_agent]
 
+    return _emit_scenario(seed, index, split, rng, mb, agents, valid, order, sdc_agent, chosen, signals,
+                          layout.signal_lanes)
+
+
+def _tag(field: Any, wire_type: int) -> int:
+    return (field.number << 3) | wire_type
+
+
+_OS = scenario_pb2.ObjectState.DESCRIPTOR.fields_by_name
+_STATE_FIELDS = (("center_x", "<f8", 1), ("center_y", "<f8", 1), ("center_z", "<f8", 1), ("length", "<f4", 5),
+                 ("width", "<f4", 5), ("height", "<f4", 5), ("heading", "<f4", 5), ("velocity_x", "<f4", 5),
+                 ("velocity_y", "<f4", 5))
+_STATE_DTYPE = np.dtype([("tag", "u1"), ("size", "u1")]
+                        + [x for name, fmt, _ in _STATE_FIELDS for x in ((f"t_{name}", "u1"), (name, fmt))]
+                        + [("t_valid", "u1"), ("valid", "u1")])
+_STATES_TAG = _tag(scenario_pb2.Track.DESCRIPTOR.fields_by_name["states"], 2)
+_INVALID_STATE = bytes([_STATES_TAG, 2, _tag(_OS["valid"], 0), 0])  # ObjectState(valid=False)
+_MP = map_pb2.MapPoint.DESCRIPTOR.fields_by_name
+_POINT_DTYPE = np.dtype([("tag", "u1"), ("size", "u1"), ("tx", "u1"), ("x", "<f8"), ("ty", "u1"), ("y", "<f8"),
+                         ("tz", "u1"), ("z", "<f8")])
+
+
+def _states_wire(w: np.ndarray, z: np.ndarray, dims: np.ndarray, h: np.ndarray, vx: np.ndarray, vy: np.ndarray,
+                 observed: np.ndarray) -> bytes:
+    """Wire bytes of ``Track.states`` (91 ``ObjectState``), the same message the field setters would build.
+
+    Args: w (T, 2) world xy, z (T,), dims (T, 3), h / vx / vy (T,), observed (T,) bool (False: an all-default
+    state with ``valid = False``).
+    """
+    rec = np.zeros(len(observed), dtype=_STATE_DTYPE)
+    rec["tag"] = _STATES_TAG
+    rec["size"] = _STATE_DTYPE.itemsize - 2
+    values = (w[:, 0], w[:, 1], z, dims[:, 0], dims[:, 1], dims[:, 2], h, vx, vy)
+    for (name, _, wire), value in zip(_STATE_FIELDS, values):
+        rec[f"t_{name}"] = _tag(_OS[name], wire)
+        rec[name] = value
+    rec["t_valid"] = _tag(_OS["valid"], 0)
+    rec["valid"] = 1
+    raw = rec.tobytes()
+    size = _STATE_DTYPE.itemsize
+    return b"".join(raw[t * size: (t + 1) * size] if ok else _INVALID_STATE for t, ok in enumerate(observed.tolist()))
+
+
+def _points_wire(msg: Any, field_name: str, w: np.ndarray, z: np.ndarray) -> bytes:
+    """Wire bytes of the repeated ``MapPoint`` field ``field_name`` of ``msg`` for world points w (P, 2), z (P,)."""
+    rec = np.zeros(len(w), dtype=_POINT_DTYPE)
+    rec["tag"] = _tag(msg.DESCRIPTOR.fields_by_name[field_name], 2)
+    rec["size"] = _POINT_DTYPE.itemsize - 2
+    rec["tx"], rec["ty"], rec["tz"] = _tag(_MP["x"], 1), _tag(_MP["y"], 1), _tag(_MP["z"], 1)
+    rec["x"], rec["y"], rec["z"] = w[:, 0], w[:, 1], z
+    return rec.tobytes()
+
+
+def _emit_scenario(seed: int, index: int, split: str, rng: np.random.Generator, mb: "_MapBuilder",
+                   agents: Sequence["_Agent"], valid: np.ndarray, order: np.ndarray, sdc_agent: int,
+                   chosen: Sequence[int], signals: Optional[np.ndarray],
+                   signal_lanes: Sequence[Tuple[int, int, np.ndarray]]) -> scenario_pb2.Scenario:
+    """Place a local-frame scene in a world frame and write it as a ``Scenario`` proto.
+
+    Args:
+        agents: the agents, trajectories (91, 5) = x, y, heading, vx, vy in the local frame.
+        valid: (n_agents, 91) bool validity per agent and step.
+        order: (n_agents,) permutation, ``order[slot]`` = agent stored as track ``slot``.
+        sdc_agent: agent index of the SDC; ``chosen``: agent indices of the tracks to predict.
+        signals: (91, L) signal states of ``signal_lanes`` (lane id, phase group, stop point), or None.
+    """
+    n = len(agents)
     # World placement: rotate + translate the local layout, ground plane with a gentle slope.
     yaw = float(rng.uniform(-np.pi, np.pi))
     c, s_ = math.cos(yaw), math.sin(yaw)
@@ -946,6 +1044,10 @@ def generate_scenario(seed: int, index: int, split: str = "training") -> scenari
         w = to_world(pts)
         z = ground(w)
         return [map_pb2.MapPoint(x=a, y=b, z=cz) for a, b, cz in zip(w[:, 0].tolist(), w[:, 1].tolist(), z.tolist())]
+
+    def add_points(msg: Any, field_name: str, pts: np.ndarray) -> None:
+        w = to_world(pts)
+        msg.MergeFromString(_points_wire(msg, field_name, w, ground(w)))
 
     sc = scenario_pb2.Scenario()
     sc.scenario_id = scenario_id_for(seed, index)
@@ -970,16 +1072,8 @@ def generate_scenario(seed: int, index: int, split: str = "training") -> scenari
         vy = s_ * a.traj[:, 3] + c * a.traj[:, 4]
         jitter = 1.0 + (rng.normal(0.0, 0.004, size=(NUM_STEPS, 3)) if a_i != sdc_agent else np.zeros((NUM_STEPS, 3)))
         dims = np.asarray(a.dims)[None, :] * jitter
-        states = []
-        for t in range(NUM_STEPS):
-            if valid[a_i, t] and t <= last_step:
-                states.append(scenario_pb2.ObjectState(
-                    center_x=float(w[t, 0]), center_y=float(w[t, 1]), center_z=float(z[t]),
-                    length=float(dims[t, 0]), width=float(dims[t, 1]), height=float(dims[t, 2]),
-                    heading=float(h[t]), velocity_x=float(vx[t]), velocity_y=float(vy[t]), valid=True))
-            else:
-                states.append(scenario_pb2.ObjectState(valid=False))
-        tr.states.extend(states)
+        observed = valid[a_i] & (np.arange(NUM_STEPS) <= last_step)
+        tr.MergeFromString(_states_wire(w, z, dims, h, vx, vy, observed))
     sc.sdc_track_index = int(track_index_of_agent[sdc_agent])
     for a_i in chosen:
         req = sc.tracks_to_predict.add()
@@ -999,6 +1093,7 @@ def generate_scenario(seed: int, index: int, split: str = "training") -> scenari
     feats += [(fid, "stop_sign", (lanes, pos)) for fid, lanes, pos in mb.stop_signs]
     feats += [(fid, "crosswalk", poly) for fid, poly in mb.crosswalks]
     feats += [(fid, "speed_bump", poly) for fid, poly in mb.speed_bumps]
+    feats += [(fid, "driveway", poly) for fid, poly in mb.driveways]
     feats.sort(key=lambda f: f[0])
     for fid, kind, data in feats:
         mf = sc.map_features.add()
@@ -1009,7 +1104,7 @@ def generate_scenario(seed: int, index: int, split: str = "training") -> scenari
             msg.speed_limit_mph = lane.speed_limit_mph
             msg.type = lane.lane_type
             msg.interpolating = False
-            msg.polyline.extend(points(lane.pts))
+            add_points(msg, "polyline", lane.pts)
             msg.entry_lanes.extend(lane.entry)
             msg.exit_lanes.extend(lane.exit)
             for store, nbs in ((msg.left_neighbors, lane.left_neighbors), (msg.right_neighbors, lane.right_neighbors)):
@@ -1021,26 +1116,28 @@ def generate_scenario(seed: int, index: int, split: str = "training") -> scenari
                     store.add(lane_start_index=s0, lane_end_index=s1, boundary_feature_id=bid, boundary_type=btype)
         elif kind == "road_line":
             mf.road_line.type = data[0]
-            mf.road_line.polyline.extend(points(data[1]))
+            add_points(mf.road_line, "polyline", data[1])
         elif kind == "road_edge":
             mf.road_edge.type = data[0]
-            mf.road_edge.polyline.extend(points(data[1]))
+            add_points(mf.road_edge, "polyline", data[1])
         elif kind == "stop_sign":
             mf.stop_sign.lane.extend(data[0])
             (pt,) = points(np.asarray(data[1])[None, :])
             mf.stop_sign.position.CopyFrom(pt)
         elif kind == "crosswalk":
-            mf.crosswalk.polygon.extend(points(data))
+            add_points(mf.crosswalk, "polygon", data)
+        elif kind == "driveway":
+            add_points(mf.driveway, "polygon", data)
         else:
-            mf.speed_bump.polygon.extend(points(data))
+            add_points(mf.speed_bump, "polygon", data)
 
     # Traffic lights: one DynamicMapState per step (empty for unsignalised layouts, as in WOMD).
-    stop_pts = [points(np.asarray(sp)[None, :])[0] for _, _, sp in layout.signal_lanes]
+    stop_pts = [points(np.asarray(sp)[None, :])[0] for _, _, sp in signal_lanes]
     for t in range(NUM_STEPS):
         dms = sc.dynamic_map_states.add()
         if signals is None or t > last_step:
             continue
-        for j, (lane_id, _, _) in enumerate(layout.signal_lanes):
+        for j, (lane_id, _, _) in enumerate(signal_lanes):
             ls = dms.lane_states.add(lane=lane_id, state=int(signals[t, j]))
             ls.stop_point.CopyFrom(stop_pts[j])
     return sc
@@ -1070,14 +1167,14 @@ def _shard_ranges(num_scenarios: int, num_shards: int) -> List[Tuple[int, int]]:
     return out
 
 
-def _serialize(args: Tuple[int, int, str]) -> bytes:
-    seed, index, split = args
-    return generate_scenario(seed, index, split).SerializeToString(deterministic=True)
+def _serialize(args: Tuple[int, int, str, str, Any]) -> bytes:
+    seed, index, split, preset, realism = args
+    return generate_scenario(seed, index, split, preset, realism).SerializeToString(deterministic=True)
 
 
 def write_synthetic_shards(out_dir: Union[str, "os.PathLike[str]"], num_scenarios: int, num_shards: int = 1,
                            seed: int = 0, workers: int = 1, split: str = "training",
-                           progress: bool = False) -> List[Path]:
+                           progress: bool = False, preset: str = "womd", realism: Any = None) -> List[Path]:
     """Generate ``num_scenarios`` scenarios into ``num_shards`` TFRecord shards under ``out_dir``.
 
     Scenario ``i`` is ``generate_scenario(seed, i, split)``; shard ``k`` holds a contiguous block of
@@ -1092,11 +1189,13 @@ def write_synthetic_shards(out_dir: Union[str, "os.PathLike[str]"], num_scenario
         workers: processes used for generation (1: in this process).
         split: ``training``, ``validation`` or ``testing`` (testing: no future states).
         progress: show a tqdm progress bar.
+        preset, realism: as in :func:`generate_scenario`.
 
     Returns:
         The shard paths in order.
     """
     _check_split(split)
+    realism = _check_preset(preset, realism)
     if num_scenarios < 0:
         raise ValueError(f"num_scenarios must be >= 0, got {num_scenarios}")
     if workers < 1:
@@ -1105,7 +1204,7 @@ def write_synthetic_shards(out_dir: Union[str, "os.PathLike[str]"], num_scenario
     out_dir.mkdir(parents=True, exist_ok=True)
     names = shard_file_names(split, num_shards)
     ranges = _shard_ranges(num_scenarios, num_shards)
-    tasks = [(int(seed), i, split) for i in range(num_scenarios)]
+    tasks = [(int(seed), i, split, preset, realism) for i in range(num_scenarios)]
 
     bar = None
     if progress:

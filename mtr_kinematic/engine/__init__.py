@@ -1,0 +1,13 @@
+"""Training and evaluation engine behind ``tools/train.py`` and ``tools/test.py``.
+
+- :mod:`~mtr_kinematic.engine.cli`: the launchers' flags (upstream MTR's) and their main functions;
+- :mod:`~mtr_kinematic.engine.train_loop`: the training loop, checkpoint cadence, best-model record;
+- :mod:`~mtr_kinematic.engine.eval_loop`: exact (distributed) prediction of a split, ``result.pkl``, metrics;
+- :mod:`~mtr_kinematic.engine.checkpoint`: upstream's checkpoint format, atomic writes, resume;
+- :mod:`~mtr_kinematic.engine.optimization`: optimizers and the LR schedule as a function of the iteration;
+- :mod:`~mtr_kinematic.engine.data`: seeded, resumable training order and unpadded eval shards;
+- :mod:`~mtr_kinematic.engine.distributed`, :mod:`~mtr_kinematic.engine.sync_bn`: process groups, CPU-capable SyncBN;
+- :mod:`~mtr_kinematic.engine.preflight`, :mod:`~mtr_kinematic.engine.backend`: input checks, portable/upstream model.
+
+Importing this package imports nothing heavy; TensorFlow is only imported by the evaluation it calls.
+"""

@@ -1,0 +1,477 @@
+"""``tools/train.py`` and ``tools/test.py``: upstream MTR's flags and output layout on this package's engine.
+
+Both run from any working directory. Output goes to
+``<output_root>/<EXP_GROUP_PATH>/<TAG>/<extra_tag>/`` (``output_root`` defaults to ``<repo>/output``;
+``EXP_GROUP_PATH`` is the folder below ``cfgs/``, ``TAG`` the config's file stem):
+
+* training: ``<TAG>.yaml`` (the copied config) and ``config_merged.yaml`` (bases and ``--set`` applied),
+  ``log_train_<time>.txt``, ``tensorboard/``, ``ckpt/{checkpoint_epoch_N,latest_model,best_model}.pth``,
+  ``eval/eval_with_train/{result.pkl,eval_metrics.json,best_eval_record.txt}`` and, after the last epoch,
+  ``eval/eval_with_train/{eval_list_val.txt,tensorboard_val/,epoch_N/}``;
+* testing: ``eval/epoch_<N>/<eval_tag>/{log_eval_<time>.txt,result.pkl,eval_metrics.json}``, with
+  ``--eval_all`` ``eval/eval_all_default/<eval_tag>/...``.
+
+Errors a user can fix (a missing file, a bad flag, a checkpoint of another model) end the process with
+exit code 2 and one line on stderr.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import random
+import shutil
+import sys
+import traceback
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional, Sequence
+
+__all__ = ["build_train_parser", "build_test_parser", "train_main", "test_main", "UserError"]
+
+
+class UserError(RuntimeError):
+    """A problem the user can fix; reported as one line."""
+
+
+def _common_args(p: argparse.ArgumentParser, workers: int) -> None:
+    p.add_argument("--cfg_file", type=str, default=None, help="config file, e.g. cfgs/waymo/mtr_f3_100pct.yaml")
+    p.add_argument("--batch_size", type=int, default=None,
+                   help="TOTAL batch (scenes) over all processes; default OPTIMIZATION.BATCH_SIZE_PER_GPU per process")
+    p.add_argument("--workers", type=int, default=workers, help=f"data loader workers per process (default {workers})")
+    p.add_argument("--extra_tag", type=str, default="default", help="last folder of the output path")
+    p.add_argument("--ckpt", type=str, default=None, help="checkpoint to start from")
+    p.add_argument("--launcher", choices=["none", "pytorch", "slurm"], default="none")
+    p.add_argument("--tcp_port", type=int, default=18888, help="master port (slurm)")
+    p.add_argument("--local_rank", type=int, default=None, help="local rank (default: $LOCAL_RANK)")
+    p.add_argument("--fix_random_seed", action="store_true", default=False, help="seed 666 (upstream's)")
+    p.add_argument("--max_waiting_mins", type=int, default=0)
+    p.add_argument("--start_epoch", type=int, default=0)
+    p.add_argument("--save_to_file", action="store_true", default=False)
+    p.add_argument("--backend", default="portable", help="portable (default) or upstream ($MTR_ROOT or sys.path)")
+    p.add_argument("--device", default="auto", help="auto (CUDA when available), cpu or cuda")
+    p.add_argument("--amp", default="off", help="mixed precision: off (default), bf16 or fp16")
+    p.add_argument("--output_root", type=str, default=None, help="root of the output tree (default <repo>/output)")
+
+
+def build_train_parser() -> argparse.ArgumentParser:
+    """``tools/train.py``'s flags: upstream's (same names, defaults, semantics) plus ours."""
+    p = argparse.ArgumentParser(prog="tools/train.py", description="Train MTR / kinematic heads (upstream's flags).")
+    _common_args(p, workers=8)
+    p.add_argument("--epochs", type=int, default=None, help="default OPTIMIZATION.NUM_EPOCHS")
+    p.add_argument("--pretrained_model", type=str, default=None, help="weights to start from (matching entries)")
+    p.add_argument("--without_sync_bn", action="store_true", default=False)
+    p.add_argument("--ckpt_save_interval", type=int, default=2)
+    p.add_argument("--max_ckpt_save_num", type=int, default=5)
+    p.add_argument("--merge_all_iters_to_one_epoch", action="store_true", default=False)
+    p.add_argument("--not_eval_with_train", action="store_true", default=False)
+    p.add_argument("--logger_iter_interval", type=int, default=50)
+    p.add_argument("--ckpt_save_time_interval", type=int, default=300, help="seconds between latest_model.pth saves")
+    p.add_argument("--add_worker_init_fn", action="store_true", default=False)
+    p.add_argument("--compile", action="store_true", default=False, help="torch.compile the model (or OPTIMIZATION.COMPILE)")
+    p.add_argument("--max_iters", type=int, default=None,
+                   help="stop after this many iterations in total (saves latest_model.pth); default: all epochs")
+    p.add_argument("--sync_check_interval", type=int, default=0,
+                   help="every N iterations check that all ranks hold identical parameters (debugging; 0: off)")
+    p.add_argument("--seed", type=int, default=None, help="run seed (default: 666 with --fix_random_seed, else random)")
+    p.add_argument("--set", dest="set_cfgs", default=None, nargs=argparse.REMAINDER, help="KEY VALUE ... (last)")
+    return p
+
+
+def build_test_parser() -> argparse.ArgumentParser:
+    """``tools/test.py``'s flags: upstream's plus ``--submission`` and ours."""
+    p = argparse.ArgumentParser(prog="tools/test.py", description="Evaluate MTR / kinematic heads (upstream's flags).")
+    _common_args(p, workers=4)
+    p.set_defaults(max_waiting_mins=30)
+    p.add_argument("--eval_tag", type=str, default="default")
+    p.add_argument("--eval_all", action="store_true", default=False, help="evaluate every checkpoint in --ckpt_dir")
+    p.add_argument("--ckpt_dir", type=str, default=None)
+    p.add_argument("--submission", type=str, default=None, metavar="META.yaml",
+                   help="also write a Waymo MotionChallengeSubmission tar.gz next to result.pkl")
+    p.add_argument("--set", dest="set_cfgs", default=None, nargs=argparse.REMAINDER, help="KEY VALUE ... (last)")
+    return p
+
+
+# ----------------------------------------------------------------------------------------------- set-up
+def _load_cfg(args: argparse.Namespace) -> Any:
+    from mtr_kinematic.config import ConfigError, experiment_group_and_tag, load_config, resolve_path
+
+    if args.cfg_file is None:
+        raise UserError("--cfg_file is required, e.g. --cfg_file cfgs/waymo/mtr_f3_100pct.yaml")
+    try:
+        cfg = load_config(args.cfg_file, args.set_cfgs)
+    except ConfigError as err:
+        raise UserError(str(err)) from err
+    cfg.EXP_GROUP_PATH, cfg.TAG = experiment_group_and_tag(_config_path(args.cfg_file))
+    decoder = cfg.get("MODEL", {}).get("MOTION_DECODER", {})
+    if decoder.get("INTENTION_POINTS_FILE") is not None:  # absolute, for upstream's ROOT_DIR join too
+        decoder.INTENTION_POINTS_FILE = str(resolve_path(decoder.INTENTION_POINTS_FILE))
+    return cfg
+
+
+def _config_path(cfg_file: str) -> Path:
+    from mtr_kinematic.config import ROOT_DIR
+
+    p = Path(cfg_file).expanduser()
+    if not p.is_absolute() and not p.is_file() and (ROOT_DIR / p).is_file():
+        p = ROOT_DIR / p
+    return p.resolve()
+
+
+def _output_dir(cfg: Any, args: argparse.Namespace) -> Path:
+    from mtr_kinematic.config import ROOT_DIR
+
+    root = Path(args.output_root).expanduser().resolve() if args.output_root else ROOT_DIR / "output"
+    return root / cfg.EXP_GROUP_PATH / cfg.TAG / args.extra_tag
+
+
+def _per_process_batch(args: argparse.Namespace, cfg: Any, world_size: int) -> int:
+    if args.batch_size is None:
+        bs = cfg.OPTIMIZATION.get("BATCH_SIZE_PER_GPU")
+        if not isinstance(bs, int) or bs < 1:
+            raise UserError(f"OPTIMIZATION.BATCH_SIZE_PER_GPU must be a positive int; got {bs!r}")
+        return bs
+    if args.batch_size < 1 or args.batch_size % world_size:
+        raise UserError(f"--batch_size {args.batch_size} (the total batch) is not divisible by the {world_size} "
+                        f"process(es) of this job; use a multiple of {world_size}")
+    return args.batch_size // world_size
+
+
+def _workers(requested: int, logger: Any) -> int:
+    cap = os.cpu_count() or 1
+    if requested < 0:
+        raise UserError(f"--workers must be >= 0; got {requested}")
+    if requested > cap:
+        logger.info("--workers %d is more than this machine's %d CPUs; using %d", requested, cap, cap)
+        return cap
+    return requested
+
+
+def _seed(args: argparse.Namespace) -> int:
+    if args.seed is not None:
+        return int(args.seed)
+    if args.fix_random_seed:
+        return 666
+    return random.SystemRandom().randrange(2**31)
+
+
+def _seed_everything(seed: int) -> None:
+    import numpy as np
+    import torch
+
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _acceleration() -> Any:
+    try:
+        from mtr_kinematic.backbone import acceleration
+    except ImportError as err:
+        raise UserError(f"--compile / --amp need mtr_kinematic.backbone.acceleration ({err})") from err
+    return acceleration
+
+
+def _amp_tools(amp: str, device: Any) -> tuple:
+    import contextlib
+
+    if amp not in ("off", "bf16", "fp16"):
+        raise UserError(f"--amp must be one of off, bf16, fp16; got {amp!r}")
+    if amp == "off":
+        return contextlib.nullcontext, None
+    acc = _acceleration()
+    return (lambda: acc.autocast(amp, device)), acc.make_grad_scaler(amp, device)
+
+
+def _write_config_copies(cfg: Any, args: argparse.Namespace, output_dir: Path) -> None:
+    import yaml
+
+    from mtr_kinematic.config import BASE_KEY, config_to_yaml
+
+    shutil.copy2(_config_path(args.cfg_file), output_dir / Path(args.cfg_file).name)
+
+    def strip(node: Any) -> Any:
+        if isinstance(node, dict):
+            return {k: strip(v) for k, v in node.items() if k != BASE_KEY}
+        return node
+
+    merged = strip(yaml.safe_load(config_to_yaml(cfg)))
+    (output_dir / "config_merged.yaml").write_text(yaml.safe_dump(merged, sort_keys=False))
+
+
+def _record_meta(cfg: Any, args: argparse.Namespace) -> Dict[str, Any]:
+    """``name`` and ``input_noise`` of the evaluation JSON (``tools/make_tables.py`` groups runs by them)."""
+    noise = cfg.DATA_CONFIG.get("INPUT_NOISE")
+    noise = dict(noise) if noise is not None and noise.get("ENABLED", False) else None
+    return {"name": f"{cfg.TAG}/{args.extra_tag}", "input_noise": noise}
+
+
+def _log_args(logger: Any, args: argparse.Namespace, cfg: Any) -> None:
+    from mtr_kinematic.config import log_config_to_file
+
+    logger.info("**********************Start logging**********************")
+    logger.info("CUDA_VISIBLE_DEVICES=%s", os.environ.get("CUDA_VISIBLE_DEVICES", "ALL"))
+    for key, val in vars(args).items():
+        logger.info("%-16s %s", key, val)
+    log_config_to_file(cfg, logger=logger)
+
+
+def _run(main: Callable[[argparse.Namespace], int], parser: argparse.ArgumentParser,
+         argv: Optional[Sequence[str]]) -> int:
+    from mtr_kinematic.config import ConfigError
+    from mtr_kinematic.engine.backend import BackendError
+    from mtr_kinematic.engine.checkpoint import CheckpointMismatch
+    from mtr_kinematic.engine.distributed import LaunchError
+    from mtr_kinematic.engine.preflight import PreflightError
+
+    args = parser.parse_args(argv)
+    try:
+        return main(args)
+    except (UserError, ConfigError, PreflightError, LaunchError, BackendError, CheckpointMismatch) as err:
+        print(f"{parser.prog}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{parser.prog}: interrupted", file=sys.stderr)
+        return 130
+    except Exception:
+        traceback.print_exc()
+        return 1
+
+
+# -------------------------------------------------------------------------------------------- training
+def _train(args: argparse.Namespace, hook: Any = None) -> int:
+    import torch
+
+    from mtr_kinematic.engine import checkpoint as ck
+    from mtr_kinematic.engine.backend import build_model
+    from mtr_kinematic.engine.data import build_eval_loader, build_train_loader
+    from mtr_kinematic.engine.distributed import init_distributed, shutdown
+    from mtr_kinematic.engine.eval_loop import default_evaluator, eval_one_epoch, repeat_eval_ckpt
+    from mtr_kinematic.engine.logging_utils import create_logger
+    from mtr_kinematic.engine.optimization import build_optimizer, build_scheduler
+    from mtr_kinematic.engine.preflight import check_inputs
+    from mtr_kinematic.engine.sync_bn import convert_sync_batchnorm
+    from mtr_kinematic.engine.train_loop import TrainSettings, TrainState, iterations_per_epoch, train_model
+
+    cfg = _load_cfg(args)
+    if args.ckpt is not None and not Path(args.ckpt).is_file():
+        raise UserError(f"--ckpt {args.ckpt} does not exist")
+    if args.pretrained_model is not None and not Path(args.pretrained_model).is_file():
+        raise UserError(f"--pretrained_model {args.pretrained_model} does not exist")
+    check_inputs(cfg, ["train"] if args.not_eval_with_train else ["train", "test"])
+    info = init_distributed(args.launcher, args.tcp_port, args.local_rank, args.device)
+    try:
+        cfg.LOCAL_RANK = info.rank
+        batch_size = _per_process_batch(args, cfg, info.world_size)
+        epochs = cfg.OPTIMIZATION.NUM_EPOCHS if args.epochs is None else args.epochs
+        output_dir = _output_dir(cfg, args)
+        ckpt_dir = output_dir / "ckpt"
+        eval_dir = output_dir / "eval" / "eval_with_train"
+        if info.is_main:
+            for d in (ckpt_dir, eval_dir):
+                d.mkdir(parents=True, exist_ok=True)
+        stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+        logger = create_logger(output_dir / f"log_train_{stamp}.txt", rank=info.rank)
+        _log_args(logger, args, cfg)
+        logger.info("processes: %d (backend %s, device %s), batch %d per process, total batch %d",
+                    info.world_size, info.backend or "none", info.device, batch_size, batch_size * info.world_size)
+        if info.is_main:
+            _write_config_copies(cfg, args, output_dir)
+        tb_log = None
+        if info.is_main:
+            from tensorboardX import SummaryWriter
+
+            tb_log = SummaryWriter(log_dir=str(output_dir / "tensorboard"))
+        workers = _workers(args.workers, logger)
+
+        seed = _seed(args)
+        resume_path: Optional[Path] = Path(args.ckpt) if args.ckpt else None
+        if resume_path is None:
+            candidates = ck.list_resume_candidates(ckpt_dir)
+        else:
+            candidates = [resume_path]
+        _seed_everything(seed)
+        model = build_model(cfg.MODEL, args.backend)
+        if not args.without_sync_bn and args.launcher != "none":
+            model = convert_sync_batchnorm(model, info.device)
+        model.to(info.device)
+        optimizer = build_optimizer(model, cfg.OPTIMIZATION)
+        if args.pretrained_model is not None:
+            ck.load_params_from_file(model, args.pretrained_model, logger)
+
+        it, start_epoch = 0, 0
+        for path in candidates:
+            try:
+                it, start_epoch, ck_seed = ck.load_params_with_optimizer(model, path, optimizer, logger)
+            except (RuntimeError, KeyError, EOFError, OSError) as err:
+                if resume_path is not None:
+                    raise UserError(f"--ckpt {path}: {err}") from err
+                logger.warning("cannot resume from %s (%s); trying an older checkpoint", path, err)
+                continue
+            if ck_seed is not None:
+                seed = int(ck_seed)
+            break
+        train_set, train_loader, sampler = build_train_loader(
+            cfg.DATA_CONFIG, batch_size, info, workers, seed, logger, args.add_worker_init_fn)
+        drop_last = bool(cfg.DATA_CONFIG.get("DATALOADER_DROP_LAST", False))
+        iters = iterations_per_epoch(sampler, drop_last)
+        schedule = build_scheduler(optimizer, cfg.OPTIMIZATION, iters, epochs)
+        state = TrainState(seed=seed, accumulated_iter=int(it), epoch=max(int(start_epoch), 0))
+        if state.accumulated_iter == (state.epoch + 1) * iters:  # a latest_model.pth written at an epoch's end
+            state.epoch += 1
+        logger.info("run seed %d; starting at epoch %d, iteration %d (%d iterations per epoch)", seed, state.epoch,
+                    state.accumulated_iter, iters)
+
+        compiled = bool(args.compile or cfg.OPTIMIZATION.get("COMPILE", False))
+        autocast, scaler = _amp_tools(args.amp, info.device)
+        model.train()
+        net: Any = model
+        if compiled:
+            net = _acceleration().compile_model(model, enabled=True)
+        if info.distributed:
+            device_ids = [info.device.index] if info.device.type == "cuda" else None
+            net = torch.nn.parallel.DistributedDataParallel(net, device_ids=device_ids, find_unused_parameters=True)
+        logger.info("Total number of parameters: %d", sum(p.numel() for p in model.parameters()))
+
+        evaluate = None
+        test_set = test_loader = None
+        evaluator = default_evaluator()
+        evaluated: Dict[int, Dict[str, Any]] = {}
+        if not args.not_eval_with_train:
+            test_set, test_loader = build_eval_loader(cfg.DATA_CONFIG, batch_size, info, workers, logger)
+
+            def evaluate(trained_epoch: int) -> Dict[str, Any]:
+                metrics = eval_one_epoch(model, test_loader, test_set, info, eval_dir, trained_epoch, logger,
+                                         evaluator, autocast=autocast, record_meta=_record_meta(cfg, args))
+                evaluated[trained_epoch] = dict(metrics)
+                return metrics
+
+        settings = TrainSettings(
+            total_epochs=epochs, ckpt_save_interval=args.ckpt_save_interval, max_ckpt_save_num=args.max_ckpt_save_num,
+            ckpt_save_time_interval=args.ckpt_save_time_interval, logger_iter_interval=args.logger_iter_interval,
+            grad_norm_clip=float(cfg.OPTIMIZATION.get("GRAD_NORM_CLIP", 1000.0)), max_iterations=args.max_iters,
+            sync_check_interval=args.sync_check_interval)
+        logger.info("**********************Start training %s/%s(%s)**********************", cfg.EXP_GROUP_PATH,
+                    cfg.TAG, args.extra_tag)
+        train_model(net, optimizer, train_loader, sampler, schedule, state, settings, info, ckpt_dir, iters, tb_log,
+                    logger, evaluate, eval_dir, autocast, scaler, hook)
+        logger.info("**********************End training %s/%s(%s)**********************", cfg.EXP_GROUP_PATH,
+                    cfg.TAG, args.extra_tag)
+        if test_loader is not None and state.epoch >= epochs:
+            logger.info("**********************Start evaluation %s/%s(%s)**********************",
+                        cfg.EXP_GROUP_PATH, cfg.TAG, args.extra_tag)
+            _reuse_in_training_eval(evaluated, eval_dir, info)
+            repeat_eval_ckpt(model, test_loader, test_set, info, eval_dir, ckpt_dir, start_epoch=epochs,
+                             logger=logger, evaluator=evaluator, wait_for_new=False, autocast=autocast,
+                             record_meta=_record_meta(cfg, args))
+        if tb_log is not None:
+            tb_log.close()
+        logger.info("outputs: %s", output_dir)
+        return 0
+    finally:
+        shutdown(info)
+
+
+def _reuse_in_training_eval(evaluated: Dict[int, Dict[str, Any]], eval_dir: Path, info: Any) -> None:
+    """The last epoch was just evaluated during training: file that result as ``epoch_N`` (no second pass)."""
+    if not info.is_main or not evaluated:
+        return
+    epoch = max(evaluated)
+    src = eval_dir / "result.pkl"
+    if not src.is_file():
+        return
+    dst = eval_dir / f"epoch_{epoch}"
+    dst.mkdir(parents=True, exist_ok=True)
+    for name in ("result.pkl", "eval_metrics.json"):
+        if (eval_dir / name).is_file():
+            shutil.copy2(eval_dir / name, dst / name)
+    record = eval_dir / "eval_list_val.txt"
+    with open(record, "a") as f:
+        print(epoch, file=f)
+    from tensorboardX import SummaryWriter
+
+    import math
+
+    with SummaryWriter(log_dir=str(eval_dir / "tensorboard_val")) as tb:
+        for key, val in evaluated[epoch].items():
+            if isinstance(val, (int, float)) and math.isfinite(float(val)):
+                tb.add_scalar("eval/" + key, float(val), epoch)
+
+
+def train_main(argv: Optional[Sequence[str]] = None, hook: Any = None) -> int:
+    """Entry point of ``tools/train.py``; returns the exit code. ``hook(state)`` runs after every iteration."""
+    return _run(lambda a: _train(a, hook), build_train_parser(), argv)
+
+
+# --------------------------------------------------------------------------------------------- testing
+def _test(args: argparse.Namespace) -> int:
+    from mtr_kinematic.engine import checkpoint as ck
+    from mtr_kinematic.engine.backend import build_model
+    from mtr_kinematic.engine.data import build_eval_loader
+    from mtr_kinematic.engine.distributed import init_distributed, shutdown
+    from mtr_kinematic.engine.eval_loop import default_evaluator, eval_one_epoch, repeat_eval_ckpt
+    from mtr_kinematic.engine.logging_utils import create_logger
+    from mtr_kinematic.engine.preflight import check_inputs
+
+    cfg = _load_cfg(args)
+    if not args.eval_all and args.ckpt is None:
+        raise UserError("give --ckpt CHECKPOINT (or --eval_all to evaluate every checkpoint of the run)")
+    if args.ckpt is not None and not Path(args.ckpt).is_file():
+        raise UserError(f"--ckpt {args.ckpt} does not exist")
+    if args.submission is not None and not Path(args.submission).is_file():
+        raise UserError(f"--submission {args.submission} does not exist (a META yaml, see "
+                        "cfgs/submission_meta_example.yaml)")
+    check_inputs(cfg, ["test"])
+    info = init_distributed(args.launcher, args.tcp_port, args.local_rank, args.device)
+    try:
+        cfg.LOCAL_RANK = info.rank
+        batch_size = _per_process_batch(args, cfg, info.world_size)
+        output_dir = _output_dir(cfg, args)
+        if args.eval_all:
+            eval_dir = output_dir / "eval" / "eval_all_default"
+        else:
+            eval_dir = output_dir / "eval" / f"epoch_{ck.epoch_id_from_path(args.ckpt)}"
+        if args.eval_tag is not None:
+            eval_dir = eval_dir / args.eval_tag
+        if info.is_main:
+            eval_dir.mkdir(parents=True, exist_ok=True)
+        stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+        logger = create_logger(eval_dir / f"log_eval_{stamp}.txt", rank=info.rank)
+        _log_args(logger, args, cfg)
+        _seed_everything(666 if args.fix_random_seed else 1024)
+        workers = _workers(args.workers, logger)
+        test_set, test_loader = build_eval_loader(cfg.DATA_CONFIG, batch_size, info, workers, logger)
+        model = build_model(cfg.MODEL, args.backend)
+        model.to(info.device)
+        autocast, _ = _amp_tools(args.amp, info.device)
+        evaluator = default_evaluator()
+        if args.eval_all:
+            ckpt_dir = Path(args.ckpt_dir) if args.ckpt_dir else output_dir / "ckpt"
+            repeat_eval_ckpt(model, test_loader, test_set, info, eval_dir, ckpt_dir, start_epoch=args.start_epoch,
+                             max_waiting_mins=args.max_waiting_mins, logger=logger, evaluator=evaluator,
+                             autocast=autocast, record_meta=_record_meta(cfg, args))
+            return 0
+        ckpt = ck.read_checkpoint(args.ckpt)
+        ck.load_model_state(model, ckpt["model_state"], args.ckpt)
+        logger.info("*************** LOAD MODEL (epoch=%s, iter=%s) for EVALUATION *****************",
+                    ckpt.get("epoch"), ckpt.get("it"))
+        result = eval_one_epoch(model, test_loader, test_set, info, eval_dir, ck.epoch_id_from_path(args.ckpt), logger,
+                                evaluator, autocast=autocast, record_meta=_record_meta(cfg, args))
+        if info.is_main and args.submission is not None:
+            import pickle
+
+            from mtr_kinematic.evaluation import write_submission
+
+            with open(result.result_path, "rb") as f:
+                pred_dicts = pickle.load(f)
+            out = write_submission(pred_dicts, args.submission, eval_dir / "submission.tar.gz",
+                                   infos=getattr(test_set, "infos", None),
+                                   num_model_parameters=sum(p.numel() for p in model.parameters()))
+            logger.info("submission written to %s", out)
+        return 0
+    finally:
+        shutdown(info)
+
+
+def test_main(argv: Optional[Sequence[str]] = None) -> int:
+    """Entry point of ``tools/test.py``; returns the exit code."""
+    return _run(_test, build_test_parser(), argv)

@@ -1,0 +1,297 @@
+"""The training loop: upstream MTR's iteration order, checkpoint cadence and logging, with exact resume.
+
+Per iteration, in upstream's order: set the LR for the accumulated iteration, ``zero_grad``, forward
+(training mode returns ``(loss, tb_dict, disp_dict)``), backward, clip the gradient norm to
+``OPTIMIZATION.GRAD_NORM_CLIP``, ``optimizer.step``.
+
+What makes a resumed run equal an uninterrupted one (bit for bit on the CPU):
+
+* data order: :class:`~mtr_kinematic.engine.data.EpochSampler` permutes with ``(seed, epoch)`` and
+  starts a resumed epoch at its next batch;
+* randomness inside the model (dropout): torch's generator is re-seeded with ``(seed, iteration,
+  rank)`` before every forward, so it does not depend on what ran before;
+* the LR: a closed form of the iteration (:class:`~mtr_kinematic.engine.optimization.IterationSchedule`);
+* the run seed travels in every checkpoint (``'seed'``).
+
+Checkpoints (rank 0): ``checkpoint_epoch_N.pth`` after epoch N when ``N % ckpt_save_interval == 0``,
+``N in (1, 2, 4)`` or ``N > epochs - 10`` (upstream's rule), at most ``max_ckpt_save_num`` kept;
+``latest_model.pth`` every ``ckpt_save_time_interval`` seconds within an epoch (``epoch`` = the current
+0-based epoch, so it resumes mid-epoch); ``best_model.pth`` (no optimizer) after an evaluation that
+improves ``mAP``, recorded in ``best_eval_record.txt``.
+"""
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional
+
+import torch
+from torch import nn
+
+from mtr_kinematic.engine.checkpoint import (checkpoint_state, epoch_checkpoint_name, prune_epoch_checkpoints,
+                                             save_checkpoint)
+from mtr_kinematic.engine.data import EpochSampler, mix_seed
+from mtr_kinematic.engine.distributed import DistInfo
+from mtr_kinematic.engine.optimization import IterationSchedule
+
+__all__ = ["TrainState", "TrainSettings", "iterations_per_epoch", "should_save_epoch", "train_one_epoch",
+           "train_model", "update_best_record", "check_ranks_in_sync", "StopTraining"]
+
+
+class StopTraining(Exception):
+    """Raised by a hook to end training after the current iteration (tests, the demo's time budget)."""
+
+
+@dataclass
+class TrainSettings:
+    """Knobs of :func:`train_model` (upstream's flags of the same names)."""
+
+    total_epochs: int
+    ckpt_save_interval: int = 2
+    max_ckpt_save_num: int = 5
+    ckpt_save_time_interval: float = 300.0
+    logger_iter_interval: int = 50
+    grad_norm_clip: float = 1000.0
+    max_iterations: Optional[int] = None  # stop after this many accumulated iterations (None: all epochs)
+    sync_check_interval: int = 0  # every N iterations assert identical parameters on all ranks (0: off)
+    progress: bool = True
+
+
+@dataclass
+class TrainState:
+    """Mutable progress of a run."""
+
+    seed: int
+    accumulated_iter: int = 0
+    epoch: int = 0
+    last_losses: Dict[str, float] = field(default_factory=dict)
+    last_scenario_ids: List[str] = field(default_factory=list)
+
+
+def iterations_per_epoch(sampler: EpochSampler, drop_last: bool) -> int:
+    """Batches per epoch of one rank (independent of a resume offset)."""
+    per_rank = -(-sampler.num_items // sampler.world_size)
+    return per_rank // sampler.batch_size if drop_last else -(-per_rank // sampler.batch_size)
+
+
+def should_save_epoch(trained_epoch: int, total_epochs: int, interval: int) -> bool:
+    """Upstream's rule for an epoch checkpoint (and an evaluation) after ``trained_epoch`` epochs."""
+    return trained_epoch % max(interval, 1) == 0 or trained_epoch in (1, 2, 4) or trained_epoch > total_epochs - 10
+
+
+def _progress_bar(total: int, initial: int, desc: str, enabled: bool, leave: bool) -> Any:
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, dynamic_ncols=True, leave=leave)
+
+
+def train_one_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, loader: Any, sampler: EpochSampler,
+                    schedule: IterationSchedule, state: TrainState, settings: TrainSettings, info: DistInfo,
+                    ckpt_dir: Path, iters_per_epoch: int, tb_log: Any = None, logger: Optional[logging.Logger] = None,
+                    autocast: Callable[[], Any] = contextlib.nullcontext, grad_scaler: Any = None,
+                    hook: Optional[Callable[[TrainState], None]] = None) -> bool:
+    """Train the rest of epoch ``state.epoch``; return False when ``max_iterations`` or a hook stopped it."""
+    logger = logger or logging.getLogger(__name__)
+    start_batch = state.accumulated_iter - state.epoch * iters_per_epoch
+    if not 0 <= start_batch < iters_per_epoch:
+        start_batch = state.accumulated_iter % iters_per_epoch
+    sampler.set_epoch(state.epoch, start_batch)
+    if getattr(loader, "generator", None) is not None:  # worker seeds: a function of (seed, epoch) too
+        loader.generator.manual_seed(mix_seed(state.seed, state.epoch, 0x5EED))
+    bar = _progress_bar(iters_per_epoch, start_batch, f"train epoch {state.epoch + 1}/{settings.total_epochs}",
+                        settings.progress and info.is_main, leave=False)
+    last_save = time.monotonic()
+    epoch_start = time.monotonic()
+    data_time = 0.0
+    t_fetch = time.monotonic()
+    cur_it = start_batch
+    try:
+        for cur_it, batch in enumerate(loader, start=start_batch):
+            data_time += time.monotonic() - t_fetch
+            lr = schedule.step(state.accumulated_iter)
+            torch.manual_seed(mix_seed(state.seed, state.accumulated_iter, info.rank))
+            model.train()
+            optimizer.zero_grad(set_to_none=True)
+            with autocast():
+                loss, tb_dict, disp_dict = model(batch)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(
+                    f"loss is {loss.item()} at iteration {state.accumulated_iter} (epoch {state.epoch}); the run "
+                    f"stopped before the update. Resume from {ckpt_dir} with a lower OPTIMIZATION.LR or check the data"
+                )
+            if grad_scaler is not None:
+                grad_scaler.scale(loss).backward()
+                grad_scaler.unscale_(optimizer)
+            else:
+                loss.backward()
+            total_norm = nn.utils.clip_grad_norm_(model.parameters(), settings.grad_norm_clip)
+            if grad_scaler is not None:
+                grad_scaler.step(optimizer)
+                grad_scaler.update()
+            else:
+                optimizer.step()
+            state.accumulated_iter += 1
+            state.last_losses = {k: float(v) for k, v in disp_dict.items()}
+            state.last_scenario_ids = [str(x) for x in batch["input_dict"]["scenario_id"]]
+            if settings.sync_check_interval and state.accumulated_iter % settings.sync_check_interval == 0:
+                check_ranks_in_sync(model, info, state.accumulated_iter, logger)
+            if info.is_main:
+                if tb_log is not None:
+                    tb_log.add_scalar("meta_data/learning_rate", lr, state.accumulated_iter)
+                    for key, val in tb_dict.items():
+                        tb_log.add_scalar("train/" + key, val, state.accumulated_iter)
+                    tb_log.add_scalar("train/total_norm", float(total_norm), state.accumulated_iter)
+                if bar is not None:
+                    bar.set_postfix(loss=f"{loss.item():.3f}", lr=f"{lr:.2e}", refresh=False)
+                    bar.update(1)
+                done = cur_it - start_batch + 1
+                if (state.accumulated_iter % settings.logger_iter_interval == 0 or cur_it == start_batch
+                        or cur_it + 1 == iters_per_epoch):
+                    spent = time.monotonic() - epoch_start
+                    per_iter = spent / done
+                    left_all = per_iter * ((settings.total_epochs - state.epoch) * iters_per_epoch - cur_it - 1)
+                    losses = ", ".join(f"{k}={v:.3f}" for k, v in disp_dict.items() if k != "lr")
+                    logger.info(
+                        "epoch: %d/%d, acc_iter=%d, cur_iter=%d/%d, batch_size=%s, iter_cost=%.2fs, data=%.2fs/it, "
+                        "eta(all)=%s, %s, lr=%g", state.epoch, settings.total_epochs, state.accumulated_iter, cur_it,
+                        iters_per_epoch, batch.get("batch_size"), per_iter, data_time / done,
+                        _format_seconds(left_all), losses, lr)
+                if time.monotonic() - last_save >= settings.ckpt_save_time_interval:
+                    path = save_checkpoint(
+                        checkpoint_state(model, optimizer, state.epoch, state.accumulated_iter, state.seed),
+                        ckpt_dir / "latest_model")
+                    logger.info("saved %s (iteration %d)", path, state.accumulated_iter)
+                    last_save = time.monotonic()
+            if hook is not None:
+                try:
+                    hook(state)
+                except StopTraining:
+                    return False
+            if settings.max_iterations is not None and state.accumulated_iter >= settings.max_iterations:
+                return False
+            t_fetch = time.monotonic()
+    finally:
+        if bar is not None:
+            bar.close()
+    return True
+
+
+def check_ranks_in_sync(model: nn.Module, info: DistInfo, iteration: int, logger: logging.Logger) -> None:
+    """Assert that every rank holds bit-identical parameters (a float64 checksum per tensor, all-gathered).
+
+    Raises:
+        RuntimeError: the ranks diverged (names the first differing parameter).
+    """
+    if not (info.distributed and info.world_size > 1):
+        return
+    import torch.distributed as dist
+
+    names, params = zip(*[(n, p) for n, p in model.named_parameters()])
+    local = torch.stack([torch.stack([p.detach().double().sum(), p.detach().double().abs().sum()]) for p in params])
+    local = local.to(info.device)
+    gathered = [torch.empty_like(local) for _ in range(info.world_size)]
+    dist.all_gather(gathered, local)
+    for rank, other in enumerate(gathered):
+        diff = (other != gathered[0]).any(dim=1)
+        if bool(diff.any()):
+            first = names[int(diff.nonzero()[0, 0])]
+            raise RuntimeError(f"iteration {iteration}: rank {rank} holds other parameters than rank 0 ({first})")
+    logger.info("parameters identical on all %d ranks at iteration %d", info.world_size, iteration)
+
+
+def _format_seconds(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "?"
+    seconds = int(max(seconds, 0))
+    h, rem = divmod(seconds, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h:d}:{m:02d}:{s:02d}"
+
+
+def update_best_record(eval_dir: Path, trained_epoch: int, metrics: Dict[str, Any]) -> bool:
+    """Append ``epoch_N mAP x`` and the best line to ``best_eval_record.txt``; True when ``x`` is a new best.
+
+    Raises:
+        KeyError: ``metrics`` has no ``'mAP'`` (as upstream, which needs it to pick ``best_model.pth``).
+    """
+    if "mAP" not in metrics:
+        raise KeyError(f"the evaluation returned no 'mAP' (keys: {sorted(metrics)}); best_model.pth needs it")
+    record = eval_dir / "best_eval_record.txt"
+    best = -1.0
+    best_line = None
+    if record.is_file():
+        lines = [ln.strip() for ln in record.read_text().splitlines() if ln.strip()]
+        if lines:
+            best_line = lines[-1]
+            try:
+                best = float(best_line.split(" ")[-1])
+            except ValueError:
+                best = -1.0
+    value = float(metrics["mAP"])
+    improved = best_line is None or (math.isfinite(value) and value > best) or not math.isfinite(best)
+    with open(record, "a") as f:
+        print(f"epoch_{trained_epoch} mAP {value}", file=f)
+        print(f"best_epoch_{trained_epoch} mAP {value}" if improved else best_line, file=f)
+    return improved
+
+
+def train_model(model: nn.Module, optimizer: torch.optim.Optimizer, loader: Any, sampler: EpochSampler,
+                schedule: IterationSchedule, state: TrainState, settings: TrainSettings, info: DistInfo,
+                ckpt_dir: Path, iters_per_epoch: int, tb_log: Any = None, logger: Optional[logging.Logger] = None,
+                evaluate: Optional[Callable[[int], Dict[str, Any]]] = None, eval_dir: Optional[Path] = None,
+                autocast: Callable[[], Any] = contextlib.nullcontext, grad_scaler: Any = None,
+                hook: Optional[Callable[[TrainState], None]] = None) -> TrainState:
+    """Train from ``state`` to ``settings.total_epochs`` epochs (or ``max_iterations``).
+
+    ``evaluate(trained_epoch)`` runs after every saved epoch (every rank calls it; rank 0 gets the
+    metrics, the others ``{}``); the metrics go to tensorboard as ``eval/<key>`` and pick ``best_model.pth``.
+    """
+    logger = logger or logging.getLogger(__name__)
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    epochs_bar = _progress_bar(settings.total_epochs, state.epoch, "epochs", settings.progress and info.is_main,
+                               leave=True)
+    try:
+        while state.epoch < settings.total_epochs:
+            finished = train_one_epoch(model, optimizer, loader, sampler, schedule, state, settings, info, ckpt_dir,
+                                       iters_per_epoch, tb_log, logger, autocast, grad_scaler, hook)
+            if not finished:
+                if info.is_main:
+                    path = save_checkpoint(
+                        checkpoint_state(model, optimizer, state.epoch, state.accumulated_iter, state.seed),
+                        ckpt_dir / "latest_model")
+                    logger.info("stopped at iteration %d; saved %s", state.accumulated_iter, path)
+                break
+            trained_epoch = state.epoch + 1
+            state.epoch = trained_epoch
+            if epochs_bar is not None:
+                epochs_bar.update(1)
+            if not should_save_epoch(trained_epoch, settings.total_epochs, settings.ckpt_save_interval):
+                continue
+            if info.is_main:
+                prune_epoch_checkpoints(ckpt_dir, settings.max_ckpt_save_num)
+                path = save_checkpoint(
+                    checkpoint_state(model, optimizer, trained_epoch, state.accumulated_iter, state.seed),
+                    epoch_checkpoint_name(ckpt_dir, trained_epoch))
+                logger.info("saved %s", path)
+            if evaluate is not None:
+                metrics = evaluate(trained_epoch)
+                if info.is_main and metrics:
+                    if tb_log is not None:
+                        for key, val in metrics.items():
+                            if isinstance(val, (int, float)) and math.isfinite(float(val)):
+                                tb_log.add_scalar("eval/" + key, float(val), trained_epoch)
+                    if eval_dir is not None and update_best_record(eval_dir, trained_epoch, metrics):
+                        path = save_checkpoint(
+                            checkpoint_state(model, None, trained_epoch - 1, state.accumulated_iter, state.seed),
+                            ckpt_dir / "best_model")
+                        logger.info("saved %s (mAP %s)", path, metrics.get("mAP"))
+    finally:
+        if epochs_bar is not None:
+            epochs_bar.close()
+    return state
