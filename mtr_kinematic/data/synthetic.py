@@ -517,12 +517,22 @@ def _build_road(rng: np.random.Generator) -> _Layout:
 
 def _signal_states(layout: _Layout) -> np.ndarray:
     """Signal state per (step, signal lane) as TrafficSignalLaneState enum values, (91, L) int."""
-    green_a, green_b, offset = layout.signal_timing
+    return _two_phase_states([layout.signal_timing] * len(layout.signal_lanes),
+                             [group for _, group, _ in layout.signal_lanes])
+
+
+def _two_phase_states(timing: Sequence[Tuple[float, float, float]], groups: Sequence[int]) -> np.ndarray:
+    """Two-phase signal cycle: (91, L) TrafficSignalLaneState values.
+
+    Lane j belongs to phase ``groups[j]`` (0 or 1) of a controller with ``timing[j]`` = (green of phase 0 s,
+    green of phase 1 s, cycle offset s); each green is followed by 3 s amber and 1.5 s all-red.
+    """
     amber, all_red = 3.0, 1.5
-    cycle = green_a + amber + all_red + green_b + amber + all_red
-    t = (np.arange(NUM_STEPS) * DT + offset) % cycle
-    out = np.full((NUM_STEPS, len(layout.signal_lanes)), _SIG.LANE_STATE_STOP, dtype=np.int64)
-    for j, (_, group, _) in enumerate(layout.signal_lanes):
+    out = np.full((NUM_STEPS, len(groups)), _SIG.LANE_STATE_STOP, dtype=np.int64)
+    for j, group in enumerate(groups):
+        green_a, green_b, offset = timing[j]
+        cycle = green_a + amber + all_red + green_b + amber + all_red
+        t = (np.arange(NUM_STEPS) * DT + offset) % cycle
         start = 0.0 if group == 0 else green_a + amber + all_red
         green = green_a if group == 0 else green_b
         u = t - start

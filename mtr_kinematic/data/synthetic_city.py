@@ -737,18 +737,8 @@ def _signal_states(city: City) -> Optional[np.ndarray]:
     """(91, L) TrafficSignalLaneState values of every signal lane (two-phase cycle per node)."""
     if not city.signal_lanes:
         return None
-    out = np.full((NUM_STEPS, len(city.signal_lanes)), _SIG.LANE_STATE_STOP, dtype=np.int64)
-    amber, all_red = 3.0, 1.5
-    for j, (_, group, _) in enumerate(city.signal_lanes):
-        green_a, green_b, offset = city.signal_timing[city.signal_node_of_lane[j]]
-        cycle = green_a + green_b + 2 * (amber + all_red)
-        t = (np.arange(NUM_STEPS) * DT + offset) % cycle
-        start = 0.0 if group == 0 else green_a + amber + all_red
-        green = green_a if group == 0 else green_b
-        u = t - start
-        out[(u >= 0) & (u < green), j] = _SIG.LANE_STATE_GO
-        out[(u >= green) & (u < green + amber), j] = _SIG.LANE_STATE_CAUTION
-    return out
+    return _s._two_phase_states([city.signal_timing[node] for node in city.signal_node_of_lane],
+                                [group for _, group, _ in city.signal_lanes])
 
 
 def _simulate(plans: List[_CPlan], signals: Optional[np.ndarray], rng: np.random.Generator,
