@@ -29,6 +29,9 @@ from typing import Any, Callable, Dict, List, Optional, Sequence
 __all__ = ["build_train_parser", "build_test_parser", "train_main", "test_main", "UserError"]
 
 
+AMP_MODES = ("off", "bf16", "fp16")
+
+
 class UserError(RuntimeError):
     """A problem the user can fix; reported as one line."""
 
@@ -171,11 +174,19 @@ def _acceleration() -> Any:
     return acceleration
 
 
+def _check_choices(args: argparse.Namespace) -> None:
+    """Reject a bad ``--amp`` / ``--backend`` before anything is loaded."""
+    from mtr_kinematic.engine.backend import BACKENDS
+
+    if args.amp not in AMP_MODES:
+        raise UserError(f"--amp must be one of {', '.join(AMP_MODES)}; got {args.amp!r}")
+    if args.backend not in BACKENDS:
+        raise UserError(f"--backend must be one of {', '.join(BACKENDS)}; got {args.backend!r}")
+
+
 def _amp_tools(amp: str, device: Any) -> tuple:
     import contextlib
 
-    if amp not in ("off", "bf16", "fp16"):
-        raise UserError(f"--amp must be one of off, bf16, fp16; got {amp!r}")
     if amp == "off":
         return contextlib.nullcontext, None
     acc = _acceleration()
@@ -252,6 +263,7 @@ def _train(args: argparse.Namespace, hook: Any = None) -> int:
     from mtr_kinematic.engine.sync_bn import convert_sync_batchnorm
     from mtr_kinematic.engine.train_loop import TrainSettings, TrainState, iterations_per_epoch, train_model
 
+    _check_choices(args)
     cfg = _load_cfg(args)
     if args.ckpt is not None and not Path(args.ckpt).is_file():
         raise UserError(f"--ckpt {args.ckpt} does not exist")
@@ -412,6 +424,7 @@ def _test(args: argparse.Namespace) -> int:
     from mtr_kinematic.engine.logging_utils import create_logger
     from mtr_kinematic.engine.preflight import check_inputs
 
+    _check_choices(args)
     cfg = _load_cfg(args)
     if not args.eval_all and args.ckpt is None:
         raise UserError("give --ckpt CHECKPOINT (or --eval_all to evaluate every checkpoint of the run)")
