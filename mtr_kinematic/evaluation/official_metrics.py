@@ -66,7 +66,8 @@ SPEED_BOUNDS = (1.4, 11.0)
 SPEED_SCALES = (0.5, 1.0)
 TRACK_HZ, PRED_HZ = 10, 2
 DEFAULT_BATCH_SIZE = 2000
-"""Scenarios per op call (about 0.1 GB of op inputs at 8 objects per scene)."""
+"""Scenarios per op call (benchmarks/bench_evaluate.py: the evaluation adds about 460 MB to the loaded
+result at 2000 scenarios per call, about 150 MB at 500; upstream's single call about 1.8 GB for 10k)."""
 
 NOTE_KEY = "-----Note that this evaluation may have marginal differences with the official Waymo evaluation server-----"
 SEPARATORS = ("-" * 61, "-" * 62, "-" * 63)
@@ -441,7 +442,7 @@ def batch_statistics(batch: Batch, setup: MetricsSetup) -> dict[tuple[int, int],
             k = batch.conf.shape[1]
             st.conf.append(batch.conf[use].reshape(-1))
             st.tp.append(tp[use].reshape(-1))
-            st.bucket.append(np.repeat(buckets[use], k))
+            st.bucket.append(np.repeat(buckets[use], k).astype(np.int8))
             st.num_trajectories += np.bincount(buckets[use], minlength=NUM_BUCKETS)
     return out
 
