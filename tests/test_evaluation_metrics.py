@@ -231,6 +231,18 @@ def test_equal_to_upstream_waymo_eval(mtr_root, eval_second, monkeypatch):
 
 
 @pytest.mark.upstream
+def test_equal_to_upstream_more_modes_than_evaluated(mtr_root, monkeypatch):
+    """10 modes per object (no NMS), 3 evaluated: upstream normalises over all 10, then the op reads 3."""
+    upstream = _upstream_waymo_eval(mtr_root, monkeypatch)
+    result = synthetic_result(60, num_modes=10, seed=12, with_covs=False)
+    for modes in (6, 3):
+        theirs, _ = upstream.waymo_evaluation(copy.deepcopy(result), num_modes_for_eval=modes)
+        assert waymo_metrics(result, num_modes_for_eval=modes, batch_size=None)[0] == theirs
+        batched, _ = waymo_metrics(result, num_modes_for_eval=modes, batch_size=9)
+        assert max(abs(batched[k] - theirs[k]) for k in theirs) < 1e-6
+
+
+@pytest.mark.upstream
 def test_real_scenario_equal_to_upstream(mtr_root, womd_scenario_path, tmp_path, monkeypatch):
     upstream = _upstream_waymo_eval(mtr_root, monkeypatch)
     _, pred_dicts, _ = real_predictions(womd_scenario_path, tmp_path, with_covs=False)
