@@ -56,7 +56,7 @@ def knn_batch_mlogk(xyz: torch.Tensor, query_xyz: torch.Tensor, batch_idxs: torc
     _check_2d("query_xyz", query_xyz, 3)
     if not 0 < int(k) <= MAX_K:
         raise ValueError(f"knn_batch_mlogk: k={k} must be in 1..{MAX_K} (upstream's limit)")
-    return _ops().knn_batch_mlogk(xyz, query_xyz, batch_idxs, query_batch_offsets, int(k)).to(torch.int32)
+    return _ops().knn_batch_mlogk(xyz, query_xyz, batch_idxs, query_batch_offsets, int(k)).to(torch.int32).contiguous()
 
 
 def knn_batch(xyz: torch.Tensor, query_xyz: torch.Tensor, batch_idxs: torch.Tensor,
@@ -67,7 +67,7 @@ def knn_batch(xyz: torch.Tensor, query_xyz: torch.Tensor, batch_idxs: torch.Tens
     _check_2d("query_xyz", query_xyz, 3)
     if not 0 < int(k) <= query_xyz.shape[0]:
         raise ValueError(f"knn_batch: k={k} must be in 1..m={query_xyz.shape[0]} (the number of candidates)")
-    return _ops().knn_batch_mlogk(xyz, query_xyz, batch_idxs, query_batch_offsets, int(k)).to(torch.int32)
+    return _ops().knn_batch_mlogk(xyz, query_xyz, batch_idxs, query_batch_offsets, int(k)).to(torch.int32).contiguous()
 
 
 def attention_weight_computation(query_batch_cnt: torch.Tensor, key_batch_cnt: torch.Tensor,
@@ -78,8 +78,9 @@ def attention_weight_computation(query_batch_cnt: torch.Tensor, key_batch_cnt: t
     _check_2d("index_pair", index_pair)
     if query_features.shape[0] != index_pair.shape[0]:
         raise ValueError(f"query_features has {query_features.shape[0]} rows, index_pair {index_pair.shape[0]}")
-    return _ops().attention_weight_computation(query_batch_cnt, key_batch_cnt, index_pair_batch, index_pair,
-                                               query_features, key_features)
+    out = _ops().attention_weight_computation(query_batch_cnt, key_batch_cnt, index_pair_batch, index_pair,
+                                              query_features, key_features)
+    return out.contiguous()  # like the kernel's fresh buffer: upstream calls .view() on it
 
 
 def attention_value_computation(query_batch_cnt: torch.Tensor, key_batch_cnt: torch.Tensor,
@@ -90,5 +91,6 @@ def attention_value_computation(query_batch_cnt: torch.Tensor, key_batch_cnt: to
     _check_2d("index_pair", index_pair)
     if attn_weight.shape[:2] != index_pair.shape:
         raise ValueError(f"attn_weight {tuple(attn_weight.shape)} does not match index_pair {tuple(index_pair.shape)}")
-    return _ops().attention_value_computation(query_batch_cnt, key_batch_cnt, index_pair_batch, index_pair,
-                                              attn_weight, value_features)
+    out = _ops().attention_value_computation(query_batch_cnt, key_batch_cnt, index_pair_batch, index_pair,
+                                             attn_weight, value_features)
+    return out.contiguous()  # like the kernel's fresh buffer: upstream calls .view() on it
