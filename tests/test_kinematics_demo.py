@@ -1,4 +1,4 @@
-"""The rollout demo writes a readable PNG, from the function and from tools/demo.py in any directory."""
+"""The rollout plot writes a readable PNG, from the function and from tools/plot_rollouts.py in any directory."""
 from __future__ import annotations
 
 import subprocess
@@ -28,9 +28,9 @@ def test_run_rollout_demo_writes_png(tmp_path):
     assert data[:8] == PNG_MAGIC and len(data) > 50_000
 
 
-def test_tools_demo_from_another_directory(tmp_path):
+def test_tools_plot_rollouts_from_another_directory(tmp_path):
     out = tmp_path / "d.png"
-    proc = subprocess.run([sys.executable, str(REPO_ROOT / "tools" / "demo.py"), "--out", str(out)],
+    proc = subprocess.run([sys.executable, str(REPO_ROOT / "tools" / "plot_rollouts.py"), "--out", str(out)],
                           cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert str(out.resolve()) in proc.stdout

@@ -73,6 +73,8 @@ def build_train_parser() -> argparse.ArgumentParser:
     p.add_argument("--compile", action="store_true", default=False, help="torch.compile the model (or OPTIMIZATION.COMPILE)")
     p.add_argument("--max_iters", type=int, default=None,
                    help="stop after this many iterations in total (saves latest_model.pth); default: all epochs")
+    p.add_argument("--max_minutes", type=float, default=None,
+                   help="time budget: the epoch that ends after this many minutes becomes the last (saved, evaluated)")
     p.add_argument("--sync_check_interval", type=int, default=0,
                    help="every N iterations check that all ranks hold identical parameters (debugging; 0: off)")
     p.add_argument("--seed", type=int, default=None, help="run seed (default: 666 with --fix_random_seed, else random)")
@@ -361,13 +363,15 @@ def _train(args: argparse.Namespace, hook: Any = None) -> int:
             total_epochs=epochs, ckpt_save_interval=args.ckpt_save_interval, max_ckpt_save_num=args.max_ckpt_save_num,
             ckpt_save_time_interval=args.ckpt_save_time_interval, logger_iter_interval=args.logger_iter_interval,
             grad_norm_clip=float(cfg.OPTIMIZATION.get("GRAD_NORM_CLIP", 1000.0)), max_iterations=args.max_iters,
-            sync_check_interval=args.sync_check_interval)
+            sync_check_interval=args.sync_check_interval,
+            time_budget_s=None if args.max_minutes is None else 60.0 * args.max_minutes)
         logger.info("**********************Start training %s/%s(%s)**********************", cfg.EXP_GROUP_PATH,
                     cfg.TAG, args.extra_tag)
         train_model(net, optimizer, train_loader, sampler, schedule, state, settings, info, ckpt_dir, iters, tb_log,
                     logger, evaluate, eval_dir, autocast, scaler, hook)
         logger.info("**********************End training %s/%s(%s)**********************", cfg.EXP_GROUP_PATH,
                     cfg.TAG, args.extra_tag)
+        epochs = settings.total_epochs  # a time budget may have shortened the run
         if test_loader is not None and state.epoch >= epochs:
             logger.info("**********************Start evaluation %s/%s(%s)**********************",
                         cfg.EXP_GROUP_PATH, cfg.TAG, args.extra_tag)
@@ -430,9 +434,17 @@ def _test(args: argparse.Namespace) -> int:
         raise UserError("give --ckpt CHECKPOINT (or --eval_all to evaluate every checkpoint of the run)")
     if args.ckpt is not None and not Path(args.ckpt).is_file():
         raise UserError(f"--ckpt {args.ckpt} does not exist")
-    if args.submission is not None and not Path(args.submission).is_file():
-        raise UserError(f"--submission {args.submission} does not exist (a META yaml, see "
-                        "cfgs/submission_meta_example.yaml)")
+    meta = None
+    if args.submission is not None:
+        if not Path(args.submission).is_file():
+            raise UserError(f"--submission {args.submission} does not exist (a META yaml, see "
+                            "cfgs/submission_meta_example.yaml)")
+        from mtr_kinematic.evaluation import load_meta
+
+        try:
+            meta = load_meta(args.submission)
+        except (ValueError, KeyError, TypeError) as err:
+            raise UserError(f"--submission {args.submission}: {err}") from err
     check_inputs(cfg, ["test"])
     info = init_distributed(args.launcher, args.tcp_port, args.local_rank, args.device)
     try:
@@ -476,9 +488,12 @@ def _test(args: argparse.Namespace) -> int:
 
             with open(result.result_path, "rb") as f:
                 pred_dicts = pickle.load(f)
-            out = write_submission(pred_dicts, args.submission, eval_dir / "submission.tar.gz",
-                                   infos=getattr(test_set, "infos", None),
-                                   num_model_parameters=sum(p.numel() for p in model.parameters()))
+            count = None if meta.get("num_model_parameters") else sum(p.numel() for p in model.parameters())
+            try:
+                out = write_submission(pred_dicts, meta, eval_dir / "submission.tar.gz",
+                                       infos=getattr(test_set, "infos", None), num_model_parameters=count)
+            except ValueError as err:
+                raise UserError(f"submission not written: {err}") from err
             logger.info("submission written to %s", out)
         return 0
     finally:

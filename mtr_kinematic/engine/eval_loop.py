@@ -8,6 +8,7 @@ returns (the others with ``{}``), unlike upstream's multi-GPU evaluation.
 """
 from __future__ import annotations
 
+import inspect
 import logging
 import math
 import pickle
@@ -49,6 +50,11 @@ def predict_split(model: nn.Module, loader: Any, dataset: Any, info: DistInfo, p
 
         bar = tqdm(total=len(loader), desc="eval", dynamic_ncols=True, leave=False)
     ctx = autocast or contextlib.nullcontext
+    # our dataset can also export the predicted position covariances (pred_covs) that calibration reads;
+    # upstream's dataset class (and forks) keep upstream's signature
+    export_kwargs = {}
+    if "with_covs" in inspect.signature(dataset.generate_prediction_dicts).parameters:
+        export_kwargs["with_covs"] = True
     try:
         with torch.no_grad():
             for batch in loader:
@@ -58,7 +64,7 @@ def predict_split(model: nn.Module, loader: Any, dataset: Any, info: DistInfo, p
                 if result["pred_trajs"].dtype != torch.float32:
                     result["pred_trajs"] = result["pred_trajs"].float()
                     result["pred_scores"] = result["pred_scores"].float()
-                scenes = dataset.generate_prediction_dicts(result)
+                scenes = dataset.generate_prediction_dicts(result, **export_kwargs)
                 if len(scenes) != len(indices):
                     raise RuntimeError(f"generate_prediction_dicts returned {len(scenes)} scenes for a batch of "
                                        f"{len(indices)}")
@@ -146,10 +152,8 @@ def eval_one_epoch(model: nn.Module, loader: Any, dataset: Any, info: DistInfo, 
         if evaluator is not None:
             metrics, text = evaluator(pred_dicts)
             result.update(metrics)
-            logger.info("\n%s", text)
             headline = format_headline(metrics)
-            if headline:
-                logger.info("\n%s", headline)
+            logger.info("\n%s", text if "mAP: " in text else f"{text}\n{headline}")
             from mtr_kinematic.evaluation import write_eval_json
 
             write_eval_json(Path(result_dir) / "eval_metrics.json", metrics, result_pkl=result.result_path,

@@ -58,6 +58,7 @@ class TrainSettings:
     grad_norm_clip: float = 1000.0
     max_iterations: Optional[int] = None  # stop after this many accumulated iterations (None: all epochs)
     sync_check_interval: int = 0  # every N iterations assert identical parameters on all ranks (0: off)
+    time_budget_s: Optional[float] = None  # the epoch that ends past this many seconds becomes the last one
     progress: bool = True
 
 
@@ -254,6 +255,7 @@ def train_model(model: nn.Module, optimizer: torch.optim.Optimizer, loader: Any,
     """
     logger = logger or logging.getLogger(__name__)
     ckpt_dir.mkdir(parents=True, exist_ok=True)
+    started = time.monotonic()
     epochs_bar = _progress_bar(settings.total_epochs, state.epoch, "epochs", settings.progress and info.is_main,
                                leave=True)
     try:
@@ -271,6 +273,11 @@ def train_model(model: nn.Module, optimizer: torch.optim.Optimizer, loader: Any,
             state.epoch = trained_epoch
             if epochs_bar is not None:
                 epochs_bar.update(1)
+            if (settings.time_budget_s is not None and trained_epoch < settings.total_epochs
+                    and time.monotonic() - started >= settings.time_budget_s):
+                logger.info("time budget of %.0f s reached: epoch %d is the last one", settings.time_budget_s,
+                            trained_epoch)
+                settings.total_epochs = trained_epoch
             if not should_save_epoch(trained_epoch, settings.total_epochs, settings.ckpt_save_interval):
                 continue
             if info.is_main:
