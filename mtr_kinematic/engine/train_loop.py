@@ -71,6 +71,8 @@ class TrainState:
     epoch: int = 0
     last_losses: Dict[str, float] = field(default_factory=dict)
     last_scenario_ids: List[str] = field(default_factory=list)
+    last_data_time: float = 0.0  # seconds the last iteration waited for its batch
+    last_step_time: float = 0.0  # seconds from the batch's arrival to the end of the iteration's bookkeeping
 
 
 def iterations_per_epoch(sampler: EpochSampler, drop_last: bool) -> int:
@@ -114,7 +116,9 @@ def train_one_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, loader: 
     cur_it = start_batch
     try:
         for cur_it, batch in enumerate(loader, start=start_batch):
-            data_time += time.monotonic() - t_fetch
+            t_batch = time.monotonic()
+            state.last_data_time = t_batch - t_fetch
+            data_time += state.last_data_time
             lr = schedule.step(state.accumulated_iter)
             torch.manual_seed(mix_seed(state.seed, state.accumulated_iter, info.rank))
             model.train()
@@ -169,6 +173,7 @@ def train_one_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, loader: 
                         ckpt_dir / "latest_model")
                     logger.info("saved %s (iteration %d)", path, state.accumulated_iter)
                     last_save = time.monotonic()
+            state.last_step_time = time.monotonic() - t_batch
             if hook is not None:
                 try:
                     hook(state)
