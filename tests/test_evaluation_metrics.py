@@ -141,6 +141,16 @@ def test_bad_prediction_dicts_are_named():
         waymo_metrics([[obj(track, np.zeros((6, 80, 3)), SCORES)]])
     with pytest.raises(ValueError, match="object_type 'TYPE_BUS' is not one of"):
         waymo_metrics([[obj(track, np.zeros((6, 80, 2)), SCORES, otype="TYPE_BUS")]])
+    nan_trajs = np.zeros((6, 80, 2))
+    nan_trajs[2, 39] = np.nan  # a sampled step (4::5); the op never sees the others
+    with pytest.raises(ValueError, match="scenario s0 object 7: has non-finite pred_trajs"):
+        waymo_metrics([[obj(track, nan_trajs, SCORES)]])
+    with pytest.raises(ValueError, match="scenario s0 object 7: pred_scores must be finite, >= 0"):
+        waymo_metrics([[obj(track, np.zeros((6, 80, 2)), [0.5, -0.1, 0.2, 0.1, 0.1, 0.2])]])
+    no_track = track.copy()
+    no_track[:, 9] = 0
+    with pytest.raises(ValueError, match="object 7: has no valid ground-truth state"):
+        waymo_metrics([[obj(no_track, np.zeros((6, 80, 2)), SCORES)]])
     with pytest.raises(ValueError, match="lacks key"):
         waymo_metrics([[{"scenario_id": "x"}]])
     with pytest.raises(ValueError, match="eval_second must be one of"):

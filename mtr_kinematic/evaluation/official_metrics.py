@@ -278,9 +278,10 @@ def build_batch(scenes: Sequence[Sequence[Mapping[str, Any]]], setup: MetricsSet
     valid = np.zeros((b, a, t), bool)
     mask = np.zeros((b, a, 1), bool)
     otype = np.zeros((b, a), np.int64)
+    cols = [0, 1, 3, 4, 6, 7, 8]
     for i, scene in enumerate(scenes):
         for j, obj in enumerate(scene):
-            check_object_arrays(obj)
+            check_object_arrays(obj, check_values=False)  # values are checked below, per batch
             trajs, scores = np.asarray(obj["pred_trajs"]), np.asarray(obj["pred_scores"])
             if trajs.shape[0] < num_modes:
                 raise ValueError(
@@ -288,21 +289,30 @@ def build_batch(scenes: Sequence[Sequence[Mapping[str, Any]]], setup: MetricsSet
                     f"fewer than the {num_modes} of the other objects"
                 )
             order = sorted_modes(obj)
-            total = scores[order].sum()
-            if not total > 0:
-                raise ValueError(f"scenario {obj['scenario_id']} object {obj['object_id']}: pred_scores sum to {total}")
-            score[i, j] = (scores[order] / total)[:num_modes]
-            pred[i, j, :, 0] = trajs[order][:num_modes, 4::5][:, :s]
+            total = scores.sum()
+            if not total > 0 or scores.min() < 0:
+                raise ValueError(
+                    f"scenario {obj['scenario_id']} object {obj['object_id']}: pred_scores must be finite, >= 0 and "
+                    f"not all 0, got {scores.tolist()}"
+                )
+            score[i, j] = scores[order[:num_modes]] / scores[order].sum()
+            pred[i, j, :, 0] = trajs[order[:num_modes], 4::5][:, :s]
             track = np.asarray(obj["gt_trajs"])[:t]
-            gt[i, j] = track[:, [0, 1, 3, 4, 6, 7, 8]]
+            gt[i, j] = track[:, cols]
             valid[i, j] = track[:, -1].astype(np.int64) != 0
             mask[i, j, 0] = True
             otype[i, j] = object_type_id(obj)
-            if not valid[i, j].any():
-                raise ValueError(
-                    f"scenario {obj['scenario_id']} object {obj['object_id']}: gt_trajs has no valid state; the "
-                    "metrics op cannot evaluate an object without a track"
-                )
+    problems = {
+        "has non-finite pred_trajs": mask[..., 0] & ~np.isfinite(pred).all(axis=(2, 3, 4, 5)),
+        "has non-finite gt_trajs": mask[..., 0] & ~np.isfinite(gt).all(axis=(2, 3)),
+        "has no valid ground-truth state (the metrics op cannot evaluate an object without a track)":
+            mask[..., 0] & ~valid.any(axis=-1),
+    }
+    for what, bad in problems.items():
+        if bad.any():
+            i, j = (int(v[0]) for v in np.nonzero(bad))
+            obj = scenes[i][j]
+            raise ValueError(f"scenario {obj['scenario_id']} object {obj['object_id']}: {what}")
     idx = np.broadcast_to(np.arange(a, dtype=np.int64)[None, :, None], (b, a, 1)).copy()
     inputs = {
         "prediction_trajectory": pred,

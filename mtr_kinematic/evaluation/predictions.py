@@ -95,8 +95,9 @@ def object_type_id(obj: Mapping[str, Any]) -> int:
     return OBJECT_TYPE_IDS[name]
 
 
-def check_object_arrays(obj: Mapping[str, Any], num_future: int = 80) -> None:
-    """Check one prediction dict's array shapes; ValueError naming the scenario, object and key."""
+def check_object_arrays(obj: Mapping[str, Any], num_future: int = 80, check_values: bool = True) -> None:
+    """Check one prediction dict's array shapes (and, with ``check_values``, that the predictions are
+    finite and the scores finite and >= 0); ValueError naming the scenario, object and key."""
     where = f"scenario {obj['scenario_id']} object {obj['object_id']}"
     trajs = np.asarray(obj["pred_trajs"])
     scores = np.asarray(obj["pred_scores"])
@@ -107,9 +108,9 @@ def check_object_arrays(obj: Mapping[str, Any], num_future: int = 80) -> None:
         raise ValueError(f"{where}: pred_scores must be ({trajs.shape[0]},) to match pred_trajs, got {scores.shape}")
     if gt.ndim != 2 or gt.shape[0] < CURRENT_STEP + 1 + num_future or gt.shape[1] != 10:
         raise ValueError(f"{where}: gt_trajs must be ({CURRENT_STEP + 1 + num_future}, 10), got {gt.shape}")
-    if not np.isfinite(trajs).all():
+    if check_values and not np.isfinite(trajs).all():
         raise ValueError(f"{where}: pred_trajs has non-finite values")
-    if not np.isfinite(scores).all() or (scores < 0).any():
+    if check_values and (not np.isfinite(scores).all() or (scores < 0).any()):
         raise ValueError(f"{where}: pred_scores must be finite and >= 0, got {scores.tolist()}")
     if "pred_covs" in obj and obj["pred_covs"] is not None:
         covs = np.asarray(obj["pred_covs"])
