@@ -12,7 +12,8 @@ Command line (``python -m mtr_kinematic.patches --help``)::
 - :mod:`.backends`: ``git apply`` (preferred, also on plain folders) or GNU ``patch`` (when git is missing).
 - :mod:`.tool`: checkout validation, classification, all-or-nothing apply / reverse, exit codes.
 
-Importing this package imports only the standard library (no torch, no upstream code).
+The patch modules use only the standard library and never import upstream code (``import
+mtr_kinematic`` itself, which runs first, needs torch, as everywhere in the plugin path).
 """
 from .series import BASE_COMMIT, PatchFile, load_series, series_dir
 from .tool import (
