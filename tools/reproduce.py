@@ -1,0 +1,48 @@
+#!/usr/bin/env python
+"""Reproduce the paper's experiments: every (method x data fraction x seed) run, evaluated clean and with
+N(0, 1 m^2) input noise, then the tables, the training curves and one JSON of every number.
+
+    python tools/reproduce.py --suite paper --out output/study_paper --gpus 8     # WOMD, on a GPU box
+    python tools/reproduce.py --suite cpu --out output/study_cpu                   # the CPU miniature
+    python tools/reproduce.py --suite smoke --out /tmp/smoke                       # CI-sized
+
+Resumable: finished runs and evaluations are skipped, an interrupted run resumes from its checkpoints;
+a failed run is reported at the end and does not stop the others. See mtr_kinematic/study.py.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+if str(REPO_ROOT) not in sys.path:  # run from a checkout without an install
+    sys.path.insert(0, str(REPO_ROOT))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from mtr_kinematic.study import METHODS, SUITES
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--suite", required=True, choices=SUITES)
+    p.add_argument("--out", type=Path, required=True, help="folder for the runs, logs, tables and results.json")
+    p.add_argument("--gpus", type=int, default=0, help="processes per run through tools/dist_train.sh (0/1: one)")
+    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    p.add_argument("--seeds", nargs="+", type=int, default=None, help="default: the suite's")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    from mtr_kinematic.study import build_suite, run_suite
+
+    out = args.out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    suite = build_suite(args.suite, out, gpus=args.gpus, methods=args.methods, seeds=args.seeds)
+    results = run_suite(suite, out)
+    failed = [k for k, v in results["runs"].items() if v["status"] != "ok"]
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
