@@ -193,7 +193,8 @@ def test_evaluate_predictions_text_and_testing_split():
 
 
 def test_import_does_not_load_tensorflow():
-    code = "import sys, mtr_kinematic.evaluation as e; e.load_result_file; assert 'tensorflow' not in sys.modules"
+    code = ("import sys, mtr_kinematic.evaluation as e; e.evaluate_predictions, e.write_submission, e.calibration_metrics; "
+            "import mtr_kinematic.evaluation.tables; assert 'tensorflow' not in sys.modules, 'tensorflow imported'")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO)
 
 
