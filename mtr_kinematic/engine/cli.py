@@ -45,7 +45,8 @@ def _common_args(p: argparse.ArgumentParser, workers: int) -> None:
     p.add_argument("--ckpt", type=str, default=None, help="checkpoint to start from")
     p.add_argument("--launcher", choices=["none", "pytorch", "slurm"], default="none")
     p.add_argument("--tcp_port", type=int, default=18888, help="master port (slurm)")
-    p.add_argument("--local_rank", type=int, default=None, help="local rank (default: $LOCAL_RANK)")
+    p.add_argument("--local_rank", "--local-rank", type=int, default=None,
+                   help="local rank (default: $LOCAL_RANK; --local-rank is what torch.distributed.launch passes)")
     p.add_argument("--fix_random_seed", action="store_true", default=False, help="seed 666 (upstream's)")
     p.add_argument("--max_waiting_mins", type=int, default=0)
     p.add_argument("--start_epoch", type=int, default=0)
