@@ -37,13 +37,12 @@ from . import losses, motion_utils
 from .layers.decoder_layer import TransformerDecoderLayer
 from .layers.mlp import apply_to_valid, build_mlps
 from .layers.position_encoding import gen_sineembed_for_position
+from .ops.point_distance import nearest_to_waypoints
 
 __all__ = ["MTRDecoder", "load_intention_points"]
 
 #: Coordinates of invalid map polylines during map collection (pushes them out of every top-k).
 _FAR_AWAY = 10000000.0
-#: Target size (elements) of one chunk of the (rows, Q, P, T) waypoint-distance tensor.
-_MAP_COLLECTION_CHUNK_ELEMS = 1 << 24
 #: ``input_dict`` ground truth a training forward stashes in ``forward_ret_dict`` for :meth:`MTRDecoder.get_loss`.
 _GT_KEYS = ("center_gt_trajs", "center_gt_trajs_mask", "center_gt_final_valid_idx", "obj_trajs_future_state",
             "obj_trajs_future_mask")
@@ -442,17 +441,13 @@ class MTRDecoder(nn.Module):
                 base_map_idxs = base_map_idxs[:, None, :].expand(-1, num_query, -1).contiguous()
 
             k_dyn = min(num_poly, num_waypoint_polylines)
-            waypoints = pred_waypoints[..., 0:2].detach()
-            num_steps = waypoints.shape[2]
-            chunk = max(1, _MAP_COLLECTION_CHUNK_ELEMS // max(1, num_query * num_poly * num_steps))
-            dyn_parts = []
-            for start in range(0, num_center, chunk):
-                wp = waypoints[start:start + chunk]  # (n, Q, T, 2)
-                dist = torch.linalg.vector_norm(wp[:, :, None, :, :] - pos[start:start + chunk, None, :, None, :], dim=-1)
-                nearest = dist.min(dim=-1).values  # (n, Q, P)
-                dyn_d, dyn_i = nearest.topk(k=k_dyn, dim=-1, largest=False)
-                dyn_parts.append(dyn_i.masked_fill(dyn_d > _FAR_AWAY, -1))
-            dynamic = F.pad(torch.cat(dyn_parts, dim=0), (0, num_waypoint_polylines - k_dyn), value=-1)
+            # the k_dyn polylines nearest to any waypoint: exactly upstream's set (see ops.point_distance)
+            if k_dyn > 0:
+                dyn_d, dyn_i = nearest_to_waypoints(pred_waypoints[..., 0:2], pos, k_dyn)
+                dyn_i = dyn_i.masked_fill_(dyn_d > _FAR_AWAY, -1)
+            else:  # no polylines at all
+                dyn_i = pos.new_zeros(num_center, num_query, 0, dtype=torch.long)
+            dynamic = F.pad(dyn_i, (0, num_waypoint_polylines - k_dyn), value=-1)
 
             collected = torch.cat([base_map_idxs, dynamic], dim=-1).sort(dim=-1).values
             repeated = torch.zeros_like(collected, dtype=torch.bool)

@@ -203,5 +203,7 @@ class TransformerDecoderLayer(nn.Module):
             )[0]
 
         tgt = self.norm2(tgt + self.dropout2(attended))
-        ffn = self.linear2(self.dropout(self.activation(self.linear1(tgt))))
+        hidden = self.linear1(tgt)
+        hidden = F.relu(hidden, inplace=True) if self.activation is F.relu else self.activation(hidden)
+        ffn = self.linear2(self.dropout(hidden))
         return self.norm3(tgt + self.dropout3(ffn))

@@ -75,7 +75,9 @@ class TransformerEncoderLayer(nn.Module):
                               need_weights=False)[0]
 
     def _feed_forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.linear2(self.dropout(self.activation(self.linear1(x))))
+        hidden = self.linear1(x)  # fresh tensor: the ReLU may overwrite it (Linear does not keep its output)
+        hidden = F.relu(hidden, inplace=True) if self.activation is F.relu else self.activation(hidden)
+        return self.linear2(self.dropout(hidden))
 
     def forward(self, src: torch.Tensor, src_mask: Optional[torch.Tensor] = None,
                 src_key_padding_mask: Optional[torch.Tensor] = None, pos: Optional[torch.Tensor] = None,

@@ -5,10 +5,11 @@ from typing import Optional
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
-from .mlp import apply_to_valid, build_mlps
+from .mlp import build_mlps
 
-__all__ = ["PointNetPolylineEncoder"]
+__all__ = ["PointNetPolylineEncoder", "run_mlp"]
 
 
 class PointNetPolylineEncoder(nn.Module):
@@ -52,19 +53,57 @@ class PointNetPolylineEncoder(nn.Module):
         Returns:
             ``(B, P, out_channels or hidden_dim)``; rows of polylines without a valid point are 0 when
             ``out_channels`` is set.
+
+        The points are processed in the compact layout of the valid points only (``(M, C)``, row-major
+        over (row, polyline, point)): upstream pools over a zero-filled dense layout, which gives the
+        same maximum because every pooled feature comes out of a ReLU (>= 0). The first post-pooling
+        Linear acts on ``[point | pooled]``; it is applied as ``W_point @ point + (W_pool @ pooled)`` with
+        the pooled half computed once per polyline instead of once per point (same product, a
+        different float summation order).
         """
         if polylines_mask.shape != polylines.shape[:3] or polylines_mask.dtype != torch.bool:
             raise ValueError(
                 f"PointNetPolylineEncoder: polylines_mask must be a bool tensor of shape "
                 f"{tuple(polylines.shape[:3])}, got {polylines_mask.dtype} {tuple(polylines_mask.shape)}"
             )
-        num_points = polylines.shape[2]
-        point_feat = apply_to_valid(self.pre_mlps, polylines, polylines_mask)  # (B, P, N, H)
-        pooled = point_feat.max(dim=2).values  # (B, P, H)
-        point_feat = torch.cat([point_feat, pooled[:, :, None, :].expand(-1, -1, num_points, -1)], dim=-1)
-        point_feat = apply_to_valid(self.mlps, point_feat, polylines_mask)  # (B, P, N, H)
-        poly_feat = point_feat.max(dim=2).values  # (B, P, H)
+        batch, num_poly, num_points, channels = polylines.shape
+        rows = polylines_mask.reshape(-1).nonzero().squeeze(1)  # (M,) flat point rows
+        counts = polylines_mask.sum(dim=-1).reshape(-1)  # (B*P,) valid points per polyline
+        point_of = rows // num_points  # (M,) polyline of each valid point
+        point_feat = run_mlp(self.pre_mlps, polylines.reshape(-1, channels).index_select(0, rows))  # (M, H)
+        pooled = _polyline_max(point_feat, counts)  # (B*P, H)
+        point_feat = run_mlp(self.mlps, point_feat, pooled=pooled, pooled_index=point_of)  # (M, H)
+        poly_feat = _polyline_max(point_feat, counts)  # (B*P, H)
         if self.out_mlps is not None:
-            poly_valid = polylines_mask.any(dim=-1)
-            poly_feat = apply_to_valid(self.out_mlps, poly_feat, poly_valid)
-        return poly_feat
+            poly_rows = (counts > 0).nonzero().squeeze(1)
+            encoded = run_mlp(self.out_mlps, poly_feat.index_select(0, poly_rows))
+            poly_feat = poly_feat.new_zeros(batch * num_poly, encoded.shape[-1]).index_copy(0, poly_rows, encoded)
+        return poly_feat.view(batch, num_poly, -1)
+
+
+def _polyline_max(point_feat: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
+    """``(M, H)`` non-negative features of points grouped by polyline (``counts (G,)``, rows in order) -> ``(G, H)``
+    maxima, 0 for a polyline without points (as a max over a zero-filled dense layout)."""
+    if point_feat.shape[0] == 0:
+        return point_feat.new_zeros(counts.shape[0], point_feat.shape[1])
+    return torch.segment_reduce(point_feat, "max", lengths=counts, unsafe=True, initial=0.0)
+
+
+def run_mlp(mlp: nn.Sequential, x: torch.Tensor, pooled: Optional[torch.Tensor] = None,
+            pooled_index: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """Apply a :func:`build_mlps` stack to rows ``x (M, C)`` with in-place ReLUs (no extra temporaries).
+
+    With ``pooled (G, C')`` and ``pooled_index (M,)``, the first layer, a ``Linear(C + C', ...)``, sees the
+    rows ``[x | pooled[pooled_index]]`` without that concatenation being built.
+    """
+    for i, layer in enumerate(mlp):
+        if i == 0 and pooled is not None:
+            if not isinstance(layer, nn.Linear) or layer.in_features != x.shape[1] + pooled.shape[1]:
+                raise ValueError("run_mlp: with pooled features the first layer must be a Linear over [x | pooled]")
+            w_point, w_pool = layer.weight.split([x.shape[1], pooled.shape[1]], dim=1)
+            x = F.linear(x, w_point, layer.bias).add_(F.linear(pooled, w_pool).index_select(0, pooled_index))
+        elif isinstance(layer, nn.ReLU):
+            x = F.relu(x, inplace=True)
+        else:
+            x = layer(x)
+    return x

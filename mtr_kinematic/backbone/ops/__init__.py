@@ -1,4 +1,5 @@
-"""Pure-PyTorch replacements for MTR's two compiled CUDA ops (kNN and local attention)."""
+"""Pure-PyTorch replacements for MTR's two compiled CUDA ops (kNN and local attention), and the decoder's
+waypoint-to-polyline distances."""
 from .knn import batch_offsets_from_counts, knn_batch_mlogk, knn_dense, knn_stacked
 from .local_attention import (
     DENSE_RATIO,
@@ -9,6 +10,7 @@ from .local_attention import (
     local_attention_values,
     local_attention_weights,
 )
+from .point_distance import min_waypoint_distance, nearest_to_waypoints
 
 __all__ = [
     "DENSE_RATIO",
@@ -22,4 +24,6 @@ __all__ = [
     "knn_stacked",
     "local_attention_values",
     "local_attention_weights",
+    "min_waypoint_distance",
+    "nearest_to_waypoints",
 ]

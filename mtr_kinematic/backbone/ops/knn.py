@@ -7,8 +7,15 @@ when the sample has fewer than ``k`` tokens. The CUDA op returns neighbours in h
 come sorted by increasing distance. Neighbours at exactly equal distance may be picked differently
 (the attention that consumes them is invariant to order, not to ties at the k-th place).
 
-Memory: distances are computed on padded per-sample blocks, a few samples at a time, so that one
-block holds at most about ``_BLOCK_ELEMS`` floats.
+Memory and speed: distances are computed on padded per-sample blocks, a few samples (or a few
+query rows of one sample) at a time, so that one block holds at most about ``_BLOCK_ELEMS`` floats
+(a few MiB: the block stays in cache and the temporaries are reused in place instead of being freshly
+allocated, which on Linux means page faults). The arithmetic is the same in every block layout:
+``dx*dx + dy*dy + dz*dz`` in the input dtype, so the result does not depend on the blocking.
+
+Ties: two candidates at exactly the same squared distance are ordered by ``torch.topk``, which does
+not promise an order between equal values (neither does the CUDA op's heap); when such a tie sits at
+the k-th place, which of the two is returned is unspecified.
 """
 from __future__ import annotations
 
@@ -16,7 +23,7 @@ import torch
 
 __all__ = ["knn_dense", "knn_stacked", "knn_batch_mlogk", "batch_offsets_from_counts"]
 
-_BLOCK_ELEMS = 1 << 24
+_BLOCK_ELEMS = 1 << 20
 
 
 def batch_offsets_from_counts(counts: torch.Tensor) -> torch.Tensor:
@@ -26,10 +33,12 @@ def batch_offsets_from_counts(counts: torch.Tensor) -> torch.Tensor:
 
 def _squared_distances(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``(S, Na, 3)``, ``(S, Nb, 3)`` -> ``(S, Na, Nb)`` summed as dx*dx + dy*dy + dz*dz (float32 order of the kernel)."""
-    out = None
-    for c in range(a.shape[-1]):
-        diff = a[:, :, None, c] - b[:, None, :, c]
-        out = diff * diff if out is None else out + diff * diff
+    out = a[:, :, None, 0] - b[:, None, :, 0]
+    out.mul_(out)
+    diff = torch.empty_like(out)
+    for c in range(1, a.shape[-1]):
+        torch.sub(a[:, :, None, c], b[:, None, :, c], out=diff)
+        out.add_(diff.mul_(diff))  # the same two roundings as ``out + diff * diff``
     return out
 
 
@@ -52,16 +61,21 @@ def _knn_padded(query: torch.Tensor, base: torch.Tensor, base_mask: torch.Tensor
     kk = min(k, nb)
     if kk == 0 or nq == 0:
         return out
-    per_block = max(1, _BLOCK_ELEMS // max(1, nq * nb))
+    per_block = max(1, _BLOCK_ELEMS // max(1, nq * nb))  # whole samples per block
+    rows = nq if per_block > 1 else max(1, _BLOCK_ELEMS // max(1, nb))  # query rows per block
+    blocked = ~base_mask[:, None, :]
     for s0 in range(0, num_samples, per_block):
         s1 = min(num_samples, s0 + per_block)
-        dist = _squared_distances(query[s0:s1], base[s0:s1])
-        dist = dist.masked_fill(~base_mask[s0:s1, None, :], float("inf"))
-        vals, cols = dist.topk(kk, dim=-1, largest=False, sorted=True)
-        out[s0:s1, :, :kk] = torch.where(torch.isinf(vals), torch.full_like(cols, -1), cols)
+        for r0 in range(0, nq, rows):
+            r1 = min(nq, r0 + rows)
+            dist = _squared_distances(query[s0:s1, r0:r1], base[s0:s1])
+            dist.masked_fill_(blocked[s0:s1], float("inf"))
+            vals, cols = dist.topk(kk, dim=-1, largest=False, sorted=True)
+            out[s0:s1, r0:r1, :kk] = cols.masked_fill_(torch.isinf(vals), -1)
     return out
 
 
+@torch.compiler.disable  # data-dependent shapes and Python loops: always eager (a graph break)
 def knn_dense(pos: torch.Tensor, mask: torch.Tensor, k: int) -> torch.Tensor:
     """kNN among the valid tokens of each sample of a padded batch.
 
@@ -101,6 +115,7 @@ def _rank_within_group(group: torch.Tensor, num_groups: int) -> tuple[torch.Tens
     return rank, counts
 
 
+@torch.compiler.disable  # data-dependent shapes and Python loops: always eager (a graph break)
 def knn_stacked(query_xyz: torch.Tensor, query_batch: torch.Tensor, base_xyz: torch.Tensor,
                 base_offsets: torch.Tensor, k: int) -> torch.Tensor:
     """kNN for stacked points (the layout of MTR's op).

@@ -11,8 +11,10 @@ the query's sample* ``b = index_pair_batch[i]``, i.e. stacked key ``offset[b] + 
 
 Two kernels with identical results (up to float summation order):
 
-* ``'gather'`` gathers the ``L`` listed keys of every query (memory ``Q * L * H * D``). Best when ``L`` is
-  small relative to the keys per sample (the encoder: k = 16 of ~900 tokens).
+* ``'gather'`` gathers the ``L`` listed keys of every query, a block of query rows at a time (a block is a
+  few MiB and stays in cache; the backward pass re-gathers per block instead of keeping a ``Q * L * H * D``
+  copy of the keys). Best when ``L`` is small relative to the keys per sample (the encoder: k = 16 of
+  ~900 tokens).
 * ``'dense'`` multiplies the queries of a sample with *all* keys of that sample as matrix products
   (``B * Qmax * Kmax * H``) and picks/scatters the listed entries. Best when ``L`` is a large share of
   the sample (the map decoder: 384 of 768 polylines).
@@ -101,27 +103,68 @@ def _pad_rows(x: torch.Tensor, batch: torch.Tensor, rank: torch.Tensor, num_samp
     return out.index_put((batch, rank), x)
 
 
-def _gather_rows(x: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-    """``x (K, H, C)``, ``rows (Q, L)`` -> head-major ``(H * Q, L, C)`` (one index_select, no big permute)."""
-    h, c = x.shape[1], x.shape[2]
-    picked = x.transpose(0, 1).contiguous().index_select(1, rows.reshape(-1))  # (H, Q*L, C)
-    return picked.view(h * rows.shape[0], rows.shape[1], c)
+#: Query rows per block of the gather kernel (a block's gathered keys, ``rows * L * H * D`` floats, stay in cache).
+_GATHER_BLOCK_ELEMS = 1 << 19
+
+
+def _row_blocks(num_rows: int, per_row: int):
+    step = max(1, _GATHER_BLOCK_ELEMS // max(1, per_row))
+    return [(r0, min(num_rows, r0 + step)) for r0 in range(0, num_rows, step)]
+
+
+def _gather_block(x: torch.Tensor, rows: torch.Tensor, r0: int, r1: int) -> torch.Tensor:
+    """Rows ``x[rows[r0:r1]]`` of ``x (K, H, C)`` as a fresh ``(r1 - r0, L, H, C)`` tensor."""
+    return x.index_select(0, rows[r0:r1].reshape(-1)).view(r1 - r0, rows.shape[1], *x.shape[1:])
+
+
+class _BlockedGather(torch.autograd.Function):
+    """The two local products over the keys/values ``x (K, H, C)`` listed in ``rows (Q, L)``, a block of query
+    rows at a time; the backward pass re-gathers per block instead of keeping an ``(Q, L, H, C)`` copy alive.
+
+    * ``weights``: ``a = q (Q, H, C)``, ``out[i, l, h] = <q[i, h], x[rows[i, l], h]>`` -> ``(Q, L, H)``;
+    * ``values``: ``a = w (Q, L, H)``, ``out[i, h] = sum_l w[i, l, h] * x[rows[i, l], h]`` -> ``(Q, H, C)``.
+    """
+
+    @staticmethod
+    def forward(ctx, a: torch.Tensor, x: torch.Tensor, rows: torch.Tensor, weights: bool) -> torch.Tensor:
+        nq, length = rows.shape
+        out = x.new_empty((nq, length, x.shape[1]) if weights else (nq, x.shape[1], x.shape[2]))
+        for r0, r1 in _row_blocks(nq, length * x.shape[1] * x.shape[2]):
+            picked = _gather_block(x, rows, r0, r1)
+            factor = a[r0:r1, None] if weights else a[r0:r1, :, :, None]
+            torch.sum(picked.mul_(factor), dim=-1 if weights else 1, out=out[r0:r1])
+        ctx.weights = weights
+        ctx.save_for_backward(a, x, rows)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        a, x, rows = ctx.saved_tensors
+        weights = ctx.weights
+        nq, length = rows.shape
+        grad_a = torch.empty_like(a) if ctx.needs_input_grad[0] else None
+        grad_x = torch.zeros_like(x) if ctx.needs_input_grad[1] else None
+        grad = grad.contiguous()
+        for r0, r1 in _row_blocks(nq, length * x.shape[1] * x.shape[2]):
+            g = grad[r0:r1, :, :, None] if weights else grad[r0:r1, None]  # (n, L, H, 1) / (n, 1, H, C)
+            if grad_a is not None:  # weights: sum over l; values: sum over channels
+                torch.sum(_gather_block(x, rows, r0, r1).mul_(g), dim=1 if weights else -1, out=grad_a[r0:r1])
+            if grad_x is not None:
+                other = a[r0:r1, None] if weights else a[r0:r1, :, :, None]
+                grad_x.index_add_(0, rows[r0:r1].reshape(-1), (g * other).view(-1, *x.shape[1:]))
+        return grad_a, grad_x, None, None
 
 
 def _gather_weights(q: torch.Tensor, k: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-    """(Q, H, D) x gathered keys -> (Q, L, H) as a batched matrix-vector product over (H, Q)."""
-    nq, h, d = q.shape
-    keys = _gather_rows(k, rows)  # (H*Q, L, D)
-    q_hm = q.transpose(0, 1).reshape(h * nq, d, 1)
-    return torch.bmm(keys, q_hm).view(h, nq, rows.shape[1]).permute(1, 2, 0)
+    """(Q, H, D) queries, (K, H, D) keys, (Q, L) stacked key rows -> (Q, L, H)."""
+    dtype = torch.promote_types(q.dtype, k.dtype)  # mixed under autocast
+    return _BlockedGather.apply(q.to(dtype).contiguous(), k.to(dtype).contiguous(), rows, True)
 
 
 def _gather_values(w: torch.Tensor, v: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-    """(Q, L, H) weights x gathered values -> (Q, H, Dv)."""
-    nq, length, h = w.shape
-    vals = _gather_rows(v, rows)  # (H*Q, L, Dv)
-    w_hm = w.permute(2, 0, 1).reshape(h * nq, 1, length)
-    return torch.bmm(w_hm, vals).view(h, nq, -1).transpose(0, 1)
+    """(Q, L, H) weights x (K, H, Dv) values at (Q, L) stacked rows -> (Q, H, Dv)."""
+    dtype = torch.promote_types(w.dtype, v.dtype)  # mixed under autocast
+    return _BlockedGather.apply(w.to(dtype).contiguous(), v.to(dtype).contiguous(), rows, False)
 
 
 def choose_kernel(kernel: LocalAttentionKernel, list_len: int, key_batch_cnt: torch.Tensor) -> str:
@@ -134,6 +177,7 @@ def choose_kernel(kernel: LocalAttentionKernel, list_len: int, key_batch_cnt: to
     return "dense" if kmax <= DENSE_RATIO * max(1, list_len) else "gather"
 
 
+@torch.compiler.disable  # data-dependent shapes and Python loops: always eager (a graph break)
 def local_attention_weights(q: torch.Tensor, k: torch.Tensor, index_pair: torch.Tensor,
                             index_pair_batch: torch.Tensor, key_batch_cnt: torch.Tensor,
                             kernel: LocalAttentionKernel = "auto") -> torch.Tensor:
@@ -169,6 +213,7 @@ def local_attention_weights(q: torch.Tensor, k: torch.Tensor, index_pair: torch.
     return logits.masked_fill(~layout.valid[:, :, None], 0.0)
 
 
+@torch.compiler.disable  # data-dependent shapes and Python loops: always eager (a graph break)
 def local_attention_values(weights: torch.Tensor, v: torch.Tensor, index_pair: torch.Tensor,
                            index_pair_batch: torch.Tensor, key_batch_cnt: torch.Tensor,
                            kernel: LocalAttentionKernel = "auto") -> torch.Tensor:
