@@ -319,16 +319,16 @@ def _add_road(mb: _s._MapBuilder, road: _CRoad, rng: np.random.Generator, sidewa
 
 
 def _grid(rng: np.random.Generator) -> Tuple[int, int]:
-    options = [(2, 1), (3, 1), (2, 2), (3, 2), (1, 1)]
-    return options[int(rng.choice(len(options), p=[0.25, 0.15, 0.35, 0.2, 0.05]))]
+    options = [(2, 1), (3, 1), (2, 2), (3, 2)]
+    return options[int(rng.choice(len(options), p=[0.3, 0.15, 0.4, 0.15]))]
 
 
 def build_city(rng: np.random.Generator) -> City:
     """A random road network with its map features (local frame, metres)."""
     mb = _s._MapBuilder(rng)
     nx, ny = _grid(rng)
-    xs = np.concatenate([[0.0], np.cumsum(rng.uniform(60.0, 105.0, size=nx - 1))])
-    ys = np.concatenate([[0.0], np.cumsum(rng.uniform(55.0, 95.0, size=ny - 1))])
+    xs = np.concatenate([[0.0], np.cumsum(rng.uniform(80.0, 135.0, size=nx - 1))])
+    ys = np.concatenate([[0.0], np.cumsum(rng.uniform(70.0, 115.0, size=ny - 1))])
     nodes = np.array([[x, y] for y in ys for x in xs]) + rng.uniform(-3.0, 3.0, size=(nx * ny, 2))
     nodes -= nodes.mean(axis=0)
     node_id = {(i, j): j * nx + i for j in range(ny) for i in range(nx)}
@@ -402,7 +402,7 @@ def build_city(rng: np.random.Generator) -> City:
         node_arms[a].append((len(roads) - 1, True, ang))
         node_arms[b].append((len(roads) - 1, False, ang + math.pi))
     for nid, u, street, canon in keep_stub:
-        length = float(rng.uniform(30.0, 60.0))
+        length = float(rng.uniform(45.0, 85.0))
         ref = straight(nodes[nid] + u * mouth[nid], nodes[nid] + u * (mouth[nid] + length))
         n_f, n_b = (street.n_pos, street.n_neg) if canon else (street.n_neg, street.n_pos)
         road = _CRoad(ref, street, n_f, n_b, nid, -1)
@@ -429,6 +429,7 @@ def build_city(rng: np.random.Generator) -> City:
     signal_timing: List[Tuple[float, float, float]] = []
     signal_node_of_lane: List[int] = []
     connectors: Dict[int, np.ndarray] = {}
+    coordinated = rng.random() < 0.6
     for nid, arm_list in enumerate(node_arms):
         control = str(rng.choice(["signal", "stop", "none"], p=[0.6, 0.25, 0.15]))
         if len(arm_list) == 3 and control == "none":
@@ -436,7 +437,10 @@ def build_city(rng: np.random.Generator) -> City:
         sig_node = len(signal_timing)
         if control == "signal":
             # Rows (group 0, where the major street runs) get the longer green.
-            signal_timing.append((float(rng.uniform(18, 35)), float(rng.uniform(8, 16)), float(rng.uniform(0, 60))))
+            timing = (float(rng.uniform(25, 45)), float(rng.uniform(10, 20)), float(rng.uniform(0, 80)))
+            if coordinated and signal_timing:  # a green wave: every light runs the first one's plan
+                timing = signal_timing[0]
+            signal_timing.append(timing)
         widest = max((roads[r].n_fwd + roads[r].n_bwd) for r, _, _ in arm_list)
         all_way = rng.random() < 0.4 or all((roads[r].n_fwd + roads[r].n_bwd) == widest for r, _, _ in arm_list)
         for r_a, starts_a, ang_a in arm_list:
@@ -631,7 +635,7 @@ def _extend_back(pts: np.ndarray, extra: float) -> np.ndarray:
 
 
 def _route(city: City, rng: np.random.Generator, start: int, need: float, lane_change_prob: float,
-           kind: int, straight_weight: float = 5.0) -> Tuple[List[np.ndarray], List[Tuple[float, int, int]], str, bool]:
+           kind: int, straight_weight: float = 8.0) -> Tuple[List[np.ndarray], List[Tuple[float, int, int]], str, bool]:
     """Random walk over the lane graph from road lane ``start`` until ``need`` metres are mapped.
 
     Returns the path parts, the stop lines (arc length from the route start), a label and whether the
@@ -766,8 +770,8 @@ def _simulate(plans: List[_CPlan], signals: Optional[np.ndarray], rng: np.random
     var = realism.speed_variability
     is_cyc = np.array([p.kind == CYCLIST for p in plans])
     length = np.array([p.dims[0] for p in plans])
-    a_max = np.where(is_cyc, 1.0, 1.8) * np.exp(rng.normal(0.0, 0.2 * min(var, 2.0), size=n))
-    b_comf = np.where(is_cyc, 1.5, 2.2) * np.exp(rng.normal(0.0, 0.15 * min(var, 2.0), size=n))
+    a_max = np.where(is_cyc, 1.0, 2.6) * np.exp(rng.normal(0.0, 0.2 * min(var, 2.0), size=n))
+    b_comf = np.where(is_cyc, 1.5, 2.8) * np.exp(rng.normal(0.0, 0.15 * min(var, 2.0), size=n))
     headway = 1.4 * np.exp(rng.normal(0.0, 0.2 * min(var, 2.0), size=n))
     jam = 2.0
     base = np.array([p.base_speed for p in plans])
@@ -862,7 +866,7 @@ def _simulate(plans: List[_CPlan], signals: Optional[np.ndarray], rng: np.random
     r2 = rows[:, None]
     px = paths[r2, i0, 0] + frac * (paths[r2, i0 + 1, 0] - paths[r2, i0, 0])
     py = paths[r2, i0, 1] + frac * (paths[r2, i0 + 1, 1] - paths[r2, i0, 1])
-    ph = hdg[r2, i0]
+    ph = hdg[r2, i0] + frac * _wrap(hdg[r2, i0 + 1] - hdg[r2, i0])
     arg = s_out[:, :, None] * wave_k[:, None, :] + wave_phase[:, None, :]
     off = wave_amp[:, None] * np.sin(arg).sum(axis=2)
     slope = wave_amp[:, None] * (wave_k[:, None, :] * np.cos(arg)).sum(axis=2)
@@ -1021,7 +1025,7 @@ def _occlusion(rng: np.random.Generator, valid: np.ndarray, protected: np.ndarra
             for _ in range(int(rng.integers(1, 4))):
                 t0 = int(rng.integers(1, NUM_STEPS - 1))
                 valid[i, t0: t0 + int(rng.geometric(0.2))] = False
-        if not valid[i].any():  # keep at least one observed step of a track that was there
+        if not valid[i].any() and before.any():  # keep at least one observed step of a track that was there
             valid[i, int(np.flatnonzero(before)[0])] = True
 
 
@@ -1042,11 +1046,12 @@ def generate_city_scenario(seed: int, index: int, split: str, rng: np.random.Gen
     plans += _plan_moving(city, rng, n_cyc, CYCLIST, realism, starts)
     true, s_out = _simulate(plans, signals, rng, realism)
     map_valid = [(s_out[i] >= p.s_map[0]) & (s_out[i] <= p.s_map[1]) for i, p in enumerate(plans)]
-    seen = [i for i in range(len(plans)) if map_valid[i].any() or i == 0]  # never on the map: not a track
+    seen = [i for i in range(len(plans)) if map_valid[i].any()]  # never on the map: not a track
     agents = [_s._Agent(plans[i].kind, plans[i].dims, true[i], moving=True, route_info=plans[i].info) for i in seen]
     map_valid = [map_valid[i] for i in seen]
     agents += _parked(city, rng, n_static)
-    n_ped = max(0, n_total - len(agents))  # pedestrians fill what the network could not hold
+    # Pedestrians: the rest of the budget, at most half of it unless the scene would fall below MIN_TRACKS.
+    n_ped = max(0, min(n_total - len(agents), n_total // 2), MIN_TRACKS - len(agents))
     agents += _pedestrians(city, rng, n_ped, realism)
     map_valid += [np.ones(NUM_STEPS, dtype=bool)] * (len(agents) - len(map_valid))
     # "Moving" labels from the true motion (vehicles stopped for the whole scene count as static).
@@ -1059,7 +1064,11 @@ def generate_city_scenario(seed: int, index: int, split: str, rng: np.random.Gen
     valid = np.stack(map_valid)
     # SDC: the first vehicle on the map for all 91 steps (the SDC plan, built for it, almost always).
     full = [i for i in range(len(seen)) if agents[i].kind == VEHICLE and valid[i].all()]
-    sdc_agent = full[0] if full else int(np.argmax(valid[: max(1, len(seen))].sum(axis=1)))
+    if full:
+        sdc_agent = full[0]
+    else:  # no vehicle drives on the map all scene long (rare): the longest-observed vehicle
+        vehicles = [i for i in range(n) if agents[i].kind == VEHICLE] or list(range(n))
+        sdc_agent = max(vehicles, key=lambda i: int(valid[i].sum()))
     valid[sdc_agent] = True
     protected = np.zeros(n, dtype=bool)
     protected[sdc_agent] = True
