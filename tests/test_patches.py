@@ -331,3 +331,28 @@ def test_upstream_train_py_and_dist_test_sh_with_f3_head_on_cpu(patched, tmp_pat
     assert reverse_series(patched, only=["0005"]).code == EXIT_OK
     crashed = dist_test("without_0005")
     assert crashed.returncode != 0 and "object of type 'NoneType' has no len()" in crashed.stdout + crashed.stderr
+
+
+_PREPROCESS_PROBE = r"""
+import json, os, sys
+sys.path.insert(0, os.path.join(sys.argv[1], "mtr", "datasets", "waymo"))
+import data_preprocess
+os.makedirs(sys.argv[3], exist_ok=True)
+try:
+    infos = data_preprocess.process_waymo_data_with_scenario_proto(sys.argv[2], output_path=sys.argv[3])
+    print(json.dumps({"ok": True, "scenes": len(infos), "files": len(os.listdir(sys.argv[3]))}))
+except TypeError as err:
+    print(json.dumps({"ok": False, "error": str(err)}))
+"""
+
+
+def test_patched_preprocessing_runs_with_protobuf_4(patched, mtr_root, tmp_path):
+    pytest.importorskip("waymo_open_dataset", reason="the [waymo] extra (TensorFlow 2.13, protobuf 4) is needed")
+    from mtr_kinematic.data.synthetic import write_synthetic_shards
+
+    shard = write_synthetic_shards(tmp_path / "raw", num_scenarios=2, num_shards=1, seed=3, split="validation")[0]
+    got = _run_python(_PREPROCESS_PROBE, patched, str(patched), str(shard), str(tmp_path / "out_patched"))
+    assert got == {"ok": True, "scenes": 2, "files": 2}
+    stock_copy = _copy(mtr_root, tmp_path / "stock", with_git=False)  # never run code inside MTR_ROOT itself
+    stock = _run_python(_PREPROCESS_PROBE, patched, str(stock_copy), str(shard), str(tmp_path / "out_stock"))
+    assert not stock["ok"] and "bytearray" in stock["error"]  # what patch 0007 fixes
