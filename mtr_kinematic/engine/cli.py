@@ -489,10 +489,11 @@ def _test(args: argparse.Namespace) -> int:
 
             with open(result.result_path, "rb") as f:
                 pred_dicts = pickle.load(f)
+            # the split's whole info file: scenes left out by SAMPLE_INTERVAL or INFO_FILTER_DICT count as missing
             count = None if meta.get("num_model_parameters") else sum(p.numel() for p in model.parameters())
             try:
                 out = write_submission(pred_dicts, meta, eval_dir / "submission.tar.gz",
-                                       infos=getattr(test_set, "infos", None), num_model_parameters=count)
+                                       infos=getattr(test_set, "info_path", None), num_model_parameters=count)
             except ValueError as err:
                 raise UserError(f"submission not written: {err}") from err
             logger.info("submission written to %s", out)
