@@ -376,3 +376,117 @@ def test_local_products_sample_without_keys(kernel):
     assert (out[qb == 1] == 0).all()
     empty = local_attention_values(w[:, :, :], v[:0], torch.full_like(ip, -1), qb, torch.zeros_like(kc), kernel=kernel)
     assert empty.shape == (ip.shape[0], v.shape[1], v.shape[2]) and (empty == 0).all()
+
+
+# ----------------------------------------------------------------------------- blocked kernels (speed paths)
+@pytest.mark.parametrize("block", [1, 40, 1 << 19])  # one query row per block, a few rows, everything at once
+def test_blocked_gather_kernel_forward_and_gradcheck(monkeypatch, block):
+    """The gather kernel works on blocks of query rows and re-gathers in backward: every block size gives
+    the loop reference, and the hand-written backward passes gradcheck, with repeated keys, -1 entries, a
+    sample with fewer keys than the list length and a sample without keys."""
+    import mtr_kinematic.backbone.ops.local_attention as la
+
+    monkeypatch.setattr(la, "_GATHER_BLOCK_ELEMS", block)
+    q, k, v, ip, qb, kc = make_local_problem([6, 2, 0, 9], [3, 2, 2, 4], list_len=5, duplicates=False)
+    ip[qb == 2] = -1  # the sample without keys lists nothing
+    ip[0, :3] = ip[0, 3]  # a key listed several times counts several times
+    w = local_attention_weights(q, k, ip, qb, kc, kernel="gather")
+    torch.testing.assert_close(w, ref_local_weights(q, k, ip, qb, kc))
+    probs = torch.rand(w.shape, dtype=w.dtype)
+    torch.testing.assert_close(local_attention_values(probs, v, ip, qb, kc, kernel="gather"),
+                               ref_local_values(probs, v, ip, qb, kc))
+    qg, kg, vg, pg = (t.clone().requires_grad_() for t in (q, k, v, probs))
+    assert torch.autograd.gradcheck(lambda a, b: local_attention_weights(a, b, ip, qb, kc, kernel="gather"), (qg, kg))
+    assert torch.autograd.gradcheck(lambda a, b: local_attention_values(a, b, ip, qb, kc, kernel="gather"), (pg, vg))
+
+
+def test_blocked_gather_kernel_mixed_dtypes_follow_promotion():
+    # under autocast the queries may be bfloat16 while the keys are float32: computed in the promoted dtype
+    q, k, v, ip, qb, kc = make_local_problem([5, 4], [3, 3], list_len=3, dtype=torch.float32)
+    w = local_attention_weights(q.bfloat16(), k, ip, qb, kc, kernel="gather")
+    assert w.dtype == torch.float32
+    torch.testing.assert_close(w, ref_local_weights(q.bfloat16().float(), k, ip, qb, kc))
+
+
+@pytest.mark.parametrize("block", [1, 30, 1 << 20])  # query rows of one sample per block, or several samples
+def test_knn_blocking_does_not_change_the_result(monkeypatch, block):
+    import mtr_kinematic.backbone.ops.knn as knn_module
+
+    counts = [7, 1, 3, 12, 0]
+    n, k = 12, 5
+    pts, g = random_stacked_layout(counts, seed=3)
+    pos = torch.rand(len(counts), n, 3, generator=g) * 100
+    mask = torch.zeros(len(counts), n, dtype=torch.bool)
+    for b, c in enumerate(counts):
+        slots = torch.randperm(n, generator=g)[:c].sort().values
+        pos[b, slots] = pts[b]
+        mask[b, slots] = True
+    monkeypatch.setattr(knn_module, "_BLOCK_ELEMS", block)
+    idx = knn_dense(pos, mask, k)
+    for b, c in enumerate(counts):
+        assert idx[b][mask[b]].tolist() == brute_knn(pts[b], k)
+        assert (idx[b][~mask[b]] == -1).all()
+
+
+def test_knn_exact_ties_return_one_of_the_tied_tokens():
+    # tokens 1 and 2 are at exactly the same distance from token 0; k=2 must return 0 and one of them
+    pos = torch.tensor([[[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, 2.0, 0.0], [9.0, 9.0, 0.0]]])
+    got = knn_dense(pos, torch.ones(1, 4, dtype=torch.bool), 2)[0, 0].tolist()
+    assert got[0] == 0 and got[1] in (1, 2)
+
+
+# ----------------------------------------------------------------------------- waypoint distances (map collection)
+def _broadcast_min_distance(waypoints, points):
+    """Upstream's formulation: one broadcast difference, ``vector_norm`` over xy, min over the waypoints."""
+    return torch.linalg.vector_norm(waypoints[:, :, None, :, :] - points[:, None, :, None, :], dim=-1).min(dim=-1).values
+
+
+@pytest.mark.parametrize("shape", [(3, 5, 7, 40), (2, 3, 1, 50), (1, 70, 80, 20)])
+def test_min_waypoint_distance_is_bit_identical_to_the_broadcast(monkeypatch, shape):
+    import mtr_kinematic.backbone.ops.point_distance as pd
+    from mtr_kinematic.backbone.ops import min_waypoint_distance
+
+    n, q, t, p = shape
+    g = torch.Generator().manual_seed(sum(shape))
+    waypoints = torch.randn(n, q, t, 2, generator=g) * 60
+    points = torch.randn(n, p, 2, generator=g) * 60
+    ref = _broadcast_min_distance(waypoints, points)
+    for block in (64, 1 << 18):  # several query blocks per sample / several samples per block
+        monkeypatch.setattr(pd, "_BLOCK_ELEMS", block)
+        assert torch.equal(min_waypoint_distance(waypoints, points), ref)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_nearest_to_waypoints_selects_exactly_the_broadcast_set(monkeypatch, dtype):
+    """The fast ranking plus the exact re-check of unsure rows returns the exact top-k set, including rows
+    whose k-th and (k+1)-th distances tie exactly (duplicated points) and the k == P case."""
+    import mtr_kinematic.backbone.ops.point_distance as pd
+    from mtr_kinematic.backbone.ops import nearest_to_waypoints
+
+    g = torch.Generator().manual_seed(4)
+    n, q, t, p, k = 3, 6, 9, 60, 9  # odd k: the k-th and (k+1)-th of sample 0 are a duplicated pair
+    waypoints = (torch.randn(n, q, t, 2, generator=g) * 50).to(dtype)
+    points = (torch.randn(n, p, 2, generator=g) * 50).to(dtype)
+    points[0, 1::2] = points[0, 0::2]  # sample 0: every point twice -> exact ties at the boundary
+    ref = _broadcast_min_distance(waypoints, points)
+    calls = []
+    real_exact = pd.min_waypoint_distance
+    monkeypatch.setattr(pd, "min_waypoint_distance", lambda w, pts: calls.append(w.shape[1]) or real_exact(w, pts))
+    monkeypatch.setattr(pd, "_BLOCK_ELEMS", 100)  # several blocks in the fast pass too
+    vals, idx = nearest_to_waypoints(waypoints, points, k)
+    assert calls, "the tied rows of sample 0 must have been re-checked exactly"
+    kth = ref.sort(dim=-1).values[..., k - 1:k]
+    for s in range(n):
+        for j in range(q):
+            chosen = set(idx[s, j].tolist())
+            assert len(chosen) == k
+            strictly_inside = set((ref[s, j] < kth[s, j]).nonzero().flatten().tolist())
+            at_boundary = set((ref[s, j] == kth[s, j]).nonzero().flatten().tolist())
+            assert strictly_inside <= chosen <= strictly_inside | at_boundary
+            if s > 0:  # no ties there: exactly topk's set
+                assert chosen == set(ref[s, j].topk(k, largest=False).indices.tolist())
+    torch.testing.assert_close(vals, ref.gather(-1, idx), rtol=1e-5, atol=0)
+    all_vals, all_idx = nearest_to_waypoints(waypoints, points, p)
+    assert (all_idx.sort(dim=-1).values == torch.arange(p)).all()
+    with pytest.raises(ValueError, match="k must be in"):
+        nearest_to_waypoints(waypoints, points, p + 1)

@@ -270,3 +270,48 @@ def test_state_dict_and_outputs_match_upstream(upstream_encoder_module, name):
         gb = torch.autograd.grad(b["obj_feature"].sum() + b["map_feature"].sum(), list(theirs.parameters()))
         for (pname, _), x, y in zip(ours.named_parameters(), ga, gb):
             torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-4, msg=f"{mode} grad {pname}")
+
+
+def _dense_polyline_reference(enc, polylines, mask):
+    """The PointNet encoder as upstream writes it: zero-filled dense layouts, MLPs on ``x[mask]``, concat, max."""
+    def on_valid(mlp, x, m):
+        out = x.new_zeros(*m.shape, [l for l in mlp if isinstance(l, torch.nn.Linear)][-1].out_features)
+        out[m] = mlp(x[m])
+        return out
+
+    n = polylines.shape[2]
+    feat = on_valid(enc.pre_mlps, polylines, mask)
+    pooled = feat.max(dim=2).values
+    feat = on_valid(enc.mlps, torch.cat([feat, pooled[:, :, None].expand(-1, -1, n, -1)], dim=-1), mask)
+    poly = feat.max(dim=2).values
+    return on_valid(enc.out_mlps, poly, mask.any(dim=-1))
+
+
+@pytest.mark.parametrize("train", [True, False])
+def test_compact_polyline_encoder_equals_the_dense_formulation(train):
+    """The compact-layout encoder (valid points only, split first post-pooling Linear, segment max) gives the
+    dense zero-filled formulation's output and gradients in float64, BatchNorm statistics included, with
+    partly valid polylines, polylines without a valid point and a row without any."""
+    from mtr_kinematic.backbone.layers import PointNetPolylineEncoder
+
+    torch.manual_seed(0)
+    enc = PointNetPolylineEncoder(in_channels=5, hidden_dim=8, num_layers=4, num_pre_layers=2, out_channels=6).double()
+    ref = copy.deepcopy(enc)
+    enc.train(train), ref.train(train)
+    polylines = torch.randn(3, 7, 5, 5, dtype=torch.float64)
+    mask = torch.rand(3, 7, 5) < 0.6
+    mask[1, 2] = False  # a polyline without points
+    mask[2] = False  # a row without any
+    mask[0, 0] = True
+    x1, x2 = polylines.clone().requires_grad_(), polylines.clone().requires_grad_()
+    out, want = enc(x1, mask), _dense_polyline_reference(ref, x2, mask)
+    torch.testing.assert_close(out, want, rtol=1e-12, atol=1e-12)
+    assert (out[2] == 0).all() and (out[1, 2] == 0).all()
+    g = torch.randn_like(out)
+    (out * g).sum().backward()
+    (want * g).sum().backward()
+    torch.testing.assert_close(x1.grad, x2.grad, rtol=1e-10, atol=1e-12)
+    for (name, p), q in zip(enc.named_parameters(), ref.parameters()):
+        torch.testing.assert_close(p.grad, q.grad, rtol=1e-10, atol=1e-12, msg=name)
+    for b1, b2 in zip(enc.buffers(), ref.buffers()):
+        torch.testing.assert_close(b1, b2, rtol=1e-12, atol=1e-12)

@@ -162,7 +162,7 @@ class MTREncoder(nn.Module):
         for layer in self.self_attn_layers:
             tokens = layer(src=tokens, pos=pos_embedding, index_pair=neighbours, query_batch_cnt=counts,
                            key_batch_cnt=counts, index_pair_batch=token_batch)
-        out = x.new_zeros(batch_size, num_tokens, d_model)
+        out = tokens.new_zeros(batch_size, num_tokens, d_model)  # tokens' dtype (bf16/fp16 under autocast)
         out[x_mask] = tokens
         return out
 

@@ -345,9 +345,9 @@ class MTRDecoder(nn.Module):
         future_input = dense[..., [0, 1, 5, 6]].flatten(1)  # (valid, 4F): x, y, vx, vy per step
         fused = self.traj_fusion_mlps(torch.cat([feat, self.future_traj_mlps(future_input)], dim=-1))
 
-        out_feature = torch.zeros_like(obj_feature)
+        out_feature = fused.new_zeros(obj_feature.shape)  # dtypes of the computed rows (autocast)
         out_feature[obj_mask] = fused
-        out_dense = obj_feature.new_zeros(num_center, num_obj, self.num_future_frames, 7)
+        out_dense = dense.new_zeros(num_center, num_obj, self.num_future_frames, 7)
         out_dense[obj_mask] = dense
         self.forward_ret_dict["pred_dense_trajs"] = out_dense
         return out_feature, out_dense

@@ -27,7 +27,7 @@ def apply_to_valid(module: nn.Module, x: torch.Tensor, mask: torch.Tensor) -> to
         ``(*mask.shape, C_out)``, same dtype/device as ``x``; rows outside ``mask`` are 0 (no bias added).
     """
     valid_out = module(x[mask])
-    out = x.new_zeros(*mask.shape, valid_out.shape[-1])
+    out = valid_out.new_zeros(*mask.shape, valid_out.shape[-1])  # the module's output dtype (autocast)
     out[mask] = valid_out
     return out
 

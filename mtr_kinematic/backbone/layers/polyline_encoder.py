@@ -77,7 +77,7 @@ class PointNetPolylineEncoder(nn.Module):
         if self.out_mlps is not None:
             poly_rows = (counts > 0).nonzero().squeeze(1)
             encoded = run_mlp(self.out_mlps, poly_feat.index_select(0, poly_rows))
-            poly_feat = poly_feat.new_zeros(batch * num_poly, encoded.shape[-1]).index_copy(0, poly_rows, encoded)
+            poly_feat = encoded.new_zeros(batch * num_poly, encoded.shape[-1]).index_copy(0, poly_rows, encoded)
         return poly_feat.view(batch, num_poly, -1)
 
 
