@@ -371,6 +371,9 @@ def test_city_statistics_inside_documented_ranges(city):
                 assert len(values), f"{st.scenario_id}: no values for {name}"
                 value = float(np.median(values))
             assert lo <= value <= hi, f"{st.scenario_id}: {name} = {value:.4g} outside [{lo}, {hi}]"
+    # Parked vehicles: most are exactly still, as in WOMD (pooled over the scenes: few of them are noisy).
+    static = np.concatenate([st.pooled["jitter_static_vehicle"] for st in stats])
+    assert len(static) > 100 and np.median(static) < 0.005
 
 
 def test_city_scenes_are_womd_sized(city):

@@ -1,6 +1,14 @@
 """Synthetic WOMD ``Scenario`` protos, deterministic by seed.
 
-The generator builds a small road network, drives agents on it and writes real
+Two presets (``generate_scenario(..., preset=...)``):
+
+- ``"womd"`` (default): WOMD-like city scenes -- several connected intersections, parking, 60-250 tracks,
+  observation noise -- built by :mod:`mtr_kinematic.data.synthetic_city` (its ``MotionRealism`` knobs are
+  the ``realism`` argument); sized against real WOMD with ``tools/womd_stats.py``.
+- ``"simple"``: the small scenes described below (one road or intersection, bicycle-model vehicles, no
+  noise), for fast tests.
+
+The ``simple`` generator builds a small road network, drives agents on it and writes real
 ``waymo_open_dataset.protos.scenario_pb2.Scenario`` messages that follow WOMD's field conventions:
 
 - 91 steps at 10 Hz (``timestamps_seconds`` = 0.0, 0.1, ..., 9.0), ``current_time_index`` = 10.

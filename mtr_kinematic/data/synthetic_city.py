@@ -6,12 +6,13 @@ Everything is built in a local frame (metres, rad) and handed to the shared prot
 
 Map (:func:`build_city`):
 
-- 2-6 intersections on a jittered grid (blocks 55-105 m), every node with 3 or 4 arms (4-way and T),
-  plus stub arms that leave the mapped area; each street has 1-3 lanes per direction, optional median
+- 2-6 intersections on a jittered grid (blocks 70-135 m), every node with 3 or 4 arms (4-way and T),
+  plus stub arms (45-85 m) that leave the mapped area; each street has 1-3 lanes per direction, optional median
   and kerb-side parking strips. Road lanes are cut into 1-6 pieces (entry/exit linked, neighbours with
   index ranges, boundaries typed as in WOMD); connector lanes carry the straight, left and right turns.
-- Node control: traffic lights (two-phase cycle, ``dynamic_map_states`` at every step), all-way stop
-  signs, or none; crosswalks at most mouths; corner kerbs.
+- Node control: traffic lights (two-phase cycle, the major street's green longer, often a green wave;
+  ``dynamic_map_states`` at every step), stop signs (all-way, or two-way with priority for the wider
+  street), or none; crosswalks at most mouths; corner kerbs.
 - Parking lots behind the kerb (road-edge outline, driveway polygon, stall rows), occasional speed bumps.
 
 Agents:
@@ -46,18 +47,18 @@ MIN_TRACKS, MAX_TRACKS = 60, 250
 
 SCENE_RANGES: Dict[str, Tuple[float, float]] = {
     "tracks": (60, 250),
+    "moving_vehicle": (10, 120),
     "static_share": (0.02, 0.85),
-    "map_features": (60, 600),
-    "map_lane": (30, 400),
-    "map_points": (4000, 32000),
-    "polylines_20": (200, 2000),
+    "map_features": (60, 650),
+    "map_lane": (30, 450),
+    "map_points": (4000, 40000),
+    "polylines_20": (200, 2500),
     "ttp": (1, 8),
     "valid_share": (0.4, 0.9),
     "speed_vehicle": (1.0, 17.0),
-    "speed_pedestrian": (0.5, 2.0),
+    "speed_pedestrian": (0.5, 2.2),
     "jitter_moving_vehicle": (0.008, 0.06),
-    "jitter_static_vehicle": (0.0, 0.005),
-    "jitter_moving_pedestrian": (0.008, 0.06),
+    "jitter_moving_pedestrian": (0.005, 0.08),
     "lane_dist_moving_vehicle": (0.1, 0.6),
 }
 """Documented per-scene ranges of the default preset (docs/synthetic.md), in the names of
