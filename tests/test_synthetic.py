@@ -335,6 +335,13 @@ def test_tool_runs_from_any_directory(tmp_path):
     recs = [scenario_pb2.Scenario.FromString(r) for n in names for _, r in iter_tfrecord(out / n)]
     assert len(recs) == 3
     assert recs[0] == syn.generate_scenario(2, 0, split="testing")  # testing default seed is 2
+    simple = subprocess.run(
+        [sys.executable, str(REPO / "tools" / "make_synthetic_womd.py"), str(tmp_path / "simple"), "--num-scenarios",
+         "1", "--preset", "simple", "--seed", "4", "--no-progress"], cwd=tmp_path, capture_output=True, text=True,
+        check=True)
+    assert "preset simple" in simple.stdout
+    (rec,) = [r for _, r in iter_tfrecord(tmp_path / "simple" / "training.tfrecord-00000-of-00001")]
+    assert scenario_pb2.Scenario.FromString(rec) == syn.generate_scenario(4, 0, preset="simple")
     bad = subprocess.run([sys.executable, str(REPO / "tools" / "make_synthetic_womd.py"), str(out),
                           "--num-shards", "0"], cwd=tmp_path, capture_output=True, text=True)
     assert bad.returncode != 0 and "--num-shards must be >= 1" in bad.stderr
