@@ -141,14 +141,15 @@ def test_tool_table_json_histograms_and_compare(real_root, tmp_path):
     out_json = tmp_path / "s.json"
     res = subprocess.run(
         [sys.executable, str(REPO / "tools" / "womd_stats.py"), str(real_root), "--compare", str(real_root),
-         "--names", "real", "again", "--json", str(out_json), "--hist-dir", str(tmp_path / "h")],
+         "--names", "real", "again", "--json", str(out_json), "--hist-dir", str(tmp_path / "h"),
+         "--hist-only", "speed_vehicle", "tracks"],
         cwd=tmp_path, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     assert "| statistic | real (1 scenes) | again (1 scenes) |" in res.stdout
     assert "| map_points | 19636 | 19636 |" in res.stdout
     data = json.loads(out_json.read_text())
     assert data["real"]["per_scene"]["tracks"]["median"] == 83 == data["again"]["per_scene"]["tracks"]["max"]
-    assert (tmp_path / "h" / "speed_vehicle.png").is_file()
+    assert sorted(p.name for p in (tmp_path / "h").iterdir()) == ["speed_vehicle.png", "tracks.png"]
     bad = subprocess.run([sys.executable, str(REPO / "tools" / "womd_stats.py"), str(tmp_path / "nothing")],
                          cwd=tmp_path, capture_output=True, text=True)
     assert bad.returncode == 2 and "processed_scenarios_training" in bad.stderr

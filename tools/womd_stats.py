@@ -4,7 +4,8 @@
 Usage::
 
     python tools/womd_stats.py PREPROCESSED_ROOT [--split training] [--json OUT.json] [--hist-dir DIR]
-                               [--compare OTHER_ROOT] [--compare-split SPLIT] [--max-scenes N] [--workers W]
+                               [--hist-only NAME ...] [--compare OTHER_ROOT] [--compare-split SPLIT]
+                               [--names A B] [--max-scenes N] [--workers W]
 
 PREPROCESSED_ROOT is a folder written by ``tools/preprocess_waymo.py`` (or upstream MTR's
 ``data_preprocess.py``): it holds ``processed_scenarios_<split>/sample_*.pkl``. The table lists every
@@ -33,6 +34,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--compare-split", default=None, help="split of --compare (default: --split)")
     p.add_argument("--json", type=Path, default=None, help="write the summaries to this JSON file")
     p.add_argument("--hist-dir", type=Path, default=None, help="write one histogram PNG per statistic here")
+    p.add_argument("--hist-only", nargs="+", default=None, metavar="NAME",
+                   help="with --hist-dir: plot only these statistics (names as in the table)")
     p.add_argument("--max-scenes", type=int, default=None, help="read only the first N scenes of each root")
     p.add_argument("--workers", type=int, default=1, help="processes reading the pickles (default 1)")
     p.add_argument("--names", nargs=2, default=None, metavar=("NAME", "OTHER"),
@@ -66,7 +69,11 @@ def main(argv=None) -> int:
         args.json.write_text(json.dumps({n: s for n, s in zip(names, summaries)}, indent=1))
         print(f"wrote {args.json}")
     if args.hist_dir is not None:
-        paths = st.save_histograms(sets, names, args.hist_dir)
+        try:
+            paths = st.save_histograms(sets, names, args.hist_dir, only=args.hist_only)
+        except ValueError as err:
+            print(f"error: --hist-only: {err}", file=sys.stderr)
+            return 2
         print(f"wrote {len(paths)} histograms into {args.hist_dir}")
     return 0
 

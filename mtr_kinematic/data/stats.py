@@ -370,8 +370,12 @@ def format_table(summaries: Sequence[Mapping[str, Any]], names: Sequence[str]) -
     return "\n".join(lines)
 
 
-def save_histograms(sets: Sequence[Sequence[SceneStats]], names: Sequence[str], out_dir: PathLike) -> List[Path]:
-    """One PNG per statistic (``<name>.png`` in ``out_dir``) with the sets' normalised histograms overlaid."""
+def save_histograms(sets: Sequence[Sequence[SceneStats]], names: Sequence[str], out_dir: PathLike,
+                    only: Optional[Sequence[str]] = None) -> List[Path]:
+    """One PNG per statistic (``<name>.png`` in ``out_dir``) with the sets' normalised histograms overlaid.
+
+    ``only``: the statistic names to plot (default: all); an unknown name raises ``ValueError``.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -381,8 +385,14 @@ def save_histograms(sets: Sequence[Sequence[SceneStats]], names: Sequence[str], 
     out.mkdir(parents=True, exist_ok=True)
     written = []
     first = sets[0][0]
+    if only is not None:
+        unknown = sorted(set(only) - set(first.scalars) - set(first.pooled))
+        if unknown:
+            raise ValueError(f"unknown statistics {unknown}; allowed: {sorted(first.scalars) + sorted(first.pooled)}")
     for kind, keys in (("scalars", list(first.scalars)), ("pooled", list(first.pooled))):
         for key in keys:
+            if only is not None and key not in only:
+                continue
             data = []
             for stats in sets:
                 if kind == "scalars":
