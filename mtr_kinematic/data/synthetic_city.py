@@ -82,7 +82,8 @@ class MotionRealism:
         position_jitter_m: median std (m) of the white xy noise on observed positions of moving tracks;
             each track draws its own std log-uniformly in [1/4, 4] x this value (pedestrians the same).
         heading_noise_rad: median std (rad) of the white noise on observed headings (pedestrians 3 x).
-        velocity_noise_mps: median std (m/s) of the white noise on observed velocity components.
+        velocity_noise_mps: median std (m/s) of the white noise on observed velocity components
+            (pedestrians 0.6 x).
         static_noise_share: share of static (parked / standing-vehicle) tracks that get noise at all
             (at 1/4 of the moving-track level); the others are exactly still, as most in WOMD are.
         speed_variability: scale of drivers' desired-speed drift (an Ornstein-Uhlenbeck process of
@@ -93,25 +94,29 @@ class MotionRealism:
         lane_change_prob: probability that a vehicle on a multi-lane street changes lanes there.
         pedestrian_model: ``"social"`` (body heading not tied to the velocity: OU yaw noise, standing
             people turn; sway while standing) or ``"kinematic"`` (heading = walking direction, no sway).
+        outlier_rate: per-step probability of a velocity glitch (8 x the velocity noise at that step); a quarter
+            of it is the rate at which a social pedestrian's heading estimate jumps by 0.6-pi rad for 1-3 steps
+            (WOMD's pedestrian headings do).
     """
 
     position_jitter_m: float = 0.007
     heading_noise_rad: float = 0.0015
-    velocity_noise_mps: float = 0.2
+    velocity_noise_mps: float = 0.18
     static_noise_share: float = 0.3
     speed_variability: float = 1.0
     lateral_wander_m: float = 0.25
     lane_change_prob: float = 0.3
     pedestrian_model: str = "social"
+    outlier_rate: float = 0.02
 
     def __post_init__(self) -> None:
         for name in ("position_jitter_m", "heading_noise_rad", "velocity_noise_mps", "static_noise_share",
-                     "speed_variability", "lateral_wander_m", "lane_change_prob"):
+                     "speed_variability", "lateral_wander_m", "lane_change_prob", "outlier_rate"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and value >= 0 and math.isfinite(value)):
                 raise ValueError(f"MotionRealism.{name} must be a finite number >= 0, got {value!r}")
-        if self.lane_change_prob > 1 or self.static_noise_share > 1:
-            raise ValueError("MotionRealism.lane_change_prob and static_noise_share must be <= 1")
+        if self.lane_change_prob > 1 or self.static_noise_share > 1 or self.outlier_rate > 1:
+            raise ValueError("MotionRealism.lane_change_prob, static_noise_share and outlier_rate must be <= 1")
         if self.pedestrian_model not in ("social", "kinematic"):
             raise ValueError(f"MotionRealism.pedestrian_model must be 'social' or 'kinematic', "
                              f"got {self.pedestrian_model!r}")
@@ -119,7 +124,7 @@ class MotionRealism:
     @classmethod
     def clean(cls) -> "MotionRealism":
         """No observation noise, constant desired speeds, no wander, kinematic pedestrians."""
-        return cls(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.3, "kinematic")
+        return cls(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.3, "kinematic", 0.0)
 
     def scaled(self, factor: float) -> "MotionRealism":
         """Every noise / variability knob times ``factor`` (lane changes and pedestrian model kept)."""
@@ -997,13 +1002,20 @@ def _observe(agents: List[_s._Agent], rng: np.random.Generator, realism: MotionR
         ped = a.kind == PEDESTRIAN
         sp = realism.position_jitter_m * scale
         sh = realism.heading_noise_rad * scale * (3.0 if ped else 1.0)
-        sv = realism.velocity_noise_mps * scale * (1.5 if ped else 1.0)
+        sv = realism.velocity_noise_mps * scale * (0.6 if ped else 1.0)
         if sp > 0:
             a.traj[:, 0:2] += rng.normal(0.0, sp, size=(NUM_STEPS, 2))
         if sh > 0:
             a.traj[:, 2] += rng.normal(0.0, sh, size=NUM_STEPS)
         if sv > 0:
-            a.traj[:, 3:5] += rng.normal(0.0, sv, size=(NUM_STEPS, 2))
+            noise = rng.normal(0.0, sv, size=(NUM_STEPS, 2))
+            if realism.outlier_rate > 0:  # velocity glitches: 8 x the noise at a few steps
+                noise[rng.random(NUM_STEPS) < realism.outlier_rate] *= 8.0
+            a.traj[:, 3:5] += noise
+        if ped and realism.outlier_rate > 0 and realism.pedestrian_model == "social":
+            for t0 in np.flatnonzero(rng.random(NUM_STEPS) < 0.25 * realism.outlier_rate):
+                jump = float(rng.uniform(0.6, np.pi)) * float(rng.choice([-1.0, 1.0]))
+                a.traj[t0: t0 + int(rng.integers(1, 4)), 2] += jump  # the body heading estimate jumps
 
 
 def _occlusion(rng: np.random.Generator, valid: np.ndarray, protected: np.ndarray) -> None:
