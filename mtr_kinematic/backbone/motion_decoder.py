@@ -48,6 +48,11 @@ _GT_KEYS = ("center_gt_trajs", "center_gt_trajs_mask", "center_gt_final_valid_id
             "obj_trajs_future_mask")
 
 
+def _loss_precision(t: Tensor) -> Tensor:
+    """16-bit predictions (autocast) go to float32 for the losses: NLLs of 1e4..1e5 overflow float16."""
+    return t.float() if t.dtype in (torch.float16, torch.bfloat16) else t
+
+
 def _resolve_intention_file(value: Any) -> Path:
     """``INTENTION_POINTS_FILE`` -> path (absolute as is, relative against the repository root)."""
     from mtr_kinematic.config import resolve_path  # lazy: keeps the import graph one-directional
@@ -551,7 +556,7 @@ class MTRDecoder(nn.Module):
         position (the same for every layer). ``layer_loss = mean_n(w_reg * nll_n + w_vel * vel_n) +
         w_cls * sum_n CE_n`` (CE summed over centre objects, as upstream; the tb value reports its mean).
         """
-        pred_list = self.forward_ret_dict["pred_list"]
+        pred_list = [[_loss_precision(s), _loss_precision(t)] for s, t in self.forward_ret_dict["pred_list"]]
         like = pred_list[0][1]
         gt = self._gt("center_gt_trajs", like)
         gt_mask = self._gt("center_gt_trajs_mask", like)
@@ -601,7 +606,7 @@ class MTRDecoder(nn.Module):
         Averaged over agents with at least one valid future step (per centre object, at least 1),
         then over centre objects; weight 1 (fixed, as upstream).
         """
-        pred = self.forward_ret_dict["pred_dense_trajs"]  # (N, A, F, 7)
+        pred = _loss_precision(self.forward_ret_dict["pred_dense_trajs"])  # (N, A, F, 7)
         future = self._gt("obj_trajs_future_state", pred)
         future_mask = self._gt("obj_trajs_future_mask", pred)
         if pred.shape[-1] != 7 or future.shape[-1] != 4:
