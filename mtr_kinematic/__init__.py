@@ -8,9 +8,10 @@ Layout (data flows one way: kinematics <- heads <- backbone/registry <- engine <
 - :mod:`mtr_kinematic.config`: MTR-style YAML configs (``_BASE_CONFIG_``, ``--set``).
 - :mod:`mtr_kinematic.data`: WOMD preprocessing, dataset, intention points, synthetic scenarios.
 
-Importing the package never imports TensorFlow; it registers the kinematic decoder through
-:func:`register` (idempotent), into the portable registry and, when upstream ``mtr`` is importable,
-into upstream's decoder registry too.
+Importing the package never imports TensorFlow or upstream MTR code; it registers the kinematic decoder
+into the portable registry and into upstream's decoder registry: at once if upstream's
+``mtr.models.motion_decoder`` is already imported, otherwise as soon as it is imported.
+:func:`register` (idempotent) also imports upstream's decoder package itself when it can.
 """
 from __future__ import annotations
 
@@ -19,16 +20,16 @@ __version__ = "0.1.0"
 __all__ = ["__version__", "register"]
 
 
-def register() -> None:
+def register(import_upstream: bool = True) -> None:
     """Register the kinematic decoder heads (idempotent).
 
-    Puts ``KinematicMTRDecoder`` into the portable backend's decoder registry and, when upstream
-    MTR's ``mtr.models.motion_decoder`` is importable, a subclass of upstream's ``MTRDecoder`` into
-    its ``__all__`` dict. Safe to call any number of times.
+    Puts ``KinematicMTRDecoder`` into the portable backend's decoder registry and a subclass of upstream's
+    ``MTRDecoder`` into ``mtr.models.motion_decoder.__all__``: now, if that package is imported (or, with
+    ``import_upstream``, importable), else as soon as it is imported. Safe to call any number of times.
     """
     from mtr_kinematic.registry import register_all
 
-    register_all()
+    register_all(import_upstream=import_upstream)
 
 
-register()
+register(import_upstream=False)  # importing this package never imports upstream code

@@ -1,22 +1,26 @@
-"""Registration of the kinematic decoder into the portable backend and, when importable, upstream MTR.
+"""Registration of the kinematic decoder into the portable backend and into upstream MTR.
 
 ``register_all()`` (called by ``import mtr_kinematic`` and by :func:`mtr_kinematic.register`) is
-idempotent:
+idempotent and puts ``KinematicMTRDecoder`` into two registries:
 
-- portable: ``mtr_kinematic.backbone.DECODERS['KinematicMTRDecoder']`` = :data:`KinematicMTRDecoder`,
-  a subclass of the portable ``MTRDecoder``;
-- upstream: when ``mtr.models.motion_decoder`` can be imported (an MTR checkout on ``sys.path`` with its
-  ops built, or stand-ins installed), a subclass of upstream's ``MTRDecoder`` goes into that module's
-  ``__all__`` dict (which upstream's ``build_motion_decoder`` reads at call time) and onto the module as
-  an attribute. Nothing in upstream needs to change; import ``mtr_kinematic`` (or call
-  ``mtr_kinematic.register()``) before ``MotionTransformer(cfg.MODEL)`` is built.
+- portable: ``mtr_kinematic.backbone.DECODERS['KinematicMTRDecoder']``, a subclass of the portable
+  ``MTRDecoder`` (also :data:`KinematicMTRDecoder` here, made on first access);
+- upstream: a subclass of upstream's ``MTRDecoder`` into ``mtr.models.motion_decoder.__all__`` (the dict
+  upstream's ``build_motion_decoder`` reads at call time) and onto that module as an attribute. Nothing
+  in upstream needs to change.
 
-When this package is first imported from *inside* upstream's own imports (a checkout patched with
-``patches/0001``: its op wrappers import :mod:`mtr_kinematic.compat.upstream_ops` when the compiled ops
-are missing), importing upstream's decoder package right then would hit upstream's partially imported
-modules. Registration is then deferred: a one-shot import hook registers as soon as
-``mtr.models.motion_decoder`` has finished importing (or, if that very module is the one being
-imported, the next ``register()`` call does, which patch 0006's launchers make).
+Neither registry's package is imported just to register into it: ``import mtr_kinematic`` imports
+neither the portable backbone nor upstream code (the plugin path stays torch, numpy, easydict and
+pyyaml). Each registration happens at once when its package is already imported, and otherwise from a
+import hook the moment that package has been imported (again after a fresh re-import) (by the portable ``MotionTransformer``'s
+import, by upstream's model module, a launcher, a test). :func:`mtr_kinematic.register` (what patch
+0006's launchers call) additionally imports upstream's decoder package right away when it can.
+
+A checkout patched with ``patches/0001`` imports :mod:`mtr_kinematic.compat.upstream_ops` only when an
+op is first called, so this package is normally not imported from inside upstream's imports; if it is
+(another fork's wiring), importing upstream's decoder right then could hit half-imported modules, so the
+hook is used instead; if that very package is the one being imported, the next ``register()`` call
+completes the registration.
 """
 from __future__ import annotations
 
@@ -27,20 +31,24 @@ import importlib.util
 import sys
 import warnings
 from types import ModuleType
+from typing import Callable, Dict, Optional
 
-from mtr_kinematic.backbone import DECODERS, MTRDecoder
 from mtr_kinematic.heads.decoder import make_kinematic_decoder
 
 NAME = "KinematicMTRDecoder"
 
-#: The kinematic decoder on the portable backend.
-KinematicMTRDecoder = make_kinematic_decoder(MTRDecoder)
-
+_PORTABLE_MODULE = "mtr_kinematic.backbone"
 _UPSTREAM_MODULE = "mtr.models.motion_decoder"
 _warned = False
 
 
-def _initializing(module: ModuleType | None) -> bool:
+def __getattr__(name: str):
+    if name == NAME:  # the portable class, made (and the backbone imported) on first access
+        return make_kinematic_decoder(importlib.import_module(_PORTABLE_MODULE).MTRDecoder)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def _initializing(module: Optional[ModuleType]) -> bool:
     """True while ``module`` is still executing its import (importlib marks its spec)."""
     return bool(getattr(getattr(module, "__spec__", None), "_initializing", False))
 
@@ -51,14 +59,16 @@ def _upstream_import_in_progress() -> bool:
                if name == "mtr" or name.startswith("mtr."))
 
 
-class _RegisterAfterImport(importlib.abc.MetaPathFinder):
-    """One-shot import hook: runs :func:`register_upstream` right after upstream's decoder package loads."""
+# ------------------------------------------------------------------------------------------ import hook
+class _AfterImport(importlib.abc.MetaPathFinder):
+    """Runs a callback with a module right after that module has been imported (each time it is)."""
 
     def __init__(self) -> None:
+        self.callbacks: Dict[str, Callable[[ModuleType], object]] = {}
         self._finding = False
 
     def find_spec(self, fullname, path, target=None):
-        if fullname != _UPSTREAM_MODULE or self._finding:
+        if fullname not in self.callbacks or self._finding:
             return None
         self._finding = True
         try:
@@ -67,55 +77,67 @@ class _RegisterAfterImport(importlib.abc.MetaPathFinder):
             self._finding = False
         if spec is None or spec.loader is None or not hasattr(spec.loader, "exec_module"):
             return None
-        spec.loader = _RegisteringLoader(spec.loader, self)
-        return spec
+        spec.loader = _CallbackLoader(spec.loader, self.callbacks[fullname])
+        return spec  # the hook stays: a later fresh import of the same module registers again
 
 
-class _RegisteringLoader(importlib.abc.Loader):
-    """Wraps upstream's loader of ``mtr.models.motion_decoder``; registers once the module has executed."""
+class _CallbackLoader(importlib.abc.Loader):
+    """Wraps a module's own loader; calls ``callback(module)`` once the module has executed."""
 
-    def __init__(self, loader, hook: _RegisterAfterImport) -> None:
-        self._loader, self._hook = loader, hook
+    def __init__(self, loader, callback: Callable[[ModuleType], object]) -> None:
+        self._loader, self._callback = loader, callback
 
     def create_module(self, spec):
         return self._loader.create_module(spec)
 
     def exec_module(self, module) -> None:
         self._loader.exec_module(module)
-        _remove_hook(self._hook)
-        register_upstream(module)  # executed, though importlib still marks it as initialising
+        self._callback(module)  # executed, though importlib still marks it as initialising
 
 
-_hook: _RegisterAfterImport | None = None
+_hook = _AfterImport()
 
 
-def _install_hook() -> None:
-    global _hook
-    if _hook is None:
-        _hook = _RegisterAfterImport()
+def _when_imported(name: str, callback: Callable[[ModuleType], object]) -> None:
+    """Call ``callback(module)`` whenever ``name`` is imported from now on (idempotent per name)."""
+    _hook.callbacks[name] = callback
+    if _hook not in sys.meta_path:
         sys.meta_path.insert(0, _hook)
 
 
-def _remove_hook(hook: _RegisterAfterImport) -> None:
-    global _hook
-    if hook in sys.meta_path:
-        sys.meta_path.remove(hook)
-    if _hook is hook:
-        _hook = None
+# ------------------------------------------------------------------------------------------ portable
+def register_portable(module: Optional[ModuleType] = None) -> Optional[type]:
+    """Put the portable ``KinematicMTRDecoder`` into ``mtr_kinematic.backbone.DECODERS``; return it.
+
+    Without ``module``: registers now if the backbone is imported, else when it gets imported (None).
+    """
+    mod = module if module is not None else sys.modules.get(_PORTABLE_MODULE)
+    if mod is None or (module is None and _initializing(mod)):
+        _when_imported(_PORTABLE_MODULE, register_portable)
+        return None
+    cls = make_kinematic_decoder(mod.MTRDecoder)
+    mod.DECODERS.register(cls, NAME)
+    return cls
 
 
-def _upstream_decoder_module() -> ModuleType | None:
-    """Upstream's decoder package if it is (or can be) imported now, else None (maybe deferred)."""
+# ------------------------------------------------------------------------------------------ upstream
+def _upstream_decoder_module(import_now: bool = True) -> Optional[ModuleType]:
+    """Upstream's decoder package if it is imported (or, with ``import_now``, can be imported now).
+
+    Otherwise None, with the import hook set where that helps: registration then happens when
+    upstream's decoder package is imported later.
+    """
     global _warned
     mod = sys.modules.get(_UPSTREAM_MODULE)
     if mod is not None:
         # half-imported (its own imports led here): the next register() call completes the job
         return None if _initializing(mod) else mod
-    if _upstream_import_in_progress():
-        _install_hook()
+    if not import_now or _upstream_import_in_progress():
+        _when_imported(_UPSTREAM_MODULE, register_upstream)
         return None
     try:
         if importlib.util.find_spec("mtr") is None or importlib.util.find_spec("mtr.models") is None:
+            _when_imported(_UPSTREAM_MODULE, register_upstream)
             return None
     except (ImportError, ValueError):
         return None
@@ -125,9 +147,9 @@ def _upstream_decoder_module() -> ModuleType | None:
         if not _warned:
             warnings.warn(
                 f"mtr_kinematic: found an upstream 'mtr' package but could not import {_UPSTREAM_MODULE} "
-                f"({type(err).__name__}: {err}); KinematicMTRDecoder is registered in the portable backend "
-                "only. Build MTR's ops (python setup.py develop) or apply patches/ and call "
-                "mtr_kinematic.register() again.",
+                f"({type(err).__name__}: {err}); KinematicMTRDecoder is not in upstream's registry. "
+                "Build MTR's ops (python setup.py develop) or apply the patches "
+                "(python -m mtr_kinematic.patches apply PATH) and call mtr_kinematic.register() again.",
                 RuntimeWarning,
                 stacklevel=3,
             )
@@ -135,13 +157,15 @@ def _upstream_decoder_module() -> ModuleType | None:
         return None
 
 
-def register_upstream(module: ModuleType | None = None) -> type | None:
+def register_upstream(module: Optional[ModuleType] = None, import_now: bool = True) -> Optional[type]:
     """Put a kinematic subclass of upstream's ``MTRDecoder`` into upstream's registry; return it (or None).
 
     Args:
-        module: upstream's ``mtr.models.motion_decoder`` (default: imported here when possible).
+        module: upstream's ``mtr.models.motion_decoder`` (default: looked up, see ``import_now``).
+        import_now: import upstream's decoder package if it is importable but not imported yet; False
+            leaves upstream alone and registers when (if ever) that package is imported.
     """
-    mod = module if module is not None else _upstream_decoder_module()
+    mod = module if module is not None else _upstream_decoder_module(import_now)
     if mod is None:
         return None
     registry = getattr(mod, "__all__", None)
@@ -149,18 +173,21 @@ def register_upstream(module: ModuleType | None = None) -> type | None:
     if not isinstance(registry, dict) or base is None:
         warnings.warn(f"{_UPSTREAM_MODULE} has no __all__ dict / MTRDecoder; not registering", RuntimeWarning)
         return None
-    existing = registry.get(NAME)
-    if existing is not None and issubclass(existing, base) and existing.__module__ == KinematicMTRDecoder.__module__:
-        return existing
-    if existing is not None:
-        raise KeyError(f"upstream decoder registry already has a different {NAME!r}: {existing!r}")
     cls = make_kinematic_decoder(base)
+    existing = registry.get(NAME)
+    if existing is not None and existing is not cls:
+        raise KeyError(f"upstream decoder registry already has a different {NAME!r}: {existing!r}")
     registry[NAME] = cls
     setattr(mod, NAME, cls)  # keeps `from mtr.models.motion_decoder import *` working
     return cls
 
 
-def register_all() -> None:
-    """Register into the portable registry and, when possible, upstream's (idempotent)."""
-    DECODERS.register(KinematicMTRDecoder, NAME)
-    register_upstream()
+def register_all(import_upstream: bool = True) -> None:
+    """Register into the portable registry and upstream's (idempotent); see the module docstring.
+
+    Args:
+        import_upstream: import upstream's decoder package now if it can be imported (``register()``);
+            False (what ``import mtr_kinematic`` does) leaves upstream alone until it is imported.
+    """
+    register_portable()
+    register_upstream(import_now=import_upstream)

@@ -181,18 +181,24 @@ def _run_python(code: str, root: Path, *args: str, timeout: int = 600) -> dict:
 
 _IMPORT_PROBE = r"""
 import json, sys
-import mtr.models.model                                   # upstream first: its ops import the fallbacks
+import torch
+import mtr.models.model                                   # upstream alone: no compiled op, no mtr_kinematic
 from mtr.ops.knn import knn_utils
 from mtr.ops.attention import attention_utils, attention_utils_v2
 import mtr.models.motion_decoder as decoders
+plugin_during_import = sorted(m for m in sys.modules if m.startswith("mtr_kinematic"))
+extensions = sorted(m for m in sys.modules if m.endswith("_cuda"))
+before = sorted(decoders.__all__)
+xyz = torch.randn(6, 3)
+idx = knn_utils.knn_batch_mlogk(xyz, xyz, torch.zeros(6, dtype=torch.int32), torch.tensor([0, 6], dtype=torch.int32), 2)
+import mtr_kinematic                                      # upstream's decoder is imported: registers at once
 print(json.dumps({
-    "knn_cuda": knn_utils.knn_cuda is None, "attention_cuda": attention_utils_v2.attention_cuda is None,
-    "knn_fn": knn_utils.knn_batch_mlogk.__module__,
-    "attn_fns": [attention_utils_v2.attention_weight_computation.__module__,
-                 attention_utils.attention_value_computation.__module__],
-    "extension_modules": sorted(m for m in sys.modules if m.endswith("_cuda")),
-    "decoders": sorted(decoders.__all__),
-    "torch_cuda": __import__("torch").cuda.is_available(),
+    "knn_cuda": knn_utils.knn_cuda is None, "attention_cuda": attention_utils_v2.attention_cuda is None
+                                                            and attention_utils.attention_cuda is None,
+    "plugin_during_import": plugin_during_import, "extension_modules": extensions,
+    "knn_self_first": bool((idx[:, 0] == torch.arange(6)).all()), "knn_dtype": str(idx.dtype),
+    "decoders_before": before, "decoders_after": sorted(decoders.__all__),
+    "torch_cuda": torch.cuda.is_available(),
 }))
 """
 
@@ -201,10 +207,11 @@ def test_patched_upstream_imports_on_cpu_without_compiled_ops(patched):
     assert not list(patched.rglob("*.so")), "the copy must have no built extension"
     got = _run_python(_IMPORT_PROBE, patched)
     assert got["knn_cuda"] and got["attention_cuda"]
-    assert got["knn_fn"] == "mtr_kinematic.compat.upstream_ops"
-    assert got["attn_fns"] == ["mtr_kinematic.compat.upstream_ops"] * 2
-    assert got["extension_modules"] == []                       # no stand-in module anywhere
-    assert got["decoders"] == ["KinematicMTRDecoder", "MTRDecoder"]  # registered while upstream imported
+    assert got["plugin_during_import"] == []          # the fallbacks load mtr_kinematic at their first call
+    assert got["extension_modules"] == []             # no stand-in module anywhere
+    assert got["knn_self_first"] and got["knn_dtype"] == "torch.int32"  # the fallback kNN answered
+    assert got["decoders_before"] == ["MTRDecoder"]
+    assert got["decoders_after"] == ["KinematicMTRDecoder", "MTRDecoder"]
 
 
 _MODEL_PROBE = r"""
@@ -277,8 +284,10 @@ def test_upstream_train_py_and_dist_test_sh_with_f3_head_on_cpu(patched, tmp_pat
     from mtr_kinematic.kinematics import num_raw_channels
 
     data = tmp_path / "womd"
-    write_synthetic_shards(data / "raw" / "training", num_scenarios=4, num_shards=1, seed=11, split="training")
-    write_synthetic_shards(data / "raw" / "validation", num_scenarios=1, num_shards=1, seed=12, split="validation")
+    write_synthetic_shards(data / "raw" / "training", num_scenarios=4, num_shards=1, seed=11, split="training",
+                           preset="simple")
+    write_synthetic_shards(data / "raw" / "validation", num_scenarios=1, num_shards=1, seed=12, split="validation",
+                           preset="simple")
     reports = preprocess_dataset(data / "raw", data / "processed", splits=["training", "validation"], progress=False)
     assert [r.errors for r in reports] == [[], []]
 
@@ -350,7 +359,8 @@ def test_patched_preprocessing_runs_with_protobuf_4(patched, mtr_root, tmp_path)
     pytest.importorskip("waymo_open_dataset", reason="the [waymo] extra (TensorFlow 2.13, protobuf 4) is needed")
     from mtr_kinematic.data.synthetic import write_synthetic_shards
 
-    shard = write_synthetic_shards(tmp_path / "raw", num_scenarios=2, num_shards=1, seed=3, split="validation")[0]
+    shard = write_synthetic_shards(tmp_path / "raw", num_scenarios=2, num_shards=1, seed=3, split="validation",
+                                   preset="simple")[0]  # "womd" has driveways, which upstream rejects
     got = _run_python(_PREPROCESS_PROBE, patched, str(patched), str(shard), str(tmp_path / "out_patched"))
     assert got == {"ok": True, "scenes": 2, "files": 2}
     stock_copy = _copy(mtr_root, tmp_path / "stock", with_git=False)  # never run code inside MTR_ROOT itself

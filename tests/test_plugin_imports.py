@@ -98,46 +98,43 @@ def test_setup_py_declares_the_plugin_dependencies_only() -> None:
 
 
 _OLD_PROBE = r"""
-import json, sys, tempfile
-from pathlib import Path
+import json, sys
 import torch
 import mtr_kinematic, mtr_kinematic.kinematics, mtr_kinematic.heads, mtr_kinematic.registry, mtr_kinematic.config
 import mtr_kinematic.utils, mtr_kinematic.compat.upstream_ops, mtr_kinematic.patches
-from mtr_kinematic.backbone import MotionTransformer
 from mtr_kinematic.config import load_config
-from mtr_kinematic.kinematics import FORMULATIONS, VARIANCE_MODES, InitialState, decode_raw, num_raw_channels
-from mtr_kinematic.testing import make_random_batch, write_random_intention_points
+from mtr_kinematic.heads import KinematicAdapter, parse_kinematics_config
+from mtr_kinematic.kinematics import FORMULATIONS, VARIANCE_MODES, InitialState
 
 finite = True
+init = InitialState(vx0=torch.full((3,), 9.0), vy0=torch.zeros(3), heading0=torch.zeros(3), length=torch.full((3,), 4.5))
 for f in FORMULATIONS:
     for v in VARIANCE_MODES:
-        raw = torch.randn(3, 80, num_raw_channels(f, v), requires_grad=True)
-        init = InitialState(vx0=torch.full((3,), 9.0), vy0=torch.zeros(3), heading0=torch.zeros(3), length=torch.full((3,), 4.5))
-        out = decode_raw(f, v, raw, init).to_mtr()
+        adapter = KinematicAdapter(parse_kinematics_config({"FORMULATION": f, "VARIANCE": v}), 80)
+        raw = torch.randn(6, adapter.out_channels, requires_grad=True)  # 2 queries per agent
+        adapter.set_initial_state(init)
+        out = adapter(raw)
         out.sum().backward()
         finite = finite and bool(torch.isfinite(out).all() and torch.isfinite(raw.grad).all())
-cfg = load_config(Path(mtr_kinematic.__file__).resolve().parents[1] / "cfgs" / "waymo" / "mtr_f3_1pct.yaml")
-cfg.MODEL.MOTION_DECODER.INTENTION_POINTS_FILE = str(write_random_intention_points(Path(tempfile.mkdtemp()) / "ip.pkl"))
-torch.manual_seed(0)
-model = MotionTransformer(cfg.MODEL).train()
-loss, _, _ = model(make_random_batch(num_scenes=2, centers_per_scene=(2, 1), num_objects=10, num_polylines=30))
-loss.backward()
+cfg = load_config(sys.argv[1])
 print(json.dumps({"python": list(sys.version_info[:2]), "torch": torch.__version__, "file": mtr_kinematic.__file__,
-                  "finite": finite, "loss": float(loss.detach())}))
+                  "finite": finite, "decoder": cfg.MODEL.MOTION_DECODER.NAME,
+                  "heavy": sorted(m for m in ("mtr_kinematic.backbone", "sympy") if m in sys.modules)}))
 """
 
 
 def test_plugin_path_on_an_old_interpreter() -> None:
-    """The plugin path and a kinematic training step on an old Python / torch (e.g. 3.8 with torch 1.10)."""
+    """The plugin path on an old Python / torch (e.g. 3.8 with torch 1.10): every head, forward and backward."""
     exe = os.environ.get("MTR_KINEMATIC_OLD_PYTHON")
     if not exe:
         pytest.skip("MTR_KINEMATIC_OLD_PYTHON is not set: point it at a Python 3.8 interpreter that has torch>=1.10, "
                     "numpy, easydict and pyyaml (see docs/upstream.md)")
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
-    proc = subprocess.run([exe, "-c", _OLD_PROBE], cwd=str(REPO_ROOT), env=env, capture_output=True, text=True,
-                          timeout=600)
+    cfg = REPO_ROOT / "cfgs" / "waymo" / "mtr_f3_1pct.yaml"
+    proc = subprocess.run([exe, "-c", _OLD_PROBE, str(cfg)], cwd=str(REPO_ROOT), env=env, capture_output=True,
+                          text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-5000:]
     got = json.loads(proc.stdout.strip().splitlines()[-1])
     print(got)
     assert Path(got["file"]).resolve().is_relative_to(REPO_ROOT)
-    assert got["finite"] and got["loss"] == got["loss"]
+    assert got["finite"] and got["decoder"] == "KinematicMTRDecoder" and got["heavy"] == []
