@@ -137,6 +137,50 @@ def test_conflicting_edit_is_refused_before_anything_changes(checkout):
     assert subset.code == EXIT_OK, subset.text()
 
 
+class _FailingBackend:
+    """The real backend, except that applying (not checking) the named patches fails, as if the
+    checkout changed between the check and the write."""
+
+    def __init__(self, real, fail_apply=(), fail_reverse=()):
+        self.real, self.name = real, real.name
+        self.fail_apply, self.fail_reverse = set(fail_apply), set(fail_reverse)
+
+    def run(self, patch, root, reverse=False, check=False):
+        stem = Path(patch).stem[:4]
+        if not check and stem in (self.fail_reverse if reverse else self.fail_apply):
+            return False, f"simulated failure of {stem}"
+        return self.real.run(patch, root, reverse=reverse, check=check)
+
+
+def test_failure_half_way_rolls_back(checkout, monkeypatch):
+    from mtr_kinematic.patches import tool
+
+    before = _snapshot(checkout)
+    real = choose_backend()
+    monkeypatch.setattr(tool, "choose_backend", lambda name="auto": _FailingBackend(real, fail_apply={"0004"}))
+    out = apply_series(checkout)
+    print(out.text())
+    assert out.code == tool.EXIT_ROLLED_BACK
+    assert "error: 0004-numpy-1.24-evaluation.patch failed while applying" in out.text()
+    assert "rolled back the 3 patch(es) of this run" in out.text()
+    assert _snapshot(checkout) == before  # 0001-0003 were applied, then reversed
+
+
+def test_failed_rollback_says_what_stays_applied(checkout, monkeypatch):
+    from mtr_kinematic.patches import tool
+
+    real = choose_backend()
+    monkeypatch.setattr(tool, "choose_backend",
+                        lambda name="auto": _FailingBackend(real, fail_apply={"0004"}, fail_reverse={"0002"}))
+    out = apply_series(checkout)
+    assert out.code == tool.EXIT_ROLLBACK_FAILED
+    assert "could not undo 0002-device-agnostic-tensors.patch" in out.text() and "fix them by hand" in out.text()
+    monkeypatch.undo()
+    states = {p.number: classify(p, checkout, real).state for p in load_series()}
+    assert states == {"0001": "pending", "0002": "applied", "0003": "pending", "0004": "pending",
+                      "0005": "pending", "0006": "pending", "0007": "pending"}
+
+
 def test_partly_patched_checkout_gets_the_rest(checkout):
     assert apply_series(checkout, only=["0002", "0004"]).code == EXIT_OK
     out = apply_series(checkout)

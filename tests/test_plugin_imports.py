@@ -7,6 +7,7 @@ The plugin path is what an MTR checkout or fork uses: ``import mtr_kinematic`` (
 """
 from __future__ import annotations
 
+import ast
 import json
 import os
 import subprocess
@@ -85,6 +86,38 @@ def test_plugin_path_needs_at_most_python_3_8(probe: dict) -> None:
         proc = subprocess.run([sys.executable, "-c", "import sys, vermin; sys.exit(vermin.main())", target, "--no-tips", "--violations", *extra,
                                *map(str, group)], capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, f"vermin {target} failed:\n{proc.stdout}\n{proc.stderr}"
+
+
+_BUILTIN_GENERICS = {"tuple", "list", "dict", "set", "frozenset", "type"}
+
+
+def _runtime_builtin_generics(path: Path) -> list:
+    """``tuple[...]``-style subscripts evaluated at run time (outside annotations): TypeError on 3.8.
+
+    vermin does not flag these when the file has ``from __future__ import annotations`` (checked: a
+    module-level ``A = tuple[int, int]`` passes ``vermin -t=3.8-``), so they are searched for here.
+    """
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    skip = set()
+    for node in ast.walk(tree):
+        for ann in (getattr(node, "annotation", None), getattr(node, "returns", None)):
+            if ann is not None:
+                skip.update(id(n) for n in ast.walk(ann))
+    return [f"{path}:{n.lineno}" for n in ast.walk(tree)
+            if isinstance(n, ast.Subscript) and id(n) not in skip
+            and isinstance(n.value, ast.Name) and n.value.id in _BUILTIN_GENERICS]
+
+
+def test_plugin_path_has_no_runtime_builtin_generics(probe: dict) -> None:
+    found = [hit for f in probe["files"] for hit in _runtime_builtin_generics(Path(f))]
+    assert not found, f"builtin generics evaluated at run time (use typing.Tuple etc. for Python 3.8): {found}"
+
+
+def test_runtime_generic_search_finds_them(tmp_path: Path) -> None:
+    sample = tmp_path / "sample.py"
+    sample.write_text("from __future__ import annotations\nA = tuple[int, int]\n"
+                      "def f(x: dict[str, int]) -> list[int]:\n    return [x]\n")
+    assert _runtime_builtin_generics(sample) == [f"{sample}:2"]
 
 
 def test_setup_py_declares_the_plugin_dependencies_only() -> None:
