@@ -803,6 +803,7 @@ def _simulate(plans: List[_CPlan], signals: Optional[np.ndarray], rng: np.random
             stop_s[i, k], stop_c[i, k], stop_col[i, k] = ss, c, col
     ptr = np.zeros(n, dtype=np.int64)
     waited = np.zeros(n)
+    amber_seen = np.zeros(n, dtype=bool)  # saw the amber of its next light (and decided to stop)
     rows = np.arange(n)
 
     s = np.array([p.s0 for p in plans])
@@ -835,15 +836,19 @@ def _simulate(plans: List[_CPlan], signals: Optional[np.ndarray], rng: np.random
         passed = to_line < -1.0
         ptr = np.minimum(ptr + passed, k_max)
         waited[passed] = 0.0
+        amber_seen[passed] = False
         to_line = stop_s[rows, ptr] - s - 0.5 * length
         ctrl = stop_c[rows, ptr]
         blocking = np.zeros(n, dtype=bool)
         if signals is not None:
             state = signals[t, np.clip(stop_col[rows, ptr], 0, signals.shape[1] - 1)]
-            red = (ctrl == 1) & (state != _SIG.LANE_STATE_GO)
-            amber = (ctrl == 1) & (state == _SIG.LANE_STATE_CAUTION)
-            commit = amber & (to_line < v ** 2 / (2.0 * 3.5))
-            stop_c[rows[commit], ptr[commit]] = 0  # too close to stop on amber: go through
+            green = (ctrl == 1) & (state == _SIG.LANE_STATE_GO)
+            red = (ctrl == 1) & ~green
+            # Amber: decide once, when it is first seen -- go if too close to stop at 3.5 m/s^2, else stop.
+            first_amber = (ctrl == 1) & (state == _SIG.LANE_STATE_CAUTION) & ~amber_seen
+            commit = first_amber & (to_line < v ** 2 / (2.0 * 3.5)) & (t > 0)  # at t = 0 speeds adapt instead
+            stop_c[rows[commit], ptr[commit]] = 0  # go through
+            amber_seen = np.where(green, False, amber_seen | first_amber)
             blocking |= red & ~commit
         at_sign = (ctrl == 2)
         waited += np.where(at_sign & (v < 0.4) & (to_line < 4.0), DT, 0.0)
@@ -855,8 +860,10 @@ def _simulate(plans: List[_CPlan], signals: Optional[np.ndarray], rng: np.random
         v_lead = np.where(closer, 0.0, v_lead)
         gap = np.maximum(gap, 0.05)
         v0 = np.maximum(np.minimum(v_des[:, t], v_allow[rows, i0]), 0.5)
-        if t == 0:
-            v = np.minimum(v, np.minimum(v_allow[rows, i0], np.maximum(0.0, (gap - jam) / headway)))
+        if t == 0:  # start consistent with the scene: able to follow, and to stop comfortably behind slow leaders
+            room = np.maximum(0.0, gap - jam)
+            v_safe = np.sqrt(np.where(np.isfinite(gap), v_lead ** 2 + 2.0 * b_comf * room, np.inf))
+            v = np.minimum.reduce([v, v_allow[rows, i0], room / headway, v_safe])
         s_star = jam + np.maximum(0.0, v * headway + v * (v - v_lead) / (2.0 * np.sqrt(a_max * b_comf)))
         acc = a_max * (1.0 - (v / v0) ** 4 - np.where(np.isfinite(gap), (s_star / gap) ** 2, 0.0))
         acc = np.clip(acc, -_s.MAX_DECEL, _s.MAX_ACCEL)
