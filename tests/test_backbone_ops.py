@@ -490,3 +490,18 @@ def test_nearest_to_waypoints_selects_exactly_the_broadcast_set(monkeypatch, dty
     assert (all_idx.sort(dim=-1).values == torch.arange(p)).all()
     with pytest.raises(ValueError, match="k must be in"):
         nearest_to_waypoints(waypoints, points, p + 1)
+
+
+def test_waypoint_distances_of_16_bit_waypoints_are_computed_in_float32():
+    # under autocast the predicted waypoints arrive in bfloat16, the map in float32
+    from mtr_kinematic.backbone.ops import min_waypoint_distance, nearest_to_waypoints
+
+    g = torch.Generator().manual_seed(8)
+    waypoints = (torch.randn(2, 3, 5, 2, generator=g) * 30).bfloat16()
+    points = torch.randn(2, 20, 2, generator=g) * 30
+    ref = _broadcast_min_distance(waypoints.float(), points)
+    assert torch.equal(min_waypoint_distance(waypoints, points), ref)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        vals, idx = nearest_to_waypoints(waypoints, points, 4)
+    assert vals.dtype == torch.float32
+    assert torch.equal(idx.sort(-1).values, ref.topk(4, largest=False).indices.sort(-1).values)

@@ -28,6 +28,15 @@ __all__ = ["min_waypoint_distance", "nearest_to_waypoints"]
 _BLOCK_ELEMS = 1 << 18
 
 
+def _common_precision(waypoints: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Both inputs detached, contiguous, in their promoted dtype and at least float32 (16-bit waypoints come
+    from autocast regions)."""
+    dtype = torch.promote_types(waypoints.dtype, points.dtype)
+    if dtype in (torch.float16, torch.bfloat16):
+        dtype = torch.float32
+    return waypoints.detach().to(dtype).contiguous(), points.detach().to(dtype).contiguous()
+
+
 @torch.compiler.disable  # data-dependent shapes and Python loops: always eager (a graph break)
 def min_waypoint_distance(waypoints: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """For every query and point, the Euclidean distance to the query's nearest waypoint.
@@ -46,9 +55,8 @@ def min_waypoint_distance(waypoints: torch.Tensor, points: torch.Tensor) -> torc
         raise ValueError(f"min_waypoint_distance: {waypoints.shape[0]} waypoint samples vs {points.shape[0]} point samples")
     n, q, t, _ = waypoints.shape
     p = points.shape[1]
-    with torch.no_grad():
-        waypoints = waypoints.detach().contiguous()
-        points = points.detach().contiguous()
+    with torch.no_grad(), torch.autocast(waypoints.device.type, enabled=False):
+        waypoints, points = _common_precision(waypoints, points)
         out = waypoints.new_empty(n, q, p)
         if n == 0 or q == 0 or p == 0:
             return out
@@ -126,9 +134,8 @@ def nearest_to_waypoints(waypoints: torch.Tensor, points: torch.Tensor, k: int) 
         raise ValueError(f"nearest_to_waypoints: k must be in [1, {num_points}] (the number of points), got {k}")
     if waypoints.shape[2] == 0:
         raise ValueError("nearest_to_waypoints: every query needs at least one waypoint (T >= 1)")
-    with torch.no_grad():
-        waypoints = waypoints.detach().contiguous()
-        points = points.detach().contiguous()
+    with torch.no_grad(), torch.autocast(waypoints.device.type, enabled=False):
+        waypoints, points = _common_precision(waypoints, points)
         approx = _min_squared_blocked(waypoints, points).sqrt_()
         if k == num_points:
             return approx.topk(k, dim=-1, largest=False)
