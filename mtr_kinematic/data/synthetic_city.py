@@ -56,7 +56,7 @@ SCENE_RANGES: Dict[str, Tuple[float, float]] = {
     "ttp": (1, 8),
     "valid_share": (0.4, 0.9),
     "speed_vehicle": (1.0, 17.0),
-    "speed_pedestrian": (0.5, 2.2),
+    "speed_pedestrian": (0.3, 2.2),
     "jitter_moving_vehicle": (0.008, 0.06),
     "jitter_moving_pedestrian": (0.005, 0.08),
     "lane_dist_moving_vehicle": (0.1, 0.6),
