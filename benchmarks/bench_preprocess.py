@@ -75,15 +75,18 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--work-dir", type=Path, default=Path(tempfile.gettempdir()) / "mtr_kinematic_bench_preprocess")
     parser.add_argument("--repeat", type=int, default=1, help="timed runs of our tool (best is reported)")
+    parser.add_argument("--preset", default="simple",
+                        help="synthetic preset (default simple: upstream's data_preprocess.py rejects the driveways of "
+                             "the womd preset, so the comparison needs simple scenes)")
     args = parser.parse_args()
 
     from mtr_kinematic.data.synthetic import write_synthetic_shards
 
-    raw = args.work_dir / f"raw_n{args.num_scenarios}_s{args.num_shards}_seed{args.seed}" / "training"
+    raw = args.work_dir / f"raw_{args.preset}_n{args.num_scenarios}_s{args.num_shards}_seed{args.seed}" / "training"
     if not raw.is_dir() or len(preprocess.list_sources(raw)) != args.num_shards:
         t0 = time.perf_counter()
         write_synthetic_shards(raw, num_scenarios=args.num_scenarios, num_shards=args.num_shards, seed=args.seed,
-                               workers=args.workers)
+                               workers=args.workers, preset=args.preset)
         print(f"generated {args.num_scenarios} synthetic scenarios in {args.num_shards} shards: "
               f"{time.perf_counter() - t0:.1f} s -> {raw}")
     size_mb = sum(p.stat().st_size for p in preprocess.list_sources(raw)) / 1e6

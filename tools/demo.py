@@ -151,6 +151,13 @@ def run_demo(args: argparse.Namespace) -> Dict[str, Any]:
     print(f"\ndemo finished in {summary['minutes']} min: {epoch_id} epoch(s) of {n_train} synthetic scenes")
     print("validation: " + ", ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}"
                                       for k, v in headline.items()))
+    for type_name, values in metrics.get("per_type", {}).items():
+        count = metrics.get("object_counts", {}).get(f"TYPE_{type_name}", 0)
+        if not count:  # the op reports -1 for a type without objects; upstream's averages include it
+            print(f"  {type_name}: no objects in this validation set (its -1 enters the averages, as upstream's)")
+        else:
+            print(f"  {type_name} ({count} objects): " + ", ".join(
+                f"{k} {v:.4f}" for k, v in values.items() if k in headline and isinstance(v, float)))
     for name, path in outputs:
         print(f"  {name:<{width}}  {path}")
     summary_file.parent.mkdir(parents=True, exist_ok=True)
