@@ -315,3 +315,42 @@ def test_compact_polyline_encoder_equals_the_dense_formulation(train):
         torch.testing.assert_close(p.grad, q.grad, rtol=1e-10, atol=1e-12, msg=name)
     for b1, b2 in zip(enc.buffers(), ref.buffers()):
         torch.testing.assert_close(b1, b2, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("lean", [False, True])
+def test_compact_polyline_encoder_both_stack_paths(monkeypatch, lean):
+    import mtr_kinematic.backbone.layers.polyline_encoder as pe
+
+    monkeypatch.setattr(pe, "USE_LEAN_POINT_MLP", lean)
+    test_compact_polyline_encoder_equals_the_dense_formulation(train=True)
+
+
+def test_lean_point_mlp_equals_the_module_stack():
+    """Where the memory-lean stack applies (training, autograd, no autocast, >1 row, BN blocks only), and that
+    it equals the module-by-module stack in float64, gradients and running statistics included."""
+    from mtr_kinematic.backbone.layers.mlp import build_mlps
+    from mtr_kinematic.backbone.layers.point_mlp import lean_point_mlp, lean_stack_applies
+    from mtr_kinematic.backbone.layers.polyline_encoder import run_mlp
+
+    torch.manual_seed(1)
+    mlp = build_mlps(c_in=6, mlp_channels=[5, 4]).double().train()
+    x = torch.randn(40, 6, dtype=torch.float64)
+    assert lean_stack_applies(mlp, x)
+    assert not lean_stack_applies(mlp.eval(), x) and not lean_stack_applies(mlp.train(), x[:1])
+    with torch.no_grad():
+        assert not lean_stack_applies(mlp, x)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert not lean_stack_applies(mlp, x)
+    assert not lean_stack_applies(build_mlps(c_in=6, mlp_channels=[5, 4], ret_before_act=True).train(), x.float())
+    ref = copy.deepcopy(mlp)
+    x1, x2 = x.clone().requires_grad_(), x.clone().requires_grad_()
+    out, want = lean_point_mlp(mlp, x1), run_mlp(ref, x2)
+    torch.testing.assert_close(out, want, rtol=1e-12, atol=1e-12)
+    g = torch.randn_like(out)
+    (out * g).sum().backward()
+    (want * g).sum().backward()
+    torch.testing.assert_close(x1.grad, x2.grad, rtol=1e-10, atol=1e-12)
+    for p, q in zip(mlp.parameters(), ref.parameters()):
+        torch.testing.assert_close(p.grad, q.grad, rtol=1e-10, atol=1e-12)
+    for b1, b2 in zip(mlp.buffers(), ref.buffers()):
+        torch.testing.assert_close(b1, b2, rtol=1e-12, atol=1e-12)

@@ -8,6 +8,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .mlp import build_mlps
+from .point_mlp import lean_point_mlp, lean_stack_applies
 
 __all__ = ["PointNetPolylineEncoder", "run_mlp"]
 
@@ -70,15 +71,30 @@ class PointNetPolylineEncoder(nn.Module):
         rows = polylines_mask.reshape(-1).nonzero().squeeze(1)  # (M,) flat point rows
         counts = polylines_mask.sum(dim=-1).reshape(-1)  # (B*P,) valid points per polyline
         point_of = rows // num_points  # (M,) polyline of each valid point
-        point_feat = run_mlp(self.pre_mlps, polylines.reshape(-1, channels).index_select(0, rows))  # (M, H)
+        points = polylines.reshape(-1, channels).index_select(0, rows)  # (M, C)
+        point_feat = _point_mlp(self.pre_mlps, points)  # (M, H)
         pooled = _polyline_max(point_feat, counts)  # (B*P, H)
-        point_feat = run_mlp(self.mlps, point_feat, pooled=pooled, pooled_index=point_of)  # (M, H)
+        point_feat = _point_mlp(self.mlps, point_feat, pooled=pooled, pooled_index=point_of)  # (M, H)
         poly_feat = _polyline_max(point_feat, counts)  # (B*P, H)
         if self.out_mlps is not None:
             poly_rows = (counts > 0).nonzero().squeeze(1)
             encoded = run_mlp(self.out_mlps, poly_feat.index_select(0, poly_rows))
             poly_feat = encoded.new_zeros(batch * num_poly, encoded.shape[-1]).index_copy(0, poly_rows, encoded)
         return poly_feat.view(batch, num_poly, -1)
+
+
+#: Train the per-point stacks through :mod:`.point_mlp` (keeps Linear outputs and ReLU masks only, recomputes
+#: the rest in backward). Off by default: measured on the 2-core box it saves about 0.1-0.2 GiB of a
+#: training step's peak RSS but costs ~30 % more CPU time in the map encoder (the recomputation).
+USE_LEAN_POINT_MLP = False
+
+
+def _point_mlp(mlp: nn.Sequential, x: torch.Tensor, pooled: Optional[torch.Tensor] = None,
+               pooled_index: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """Per-point stack: the memory-lean training path when enabled and applicable, else layer by layer."""
+    if USE_LEAN_POINT_MLP and lean_stack_applies(mlp, x):
+        return lean_point_mlp(mlp, x, pooled=pooled, pooled_index=pooled_index)
+    return run_mlp(mlp, x, pooled=pooled, pooled_index=pooled_index)
 
 
 def _polyline_max(point_feat: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
