@@ -28,6 +28,8 @@ from typing import Literal
 
 import torch
 
+from ._threads import single_intra_op_thread
+
 __all__ = [
     "LocalAttentionKernel",
     "DENSE_RATIO",
@@ -129,10 +131,11 @@ class _BlockedGather(torch.autograd.Function):
     def forward(ctx, a: torch.Tensor, x: torch.Tensor, rows: torch.Tensor, weights: bool) -> torch.Tensor:
         nq, length = rows.shape
         out = x.new_empty((nq, length, x.shape[1]) if weights else (nq, x.shape[1], x.shape[2]))
-        for r0, r1 in _row_blocks(nq, length * x.shape[1] * x.shape[2]):
-            picked = _gather_block(x, rows, r0, r1)
-            factor = a[r0:r1, None] if weights else a[r0:r1, :, :, None]
-            torch.sum(picked.mul_(factor), dim=-1 if weights else 1, out=out[r0:r1])
+        with single_intra_op_thread(x.device.type == "cpu"):
+            for r0, r1 in _row_blocks(nq, length * x.shape[1] * x.shape[2]):
+                picked = _gather_block(x, rows, r0, r1)
+                factor = a[r0:r1, None] if weights else a[r0:r1, :, :, None]
+                torch.sum(picked.mul_(factor), dim=-1 if weights else 1, out=out[r0:r1])
         ctx.weights = weights
         ctx.save_for_backward(a, x, rows)
         return out
@@ -145,13 +148,14 @@ class _BlockedGather(torch.autograd.Function):
         grad_a = torch.empty_like(a) if ctx.needs_input_grad[0] else None
         grad_x = torch.zeros_like(x) if ctx.needs_input_grad[1] else None
         grad = grad.contiguous()
-        for r0, r1 in _row_blocks(nq, length * x.shape[1] * x.shape[2]):
-            g = grad[r0:r1, :, :, None] if weights else grad[r0:r1, None]  # (n, L, H, 1) / (n, 1, H, C)
-            if grad_a is not None:  # weights: sum over l; values: sum over channels
-                torch.sum(_gather_block(x, rows, r0, r1).mul_(g), dim=1 if weights else -1, out=grad_a[r0:r1])
-            if grad_x is not None:
-                other = a[r0:r1, None] if weights else a[r0:r1, :, :, None]
-                grad_x.index_add_(0, rows[r0:r1].reshape(-1), (g * other).view(-1, *x.shape[1:]))
+        with single_intra_op_thread(x.device.type == "cpu"):
+            for r0, r1 in _row_blocks(nq, length * x.shape[1] * x.shape[2]):
+                g = grad[r0:r1, :, :, None] if weights else grad[r0:r1, None]  # (n, L, H, 1) / (n, 1, H, C)
+                if grad_a is not None:  # weights: sum over l; values: sum over channels
+                    torch.sum(_gather_block(x, rows, r0, r1).mul_(g), dim=1 if weights else -1, out=grad_a[r0:r1])
+                if grad_x is not None:
+                    other = a[r0:r1, None] if weights else a[r0:r1, :, :, None]
+                    grad_x.index_add_(0, rows[r0:r1].reshape(-1), (g * other).view(-1, *x.shape[1:]))
         return grad_a, grad_x, None, None
 
 

@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import torch
 
+from ._threads import single_intra_op_thread
+
 __all__ = ["min_waypoint_distance", "nearest_to_waypoints"]
 
 #: Floats in one (rows x points) distance block.
@@ -136,7 +138,8 @@ def nearest_to_waypoints(waypoints: torch.Tensor, points: torch.Tensor, k: int) 
         raise ValueError("nearest_to_waypoints: every query needs at least one waypoint (T >= 1)")
     with torch.no_grad(), torch.autocast(waypoints.device.type, enabled=False):
         waypoints, points = _common_precision(waypoints, points)
-        approx = _min_squared_blocked(waypoints, points).sqrt_()
+        with single_intra_op_thread(waypoints.device.type == "cpu"):
+            approx = _min_squared_blocked(waypoints, points).sqrt_()
         if k == num_points:
             return approx.topk(k, dim=-1, largest=False)
         vals, idx = approx.topk(k + 1, dim=-1, largest=False)
