@@ -505,3 +505,22 @@ def test_waypoint_distances_of_16_bit_waypoints_are_computed_in_float32():
         vals, idx = nearest_to_waypoints(waypoints, points, 4)
     assert vals.dtype == torch.float32
     assert torch.equal(idx.sort(-1).values, ref.topk(4, largest=False).indices.sort(-1).values)
+
+
+def test_single_intra_op_thread_restores_the_thread_count():
+    from mtr_kinematic.backbone.ops._threads import single_intra_op_thread
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with single_intra_op_thread():
+            assert torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 2
+        with pytest.raises(RuntimeError):
+            with single_intra_op_thread():
+                raise RuntimeError("inside")
+        assert torch.get_num_threads() == 2
+        with single_intra_op_thread(enabled=False):
+            assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
