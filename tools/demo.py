@@ -90,7 +90,7 @@ def run_demo(args: argparse.Namespace) -> Dict[str, Any]:
         shutil.rmtree(run_dir)
     _step(2, steps, f"training the 2M F3 model on the CPU for about {minutes:g} minutes (tools/train.py's engine; "
                     "an interrupted demo resumes here)")
-    common = ["--cfg_file", CFG, "--extra_tag", tag, "--workers", "1"]
+    common = ["--cfg_file", CFG, "--extra_tag", tag, "--workers", "1", "--tune_cpu_allocator"]
     if args.output_root is not None:
         common += ["--output_root", str(out_root)]
     code = train_main([*common, "--batch_size", str(batch), "--max_minutes", str(minutes), "--ckpt_save_interval", "1",

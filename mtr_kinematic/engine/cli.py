@@ -55,6 +55,8 @@ def _common_args(p: argparse.ArgumentParser, workers: int) -> None:
     p.add_argument("--device", default="auto", help="auto (CUDA when available), cpu or cuda")
     p.add_argument("--amp", default="off", help="mixed precision: off (default), bf16 or fp16")
     p.add_argument("--output_root", type=str, default=None, help="root of the output tree (default <repo>/output)")
+    p.add_argument("--tune_cpu_allocator", action="store_true", default=False,
+                   help="CPU: let glibc reuse freed memory instead of re-faulting it (faster steps, higher resident peak)")
 
 
 def build_train_parser() -> argparse.ArgumentParser:
@@ -187,6 +189,11 @@ def _check_choices(args: argparse.Namespace) -> None:
         raise UserError(f"--backend must be one of {', '.join(BACKENDS)}; got {args.backend!r}")
 
 
+def _maybe_tune_allocator(args: argparse.Namespace, info: Any) -> None:
+    if args.tune_cpu_allocator and info.device.type == "cpu":
+        _acceleration().tune_cpu_allocator()
+
+
 def _amp_tools(amp: str, device: Any) -> tuple:
     import contextlib
 
@@ -276,6 +283,7 @@ def _train(args: argparse.Namespace, hook: Any = None) -> int:
     info = init_distributed(args.launcher, args.tcp_port, args.local_rank, args.device)
     try:
         cfg.LOCAL_RANK = info.rank
+        _maybe_tune_allocator(args, info)
         batch_size = _per_process_batch(args, cfg, info.world_size)
         epochs = cfg.OPTIMIZATION.NUM_EPOCHS if args.epochs is None else args.epochs
         output_dir = _output_dir(cfg, args)
@@ -336,7 +344,10 @@ def _train(args: argparse.Namespace, hook: Any = None) -> int:
         logger.info("run seed %d; starting at epoch %d, iteration %d (%d iterations per epoch)", seed, state.epoch,
                     state.accumulated_iter, iters)
 
-        compiled = bool(args.compile or cfg.OPTIMIZATION.get("COMPILE", False))
+        try:
+            compiled = _acceleration().compile_requested(cfg, args.compile or None)
+        except TypeError as err:
+            raise UserError(str(err)) from err
         autocast, scaler = _amp_tools(args.amp, info.device)
         model.train()
         net: Any = model
@@ -450,6 +461,7 @@ def _test(args: argparse.Namespace) -> int:
     info = init_distributed(args.launcher, args.tcp_port, args.local_rank, args.device)
     try:
         cfg.LOCAL_RANK = info.rank
+        _maybe_tune_allocator(args, info)
         batch_size = _per_process_batch(args, cfg, info.world_size)
         output_dir = _output_dir(cfg, args)
         if args.eval_all:

@@ -20,6 +20,7 @@ the k-th place, which of the two is returned is unspecified.
 from __future__ import annotations
 
 import torch
+from ._compat import eager_only, stable_argsort
 
 __all__ = ["knn_dense", "knn_stacked", "knn_batch_mlogk", "batch_offsets_from_counts"]
 
@@ -75,7 +76,7 @@ def _knn_padded(query: torch.Tensor, base: torch.Tensor, base_mask: torch.Tensor
     return out
 
 
-@torch.compiler.disable  # data-dependent shapes and Python loops: always eager (a graph break)
+@eager_only  # data-dependent shapes and Python loops: always eager (a graph break)
 def knn_dense(pos: torch.Tensor, mask: torch.Tensor, k: int) -> torch.Tensor:
     """kNN among the valid tokens of each sample of a padded batch.
 
@@ -109,13 +110,13 @@ def _rank_within_group(group: torch.Tensor, num_groups: int) -> tuple[torch.Tens
     """Position of every row inside its group and the group sizes (rows keep their relative order)."""
     counts = torch.bincount(group, minlength=num_groups)
     starts = counts.cumsum(0) - counts
-    order = torch.argsort(group, stable=True)
+    order = stable_argsort(group)
     rank = torch.empty_like(group)
     rank[order] = torch.arange(group.numel(), device=group.device) - starts[group[order]]
     return rank, counts
 
 
-@torch.compiler.disable  # data-dependent shapes and Python loops: always eager (a graph break)
+@eager_only  # data-dependent shapes and Python loops: always eager (a graph break)
 def knn_stacked(query_xyz: torch.Tensor, query_batch: torch.Tensor, base_xyz: torch.Tensor,
                 base_offsets: torch.Tensor, k: int) -> torch.Tensor:
     """kNN for stacked points (the layout of MTR's op).

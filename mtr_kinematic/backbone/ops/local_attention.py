@@ -29,6 +29,7 @@ from typing import Literal
 import torch
 
 from ._threads import single_intra_op_thread
+from ._compat import eager_only, stable_argsort
 
 __all__ = [
     "LocalAttentionKernel",
@@ -88,7 +89,7 @@ class _Layout:
             if sorted_q:
                 q_rank = torch.arange(self.qbatch.numel(), device=device) - q_starts[self.qbatch]
             else:
-                order = torch.argsort(self.qbatch, stable=True)
+                order = stable_argsort(self.qbatch)
                 q_rank = torch.empty_like(self.qbatch)
                 q_rank[order] = torch.arange(self.qbatch.numel(), device=device) - q_starts[self.qbatch[order]]
             equal_queries = sorted_q and b > 0 and qmax * b == self.qbatch.numel()
@@ -181,7 +182,7 @@ def choose_kernel(kernel: LocalAttentionKernel, list_len: int, key_batch_cnt: to
     return "dense" if kmax <= DENSE_RATIO * max(1, list_len) else "gather"
 
 
-@torch.compiler.disable  # data-dependent shapes and Python loops: always eager (a graph break)
+@eager_only  # data-dependent shapes and Python loops: always eager (a graph break)
 def local_attention_weights(q: torch.Tensor, k: torch.Tensor, index_pair: torch.Tensor,
                             index_pair_batch: torch.Tensor, key_batch_cnt: torch.Tensor,
                             kernel: LocalAttentionKernel = "auto") -> torch.Tensor:
@@ -217,7 +218,7 @@ def local_attention_weights(q: torch.Tensor, k: torch.Tensor, index_pair: torch.
     return logits.masked_fill(~layout.valid[:, :, None], 0.0)
 
 
-@torch.compiler.disable  # data-dependent shapes and Python loops: always eager (a graph break)
+@eager_only  # data-dependent shapes and Python loops: always eager (a graph break)
 def local_attention_values(weights: torch.Tensor, v: torch.Tensor, index_pair: torch.Tensor,
                            index_pair_batch: torch.Tensor, key_batch_cnt: torch.Tensor,
                            kernel: LocalAttentionKernel = "auto") -> torch.Tensor:

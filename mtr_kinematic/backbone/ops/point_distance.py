@@ -23,6 +23,7 @@ from __future__ import annotations
 import torch
 
 from ._threads import single_intra_op_thread
+from ._compat import eager_only
 
 __all__ = ["min_waypoint_distance", "nearest_to_waypoints"]
 
@@ -39,7 +40,7 @@ def _common_precision(waypoints: torch.Tensor, points: torch.Tensor) -> tuple[to
     return waypoints.detach().to(dtype).contiguous(), points.detach().to(dtype).contiguous()
 
 
-@torch.compiler.disable  # data-dependent shapes and Python loops: always eager (a graph break)
+@eager_only  # data-dependent shapes and Python loops: always eager (a graph break)
 def min_waypoint_distance(waypoints: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """For every query and point, the Euclidean distance to the query's nearest waypoint.
 
@@ -115,7 +116,7 @@ def _min_squared_blocked(waypoints: torch.Tensor, points: torch.Tensor) -> torch
     return out
 
 
-@torch.compiler.disable  # data-dependent shapes and Python loops: always eager (a graph break)
+@eager_only  # data-dependent shapes and Python loops: always eager (a graph break)
 def nearest_to_waypoints(waypoints: torch.Tensor, points: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The ``k`` points nearest to any waypoint of each query (MTR's dynamic map collection).
 
