@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from engine_support import NO_DROPOUT, load_ckpt, make_workspace, run_dir, train_args
+from engine_support import load_ckpt, make_workspace, run_dir, train_args
 from mtr_kinematic.engine.cli import train_main
 
 

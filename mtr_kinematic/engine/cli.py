@@ -24,7 +24,7 @@ import shutil
 import sys
 import traceback
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional, Sequence
+from typing import Any, Callable, Dict, Optional, Sequence
 
 __all__ = ["build_train_parser", "build_test_parser", "train_main", "test_main", "UserError"]
 
@@ -358,18 +358,18 @@ def _train(args: argparse.Namespace, hook: Any = None) -> int:
             net = torch.nn.parallel.DistributedDataParallel(net, device_ids=device_ids, find_unused_parameters=True)
         logger.info("Total number of parameters: %d", sum(p.numel() for p in model.parameters()))
 
-        evaluate = None
         test_set = test_loader = None
         evaluator = default_evaluator()
         evaluated: Dict[int, Dict[str, Any]] = {}
+
+        def evaluate(trained_epoch: int) -> Dict[str, Any]:
+            metrics = eval_one_epoch(model, test_loader, test_set, info, eval_dir, trained_epoch, logger,
+                                     evaluator, autocast=autocast, record_meta=_record_meta(cfg, args))
+            evaluated[trained_epoch] = dict(metrics)
+            return metrics
+
         if not args.not_eval_with_train:
             test_set, test_loader = build_eval_loader(cfg.DATA_CONFIG, batch_size, info, workers, logger)
-
-            def evaluate(trained_epoch: int) -> Dict[str, Any]:
-                metrics = eval_one_epoch(model, test_loader, test_set, info, eval_dir, trained_epoch, logger,
-                                         evaluator, autocast=autocast, record_meta=_record_meta(cfg, args))
-                evaluated[trained_epoch] = dict(metrics)
-                return metrics
 
         settings = TrainSettings(
             total_epochs=epochs, ckpt_save_interval=args.ckpt_save_interval, max_ckpt_save_num=args.max_ckpt_save_num,
@@ -380,7 +380,7 @@ def _train(args: argparse.Namespace, hook: Any = None) -> int:
         logger.info("**********************Start training %s/%s(%s)**********************", cfg.EXP_GROUP_PATH,
                     cfg.TAG, args.extra_tag)
         train_model(net, optimizer, train_loader, sampler, schedule, state, settings, info, ckpt_dir, iters, tb_log,
-                    logger, evaluate, eval_dir, autocast, scaler, hook)
+                    logger, evaluate if test_loader is not None else None, eval_dir, autocast, scaler, hook)
         logger.info("**********************End training %s/%s(%s)**********************", cfg.EXP_GROUP_PATH,
                     cfg.TAG, args.extra_tag)
         epochs = settings.total_epochs  # a time budget may have shortened the run

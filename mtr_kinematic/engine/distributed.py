@@ -125,7 +125,7 @@ def init_distributed(launcher: str = "none", tcp_port: int = 18888, local_rank: 
         return DistInfo(device=_pick_device(0, device))
     if launcher == "slurm":
         _slurm_environment(tcp_port)
-    rank, world = _int_env("RANK"), _int_env("WORLD_SIZE")
+    _int_env("RANK"), _int_env("WORLD_SIZE")  # present and integers (init_process_group reads them)
     for name in ("MASTER_ADDR", "MASTER_PORT"):
         if name not in os.environ:
             raise LaunchError(f"--launcher {launcher} needs {name} in the environment (torchrun sets it)")
