@@ -28,6 +28,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
+from mtr_kinematic.engine.checkpoint import epoch_of, last_epoch_checkpoint
+
 __all__ = ["RunSpec", "SuiteSpec", "SUITES", "METHODS", "CPU_MINIATURE", "build_suite", "run_suite"]
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -127,11 +129,6 @@ def _run_dir(out: Path, run: RunSpec) -> Path:
     return out / "runs" / "waymo" / run.tag / run.name
 
 
-def _last_epoch_ckpt(run_dir: Path) -> Optional[Path]:
-    files = sorted((run_dir / "ckpt").glob("checkpoint_epoch_*.pth"), key=lambda p: int(p.stem.rsplit("_", 1)[1]))
-    return files[-1] if files else None
-
-
 def _launch(script: str, args: List[str], gpus: int, log: Path) -> int:
     if gpus > 1:
         cmd = ["bash", str(REPO_ROOT / "tools" / f"dist_{script}.sh"), str(gpus), *args]
@@ -145,14 +142,14 @@ def _launch(script: str, args: List[str], gpus: int, log: Path) -> int:
 
 
 def _train_done(run: RunSpec, run_dir: Path) -> bool:
-    ckpt = _last_epoch_ckpt(run_dir)
+    ckpt = last_epoch_checkpoint(run_dir / "ckpt")
     if ckpt is None:
         return False
     if run.epochs is None:
         from mtr_kinematic.config import load_config
 
-        return int(ckpt.stem.rsplit("_", 1)[1]) >= load_config(run.cfg_file).OPTIMIZATION.NUM_EPOCHS
-    return int(ckpt.stem.rsplit("_", 1)[1]) >= run.epochs
+        return epoch_of(ckpt) >= load_config(run.cfg_file).OPTIMIZATION.NUM_EPOCHS
+    return epoch_of(ckpt) >= run.epochs
 
 
 def run_suite(suite: SuiteSpec, out: Path, log=print) -> Dict[str, Any]:
@@ -181,9 +178,9 @@ def run_suite(suite: SuiteSpec, out: Path, log=print) -> Dict[str, Any]:
                 code = _launch("train", [*args, "--set", *run.sets], suite.gpus, out / "logs" / f"{run.name}.log")
                 if code != 0 or not _train_done(run, run_dir):
                     raise RuntimeError(f"training exited with code {code}; see {out / 'logs' / (run.name + '.log')}")
-            ckpt = _last_epoch_ckpt(run_dir)
+            ckpt = last_epoch_checkpoint(run_dir / "ckpt")
             for cond, extra in (("clean", []), ("noisy", NOISE)):
-                eval_dir = run_dir / "eval" / f"epoch_{ckpt.stem.rsplit('_', 1)[1]}" / cond
+                eval_dir = run_dir / "eval" / f"epoch_{epoch_of(ckpt)}" / cond
                 if not (eval_dir / "eval_metrics.json").is_file():
                     log(f"    {run.name}: evaluating ({cond})")
                     args = [*common, "--ckpt", str(ckpt), "--eval_tag", cond, "--workers", "2"]

@@ -53,13 +53,6 @@ def _step(i: int, n: int, text: str) -> None:
     print(f"\n[{i}/{n}] {text}", flush=True)
 
 
-def _last_epoch_checkpoint(ckpt_dir: Path) -> Path:
-    files = sorted(ckpt_dir.glob("checkpoint_epoch_*.pth"), key=lambda p: int(p.stem.rsplit("_", 1)[1]))
-    if not files:
-        raise RuntimeError(f"training wrote no checkpoint_epoch_*.pth into {ckpt_dir}")
-    return files[-1]
-
-
 def _check(code: int, what: str) -> None:
     if code != 0:
         raise SystemExit(f"demo: {what} failed (exit code {code}); see the messages above")
@@ -97,8 +90,12 @@ def run_demo(args: argparse.Namespace) -> Dict[str, Any]:
                        "--logger_iter_interval", "10", "--ckpt_save_time_interval", "60",
                        "--set", *workspace_overrides(ws)])
     _check(code, "training")
-    ckpt = _last_epoch_checkpoint(run_dir / "ckpt")
-    epoch_id = ckpt.stem.rsplit("_", 1)[1]
+    from mtr_kinematic.engine.checkpoint import epoch_of, last_epoch_checkpoint
+
+    ckpt = last_epoch_checkpoint(run_dir / "ckpt")
+    if ckpt is None:
+        raise SystemExit(f"demo: training wrote no checkpoint_epoch_*.pth into {run_dir / 'ckpt'}")
+    epoch_id = str(epoch_of(ckpt))
 
     _step(3, steps, f"evaluating {ckpt.name} on the validation split (tools/test.py: official Waymo metrics, calibration)")
     _check(test_main([*common, "--ckpt", str(ckpt), "--batch_size", str(batch), "--eval_tag", "validation",

@@ -30,7 +30,7 @@ from mtr_kinematic.utils.atomic import atomic_open
 __all__ = [
     "VERSION", "TEMP_PREFIX", "unwrap", "checkpoint_state", "save_checkpoint", "read_checkpoint",
     "load_model_state", "load_params_with_optimizer", "load_params_from_file", "prune_epoch_checkpoints",
-    "list_resume_candidates", "epoch_checkpoint_name", "epoch_id_from_path", "CheckpointMismatch",
+    "list_resume_candidates", "epoch_checkpoint_name", "epoch_of", "last_epoch_checkpoint", "epoch_id_from_path", "CheckpointMismatch",
 ]
 
 PathLike = Union[str, os.PathLike]
@@ -194,6 +194,17 @@ def load_params_from_file(model: nn.Module, filename: PathLike,
 def epoch_checkpoint_name(ckpt_dir: PathLike, epoch: int) -> Path:
     """``ckpt_dir/checkpoint_epoch_<epoch>.pth``."""
     return Path(ckpt_dir) / f"checkpoint_epoch_{epoch}.pth"
+
+
+def epoch_of(path: PathLike) -> int:
+    """``N`` of ``checkpoint_epoch_N.pth``."""
+    return int(Path(path).stem.rsplit("_", 1)[1])
+
+
+def last_epoch_checkpoint(ckpt_dir: PathLike) -> Optional[Path]:
+    """The ``checkpoint_epoch_N.pth`` of ``ckpt_dir`` with the largest N, or None."""
+    files = sorted(Path(ckpt_dir).glob("checkpoint_epoch_*.pth"), key=epoch_of)
+    return files[-1] if files else None
 
 
 def prune_epoch_checkpoints(ckpt_dir: PathLike, max_num: int) -> List[Path]:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import math
 import os
 import random
 import shutil
@@ -416,8 +417,6 @@ def _reuse_in_training_eval(evaluated: Dict[int, Dict[str, Any]], eval_dir: Path
     with open(record, "a") as f:
         print(epoch, file=f)
     from tensorboardX import SummaryWriter
-
-    import math
 
     with SummaryWriter(log_dir=str(eval_dir / "tensorboard_val")) as tb:
         for key, val in evaluated[epoch].items():
