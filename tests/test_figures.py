@@ -89,3 +89,17 @@ def test_training_curves(tmp_path, monkeypatch, capsys):
     assert tool("plot_curves").main(["mtr", "f3", "--out", "c2.png"]) == 0
     assert "wrote c2.png" in capsys.readouterr().out
     assert_png(tmp_path / "c2.png", min_colours=20)
+
+
+def test_mean_curves_average_seeds(tmp_path):
+    from mtr_kinematic.visualization.curves import mean_curve, plot_mean_curves
+
+    s0 = _write_run(tmp_path / "s0", 1.0, 2.0)
+    s1 = _write_run(tmp_path / "s1", 1.0, 4.0)
+    curve = mean_curve([s0, s1], "eval/minADE")
+    assert [p[0] for p in curve] == [1, 2, 3, 4] and all(p[4] == 2 for p in curve)
+    assert curve[1][1:4] == pytest.approx((1.5, 1.0, 2.0))  # epoch 2: mean, min, max of 2/2 and 4/2
+    out = plot_mean_curves({"100pct": {"base": [s0, s1]}, "10pct": {"base": [s0], "f3_ekf": [s1]}}, tmp_path / "m.png")
+    assert_png(out, min_colours=20)
+    with pytest.raises(ValueError, match="none of the tags"):
+        plot_mean_curves({"x": {"base": [s0]}}, tmp_path / "y.png", eval_keys=["eval/brierFDE"])

@@ -3,7 +3,7 @@
 N(0, 1 m^2) input noise, then the tables, the training curves and one JSON of every number.
 
     python tools/reproduce.py --suite paper --out output/study_paper --gpus 8     # WOMD, on a GPU box
-    python tools/reproduce.py --suite cpu --out output/study_cpu                   # the CPU miniature
+    python tools/reproduce.py --suite cpu --out output/study_cpu                   # the CPU miniature (~2 h)
     python tools/reproduce.py --suite smoke --out /tmp/smoke                       # CI-sized
 
 Resumable: finished runs and evaluations are skipped, an interrupted run resumes from its checkpoints;
@@ -21,14 +21,17 @@ if str(REPO_ROOT) not in sys.path:  # run from a checkout without an install
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from mtr_kinematic.study import METHODS, SUITES
+    from mtr_kinematic.study import ALL_METHODS, SUITES
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--suite", required=True, choices=SUITES)
     p.add_argument("--out", type=Path, required=True, help="folder for the runs, logs, tables and results.json")
     p.add_argument("--gpus", type=int, default=0, help="processes per run through tools/dist_train.sh (0/1: one)")
-    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    p.add_argument("--methods", nargs="+", default=None, choices=ALL_METHODS,
+                   help="default: the suite's (paper: the 7 methods; cpu: those and f2_ekf f3_ekf f4_ekf; smoke: base f3)")
     p.add_argument("--seeds", nargs="+", type=int, default=None, help="default: the suite's")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="runs at a time, the CPU cores split between them (default: cpu suite 2, others 1)")
     return p
 
 
@@ -39,7 +42,7 @@ def main(argv=None) -> int:
     out = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
     suite = build_suite(args.suite, out, gpus=args.gpus, methods=args.methods, seeds=args.seeds)
-    results = run_suite(suite, out)
+    results = run_suite(suite, out, jobs=args.jobs)
     failed = [k for k, v in results["runs"].items() if v["status"] != "ok"]
     return 1 if failed else 0
 

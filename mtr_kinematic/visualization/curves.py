@@ -9,7 +9,7 @@ to put them on the iteration axis of the loss.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Sequence
+from typing import Mapping, Sequence
 
 DEFAULT_EVAL_KEYS: tuple[str, ...] = ("eval/minADE", "eval/mAP")
 DEFAULT_TRAIN_KEY = "train/loss"
@@ -75,6 +75,65 @@ def plot_training_curves(
         ax.grid(True, lw=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out)
+    return out
+
+
+def mean_curve(run_dirs: Sequence[str | Path], key: str) -> list[tuple[int, float, float, float, int]]:
+    """``[(step, mean, min, max, n), ...]`` of scalar ``key`` over several runs (e.g. seeds), per step."""
+    per_step: dict[int, list[float]] = {}
+    for r in run_dirs:
+        for step, value in read_scalars(r).get(key, []):
+            per_step.setdefault(step, []).append(value)
+    return [(s, sum(v) / len(v), min(v), max(v), len(v)) for s, v in sorted(per_step.items())]
+
+
+def plot_mean_curves(
+    panels: Mapping[str, Mapping[str, Sequence[str | Path]]],
+    out_path: str | Path,
+    eval_keys: Sequence[str] = DEFAULT_EVAL_KEYS,
+) -> Path:
+    """One PNG: a row per panel (e.g. data fraction), a column per eval key; per group of runs (a method
+    over its seeds) the mean against the epoch with a min-max band.
+
+    Args:
+        panels: ``row title -> {group label -> run folders}``.
+        out_path: the PNG.
+        eval_keys: tensorboard tags logged per epoch (``eval/minADE``, ``eval/mAP``).
+
+    Raises ``ValueError`` when no run has any of ``eval_keys``.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    curves = {row: {g: {k: mean_curve(dirs, k) for k in eval_keys} for g, dirs in groups.items()}
+              for row, groups in panels.items()}
+    if not any(c for groups in curves.values() for g in groups.values() for c in g.values()):
+        raise ValueError(f"none of the tags {list(eval_keys)} in the runs' event files")
+    labels = sorted({g for groups in panels.values() for g in groups})
+    colors = {g: f"C{i % 10}" for i, g in enumerate(labels)}
+    styles = {g: "--" if g.endswith("_ekf") else "-" for g in labels}
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig = Figure(figsize=(5.2 * len(eval_keys), 4.0 * len(panels)), dpi=110)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(len(panels), len(eval_keys), squeeze=False)
+    for r, (row, groups) in enumerate(curves.items()):
+        for c, key in enumerate(eval_keys):
+            ax = axes[r][c]
+            for g, by_key in groups.items():
+                pts = by_key[key]
+                if not pts:
+                    continue
+                steps, mean, lo, hi, n = zip(*pts)
+                ax.plot(steps, mean, styles[g], color=colors[g], marker="o", ms=3, lw=1.3, label=f"{g} (n={max(n)})")
+                ax.fill_between(steps, lo, hi, color=colors[g], alpha=0.12, lw=0)
+            ax.set_title(f"{row}: {key} (mean, min-max band)")
+            ax.set_xlabel("epoch")
+            ax.grid(True, lw=0.3)
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     fig.savefig(out)
     return out
