@@ -3,7 +3,7 @@
 N(0, 1 m^2) input noise, then the tables, the training curves and one JSON of every number.
 
     python tools/reproduce.py --suite paper --out output/study_paper --gpus 8     # WOMD, on a GPU box
-    python tools/reproduce.py --suite cpu --out output/study_cpu                   # the CPU miniature (~2 h)
+    python tools/reproduce.py --suite cpu --out output/study_cpu                   # the CPU miniature (76 min, 2 cores)
     python tools/reproduce.py --suite smoke --out /tmp/smoke                       # CI-sized
 
 Resumable: finished runs and evaluations are skipped, an interrupted run resumes from its checkpoints;
