@@ -94,3 +94,14 @@ def test_cpu_suite_matrix(tmp_path, monkeypatch):
     assert set(ALL_METHODS) >= {r.method for r in suite.runs}
     with pytest.raises(ValueError, match="unknown method"):
         build_suite("cpu", tmp_path, methods=["f5"])
+
+
+def test_jobs_flag_is_validated(capsys):
+    sys.path.insert(0, str(REPO_ROOT / "tools"))
+    import reproduce
+
+    for argv, message in ((["--jobs", "2", "--gpus", "8"], "each run already uses all the GPUs"),
+                          (["--jobs", "0"], "--jobs must be >= 1")):
+        with pytest.raises(SystemExit) as exc:
+            reproduce.main(["--suite", "paper", "--out", "/nonexistent/never-made", *argv])
+        assert exc.value.code == 2 and message in capsys.readouterr().err

@@ -36,7 +36,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.jobs is not None and args.jobs < 1:
+        parser.error(f"--jobs must be >= 1, got {args.jobs}")
+    if args.jobs is not None and args.jobs > 1 and args.gpus > 1:
+        parser.error(f"--jobs {args.jobs} with --gpus {args.gpus}: each run already uses all the GPUs; use --jobs 1")
     from mtr_kinematic.study import build_suite, run_suite
 
     out = args.out.resolve()
