@@ -328,7 +328,7 @@ def _paired_change_table(groups: Dict[str, List[Any]], seeds: Dict[str, List[int
         if method not in groups or ref not in groups:
             continue
         base = dict(zip(seeds[ref], groups[ref]))
-        row = [method if pairs.get(method) == baseline and len(set(pairs.values())) == 1 else f"{method} vs {ref}"]
+        row = [method if ref == baseline else f"{method} vs {ref}"]
         for m in METRICS:
             changes = [percent_change(e.metric(m, cls), base[s].metric(m, cls))
                        for s, e in zip(seeds[method], groups[method]) if s in base]
