@@ -279,7 +279,7 @@ def _mean_tree(values: List[Any]) -> Any:
         keys = [k for k in first if all(isinstance(v, dict) and k in v for v in values)]
         return {k: _mean_tree([v[k] for v in values]) for k in keys}
     if isinstance(first, (int, float)) and not isinstance(first, bool):
-        nums = [float(v) for v in values if isinstance(v, (int, float)) and v is not None and math.isfinite(v)]
+        nums = [float(v) for v in values if isinstance(v, (int, float)) and math.isfinite(v)]
         return statistics.mean(nums) if nums else float("nan")
     return first
 
@@ -357,30 +357,31 @@ def _paired_noise_table(clean: Dict[str, List[Any]], noisy: Dict[str, List[Any]]
                  "(noisy vs clean, %, mean ± std over seeds)", ["Method", *METRICS], rows)
 
 
-def _curve_table(groups: Dict[str, List[str]], key: str = "eval/minADE") -> tuple:
+def _curve_table(curves: Dict[str, Dict[str, Any]], key: str = "eval/minADE") -> tuple:
+    """``curves``: ``method -> {key -> Curve}`` (:func:`~mtr_kinematic.visualization.curves.mean_curves`)."""
     from mtr_kinematic.evaluation.tables import Table
-    from mtr_kinematic.visualization.curves import mean_curve
 
-    curves = {m: mean_curve(dirs, key) for m, dirs in groups.items()}
-    epochs = sorted({p[0] for c in curves.values() for p in c})
+    per_method = {m: c.get(key, []) for m, c in curves.items()}
+    epochs = sorted({p[0] for c in per_method.values() for p in c})
     rows = [[m] + [next((f"{p[1]:.2f}" for p in c if p[0] == ep), "-") for ep in epochs]
-            + [f"{statistics.mean(p[1] for p in c):.2f}" if c else "-"] for m, c in curves.items()]
+            + [f"{statistics.mean(p[1] for p in c):.2f}" if c else "-"] for m, c in per_method.items()]
     table = Table(f"{key} during training, mean over seeds, by epoch (last column: mean over the epochs, lower is "
                   "faster convergence)", ["Method"] + [f"ep {e}" for e in epochs] + ["mean"], rows)
     return table, {m: [{"epoch": p[0], "mean": p[1], "min": p[2], "max": p[3], "n": p[4]} for p in c]
-                   for m, c in curves.items()}
+                   for m, c in per_method.items()}
 
 
 def write_reports(suite: SuiteSpec, out: Path, status: Dict[str, Dict[str, Any]], log=print) -> Dict[str, Any]:
     """``tables.md`` (per fraction: seed means and spreads, change against base, noise degradation,
     calibration, minADE by epoch; then every run), ``curves.png`` and ``results.json``."""
     from mtr_kinematic.evaluation import tables
+    from mtr_kinematic.visualization.curves import DEFAULT_EVAL_KEYS, mean_curves, plot_mean_curves
 
     done = {k: v for k, v in status.items() if v["status"] == "ok"}
     results: Dict[str, Any] = {"suite": suite.name, "runs": status, "aggregate": {}, "curves_by_epoch": {}}
     md: List[str] = [f"# Suite {suite.name}: {len(done)} of {len(status)} runs finished\n"]
     per_run: List[str] = ["# Every run\n"]
-    panels: Dict[str, Dict[str, List[str]]] = {}
+    panels: Dict[str, Dict[str, Any]] = {}  # fraction -> method -> eval key -> curve over the seeds
     order = {m: i for i, m in enumerate(ALL_METHODS)}
     for fraction in sorted({v["spec"]["fraction"] for v in done.values()}):
         names = [k for k, v in done.items() if v["spec"]["fraction"] == fraction]
@@ -397,7 +398,9 @@ def write_reports(suite: SuiteSpec, out: Path, status: Dict[str, Dict[str, Any]]
         if "base" in methods:
             for cls in (None, "VEHICLE"):
                 md.append(_paired_change_table(clean, seeds, "base", cls).to_markdown())
-            md.append(tables.change_table(mean_clean, "base").to_markdown().replace("**Change", "**Seed means: change", 1))
+            seed_means = tables.change_table(mean_clean, "base")
+            seed_means.caption = "Seed means: " + seed_means.caption[0].lower() + seed_means.caption[1:]
+            md.append(seed_means.to_markdown())
         variants = {m: VARIANTS[m][0] for m in methods if m in VARIANTS and VARIANTS[m][0] in methods}
         if variants:
             for cls in (None, "VEHICLE"):
@@ -407,9 +410,8 @@ def write_reports(suite: SuiteSpec, out: Path, status: Dict[str, Dict[str, Any]]
             md.append(_paired_noise_table(clean, noisy, cls).to_markdown())
         if any(e.calibration("nll_mixture") is not None for e in mean_clean):
             md.append(tables.calibration_table(mean_clean).to_markdown())
-        groups = {m: [done[k]["run_dir"] for k in ks] for m, ks in by.items()}
-        panels[fraction] = groups
-        curve_md, curve_json = _curve_table(groups)
+        panels[fraction] = {m: mean_curves([done[k]["run_dir"] for k in ks], DEFAULT_EVAL_KEYS) for m, ks in by.items()}
+        curve_md, curve_json = _curve_table(panels[fraction])
         md.append(curve_md.to_markdown())
         results["curves_by_epoch"][fraction] = curve_json
         flat_clean = [e for m in methods for e in clean[m]]
@@ -430,8 +432,6 @@ def write_reports(suite: SuiteSpec, out: Path, status: Dict[str, Dict[str, Any]]
     (out / "tables.md").write_text("\n".join(md + per_run))
     curves = None
     if panels:
-        from mtr_kinematic.visualization.curves import plot_mean_curves
-
         try:
             curves = plot_mean_curves(panels, out / "curves.png")
         except ValueError as err:  # no eval scalars (runs trained without evaluation)

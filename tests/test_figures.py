@@ -92,14 +92,17 @@ def test_training_curves(tmp_path, monkeypatch, capsys):
 
 
 def test_mean_curves_average_seeds(tmp_path):
-    from mtr_kinematic.visualization.curves import mean_curve, plot_mean_curves
+    from mtr_kinematic.visualization.curves import mean_curve, mean_curves, plot_mean_curves
 
     s0 = _write_run(tmp_path / "s0", 1.0, 2.0)
     s1 = _write_run(tmp_path / "s1", 1.0, 4.0)
     curve = mean_curve([s0, s1], "eval/minADE")
     assert [p[0] for p in curve] == [1, 2, 3, 4] and all(p[4] == 2 for p in curve)
     assert curve[1][1:4] == pytest.approx((1.5, 1.0, 2.0))  # epoch 2: mean, min, max of 2/2 and 4/2
-    out = plot_mean_curves({"100pct": {"base": [s0, s1]}, "10pct": {"base": [s0], "f3_ekf": [s1]}}, tmp_path / "m.png")
-    assert_png(out, min_colours=20)
+    both = mean_curves([s0, s1], ["eval/minADE", "eval/mAP"])
+    assert both["eval/minADE"] == curve and [p[1] for p in both["eval/mAP"]] == pytest.approx([0.1, 0.2, 0.3, 0.4])
+    keys = ["eval/minADE", "eval/mAP"]
+    panels = {"100pct": {"base": both}, "10pct": {"base": mean_curves([s0], keys), "f3_ekf": mean_curves([s1], keys)}}
+    assert_png(plot_mean_curves(panels, tmp_path / "m.png"), min_colours=20)
     with pytest.raises(ValueError, match="none of the tags"):
-        plot_mean_curves({"x": {"base": [s0]}}, tmp_path / "y.png", eval_keys=["eval/brierFDE"])
+        plot_mean_curves({"x": {"base": both}}, tmp_path / "y.png", eval_keys=["eval/brierFDE"])

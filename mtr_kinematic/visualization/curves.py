@@ -80,17 +80,30 @@ def plot_training_curves(
     return out
 
 
-def mean_curve(run_dirs: Sequence[str | Path], key: str) -> list[tuple[int, float, float, float, int]]:
-    """``[(step, mean, min, max, n), ...]`` of scalar ``key`` over several runs (e.g. seeds), per step."""
-    per_step: dict[int, list[float]] = {}
+Curve = list[tuple[int, float, float, float, int]]
+"""``[(step, mean, min, max, n), ...]`` of one scalar over several runs, per step."""
+
+
+def mean_curves(run_dirs: Sequence[str | Path], keys: Sequence[str]) -> dict[str, Curve]:
+    """``key -> Curve`` of each scalar in ``keys`` over several runs (e.g. seeds); every run's event files
+    are read once."""
+    per_step: dict[str, dict[int, list[float]]] = {k: {} for k in keys}
     for r in run_dirs:
-        for step, value in read_scalars(r).get(key, []):
-            per_step.setdefault(step, []).append(value)
-    return [(s, sum(v) / len(v), min(v), max(v), len(v)) for s, v in sorted(per_step.items())]
+        scalars = read_scalars(r)
+        for k in keys:
+            for step, value in scalars.get(k, []):
+                per_step[k].setdefault(step, []).append(value)
+    return {k: [(s, sum(v) / len(v), min(v), max(v), len(v)) for s, v in sorted(steps.items())]
+            for k, steps in per_step.items()}
+
+
+def mean_curve(run_dirs: Sequence[str | Path], key: str) -> Curve:
+    """The :data:`Curve` of scalar ``key`` over several runs."""
+    return mean_curves(run_dirs, [key])[key]
 
 
 def plot_mean_curves(
-    panels: Mapping[str, Mapping[str, Sequence[str | Path]]],
+    curves: Mapping[str, Mapping[str, Mapping[str, Curve]]],
     out_path: str | Path,
     eval_keys: Sequence[str] = DEFAULT_EVAL_KEYS,
 ) -> Path:
@@ -98,32 +111,30 @@ def plot_mean_curves(
     over its seeds) the mean against the epoch with a min-max band.
 
     Args:
-        panels: ``row title -> {group label -> run folders}``.
+        curves: ``row title -> {group label -> {key -> Curve}}``, e.g. from :func:`mean_curves`.
         out_path: the PNG.
-        eval_keys: tensorboard tags logged per epoch (``eval/minADE``, ``eval/mAP``).
+        eval_keys: the columns, tensorboard tags logged per epoch (``eval/minADE``, ``eval/mAP``).
 
-    Raises ``ValueError`` when no run has any of ``eval_keys``.
+    Raises ``ValueError`` when no group has any point of ``eval_keys``.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    curves = {row: {g: {k: mean_curve(dirs, k) for k in eval_keys} for g, dirs in groups.items()}
-              for row, groups in panels.items()}
-    if not any(c for groups in curves.values() for g in groups.values() for c in g.values()):
+    if not any(g.get(k) for groups in curves.values() for g in groups.values() for k in eval_keys):
         raise ValueError(f"none of the tags {list(eval_keys)} in the runs' event files")
-    labels = sorted({g for groups in panels.values() for g in groups})
+    labels = sorted({g for groups in curves.values() for g in groups})
     colors = {g: f"C{i % 10}" for i, g in enumerate(labels)}
     styles = {g: "--" if g.endswith("_ekf") else "-" for g in labels}
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig = Figure(figsize=(5.2 * len(eval_keys), 4.0 * len(panels)), dpi=110)
+    fig = Figure(figsize=(5.2 * len(eval_keys), 4.0 * len(curves)), dpi=110)
     FigureCanvasAgg(fig)
-    axes = fig.subplots(len(panels), len(eval_keys), squeeze=False)
+    axes = fig.subplots(len(curves), len(eval_keys), squeeze=False)
     for r, (row, groups) in enumerate(curves.items()):
         for c, key in enumerate(eval_keys):
             ax = axes[r][c]
             for g, by_key in groups.items():
-                pts = by_key[key]
+                pts = by_key.get(key)
                 if not pts:
                     continue
                 steps, mean, lo, hi, n = zip(*pts)
