@@ -20,7 +20,7 @@ the k-th place, which of the two is returned is unspecified.
 from __future__ import annotations
 
 import torch
-from ._compat import eager_only, stable_argsort
+from ._compat import eager_only, smallest_k, stable_argsort
 
 __all__ = ["knn_dense", "knn_stacked", "knn_batch_mlogk", "batch_offsets_from_counts"]
 
@@ -71,7 +71,7 @@ def _knn_padded(query: torch.Tensor, base: torch.Tensor, base_mask: torch.Tensor
             r1 = min(nq, r0 + rows)
             dist = _squared_distances(query[s0:s1, r0:r1], base[s0:s1])
             dist.masked_fill_(blocked[s0:s1], float("inf"))
-            vals, cols = dist.topk(kk, dim=-1, largest=False, sorted=True)
+            vals, cols = smallest_k(dist, kk, dim=-1, sorted=True)  # squared distances: >= 0
             out[s0:s1, r0:r1, :kk] = cols.masked_fill_(torch.isinf(vals), -1)
     return out
 

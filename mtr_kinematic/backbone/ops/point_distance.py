@@ -23,7 +23,7 @@ from __future__ import annotations
 import torch
 
 from ._threads import single_intra_op_thread
-from ._compat import eager_only
+from ._compat import eager_only, smallest_k
 
 __all__ = ["min_waypoint_distance", "nearest_to_waypoints"]
 
@@ -142,8 +142,8 @@ def nearest_to_waypoints(waypoints: torch.Tensor, points: torch.Tensor, k: int) 
         with single_intra_op_thread(waypoints.device.type == "cpu"):
             approx = _min_squared_blocked(waypoints, points).sqrt_()
         if k == num_points:
-            return approx.topk(k, dim=-1, largest=False)
-        vals, idx = approx.topk(k + 1, dim=-1, largest=False)
+            return smallest_k(approx, k)  # distances: >= 0
+        vals, idx = smallest_k(approx, k + 1)
         tol = _SEPARATION_EPS * torch.finfo(approx.dtype).eps
         unsure = (vals[..., k] - vals[..., k - 1]) <= tol * vals[..., k]  # (N, Q)
         vals, idx = vals[..., :k].contiguous(), idx[..., :k].contiguous()
@@ -152,6 +152,6 @@ def nearest_to_waypoints(waypoints: torch.Tensor, points: torch.Tensor, k: int) 
             for s in rows[:, 0].unique().tolist():
                 qs = rows[rows[:, 0] == s, 1]
                 exact = min_waypoint_distance(waypoints[s:s + 1, qs], points[s:s + 1])  # (1, R_s, P)
-                v, i = exact.topk(k, dim=-1, largest=False)
+                v, i = smallest_k(exact, k)
                 vals[s, qs], idx[s, qs] = v[0], i[0]
         return vals, idx
