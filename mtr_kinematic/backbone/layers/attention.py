@@ -21,6 +21,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch.nn.init import constant_, xavier_normal_, xavier_uniform_
 
+from .dropout import dropout as _dropout
 from ..ops.local_attention import LocalAttentionKernel, local_attention_values, local_attention_weights
 
 __all__ = ["MultiheadAttention", "MultiheadAttentionLocal"]
@@ -201,7 +202,7 @@ class MultiheadAttention(nn.Module):
             logits = logits + mask
         probs = F.softmax(logits, dim=-1)
         if self.training and self.dropout > 0.0:
-            probs = F.dropout(probs, p=self.dropout)
+            probs = _dropout(probs, self.dropout)
         out = torch.bmm(probs, v).transpose(0, 1).reshape(tgt_len, bsz, self.vdim)
         out = self.out_proj(out)
         weights = probs.view(bsz, h, tgt_len, src_len).sum(dim=1) / h if need_weights else None
@@ -338,7 +339,7 @@ class MultiheadAttentionLocal(nn.Module):
         probs = F.softmax(logits.masked_fill(blocked3, float("-inf")), dim=1)
         probs = probs.masked_fill(blocked3, 0.0)  # rows with no key: NaN -> 0 (the kernel skips them)
         if self.training and self.dropout > 0.0:
-            probs = F.dropout(probs, p=self.dropout)
+            probs = _dropout(probs, self.dropout)
         out = local_attention_values(probs, v, index_pair, index_pair_batch, key_batch_cnt, kernel=self.kernel)
         out = F.linear(out.reshape(total_q, vdim), self.out_proj.weight, self.out_proj.bias)
         return out, probs.sum(dim=-1) / h

@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .attention import MultiheadAttention, MultiheadAttentionLocal
+from .dropout import Dropout, relu_dropout_
 from .mlp import apply_to_valid
 
 __all__ = ["TransformerDecoderLayer"]
@@ -82,7 +83,7 @@ class TransformerDecoderLayer(nn.Module):
             self.sa_v_proj = linear()
             self.self_attn = MultiheadAttention(d_model, nhead, dropout=dropout, vdim=d_model, without_weight=True)
             self.norm1 = nn.LayerNorm(d_model)
-            self.dropout1 = nn.Dropout(dropout)
+            self.dropout1 = Dropout(dropout)
 
         self.ca_qcontent_proj = linear()
         self.ca_qpos_proj = linear()
@@ -99,12 +100,12 @@ class TransformerDecoderLayer(nn.Module):
         self.rm_self_attn_decoder = rm_self_attn_decoder
 
         self.linear1 = nn.Linear(d_model, dim_feedforward)
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
         self.linear2 = nn.Linear(dim_feedforward, d_model)
         self.norm2 = nn.LayerNorm(d_model)
         self.norm3 = nn.LayerNorm(d_model)
-        self.dropout2 = nn.Dropout(dropout)
-        self.dropout3 = nn.Dropout(dropout)
+        self.dropout2 = Dropout(dropout)
+        self.dropout3 = Dropout(dropout)
 
         self.activation = _ACTIVATIONS[activation]
         self.normalize_before = normalize_before
@@ -203,7 +204,9 @@ class TransformerDecoderLayer(nn.Module):
             )[0]
 
         tgt = self.norm2(tgt + self.dropout2(attended))
-        hidden = self.linear1(tgt)
-        hidden = F.relu(hidden, inplace=True) if self.activation is F.relu else self.activation(hidden)
-        ffn = self.linear2(self.dropout(hidden))
+        hidden = self.linear1(tgt)  # fresh: the fused ReLU + dropout may overwrite it
+        if self.activation is F.relu:
+            ffn = self.linear2(relu_dropout_(hidden, self.dropout.p, self.dropout.training))
+        else:
+            ffn = self.linear2(self.dropout(self.activation(hidden)))
         return self.norm3(tgt + self.dropout3(ffn))

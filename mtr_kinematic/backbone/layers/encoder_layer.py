@@ -13,6 +13,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .attention import MultiheadAttention, MultiheadAttentionLocal
+from .dropout import Dropout, relu_dropout_
 
 __all__ = ["TransformerEncoderLayer", "get_activation_fn"]
 
@@ -49,12 +50,12 @@ class TransformerEncoderLayer(nn.Module):
         else:
             self.self_attn = MultiheadAttention(d_model, nhead, dropout=dropout)
         self.linear1 = nn.Linear(d_model, dim_feedforward)
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
         self.linear2 = nn.Linear(dim_feedforward, d_model)
         self.norm1 = nn.LayerNorm(d_model)
         self.norm2 = nn.LayerNorm(d_model)
-        self.dropout1 = nn.Dropout(dropout)
-        self.dropout2 = nn.Dropout(dropout)
+        self.dropout1 = Dropout(dropout)
+        self.dropout2 = Dropout(dropout)
         self.activation = get_activation_fn(activation)
         self.normalize_before = bool(normalize_before)
 
@@ -76,8 +77,9 @@ class TransformerEncoderLayer(nn.Module):
 
     def _feed_forward(self, x: torch.Tensor) -> torch.Tensor:
         hidden = self.linear1(x)  # fresh tensor: the ReLU may overwrite it (Linear does not keep its output)
-        hidden = F.relu(hidden, inplace=True) if self.activation is F.relu else self.activation(hidden)
-        return self.linear2(self.dropout(hidden))
+        if self.activation is F.relu:
+            return self.linear2(relu_dropout_(hidden, self.dropout.p, self.dropout.training))
+        return self.linear2(self.dropout(self.activation(hidden)))
 
     def forward(self, src: torch.Tensor, src_mask: Optional[torch.Tensor] = None,
                 src_key_padding_mask: Optional[torch.Tensor] = None, pos: Optional[torch.Tensor] = None,
