@@ -1,66 +1,86 @@
-"""Memory-lean training path of a ``[Linear(bias=False), BatchNorm1d, ReLU] * L`` stack over many rows.
+"""Fused training path of a polyline encoder's point stages: stack, max-pool, stack, max-pool.
 
-The polyline encoders run such stacks over every valid map point (~400k rows x 64 channels at the 2M
-config's batch: 100 MiB per tensor). Under autograd each layer keeps two tensors for backward, the
-Linear output (for BatchNorm) and the ReLU output (for the next Linear). :class:`_LeanPointMLP` keeps only
-the Linear outputs, the ReLU masks (1 byte per element) and the stack's input, and recomputes each ReLU
-output in backward from its Linear output (a multiply-add and a clamp per element): about 40 % less
-activation memory for the stack. BatchNorm runs through ATen's own ``native_batch_norm`` /
-``native_batch_norm_backward`` (same output, statistics, running-stat update and gradients as the
-module; ``num_batches_tracked`` and a ``momentum`` of None handled as ``nn.BatchNorm1d`` does). Results
-equal the module-by-module path up to float rounding (tested in float64, and against upstream).
+The polyline encoders run ``[Linear(bias=False), BatchNorm1d, ReLU]`` stacks over every valid map point
+(~400k rows x 64 channels at the 2M config's batch: 100 MiB per tensor). Under autograd, layer by layer,
+each block keeps two such tensors for backward (the Linear output for BatchNorm, the ReLU output for
+the next Linear and for the pooling). :func:`fused_point_path` keeps one per block, the BatchNorm output
+``z`` (before the ReLU), as in-place activated BatchNorm does:
+
+- the ReLU's backward needs only the sign of ``z``;
+- BatchNorm's backward needs the normalised input ``x_hat = (z - beta) / gamma``: ATen's
+  ``native_batch_norm_backward`` is called with ``z`` as input, ``beta`` as mean, ``1 / gamma`` as inverse
+  std and ``gamma**2 * invstd`` as weight, which gives the same input, weight and bias gradients;
+- the next Linear's weight gradient and the pooling's backward need ``relu(z)``, recomputed (one pass).
+
+Half the activation memory of the stages, and each first-layer weight gradient is formed as
+``(x^T dy)^T``, which BLAS runs much faster than ``dy^T x`` for the 9-channel map input. BatchNorm runs
+through ATen's ``native_batch_norm`` (same output, statistics and running-stat update as the module;
+``num_batches_tracked`` and a ``momentum`` of None as ``nn.BatchNorm1d``). Results equal the module path up
+to float rounding (tested in float64, and against upstream). It applies only where it is exact to do so
+(:func:`fused_path_applies`): training with autograd, no autocast, not under ``torch.compile``, blocks of
+exactly that form, and no BatchNorm weight equal to 0.
 """
 from __future__ import annotations
-
-from typing import Optional
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-__all__ = ["lean_stack_applies", "lean_point_mlp"]
+from ..ops.segment_max import segment_max_backward
+
+__all__ = ["fused_path_applies", "fused_point_path"]
 
 
-def lean_stack_applies(mlp: nn.Sequential, x: torch.Tensor) -> bool:
-    """Whether :func:`lean_point_mlp` can run ``mlp`` on ``x``: training mode with autograd, no autocast,
-    at least 2 rows, and ``mlp`` made only of ``[Linear(bias=False), BatchNorm1d (affine, tracking), ReLU]``."""
-    if not (mlp.training and torch.is_grad_enabled() and x.dim() == 2 and x.shape[0] > 1):
-        return False
-    if torch.is_autocast_enabled(x.device.type):
-        return False
+def _blocks(mlp: nn.Sequential) -> list[tuple[nn.Linear, nn.BatchNorm1d]] | None:
     layers = list(mlp)
     if not layers or len(layers) % 3:
-        return False
+        return None
+    blocks = []
     for i in range(0, len(layers), 3):
         lin, bn, act = layers[i:i + 3]
         if not (isinstance(lin, nn.Linear) and lin.bias is None and isinstance(bn, nn.BatchNorm1d) and bn.affine
                 and bn.track_running_stats and isinstance(act, nn.ReLU)):
-            return False
-    return True
+            return None
+        blocks.append((lin, bn))
+    return blocks
 
 
-def lean_point_mlp(mlp: nn.Sequential, x: torch.Tensor, pooled: Optional[torch.Tensor] = None,
-                   pooled_index: Optional[torch.Tensor] = None) -> torch.Tensor:
-    """Run a stack accepted by :func:`lean_stack_applies` on ``x (M, C)``; with ``pooled (G, C')`` and
-    ``pooled_index (M,)`` the first Linear sees ``[x | pooled[pooled_index]]`` (never built)."""
-    layers = list(mlp)
-    linears = [layers[i] for i in range(0, len(layers), 3)]
-    norms = [layers[i + 1] for i in range(0, len(layers), 3)]
-    if pooled is None:
-        pooled = x.new_zeros(0, 0)
-        pooled_index = torch.zeros(0, dtype=torch.long, device=x.device)
+def fused_path_applies(pre_mlps: nn.Sequential, mlps: nn.Sequential, points: torch.Tensor) -> bool:
+    """Whether :func:`fused_point_path` can run: both stacks in training mode and made only of
+    ``[Linear(bias=False), BatchNorm1d (affine, tracking), ReLU]`` blocks with no BatchNorm weight equal to 0,
+    autograd on, no autocast, not compiling, a floating ``points (M, C)`` with at least 2 rows."""
+    if not (pre_mlps.training and mlps.training and torch.is_grad_enabled()):
+        return False
+    if points.dim() != 2 or points.shape[0] < 2 or not points.is_floating_point():
+        return False
+    if torch.is_autocast_enabled(points.device.type) or torch.compiler.is_compiling():
+        return False
+    blocks = [_blocks(pre_mlps), _blocks(mlps)]
+    if blocks[0] is None or blocks[1] is None:
+        return False
+    return all(bool((bn.weight != 0).all()) for stack in blocks for _, bn in stack)
+
+
+def fused_point_path(pre_mlps: nn.Sequential, mlps: nn.Sequential, points: torch.Tensor, point_of: torch.Tensor,
+                     num_polylines: int) -> torch.Tensor:
+    """Point stages of :class:`PointNetPolylineEncoder` in one autograd node.
+
+    Args:
+        pre_mlps, mlps: the encoder's stacks (accepted by :func:`fused_path_applies`); ``mlps``' first Linear
+            acts on ``[point | pooled]``.
+        points: ``(M, C)`` valid points, compact layout.
+        point_of: ``(M,)`` int64, the polyline of each point, in ``[0, num_polylines)``.
+        num_polylines: ``G``.
+
+    Returns:
+        ``(G, H)``: ``segment_max(mlps([h | segment_max(h)[point_of]]))`` with ``h = pre_mlps(points)``.
+    """
+    blocks = _blocks(pre_mlps) + _blocks(mlps)
     params = []
-    for lin, bn in zip(linears, norms):
+    for lin, bn in blocks:
         params += [lin.weight, bn.weight, bn.bias]
-    return _LeanPointMLP.apply(x, pooled, pooled_index, norms, *params)
-
-
-def _relu_input(z: torch.Tensor, mean: torch.Tensor, invstd: torch.Tensor, gamma: torch.Tensor,
-                beta: torch.Tensor) -> torch.Tensor:
-    """BatchNorm's training output recomputed from its input, as ATen's CPU kernel forms it
-    (``z * alpha + (beta - mean * alpha)``, ``alpha = invstd * gamma``)."""
-    alpha = invstd * gamma
-    return torch.addcmul(beta - mean * alpha, z, alpha)
+    return _FusedPointPath.apply(points, point_of, int(num_polylines), len(pre_mlps) // 3,
+                                 [bn for _, bn in blocks], *params)
 
 
 def _momentum(bn: nn.BatchNorm1d) -> float:
@@ -69,58 +89,90 @@ def _momentum(bn: nn.BatchNorm1d) -> float:
     return 1.0 / float(bn.num_batches_tracked) if bn.momentum is None else float(bn.momentum)
 
 
-class _LeanPointMLP(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, x, pooled, pooled_index, norms, *params):
-        h = x
-        zs, means, invstds, keeps = [], [], [], []
-        for i, bn in enumerate(norms):
-            weight, gamma, beta = params[3 * i: 3 * i + 3]
-            if i == 0 and pooled.numel():
-                w_point, w_pool = weight.split([x.shape[1], pooled.shape[1]], dim=1)
-                z = F.linear(h, w_point).add_(F.linear(pooled, w_pool).index_select(0, pooled_index))
-            else:
-                z = F.linear(h, weight)
-            # ATen's own training BatchNorm: same output, saved statistics and running-stat update as the module
-            out, mean, invstd = torch.native_batch_norm(z, gamma, beta, bn.running_mean, bn.running_var, True,
-                                                        _momentum(bn), bn.eps)
-            keeps.append(out > 0)  # the ReLU's mask, 1 byte per element
-            h = out.clamp_min_(0.0)
-            zs.append(z)
-            means.append(mean)
-            invstds.append(invstd)
-        ctx.num_layers = len(norms)
-        ctx.eps = [bn.eps for bn in norms]
-        ctx.split = x.shape[1] if pooled.numel() else None
-        ctx.save_for_backward(x, pooled, pooled_index, *params, *zs, *means, *invstds, *keeps)
-        return h
+def _pool(x: torch.Tensor, point_of: torch.Tensor, num_polylines: int) -> torch.Tensor:
+    out = x.new_zeros(num_polylines, x.shape[1])
+    return out.scatter_reduce_(0, point_of[:, None].expand(x.shape), x, "amax", include_self=True)
+
+
+def _weight_grad(dy: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``dy^T x`` (``(H_out, H_in)``), as ``(x^T dy)^T``."""
+    return x.t().mm(dy).t()
+
+
+class _FusedPointPath(torch.autograd.Function):
+    """Forward and backward each run on a few reused ``(M, H)`` buffers (a fresh 100 MiB tensor costs
+    about as much in page faults as the arithmetic on it). The BatchNorm outputs are kept on ``ctx`` (not
+    ``save_for_backward``) so that backward can release each one as soon as it is done with it."""
 
     @staticmethod
-    def backward(ctx, grad):
-        n = ctx.num_layers
+    def forward(ctx, points, point_of, num_polylines, num_pre, norms, *params):
+        rows, width = points.shape[0], params[0].shape[0]
+        linear_out = points.new_empty(rows, width)
+        relu_out = points.new_empty(rows, width)
+        h = points
+        pooled = None
+        zs, invstds = [], []
+        for i, bn in enumerate(norms):
+            weight, gamma, beta = params[3 * i: 3 * i + 3]
+            if i == num_pre:
+                pooled = _pool(h, point_of, num_polylines)
+                w_point, w_pool = weight.split([h.shape[1], pooled.shape[1]], dim=1)
+                torch.mm(h, w_point.t(), out=linear_out)
+                # h is spent: its buffer takes the per-point rows of the pooled half
+                linear_out += torch.index_select(F.linear(pooled, w_pool), 0, point_of, out=relu_out)
+            else:
+                torch.mm(h, weight.t(), out=linear_out)
+            z, _, invstd = torch.native_batch_norm(linear_out, gamma, beta, bn.running_mean, bn.running_var, True,
+                                                   _momentum(bn), bn.eps)
+            h = torch.clamp_min(z, 0.0, out=relu_out)
+            zs.append(z)
+            invstds.append(invstd)
+        del linear_out
+        out = _pool(h, point_of, num_polylines)
+        ctx.num_pre, ctx.eps, ctx.zs = num_pre, [bn.eps for bn in norms], zs
+        ctx.save_for_backward(points, point_of, pooled, out, *params, *invstds)
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out):
+        zs = ctx.zs
+        if zs is None:
+            raise RuntimeError("fused_point_path: backward ran twice through the same graph (retain_graph is not "
+                               "supported); set polyline_encoder.USE_FUSED_POINT_PATH = False for that")
+        ctx.zs = None
+        n = len(ctx.eps)
         saved = ctx.saved_tensors
-        x, pooled, pooled_index = saved[:3]
-        params = saved[3:3 + 3 * n]
-        zs, means, invstds, keeps = (saved[3 + 3 * n + k * n: 3 + 3 * n + (k + 1) * n] for k in range(4))
-        grads: list[Optional[torch.Tensor]] = [None] * (3 * n)
-        g = grad
-        grad_x = grad_pooled = None
+        points, point_of, pooled, out = saved[:4]
+        params = saved[4:4 + 3 * n]
+        invstds = saved[4 + 3 * n: 4 + 4 * n]
+        grads: list[torch.Tensor | None] = [None] * (3 * n)
+        relu_out, grad = torch.empty_like(zs[-1]), torch.empty_like(zs[-1])
+        h = torch.clamp_min(zs[-1], 0.0, out=relu_out)
+        g = segment_max_backward(grad_out, h, out, point_of, buffer=grad)  # gradient of the last ReLU output
+        grad_points = None
         for i in reversed(range(n)):
             weight, gamma, beta = params[3 * i: 3 * i + 3]
-            g = g * keeps[i]  # the ReLU
-            dz, grads[3 * i + 1], grads[3 * i + 2] = torch.ops.aten.native_batch_norm_backward(
-                g, zs[i], gamma, None, None, means[i], invstds[i], True, ctx.eps[i], [True, True, True])
-            if i > 0:
-                h_in = _relu_input(zs[i - 1], means[i - 1], invstds[i - 1], *params[3 * i - 2: 3 * i]).clamp_min_(0.0)
-                grads[3 * i] = dz.t().mm(h_in)
-                g = dz.mm(weight)
-            elif ctx.split is not None:
-                w_point, w_pool = weight.split([ctx.split, pooled.shape[1]], dim=1)
-                per_poly = dz.new_zeros(pooled.shape[0], dz.shape[1]).index_add_(0, pooled_index, dz)
-                grads[0] = torch.cat([dz.t().mm(x), per_poly.t().mm(pooled)], dim=1)
-                grad_x = dz.mm(w_point)
-                grad_pooled = per_poly.mm(w_pool)
+            z = zs[i]
+            torch.ops.aten.threshold_backward.grad_input(g, z, 0.0, grad_input=g)  # the ReLU, from the sign of z
+            # BatchNorm's backward from its output: x_hat = (z - beta) * (1 / gamma)
+            dy, grads[3 * i + 1], grads[3 * i + 2] = torch.ops.aten.native_batch_norm_backward(
+                g, z, gamma * gamma * invstds[i], None, None, beta, gamma.reciprocal(), True, ctx.eps[i],
+                [True, True, True])
+            zs[i] = z = None  # released: later steps need only the earlier blocks
+            if i == 0:
+                grads[0] = _weight_grad(dy, points)
+                if ctx.needs_input_grad[0]:
+                    grad_points = dy.mm(weight)
+                break
+            h = torch.clamp_min(zs[i - 1], 0.0, out=relu_out)  # this block's input, recomputed
+            if i == ctx.num_pre:
+                w_point, w_pool = weight.split([h.shape[1], pooled.shape[1]], dim=1)
+                per_poly = dy.new_zeros(pooled.shape[0], dy.shape[1]).index_add_(0, point_of, dy)
+                grads[3 * i] = torch.cat([_weight_grad(dy, h), per_poly.t().mm(pooled)], dim=1)
+                torch.mm(dy, w_point, out=g)
+                g += segment_max_backward(per_poly.mm(w_pool), h, pooled, point_of, buffer=dy)  # dy is spent
             else:
-                grads[0] = dz.t().mm(x)
-                grad_x = dz.mm(weight)
-        return (grad_x, grad_pooled, None, None, *grads)
+                grads[3 * i] = _weight_grad(dy, h)
+                torch.mm(dy, weight, out=g)
+        return (grad_points, None, None, None, None, *grads)

@@ -8,7 +8,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .mlp import build_mlps
-from .point_mlp import lean_point_mlp, lean_stack_applies
+from ..ops.segment_max import segment_max
+from .point_mlp import fused_path_applies, fused_point_path
 
 __all__ = ["PointNetPolylineEncoder", "run_mlp"]
 
@@ -72,10 +73,7 @@ class PointNetPolylineEncoder(nn.Module):
         counts = polylines_mask.sum(dim=-1).reshape(-1)  # (B*P,) valid points per polyline
         point_of = rows // num_points  # (M,) polyline of each valid point
         points = polylines.reshape(-1, channels).index_select(0, rows)  # (M, C)
-        point_feat = _point_mlp(self.pre_mlps, points)  # (M, H)
-        pooled = _polyline_max(point_feat, counts)  # (B*P, H)
-        point_feat = _point_mlp(self.mlps, point_feat, pooled=pooled, pooled_index=point_of)  # (M, H)
-        poly_feat = _polyline_max(point_feat, counts)  # (B*P, H)
+        poly_feat = _point_stages(self, points, point_of, batch * num_poly)  # (B*P, H)
         if self.out_mlps is not None:
             poly_rows = (counts > 0).nonzero().squeeze(1)
             encoded = run_mlp(self.out_mlps, poly_feat.index_select(0, poly_rows))
@@ -83,26 +81,38 @@ class PointNetPolylineEncoder(nn.Module):
         return poly_feat.view(batch, num_poly, -1)
 
 
-#: Train the per-point stacks through :mod:`.point_mlp` (keeps Linear outputs and ReLU masks only, recomputes
-#: the rest in backward). Off by default: measured on the 2-core box it saves about 0.1-0.2 GiB of a
-#: training step's peak RSS but costs ~30 % more CPU time in the map encoder (the recomputation).
-USE_LEAN_POINT_MLP = False
+#: Train the point stages through :func:`.point_mlp.fused_point_path` where it applies (one autograd node,
+#: half the activation memory, same results up to float rounding). ``False``: always the module path.
+USE_FUSED_POINT_PATH = True
 
 
-def _point_mlp(mlp: nn.Sequential, x: torch.Tensor, pooled: Optional[torch.Tensor] = None,
-               pooled_index: Optional[torch.Tensor] = None) -> torch.Tensor:
-    """Per-point stack: the memory-lean training path when enabled and applicable, else layer by layer."""
-    if USE_LEAN_POINT_MLP and lean_stack_applies(mlp, x):
-        return lean_point_mlp(mlp, x, pooled=pooled, pooled_index=pooled_index)
-    return run_mlp(mlp, x, pooled=pooled, pooled_index=pooled_index)
+def _point_stages(enc: "PointNetPolylineEncoder", points: torch.Tensor, point_of: torch.Tensor,
+                  num_polylines: int) -> torch.Tensor:
+    """``(M, C)`` valid points -> ``(G, H)`` pooled features after both per-point stacks."""
+    if USE_FUSED_POINT_PATH and fused_path_applies(enc.pre_mlps, enc.mlps, points):
+        return fused_point_path(enc.pre_mlps, enc.mlps, points, point_of, num_polylines)
+    point_feat = run_mlp(enc.pre_mlps, points)  # (M, H)
+    pooled = segment_max(point_feat, point_of, num_polylines)  # (G, H)
+    point_feat = run_mlp(enc.mlps, point_feat, pooled=pooled, pooled_index=point_of)  # (M, H)
+    return segment_max(point_feat, point_of, num_polylines)
 
 
-def _polyline_max(point_feat: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
-    """``(M, H)`` non-negative features of points grouped by polyline (``counts (G,)``, rows in order) -> ``(G, H)``
-    maxima, 0 for a polyline without points (as a max over a zero-filled dense layout)."""
-    if point_feat.shape[0] == 0:
-        return point_feat.new_zeros(counts.shape[0], point_feat.shape[1])
-    return torch.segment_reduce(point_feat, "max", lengths=counts, unsafe=True, initial=0.0)
+def _folded_linear_bn(linear: nn.Linear, bn: nn.BatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weight and bias of ``bn(linear(x))`` as one affine map, for a BatchNorm in eval mode (running stats)."""
+    scale = torch.rsqrt(bn.running_var + bn.eps)
+    if bn.affine:
+        scale = scale * bn.weight
+    bias = -bn.running_mean * scale
+    if bn.affine:
+        bias = bias + bn.bias
+    if linear.bias is not None:
+        bias = bias + linear.bias * scale
+    return linear.weight * scale[:, None], bias
+
+
+def _foldable(layer: nn.Module, nxt: Optional[nn.Module]) -> bool:
+    return (isinstance(layer, nn.Linear) and isinstance(nxt, nn.BatchNorm1d) and not nxt.training
+            and nxt.running_mean is not None and nxt.running_var is not None)
 
 
 def run_mlp(mlp: nn.Sequential, x: torch.Tensor, pooled: Optional[torch.Tensor] = None,
@@ -110,16 +120,35 @@ def run_mlp(mlp: nn.Sequential, x: torch.Tensor, pooled: Optional[torch.Tensor] 
     """Apply a :func:`build_mlps` stack to rows ``x (M, C)`` with in-place ReLUs (no extra temporaries).
 
     With ``pooled (G, C')`` and ``pooled_index (M,)``, the first layer, a ``Linear(C + C', ...)``, sees the
-    rows ``[x | pooled[pooled_index]]`` without that concatenation being built.
+    rows ``[x | pooled[pooled_index]]`` without that concatenation being built. A BatchNorm in eval mode is
+    folded into the Linear before it (one affine map; the same function up to float rounding).
     """
-    for i, layer in enumerate(mlp):
-        if i == 0 and pooled is not None:
-            if not isinstance(layer, nn.Linear) or layer.in_features != x.shape[1] + pooled.shape[1]:
-                raise ValueError("run_mlp: with pooled features the first layer must be a Linear over [x | pooled]")
-            w_point, w_pool = layer.weight.split([x.shape[1], pooled.shape[1]], dim=1)
-            x = F.linear(x, w_point, layer.bias).add_(F.linear(pooled, w_pool).index_select(0, pooled_index))
-        elif isinstance(layer, nn.ReLU):
+    layers = list(mlp)
+    i = 0
+    while i < len(layers):
+        layer = layers[i]
+        nxt = layers[i + 1] if i + 1 < len(layers) else None
+        if isinstance(layer, nn.ReLU):
             x = F.relu(x, inplace=True)
+            i += 1
+            continue
+        if _foldable(layer, nxt):
+            weight, bias = _folded_linear_bn(layer, nxt)
+            step = 2
+        elif isinstance(layer, nn.Linear):
+            weight, bias, step = layer.weight, layer.bias, 1
         else:
+            if i == 0 and pooled is not None:
+                raise ValueError("run_mlp: with pooled features the first layer must be a Linear over [x | pooled]")
             x = layer(x)
+            i += 1
+            continue
+        if i == 0 and pooled is not None:
+            if layer.in_features != x.shape[1] + pooled.shape[1]:
+                raise ValueError("run_mlp: with pooled features the first layer must be a Linear over [x | pooled]")
+            w_point, w_pool = weight.split([x.shape[1], pooled.shape[1]], dim=1)
+            x = F.linear(x, w_point, bias).add_(F.linear(pooled, w_pool).index_select(0, pooled_index))
+        else:
+            x = F.linear(x, weight, bias)
+        i += step
     return x
