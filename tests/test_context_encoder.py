@@ -317,40 +317,95 @@ def test_compact_polyline_encoder_equals_the_dense_formulation(train):
         torch.testing.assert_close(b1, b2, rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("lean", [False, True])
-def test_compact_polyline_encoder_both_stack_paths(monkeypatch, lean):
+@pytest.mark.parametrize("fused", [False, True])
+def test_compact_polyline_encoder_both_point_paths(monkeypatch, fused):
     import mtr_kinematic.backbone.layers.polyline_encoder as pe
 
-    monkeypatch.setattr(pe, "USE_LEAN_POINT_MLP", lean)
+    monkeypatch.setattr(pe, "USE_FUSED_POINT_PATH", fused)
     test_compact_polyline_encoder_equals_the_dense_formulation(train=True)
 
 
-def test_lean_point_mlp_equals_the_module_stack():
-    """Where the memory-lean stack applies (training, autograd, no autocast, >1 row, BN blocks only), and that
-    it equals the module-by-module stack in float64, gradients and running statistics included."""
-    from mtr_kinematic.backbone.layers.mlp import build_mlps
-    from mtr_kinematic.backbone.layers.point_mlp import lean_point_mlp, lean_stack_applies
-    from mtr_kinematic.backbone.layers.polyline_encoder import run_mlp
+def _polyline_encoder_pair(seed: int, negative_gamma: bool = False):
+    from mtr_kinematic.backbone.layers import PointNetPolylineEncoder
 
-    torch.manual_seed(1)
-    mlp = build_mlps(c_in=6, mlp_channels=[5, 4]).double().train()
-    x = torch.randn(40, 6, dtype=torch.float64)
-    assert lean_stack_applies(mlp, x)
-    assert not lean_stack_applies(mlp.eval(), x) and not lean_stack_applies(mlp.train(), x[:1])
+    torch.manual_seed(seed)
+    enc = PointNetPolylineEncoder(in_channels=6, hidden_dim=5, num_layers=5, num_pre_layers=3).double().train()
     with torch.no_grad():
-        assert not lean_stack_applies(mlp, x)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        assert not lean_stack_applies(mlp, x)
-    assert not lean_stack_applies(build_mlps(c_in=6, mlp_channels=[5, 4], ret_before_act=True).train(), x.float())
-    ref = copy.deepcopy(mlp)
-    x1, x2 = x.clone().requires_grad_(), x.clone().requires_grad_()
-    out, want = lean_point_mlp(mlp, x1), run_mlp(ref, x2)
+        for m in enc.modules():
+            if isinstance(m, torch.nn.BatchNorm1d):
+                m.weight.uniform_(0.5, 2.0)
+                m.bias.uniform_(-1.0, 1.0)
+                if negative_gamma:
+                    m.weight[::2].neg_()
+    return enc, copy.deepcopy(enc)
+
+
+@pytest.mark.parametrize("negative_gamma", [False, True])
+def test_fused_point_path_equals_the_module_path(monkeypatch, negative_gamma):
+    """The fused point stages (BatchNorm backward from its output) equal the module-by-module path in float64:
+    output, input and parameter gradients, running statistics and num_batches_tracked, with BatchNorm
+    weights and biases away from their initial values (negative weights too)."""
+    import mtr_kinematic.backbone.layers.polyline_encoder as pe
+    from mtr_kinematic.backbone.layers.point_mlp import fused_path_applies
+
+    enc, ref = _polyline_encoder_pair(3, negative_gamma)
+    polylines = torch.randn(4, 6, 7, 6, dtype=torch.float64)
+    mask = torch.rand(4, 6, 7) < 0.7
+    mask[0, 1] = False
+    x1, x2 = polylines.clone().requires_grad_(), polylines.clone().requires_grad_()
+    assert fused_path_applies(enc.pre_mlps, enc.mlps, x1.reshape(-1, 6))
+    out = enc(x1, mask)
+    monkeypatch.setattr(pe, "USE_FUSED_POINT_PATH", False)
+    want = ref(x2, mask)
     torch.testing.assert_close(out, want, rtol=1e-12, atol=1e-12)
     g = torch.randn_like(out)
     (out * g).sum().backward()
     (want * g).sum().backward()
     torch.testing.assert_close(x1.grad, x2.grad, rtol=1e-10, atol=1e-12)
-    for p, q in zip(mlp.parameters(), ref.parameters()):
-        torch.testing.assert_close(p.grad, q.grad, rtol=1e-10, atol=1e-12)
-    for b1, b2 in zip(mlp.buffers(), ref.buffers()):
+    for (name, p), q in zip(enc.named_parameters(), ref.parameters()):
+        torch.testing.assert_close(p.grad, q.grad, rtol=1e-10, atol=1e-12, msg=name)
+    for b1, b2 in zip(enc.buffers(), ref.buffers()):
         torch.testing.assert_close(b1, b2, rtol=1e-12, atol=1e-12)
+
+
+def test_fused_point_path_applies_only_where_exact():
+    from mtr_kinematic.backbone.layers.mlp import build_mlps
+    from mtr_kinematic.backbone.layers.point_mlp import fused_path_applies
+
+    enc, _ = _polyline_encoder_pair(0)
+    x = torch.randn(40, 6, dtype=torch.float64)
+    assert fused_path_applies(enc.pre_mlps, enc.mlps, x)
+    assert not fused_path_applies(enc.pre_mlps, enc.mlps, x[:1])
+    with torch.no_grad():
+        assert not fused_path_applies(enc.pre_mlps, enc.mlps, x)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert not fused_path_applies(enc.pre_mlps, enc.mlps, x)
+    enc.eval()
+    assert not fused_path_applies(enc.pre_mlps, enc.mlps, x)
+    enc.train()
+    with torch.no_grad():
+        enc.mlps[1].weight[2] = 0.0  # a BatchNorm weight of 0: x_hat cannot be recovered from the output
+    assert not fused_path_applies(enc.pre_mlps, enc.mlps, x)
+    no_norm = build_mlps(c_in=6, mlp_channels=[5, 5], without_norm=True).train()
+    assert not fused_path_applies(no_norm, enc.mlps, x.float())
+
+
+def test_eval_batchnorm_folding_equals_the_modules():
+    """In eval mode run_mlp folds each BatchNorm into its Linear: same output as the modules (float64)."""
+    from mtr_kinematic.backbone.layers.mlp import build_mlps
+    from mtr_kinematic.backbone.layers.polyline_encoder import run_mlp
+
+    torch.manual_seed(4)
+    mlp = build_mlps(c_in=6, mlp_channels=[5, 4, 3], ret_before_act=True).double()
+    for m in mlp.modules():
+        if isinstance(m, torch.nn.BatchNorm1d):
+            m.running_mean.uniform_(-1, 1), m.running_var.uniform_(0.5, 2), m.weight.data.uniform_(-2, 2)
+            m.bias.data.uniform_(-1, 1)
+    mlp.eval()
+    x = torch.randn(30, 6, dtype=torch.float64)
+    torch.testing.assert_close(run_mlp(mlp, x.clone()), mlp(x), rtol=1e-12, atol=1e-12)
+    pooled, index = torch.randn(4, 2, dtype=torch.float64), torch.randint(0, 4, (30,))
+    mlp2 = build_mlps(c_in=8, mlp_channels=[5, 4]).double().eval()
+    mlp2[1].running_var.uniform_(0.5, 2)
+    torch.testing.assert_close(run_mlp(mlp2, x.clone(), pooled=pooled, pooled_index=index),
+                               mlp2(torch.cat([x, pooled[index]], dim=1)), rtol=1e-12, atol=1e-12)

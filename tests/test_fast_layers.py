@@ -1,0 +1,136 @@
+"""The throughput layers of issue 11: segment max-pooling (ties, empty segments) and the 1-byte-mask dropout."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from mtr_kinematic.backbone.layers.dropout import Dropout, draw_drop_mask, dropout, relu_dropout_
+from mtr_kinematic.backbone.ops.segment_max import segment_max, segment_max_backward
+
+
+def _dense_max(x: torch.Tensor, segment_of: torch.Tensor, num_segments: int, width: int) -> torch.Tensor:
+    """Reference: rows scattered into a zero-filled (G, W, H) layout in row order, then ``max(dim=1)``."""
+    slot = torch.zeros_like(segment_of)
+    seen: dict[int, int] = {}
+    for r, g in enumerate(segment_of.tolist()):
+        slot[r] = seen.get(g, 0)
+        seen[g] = slot[r].item() + 1
+    dense = x.new_zeros(num_segments, width, x.shape[1])
+    dense = dense.index_put((segment_of, slot), x)
+    return dense.max(dim=1).values
+
+
+def test_segment_max_equals_the_zero_filled_dense_max_values_and_gradients():
+    torch.manual_seed(0)
+    segment_of = torch.tensor([0, 0, 2, 2, 2, 0, 4, 4, 1])  # rows of a segment need not be contiguous
+    x = torch.randn(9, 5, dtype=torch.float64).relu_().requires_grad_()
+    x_ref = x.detach().clone().requires_grad_()
+    out = segment_max(x, segment_of, 6)
+    want = _dense_max(x_ref, segment_of, 6, 4)
+    torch.testing.assert_close(out, want, rtol=0, atol=0)
+    assert (out[3] == 0).all() and (out[5] == 0).all()  # segments without rows
+    g = torch.randn_like(out)
+    (out * g).sum().backward()
+    (want * g).sum().backward()
+    # the dense max may route a 0 maximum to a zero-filled slot or a zero row; neither passes a ReLU
+    positive = x_ref.detach() > 0
+    torch.testing.assert_close(x.grad[positive], x_ref.grad[positive], rtol=0, atol=0)
+    assert (x.grad[~positive] == 0).all()
+
+
+def test_segment_max_gradcheck_without_ties():
+    torch.manual_seed(1)
+    x = (torch.rand(12, 3, dtype=torch.float64) + 0.1).requires_grad_()
+    segment_of = torch.tensor([0, 1, 1, 2, 2, 2, 0, 3, 3, 1, 0, 2])
+    assert torch.autograd.gradcheck(lambda t: segment_max(t, segment_of, 4), (x,))
+
+
+@pytest.mark.parametrize("segment_rows", [3, 300])  # 300: hits counted in int32 instead of bytes
+def test_segment_max_tied_maximum_sends_the_gradient_to_the_first_row(segment_rows):
+    torch.manual_seed(2)
+    x = torch.rand(segment_rows + 2, 4, dtype=torch.float64)
+    segment_of = torch.tensor([0] * segment_rows + [1, 1])
+    x[1] = x[:segment_rows].max(dim=0).values + 1.0  # row 1 holds the maximum of segment 0 ...
+    x[segment_rows - 1] = x[1]  # ... and so does the last row of the segment: a tie in every channel
+    x[segment_rows + 1] = x[segment_rows]  # segment 1: its two rows tie too
+    out = segment_max(x, segment_of, 2)
+    grad = segment_max_backward(torch.ones_like(out), x, out, segment_of)
+    want = torch.zeros_like(x)
+    want[1] = 1.0
+    want[segment_rows] = 1.0
+    torch.testing.assert_close(grad, want, rtol=0, atol=0)
+
+
+def test_segment_max_rejects_bad_shapes():
+    with pytest.raises(ValueError, match="segment_of"):
+        segment_max(torch.zeros(4, 2), torch.zeros(3, dtype=torch.long), 2)
+
+
+def test_drop_mask_frequency_and_reproducibility():
+    torch.manual_seed(3)
+    n, p = 2_000_001, 0.1  # odd: the last int64 word is half used
+    drop = draw_drop_mask((n,), p)
+    assert drop.dtype == torch.bool and drop.shape == (n,)
+    sigma = math.sqrt(p * (1 - p) / n)
+    assert abs(drop.double().mean().item() - p) < 5 * sigma
+    # the two 31-bit halves of a word are independent: neighbouring entries are uncorrelated
+    pairs = drop[: n - 1].view(-1, 2).double()
+    assert abs((pairs[:, 0] * pairs[:, 1]).mean().item() - p * p) < 5 * math.sqrt(p * p / pairs.shape[0])
+    torch.manual_seed(3)
+    assert torch.equal(draw_drop_mask((n,), p), drop)
+
+
+def test_dropout_scales_kept_entries_and_masks_the_gradient():
+    x = torch.randn(64, 33, dtype=torch.float64, requires_grad=True)
+    torch.manual_seed(4)
+    out = dropout(x, 0.25, training=True)
+    torch.manual_seed(4)
+    drop = draw_drop_mask(x.shape, 0.25)
+    torch.testing.assert_close(out, torch.where(drop, 0.0, x / 0.75), rtol=1e-15, atol=0)
+    g = torch.randn_like(out)
+    out.backward(g)
+    torch.testing.assert_close(x.grad, torch.where(drop, 0.0, g / 0.75), rtol=1e-15, atol=0)
+    assert dropout(x, 0.25, training=False) is x or torch.equal(dropout(x, 0.25, training=False), x)
+
+
+def test_relu_dropout_in_place_equals_relu_then_dropout():
+    base = torch.randn(50, 40, dtype=torch.float64)
+    x = base.clone().requires_grad_()
+    hidden = x * 1.0  # a fresh non-leaf tensor, as a Linear output is
+    torch.manual_seed(5)
+    out = relu_dropout_(hidden, 0.3, training=True)
+    assert out.data_ptr() == hidden.data_ptr()  # computed in the input's storage
+    torch.manual_seed(5)
+    drop = draw_drop_mask(base.shape, 0.3)
+    want = torch.where(drop, 0.0, base.relu() / 0.7)
+    torch.testing.assert_close(out, want, rtol=1e-15, atol=0)
+    g = torch.randn_like(out)
+    out.backward(g)
+    torch.testing.assert_close(x.grad, torch.where(drop | (base <= 0), 0.0, g / 0.7), rtol=1e-15, atol=0)
+    ev = relu_dropout_(base.clone(), 0.3, training=False)
+    torch.testing.assert_close(ev, base.relu(), rtol=0, atol=0)
+
+
+def test_dropout_module_keeps_nn_dropout_interface():
+    m = Dropout(0.1)
+    assert isinstance(m, torch.nn.Dropout) and m.p == 0.1 and not m.state_dict()
+    x = torch.randn(1000)
+    assert torch.equal(m.eval()(x), x)
+    y = m.train()(x)
+    kept = y != 0
+    torch.testing.assert_close(y[kept], x[kept] / 0.9, rtol=1e-6, atol=0)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_smallest_k_equals_topk_on_non_negative_values(dtype):
+    from mtr_kinematic.backbone.ops._compat import smallest_k
+
+    torch.manual_seed(6)
+    x = torch.rand(7, 300, dtype=dtype) * 1e3
+    x[:, ::7] = float("inf")
+    x[:, 3] = 0.0
+    vals, idx = smallest_k(x, 20)
+    want_vals, want_idx = x.topk(20, dim=-1, largest=False, sorted=True)
+    assert torch.equal(vals, want_vals) and torch.equal(idx, want_idx)  # no ties in this draw
