@@ -53,7 +53,8 @@ def fused_path_applies(pre_mlps: nn.Sequential, mlps: nn.Sequential, points: tor
         return False
     if points.dim() != 2 or points.shape[0] < 2 or not points.is_floating_point():
         return False
-    if torch.is_autocast_enabled(points.device.type) or torch.compiler.is_compiling():
+    compiling = getattr(getattr(torch, "compiler", None), "is_compiling", lambda: False)()
+    if torch.is_autocast_enabled(points.device.type) or compiling:
         return False
     blocks = [_blocks(pre_mlps), _blocks(mlps)]
     if blocks[0] is None or blocks[1] is None:
