@@ -26,7 +26,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ..ops.segment_max import segment_max_backward
+from ..ops.segment_max import segment_max, segment_max_backward  # no graph inside forward
 
 __all__ = ["fused_path_applies", "fused_point_path"]
 
@@ -90,11 +90,6 @@ def _momentum(bn: nn.BatchNorm1d) -> float:
     return 1.0 / float(bn.num_batches_tracked) if bn.momentum is None else float(bn.momentum)
 
 
-def _pool(x: torch.Tensor, point_of: torch.Tensor, num_polylines: int) -> torch.Tensor:
-    out = x.new_zeros(num_polylines, x.shape[1])
-    return out.scatter_reduce_(0, point_of[:, None].expand(x.shape), x, "amax", include_self=True)
-
-
 def _weight_grad(dy: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """``dy^T x`` (``(H_out, H_in)``), as ``(x^T dy)^T``."""
     return x.t().mm(dy).t()
@@ -116,7 +111,7 @@ class _FusedPointPath(torch.autograd.Function):
         for i, bn in enumerate(norms):
             weight, gamma, beta = params[3 * i: 3 * i + 3]
             if i == num_pre:
-                pooled = _pool(h, point_of, num_polylines)
+                pooled = segment_max(h, point_of, num_polylines)
                 w_point, w_pool = weight.split([h.shape[1], pooled.shape[1]], dim=1)
                 torch.mm(h, w_point.t(), out=linear_out)
                 # h is spent: its buffer takes the per-point rows of the pooled half
@@ -129,7 +124,7 @@ class _FusedPointPath(torch.autograd.Function):
             zs.append(z)
             invstds.append(invstd)
         del linear_out
-        out = _pool(h, point_of, num_polylines)
+        out = segment_max(h, point_of, num_polylines)
         ctx.num_pre, ctx.eps, ctx.zs = num_pre, [bn.eps for bn in norms], zs
         ctx.save_for_backward(points, point_of, pooled, out, *params, *invstds)
         return out
