@@ -3,7 +3,8 @@
 ``F.dropout`` on CPU draws a float Bernoulli tensor (``bernoulli_``, about 9 ns per element on the 2-core
 box) and keeps it, 4 bytes per element, for backward. :func:`dropout` draws 31 random bits per element
 from the same default generator (``random_`` on int64, two elements per draw) and keeps a 1-byte mask:
-about half the time and a quarter of the memory. An element is dropped with probability
+about 60 % of the time (mask and apply: 90 ms vs 152 ms for 28672 x 512 on the AVX2 box) and a quarter of the
+memory. An element is dropped with probability
 ``floor(p * 2**31) / 2**31`` (within 5e-10 of ``p``) and the kept ones are scaled by ``1 / (1 - p)``,
 as ``F.dropout`` does. The masks differ from ``F.dropout``'s for the same seed (a different draw);
 runs stay reproducible under ``torch.manual_seed``. On other devices, for ``p`` of 0 or 1 and outside
