@@ -28,7 +28,7 @@ from typing import Literal
 
 import torch
 
-from ._threads import single_intra_op_thread
+from ._threads import spread_blocks
 from ._compat import eager_only, stable_argsort
 
 __all__ = [
@@ -123,6 +123,8 @@ def _gather_block(x: torch.Tensor, rows: torch.Tensor, r0: int, r1: int) -> torc
 class _BlockedGather(torch.autograd.Function):
     """The two local products over the keys/values ``x (K, H, C)`` listed in ``rows (Q, L)``, a block of query
     rows at a time; the backward pass re-gathers per block instead of keeping an ``(Q, L, H, C)`` copy alive.
+    The blocks are spread over the intra-op threads (:func:`._threads.spread_blocks`); in backward each
+    part sums its key gradients into its own ``(K, H, C)`` tensor, added in part order.
 
     * ``weights``: ``a = q (Q, H, C)``, ``out[i, l, h] = <q[i, h], x[rows[i, l], h]>`` -> ``(Q, L, H)``;
     * ``values``: ``a = w (Q, L, H)``, ``out[i, h] = sum_l w[i, l, h] * x[rows[i, l], h]`` -> ``(Q, H, C)``.
@@ -132,11 +134,14 @@ class _BlockedGather(torch.autograd.Function):
     def forward(ctx, a: torch.Tensor, x: torch.Tensor, rows: torch.Tensor, weights: bool) -> torch.Tensor:
         nq, length = rows.shape
         out = x.new_empty((nq, length, x.shape[1]) if weights else (nq, x.shape[1], x.shape[2]))
-        with single_intra_op_thread(x.device.type == "cpu"):
-            for r0, r1 in _row_blocks(nq, length * x.shape[1] * x.shape[2]):
+
+        def run(part):
+            for r0, r1 in part:
                 picked = _gather_block(x, rows, r0, r1)
                 factor = a[r0:r1, None] if weights else a[r0:r1, :, :, None]
                 torch.sum(picked.mul_(factor), dim=-1 if weights else 1, out=out[r0:r1])
+
+        spread_blocks(run, _row_blocks(nq, length * x.shape[1] * x.shape[2]), enabled=x.device.type == "cpu")
         ctx.weights = weights
         ctx.save_for_backward(a, x, rows)
         return out
@@ -147,16 +152,26 @@ class _BlockedGather(torch.autograd.Function):
         weights = ctx.weights
         nq, length = rows.shape
         grad_a = torch.empty_like(a) if ctx.needs_input_grad[0] else None
-        grad_x = torch.zeros_like(x) if ctx.needs_input_grad[1] else None
+        want_x = ctx.needs_input_grad[1]
         grad = grad.contiguous()
-        with single_intra_op_thread(x.device.type == "cpu"):
-            for r0, r1 in _row_blocks(nq, length * x.shape[1] * x.shape[2]):
+
+        def run(part):  # grad_a rows of its own blocks; its own accumulator of grad_x (rows are shared)
+            acc = torch.zeros_like(x) if want_x else None
+            for r0, r1 in part:
                 g = grad[r0:r1, :, :, None] if weights else grad[r0:r1, None]  # (n, L, H, 1) / (n, 1, H, C)
                 if grad_a is not None:  # weights: sum over l; values: sum over channels
                     torch.sum(_gather_block(x, rows, r0, r1).mul_(g), dim=1 if weights else -1, out=grad_a[r0:r1])
-                if grad_x is not None:
+                if acc is not None:
                     other = a[r0:r1, None] if weights else a[r0:r1, :, :, None]
-                    grad_x.index_add_(0, rows[r0:r1].reshape(-1), (g * other).view(-1, *x.shape[1:]))
+                    acc.index_add_(0, rows[r0:r1].reshape(-1), (g * other).view(-1, *x.shape[1:]))
+            return acc
+
+        accs = spread_blocks(run, _row_blocks(nq, length * x.shape[1] * x.shape[2]), enabled=x.device.type == "cpu")
+        grad_x = None
+        if want_x:
+            grad_x = accs[0]
+            for other_acc in accs[1:]:
+                grad_x += other_acc
         return grad_a, grad_x, None, None
 
 

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import torch
 
-from ._threads import single_intra_op_thread
+from ._threads import spread_blocks
 from ._compat import eager_only, smallest_k
 
 __all__ = ["min_waypoint_distance", "nearest_to_waypoints"]
@@ -89,7 +89,8 @@ _SEPARATION_EPS = 64.0
 
 
 def _min_squared_blocked(waypoints: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-    """``(N, Q, T, 2)``, ``(N, P, 2)`` -> ``(N, Q, P)`` running ``min_t (dx*dx + dy*dy)`` on cache-sized blocks."""
+    """``(N, Q, T, 2)``, ``(N, P, 2)`` -> ``(N, Q, P)`` running ``min_t (dx*dx + dy*dy)`` on cache-sized blocks,
+    spread over the intra-op threads (:func:`._threads.spread_blocks`; each block writes its own rows)."""
     n, q, t, _ = waypoints.shape
     p = points.shape[1]
     out = waypoints.new_empty(n, q, p)
@@ -100,19 +101,22 @@ def _min_squared_blocked(waypoints: torch.Tensor, points: torch.Tensor) -> torch
     else:
         rows = max(1, _BLOCK_ELEMS // p)
         blocks = [(s, s + 1, r0, min(q, r0 + rows)) for s in range(n) for r0 in range(0, q, rows)]
-    for s0, s1, r0, r1 in blocks:
-        w = waypoints[s0:s1, r0:r1]  # (n, r, T, 2)
-        best = out[s0:s1, r0:r1]
-        dx = torch.empty_like(best)
-        dy = torch.empty_like(best)
-        for step in range(t):
-            torch.sub(w[:, :, step, 0:1], px[s0:s1], out=dx).mul_(dx)
-            torch.sub(w[:, :, step, 1:2], py[s0:s1], out=dy).mul_(dy)
-            dx.add_(dy)
-            if step == 0:
-                best.copy_(dx)
-            else:
-                torch.minimum(best, dx, out=best)
+    def run(part):
+        for s0, s1, r0, r1 in part:
+            w = waypoints[s0:s1, r0:r1]  # (n, r, T, 2)
+            best = out[s0:s1, r0:r1]
+            dx = torch.empty_like(best)
+            dy = torch.empty_like(best)
+            for step in range(t):
+                torch.sub(w[:, :, step, 0:1], px[s0:s1], out=dx).mul_(dx)
+                torch.sub(w[:, :, step, 1:2], py[s0:s1], out=dy).mul_(dy)
+                dx.add_(dy)
+                if step == 0:
+                    best.copy_(dx)
+                else:
+                    torch.minimum(best, dx, out=best)
+
+    spread_blocks(run, blocks, enabled=waypoints.device.type == "cpu")
     return out
 
 
@@ -139,8 +143,7 @@ def nearest_to_waypoints(waypoints: torch.Tensor, points: torch.Tensor, k: int) 
         raise ValueError("nearest_to_waypoints: every query needs at least one waypoint (T >= 1)")
     with torch.no_grad(), torch.autocast(waypoints.device.type, enabled=False):
         waypoints, points = _common_precision(waypoints, points)
-        with single_intra_op_thread(waypoints.device.type == "cpu"):
-            approx = _min_squared_blocked(waypoints, points).sqrt_()
+        approx = _min_squared_blocked(waypoints, points).sqrt_()
         if k == num_points:
             return smallest_k(approx, k)  # distances: >= 0
         vals, idx = smallest_k(approx, k + 1)
