@@ -47,7 +47,7 @@ def test_segment_max_gradcheck_without_ties():
     assert torch.autograd.gradcheck(lambda t: segment_max(t, segment_of, 4), (x,))
 
 
-@pytest.mark.parametrize("segment_rows", [3, 300])  # 300: hits counted in int32 instead of bytes
+@pytest.mark.parametrize("segment_rows", [3, 300])
 def test_segment_max_tied_maximum_sends_the_gradient_to_the_first_row(segment_rows):
     torch.manual_seed(2)
     x = torch.rand(segment_rows + 2, 4, dtype=torch.float64)
@@ -61,6 +61,29 @@ def test_segment_max_tied_maximum_sends_the_gradient_to_the_first_row(segment_ro
     want[1] = 1.0
     want[segment_rows] = 1.0
     torch.testing.assert_close(grad, want, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_segment_max_backward_on_pre_relu_values_equals_on_the_relu_outputs(dtype):
+    """The fused point path finds the maxima on the BatchNorm outputs before the ReLU: same gradient as on
+    the ReLU outputs, also where a pre-ReLU value is exactly -1 or NaN-free zeros tie, and with ties."""
+    torch.manual_seed(5)
+    segment_of = torch.tensor([0, 0, 0, 1, 1, 3, 3, 3, 3, 0])
+    z = torch.randn(10, 6).to(dtype)
+    z[3:5, 0] = -1.0  # segment 1, channel 0: maximum 0 after the ReLU, pre-ReLU values -1
+    z[5:9, 1] = -2.0
+    z[9] = z[0].clamp_min(3.0)  # segment 0: rows 0 and 9 tie where z[0] >= 3 ...
+    z[0, 2] = z[9, 2] = 5.0  # ... and in channel 2 for sure
+    relu = z.clamp_min(0)
+    out = segment_max(relu, segment_of, 4)
+    grad_out = torch.randn(4, 6).to(dtype)
+    from_relu = segment_max_backward(grad_out, relu, out, segment_of)
+    from_z = segment_max_backward(grad_out, z, out, segment_of)
+    assert torch.equal(from_relu, from_z)
+    assert from_z[9, 2] == 0 and from_z[0, 2] == grad_out[0, 2]  # the first of the tied rows
+    assert (from_z[3:5, 0] == 0).all() and (from_z[:, :][segment_of == 2] == 0).all()
+    buf = torch.full_like(z, 7.0)
+    assert segment_max_backward(grad_out, z, out, segment_of, buffer=buf) is buf and torch.equal(buf, from_z)
 
 
 def test_segment_max_rejects_bad_shapes():
@@ -134,3 +157,63 @@ def test_smallest_k_equals_topk_on_non_negative_values(dtype):
     vals, idx = smallest_k(x, 20)
     want_vals, want_idx = x.topk(20, dim=-1, largest=False, sorted=True)
     assert torch.equal(vals, want_vals) and torch.equal(idx, want_idx)  # no ties in this draw
+
+
+def test_spread_blocks_splits_in_order_and_keeps_grad_mode_and_errors():
+    from mtr_kinematic.backbone.ops._threads import spread_blocks
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(3)
+    try:
+        seen = []
+
+        def run(part):
+            seen.append((list(part), torch.is_grad_enabled(), torch.get_num_threads()))
+            return sum(part)
+
+        assert spread_blocks(run, list(range(10))) == [sum(range(0, 3)), sum(range(3, 6)), sum(range(6, 10))]
+        assert sorted(p for p, _, _ in seen) == [[0, 1, 2], [3, 4, 5], [6, 7, 8, 9]]
+        assert all(grad and threads == 1 for _, grad, threads in seen)  # one intra-op thread per part
+        seen.clear()
+        with torch.no_grad():
+            spread_blocks(run, list(range(4)))
+        assert len(seen) == 3 and not any(grad for _, grad, _ in seen)
+        assert spread_blocks(run, [5]) == [5]  # a single block: not split
+        assert torch.get_num_threads() == 3  # restored
+
+        def fail(part):
+            if 7 in part:
+                raise ValueError("block 7")
+            return 0
+
+        with pytest.raises(ValueError, match="block 7"):
+            spread_blocks(fail, list(range(10)))
+        assert torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(previous)
+
+
+def test_blocked_gather_gradients_do_not_depend_on_the_thread_split():
+    """The gather kernel's backward sums the key gradients per thread part: the same up to float rounding
+    for 1, 2 and 3 parts (float64)."""
+    from mtr_kinematic.backbone.ops import local_attention as la
+
+    torch.manual_seed(6)
+    q = torch.randn(300, 2, 8, dtype=torch.float64, requires_grad=True)
+    k = torch.randn(200, 2, 8, dtype=torch.float64, requires_grad=True)
+    rows = torch.randint(0, 200, (300, 16))
+    previous, block = torch.get_num_threads(), la._GATHER_BLOCK_ELEMS
+    results = []
+    try:
+        la._GATHER_BLOCK_ELEMS = 16 * 2 * 8 * 10  # 10 query rows per block: 30 blocks
+        for threads in (1, 2, 3):
+            torch.set_num_threads(threads)
+            out = la._gather_weights(q, k, rows)
+            gq, gk = torch.autograd.grad((out * torch.linspace(-1, 1, out.numel()).view_as(out)).sum(), (q, k))
+            results.append((out, gq, gk))
+    finally:
+        torch.set_num_threads(previous)
+        la._GATHER_BLOCK_ELEMS = block
+    for out, gq, gk in results[1:]:
+        assert torch.equal(out, results[0][0]) and torch.equal(gq, results[0][1])
+        torch.testing.assert_close(gk, results[0][2], rtol=1e-12, atol=1e-12)

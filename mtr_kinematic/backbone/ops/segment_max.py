@@ -48,7 +48,8 @@ def segment_max_backward(grad_out: torch.Tensor, x: torch.Tensor, out: torch.Ten
 
     Args:
         grad_out: ``(G, H)`` gradient of the pooled features.
-        x: ``(M, H)`` the rows that were pooled.
+        x: ``(M, H)`` the rows that were pooled, or their values before the ReLU that made them (the rows
+            attaining a positive maximum are the same).
         out: ``(G, H)`` the pooled values (``segment_max(x, segment_of, G)``).
         segment_of: ``(M,)`` int64.
         buffer: optional ``(M, H)`` tensor of ``x``'s dtype to write the result into (no fresh allocation).
@@ -59,31 +60,42 @@ def segment_max_backward(grad_out: torch.Tensor, x: torch.Tensor, out: torch.Ten
     """
     if buffer is None:
         buffer = torch.empty_like(x)
-    # A maximum of 0 is marked -1 so that no row (all >= 0) matches it.
-    torch.index_select(out.masked_fill(out <= 0, -1.0), 0, segment_of, out=buffer)
-    hit = torch.eq(x, buffer)
-    if int(torch.count_nonzero(hit)) != int(torch.count_nonzero(out > 0)):  # a positive maximum attained twice in a segment: keep the first
-        _keep_first_hits(hit, segment_of, out.shape[0])
-    torch.index_select(grad_out, 0, segment_of, out=buffer)
-    return buffer.masked_fill_(hit.logical_not_(), 0.0)
+    # each row's segment maximum; a maximum of 0 is marked NaN so that no row matches it
+    torch.index_select(out.masked_fill(out <= 0, float("nan")), 0, segment_of, out=buffer)
+    buffer.eq_(x)  # 1 where the row attains its segment's positive maximum, else 0 (in x's dtype)
+    if _matches(buffer) != _matches(out > 0):  # a positive maximum attained by two rows of a segment
+        _keep_first_hits_(buffer, segment_of, out.shape[0])
+    for start in range(0, x.shape[0], _CHUNK_ROWS):  # times the pooled gradient, a cache-sized chunk at a time
+        rows = segment_of[start:start + _CHUNK_ROWS]
+        buffer[start:start + rows.shape[0]].mul_(grad_out.index_select(0, rows))
+    return buffer
 
 
-def _keep_first_hits(hit: torch.Tensor, segment_of: torch.Tensor, num_segments: int) -> None:
-    """In place: per (segment, channel), keep only the first row of ``hit (M, H)``. Work beyond one counting
-    pass is proportional to the rows of the segments that hold a tie."""
-    # hits per (segment, channel), counted in bytes when no segment can reach 256 rows
-    small = hit.shape[0] < 256 or int(torch.bincount(segment_of, minlength=num_segments).max()) < 256
-    counts = hit.new_zeros(num_segments, hit.shape[1], dtype=torch.uint8 if small else torch.int32)
-    counts.index_add_(0, segment_of, hit.view(torch.uint8) if small else hit.to(torch.int32))
+def _matches(hit: torch.Tensor) -> list[int]:
+    """Per channel, the number of non-zeros of ``hit (R, H)`` (0/1 floats or bools)."""
+    if hit.dtype in (torch.float32, torch.float64) and hit.shape[0] < 2 ** 24:
+        return hit.sum(0).tolist()  # sums of 0/1 below 2**24: exact, and 3x faster than counting
+    return torch.count_nonzero(hit, dim=0).tolist()
+
+
+#: Rows per chunk of :func:`segment_max_backward`'s last pass (8192 x 64 float32 = 2 MiB).
+_CHUNK_ROWS = 8192
+
+
+def _keep_first_hits_(hit: torch.Tensor, segment_of: torch.Tensor, num_segments: int) -> None:
+    """In place on the 0/1 ``hit (M, H)``: per (segment, channel), keep only the first row that holds a 1.
+    Work beyond one counting pass is proportional to the rows of the segments that hold a tie."""
+    wide = hit if hit.dtype in (torch.float32, torch.float64) else hit.float()  # counts exact up to 2**24
+    counts = wide.new_zeros(num_segments, hit.shape[1]).index_add_(0, segment_of, wide)
     tied_segment = (counts > 1).any(dim=1)  # (G,)
     rows = tied_segment.index_select(0, segment_of).nonzero().squeeze(1)  # rows of segments with a tie
-    sub = hit.index_select(0, rows)  # (R, H)
+    sub = hit.index_select(0, rows) > 0  # (R, H)
     sub_rows = torch.arange(rows.shape[0], device=hit.device)[:, None].expand(sub.shape)
     cand = torch.where(sub, sub_rows, rows.shape[0])
     first = torch.full((num_segments, hit.shape[1]), rows.shape[0], dtype=cand.dtype, device=hit.device)
     seg = segment_of.index_select(0, rows)[:, None].expand(sub.shape)
     first.scatter_reduce_(0, seg, cand, "amin", include_self=True)
-    hit.index_copy_(0, rows, sub & (sub_rows == first.gather(0, seg)))
+    hit.index_copy_(0, rows, (sub & (sub_rows == first.gather(0, seg))).to(hit.dtype))
 
 
 class _SegmentMax(torch.autograd.Function):
