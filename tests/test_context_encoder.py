@@ -404,6 +404,16 @@ def test_eval_batchnorm_folding_equals_the_modules():
     mlp.eval()
     x = torch.randn(30, 6, dtype=torch.float64)
     torch.testing.assert_close(run_mlp(mlp, x.clone()), mlp(x), rtol=1e-12, atol=1e-12)
+    deep = build_mlps(c_in=6, mlp_channels=[6] * 5).double().eval()  # no grad: outputs written two layers back
+    for m in deep.modules():
+        if isinstance(m, torch.nn.BatchNorm1d):
+            m.running_mean.uniform_(-1, 1), m.running_var.uniform_(0.5, 2)
+    with torch.no_grad():
+        want = deep(x)
+        kept = x.clone()
+        torch.testing.assert_close(run_mlp(deep, kept), want, rtol=1e-12, atol=1e-12)
+        assert torch.equal(kept, x)  # the input is overwritten only with consume_input=True
+        torch.testing.assert_close(run_mlp(deep, x.clone(), consume_input=True), want, rtol=1e-12, atol=1e-12)
     pooled, index = torch.randn(4, 2, dtype=torch.float64), torch.randint(0, 4, (30,))
     mlp2 = build_mlps(c_in=8, mlp_channels=[5, 4]).double().eval()
     mlp2[1].running_var.uniform_(0.5, 2)

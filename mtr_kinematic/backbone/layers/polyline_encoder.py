@@ -93,7 +93,7 @@ def _point_stages(enc: "PointNetPolylineEncoder", points: torch.Tensor, point_of
         return fused_point_path(enc.pre_mlps, enc.mlps, points, point_of, num_polylines)
     point_feat = run_mlp(enc.pre_mlps, points)  # (M, H)
     pooled = segment_max(point_feat, point_of, num_polylines)  # (G, H)
-    point_feat = run_mlp(enc.mlps, point_feat, pooled=pooled, pooled_index=point_of)  # (M, H)
+    point_feat = run_mlp(enc.mlps, point_feat, pooled=pooled, pooled_index=point_of, consume_input=True)  # (M, H)
     return segment_max(point_feat, point_of, num_polylines)
 
 
@@ -116,13 +116,18 @@ def _foldable(layer: nn.Module, nxt: Optional[nn.Module]) -> bool:
 
 
 def run_mlp(mlp: nn.Sequential, x: torch.Tensor, pooled: Optional[torch.Tensor] = None,
-            pooled_index: Optional[torch.Tensor] = None) -> torch.Tensor:
+            pooled_index: Optional[torch.Tensor] = None, consume_input: bool = False) -> torch.Tensor:
     """Apply a :func:`build_mlps` stack to rows ``x (M, C)`` with in-place ReLUs (no extra temporaries).
 
     With ``pooled (G, C')`` and ``pooled_index (M,)``, the first layer, a ``Linear(C + C', ...)``, sees the
     rows ``[x | pooled[pooled_index]]`` without that concatenation being built. A BatchNorm in eval mode is
-    folded into the Linear before it (one affine map; the same function up to float rounding).
+    folded into the Linear before it (one affine map; the same function up to float rounding). Without
+    autograd (and autocast), each Linear writes into the tensor two layers back, so a stack of any depth
+    makes at most two new ``(M, H)`` tensors; ``consume_input=True`` lets it write into ``x`` as well.
     """
+    reuse = not torch.is_grad_enabled() and not torch.is_autocast_enabled(x.device.type)
+    spare = None  # a tensor of this call's that no one reads any more
+    owned = consume_input  # whether x may be overwritten once it is read
     layers = list(mlp)
     i = 0
     while i < len(layers):
@@ -141,14 +146,29 @@ def run_mlp(mlp: nn.Sequential, x: torch.Tensor, pooled: Optional[torch.Tensor] 
             if i == 0 and pooled is not None:
                 raise ValueError("run_mlp: with pooled features the first layer must be a Linear over [x | pooled]")
             x = layer(x)
+            owned = False
             i += 1
             continue
         if i == 0 and pooled is not None:
             if layer.in_features != x.shape[1] + pooled.shape[1]:
                 raise ValueError("run_mlp: with pooled features the first layer must be a Linear over [x | pooled]")
             w_point, w_pool = weight.split([x.shape[1], pooled.shape[1]], dim=1)
-            x = F.linear(x, w_point, bias).add_(F.linear(pooled, w_pool).index_select(0, pooled_index))
+            y = _linear(x, w_point, bias, spare if reuse else None)
+            y.add_(F.linear(pooled, w_pool).index_select(0, pooled_index))
         else:
-            x = F.linear(x, weight, bias)
+            y = _linear(x, weight, bias, spare if reuse else None)
+        spare = x if (reuse and owned) else None
+        x, owned = y, True
         i += step
     return x
+
+
+def _linear(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor],
+            out: Optional[torch.Tensor]) -> torch.Tensor:
+    """``F.linear(x, weight, bias)``, written into ``out`` when it has the result's shape and dtype."""
+    shape = (x.shape[0], weight.shape[0])
+    if out is None or x.dim() != 2 or out.shape != shape or out.dtype != x.dtype or not out.is_contiguous():
+        return F.linear(x, weight, bias)
+    if bias is None:
+        return torch.mm(x, weight.t(), out=out)
+    return torch.addmm(bias, x, weight.t(), out=out)
