@@ -524,3 +524,52 @@ def test_single_intra_op_thread_restores_the_thread_count():
             assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
+
+
+def test_expanded_waypoint_ranking_stays_within_its_error_bound():
+    """The matrix-product ranking of nearest_to_waypoints: |approx - exact squared distance| <= bound, with
+    map coordinates up to 200 m, near-zero distances and far-away (invalid) points at 1e7."""
+    import mtr_kinematic.backbone.ops.point_distance as pd
+
+    g = torch.Generator().manual_seed(9)
+    waypoints = torch.cumsum(torch.randn(3, 5, 40, 2, generator=g), dim=2) * 3 + 100
+    points = torch.randn(3, 50, 2, generator=g) * 200
+    points[:, :5] = waypoints[:, 0, ::8]  # points on the trajectory: distance 0
+    points[:, -4:] = 1e7
+    approx, bound = pd._min_squared_expanded(waypoints, points)
+    exact = _broadcast_min_distance(waypoints.double(), points.double()).square()
+    assert ((approx.double() - exact).abs() <= bound.double()).all()
+    assert bound.max() < 1e-4 * exact.max()  # not vacuous
+
+
+def test_nearest_to_waypoints_same_sets_with_reduced_precision_matmuls():
+    """Where float32 matmuls may be reduced precision the ranking falls back to the elementwise path:
+    same index sets as the default (full precision) path."""
+    from mtr_kinematic.backbone.ops import nearest_to_waypoints
+
+    g = torch.Generator().manual_seed(10)
+    waypoints = torch.cumsum(torch.randn(4, 8, 30, 2, generator=g), dim=2) * 2
+    points = torch.randn(4, 90, 2, generator=g) * 40
+    vals, idx = nearest_to_waypoints(waypoints, points, 12)
+    ref = _broadcast_min_distance(waypoints, points).topk(12, largest=False)
+    assert torch.equal(idx.sort(-1).values, ref.indices.sort(-1).values)  # no ties in this draw
+    previous = torch.get_float32_matmul_precision()
+    torch.set_float32_matmul_precision("high")
+    try:
+        vals2, idx2 = nearest_to_waypoints(waypoints, points, 12)
+    finally:
+        torch.set_float32_matmul_precision(previous)
+    assert torch.equal(idx2.sort(-1).values, idx.sort(-1).values)
+    torch.testing.assert_close(vals2, vals, rtol=1e-6, atol=0)
+
+
+def test_min_squared_blocked_with_per_query_points_equals_the_shared_points():
+    import mtr_kinematic.backbone.ops.point_distance as pd
+
+    g = torch.Generator().manual_seed(11)
+    waypoints = torch.randn(2, 3, 17, 2, generator=g) * 10
+    points = torch.randn(2, 20, 2, generator=g) * 10
+    shared = pd._min_squared_blocked(waypoints, points)
+    per_query = pd._min_squared_blocked(waypoints, points[:, None].expand(-1, 3, -1, -1))
+    assert torch.equal(per_query, shared)
+    torch.testing.assert_close(shared.sqrt(), _broadcast_min_distance(waypoints, points), rtol=1e-6, atol=0)

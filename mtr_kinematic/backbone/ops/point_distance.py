@@ -11,12 +11,18 @@ which computes ``sqrt(dx*dx + dy*dy)`` without temporaries; a block holds about 
 and stays in cache. The values are bit-identical to ``torch.linalg.vector_norm(diff, dim=-1)`` of the
 broadcast difference (tested), so the polylines a query collects are exactly upstream's, ties included.
 
-:func:`nearest_to_waypoints` (what the decoder calls) is faster still: it ranks the pairs by a running
-minimum over the waypoints of ``dx*dx + dy*dy`` on cache-sized blocks (a few ulps from the exact
-values) and then proves the selection exact: wherever the k-th and (k+1)-th smallest values of a query
-are not separated by far more than that rounding, the query's row is recomputed with
-:func:`min_waypoint_distance`. So the *set* of returned indices is always the one exact distances give;
-only the order of exactly equal distances at the k-th place is up to ``torch.topk`` (as upstream).
+:func:`nearest_to_waypoints` (what the decoder calls) is faster still. It ranks all pairs by
+``min_t (|w_t|^2 - 2 w_t . p) + |p|^2``, a few waypoints at a time as one small matrix product per sample
+(in cache), whose rounding error is at most about ``8 u (max_t |w_t| + |p|)^2`` (``u`` the unit roundoff;
+the bound used is 32 u, which also covers the few ulps between the elementwise and the exact values);
+takes the ``k`` best; computes their distances elementwise (``dx*dx + dy*dy``, then the minimum); and
+proves the set: wherever some other point's lower bound (value minus error bound) is not above every
+chosen point's exact value, the query's row is recomputed with :func:`min_waypoint_distance`. So the
+*set* of returned indices is always the one exact distances give, and the distances are those of the
+elementwise path (a few ulps from :func:`min_waypoint_distance`); only the order of exactly equal
+distances at the k-th place is up to ``torch.topk`` (as upstream). Where matrix products may run in
+reduced precision (CUDA, or ``torch.set_float32_matmul_precision`` other than ``"highest"``) the ranking
+uses the elementwise running minimum instead, with a relative bound of 64 ulps.
 """
 from __future__ import annotations
 
@@ -84,40 +90,112 @@ def min_waypoint_distance(waypoints: torch.Tensor, points: torch.Tensor) -> torc
         return out
 
 
-#: Relative separation (in units of the dtype's epsilon) above which the fast ranking is provably exact.
-_SEPARATION_EPS = 64.0
-
-
 def _min_squared_blocked(waypoints: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-    """``(N, Q, T, 2)``, ``(N, P, 2)`` -> ``(N, Q, P)`` running ``min_t (dx*dx + dy*dy)`` on cache-sized blocks,
-    spread over the intra-op threads (:func:`._threads.spread_blocks`; each block writes its own rows)."""
+    """Running ``min_t (dx*dx + dy*dy)`` on cache-sized blocks, spread over the intra-op threads
+    (:func:`._threads.spread_blocks`; each block writes its own rows).
+
+    Args:
+        waypoints: ``(N, Q, T, 2)``.
+        points: ``(N, P, 2)`` (shared by the queries of a sample) or ``(N, Q, P, 2)`` (per query).
+
+    Returns:
+        ``(N, Q, P)``, the same float operations as the exact path (``dx*dx + dy*dy``, then the minimum).
+    """
     n, q, t, _ = waypoints.shape
-    p = points.shape[1]
+    per_query = points.dim() == 4
+    p = points.shape[-2]
     out = waypoints.new_empty(n, q, p)
-    px, py = points[:, None, :, 0], points[:, None, :, 1]  # (N, 1, P)
+    px, py = (points[..., 0], points[..., 1]) if per_query else (points[:, None, :, 0], points[:, None, :, 1])
     per_sample = q * p
-    if per_sample <= _BLOCK_ELEMS:
-        blocks = [(s0, min(n, s0 + max(1, _BLOCK_ELEMS // per_sample)), 0, q) for s0 in range(0, n, max(1, _BLOCK_ELEMS // per_sample))]
+    if per_sample <= _BLOCK_ELEMS:  # whole samples per block; at least 4 blocks to spread when there are 4 samples
+        step_n = max(1, min(_BLOCK_ELEMS // per_sample, -(-n // 4)))
+        blocks = [(s0, min(n, s0 + step_n), 0, q) for s0 in range(0, n, step_n)]
     else:
         rows = max(1, _BLOCK_ELEMS // p)
         blocks = [(s, s + 1, r0, min(q, r0 + rows)) for s in range(n) for r0 in range(0, q, rows)]
+
     def run(part):
         for s0, s1, r0, r1 in part:
             w = waypoints[s0:s1, r0:r1]  # (n, r, T, 2)
+            bx, by = (px[s0:s1, r0:r1], py[s0:s1, r0:r1]) if per_query else (px[s0:s1], py[s0:s1])
+            bx, by = bx[:, :, None, :], by[:, :, None, :]  # (n, 1 or r, 1, P)
             best = out[s0:s1, r0:r1]
-            dx = torch.empty_like(best)
-            dy = torch.empty_like(best)
-            for step in range(t):
-                torch.sub(w[:, :, step, 0:1], px[s0:s1], out=dx).mul_(dx)
-                torch.sub(w[:, :, step, 1:2], py[s0:s1], out=dy).mul_(dy)
-                dx.add_(dy)
-                if step == 0:
-                    best.copy_(dx)
+            steps = max(1, min(t, _BLOCK_ELEMS // best.numel()))  # waypoints per op, the block in cache
+            dx = best.new_empty(*best.shape[:2], steps, p)
+            dy = torch.empty_like(dx)
+            for t0 in range(0, t, steps):
+                t1 = min(t, t0 + steps)
+                ddx, ddy = dx[:, :, :t1 - t0], dy[:, :, :t1 - t0]
+                torch.sub(w[:, :, t0:t1, 0:1], bx, out=ddx).mul_(ddx)
+                torch.sub(w[:, :, t0:t1, 1:2], by, out=ddy).mul_(ddy)
+                ddx.add_(ddy)
+                step_min = ddx[:, :, 0] if t1 - t0 == 1 else ddx.amin(dim=2)
+                if t0 == 0:
+                    best.copy_(step_min)
                 else:
-                    torch.minimum(best, dx, out=best)
+                    torch.minimum(best, step_min, out=best)
 
     spread_blocks(run, blocks, enabled=waypoints.device.type == "cpu")
     return out
+
+
+#: Relative separation (in units of the dtype's epsilon) that covers the elementwise ranking's rounding.
+_SEPARATION_EPS = 64.0
+
+
+def _expansion_is_float_exact(x: torch.Tensor) -> bool:
+    """Whether matrix products of ``x``'s dtype and device run in full precision (the expanded ranking's
+    error bound assumes it): CPU with the default ``float32_matmul_precision``, or float64."""
+    if x.dtype == torch.float64:
+        return x.device.type == "cpu"
+    return x.device.type == "cpu" and torch.get_float32_matmul_precision() == "highest"
+
+
+#: Waypoints per matrix product of the expanded ranking (a block of Q * _STEPS_PER_PRODUCT x P stays in cache).
+_STEPS_PER_PRODUCT = 8
+#: Factor on ``u * (|w| + |p|)**2`` that bounds the rounding error of the expanded squared distance.
+_EXPANSION_ERROR = 32.0
+
+
+def _min_squared_expanded(waypoints: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``min_t |w_t - p|^2`` as ``min_t (|w_t|^2 - 2 w_t . p) + |p|^2``: the first term of a few waypoints at a
+    time as one small matrix product (``[|w|^2, -2w] @ [1, p]``), in cache, per sample.
+
+    Args:
+        waypoints: ``(N, Q, T, 2)``; points: ``(N, P, 2)``.
+
+    Returns:
+        ``(approx (N, Q, P), bound (N, Q, P))``: ``|approx - min_t |w_t - p|^2| <= bound`` with
+        ``bound = 32 u (max_t |w_t| + |p|)^2`` (``u`` the unit roundoff; the expansion's error is at most
+        about ``8 u (|w| + |p|)^2`` whatever the summation order of the 3-term products).
+    """
+    n, q, t, _ = waypoints.shape
+    p = points.shape[1]
+    approx = waypoints.new_empty(n, q, p)
+    w_aug = torch.cat([(waypoints * waypoints).sum(-1, keepdim=True), -2.0 * waypoints], dim=-1)  # (N, Q, T, 3)
+    p_aug = torch.cat([torch.ones_like(points[..., :1]), points], dim=-1).transpose(1, 2).contiguous()  # (N, 3, P)
+    p_sq = (points * points).sum(-1)  # (N, P)
+    steps = min(t, _STEPS_PER_PRODUCT)
+
+    def run(part):
+        buf = waypoints.new_empty(q * steps, p)
+        for s in part:
+            best = approx[s]
+            for t0 in range(0, t, steps):
+                t1 = min(t, t0 + steps)
+                e = torch.mm(w_aug[s, :, t0:t1].reshape(-1, 3), p_aug[s], out=buf[:q * (t1 - t0)])
+                m = e.view(q, t1 - t0, p).amin(dim=1)
+                if t0 == 0:
+                    best.copy_(m)
+                else:
+                    torch.minimum(best, m, out=best)
+            best.add_(p_sq[s])
+
+    spread_blocks(run, list(range(n)), enabled=waypoints.device.type == "cpu")
+    radius = torch.linalg.vector_norm(waypoints, dim=-1).amax(dim=-1)  # (N, Q)
+    bound = (radius[:, :, None] + torch.linalg.vector_norm(points, dim=-1)[:, None, :]).square_()
+    bound.mul_(_EXPANSION_ERROR * torch.finfo(waypoints.dtype).eps / 2)
+    return approx, bound
 
 
 @eager_only  # data-dependent shapes and Python loops: always eager (a graph break)
@@ -131,7 +209,8 @@ def nearest_to_waypoints(waypoints: torch.Tensor, points: torch.Tensor, k: int) 
 
     Returns:
         ``(distances (N, Q, k), indices (N, Q, k) int64)``, ascending; the index set is exactly the top-k
-        of :func:`min_waypoint_distance` (distances within a few ulps of it). No gradient.
+        of :func:`min_waypoint_distance` (distances within a few ulps of it; see the module docstring for
+        how the set is proven). No gradient.
     """
     if waypoints.dim() != 4 or waypoints.shape[-1] != 2 or points.dim() != 3 or points.shape[-1] != 2:
         raise ValueError(f"nearest_to_waypoints: waypoints must be (N, Q, T, 2) and points (N, P, 2), got "
@@ -143,18 +222,28 @@ def nearest_to_waypoints(waypoints: torch.Tensor, points: torch.Tensor, k: int) 
         raise ValueError("nearest_to_waypoints: every query needs at least one waypoint (T >= 1)")
     with torch.no_grad(), torch.autocast(waypoints.device.type, enabled=False):
         waypoints, points = _common_precision(waypoints, points)
-        approx = _min_squared_blocked(waypoints, points).sqrt_()
-        if k == num_points:
-            return smallest_k(approx, k)  # distances: >= 0
-        vals, idx = smallest_k(approx, k + 1)
-        tol = _SEPARATION_EPS * torch.finfo(approx.dtype).eps
-        unsure = (vals[..., k] - vals[..., k - 1]) <= tol * vals[..., k]  # (N, Q)
-        vals, idx = vals[..., :k].contiguous(), idx[..., :k].contiguous()
-        if bool(unsure.any()):
+        q = waypoints.shape[1]
+        if _expansion_is_float_exact(waypoints):
+            approx, bound = _min_squared_expanded(waypoints, points)
+        else:  # TF32 / reduced-precision matmuls: the elementwise running minimum, a few ulps from exact
+            approx = _min_squared_blocked(waypoints, points)
+            bound = approx * (_SEPARATION_EPS * torch.finfo(approx.dtype).eps)
+        # clamped at 0: still within the bound of the (non-negative) exact value; smallest_k needs >= 0
+        idx = smallest_k(approx.clamp_min_(0.0), k, sorted=False)[1]  # (N, Q, k), approximately the nearest
+        chosen = points[:, None].expand(-1, q, -1, -1).gather(2, idx[..., None].expand(-1, -1, -1, 2))  # (N, Q, k, 2)
+        exact_sq = _min_squared_blocked(waypoints, chosen)  # (N, Q, k): the exact path's values, squared
+        unsure = None
+        if k < num_points:
+            # the set is exact where every other point is provably farther than every chosen one
+            lower = (approx - bound).scatter_(-1, idx, float("inf")).amin(dim=-1)  # (N, Q)
+            unsure = exact_sq.amax(dim=-1) >= lower
+        vals = exact_sq.sqrt_()
+        if unsure is not None and bool(unsure.any()):
             rows = unsure.nonzero()  # (R, 2): (sample, query)
             for s in rows[:, 0].unique().tolist():
                 qs = rows[rows[:, 0] == s, 1]
-                exact = min_waypoint_distance(waypoints[s:s + 1, qs], points[s:s + 1])  # (1, R_s, P)
-                v, i = smallest_k(exact, k)
+                full = min_waypoint_distance(waypoints[s:s + 1, qs], points[s:s + 1])  # (1, R_s, P)
+                v, i = smallest_k(full, k, sorted=False)
                 vals[s, qs], idx[s, qs] = v[0], i[0]
-        return vals, idx
+        vals, order = vals.sort(dim=-1)
+        return vals, idx.gather(-1, order)
