@@ -104,6 +104,11 @@ def main() -> None:
         peak = max(range(len(live)), key=live.__getitem__)
         print(f"memory: live tensors peak at {live[peak] / 2**30:.2f} GiB ({(times[peak] - times[0]) / 1e6:.1f} s "
               f"into the profiled step); resident set before the step {rss / 2**30:.2f} GiB")
+        from torch.profiler._memory_profiler import _CATEGORY_TO_INDEX  # the timeline's columns
+
+        names = [getattr(c, "name", "unknown").lower() for c in sorted(_CATEGORY_TO_INDEX, key=_CATEGORY_TO_INDEX.get)]
+        parts = ", ".join(f"{n} {b / 2**30:.2f}" for n, b in zip(names, sizes[peak]) if b >= 2**24)
+        print(f"        at the peak (GiB): {parts}")
 
 
 if __name__ == "__main__":
