@@ -457,14 +457,15 @@ def test_min_waypoint_distance_is_bit_identical_to_the_broadcast(monkeypatch, sh
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_nearest_to_waypoints_selects_exactly_the_broadcast_set(monkeypatch, dtype):
+@pytest.mark.parametrize("t", [3, 9])  # 3: the elementwise ranking; 9: the expanded (matrix-product) one
+def test_nearest_to_waypoints_selects_exactly_the_broadcast_set(monkeypatch, dtype, t):
     """The fast ranking plus the exact re-check of unsure rows returns the exact top-k set, including rows
     whose k-th and (k+1)-th distances tie exactly (duplicated points) and the k == P case."""
     import mtr_kinematic.backbone.ops.point_distance as pd
     from mtr_kinematic.backbone.ops import nearest_to_waypoints
 
     g = torch.Generator().manual_seed(4)
-    n, q, t, p, k = 3, 6, 9, 60, 9  # odd k: the k-th and (k+1)-th of sample 0 are a duplicated pair
+    n, q, p, k = 3, 6, 60, 9  # odd k: the k-th and (k+1)-th of sample 0 are a duplicated pair
     waypoints = (torch.randn(n, q, t, 2, generator=g) * 50).to(dtype)
     points = (torch.randn(n, p, 2, generator=g) * 50).to(dtype)
     points[0, 1::2] = points[0, 0::2]  # sample 0: every point twice -> exact ties at the boundary

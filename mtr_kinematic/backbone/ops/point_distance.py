@@ -20,9 +20,9 @@ proves the set: wherever some other point's lower bound (value minus error bound
 chosen point's exact value, the query's row is recomputed with :func:`min_waypoint_distance`. So the
 *set* of returned indices is always the one exact distances give, and the distances are those of the
 elementwise path (a few ulps from :func:`min_waypoint_distance`); only the order of exactly equal
-distances at the k-th place is up to ``torch.topk`` (as upstream). Where matrix products may run in
-reduced precision (CUDA, or ``torch.set_float32_matmul_precision`` other than ``"highest"``) the ranking
-uses the elementwise running minimum instead, with a relative bound of 64 ulps.
+distances at the k-th place is up to ``torch.topk`` (as upstream). With fewer than 8 waypoints, or where
+matrix products may run in reduced precision (CUDA, or ``torch.set_float32_matmul_precision`` other than
+``"highest"``), the ranking uses the elementwise running minimum instead, with a relative bound of 64 ulps.
 """
 from __future__ import annotations
 
@@ -222,16 +222,20 @@ def nearest_to_waypoints(waypoints: torch.Tensor, points: torch.Tensor, k: int) 
         raise ValueError("nearest_to_waypoints: every query needs at least one waypoint (T >= 1)")
     with torch.no_grad(), torch.autocast(waypoints.device.type, enabled=False):
         waypoints, points = _common_precision(waypoints, points)
-        q = waypoints.shape[1]
-        if _expansion_is_float_exact(waypoints):
+        q, t = waypoints.shape[1:3]
+        expanded = t >= _STEPS_PER_PRODUCT and _expansion_is_float_exact(waypoints)
+        if expanded:
             approx, bound = _min_squared_expanded(waypoints, points)
-        else:  # TF32 / reduced-precision matmuls: the elementwise running minimum, a few ulps from exact
+        else:  # few waypoints, or reduced-precision matmuls: the elementwise running minimum
             approx = _min_squared_blocked(waypoints, points)
             bound = approx * (_SEPARATION_EPS * torch.finfo(approx.dtype).eps)
         # clamped at 0: still within the bound of the (non-negative) exact value; smallest_k needs >= 0
         idx = smallest_k(approx.clamp_min_(0.0), k, sorted=False)[1]  # (N, Q, k), approximately the nearest
-        chosen = points[:, None].expand(-1, q, -1, -1).gather(2, idx[..., None].expand(-1, -1, -1, 2))  # (N, Q, k, 2)
-        exact_sq = _min_squared_blocked(waypoints, chosen)  # (N, Q, k): the exact path's values, squared
+        if expanded:  # the chosen points' distances, elementwise (the values of the exact path up to ulps)
+            chosen = points[:, None].expand(-1, q, -1, -1).gather(2, idx[..., None].expand(-1, -1, -1, 2))
+            exact_sq = _min_squared_blocked(waypoints, chosen)  # (N, Q, k)
+        else:
+            exact_sq = approx.gather(-1, idx)
         unsure = None
         if k < num_points:
             # the set is exact where every other point is provably farther than every chosen one
