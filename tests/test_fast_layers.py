@@ -217,3 +217,18 @@ def test_blocked_gather_gradients_do_not_depend_on_the_thread_split():
     for out, gq, gk in results[1:]:
         assert torch.equal(out, results[0][0]) and torch.equal(gq, results[0][1])
         torch.testing.assert_close(gk, results[0][2], rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_masked_scale_equals_multiply_then_masked_fill(dtype):
+    """The chunked byte-mask application gives x * scale where kept and 0 where dropped, bit for bit as
+    ``x.mul(scale).masked_fill_(drop, 0)`` (16-bit inputs take that path itself), over several chunks."""
+    from mtr_kinematic.backbone.layers import dropout as dr
+
+    torch.manual_seed(12)
+    x = torch.randn(3 * dr._CHUNK_ELEMS + 17).to(dtype)
+    drop = dr.draw_drop_mask(x.shape, 0.3)
+    scale = 1.0 / 0.7
+    got = dr._masked_scale(x, drop, scale, torch.empty_like(x))
+    want = x.mul(scale).masked_fill_(drop, 0.0)
+    assert torch.equal(got, want) and not got[drop].any()

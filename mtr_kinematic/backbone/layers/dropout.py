@@ -56,7 +56,8 @@ def _masked_scale(x: torch.Tensor, drop: torch.Tensor, scale: float, out: torch.
     about 1 ns per element); here each chunk of the mask is first turned into a float factor (0 or ``scale``)
     in a cache-sized buffer, then multiplied in (vectorised). Same values: ``x * scale`` or 0 (-0.0 for a
     dropped negative element)."""
-    if not (x.is_contiguous() and drop.is_contiguous() and out.is_contiguous()) or x.dtype != out.dtype:
+    if (not (x.is_contiguous() and drop.is_contiguous() and out.is_contiguous()) or x.dtype != out.dtype
+            or x.dtype not in (torch.float32, torch.float64)):  # 16-bit: a 16-bit factor would round the scale
         return torch.mul(x, scale, out=out).masked_fill_(drop, 0.0)
     xs, ds, outs = x.view(-1), drop.view(-1), out.view(-1)
     factor = x.new_empty(min(xs.numel(), _CHUNK_ELEMS))

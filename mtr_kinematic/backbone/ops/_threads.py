@@ -97,7 +97,8 @@ def spread_blocks(fn: Callable[[Sequence[T]], R], blocks: Sequence[T], enabled: 
     chunks = [blocks[bounds[i]:bounds[i + 1]] for i in range(parts)]
     grad = torch.is_grad_enabled()
     with single_intra_op_thread():
-        futures = [_executor(parts - 1).submit(_run_part, fn, chunk, grad) for chunk in chunks[1:]]
+        pool = _executor(threads - 1)  # sized by the thread count, not by this call's parts: no churn
+        futures = [pool.submit(_run_part, fn, chunk, grad) for chunk in chunks[1:]]
         try:
             first = fn(chunks[0])
         finally:
