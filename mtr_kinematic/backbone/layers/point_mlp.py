@@ -98,6 +98,8 @@ def _weight_grad(dy: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
 
 #: Rows per cache-resident chunk of the BatchNorm backward (8192 x 64 float32 = 2 MiB).
 _CHUNK_ROWS = 8192
+#: ATen's BatchNorm writing into a given output (absent from old torch versions: then a copy).
+_NATIVE_BN_OUT = getattr(torch.ops.aten.native_batch_norm, "out", None)
 
 
 def _batch_norm_forward(x: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor, bn: nn.BatchNorm1d,
@@ -112,9 +114,6 @@ def _batch_norm_forward(x: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor
         return out, invstd
     z, _, invstd = torch.native_batch_norm(x, gamma, beta, bn.running_mean, bn.running_var, True, momentum, bn.eps)
     return out.copy_(z), invstd
-
-
-_NATIVE_BN_OUT = getattr(torch.ops.aten.native_batch_norm, "out", None)
 
 
 def _relu_batch_norm_backward_(g: torch.Tensor, z: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor,
