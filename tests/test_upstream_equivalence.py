@@ -102,6 +102,10 @@ def _last_linear(head: torch.nn.Module) -> torch.nn.Linear:
     return [m for m in head.modules() if isinstance(m, torch.nn.Linear)][-1]
 
 
+#: Scale of the intention queries' embedding in :func:`_condition_heads`.
+QUERY_SPREAD = 100.0
+
+
 def _condition_heads(model: torch.nn.Module, batch: dict) -> None:
     """Make the inference selection well posed on fresh random weights (applied to one model's weights,
     which are then copied into the other).
@@ -110,10 +114,12 @@ def _condition_heads(model: torch.nn.Module, batch: dict) -> None:
     0.2 m of the origin, so NMS would order near-ties by float noise. Here the xy rows of every reg
     head's last layer are scaled by 100 (endpoints spread over tens of metres, NMS suppresses for real),
     and every cls head's last layer is set to the leading principal direction of its input features on
-    ``batch`` (logits spread with a standard deviation of 3).
+    ``batch``, centred per centre agent (logits spread over each agent's queries with a standard deviation
+    of 3).
     """
     decoder = model.motion_decoder
     with torch.no_grad():
+        _last_linear(decoder.intention_query_mlps).weight.mul_(QUERY_SPREAD)
         for head in decoder.motion_reg_heads:
             last = _last_linear(head)
             rows = torch.arange(last.out_features) % 7 < 2
@@ -128,9 +134,13 @@ def _condition_heads(model: torch.nn.Module, batch: dict) -> None:
         model.train(was_training)
         for h in hooks:
             h.remove()
+        num_center = batch["input_dict"]["obj_trajs"].shape[0]
         for i, feats in captured:
             last = _last_linear(decoder.motion_cls_heads[i])
-            centred = feats - feats.mean(dim=0, keepdim=True)
+            # centred per centre agent: the logits must spread over each agent's own queries (NMS ranks
+            # within an agent); the spread between agents alone leaves the queries of one agent near-tied
+            per_center = feats.view(num_center, -1, feats.shape[-1])
+            centred = (per_center - per_center.mean(dim=1, keepdim=True)).reshape(feats.shape)
             direction = torch.linalg.svd(centred, full_matrices=False).Vh[0]
             scale = 3.0 / (centred @ direction).std().clamp_min(1e-12)
             last.weight.copy_(direction[None, :] * scale)
