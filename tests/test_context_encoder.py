@@ -284,7 +284,7 @@ def _dense_polyline_reference(enc, polylines, mask):
     pooled = feat.max(dim=2).values
     feat = on_valid(enc.mlps, torch.cat([feat, pooled[:, :, None].expand(-1, -1, n, -1)], dim=-1), mask)
     poly = feat.max(dim=2).values
-    return on_valid(enc.out_mlps, poly, mask.any(dim=-1))
+    return poly if enc.out_mlps is None else on_valid(enc.out_mlps, poly, mask.any(dim=-1))
 
 
 @pytest.mark.parametrize("train", [True, False])
@@ -325,7 +325,7 @@ def test_compact_polyline_encoder_both_point_paths(monkeypatch, fused):
     test_compact_polyline_encoder_equals_the_dense_formulation(train=True)
 
 
-def _polyline_encoder_pair(seed: int, negative_gamma: bool = False):
+def _polyline_encoder_pair(seed: int, gamma: str = "positive"):
     from mtr_kinematic.backbone.layers import PointNetPolylineEncoder
 
     torch.manual_seed(seed)
@@ -335,46 +335,166 @@ def _polyline_encoder_pair(seed: int, negative_gamma: bool = False):
             if isinstance(m, torch.nn.BatchNorm1d):
                 m.weight.uniform_(0.5, 2.0)
                 m.bias.uniform_(-1.0, 1.0)
-                if negative_gamma:
+                m.running_mean.uniform_(-1.0, 1.0)
+                m.running_var.uniform_(0.5, 2.0)
+                if gamma == "negative":
                     m.weight[::2].neg_()
+                elif gamma == "zero":
+                    m.weight[1] = 0.0
     return enc, copy.deepcopy(enc)
 
 
-@pytest.mark.parametrize("negative_gamma", [False, True])
-def test_fused_point_path_equals_the_module_path(monkeypatch, negative_gamma):
-    """The fused point stages (BatchNorm backward from its output) equal the module-by-module path in float64:
-    output, input and parameter gradients, running statistics and num_batches_tracked, with BatchNorm
-    weights and biases away from their initial values (negative weights too)."""
-    import mtr_kinematic.backbone.layers.polyline_encoder as pe
-    from mtr_kinematic.backbone.layers.point_mlp import fused_path_applies
+def _tied_polylines(shape=(4, 6, 7, 6), seed: int = 5):
+    """Random polylines whose points 1 and 3 are the same (a tied maximum in every channel, up to the rounding
+    of matrix products, which may differ between two equal rows: compare their gradients with
+    :func:`_merge_tied`)."""
+    torch.manual_seed(seed)
+    polylines = torch.randn(*shape, dtype=torch.float64)
+    polylines[:, :, 3] = polylines[:, :, 1]
+    mask = torch.rand(*shape[:3]) < 0.7
+    mask[:, :, 1] = mask[:, :, 3] = True
+    mask[0, 1] = False  # a polyline without points
+    mask[2, 4:] = False  # two in a row, at the end of a row
+    return polylines, mask
 
-    enc, ref = _polyline_encoder_pair(3, negative_gamma)
-    polylines = torch.randn(4, 6, 7, 6, dtype=torch.float64)
-    mask = torch.rand(4, 6, 7) < 0.7
-    mask[0, 1] = False
+
+def _merge_tied(grad: torch.Tensor) -> torch.Tensor:
+    """The input gradient with the two equal points' rows summed into the first."""
+    merged = grad.clone()
+    merged[:, :, 1] += merged[:, :, 3]
+    merged[:, :, 3] = 0.0
+    return merged
+
+
+@pytest.mark.parametrize("chunk_rows", [4096, 6, 11])
+@pytest.mark.parametrize("gamma", ["positive", "negative", "zero"])
+def test_fused_point_path_equals_the_module_path(monkeypatch, gamma, chunk_rows):
+    """The streamed training path (one autograd node, Linear outputs kept, BatchNorm statistics combined over
+    chunks of whole polylines) equals the module-by-module path in float64: output, input and parameter
+    gradients, running statistics and num_batches_tracked; BatchNorm weights away from their initial values
+    (negative and zero ones too), tied maxima, polylines without points, one chunk or many (6 rows: shorter
+    than a polyline)."""
+    import mtr_kinematic.backbone.layers.point_mlp as pm
+    import mtr_kinematic.backbone.layers.polyline_encoder as pe
+
+    monkeypatch.setattr(pm, "CHUNK_ROWS", chunk_rows)
+    enc, ref = _polyline_encoder_pair(3, gamma)
+    polylines, mask = _tied_polylines()
     x1, x2 = polylines.clone().requires_grad_(), polylines.clone().requires_grad_()
-    assert fused_path_applies(enc.pre_mlps, enc.mlps, x1.reshape(-1, 6))
-    out = enc(x1, mask)
-    monkeypatch.setattr(pe, "USE_FUSED_POINT_PATH", False)
-    want = ref(x2, mask)
+    assert pm.fused_path_applies(enc.pre_mlps, enc.mlps, x1.reshape(-1, 6))
+    for step in range(2):  # the second step runs on updated running statistics
+        out = enc(x1, mask)
+        with monkeypatch.context() as m:
+            m.setattr(pe, "USE_FUSED_POINT_PATH", False)
+            want = ref(x2, mask)
+        torch.testing.assert_close(out, want, rtol=1e-12, atol=1e-12)
+        g = torch.randn_like(out)
+        (out * g).sum().backward()
+        (want * g).sum().backward()
+        torch.testing.assert_close(_merge_tied(x1.grad), _merge_tied(x2.grad), rtol=1e-10, atol=1e-12)
+        for (name, p), q in zip(enc.named_parameters(), ref.parameters()):
+            torch.testing.assert_close(p.grad, q.grad, rtol=1e-10, atol=1e-12, msg=name)
+        for b1, b2 in zip(enc.buffers(), ref.buffers()):
+            torch.testing.assert_close(b1, b2, rtol=1e-12, atol=1e-12)
+    if chunk_rows == 6:
+        rows = int(mask.sum())
+        chunks = pm._Chunks(mask.reshape(-1).nonzero().squeeze(1) // 7, 4 * 6, chunk_rows)
+        assert len(chunks.ranges) > rows // 7  # many chunks, each of whole polylines
+        assert chunks.ranges[0][0] == 0 and chunks.ranges[-1][1] == rows and chunks.ranges[-1][3] == 4 * 6
+
+
+@pytest.mark.parametrize("chunk_rows", [4096, 6])
+def test_streamed_eval_equals_the_module_path(monkeypatch, chunk_rows):
+    """In eval without autograd the point stages run a chunk of whole polylines through every layer (BatchNorm
+    folded): same output as the modules and as upstream's dense formulation (float64), ties and empty
+    polylines included."""
+    import mtr_kinematic.backbone.layers.point_mlp as pm
+    import mtr_kinematic.backbone.layers.polyline_encoder as pe
+
+    monkeypatch.setattr(pm, "CHUNK_ROWS", chunk_rows)
+    enc, ref = _polyline_encoder_pair(4, "negative")
+    enc.eval(), ref.eval()
+    polylines, mask = _tied_polylines(seed=6)
+    calls = []
+    monkeypatch.setattr(pe, "streamed_point_stages", lambda *a: calls.append(1) or pm.streamed_point_stages(*a))
+    with torch.no_grad():
+        out = enc(polylines, mask)
+        with monkeypatch.context() as m:
+            m.setattr(pe, "USE_FUSED_POINT_PATH", False)
+            want = ref(polylines, mask)
+        dense = _dense_polyline_reference(ref, polylines, mask)
+    assert calls == [1]
     torch.testing.assert_close(out, want, rtol=1e-12, atol=1e-12)
-    g = torch.randn_like(out)
-    (out * g).sum().backward()
-    (want * g).sum().backward()
-    torch.testing.assert_close(x1.grad, x2.grad, rtol=1e-10, atol=1e-12)
-    for (name, p), q in zip(enc.named_parameters(), ref.parameters()):
-        torch.testing.assert_close(p.grad, q.grad, rtol=1e-10, atol=1e-12, msg=name)
-    for b1, b2 in zip(enc.buffers(), ref.buffers()):
-        torch.testing.assert_close(b1, b2, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(out, dense, rtol=1e-12, atol=1e-12)
+
+
+def test_point_paths_sort_rows_not_grouped_by_polyline():
+    """Rows of ``point_of`` in any order: the same pooled features, and each row's gradient as in the grouped
+    order (a stable sort keeps the first row of a tie the first)."""
+    from mtr_kinematic.backbone.layers.point_mlp import fused_point_path, streamed_point_stages
+
+    enc, _ = _polyline_encoder_pair(5)
+    polylines, mask = _tied_polylines(seed=7)
+    rows = mask.reshape(-1).nonzero().squeeze(1)
+    points, point_of = polylines.reshape(-1, 6)[rows], rows // 7
+    perm = torch.randperm(rows.numel())
+    a = points.clone().requires_grad_()
+    b = points[perm].clone().requires_grad_()
+    out_a = fused_point_path(enc.pre_mlps, enc.mlps, a, point_of, 24)
+    out_b = fused_point_path(enc.pre_mlps, enc.mlps, b, point_of[perm], 24)
+    torch.testing.assert_close(out_a, out_b, rtol=1e-12, atol=1e-12)
+    g = torch.randn_like(out_a)
+    (out_a * g).sum().backward()
+    (out_b * g).sum().backward()
+    grouped = torch.zeros_like(a.grad)
+    grouped[perm] = b.grad
+    # ties: the shuffled order may make another tied row the first one; compare per polyline and channel
+    for seg in range(24):
+        sel = point_of == seg
+        torch.testing.assert_close(a.grad[sel].sum(0), grouped[sel].sum(0), rtol=1e-9, atol=1e-12)
+    enc.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(streamed_point_stages(enc.pre_mlps, enc.mlps, points, point_of, 24),
+                                   streamed_point_stages(enc.pre_mlps, enc.mlps, points[perm], point_of[perm], 24),
+                                   rtol=1e-12, atol=1e-12)
+
+
+def test_point_paths_do_not_depend_on_the_thread_count(monkeypatch):
+    """Per-chunk partial sums are reduced in chunk order: 1 and 2 threads give bit-identical float32 results."""
+    import mtr_kinematic.backbone.layers.point_mlp as pm
+    from mtr_kinematic.backbone.layers import PointNetPolylineEncoder
+
+    monkeypatch.setattr(pm, "CHUNK_ROWS", 256)
+    torch.manual_seed(8)
+    enc = PointNetPolylineEncoder(in_channels=9, hidden_dim=16, num_layers=5, num_pre_layers=3)
+    polylines = torch.randn(6, 40, 20, 9)
+    mask = torch.rand(6, 40, 20) < 0.8
+    results = []
+    previous = torch.get_num_threads()
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            model = copy.deepcopy(enc).train()
+            x = polylines.clone().requires_grad_()
+            out = model(x, mask)
+            out.square().sum().backward()
+            with torch.no_grad():
+                evaluated = model.eval()(polylines, mask)
+            results.append([out, x.grad, evaluated, *[p.grad for p in model.parameters()], *model.buffers()])
+    finally:
+        torch.set_num_threads(previous)
+    for a, b in zip(*results):
+        assert torch.equal(a, b)
 
 
 def test_fused_point_path_applies_only_where_exact():
     from mtr_kinematic.backbone.layers.mlp import build_mlps
-    from mtr_kinematic.backbone.layers.point_mlp import fused_path_applies
+    from mtr_kinematic.backbone.layers.point_mlp import fused_path_applies, streamed_eval_applies
 
     enc, _ = _polyline_encoder_pair(0)
     x = torch.randn(40, 6, dtype=torch.float64)
     assert fused_path_applies(enc.pre_mlps, enc.mlps, x)
+    assert not streamed_eval_applies(enc.pre_mlps, enc.mlps, x)  # training mode
     assert not fused_path_applies(enc.pre_mlps, enc.mlps, x[:1])
     with torch.no_grad():
         assert not fused_path_applies(enc.pre_mlps, enc.mlps, x)
@@ -382,12 +502,20 @@ def test_fused_point_path_applies_only_where_exact():
         assert not fused_path_applies(enc.pre_mlps, enc.mlps, x)
     enc.eval()
     assert not fused_path_applies(enc.pre_mlps, enc.mlps, x)
-    enc.train()
+    assert not streamed_eval_applies(enc.pre_mlps, enc.mlps, x)  # autograd on
     with torch.no_grad():
-        enc.mlps[1].weight[2] = 0.0  # a BatchNorm weight of 0: x_hat cannot be recovered from the output
-    assert not fused_path_applies(enc.pre_mlps, enc.mlps, x)
+        assert streamed_eval_applies(enc.pre_mlps, enc.mlps, x[:1])
+        assert not streamed_eval_applies(enc.pre_mlps, enc.mlps, x[:0])
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            assert not streamed_eval_applies(enc.pre_mlps, enc.mlps, x)
+    enc.train()
     no_norm = build_mlps(c_in=6, mlp_channels=[5, 5], without_norm=True).train()
     assert not fused_path_applies(no_norm, enc.mlps, x.float())
+    narrow = build_mlps(c_in=6, mlp_channels=[4, 4]).double().train()  # mlps expect [5 | 5]
+    assert not fused_path_applies(narrow, enc.mlps, x)
+    with_bias = copy.deepcopy(enc)
+    with_bias.pre_mlps[0] = torch.nn.Linear(6, 5).double()
+    assert not fused_path_applies(with_bias.pre_mlps, with_bias.mlps, x)
 
 
 def test_eval_batchnorm_folding_equals_the_modules():

@@ -1,35 +1,46 @@
-"""Fused training path of a polyline encoder's point stages: stack, max-pool, stack, max-pool.
+"""The point stages of a polyline encoder (stack, max-pool, stack, max-pool), streamed in chunks.
 
 The polyline encoders run ``[Linear(bias=False), BatchNorm1d, ReLU]`` stacks over every valid map point
-(~400k rows x 64 channels at the 2M config's batch: 100 MiB per tensor). Under autograd, layer by layer,
-each block keeps two such tensors for backward (the Linear output for BatchNorm, the ReLU output for
-the next Linear and for the pooling). :func:`fused_point_path` keeps one per block, the BatchNorm output
-``z`` (before the ReLU), as in-place activated BatchNorm does:
+(~400k rows x 64 channels at the 2M config's batch: 100 MiB per tensor). Layer by layer, every op reads
+and writes such tensors, and the arithmetic per byte is small (64 x 64 products): the stages are bound by
+memory traffic. Here the rows are cut into chunks of whole polylines (about :data:`CHUNK_ROWS` rows, a
+few hundred KiB per ``(rows, H)`` tile, in cache) and every pass over the rows does all it can on a
+chunk before moving on:
 
-- the ReLU's backward needs only the sign of ``z``;
-- BatchNorm's backward needs the normalised input ``x_hat = (z - beta) / gamma``; it is formed chunk by
-  chunk (cache-sized temporaries) and the input gradient is written over ``z``, which is not needed after;
-- the next Linear's weight gradient needs ``relu(z)``, recomputed (one pass); the pooling's backward finds
-  its maxima on ``z`` itself (a positive maximum is attained by the same rows before and after the ReLU).
+- **eval** (:func:`streamed_point_stages`): each BatchNorm is folded into its Linear and a chunk goes
+  through both stacks and both poolings in cache; only the input points are read from memory.
+- **training** (:func:`fused_point_path`, one autograd node): BatchNorm's batch statistics are needed
+  before the next layer, so there is one pass per layer. It keeps only each Linear's output ``y`` (as
+  in-place activated BatchNorm keeps one tensor per block) and recomputes ``relu(a * y + b)`` (BatchNorm
+  as a per-channel affine map) per chunk for the next Linear; per-chunk means and squared deviations are
+  combined exactly (Chan et al.). Backward is one pass per layer too: per chunk the BatchNorm input
+  gradient ``dy = a g' + B y + C`` (per-channel ``B, C`` from two column sums), the weight gradient
+  ``h^T dy`` with ``h`` recomputed, the next gradient ``dy W`` and, for the layer below, its ReLU mask and
+  its two column sums.
 
-Half the activation memory of the stages, no fresh ``(M, H)`` tensor per block in backward, and each
-first-layer weight gradient is formed as ``(x^T dy)^T``, which BLAS runs much faster than ``dy^T x`` for the
-9-channel map input. BatchNorm's forward is ATen's ``native_batch_norm`` (same output, statistics and
-running-stat update as the module;
-``num_batches_tracked`` and a ``momentum`` of None as ``nn.BatchNorm1d``). Results equal the module path up
-to float rounding (tested in float64, and against upstream). It applies only where it is exact to do so
-(:func:`fused_path_applies`): training with autograd, no autocast, not under ``torch.compile``, blocks of
-exactly that form, and no BatchNorm weight equal to 0.
+Max-pooling needs no care at chunk edges: a chunk holds whole polylines. The chunks of a pass are spread
+over the intra-op threads (:func:`..ops._threads.spread_blocks`); per-chunk partial sums (statistics,
+weight gradients) are reduced in chunk order, so results do not depend on the thread count. On a
+non-CPU device there is one chunk (the whole tensor). Results equal the module path up to float rounding
+(tested in float64, and against upstream). Maxima and their gradient follow :mod:`..ops.segment_max`
+(ties: the first row). The training path applies where it is exact to do so (:func:`fused_path_applies`):
+training with autograd, no autocast, not under ``torch.compile``, blocks of exactly that form.
 """
 from __future__ import annotations
 
+from typing import Optional, Sequence
+
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
-from ..ops.segment_max import segment_max, segment_max_backward  # no graph inside forward
+from ..ops._compat import stable_argsort
+from ..ops._threads import spread_blocks
+from ..ops.segment_max import segment_max_backward  # no graph inside forward
 
-__all__ = ["fused_path_applies", "fused_point_path"]
+__all__ = ["CHUNK_ROWS", "fused_path_applies", "fused_point_path", "streamed_eval_applies", "streamed_point_stages"]
+
+#: Rows per chunk, rounded to whole polylines (4096 x 64 float32 = 1 MiB; fastest of 1024-16384 on the 2-core box).
+CHUNK_ROWS = 4096
 
 
 def _blocks(mlp: nn.Sequential) -> list[tuple[nn.Linear, nn.BatchNorm1d]] | None:
@@ -39,50 +50,183 @@ def _blocks(mlp: nn.Sequential) -> list[tuple[nn.Linear, nn.BatchNorm1d]] | None
     blocks = []
     for i in range(0, len(layers), 3):
         lin, bn, act = layers[i:i + 3]
-        if not (isinstance(lin, nn.Linear) and lin.bias is None and isinstance(bn, nn.BatchNorm1d) and bn.affine
+        if not (isinstance(lin, nn.Linear) and isinstance(bn, nn.BatchNorm1d) and bn.affine
                 and bn.track_running_stats and isinstance(act, nn.ReLU)):
             return None
         blocks.append((lin, bn))
     return blocks
 
 
+def _compiling() -> bool:
+    return getattr(getattr(torch, "compiler", None), "is_compiling", lambda: False)()
+
+
 def fused_path_applies(pre_mlps: nn.Sequential, mlps: nn.Sequential, points: torch.Tensor) -> bool:
     """Whether :func:`fused_point_path` can run: both stacks in training mode and made only of
-    ``[Linear(bias=False), BatchNorm1d (affine, tracking), ReLU]`` blocks with no BatchNorm weight equal to 0,
-    autograd on, no autocast, not compiling, a floating ``points (M, C)`` with at least 2 rows."""
+    ``[Linear(bias=False), BatchNorm1d (affine, tracking), ReLU]`` blocks, autograd on, no autocast, not
+    compiling, a floating ``points (M, C)`` with at least 2 rows."""
     if not (pre_mlps.training and mlps.training and torch.is_grad_enabled()):
         return False
     if points.dim() != 2 or points.shape[0] < 2 or not points.is_floating_point():
         return False
-    compiling = getattr(getattr(torch, "compiler", None), "is_compiling", lambda: False)()
-    if torch.is_autocast_enabled(points.device.type) or compiling:
+    if torch.is_autocast_enabled(points.device.type) or _compiling():
         return False
     blocks = [_blocks(pre_mlps), _blocks(mlps)]
-    if blocks[0] is None or blocks[1] is None:
+    if any(stack is None or any(lin.bias is not None for lin, _ in stack) for stack in blocks):
         return False
-    return all(bool((bn.weight != 0).all()) for stack in blocks for _, bn in stack)
+    return _halves_match(blocks[0], blocks[1])
 
 
-def fused_point_path(pre_mlps: nn.Sequential, mlps: nn.Sequential, points: torch.Tensor, point_of: torch.Tensor,
-                     num_polylines: int) -> torch.Tensor:
-    """Point stages of :class:`PointNetPolylineEncoder` in one autograd node.
+def streamed_eval_applies(pre_mlps: nn.Sequential, mlps: nn.Sequential, points: torch.Tensor) -> bool:
+    """Whether :func:`streamed_point_stages` can run: both stacks in eval mode and made only of
+    ``[Linear, BatchNorm1d (affine, running statistics), ReLU]`` blocks, autograd off, no autocast, not
+    compiling, a floating ``points (M, C)`` with at least 1 row."""
+    if pre_mlps.training or mlps.training or torch.is_grad_enabled():
+        return False
+    if points.dim() != 2 or points.shape[0] < 1 or not points.is_floating_point():
+        return False
+    if torch.is_autocast_enabled(points.device.type) or _compiling():
+        return False
+    pre, post = _blocks(pre_mlps), _blocks(mlps)
+    return pre is not None and post is not None and _halves_match(pre, post)
+
+
+def _halves_match(pre, post) -> bool:
+    """``mlps``' first Linear reads ``[point | pooled]``: twice the width of ``pre_mlps``' output."""
+    return post[0][0].in_features == 2 * pre[-1][0].out_features
+
+
+class _Chunks:
+    """Row ranges of whole polylines in the compact layout (``point_of`` non-decreasing).
+
+    ``ranges[j] = (r0, r1, g0, g1)``: rows ``[r0, r1)`` are all the points of polylines ``[g0, g1)``
+    (polylines without points included); ``local (M,)`` is each row's polyline minus its chunk's ``g0``.
+    """
+
+    def __init__(self, point_of: torch.Tensor, num_polylines: int, rows_per_chunk: int) -> None:
+        rows = point_of.shape[0]
+        if point_of.device.type != "cpu":
+            rows_per_chunk = max(rows, 1)
+        targets = torch.arange(rows_per_chunk, max(rows, rows_per_chunk), rows_per_chunk, device=point_of.device)
+        # the first row of the polyline that holds each target row
+        starts = torch.searchsorted(point_of, point_of.index_select(0, targets)) if targets.numel() else targets
+        bounds = sorted({0, rows, *starts.tolist()})
+        inner = torch.tensor(bounds[1:-1], dtype=torch.long, device=point_of.device)
+        firsts = point_of.index_select(0, inner).tolist()
+        g_bounds = [0, *firsts, int(num_polylines)]
+        self.ranges = [(bounds[j], bounds[j + 1], g_bounds[j], g_bounds[j + 1]) for j in range(len(bounds) - 1)]
+        lengths = torch.tensor([r1 - r0 for r0, r1, _, _ in self.ranges], device=point_of.device)
+        g0 = torch.tensor(g_bounds[:-1], device=point_of.device, dtype=point_of.dtype)
+        self.local = point_of - torch.repeat_interleave(g0, lengths, output_size=rows)
+        self.lengths = lengths
+        self.parallel = point_of.device.type == "cpu"
+
+    def run(self, fn) -> list:
+        """``fn(part)`` over contiguous parts of ``list(enumerate(ranges))``, one per intra-op thread (CPU)."""
+        return spread_blocks(fn, list(enumerate(self.ranges)), enabled=self.parallel)
+
+
+def _max_rows(part: Sequence[tuple[int, tuple[int, int, int, int]]]) -> int:
+    return max(r1 - r0 for _, (r0, r1, _, _) in part)
+
+
+def _pool_(out: torch.Tensor, x: torch.Tensor, local: torch.Tensor) -> torch.Tensor:
+    """``out[local[r]] = max(out[local[r]], x[r])`` row-wise (``out`` starts at 0: a maximum of at least 0)."""
+    return out.scatter_reduce_(0, local[:, None].expand(x.shape), x, "amax", include_self=True)
+
+
+def _affine_relu(y: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """``relu(y * scale + shift)`` written into ``out`` (``y (n, H)``, ``scale, shift (H,)``)."""
+    return torch.addcmul(shift, y, scale, out=out).clamp_min_(0.0)
+
+
+# ----------------------------------------------------------------------------------------------- eval
+def _folded(lin: nn.Linear, bn: nn.BatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(W^T, b)`` of ``bn(lin(x))`` as one affine map (BatchNorm with its running statistics)."""
+    scale = torch.rsqrt(bn.running_var + bn.eps) * bn.weight
+    bias = bn.bias - bn.running_mean * scale
+    if lin.bias is not None:
+        bias = bias + lin.bias * scale
+    return (lin.weight * scale[:, None]).t(), bias
+
+
+def streamed_point_stages(pre_mlps: nn.Sequential, mlps: nn.Sequential, points: torch.Tensor,
+                          point_of: torch.Tensor, num_polylines: int) -> torch.Tensor:
+    """Eval forward of the point stages, a chunk of whole polylines at a time through every layer.
 
     Args:
-        pre_mlps, mlps: the encoder's stacks (accepted by :func:`fused_path_applies`); ``mlps``' first Linear
-            acts on ``[point | pooled]``.
+        pre_mlps, mlps: the encoder's stacks (accepted by :func:`streamed_eval_applies`); ``mlps``' first
+            Linear acts on ``[point | pooled]``.
         points: ``(M, C)`` valid points, compact layout.
-        point_of: ``(M,)`` int64, the polyline of each point, in ``[0, num_polylines)``.
+        point_of: ``(M,)`` int64, the polyline of each point, in ``[0, num_polylines)`` (rows not grouped
+            by polyline are sorted first).
         num_polylines: ``G``.
 
     Returns:
         ``(G, H)``: ``segment_max(mlps([h | segment_max(h)[point_of]]))`` with ``h = pre_mlps(points)``.
     """
+    if not _grouped(point_of):  # the maxima do not depend on the row order
+        order = stable_argsort(point_of)
+        points, point_of = points.index_select(0, order), point_of.index_select(0, order)
+    pre = [_folded(lin, bn) for lin, bn in _blocks(pre_mlps)]
+    post = [_folded(lin, bn) for lin, bn in _blocks(mlps)]
+    width = pre[-1][0].shape[1]
+    w_point, w_pool = post[0][0].split([width, width], dim=0)
+    chunks = _Chunks(point_of, num_polylines, CHUNK_ROWS)
+    out = points.new_zeros(int(num_polylines), post[-1][0].shape[1])
+
+    def run(part):
+        rows = _max_rows(part)
+        bufs = [points.new_empty(rows, w.shape[1]) for w, _ in pre + post]
+        for _, (r0, r1, g0, g1) in part:
+            n, local = r1 - r0, chunks.local[r0:r1]
+            x = points[r0:r1]
+            for (w, b), buf in zip(pre, bufs):
+                x = torch.addmm(b, x, w, out=buf[:n]).clamp_min_(0.0)
+            pooled = _pool_(points.new_zeros(g1 - g0, width), x, local)
+            y = torch.addmm(post[0][1], x, w_point, out=bufs[len(pre)][:n])
+            x = y.add_(pooled.mm(w_pool).index_select(0, local)).clamp_min_(0.0)
+            for (w, b), buf in zip(post[1:], bufs[len(pre) + 1:]):
+                x = torch.addmm(b, x, w, out=buf[:n]).clamp_min_(0.0)
+            _pool_(out[g0:g1], x, local)
+
+    chunks.run(run)
+    return out
+
+
+def _grouped(point_of: torch.Tensor) -> bool:
+    """Whether ``point_of`` is non-decreasing (the compact layout's rows are grouped by polyline)."""
+    return point_of.numel() < 2 or bool((point_of[1:] >= point_of[:-1]).all())
+
+
+# ------------------------------------------------------------------------------------------- training
+def fused_point_path(pre_mlps: nn.Sequential, mlps: nn.Sequential, points: torch.Tensor, point_of: torch.Tensor,
+                     num_polylines: int) -> torch.Tensor:
+    """Training forward of the point stages of :class:`PointNetPolylineEncoder` in one autograd node.
+
+    Args:
+        pre_mlps, mlps: the encoder's stacks (accepted by :func:`fused_path_applies`); ``mlps``' first Linear
+            acts on ``[point | pooled]``.
+        points: ``(M, C)`` valid points, compact layout.
+        point_of: ``(M,)`` int64, the polyline of each point, in ``[0, num_polylines)``. Rows not grouped by
+            polyline are sorted first (stable: a tie still sends its gradient to the first row).
+        num_polylines: ``G``.
+
+    Returns:
+        ``(G, H)``: ``segment_max(mlps([h | segment_max(h)[point_of]]))`` with ``h = pre_mlps(points)``,
+        BatchNorm with batch statistics (running statistics and ``num_batches_tracked`` updated as the
+        modules do).
+    """
+    if not _grouped(point_of):
+        order = stable_argsort(point_of)
+        return fused_point_path(pre_mlps, mlps, points.index_select(0, order), point_of.index_select(0, order),
+                                num_polylines)
     blocks = _blocks(pre_mlps) + _blocks(mlps)
     params = []
     for lin, bn in blocks:
         params += [lin.weight, bn.weight, bn.bias]
-    return _FusedPointPath.apply(points, point_of, int(num_polylines), len(pre_mlps) // 3,
-                                 [bn for _, bn in blocks], *params)
+    return _StreamedPointPath.apply(points, point_of, int(num_polylines), len(pre_mlps) // 3,
+                                    [bn for _, bn in blocks], *params)
 
 
 def _momentum(bn: nn.BatchNorm1d) -> float:
@@ -91,139 +235,167 @@ def _momentum(bn: nn.BatchNorm1d) -> float:
     return 1.0 / float(bn.num_batches_tracked) if bn.momentum is None else float(bn.momentum)
 
 
-def _weight_grad(dy: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """``dy^T x`` (``(H_out, H_in)``), as ``(x^T dy)^T``."""
-    return x.t().mm(dy).t()
+def _combine(stats: torch.Tensor, lengths: torch.Tensor, rows: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and biased variance ``(H,)`` of all rows from per-chunk ``stats (J, 2, H)`` = (mean, squared
+    deviations from it) and chunk ``lengths (J,)`` (Chan et al.'s pairwise update, all chunks at once)."""
+    n = lengths.to(stats.dtype)[:, None]
+    means, m2 = stats[:, 0], stats[:, 1]
+    mean = (means * n).sum(0) / rows
+    m2_total = m2.sum(0) + ((means - mean).square_() * n).sum(0)
+    return mean, m2_total / rows
 
 
-#: Rows per cache-resident chunk of the BatchNorm backward (8192 x 64 float32 = 2 MiB).
-_CHUNK_ROWS = 8192
-#: ATen's BatchNorm writing into a given output (absent from old torch versions: then a copy).
-_NATIVE_BN_OUT = getattr(torch.ops.aten.native_batch_norm, "out", None)
-
-
-def _batch_norm_forward(x: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor, bn: nn.BatchNorm1d,
-                        out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Training-mode BatchNorm of ``x (M, H)`` written into ``out (M, H)`` (ATen's kernel, as the module;
-    updates the running statistics and ``num_batches_tracked``). Returns ``(out, invstd (H,))``."""
+def _update_running_(bn: nn.BatchNorm1d, mean: torch.Tensor, var: torch.Tensor, rows: int) -> None:
     momentum = _momentum(bn)
-    if _NATIVE_BN_OUT is not None:
-        save_mean, invstd = x.new_empty(x.shape[1]), x.new_empty(x.shape[1])
-        _NATIVE_BN_OUT(x, gamma, beta, bn.running_mean, bn.running_var, True, momentum, bn.eps,
-                       out=out, save_mean=save_mean, save_invstd=invstd)
-        return out, invstd
-    z, _, invstd = torch.native_batch_norm(x, gamma, beta, bn.running_mean, bn.running_var, True, momentum, bn.eps)
-    return out.copy_(z), invstd
+    with torch.no_grad():
+        bn.running_mean.mul_(1.0 - momentum).add_(mean.to(bn.running_mean.dtype), alpha=momentum)
+        unbiased = var * (rows / (rows - 1))
+        bn.running_var.mul_(1.0 - momentum).add_(unbiased.to(bn.running_var.dtype), alpha=momentum)
 
 
-def _relu_batch_norm_backward_(g: torch.Tensor, z: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor,
-                               invstd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Backward of ``relu(batch_norm(y))`` (training mode) from the BatchNorm output ``z``, written over ``z``.
-
-    ``g`` is first zeroed where ``z <= 0`` (the ReLU's backward, in place, chunk by chunk with the sums).
-    With ``x_hat = (z - beta) / gamma`` and ``M`` rows: ``d_beta = sum(g)``, ``d_gamma = sum(g * x_hat)``,
-    ``dy = gamma * invstd * (g - d_beta / M - x_hat * d_gamma / M)``, formed chunk by chunk as
-    ``a * g + b * (z - beta) + c`` (per-channel ``a, b, c``) so that each chunk's temporaries stay in cache.
-
-    Args:
-        g: ``(M, H)`` gradient of the ReLU output; becomes that of the BatchNorm output.
-        z: ``(M, H)`` the BatchNorm output; overwritten with the gradient of its input.
-        gamma, beta, invstd: ``(H,)`` weight, bias and the forward's inverse standard deviation.
-
-    Returns:
-        ``(dy, d_gamma, d_beta)``, ``dy`` being ``z``'s storage.
-    """
-    rows = z.shape[0]
-    sum_g = torch.zeros_like(gamma)
-    sum_gc = torch.zeros_like(gamma)  # sum(g * (z - beta))
-    tmp = z.new_empty(min(rows, _CHUNK_ROWS), z.shape[1])
-    for start in range(0, rows, _CHUNK_ROWS):
-        zc, gc = z[start:start + _CHUNK_ROWS], g[start:start + _CHUNK_ROWS]
-        torch.ops.aten.threshold_backward.grad_input(gc, zc, 0.0, grad_input=gc)  # the ReLU
-        t = torch.sub(zc, beta, out=tmp[:zc.shape[0]])
-        sum_gc += t.mul_(gc).sum(0)
-        sum_g += gc.sum(0)
-    d_gamma = sum_gc / gamma
-    a = gamma * invstd
-    b = invstd * d_gamma / (-rows)
-    c = a * sum_g / (-rows)
-    for start in range(0, rows, _CHUNK_ROWS):
-        zc, gc = z[start:start + _CHUNK_ROWS], g[start:start + _CHUNK_ROWS]
-        zc.sub_(beta).mul_(b).add_(c).addcmul_(gc, a)
-    return z, d_gamma, sum_g
-
-
-class _FusedPointPath(torch.autograd.Function):
-    """Forward runs on two reused ``(M, H)`` work buffers besides the BatchNorm outputs ``z``; backward
-    writes each BatchNorm input gradient over its ``z`` and needs one more buffer (a fresh 100 MiB tensor
-    costs about as much in page faults as the arithmetic on it). The outputs ``z`` are kept on ``ctx`` (not ``save_for_backward``) so that backward can hand each
-    one on as soon as it is done with it."""
+class _StreamedPointPath(torch.autograd.Function):
+    """Keeps each block's Linear output ``y (M, H)`` and its BatchNorm as ``(scale, shift)``; backward frees
+    each ``y`` once its layer is done and runs on one ``(M, H)`` gradient buffer, updated in place."""
 
     @staticmethod
     def forward(ctx, points, point_of, num_polylines, num_pre, norms, *params):
-        rows, width = points.shape[0], params[0].shape[0]
-        linear_out = points.new_empty(rows, width)
-        relu_out = points.new_empty(rows, width)
-        h = points
-        pooled = None
-        zs, invstds = [], []
+        rows = points.shape[0]
+        chunks = _Chunks(point_of, num_polylines, CHUNK_ROWS)
+        num_chunks = len(chunks.ranges)
+        pooled = points.new_zeros(num_polylines, params[0].shape[0])
+        ys, scales, shifts, means, invstds = [], [], [], [], []
         for i, bn in enumerate(norms):
             weight, gamma, beta = params[3 * i: 3 * i + 3]
+            width = weight.shape[0]
+            y = points.new_empty(rows, width)
+            stats = points.new_empty(num_chunks, 2, width)
             if i == num_pre:
-                pooled = segment_max(h, point_of, num_polylines)
-                w_point, w_pool = weight.split([h.shape[1], pooled.shape[1]], dim=1)
-                torch.mm(h, w_point.t(), out=linear_out)
-                # h is spent: its buffer takes the per-point rows of the pooled half
-                linear_out += torch.index_select(F.linear(pooled, w_pool), 0, point_of, out=relu_out)
-            else:
-                torch.mm(h, weight.t(), out=linear_out)
-            z, invstd = _batch_norm_forward(linear_out, gamma, beta, bn, points.new_empty(rows, width))
-            h = torch.clamp_min(z, 0.0, out=relu_out)
-            zs.append(z)
+                w_point, w_pool = weight.t().split([weight.shape[1] // 2] * 2, dim=0)
+
+            def run(part, i=i, weight=weight, width=width, y=y, stats=stats):
+                tmp = points.new_empty(_max_rows(part), ys[-1].shape[1]) if i else None
+                tmp2 = points.new_empty(_max_rows(part), width)
+                for j, (r0, r1, g0, g1) in part:
+                    x = points[r0:r1] if i == 0 else _affine_relu(ys[-1][r0:r1], scales[-1], shifts[-1], tmp[:r1 - r0])
+                    yc = y[r0:r1]
+                    if i == num_pre:
+                        local = chunks.local[r0:r1]
+                        pool = _pool_(pooled[g0:g1], x, local)
+                        torch.mm(x, w_point, out=yc)
+                        yc.add_(pool.mm(w_pool).index_select(0, local))
+                    else:
+                        torch.mm(x, weight.t(), out=yc)
+                    mean = torch.sum(yc, dim=0, out=stats[j, 0]).div_(r1 - r0)
+                    dev = torch.sub(yc, mean, out=tmp2[:r1 - r0])
+                    torch.sum(dev.mul_(dev), dim=0, out=stats[j, 1])  # (var_mean along rows is 10x slower)
+
+            chunks.run(run)
+            mean, var = _combine(stats, chunks.lengths, rows)
+            _update_running_(bn, mean, var, rows)
+            invstd = torch.rsqrt(var + bn.eps)
+            scale = gamma.detach() * invstd
+            ys.append(y)
+            scales.append(scale)
+            shifts.append(beta.detach() - mean * scale)
+            means.append(mean)
             invstds.append(invstd)
-        out = segment_max(h, point_of, num_polylines)
-        del linear_out, relu_out
-        ctx.num_pre, ctx.zs = num_pre, zs
-        ctx.save_for_backward(points, point_of, pooled, out, *params, *invstds)
+        out = points.new_zeros(num_polylines, ys[-1].shape[1])
+
+        def pool_last(part):
+            tmp = points.new_empty(_max_rows(part), ys[-1].shape[1])
+            for _, (r0, r1, g0, g1) in part:
+                x = _affine_relu(ys[-1][r0:r1], scales[-1], shifts[-1], tmp[:r1 - r0])
+                _pool_(out[g0:g1], x, chunks.local[r0:r1])
+
+        chunks.run(pool_last)
+        ctx.num_pre, ctx.ys, ctx.chunks = num_pre, ys, chunks
+        ctx.save_for_backward(points, pooled, out, *params, *scales, *shifts, *means, *invstds)
         return out
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):
-        zs = ctx.zs
-        if zs is None:
+        ys, chunks, num_pre = ctx.ys, ctx.chunks, ctx.num_pre
+        if ys is None:
             raise RuntimeError("fused_point_path: backward ran twice through the same graph (retain_graph is not "
                                "supported); set polyline_encoder.USE_FUSED_POINT_PATH = False for that")
-        ctx.zs = None
-        n = len(zs)
+        ctx.ys = None
+        n = len(ys)
         saved = ctx.saved_tensors
-        points, point_of, pooled, out = saved[:4]
-        params = saved[4:4 + 3 * n]
-        invstds = saved[4 + 3 * n: 4 + 4 * n]
-        grads: list[torch.Tensor | None] = [None] * (3 * n)
-        g = torch.empty_like(zs[-1])
-        # the last ReLU output's gradient; its maxima are found on z (equal where the maximum is positive)
-        segment_max_backward(grad_out, zs[-1], out, point_of, buffer=g)
+        points, pooled, out = saved[:3]
+        params = saved[3:3 + 3 * n]
+        scales, shifts, means, invstds = (saved[3 + 3 * n + k * n: 3 + 3 * n + (k + 1) * n] for k in range(4))
+        rows, num_chunks = points.shape[0], len(chunks.ranges)
+        grad_out = grad_out.contiguous()
+        grads: list[Optional[torch.Tensor]] = [None] * (3 * n)
+        g = torch.empty_like(ys[-1])  # the gradient of the current block's ReLU output, then of its BatchNorm output
+        sums = points.new_empty(num_chunks, 2, g.shape[1])  # per chunk: sum(g'), sum(g' * (y - mean))
+
+        def mask_and_sum(j, gc, h, yc, mean, tmp):
+            """ReLU backward on ``gc`` (``h > 0`` where the BatchNorm output is positive), then the sums."""
+            torch.ops.aten.threshold_backward.grad_input(gc, h, 0.0, grad_input=gc)
+            sums[j, 0] = gc.sum(0)
+            sums[j, 1] = torch.sub(yc, mean, out=tmp).mul_(gc).sum(0)
+
+        def last(part):  # the output pooling's backward and the last ReLU
+            tmp = points.new_empty(_max_rows(part), g.shape[1])
+            tmp2 = torch.empty_like(tmp)
+            for j, (r0, r1, g0, g1) in part:
+                k = r1 - r0
+                h = _affine_relu(ys[-1][r0:r1], scales[-1], shifts[-1], tmp[:k])
+                gc = g[r0:r1]
+                segment_max_backward(grad_out[g0:g1], h, out[g0:g1], chunks.local[r0:r1], buffer=gc)
+                mask_and_sum(j, gc, h, ys[-1][r0:r1], means[-1], tmp2[:k])
+
+        chunks.run(last)
         grad_points = None
         for i in reversed(range(n)):
-            weight, gamma, beta = params[3 * i: 3 * i + 3]
-            z = zs[i]
-            # the ReLU (from the sign of z), then BatchNorm
-            dy, grads[3 * i + 1], grads[3 * i + 2] = _relu_batch_norm_backward_(g, z, gamma, beta, invstds[i])
-            zs[i] = z = None  # dy now holds its storage
-            if i == 0:
-                grads[0] = _weight_grad(dy, points)
-                if ctx.needs_input_grad[0]:
-                    grad_points = dy.mm(weight)
-                break
-            h = torch.clamp_min(zs[i - 1], 0.0, out=g)  # this block's input, recomputed (g is spent)
-            if i == ctx.num_pre:
-                w_point, w_pool = weight.split([h.shape[1], pooled.shape[1]], dim=1)
-                per_poly = dy.new_zeros(pooled.shape[0], dy.shape[1]).index_add_(0, point_of, dy)
-                grads[3 * i] = torch.cat([_weight_grad(dy, h), per_poly.t().mm(pooled)], dim=1)
-                torch.mm(dy, w_point, out=g)
-                g += segment_max_backward(per_poly.mm(w_pool), zs[i - 1], pooled, point_of, buffer=dy)
-            else:
-                grads[3 * i] = _weight_grad(dy, h)
-                torch.mm(dy, weight, out=g)
+            weight = params[3 * i]
+            total = sums.sum(0)
+            d_beta, d_gamma = total[0], total[1] * invstds[i]
+            grads[3 * i + 1], grads[3 * i + 2] = d_gamma, d_beta
+            a = scales[i]
+            coef_y = a * invstds[i] * d_gamma / (-rows)
+            coef_0 = a * d_beta / (-rows) - coef_y * means[i]
+            y, ys[i] = ys[i], None  # freed after this pass
+            h_in = weight.shape[1] // 2 if i == num_pre else weight.shape[1]
+            partial = points.new_empty(num_chunks, h_in, weight.shape[0])  # per chunk: x^T dy
+            partial_pool = points.new_empty(num_chunks, h_in, weight.shape[0]) if i == num_pre else None
+            want_points = i == 0 and ctx.needs_input_grad[0]
+            if want_points:
+                grad_points = torch.empty_like(points)
+
+            def run(part, i=i, weight=weight, y=y, a=a, coef_y=coef_y, coef_0=coef_0, partial=partial,
+                    partial_pool=partial_pool, want_points=want_points):
+                k_max = _max_rows(part)
+                dy_buf = points.new_empty(k_max, g.shape[1])
+                h_buf = points.new_empty(k_max, h_in) if i else None
+                extra = points.new_empty(k_max, h_in) if i == num_pre else None
+                for j, (r0, r1, g0, g1) in part:
+                    k = r1 - r0
+                    gc = g[r0:r1]
+                    dy = torch.addcmul(coef_0, y[r0:r1], coef_y, out=dy_buf[:k]).addcmul_(gc, a)
+                    if i == 0:
+                        torch.mm(points[r0:r1].t(), dy, out=partial[j])
+                        if want_points:
+                            torch.mm(dy, weight, out=grad_points[r0:r1])
+                        continue
+                    h = _affine_relu(ys[i - 1][r0:r1], scales[i - 1], shifts[i - 1], h_buf[:k])
+                    torch.mm(h.t(), dy, out=partial[j])
+                    if i == num_pre:
+                        w_point, w_pool = weight.split([h_in, h_in], dim=1)
+                        local, pool = chunks.local[r0:r1], pooled[g0:g1]
+                        per_poly = dy.new_zeros(g1 - g0, dy.shape[1]).index_add_(0, local, dy)
+                        torch.mm(pool.t(), per_poly, out=partial_pool[j])
+                        torch.mm(dy, w_point, out=gc)
+                        gc += segment_max_backward(per_poly.mm(w_pool), h, pool, local, buffer=extra[:k])
+                    else:
+                        torch.mm(dy, weight, out=gc)
+                    mask_and_sum(j, gc, h, ys[i - 1][r0:r1], means[i - 1], dy_buf[:k])  # dy is spent
+
+            chunks.run(run)
+            grad_w = partial.sum(0).t()
+            if i == num_pre:
+                grad_w = torch.cat([grad_w, partial_pool.sum(0).t()], dim=1)
+            grads[3 * i] = grad_w
         return (grad_points, None, None, None, None, *grads)

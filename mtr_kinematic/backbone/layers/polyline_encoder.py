@@ -9,7 +9,7 @@ import torch.nn.functional as F
 
 from .mlp import build_mlps
 from ..ops.segment_max import segment_max
-from .point_mlp import fused_path_applies, fused_point_path
+from .point_mlp import fused_path_applies, fused_point_path, streamed_eval_applies, streamed_point_stages
 
 __all__ = ["PointNetPolylineEncoder", "run_mlp"]
 
@@ -81,8 +81,9 @@ class PointNetPolylineEncoder(nn.Module):
         return poly_feat.view(batch, num_poly, -1)
 
 
-#: Train the point stages through :func:`.point_mlp.fused_point_path` where it applies (one autograd node,
-#: half the activation memory, same results up to float rounding). ``False``: always the module path.
+#: Run the point stages through :mod:`.point_mlp` where it applies: in training :func:`.point_mlp.fused_point_path`
+#: (one autograd node, one kept tensor per block), in eval :func:`.point_mlp.streamed_point_stages` (a chunk of
+#: polylines through every layer in cache); same results up to float rounding. ``False``: always the module path.
 USE_FUSED_POINT_PATH = True
 
 
@@ -91,6 +92,8 @@ def _point_stages(enc: "PointNetPolylineEncoder", points: torch.Tensor, point_of
     """``(M, C)`` valid points -> ``(G, H)`` pooled features after both per-point stacks."""
     if USE_FUSED_POINT_PATH and fused_path_applies(enc.pre_mlps, enc.mlps, points):
         return fused_point_path(enc.pre_mlps, enc.mlps, points, point_of, num_polylines)
+    if USE_FUSED_POINT_PATH and streamed_eval_applies(enc.pre_mlps, enc.mlps, points):
+        return streamed_point_stages(enc.pre_mlps, enc.mlps, points, point_of, num_polylines)
     point_feat = run_mlp(enc.pre_mlps, points)  # (M, H)
     pooled = segment_max(point_feat, point_of, num_polylines)  # (G, H)
     point_feat = run_mlp(enc.mlps, point_feat, pooled=pooled, pooled_index=point_of, consume_input=True)  # (M, H)
