@@ -105,6 +105,35 @@ def test_drop_mask_frequency_and_reproducibility():
     assert torch.equal(draw_drop_mask((n,), p), drop)
 
 
+def test_large_drop_masks_in_parts_do_not_depend_on_the_thread_count(monkeypatch):
+    """Masks above PART_ELEMS are drawn in independently seeded parts spread over the threads: same frequency,
+    no repeated part, the same mask for 1 and 2 threads under the same seed."""
+    import mtr_kinematic.backbone.layers.dropout as dr
+
+    monkeypatch.setattr(dr, "PART_ELEMS", 4096)
+    n, p = 40 * 4096 + 3, 0.2  # 41 parts, the last one of 3 entries
+    masks = []
+    previous = torch.get_num_threads()
+    try:
+        for threads in (1, 2, 2):
+            torch.set_num_threads(threads)
+            torch.manual_seed(11)
+            masks.append(draw_drop_mask((n,), p))
+    finally:
+        torch.set_num_threads(previous)
+    assert torch.equal(masks[0], masks[1]) and torch.equal(masks[1], masks[2])
+    drop = masks[0]
+    sigma = math.sqrt(p * (1 - p) / n)
+    assert abs(drop.double().mean().item() - p) < 5 * sigma
+    parts = drop[: 40 * 4096].view(40, 4096)
+    assert len({tuple(row.nonzero().squeeze(1)[:20].tolist()) for row in parts}) == 40  # distinct streams
+    # neighbouring parts are uncorrelated
+    a, b = parts[:-1].double(), parts[1:].double()
+    assert abs((a * b).mean().item() - p * p) < 5 * math.sqrt(p * p / a.numel())
+    torch.manual_seed(12)
+    assert not torch.equal(draw_drop_mask((n,), p), drop)
+
+
 def test_dropout_scales_kept_entries_and_masks_the_gradient():
     x = torch.randn(64, 33, dtype=torch.float64, requires_grad=True)
     torch.manual_seed(4)

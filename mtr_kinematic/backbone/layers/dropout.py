@@ -2,7 +2,8 @@
 
 ``F.dropout`` on CPU draws a float Bernoulli tensor (``bernoulli_``, about 9 ns per element on the 2-core
 box) and keeps it, 4 bytes per element, for backward. :func:`dropout` draws 31 random bits per element
-from the same default generator (``random_`` on int64, two elements per draw) and keeps a 1-byte mask:
+(``random_`` on int64, two elements per draw; large masks in parts of :data:`PART_ELEMS` entries, each from
+its own generator seeded by the default one, spread over the threads) and keeps a 1-byte mask:
 about 60 % of the time (mask and apply: 90 ms vs 152 ms for 28672 x 512 on the AVX2 box) and a quarter of the
 memory. An element is dropped with probability
 ``floor(p * 2**31) / 2**31`` (within 5e-10 of ``p``) and the kept ones are scaled by ``1 / (1 - p)``,
@@ -16,19 +17,47 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ..ops._threads import spread_blocks
+
 __all__ = ["Dropout", "dropout", "draw_drop_mask", "relu_dropout_"]
 
 _BITS = 31
 
 
+#: Entries per independently seeded part of a large CPU mask (even; fixed, so that a mask depends on the seed
+#: only, not on the thread count).
+PART_ELEMS = 1 << 21
+
+
 def draw_drop_mask(shape: torch.Size | tuple[int, ...], p: float, device: torch.device | str = "cpu") -> torch.Tensor:
-    """A bool tensor of ``shape``, each entry True (drop) with probability ``floor(p * 2**31) / 2**31``."""
+    """A bool tensor of ``shape``, each entry True (drop) with probability ``floor(p * 2**31) / 2**31``.
+
+    On CPU a mask of more than :data:`PART_ELEMS` entries is drawn in parts of that size, each from its own
+    generator seeded by one draw of the default generator, the parts spread over the intra-op threads (the
+    default generator's ``random_`` runs on one core: 60 % of a large dropout's time with 2 threads)."""
     n = 1
     for s in shape:
         n *= int(s)
-    words = torch.empty((n + 1) // 2, dtype=torch.int64, device=device).random_()  # 63 uniform bits each
-    bits = words.view(torch.int32)[:n].bitwise_and_((1 << _BITS) - 1)  # the low 31 bits of each half
-    return (bits < int(p * (1 << _BITS))).view(shape)
+    threshold = int(p * (1 << _BITS))
+    if torch.device(device).type != "cpu" or n <= PART_ELEMS:
+        words = torch.empty((n + 1) // 2, dtype=torch.int64, device=device).random_()  # 63 uniform bits each
+        bits = words.view(torch.int32)[:n].bitwise_and_((1 << _BITS) - 1)  # the low 31 bits of each half
+        return (bits < threshold).view(shape)
+    parts = -(-n // PART_ELEMS)
+    seeds = torch.randint(0, 1 << 62, (parts,), dtype=torch.int64).tolist()
+    drop = torch.empty(n, dtype=torch.bool)
+
+    def run(part):
+        words = torch.empty(PART_ELEMS // 2, dtype=torch.int64)
+        gen = torch.Generator()
+        for k in part:
+            lo, hi = k * PART_ELEMS, min(n, (k + 1) * PART_ELEMS)
+            w = words[:(hi - lo + 1) // 2].random_(generator=gen.manual_seed(seeds[k]))
+            bits = w.view(torch.int32)[:hi - lo].bitwise_and_((1 << _BITS) - 1)
+            torch.lt(bits, threshold, out=drop[lo:hi])
+
+    spread_blocks(run, range(parts))
+    return drop.view(shape)
 
 
 def dropout(x: torch.Tensor, p: float, training: bool = True) -> torch.Tensor:
