@@ -228,9 +228,17 @@ def local_attention_weights(q: torch.Tensor, k: torch.Tensor, index_pair: torch.
         b = layout.num_samples
         k_pad = _pad_rows(k, key_batch, key_rank, b, kmax, eq_k).permute(0, 2, 3, 1)  # (B, H, D, Kmax)
         q_pad = _pad_rows(q, layout.qbatch, q_rank, b, qmax, eq_q).transpose(1, 2)  # (B, H, Qmax, D)
-        full = torch.matmul(q_pad, k_pad)  # (B, H, Qmax, Kmax)
-        logits = full[layout.qbatch[:, None], :, q_rank[:, None], layout.local]  # (Q, L, H)
+        full = torch.matmul(q_pad, k_pad).transpose(1, 2)  # (B, Qmax, H, Kmax)
+        rows = full.reshape(-1, *full.shape[2:]) if eq_q else full[layout.qbatch, q_rank]  # (Q, H, Kmax)
+        # a gather along the keys (its backward a scatter_add, parallel over rows; advanced indexing's is a
+        # serial index_put with accumulate)
+        logits = rows.gather(2, _key_index(layout, rows.shape[1])).transpose(1, 2)  # (Q, L, H)
     return logits.masked_fill(~layout.valid[:, :, None], 0.0)
+
+
+def _key_index(layout: _Layout, heads: int) -> torch.Tensor:
+    """``(Q, H, L)`` the local key index of every listed entry, for every head (0 at -1 entries)."""
+    return layout.local[:, None, :].expand(-1, heads, -1)
 
 
 @eager_only  # data-dependent shapes and Python loops: always eager (a graph break)
@@ -261,11 +269,11 @@ def local_attention_values(weights: torch.Tensor, v: torch.Tensor, index_pair: t
     key_batch, key_rank, kmax, q_rank, qmax, eq_k, eq_q = layout.dense()
     b, h = layout.num_samples, weights.shape[2]
     v_pad = _pad_rows(v, key_batch, key_rank, b, kmax, eq_k).transpose(1, 2)  # (B, H, Kmax, Dv)
-    qb = layout.qbatch[:, None].expand_as(layout.local)
-    qr = q_rank[:, None].expand_as(layout.local)
-    w_full = w.new_zeros(b, qmax, kmax, h).index_put((qb, qr, layout.local), w, accumulate=True)
-    out = torch.matmul(w_full.permute(0, 3, 1, 2), v_pad)  # (B, H, Qmax, Dv)
-    return out.permute(0, 2, 1, 3)[layout.qbatch, q_rank]  # (Q, H, Dv)
+    # every query's weights spread over all keys of its sample; a key listed twice adds up (-1 entries add 0)
+    w_rows = w.new_zeros(w.shape[0], h, kmax).scatter_add_(2, _key_index(layout, h), w.transpose(1, 2))
+    w_full = _pad_rows(w_rows, layout.qbatch, q_rank, b, qmax, eq_q)  # (B, Qmax, H, Kmax)
+    out = torch.matmul(w_full.transpose(1, 2), v_pad).transpose(1, 2)  # (B, Qmax, H, Dv)
+    return out.reshape(-1, *out.shape[2:]) if eq_q else out[layout.qbatch, q_rank]  # (Q, H, Dv)
 
 
 def attention_weight_computation(query_batch_cnt, key_batch_cnt, index_pair_batch, index_pair,
