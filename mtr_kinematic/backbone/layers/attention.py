@@ -322,7 +322,9 @@ class MultiheadAttentionLocal(nn.Module):
             e = self.embed_dim
             w_q, w_k, w_v = self.in_proj_weight.split([e, e, e])
             b_q, b_k, b_v = self.in_proj_bias.split([e, e, e])
-            q = F.linear(query, w_q, b_q) * scaling
+            # the scaling folded into the (E, E) weights instead of a pass over the (Q, E) output: the same
+            # numbers when it is a power of two (head width 64: 1/8), else up to rounding
+            q = F.linear(query, w_q * scaling, b_q * scaling)
             k = F.linear(key, w_k, b_k)
             v = F.linear(value, w_v, b_v)
         q = q.reshape(total_q, h, self.head_dim)
@@ -332,12 +334,20 @@ class MultiheadAttentionLocal(nn.Module):
         blocked = index_pair < 0
         if attn_mask is not None:
             blocked = blocked | attn_mask.bool()
-        logits = local_attention_weights(q, k, index_pair, index_pair_batch, key_batch_cnt, kernel=self.kernel)
+        logits = local_attention_weights(q, k, index_pair, index_pair_batch, key_batch_cnt, kernel=self.kernel,
+                                         zero_invalid=False)
         if relative_atten_weights is not None:
             logits = logits + relative_atten_weights
-        blocked3 = blocked.unsqueeze(-1).expand_as(logits)
-        probs = F.softmax(logits.masked_fill(blocked3, float("-inf")), dim=1)
-        probs = probs.masked_fill(blocked3, 0.0)  # rows with no key: NaN -> 0 (the kernel skips them)
+        # blocked entries -inf through one broadcast add (a bool masked_fill over (Q, L, H) is a scalar loop, in
+        # backward too): they get probability exactly 0. A row with no key at all keeps finite logits (no NaN
+        # in forward or backward) and is set to 0 afterwards (the kernel skips it).
+        no_key = blocked.all(dim=1)
+        any_empty = bool(no_key.any())
+        to_block = blocked & ~no_key[:, None] if any_empty else blocked
+        minus_inf = torch.zeros(blocked.shape + (1,), dtype=logits.dtype, device=logits.device)
+        probs = F.softmax(logits + minus_inf.masked_fill_(to_block.unsqueeze(-1), float("-inf")), dim=1)
+        if any_empty:
+            probs = probs.masked_fill(no_key[:, None, None], 0.0)
         if self.training and self.dropout > 0.0:
             probs = _dropout(probs, self.dropout)
         out = local_attention_values(probs, v, index_pair, index_pair_batch, key_batch_cnt, kernel=self.kernel)

@@ -200,7 +200,7 @@ def choose_kernel(kernel: LocalAttentionKernel, list_len: int, key_batch_cnt: to
 @eager_only  # data-dependent shapes and Python loops: always eager (a graph break)
 def local_attention_weights(q: torch.Tensor, k: torch.Tensor, index_pair: torch.Tensor,
                             index_pair_batch: torch.Tensor, key_batch_cnt: torch.Tensor,
-                            kernel: LocalAttentionKernel = "auto") -> torch.Tensor:
+                            kernel: LocalAttentionKernel = "auto", zero_invalid: bool = True) -> torch.Tensor:
     """Dot products of every query with its listed keys.
 
     Args:
@@ -210,6 +210,8 @@ def local_attention_weights(q: torch.Tensor, k: torch.Tensor, index_pair: torch.
         index_pair_batch: ``(Q,)`` int, sample of every query.
         key_batch_cnt: ``(B,)`` int, keys per sample (``sum == K``).
         kernel: ``'gather'``, ``'dense'`` or ``'auto'``.
+        zero_invalid: write 0 at the -1 entries (as the CUDA op); ``False`` leaves unspecified finite values
+            there (for a caller that masks them anyway).
 
     Returns:
         ``(Q, L, H)`` with 0 at -1 entries (as the CUDA op). Differentiable in ``q`` and ``k``.
@@ -233,7 +235,7 @@ def local_attention_weights(q: torch.Tensor, k: torch.Tensor, index_pair: torch.
         # a gather along the keys (its backward a scatter_add, parallel over rows; advanced indexing's is a
         # serial index_put with accumulate)
         logits = rows.gather(2, _key_index(layout, rows.shape[1])).transpose(1, 2)  # (Q, L, H)
-    return logits.masked_fill(~layout.valid[:, :, None], 0.0)
+    return logits.masked_fill(~layout.valid[:, :, None], 0.0) if zero_invalid else logits
 
 
 def _key_index(layout: _Layout, heads: int) -> torch.Tensor:
