@@ -47,7 +47,7 @@ def _knn_padded(query: torch.Tensor, base: torch.Tensor, base_mask: torch.Tensor
     """Nearest valid ``base`` columns for every query row, per sample.
 
     Args:
-        query: ``(B, Nq, 3)`` float.
+        query: ``(B, Nq, 3)`` finite float.
         base: ``(B, Nb, 3)`` float.
         base_mask: ``(B, Nb)`` bool, which base columns exist.
         k: neighbours per query.
@@ -64,13 +64,14 @@ def _knn_padded(query: torch.Tensor, base: torch.Tensor, base_mask: torch.Tensor
         return out
     per_block = max(1, _BLOCK_ELEMS // max(1, nq * nb))  # whole samples per block
     rows = nq if per_block > 1 else max(1, _BLOCK_ELEMS // max(1, nb))  # query rows per block
-    blocked = ~base_mask[:, None, :]
+    # missing columns at infinity: their squared distance to any finite query is inf, as a masked fill would
+    # make it (a bool masked_fill over the (Nq, Nb) block is a scalar loop)
+    base = base.masked_fill(~base_mask[:, :, None], float("inf"))
     for s0 in range(0, num_samples, per_block):
         s1 = min(num_samples, s0 + per_block)
         for r0 in range(0, nq, rows):
             r1 = min(nq, r0 + rows)
             dist = _squared_distances(query[s0:s1, r0:r1], base[s0:s1])
-            dist.masked_fill_(blocked[s0:s1], float("inf"))
             vals, cols = smallest_k(dist, kk, dim=-1, sorted=True)  # squared distances: >= 0
             out[s0:s1, r0:r1, :kk] = cols.masked_fill_(torch.isinf(vals), -1)
     return out
