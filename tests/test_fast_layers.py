@@ -261,25 +261,3 @@ def test_masked_scale_equals_multiply_then_masked_fill(dtype):
     got = dr._masked_scale(x, drop, scale, torch.empty_like(x))
     want = x.mul(scale).masked_fill_(drop, 0.0)
     assert torch.equal(got, want) and not got[drop].any()
-
-
-def test_take_and_put_valid_equal_boolean_indexing_with_gradients():
-    from mtr_kinematic.backbone.layers.valid_rows import put_valid, take_valid, valid_index
-
-    torch.manual_seed(13)
-    x = torch.randn(3, 5, 4, 2, dtype=torch.float64, requires_grad=True)
-    mask = torch.rand(3, 5) < 0.6
-    mask[1] = False  # a row without valid entries
-    rows = take_valid(x, mask)
-    assert torch.equal(rows, x[mask])
-    back = put_valid(rows * 2.0, mask, valid_index(mask))
-    want = torch.zeros_like(x).index_put((mask,), x[mask] * 2.0)
-    assert torch.equal(back, want) and back.dtype == x.dtype
-    g = torch.randn_like(back)
-    (ga,) = torch.autograd.grad((back * g).sum(), x)
-    (gb,) = torch.autograd.grad((want * g).sum(), x)
-    assert torch.equal(ga, gb)
-    with pytest.raises(ValueError, match="mask's shape"):
-        take_valid(x, mask.t())
-    with pytest.raises(ValueError, match="valid entries"):
-        put_valid(rows[:-1], mask)

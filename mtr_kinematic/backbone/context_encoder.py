@@ -21,7 +21,6 @@ import torch.nn as nn
 from .layers.encoder_layer import TransformerEncoderLayer
 from .layers.polyline_encoder import PointNetPolylineEncoder
 from .layers.position_encoding import gen_sineembed_for_position
-from .layers.valid_rows import put_valid, take_valid, valid_index
 from .ops.knn import knn_dense
 
 __all__ = ["MTREncoder", "ENCODER_CONFIG_KEYS", "validate_encoder_config"]
@@ -155,16 +154,17 @@ class MTREncoder(nn.Module):
             ``(B, N, d)``; zeros at invalid tokens.
         """
         batch_size, num_tokens, d_model = x.shape
-        index = valid_index(x_mask)
-        neighbours = take_valid(knn_dense(x_pos, x_mask, num_of_neighbors), x_mask, index)  # (T, k), local
-        tokens = take_valid(x, x_mask, index)  # (T, d), row-major order of (sample, token)
-        token_batch = index // num_tokens
+        neighbours = knn_dense(x_pos, x_mask, num_of_neighbors)[x_mask]  # (T, k), local to the sample
+        tokens = x[x_mask]  # (T, d), row-major order of (sample, token)
+        token_batch = torch.arange(batch_size, device=x.device)[:, None].expand(batch_size, num_tokens)[x_mask]
         counts = x_mask.sum(dim=1).int()
-        pos_embedding = gen_sineembed_for_position(take_valid(x_pos, x_mask, index)[:, 0:2], hidden_dim=d_model)
+        pos_embedding = gen_sineembed_for_position(x_pos[x_mask][:, 0:2], hidden_dim=d_model)
         for layer in self.self_attn_layers:
             tokens = layer(src=tokens, pos=pos_embedding, index_pair=neighbours, query_batch_cnt=counts,
                            key_batch_cnt=counts, index_pair_batch=token_batch)
-        return put_valid(tokens, x_mask, index)  # tokens' dtype (bf16/fp16 under autocast)
+        out = tokens.new_zeros(batch_size, num_tokens, d_model)  # tokens' dtype (bf16/fp16 under autocast)
+        out[x_mask] = tokens
+        return out
 
     def apply_global_attn(self, x: torch.Tensor, x_mask: torch.Tensor, x_pos: torch.Tensor) -> torch.Tensor:
         """Dense self-attention over the valid tokens of each sample (``USE_LOCAL_ATTN: False``).

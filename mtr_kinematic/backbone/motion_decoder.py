@@ -37,7 +37,6 @@ from . import losses, motion_utils
 from .layers.decoder_layer import TransformerDecoderLayer
 from .layers.mlp import apply_to_valid, build_mlps
 from .layers.position_encoding import gen_sineembed_for_position
-from .layers.valid_rows import put_valid, take_valid, valid_index
 from .ops.point_distance import nearest_to_waypoints
 
 __all__ = ["MTRDecoder", "load_intention_points"]
@@ -341,9 +340,9 @@ class MTRDecoder(nn.Module):
             ``(obj_feature (N, A, D) fused, zero where invalid; pred_dense_trajs (N, A, F, 7))`` with
             channels 0:2 absolute agent-frame positions (offset + the agent's own position).
         """
-        index = valid_index(obj_mask)
-        pos_xy = take_valid(obj_pos, obj_mask, index)[:, 0:2]
-        feat = take_valid(obj_feature, obj_mask, index)
+        num_center, num_obj, _ = obj_feature.shape
+        pos_xy = obj_pos[obj_mask][:, 0:2]
+        feat = obj_feature[obj_mask]
         encoded = torch.cat([self.obj_pos_encoding_layer(pos_xy), feat], dim=-1)
         dense = self.dense_future_head(encoded).view(-1, self.num_future_frames, 7)
         dense = torch.cat([dense[..., 0:2] + pos_xy[:, None, :], dense[..., 2:]], dim=-1)
@@ -351,8 +350,10 @@ class MTRDecoder(nn.Module):
         future_input = dense[..., [0, 1, 5, 6]].flatten(1)  # (valid, 4F): x, y, vx, vy per step
         fused = self.traj_fusion_mlps(torch.cat([feat, self.future_traj_mlps(future_input)], dim=-1))
 
-        out_feature = put_valid(fused, obj_mask, index)  # dtypes of the computed rows (autocast)
-        out_dense = put_valid(dense, obj_mask, index)
+        out_feature = fused.new_zeros(obj_feature.shape)  # dtypes of the computed rows (autocast)
+        out_feature[obj_mask] = fused
+        out_dense = dense.new_zeros(num_center, num_obj, self.num_future_frames, 7)
+        out_dense[obj_mask] = dense
         self.forward_ret_dict["pred_dense_trajs"] = out_dense
         return out_feature, out_dense
 

@@ -12,8 +12,6 @@ from typing import Sequence
 import torch
 import torch.nn as nn
 
-from .valid_rows import put_valid, take_valid, valid_index
-
 __all__ = ["build_mlps", "apply_to_valid"]
 
 
@@ -28,8 +26,10 @@ def apply_to_valid(module: nn.Module, x: torch.Tensor, mask: torch.Tensor) -> to
     Returns:
         ``(*mask.shape, C_out)``, same dtype/device as ``x``; rows outside ``mask`` are 0 (no bias added).
     """
-    index = valid_index(mask)
-    return put_valid(module(take_valid(x, mask, index)), mask, index)  # the module's output dtype (autocast)
+    valid_out = module(x[mask])
+    out = valid_out.new_zeros(*mask.shape, valid_out.shape[-1])  # the module's output dtype (autocast)
+    out[mask] = valid_out
+    return out
 
 
 def _hidden_block(c_in: int, c_out: int, without_norm: bool) -> list[nn.Module]:
