@@ -361,8 +361,13 @@ def main() -> None:
                     v.eval_times.append(_timed(lambda v=v: v.eval_forward(batch), device))
 
         flop_counter = FlopCounterMode(display=False)
-        with flop_counter:
-            variants[0].train_step(batch)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # the counter is a per-thread mode: the blocked loops must run on this thread
+        try:
+            with flop_counter:
+                variants[0].train_step(batch)
+        finally:
+            torch.set_num_threads(threads)
         step_flops = flop_counter.get_total_flops()
         peak_flops = matmul_flops_per_s(device)
 
