@@ -39,7 +39,7 @@ from ..ops.segment_max import segment_max_backward  # no graph inside forward
 
 __all__ = ["CHUNK_ROWS", "fused_path_applies", "fused_point_path", "streamed_eval_applies", "streamed_point_stages"]
 
-#: Rows per chunk, rounded to whole polylines (4096 x 64 float32 = 1 MiB; fastest of 1024-16384 on the 2-core box).
+#: Rows per chunk, rounded to whole polylines (4096 x 64 float32 = 1 MiB; as fast as any of 1024-16384 on the 2-core box).
 CHUNK_ROWS = 4096
 
 
