@@ -513,6 +513,8 @@ def test_fused_point_path_applies_only_where_exact():
     assert not fused_path_applies(no_norm, enc.mlps, x.float())
     narrow = build_mlps(c_in=6, mlp_channels=[4, 4]).double().train()  # mlps expect [5 | 5]
     assert not fused_path_applies(narrow, enc.mlps, x)
+    mixed = build_mlps(c_in=6, mlp_channels=[4, 5]).double().train()  # [5 | 5] into mlps, but widths 4 and 5
+    assert not fused_path_applies(mixed, enc.mlps, x)
     with_bias = copy.deepcopy(enc)
     with_bias.pre_mlps[0] = torch.nn.Linear(6, 5).double()
     assert not fused_path_applies(with_bias.pre_mlps, with_bias.mlps, x)

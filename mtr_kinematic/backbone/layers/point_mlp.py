@@ -63,8 +63,8 @@ def _compiling() -> bool:
 
 def fused_path_applies(pre_mlps: nn.Sequential, mlps: nn.Sequential, points: torch.Tensor) -> bool:
     """Whether :func:`fused_point_path` can run: both stacks in training mode and made only of
-    ``[Linear(bias=False), BatchNorm1d (affine, tracking), ReLU]`` blocks, autograd on, no autocast, not
-    compiling, a floating ``points (M, C)`` with at least 2 rows."""
+    ``[Linear(bias=False), BatchNorm1d (affine, tracking), ReLU]`` blocks of one width (as the encoder builds
+    them), autograd on, no autocast, not compiling, a floating ``points (M, C)`` with at least 2 rows."""
     if not (pre_mlps.training and mlps.training and torch.is_grad_enabled()):
         return False
     if points.dim() != 2 or points.shape[0] < 2 or not points.is_floating_point():
@@ -74,7 +74,8 @@ def fused_path_applies(pre_mlps: nn.Sequential, mlps: nn.Sequential, points: tor
     blocks = [_blocks(pre_mlps), _blocks(mlps)]
     if any(stack is None or any(lin.bias is not None for lin, _ in stack) for stack in blocks):
         return False
-    return _halves_match(blocks[0], blocks[1])
+    widths = {lin.out_features for stack in blocks for lin, _ in stack}  # one (M, H) gradient buffer for all
+    return len(widths) == 1 and _halves_match(blocks[0], blocks[1])
 
 
 def streamed_eval_applies(pre_mlps: nn.Sequential, mlps: nn.Sequential, points: torch.Tensor) -> bool:
