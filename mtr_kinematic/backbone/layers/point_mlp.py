@@ -37,7 +37,7 @@ from ..ops._compat import stable_argsort
 from ..ops._threads import spread_blocks
 from ..ops.segment_max import segment_max_backward  # no graph inside forward
 
-__all__ = ["CHUNK_ROWS", "fused_path_applies", "fused_point_path", "streamed_eval_applies", "streamed_point_stages"]
+__all__ = ["CHUNK_ROWS", "folded_linear_bn", "fused_path_applies", "fused_point_path", "streamed_eval_applies", "streamed_point_stages"]
 
 #: Rows per chunk, rounded to whole polylines (4096 x 64 float32 = 1 MiB; as fast as any of 1024-16384 on the 2-core box).
 CHUNK_ROWS = 4096
@@ -142,13 +142,23 @@ def _affine_relu(y: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor, out:
 
 
 # ----------------------------------------------------------------------------------------------- eval
+def folded_linear_bn(linear: nn.Linear, bn: nn.BatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weight and bias of ``bn(linear(x))`` as one affine map, for a BatchNorm in eval mode (running stats)."""
+    scale = torch.rsqrt(bn.running_var + bn.eps)
+    if bn.affine:
+        scale = scale * bn.weight
+    bias = -bn.running_mean * scale
+    if bn.affine:
+        bias = bias + bn.bias
+    if linear.bias is not None:
+        bias = bias + linear.bias * scale
+    return linear.weight * scale[:, None], bias
+
+
 def _folded(lin: nn.Linear, bn: nn.BatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(W^T, b)`` of ``bn(lin(x))`` as one affine map (BatchNorm with its running statistics)."""
-    scale = torch.rsqrt(bn.running_var + bn.eps) * bn.weight
-    bias = bn.bias - bn.running_mean * scale
-    if lin.bias is not None:
-        bias = bias + lin.bias * scale
-    return (lin.weight * scale[:, None]).t(), bias
+    """``(W^T, b)`` of :func:`folded_linear_bn`, for ``torch.addmm(b, x, W^T)``."""
+    weight, bias = folded_linear_bn(lin, bn)
+    return weight.t(), bias
 
 
 def streamed_point_stages(pre_mlps: nn.Sequential, mlps: nn.Sequential, points: torch.Tensor,

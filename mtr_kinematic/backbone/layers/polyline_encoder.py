@@ -9,7 +9,8 @@ import torch.nn.functional as F
 
 from .mlp import build_mlps
 from ..ops.segment_max import segment_max
-from .point_mlp import fused_path_applies, fused_point_path, streamed_eval_applies, streamed_point_stages
+from .point_mlp import (folded_linear_bn, fused_path_applies, fused_point_path, streamed_eval_applies,
+                        streamed_point_stages)
 
 __all__ = ["PointNetPolylineEncoder", "run_mlp"]
 
@@ -100,19 +101,6 @@ def _point_stages(enc: "PointNetPolylineEncoder", points: torch.Tensor, point_of
     return segment_max(point_feat, point_of, num_polylines)
 
 
-def _folded_linear_bn(linear: nn.Linear, bn: nn.BatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:
-    """Weight and bias of ``bn(linear(x))`` as one affine map, for a BatchNorm in eval mode (running stats)."""
-    scale = torch.rsqrt(bn.running_var + bn.eps)
-    if bn.affine:
-        scale = scale * bn.weight
-    bias = -bn.running_mean * scale
-    if bn.affine:
-        bias = bias + bn.bias
-    if linear.bias is not None:
-        bias = bias + linear.bias * scale
-    return linear.weight * scale[:, None], bias
-
-
 def _foldable(layer: nn.Module, nxt: Optional[nn.Module]) -> bool:
     return (isinstance(layer, nn.Linear) and isinstance(nxt, nn.BatchNorm1d) and not nxt.training
             and nxt.running_mean is not None and nxt.running_var is not None)
@@ -141,7 +129,7 @@ def run_mlp(mlp: nn.Sequential, x: torch.Tensor, pooled: Optional[torch.Tensor] 
             i += 1
             continue
         if _foldable(layer, nxt):
-            weight, bias = _folded_linear_bn(layer, nxt)
+            weight, bias = folded_linear_bn(layer, nxt)
             step = 2
         elif isinstance(layer, nn.Linear):
             weight, bias, step = layer.weight, layer.bias, 1
