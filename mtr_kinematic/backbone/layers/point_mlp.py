@@ -11,7 +11,8 @@ chunk before moving on:
   through both stacks and both poolings in cache; only the input points are read from memory.
 - **training** (:func:`fused_point_path`, one autograd node): BatchNorm's batch statistics are needed
   before the next layer, so there is one pass per layer. It keeps only each Linear's output ``y`` (as
-  in-place activated BatchNorm keeps one tensor per block) and recomputes ``relu(a * y + b)`` (BatchNorm
+  in-place activated BatchNorm keeps one tensor per block; the first block's not even that, its ``y`` is
+  recomputed from the few input channels where needed) and recomputes ``relu(a * y + b)`` (BatchNorm
   as a per-channel affine map) per chunk for the next Linear; per-chunk means and squared deviations are
   combined exactly (Chan et al.). Backward is one pass per layer too: per chunk the BatchNorm input
   gradient ``dy = a g' + B y + C`` (per-channel ``B, C`` from two column sums), the weight gradient
@@ -264,9 +265,23 @@ def _update_running_(bn: nn.BatchNorm1d, mean: torch.Tensor, var: torch.Tensor, 
         bn.running_var.mul_(1.0 - momentum).add_(unbiased.to(bn.running_var.dtype), alpha=momentum)
 
 
+class _FirstLinear:
+    """The first Linear's output ``points @ W^T`` by chunk: recomputed from the ``(M, C)`` points (C = 9 map / 30
+    agent channels, a small product) wherever it is needed rather than kept as an ``(M, H)`` tensor (100 MiB
+    for the map at the 2M config's batch). The same product on the same rows every time: the same numbers.
+    Both stacks hold at least one block, so the first block's output is never the one pooled at the end."""
+
+    def __init__(self, points: torch.Tensor, weight: torch.Tensor) -> None:
+        self.points, self.weight_t = points, weight.t()
+
+    def __call__(self, r0: int, r1: int, buf: torch.Tensor) -> torch.Tensor:
+        return torch.mm(self.points[r0:r1], self.weight_t, out=buf[:r1 - r0])
+
+
 class _StreamedPointPath(torch.autograd.Function):
-    """Keeps each block's Linear output ``y (M, H)`` and its BatchNorm as ``(scale, shift)``; backward frees
-    each ``y`` once its layer is done and runs on one ``(M, H)`` gradient buffer, updated in place."""
+    """Keeps each block's Linear output ``y (M, H)`` (but the first block's, see :class:`_FirstLinear`) and its
+    BatchNorm as ``(scale, shift)``; backward frees each ``y`` once its layer is done and runs on one ``(M, H)``
+    gradient buffer, updated in place."""
 
     @staticmethod
     def forward(ctx, points, point_of, num_polylines, num_pre, norms, *params):
@@ -274,27 +289,35 @@ class _StreamedPointPath(torch.autograd.Function):
         chunks = _Chunks(point_of, num_polylines, CHUNK_ROWS)
         num_chunks = len(chunks.ranges)
         pooled = points.new_zeros(num_polylines, params[0].shape[0])
+        widths = [params[3 * i].shape[0] for i in range(len(norms))]
+        first = _FirstLinear(points, params[0])
         ys, scales, shifts, means, invstds = [], [], [], [], []
         for i, bn in enumerate(norms):
             weight, gamma, beta = params[3 * i: 3 * i + 3]
             width = weight.shape[0]
-            y = points.new_empty(rows, width)
+            y = None if i == 0 else points.new_empty(rows, width)
             stats = points.new_empty(num_chunks, 2, width)
             if i == num_pre:
                 w_point, w_pool = weight.t().split([weight.shape[1] // 2] * 2, dim=0)
 
             def run(part, i=i, weight=weight, width=width, y=y, stats=stats):
-                tmp = points.new_empty(_max_rows(part), ys[-1].shape[1]) if i else None
-                tmp2 = points.new_empty(_max_rows(part), width)
+                k_max = _max_rows(part)
+                tmp = points.new_empty(k_max, widths[i - 1]) if i else None
+                tmp2 = points.new_empty(k_max, width)
+                y_buf = points.new_empty(k_max, widths[0]) if i <= 1 else None
                 for j, (r0, r1, g0, g1) in part:
-                    x = points[r0:r1] if i == 0 else _affine_relu(ys[-1][r0:r1], scales[-1], shifts[-1], tmp[:r1 - r0])
-                    yc = y[r0:r1]
+                    if i == 0:
+                        x = points[r0:r1]
+                    else:
+                        below = first(r0, r1, y_buf) if i == 1 else ys[-1][r0:r1]
+                        x = _affine_relu(below, scales[-1], shifts[-1], tmp[:r1 - r0])
+                    yc = first(r0, r1, y_buf) if i == 0 else y[r0:r1]  # layer 0's only for the statistics
                     if i == num_pre:
                         local = chunks.local[r0:r1]
                         pool = _pool_(pooled[g0:g1], x, local)
                         torch.mm(x, w_point, out=yc)
                         yc.add_(pool.mm(w_pool).index_select(0, local))
-                    else:
+                    elif i:
                         torch.mm(x, weight.t(), out=yc)
                     mean = torch.sum(yc, dim=0, out=stats[j, 0]).div_(r1 - r0)
                     dev = torch.sub(yc, mean, out=tmp2[:r1 - r0])
@@ -319,18 +342,18 @@ class _StreamedPointPath(torch.autograd.Function):
                 _pool_(out[g0:g1], x, chunks.local[r0:r1])
 
         chunks.run(pool_last)
-        ctx.num_pre, ctx.ys, ctx.chunks = num_pre, ys, chunks
+        ctx.num_pre, ctx.ys, ctx.chunks, ctx.first = num_pre, ys, chunks, first
         ctx.save_for_backward(points, pooled, out, *params, *scales, *shifts, *means, *invstds)
         return out
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):
-        ys, chunks, num_pre = ctx.ys, ctx.chunks, ctx.num_pre
+        ys, chunks, num_pre, first = ctx.ys, ctx.chunks, ctx.num_pre, ctx.first
         if ys is None:
             raise RuntimeError("fused_point_path: backward ran twice through the same graph (retain_graph is not "
                                "supported); set polyline_encoder.USE_FUSED_POINT_PATH = False for that")
-        ctx.ys = None
+        ctx.ys = ctx.first = None
         n = len(ys)
         saved = ctx.saved_tensors
         points, pooled, out = saved[:3]
@@ -382,16 +405,19 @@ class _StreamedPointPath(torch.autograd.Function):
                 dy_buf = points.new_empty(k_max, g.shape[1])
                 h_buf = points.new_empty(k_max, h_in) if i else None
                 extra = points.new_empty(k_max, h_in) if i == num_pre else None
+                y0_buf = points.new_empty(k_max, g.shape[1]) if i <= 1 else None
                 for j, (r0, r1, g0, g1) in part:
                     k = r1 - r0
                     gc = g[r0:r1]
-                    dy = torch.addcmul(coef_0, y[r0:r1], coef_y, out=dy_buf[:k]).addcmul_(gc, a)
+                    yc = first(r0, r1, y0_buf) if i == 0 else y[r0:r1]
+                    dy = torch.addcmul(coef_0, yc, coef_y, out=dy_buf[:k]).addcmul_(gc, a)
                     if i == 0:
                         torch.mm(points[r0:r1].t(), dy, out=partial[j])
                         if want_points:
                             torch.mm(dy, weight, out=grad_points[r0:r1])
                         continue
-                    h = _affine_relu(ys[i - 1][r0:r1], scales[i - 1], shifts[i - 1], h_buf[:k])
+                    below = first(r0, r1, y0_buf) if i == 1 else ys[i - 1][r0:r1]
+                    h = _affine_relu(below, scales[i - 1], shifts[i - 1], h_buf[:k])
                     torch.mm(h.t(), dy, out=partial[j])
                     if i == num_pre:
                         w_point, w_pool = weight.split([h_in, h_in], dim=1)
@@ -402,7 +428,7 @@ class _StreamedPointPath(torch.autograd.Function):
                         gc += segment_max_backward(per_poly.mm(w_pool), h, pool, local, buffer=extra[:k])
                     else:
                         torch.mm(dy, weight, out=gc)
-                    mask_and_sum(j, gc, h, ys[i - 1][r0:r1], means[i - 1], dy_buf[:k])  # dy is spent
+                    mask_and_sum(j, gc, h, below, means[i - 1], dy_buf[:k])  # dy is spent
 
             chunks.run(run)
             grad_w = partial.sum(0).t()
