@@ -1,4 +1,5 @@
-"""The throughput layers of issue 11: segment max-pooling (ties, empty segments) and the 1-byte-mask dropout."""
+"""The throughput layers of issue 11: segment max-pooling (ties, empty segments), the 1-byte-mask dropout and the
+FFN with its hidden layer recomputed in backward."""
 from __future__ import annotations
 
 import math
@@ -6,6 +7,7 @@ import math
 import pytest
 import torch
 
+from mtr_kinematic.backbone.layers import feed_forward as ff
 from mtr_kinematic.backbone.layers.dropout import Dropout, draw_drop_mask, dropout, relu_dropout_
 from mtr_kinematic.backbone.ops.segment_max import segment_max, segment_max_backward
 
@@ -261,3 +263,71 @@ def test_masked_scale_equals_multiply_then_masked_fill(dtype):
     got = dr._masked_scale(x, drop, scale, torch.empty_like(x))
     want = x.mul(scale).masked_fill_(drop, 0.0)
     assert torch.equal(got, want) and not got[drop].any()
+
+
+def _ffn_pair(dtype, d=24, f=96, seed=0):
+    torch.manual_seed(seed)
+    return torch.nn.Linear(d, f).to(dtype), torch.nn.Linear(f, d).to(dtype)
+
+
+def _ffn_step(x0, l1, l2, p, g, recompute, monkeypatch):
+    monkeypatch.setattr(ff, "recompute_applies", (lambda *a: True) if recompute else (lambda *a: False))
+    for m in (l1, l2):
+        m.zero_grad(set_to_none=True)
+    x = x0.clone().requires_grad_()
+    torch.manual_seed(11)
+    out = ff.feed_forward(x, l1, l2, p, training=True)
+    out.backward(g)
+    return out.detach(), [x.grad] + [t.grad.clone() for t in (l1.weight, l1.bias, l2.weight, l2.bias)]
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-13), (torch.float32, 1e-5)])
+@pytest.mark.parametrize("p", [0.0, 0.3])
+def test_recomputed_feed_forward_equals_the_plain_path(dtype, tol, p, monkeypatch):
+    l1, l2 = _ffn_pair(dtype)
+    x0 = torch.randn(300, 24, dtype=dtype)
+    g = torch.randn(300, 24, dtype=dtype)
+    out_r, grads_r = _ffn_step(x0, l1, l2, p, g, True, monkeypatch)
+    out_p, grads_p = _ffn_step(x0, l1, l2, p, g, False, monkeypatch)
+    assert torch.equal(out_r, out_p)  # same mask (same generator state), same products
+    for a, b in zip(grads_r, grads_p):
+        torch.testing.assert_close(a, b, rtol=tol, atol=tol)
+    # against the formula with the mask drawn explicitly
+    torch.manual_seed(11)
+    drop = draw_drop_mask((300, 96), p) if p > 0 else torch.zeros(300, 96, dtype=torch.bool)
+    want = l2(torch.where(drop, 0.0, l1(x0).relu() / (1 - p)))
+    torch.testing.assert_close(out_r, want.detach(), rtol=tol, atol=tol)
+
+
+def test_recomputed_feed_forward_keeps_no_hidden_float_tensor():
+    l1, l2 = _ffn_pair(torch.float32, d=16, f=64)
+    x = torch.randn(200, 16, requires_grad=True)
+    saved = []
+    with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t) or t, lambda t: t):
+        out = ff.feed_forward(x, l1, l2, 0.2, training=True)
+    assert ff.recompute_applies(x, 0.2, True)
+    hidden_like = [t for t in saved if t.shape == (200, 64)]
+    assert hidden_like and all(t.dtype == torch.bool for t in hidden_like)  # one byte per hidden entry
+    assert all(t.numel() <= 200 * 64 for t in saved)
+    out.sum().backward()
+    assert x.grad is not None and l1.weight.grad is not None
+
+
+def test_feed_forward_uses_the_plain_path_where_recompute_does_not_apply():
+    l1, l2 = _ffn_pair(torch.float32, d=8, f=32)
+    x = torch.randn(10, 8)
+    assert not ff.recompute_applies(x, 0.1, training=False)
+    assert not ff.recompute_applies(x.view(2, 5, 8), 0.1, training=True)  # not (M, d)
+    assert not ff.recompute_applies(x, 1.0, training=True)
+    with torch.no_grad():
+        assert not ff.recompute_applies(x, 0.1, training=True)
+        torch.testing.assert_close(ff.feed_forward(x, l1, l2, 0.1, training=False), l2(l1(x).relu()), rtol=0, atol=0)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert not ff.recompute_applies(x, 0.1, training=True)
+
+
+def test_feed_forward_recompute_switch(monkeypatch):
+    x = torch.randn(10, 8, requires_grad=True)
+    assert ff.recompute_applies(x, 0.1, training=True)
+    monkeypatch.setattr(ff, "RECOMPUTE", False)
+    assert not ff.recompute_applies(x, 0.1, training=True)

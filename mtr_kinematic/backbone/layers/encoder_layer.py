@@ -13,7 +13,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .attention import MultiheadAttention, MultiheadAttentionLocal
-from .dropout import Dropout, relu_dropout_
+from .dropout import Dropout
+from .feed_forward import feed_forward
 
 __all__ = ["TransformerEncoderLayer", "get_activation_fn"]
 
@@ -76,10 +77,9 @@ class TransformerEncoderLayer(nn.Module):
                               need_weights=False)[0]
 
     def _feed_forward(self, x: torch.Tensor) -> torch.Tensor:
-        hidden = self.linear1(x)  # fresh tensor: the ReLU may overwrite it (Linear does not keep its output)
-        if self.activation is F.relu:
-            return self.linear2(relu_dropout_(hidden, self.dropout.p, self.dropout.training))
-        return self.linear2(self.dropout(self.activation(hidden)))
+        if self.activation is F.relu:  # the hidden layer recomputed in backward instead of kept (feed_forward.py)
+            return feed_forward(x, self.linear1, self.linear2, self.dropout.p, self.dropout.training)
+        return self.linear2(self.dropout(self.activation(self.linear1(x))))
 
     def forward(self, src: torch.Tensor, src_mask: Optional[torch.Tensor] = None,
                 src_key_padding_mask: Optional[torch.Tensor] = None, pos: Optional[torch.Tensor] = None,

@@ -1,0 +1,94 @@
+"""The transformer FFN ``linear2(dropout(relu(linear1(x))))`` with its hidden layer recomputed in backward.
+
+Autograd keeps the FFN's hidden activation for ``linear2``'s weight gradient: an ``(M, 4 d)`` float tensor,
+the largest a training step keeps per encoder layer (28672 x 512 float32 = 56 MiB at the 2M config's batch,
+a quarter of the layer). :func:`feed_forward` keeps instead the dropout mask, one byte per hidden entry (it
+exists anyway), and recomputes ``linear1(x)`` in backward from the input ``x``, which the
+encoder layer keeps anyway (it is ``norm1``'s output, the residual). The recomputation is the same product
+on the same operands, so the gradients are those of the plain path (tested against it); it costs one
+``(M, d) x (d, 4 d)`` product per layer and step.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+import torch.nn as nn
+
+from .dropout import _masked_scale, draw_drop_mask, relu_dropout_
+
+__all__ = ["RECOMPUTE", "feed_forward", "recompute_applies"]
+
+#: Set to False to keep the hidden layer instead (the plain path: about 2 % faster a training step at the 2M config's
+#: batch, 84 MiB more memory; see docs/backbone_ops.md, "Fifth round").
+RECOMPUTE = True
+
+
+def _compiling() -> bool:
+    return getattr(getattr(torch, "compiler", None), "is_compiling", lambda: False)()
+
+
+def recompute_applies(x: torch.Tensor, p: float, training: bool) -> bool:
+    """Whether :func:`feed_forward` recomputes: :data:`RECOMPUTE` set, training with autograd on a CPU
+    float32/float64 ``(M, d)`` input, ``0 <= p < 1``, no autocast, not compiling (elsewhere the plain path)."""
+    return (RECOMPUTE and training and torch.is_grad_enabled() and x.device.type == "cpu" and x.dim() == 2
+            and x.dtype in (torch.float32, torch.float64) and 0.0 <= p < 1.0
+            and not torch.is_autocast_enabled("cpu") and not _compiling())
+
+
+def feed_forward(x: torch.Tensor, linear1: nn.Linear, linear2: nn.Linear, p: float, training: bool) -> torch.Tensor:
+    """``linear2(dropout(relu(linear1(x)), p))``.
+
+    Args:
+        x: ``(M, d)`` rows (or any shape on the plain path).
+        linear1, linear2: ``d -> F`` and ``F -> d`` (both with bias).
+        p: dropout probability of the hidden layer.
+        training: dropout on.
+
+    Returns:
+        ``(M, d)``. The dropout mask is drawn as :func:`.dropout.relu_dropout_` draws it (the same mask for the
+        same generator state); where :func:`recompute_applies`, the hidden layer is recomputed in backward.
+    """
+    if not recompute_applies(x, p, training) or linear1.bias is None or linear2.bias is None:
+        return linear2(relu_dropout_(linear1(x), p, training))
+    drop = draw_drop_mask((x.shape[0], linear1.out_features), p, x.device) if p > 0.0 else None  # p = 0: no draw
+    return _RecomputedFeedForward.apply(x, linear1.weight, linear1.bias, linear2.weight, linear2.bias, drop,
+                                        1.0 / (1.0 - p))
+
+
+def _hidden(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, drop: Optional[torch.Tensor],
+            scale: float) -> torch.Tensor:
+    """``where(drop, 0, relu(x w1^T + b1) * scale)`` (``relu(x w1^T + b1)`` without ``drop``), in the
+    product's own storage (as ``relu_dropout_``)."""
+    h = torch.addmm(b1, x, w1.t()).clamp_min_(0.0)
+    return h if drop is None else _masked_scale(h, drop, scale, h)
+
+
+class _RecomputedFeedForward(torch.autograd.Function):
+    """Keeps ``x``, the weights and the dropout mask (bool, as drawn); backward recomputes the hidden layer."""
+
+    @staticmethod
+    def forward(ctx, x, w1, b1, w2, b2, drop, scale):
+        hidden = _hidden(x, w1, b1, drop, scale)
+        out = torch.addmm(b2, hidden, w2.t())
+        ctx.save_for_backward(x, w1, b1, w2, drop)
+        ctx.scale = scale
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        x, w1, b1, w2, drop = ctx.saved_tensors
+        grad = grad.contiguous()
+        hidden = _hidden(x, w1, b1, drop, ctx.scale)  # the forward's ops on the forward's operands
+        grad_w2 = grad.t().mm(hidden)
+        grad_b2 = grad.sum(0)
+        # an entry passes gradient iff it is positive (ReLU active and not dropped), as in relu_dropout_
+        grad_hidden = torch.ops.aten.threshold_backward(grad.mm(w2), hidden, 0.0)
+        del hidden
+        if drop is not None:
+            grad_hidden.mul_(ctx.scale)
+        grad_w1 = grad_hidden.t().mm(x)
+        grad_b1 = grad_hidden.sum(0)
+        grad_x = grad_hidden.mm(w1) if ctx.needs_input_grad[0] else None
+        return grad_x, grad_w1, grad_b1, grad_w2, grad_b2, None, None
