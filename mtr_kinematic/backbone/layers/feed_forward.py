@@ -19,8 +19,8 @@ from .dropout import _masked_scale, draw_drop_mask, relu_dropout_
 
 __all__ = ["RECOMPUTE", "feed_forward", "recompute_applies"]
 
-#: Set to False to keep the hidden layer instead (the plain path: about 2 % faster a training step at the 2M config's
-#: batch, 84 MiB more memory; see docs/backbone_ops.md, "Fifth round").
+#: Set to False to keep the hidden layer instead (the plain path: one ``(M, d) x (d, 4 d)`` product less per layer and
+#: step, 84 MiB more memory at the 2M config's batch; see docs/backbone_ops.md, "Fifth round").
 RECOMPUTE = True
 
 
