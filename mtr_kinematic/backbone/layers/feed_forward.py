@@ -15,6 +15,7 @@ from typing import Optional
 import torch
 import torch.nn as nn
 
+from ..ops._compat import compiling
 from .dropout import _masked_scale, draw_drop_mask, relu_dropout_
 
 __all__ = ["RECOMPUTE", "feed_forward", "recompute_applies"]
@@ -24,16 +25,12 @@ __all__ = ["RECOMPUTE", "feed_forward", "recompute_applies"]
 RECOMPUTE = True
 
 
-def _compiling() -> bool:
-    return getattr(getattr(torch, "compiler", None), "is_compiling", lambda: False)()
-
-
 def recompute_applies(x: torch.Tensor, p: float, training: bool) -> bool:
     """Whether :func:`feed_forward` recomputes: :data:`RECOMPUTE` set, training with autograd on a CPU
     float32/float64 ``(M, d)`` input, ``0 <= p < 1``, no autocast, not compiling (elsewhere the plain path)."""
     return (RECOMPUTE and training and torch.is_grad_enabled() and x.device.type == "cpu" and x.dim() == 2
             and x.dtype in (torch.float32, torch.float64) and 0.0 <= p < 1.0
-            and not torch.is_autocast_enabled("cpu") and not _compiling())
+            and not torch.is_autocast_enabled("cpu") and not compiling())
 
 
 def feed_forward(x: torch.Tensor, linear1: nn.Linear, linear2: nn.Linear, p: float, training: bool) -> torch.Tensor:

@@ -34,7 +34,7 @@ from typing import Optional, Sequence
 import torch
 import torch.nn as nn
 
-from ..ops._compat import stable_argsort
+from ..ops._compat import compiling, stable_argsort
 from ..ops._threads import spread_blocks
 from ..ops.segment_max import segment_max_backward  # no graph inside forward
 
@@ -58,10 +58,6 @@ def _blocks(mlp: nn.Sequential) -> list[tuple[nn.Linear, nn.BatchNorm1d]] | None
     return blocks
 
 
-def _compiling() -> bool:
-    return getattr(getattr(torch, "compiler", None), "is_compiling", lambda: False)()
-
-
 def fused_path_applies(pre_mlps: nn.Sequential, mlps: nn.Sequential, points: torch.Tensor) -> bool:
     """Whether :func:`fused_point_path` can run: both stacks in training mode and made only of
     ``[Linear(bias=False), BatchNorm1d (affine, tracking), ReLU]`` blocks of one width (as the encoder builds
@@ -70,7 +66,7 @@ def fused_path_applies(pre_mlps: nn.Sequential, mlps: nn.Sequential, points: tor
         return False
     if points.dim() != 2 or points.shape[0] < 2 or not points.is_floating_point():
         return False
-    if torch.is_autocast_enabled(points.device.type) or _compiling():
+    if torch.is_autocast_enabled(points.device.type) or compiling():
         return False
     blocks = [_blocks(pre_mlps), _blocks(mlps)]
     if any(stack is None or any(lin.bias is not None for lin, _ in stack) for stack in blocks):
@@ -87,7 +83,7 @@ def streamed_eval_applies(pre_mlps: nn.Sequential, mlps: nn.Sequential, points: 
         return False
     if points.dim() != 2 or points.shape[0] < 1 or not points.is_floating_point():
         return False
-    if torch.is_autocast_enabled(points.device.type) or _compiling():
+    if torch.is_autocast_enabled(points.device.type) or compiling():
         return False
     pre, post = _blocks(pre_mlps), _blocks(mlps)
     return pre is not None and post is not None and _halves_match(pre, post)

@@ -2,6 +2,7 @@
 
 - :func:`eager_only`: ``torch.compiler.disable`` where it exists (torch >= 2.1), else the function itself
   (nothing compiles there anyway).
+- :func:`compiling`: ``torch.compiler.is_compiling()`` where it exists, else False.
 - :func:`stable_argsort`: ``torch.sort(x, stable=True).indices`` (torch >= 1.9), the same order as
   ``torch.argsort(x, stable=True)`` (torch >= 1.13).
 - :func:`smallest_k`: ``topk(k, largest=False)`` of non-negative floats, ranked on their bit patterns.
@@ -12,7 +13,7 @@ from typing import Callable, TypeVar
 
 import torch
 
-__all__ = ["eager_only", "smallest_k", "stable_argsort"]
+__all__ = ["compiling", "eager_only", "smallest_k", "stable_argsort"]
 
 F = TypeVar("F", bound=Callable)
 
@@ -22,6 +23,11 @@ def eager_only(fn: F) -> F:
     compiler = getattr(torch, "compiler", None)
     disable = getattr(compiler, "disable", None)
     return disable(fn) if disable is not None else fn
+
+
+def compiling() -> bool:
+    """Whether the caller is being traced by ``torch.compile`` (False where torch has no compiler)."""
+    return getattr(getattr(torch, "compiler", None), "is_compiling", lambda: False)()
 
 
 def stable_argsort(x: torch.Tensor) -> torch.Tensor:
