@@ -2,9 +2,9 @@
 
 Autograd keeps the FFN's hidden activation for ``linear2``'s weight gradient: an ``(M, 4 d)`` float tensor,
 the largest a training step keeps per encoder layer (28672 x 512 float32 = 56 MiB at the 2M config's batch,
-a quarter of the layer). :func:`feed_forward` keeps instead the dropout mask, one byte per hidden entry (it
-exists anyway), and recomputes ``linear1(x)`` in backward from the input ``x``, which the
-encoder layer keeps anyway (it is ``norm1``'s output, the residual). The recomputation is the same product
+a quarter of the layer). :func:`feed_forward` keeps instead the dropout mask it draws, one byte per hidden
+entry (nothing at ``p = 0``), and recomputes ``linear1(x)`` in backward from the input ``x``, which the encoder
+layer keeps anyway (it is ``norm1``'s output, the residual). The recomputation is the same product
 on the same operands, so the gradients are those of the plain path (tested against it); it costs one
 ``(M, d) x (d, 4 d)`` product per layer and step.
 """
