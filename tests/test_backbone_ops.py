@@ -456,13 +456,31 @@ def test_min_waypoint_distance_is_bit_identical_to_the_broadcast(monkeypatch, sh
         assert torch.equal(min_waypoint_distance(waypoints, points), ref)
 
 
+def _assert_exact_top_k_sets(idx, ref, k):
+    """Every row of ``idx (N, Q, k)`` holds k distinct points: all those strictly nearer than the k-th exact
+    distance of ``ref (N, Q, P)`` and otherwise only points at exactly that distance; samples 1.. have no
+    ties, so there it is exactly topk's set."""
+    kth = ref.sort(dim=-1).values[..., k - 1:k]
+    for s in range(idx.shape[0]):
+        for j in range(idx.shape[1]):
+            chosen = set(idx[s, j].tolist())
+            assert len(chosen) == k
+            strictly_inside = set((ref[s, j] < kth[s, j]).nonzero().flatten().tolist())
+            at_boundary = set((ref[s, j] == kth[s, j]).nonzero().flatten().tolist())
+            assert strictly_inside <= chosen <= strictly_inside | at_boundary
+            if s > 0:
+                assert chosen == set(ref[s, j].topk(k, largest=False).indices.tolist())
+
+
+@pytest.mark.parametrize("set_only", [False, True])  # nearest_to_waypoints / nearest_set_to_waypoints
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("t", [3, 9])  # 3: the elementwise ranking; 9: the expanded (matrix-product) one
-def test_nearest_to_waypoints_selects_exactly_the_broadcast_set(monkeypatch, dtype, t):
+def test_nearest_to_waypoints_selects_exactly_the_broadcast_set(monkeypatch, dtype, t, set_only):
     """The fast ranking plus the exact re-check of unsure rows returns the exact top-k set, including rows
-    whose k-th and (k+1)-th distances tie exactly (duplicated points) and the k == P case."""
+    whose k-th and (k+1)-th distances tie exactly (duplicated points) and the k == P case; the set-only
+    variant proves its sets from the ranking's bounds alone (no chosen distances) and finds the same sets."""
     import mtr_kinematic.backbone.ops.point_distance as pd
-    from mtr_kinematic.backbone.ops import nearest_to_waypoints
+    from mtr_kinematic.backbone.ops import nearest_set_to_waypoints, nearest_to_waypoints
 
     g = torch.Generator().manual_seed(4)
     n, q, p, k = 3, 6, 60, 9  # odd k: the k-th and (k+1)-th of sample 0 are a duplicated pair
@@ -474,23 +492,56 @@ def test_nearest_to_waypoints_selects_exactly_the_broadcast_set(monkeypatch, dty
     real_exact = pd.min_waypoint_distance
     monkeypatch.setattr(pd, "min_waypoint_distance", lambda w, pts: calls.append(w.shape[1]) or real_exact(w, pts))
     monkeypatch.setattr(pd, "_BLOCK_ELEMS", 100)  # several blocks in the fast pass too
-    vals, idx = nearest_to_waypoints(waypoints, points, k)
+    if set_only:
+        idx = nearest_set_to_waypoints(waypoints, points, k)
+        assert idx.shape == (n, q, k) and idx.dtype == torch.int64
+    else:
+        vals, idx = nearest_to_waypoints(waypoints, points, k)
     assert calls, "the tied rows of sample 0 must have been re-checked exactly"
-    kth = ref.sort(dim=-1).values[..., k - 1:k]
-    for s in range(n):
-        for j in range(q):
-            chosen = set(idx[s, j].tolist())
-            assert len(chosen) == k
-            strictly_inside = set((ref[s, j] < kth[s, j]).nonzero().flatten().tolist())
-            at_boundary = set((ref[s, j] == kth[s, j]).nonzero().flatten().tolist())
-            assert strictly_inside <= chosen <= strictly_inside | at_boundary
-            if s > 0:  # no ties there: exactly topk's set
-                assert chosen == set(ref[s, j].topk(k, largest=False).indices.tolist())
-    torch.testing.assert_close(vals, ref.gather(-1, idx), rtol=1e-5, atol=0)
-    all_vals, all_idx = nearest_to_waypoints(waypoints, points, p)
+    _assert_exact_top_k_sets(idx, ref, k)
+    if set_only:
+        monkeypatch.setattr(pd, "min_waypoint_distance", real_exact)
+        full_idx = nearest_to_waypoints(waypoints, points, k)[1]
+        assert torch.equal(idx[1:].sort(dim=-1).values, full_idx[1:].sort(dim=-1).values)  # no ties there
+        all_idx = nearest_set_to_waypoints(waypoints, points, p)
+    else:
+        torch.testing.assert_close(vals, ref.gather(-1, idx), rtol=1e-5, atol=0)
+        all_idx = nearest_to_waypoints(waypoints, points, p)[1]
     assert (all_idx.sort(dim=-1).values == torch.arange(p)).all()
-    with pytest.raises(ValueError, match="k must be in"):
-        nearest_to_waypoints(waypoints, points, p + 1)
+    fn = nearest_set_to_waypoints if set_only else nearest_to_waypoints
+    with pytest.raises(ValueError, match=f"{fn.__name__}: k must be in"):
+        fn(waypoints, points, p + 1)
+
+
+@pytest.mark.parametrize("t", [3, 9])
+def test_nearest_set_to_waypoints_max_distance_masks_as_the_distances_would(t):
+    """``max_distance``: the chosen points beyond it become -1, exactly where nearest_to_waypoints' distances
+    exceed it: far-away (invalid) points at 1e7, and a limit set to a chosen point's own distance (kept) or the
+    float just below it (dropped), where the bounds cannot decide and the distance is computed."""
+    from mtr_kinematic.backbone.ops import nearest_set_to_waypoints, nearest_to_waypoints
+
+    g = torch.Generator().manual_seed(13)
+    n, q, p, k = 2, 5, 40, 12
+    waypoints = torch.cumsum(torch.randn(n, q, t, 2, generator=g), dim=2) * 10
+    points = torch.randn(n, p, 2, generator=g) * 30
+    points[:, 30:] = 1e7  # invalid polylines as the decoder fills them
+    points[1, 2:6] = 5e5  # sample 1: 2 near points, 4 at (5e5, 5e5), 34 invalid: 6 invalid ones chosen
+    points[1, 6:] = 1e7
+    vals, ref_idx = nearest_to_waypoints(waypoints, points, k)
+
+    def as_sets(idx):
+        return [sorted(r) for r in idx.flatten(0, 1).tolist()]
+
+    for limit in (1e7, 1e6, 1e4, float(vals[0, 0, 3])):
+        want = ref_idx.masked_fill(vals > limit, -1)
+        assert as_sets(nearest_set_to_waypoints(waypoints, points, k, max_distance=limit)) == as_sets(want)
+    d = vals[0, 0, 3].item()  # a chosen point's distance: kept at the limit d, dropped just below it
+    below = torch.nextafter(vals[0, 0, 3], torch.tensor(0.0)).item()
+    kept = nearest_set_to_waypoints(waypoints, points, k, max_distance=d)
+    dropped = nearest_set_to_waypoints(waypoints, points, k, max_distance=below)
+    assert int(ref_idx[0, 0, 3]) in kept[0, 0].tolist()
+    assert int(ref_idx[0, 0, 3]) not in dropped[0, 0].tolist()
+    assert as_sets(dropped) == as_sets(ref_idx.masked_fill(vals > below, -1))
 
 
 def test_waypoint_distances_of_16_bit_waypoints_are_computed_in_float32():

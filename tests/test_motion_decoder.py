@@ -311,10 +311,11 @@ def test_reg_head_output_goes_through_module_and_view(intention_file):
 
 
 # ------------------------------------------------------------------------------------------ map collection
-def test_dynamic_map_collection_matches_brute_force(intention_file):
+@pytest.mark.parametrize("t", [7, 12])  # the elementwise and the expanded (matrix-product) ranking
+def test_dynamic_map_collection_matches_brute_force(intention_file, t):
     dec = MTRDecoder(32, tiny_cfg(intention_file))
     g = torch.Generator().manual_seed(5)
-    n, q, p, t = 3, 4, 25, 7
+    n, q, p = 3, 4, 25
     map_pos = torch.randn(n, p, 3, generator=g) * 40
     map_mask = torch.rand(n, p, generator=g) > 0.3
     map_mask[2, 5:] = False  # only 5 valid polylines: fewer than both k's

@@ -37,7 +37,7 @@ from . import losses, motion_utils
 from .layers.decoder_layer import TransformerDecoderLayer
 from .layers.mlp import apply_to_valid, build_mlps
 from .layers.position_encoding import gen_sineembed_for_position
-from .ops.point_distance import nearest_to_waypoints
+from .ops.point_distance import nearest_set_to_waypoints
 
 __all__ = ["MTRDecoder", "load_intention_points"]
 
@@ -446,10 +446,10 @@ class MTRDecoder(nn.Module):
                 base_map_idxs = base_map_idxs[:, None, :].expand(-1, num_query, -1).contiguous()
 
             k_dyn = min(num_poly, num_waypoint_polylines)
-            # the k_dyn polylines nearest to any waypoint: exactly upstream's set (see ops.point_distance)
+            # the k_dyn polylines nearest to any waypoint: exactly upstream's set (see ops.point_distance), in
+            # no order (sorted below), invalid ones (pushed to _FAR_AWAY) as -1
             if k_dyn > 0:
-                dyn_d, dyn_i = nearest_to_waypoints(pred_waypoints[..., 0:2], pos, k_dyn)
-                dyn_i = dyn_i.masked_fill_(dyn_d > _FAR_AWAY, -1)
+                dyn_i = nearest_set_to_waypoints(pred_waypoints[..., 0:2], pos, k_dyn, max_distance=_FAR_AWAY)
             else:  # no polylines at all
                 dyn_i = pos.new_zeros(num_center, num_query, 0, dtype=torch.long)
             dynamic = F.pad(dyn_i, (0, num_waypoint_polylines - k_dyn), value=-1)

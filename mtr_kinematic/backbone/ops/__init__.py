@@ -10,7 +10,7 @@ from .local_attention import (
     local_attention_values,
     local_attention_weights,
 )
-from .point_distance import min_waypoint_distance, nearest_to_waypoints
+from .point_distance import min_waypoint_distance, nearest_set_to_waypoints, nearest_to_waypoints
 
 __all__ = [
     "DENSE_RATIO",
@@ -25,5 +25,6 @@ __all__ = [
     "local_attention_values",
     "local_attention_weights",
     "min_waypoint_distance",
+    "nearest_set_to_waypoints",
     "nearest_to_waypoints",
 ]

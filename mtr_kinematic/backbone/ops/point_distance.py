@@ -23,6 +23,12 @@ elementwise path (a few ulps from :func:`min_waypoint_distance`); only the order
 distances at the k-th place is up to ``torch.topk`` (as upstream). With fewer than 8 waypoints, or where
 matrix products may run in reduced precision (CUDA, or ``torch.set_float32_matmul_precision`` other than
 ``"highest"``), the ranking uses the elementwise running minimum instead, with a relative bound of 64 ulps.
+
+:func:`nearest_set_to_waypoints` is the decoder's variant: the same ranking and the same proven set, in no
+order and without the chosen points' distances (the decoder sorts the indices itself). A set stands where
+every chosen point's upper bound (value plus bound) is below every other point's lower bound; elsewhere the
+row is recomputed exactly. Its ``max_distance`` (the decoder's test for polylines pushed far away) is
+decided from the same bounds, the distance computed elementwise only where they do not decide.
 """
 from __future__ import annotations
 
@@ -31,7 +37,7 @@ import torch
 from ._threads import spread_blocks
 from ._compat import eager_only, smallest_k
 
-__all__ = ["min_waypoint_distance", "nearest_to_waypoints"]
+__all__ = ["min_waypoint_distance", "nearest_set_to_waypoints", "nearest_to_waypoints"]
 
 #: Floats in one (rows x points) distance block.
 _BLOCK_ELEMS = 1 << 18
@@ -198,6 +204,59 @@ def _min_squared_expanded(waypoints: torch.Tensor, points: torch.Tensor) -> tupl
     return approx, bound
 
 
+def _check_nearest_args(name: str, waypoints: torch.Tensor, points: torch.Tensor, k: int) -> None:
+    if waypoints.dim() != 4 or waypoints.shape[-1] != 2 or points.dim() != 3 or points.shape[-1] != 2:
+        raise ValueError(f"{name}: waypoints must be (N, Q, T, 2) and points (N, P, 2), got "
+                         f"{tuple(waypoints.shape)} and {tuple(points.shape)}")
+    num_points = points.shape[1]
+    if not 1 <= k <= num_points:
+        raise ValueError(f"{name}: k must be in [1, {num_points}] (the number of points), got {k}")
+    if waypoints.shape[2] == 0:
+        raise ValueError(f"{name}: every query needs at least one waypoint (T >= 1)")
+
+
+def _ranked(waypoints: torch.Tensor, points: torch.Tensor, k: int
+            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, bool]:
+    """The fast ranking shared by :func:`nearest_to_waypoints` and :func:`nearest_set_to_waypoints`.
+
+    Args:
+        waypoints: ``(N, Q, T, 2)``, points: ``(N, P, 2)``, both in their common precision (contiguous).
+
+    Returns:
+        ``(approx (N, Q, P), bound (N, Q, P), lower (N, Q), idx (N, Q, k), expanded)``: squared distances
+        within ``bound`` of the exact ones (clamped at 0), the smallest lower bound of the points *not* chosen
+        (``+inf`` when ``k == P``), the ``k`` points of smallest ``approx`` (unordered) and which ranking ran.
+    """
+    q, t = waypoints.shape[1:3]
+    expanded = t >= _STEPS_PER_PRODUCT and _expansion_is_float_exact(waypoints)
+    if expanded:
+        approx, bound = _min_squared_expanded(waypoints, points)
+    else:  # few waypoints, or reduced-precision matmuls: the elementwise running minimum
+        approx = _min_squared_blocked(waypoints, points)
+        bound = approx * (_SEPARATION_EPS * torch.finfo(approx.dtype).eps)
+    # clamped at 0: still within the bound of the (non-negative) exact value; smallest_k needs >= 0
+    idx = smallest_k(approx.clamp_min_(0.0), k, sorted=False)[1]  # (N, Q, k), approximately the nearest
+    if k < points.shape[1]:  # the smallest lower bound among the points left out
+        lower = (approx - bound).scatter_(-1, idx, float("inf")).amin(dim=-1)
+    else:
+        lower = approx.new_full(approx.shape[:2], float("inf"))
+    return approx, bound, lower, idx, expanded
+
+
+def _recheck_(waypoints: torch.Tensor, points: torch.Tensor, k: int, unsure: torch.Tensor, idx: torch.Tensor,
+              vals: torch.Tensor | None = None) -> None:
+    """Replace the rows of ``idx`` (and ``vals``) where ``unsure (N, Q)`` by the exact top-k of
+    :func:`min_waypoint_distance` (in place)."""
+    rows = unsure.nonzero()  # (R, 2): (sample, query)
+    for s in rows[:, 0].unique().tolist():
+        qs = rows[rows[:, 0] == s, 1]
+        full = min_waypoint_distance(waypoints[s:s + 1, qs], points[s:s + 1])  # (1, R_s, P)
+        v, i = smallest_k(full, k, sorted=False)
+        idx[s, qs] = i[0]
+        if vals is not None:
+            vals[s, qs] = v[0]
+
+
 @eager_only  # data-dependent shapes and Python loops: always eager (a graph break)
 def nearest_to_waypoints(waypoints: torch.Tensor, points: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The ``k`` points nearest to any waypoint of each query (MTR's dynamic map collection).
@@ -210,44 +269,69 @@ def nearest_to_waypoints(waypoints: torch.Tensor, points: torch.Tensor, k: int) 
     Returns:
         ``(distances (N, Q, k), indices (N, Q, k) int64)``, ascending; the index set is exactly the top-k
         of :func:`min_waypoint_distance` (distances within a few ulps of it; see the module docstring for
-        how the set is proven). No gradient.
+        how the set is proven). No gradient. Where only the set is needed, :func:`nearest_set_to_waypoints`
+        skips the chosen points' distances and the sort.
     """
-    if waypoints.dim() != 4 or waypoints.shape[-1] != 2 or points.dim() != 3 or points.shape[-1] != 2:
-        raise ValueError(f"nearest_to_waypoints: waypoints must be (N, Q, T, 2) and points (N, P, 2), got "
-                         f"{tuple(waypoints.shape)} and {tuple(points.shape)}")
-    num_points = points.shape[1]
-    if not 1 <= k <= num_points:
-        raise ValueError(f"nearest_to_waypoints: k must be in [1, {num_points}] (the number of points), got {k}")
-    if waypoints.shape[2] == 0:
-        raise ValueError("nearest_to_waypoints: every query needs at least one waypoint (T >= 1)")
+    _check_nearest_args("nearest_to_waypoints", waypoints, points, k)
     with torch.no_grad(), torch.autocast(waypoints.device.type, enabled=False):
         waypoints, points = _common_precision(waypoints, points)
-        q, t = waypoints.shape[1:3]
-        expanded = t >= _STEPS_PER_PRODUCT and _expansion_is_float_exact(waypoints)
-        if expanded:
-            approx, bound = _min_squared_expanded(waypoints, points)
-        else:  # few waypoints, or reduced-precision matmuls: the elementwise running minimum
-            approx = _min_squared_blocked(waypoints, points)
-            bound = approx * (_SEPARATION_EPS * torch.finfo(approx.dtype).eps)
-        # clamped at 0: still within the bound of the (non-negative) exact value; smallest_k needs >= 0
-        idx = smallest_k(approx.clamp_min_(0.0), k, sorted=False)[1]  # (N, Q, k), approximately the nearest
+        q = waypoints.shape[1]
+        approx, _, lower, idx, expanded = _ranked(waypoints, points, k)
         if expanded:  # the chosen points' distances, elementwise (the values of the exact path up to ulps)
             chosen = points[:, None].expand(-1, q, -1, -1).gather(2, idx[..., None].expand(-1, -1, -1, 2))
             exact_sq = _min_squared_blocked(waypoints, chosen)  # (N, Q, k)
         else:
             exact_sq = approx.gather(-1, idx)
-        unsure = None
-        if k < num_points:
-            # the set is exact where every other point is provably farther than every chosen one
-            lower = (approx - bound).scatter_(-1, idx, float("inf")).amin(dim=-1)  # (N, Q)
-            unsure = exact_sq.amax(dim=-1) >= lower
+        # the set is exact where every other point is provably farther than every chosen one
+        unsure = exact_sq.amax(dim=-1) >= lower
         vals = exact_sq.sqrt_()
-        if unsure is not None and bool(unsure.any()):
-            rows = unsure.nonzero()  # (R, 2): (sample, query)
-            for s in rows[:, 0].unique().tolist():
-                qs = rows[rows[:, 0] == s, 1]
-                full = min_waypoint_distance(waypoints[s:s + 1, qs], points[s:s + 1])  # (1, R_s, P)
-                v, i = smallest_k(full, k, sorted=False)
-                vals[s, qs], idx[s, qs] = v[0], i[0]
+        if bool(unsure.any()):
+            _recheck_(waypoints, points, k, unsure, idx, vals)
         vals, order = vals.sort(dim=-1)
         return vals, idx.gather(-1, order)
+
+
+@eager_only  # data-dependent shapes and Python loops: always eager (a graph break)
+def nearest_set_to_waypoints(waypoints: torch.Tensor, points: torch.Tensor, k: int,
+                             max_distance: float | None = None) -> torch.Tensor:
+    """The *set* of :func:`nearest_to_waypoints` (what the decoder's map collection needs: it sorts the
+    indices itself), without computing the chosen points' distances.
+
+    The set is proven from the ranking's bounds alone: a query's set stands where every chosen point's upper
+    bound (``approx + bound``) is below every other point's lower bound; elsewhere the row is recomputed
+    with :func:`min_waypoint_distance`. So the set is the one :func:`nearest_to_waypoints` returns (ties at
+    the k-th place aside: ``torch.topk``'s choice in both).
+
+    Args:
+        waypoints: ``(N, Q, T, 2)`` float, T >= 1.
+        points: ``(N, P, 2)`` float.
+        k: points per query, ``1 <= k <= P``.
+        max_distance: when given, chosen points whose distance exceeds it are returned as -1 (as
+            ``idx.masked_fill(dist > max_distance, -1)`` on :func:`nearest_to_waypoints`' output; decided from
+            the bounds, the exact distance computed where they do not decide).
+
+    Returns:
+        ``(N, Q, k)`` int64 indices into ``points``, in no particular order. No gradient.
+    """
+    _check_nearest_args("nearest_set_to_waypoints", waypoints, points, k)
+    with torch.no_grad(), torch.autocast(waypoints.device.type, enabled=False):
+        waypoints, points = _common_precision(waypoints, points)
+        approx, bound, lower, idx, _ = _ranked(waypoints, points, k)
+        chosen_approx, chosen_bound = approx.gather(-1, idx), bound.gather(-1, idx)
+        unsure = (chosen_approx + chosen_bound).amax(dim=-1) >= lower
+        if bool(unsure.any()):
+            _recheck_(waypoints, points, k, unsure, idx)
+        if max_distance is None:
+            return idx
+        limit = float(max_distance) ** 2
+        far = chosen_approx - chosen_bound > limit  # surely beyond max_distance (rechecked rows: see below)
+        undecided = (chosen_approx + chosen_bound >= limit) & ~far
+        if bool(unsure.any()):  # rows replaced by the exact path: decide them exactly
+            undecided |= unsure[..., None]
+        if bool(undecided.any()):
+            n, q, _ = idx.shape
+            rows = undecided.any(dim=-1)  # (N, Q)
+            chosen = points[:, None].expand(-1, q, -1, -1).gather(2, idx[..., None].expand(-1, -1, -1, 2))
+            sq = _min_squared_blocked(waypoints[rows][None], chosen[rows][None])[0]  # (R, k), elementwise
+            far[rows] = sq.sqrt_() > max_distance
+        return idx.masked_fill_(far, -1)
