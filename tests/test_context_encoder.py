@@ -325,11 +325,12 @@ def test_compact_polyline_encoder_both_point_paths(monkeypatch, fused):
     test_compact_polyline_encoder_equals_the_dense_formulation(train=True)
 
 
-def _polyline_encoder_pair(seed: int, gamma: str = "positive"):
+def _polyline_encoder_pair(seed: int, gamma: str = "positive", layers: tuple = (5, 3)):
     from mtr_kinematic.backbone.layers import PointNetPolylineEncoder
 
     torch.manual_seed(seed)
-    enc = PointNetPolylineEncoder(in_channels=6, hidden_dim=5, num_layers=5, num_pre_layers=3).double().train()
+    enc = PointNetPolylineEncoder(in_channels=6, hidden_dim=5, num_layers=layers[0], num_pre_layers=layers[1])
+    enc = enc.double().train()
     with torch.no_grad():
         for m in enc.modules():
             if isinstance(m, torch.nn.BatchNorm1d):
@@ -366,19 +367,25 @@ def _merge_tied(grad: torch.Tensor) -> torch.Tensor:
     return merged
 
 
+# (num_layers, num_pre_layers): the configs' layout (two blocks after the pooling); one block after it (the last
+# block is the one that reads the pooled features); two blocks in all (the last block reads the first one's output)
+_POINT_LAYOUTS = [(5, 3), (4, 3), (2, 1)]
+
+
+@pytest.mark.parametrize("layers", _POINT_LAYOUTS)
 @pytest.mark.parametrize("chunk_rows", [4096, 6, 11])
 @pytest.mark.parametrize("gamma", ["positive", "negative", "zero"])
-def test_fused_point_path_equals_the_module_path(monkeypatch, gamma, chunk_rows):
+def test_fused_point_path_equals_the_module_path(monkeypatch, gamma, chunk_rows, layers):
     """The streamed training path (one autograd node, Linear outputs kept, BatchNorm statistics combined over
-    chunks of whole polylines) equals the module-by-module path in float64: output, input and parameter
-    gradients, running statistics and num_batches_tracked; BatchNorm weights away from their initial values
-    (negative and zero ones too), tied maxima, polylines without points, one chunk or many (6 rows: shorter
-    than a polyline)."""
+    chunks of whole polylines, the output pooling from per-polyline extremes) equals the module-by-module path
+    in float64: output, input and parameter gradients, running statistics and num_batches_tracked; BatchNorm
+    weights away from their initial values (negative and zero ones too), tied maxima, polylines without
+    points, one chunk or many (6 rows: shorter than a polyline), three block layouts."""
     import mtr_kinematic.backbone.layers.point_mlp as pm
     import mtr_kinematic.backbone.layers.polyline_encoder as pe
 
     monkeypatch.setattr(pm, "CHUNK_ROWS", chunk_rows)
-    enc, ref = _polyline_encoder_pair(3, gamma)
+    enc, ref = _polyline_encoder_pair(3, gamma, layers)
     polylines, mask = _tied_polylines()
     x1, x2 = polylines.clone().requires_grad_(), polylines.clone().requires_grad_()
     assert pm.fused_path_applies(enc.pre_mlps, enc.mlps, x1.reshape(-1, 6))
@@ -401,6 +408,26 @@ def test_fused_point_path_equals_the_module_path(monkeypatch, gamma, chunk_rows)
         chunks = pm._Chunks(mask.reshape(-1).nonzero().squeeze(1) // 7, 4 * 6, chunk_rows)
         assert len(chunks.ranges) > rows // 7  # many chunks, each of whole polylines
         assert chunks.ranges[0][0] == 0 and chunks.ranges[-1][1] == rows and chunks.ranges[-1][3] == 4 * 6
+
+
+@pytest.mark.parametrize("layers", _POINT_LAYOUTS)
+def test_fused_point_path_keeps_only_the_inner_linear_outputs(layers):
+    """For backward the node keeps one ``(M, H)`` tensor per block but the first (recomputed from the input
+    points) and the last (recomputed from the block below; the forward pools from its per-polyline extremes)."""
+    from mtr_kinematic.backbone.layers.point_mlp import fused_point_path
+
+    enc, _ = _polyline_encoder_pair(5, "negative", layers)
+    polylines, mask = _tied_polylines(seed=9)
+    rows = mask.reshape(-1).nonzero().squeeze(1)
+    points = polylines.reshape(-1, 6)[rows].clone().requires_grad_()
+    out = fused_point_path(enc.pre_mlps, enc.mlps, points, rows // 7, 24)
+    kept = out.grad_fn.ys
+    assert len(kept) == layers[0] and kept[0] is None and kept[-1] is None
+    assert all(y is not None and y.shape == (rows.numel(), 5) for y in kept[1:-1])
+    big = [t for t in out.grad_fn.saved_tensors if t.dim() == 2 and t.shape[0] == rows.numel()]
+    assert [t.shape for t in big] == [points.shape]  # of the per-row tensors only the input points are saved
+    out.sum().backward()
+    assert out.grad_fn.ys is None  # released by backward
 
 
 @pytest.mark.parametrize("chunk_rows", [4096, 6])

@@ -11,10 +11,14 @@ chunk before moving on:
   through both stacks and both poolings in cache; only the input points are read from memory.
 - **training** (:func:`fused_point_path`, one autograd node): BatchNorm's batch statistics are needed
   before the next layer, so there is one pass per layer. It keeps only each Linear's output ``y`` (as
-  in-place activated BatchNorm keeps one tensor per block; the first block's not even that, its ``y`` is
-  recomputed from the few input channels where needed) and recomputes ``relu(a * y + b)`` (BatchNorm
+  in-place activated BatchNorm keeps one tensor per block) and recomputes ``relu(a * y + b)`` (BatchNorm
   as a per-channel affine map) per chunk for the next Linear; per-chunk means and squared deviations are
-  combined exactly (Chan et al.). Backward is one pass per layer too: per chunk the BatchNorm input
+  combined exactly (Chan et al.). Two blocks keep nothing: the first block's ``y`` is recomputed from the
+  few input channels where needed, and the last block's is pooled as it is computed: ``relu(a * y + b)``
+  is monotone in ``y`` per channel (its float evaluation too), so a polyline's maximum comes from the
+  per-polyline maximum (``a > 0``) or minimum (``a < 0``) of ``y``; backward recomputes that ``y`` from
+  the block below (one ``(M, H) x (H, H)`` product a step) and routes the pooled gradient to a row that
+  attains the recomputed maximum. Backward is one pass per layer too: per chunk the BatchNorm input
   gradient ``dy = a g' + B y + C`` (per-channel ``B, C`` from two column sums), the weight gradient
   ``h^T dy`` with ``h`` recomputed, the next gradient ``dy W`` and, for the layer below, its ReLU mask and
   its two column sums.
@@ -136,6 +140,17 @@ def _pool_(out: torch.Tensor, x: torch.Tensor, local: torch.Tensor) -> torch.Ten
 def _affine_relu(y: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
     """``relu(y * scale + shift)`` written into ``out`` (``y (n, H)``, ``scale, shift (H,)``)."""
     return torch.addcmul(shift, y, scale, out=out).clamp_min_(0.0)
+
+
+def _linear_rows(x: torch.Tensor, weight_t: torch.Tensor, out: torch.Tensor, pool: Optional[torch.Tensor] = None,
+                 local: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """A block's Linear output for one chunk, written into ``out (n, H)``: ``x @ W^T``, or for the block after the
+    first pooling ``[x | pool[local]] @ W^T`` with the pooled half as one ``(g, H)`` product per polyline."""
+    if pool is None:
+        return torch.mm(x, weight_t, out=out)
+    w_point, w_pool = weight_t.split([x.shape[1], pool.shape[1]], dim=0)
+    torch.mm(x, w_point, out=out)
+    return out.add_(pool.mm(w_pool).index_select(0, local))
 
 
 # ----------------------------------------------------------------------------------------------- eval
@@ -274,10 +289,31 @@ class _FirstLinear:
         return torch.mm(self.points[r0:r1], self.weight_t, out=buf[:r1 - r0])
 
 
+def _recompute_last(points: torch.Tensor, pooled: torch.Tensor, weight: torch.Tensor, ys: list, scales: Sequence[torch.Tensor],
+                    shifts: Sequence[torch.Tensor], chunks: "_Chunks", first: _FirstLinear, num_pre: int) -> torch.Tensor:
+    """The last block's Linear output ``(M, H)``, recomputed by chunk from the block below as the forward computed it."""
+    i = len(ys) - 1
+    y = points.new_empty(points.shape[0], weight.shape[0])
+    weight_t = weight.t()
+
+    def run(part):
+        k_max = _max_rows(part)
+        tmp = points.new_empty(k_max, weight.shape[1] // 2 if i == num_pre else weight.shape[1])
+        y_buf = points.new_empty(k_max, first.weight_t.shape[1]) if i == 1 else None
+        for _, (r0, r1, g0, g1) in part:
+            below = first(r0, r1, y_buf) if i == 1 else ys[i - 1][r0:r1]
+            x = _affine_relu(below, scales[i - 1], shifts[i - 1], tmp[:r1 - r0])
+            local = chunks.local[r0:r1]
+            _linear_rows(x, weight_t, y[r0:r1], pooled[g0:g1] if i == num_pre else None, local)
+
+    chunks.run(run)
+    return y
+
+
 class _StreamedPointPath(torch.autograd.Function):
-    """Keeps each block's Linear output ``y (M, H)`` (but the first block's, see :class:`_FirstLinear`) and its
-    BatchNorm as ``(scale, shift)``; backward frees each ``y`` once its layer is done and runs on one ``(M, H)``
-    gradient buffer, updated in place."""
+    """Keeps each block's Linear output ``y (M, H)`` (but the first block's, see :class:`_FirstLinear`, and the
+    last one's, see :func:`_recompute_last`) and its BatchNorm as ``(scale, shift)``; backward frees each ``y``
+    once its layer is done and runs on one ``(M, H)`` gradient buffer, updated in place."""
 
     @staticmethod
     def forward(ctx, points, point_of, num_polylines, num_pre, norms, *params):
@@ -287,37 +323,43 @@ class _StreamedPointPath(torch.autograd.Function):
         pooled = points.new_zeros(num_polylines, params[0].shape[0])
         widths = [params[3 * i].shape[0] for i in range(len(norms))]
         first = _FirstLinear(points, params[0])
+        last = len(norms) - 1  # >= 1: both stacks hold a block
         ys, scales, shifts, means, invstds = [], [], [], [], []
         for i, bn in enumerate(norms):
             weight, gamma, beta = params[3 * i: 3 * i + 3]
             width = weight.shape[0]
-            y = None if i == 0 else points.new_empty(rows, width)
+            y = None if i in (0, last) else points.new_empty(rows, width)  # the first and last: not kept
             stats = points.new_empty(num_chunks, 2, width)
-            if i == num_pre:
-                w_point, w_pool = weight.t().split([weight.shape[1] // 2] * 2, dim=0)
+            if i == last:  # per polyline and channel, the extremes of y (the output pooling, see below)
+                y_max = points.new_full((num_polylines, width), float("-inf"))
+                y_min = points.new_full((num_polylines, width), float("inf"))
 
             def run(part, i=i, weight=weight, width=width, y=y, stats=stats):
                 k_max = _max_rows(part)
                 tmp = points.new_empty(k_max, widths[i - 1]) if i else None
                 tmp2 = points.new_empty(k_max, width)
                 y_buf = points.new_empty(k_max, widths[0]) if i <= 1 else None
+                last_buf = points.new_empty(k_max, width) if i == last else None
                 for j, (r0, r1, g0, g1) in part:
+                    local = chunks.local[r0:r1]
                     if i == 0:
                         x = points[r0:r1]
                     else:
                         below = first(r0, r1, y_buf) if i == 1 else ys[-1][r0:r1]
                         x = _affine_relu(below, scales[-1], shifts[-1], tmp[:r1 - r0])
-                    yc = first(r0, r1, y_buf) if i == 0 else y[r0:r1]  # layer 0's only for the statistics
-                    if i == num_pre:
-                        local = chunks.local[r0:r1]
-                        pool = _pool_(pooled[g0:g1], x, local)
-                        torch.mm(x, w_point, out=yc)
-                        yc.add_(pool.mm(w_pool).index_select(0, local))
-                    elif i:
-                        torch.mm(x, weight.t(), out=yc)
+                    if i == 0:
+                        yc = first(r0, r1, y_buf)  # only for the statistics
+                    else:
+                        yc = last_buf[:r1 - r0] if i == last else y[r0:r1]
+                        pool = _pool_(pooled[g0:g1], x, local) if i == num_pre else None
+                        _linear_rows(x, weight.t(), yc, pool, local)
                     mean = torch.sum(yc, dim=0, out=stats[j, 0]).div_(r1 - r0)
                     dev = torch.sub(yc, mean, out=tmp2[:r1 - r0])
                     torch.sum(dev.mul_(dev), dim=0, out=stats[j, 1])  # (var_mean along rows is 10x slower)
+                    if i == last:
+                        where = local[:, None].expand(yc.shape)
+                        y_max[g0:g1].scatter_reduce_(0, where, yc, "amax", include_self=True)
+                        y_min[g0:g1].scatter_reduce_(0, where, yc, "amin", include_self=True)
 
             chunks.run(run)
             mean, var = _combine(stats, chunks.lengths, rows)
@@ -329,17 +371,14 @@ class _StreamedPointPath(torch.autograd.Function):
             shifts.append(beta.detach() - mean * scale)
             means.append(mean)
             invstds.append(invstd)
-        out = points.new_zeros(num_polylines, ys[-1].shape[1])
-
-        def pool_last(part):
-            tmp = points.new_empty(_max_rows(part), ys[-1].shape[1])
-            for _, (r0, r1, g0, g1) in part:
-                x = _affine_relu(ys[-1][r0:r1], scales[-1], shifts[-1], tmp[:r1 - r0])
-                _pool_(out[g0:g1], x, chunks.local[r0:r1])
-
-        chunks.run(pool_last)
+        # the output pooling max_rows relu(a * y + b) without the rows: per channel the map is monotone in y (its
+        # float evaluation too), so the maximum is at y's maximum where a > 0 and at its minimum where a < 0
+        extreme = torch.where(scales[-1] > 0, y_max, y_min)
+        out = _affine_relu(extreme, scales[-1], shifts[-1], torch.empty_like(extreme))
+        empty = torch.bincount(point_of, minlength=int(num_polylines)) == 0
+        out.masked_fill_(empty[:, None], 0.0)  # polylines without points (their extremes are infinite)
         ctx.num_pre, ctx.ys, ctx.chunks, ctx.first = num_pre, ys, chunks, first
-        ctx.save_for_backward(points, pooled, out, *params, *scales, *shifts, *means, *invstds)
+        ctx.save_for_backward(points, pooled, *params, *scales, *shifts, *means, *invstds)
         return out
 
     @staticmethod
@@ -352,12 +391,13 @@ class _StreamedPointPath(torch.autograd.Function):
         ctx.ys = ctx.first = None
         n = len(ys)
         saved = ctx.saved_tensors
-        points, pooled, out = saved[:3]
-        params = saved[3:3 + 3 * n]
-        scales, shifts, means, invstds = (saved[3 + 3 * n + k * n: 3 + 3 * n + (k + 1) * n] for k in range(4))
+        points, pooled = saved[:2]
+        params = saved[2:2 + 3 * n]
+        scales, shifts, means, invstds = (saved[2 + 3 * n + k * n: 2 + 3 * n + (k + 1) * n] for k in range(4))
         rows, num_chunks = points.shape[0], len(chunks.ranges)
         grad_out = grad_out.contiguous()
         grads: list[Optional[torch.Tensor]] = [None] * (3 * n)
+        ys[-1] = _recompute_last(points, pooled, params[3 * (n - 1)], ys, scales, shifts, chunks, first, num_pre)
         g = torch.empty_like(ys[-1])  # the gradient of the current block's ReLU output, then of its BatchNorm output
         sums = points.new_empty(num_chunks, 2, g.shape[1])  # per chunk: sum(g'), sum(g' * (y - mean))
 
@@ -372,9 +412,13 @@ class _StreamedPointPath(torch.autograd.Function):
             tmp2 = torch.empty_like(tmp)
             for j, (r0, r1, g0, g1) in part:
                 k = r1 - r0
+                local = chunks.local[r0:r1]
                 h = _affine_relu(ys[-1][r0:r1], scales[-1], shifts[-1], tmp[:k])
                 gc = g[r0:r1]
-                segment_max_backward(grad_out[g0:g1], h, out[g0:g1], chunks.local[r0:r1], buffer=gc)
+                # the maxima of the recomputed rows themselves (the forward's, unless the recomputed product
+                # differs in a last bit): the gradient goes to a row attaining them in any case
+                maxima = _pool_(h.new_zeros(g1 - g0, h.shape[1]), h, local)
+                segment_max_backward(grad_out[g0:g1], h, maxima, local, buffer=gc)
                 mask_and_sum(j, gc, h, ys[-1][r0:r1], means[-1], tmp2[:k])
 
         chunks.run(last)
