@@ -281,15 +281,21 @@ def _ffn_step(x0, l1, l2, p, g, recompute, monkeypatch):
     return out.detach(), [x.grad] + [t.grad.clone() for t in (l1.weight, l1.bias, l2.weight, l2.bias)]
 
 
+@pytest.mark.parametrize("chunk_rows", [1024, 64, 7])  # one chunk; several; rows not a multiple of it
 @pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-13), (torch.float32, 1e-5)])
 @pytest.mark.parametrize("p", [0.0, 0.3])
-def test_recomputed_feed_forward_equals_the_plain_path(dtype, tol, p, monkeypatch):
+def test_recomputed_feed_forward_equals_the_plain_path(dtype, tol, p, chunk_rows, monkeypatch):
+    monkeypatch.setattr(ff, "CHUNK_ROWS", chunk_rows)
     l1, l2 = _ffn_pair(dtype)
     x0 = torch.randn(300, 24, dtype=dtype)
     g = torch.randn(300, 24, dtype=dtype)
     out_r, grads_r = _ffn_step(x0, l1, l2, p, g, True, monkeypatch)
     out_p, grads_p = _ffn_step(x0, l1, l2, p, g, False, monkeypatch)
-    assert torch.equal(out_r, out_p)  # same mask (same generator state), same products
+    # same mask (same generator state); by chunks of rows the products may round differently (the BLAS picks
+    # kernels by row count), in one chunk they are the same products
+    torch.testing.assert_close(out_r, out_p, rtol=tol, atol=tol)
+    if chunk_rows >= x0.shape[0]:
+        assert torch.equal(out_r, out_p)
     for a, b in zip(grads_r, grads_p):
         torch.testing.assert_close(a, b, rtol=tol, atol=tol)
     # against the formula with the mask drawn explicitly
@@ -324,6 +330,29 @@ def test_feed_forward_uses_the_plain_path_where_recompute_does_not_apply():
         torch.testing.assert_close(ff.feed_forward(x, l1, l2, 0.1, training=False), l2(l1(x).relu()), rtol=0, atol=0)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         assert not ff.recompute_applies(x, 0.1, training=True)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_feed_forward_inference_by_chunks_equals_the_modules(dtype, monkeypatch):
+    """Without autograd and without active dropout the FFN runs a chunk of rows at a time through one reused
+    hidden buffer: the module path's numbers up to the rounding of the products (the last chunk is 44 rows);
+    with autograd, or dropout on, the module path itself."""
+    monkeypatch.setattr(ff, "CHUNK_ROWS", 64)
+    l1, l2 = _ffn_pair(dtype)
+    x = torch.randn(300, 24, dtype=dtype)
+    tol = 1e-13 if dtype == torch.float64 else 1e-6
+    calls = []
+    real = ff._forward_rows
+    monkeypatch.setattr(ff, "_forward_rows", lambda *a: calls.append(a[0].shape) or real(*a))
+    with torch.no_grad():
+        want = l2(l1(x).relu())
+        torch.testing.assert_close(ff.feed_forward(x, l1, l2, 0.3, training=False), want, rtol=tol, atol=tol)
+        torch.testing.assert_close(ff.feed_forward(x, l1, l2, 0.0, training=True), want, rtol=tol, atol=tol)  # p = 0
+        assert len(calls) == 2
+        ff.feed_forward(x, l1, l2, 0.3, training=True)  # dropout on: the module path
+        assert len(calls) == 2
+    out = ff.feed_forward(x, l1, l2, 0.3, training=False)  # parameters need gradients: the module path
+    assert len(calls) == 2 and out.requires_grad and torch.equal(out.detach(), want)
 
 
 def test_feed_forward_recompute_switch(monkeypatch):

@@ -7,6 +7,10 @@ entry (nothing at ``p = 0``), and recomputes ``linear1(x)`` in backward from the
 layer keeps anyway (it is ``norm1``'s output, the residual). The recomputation is the same product
 on the same operands, so the gradients are those of the plain path (tested against it); it costs one
 ``(M, d) x (d, 4 d)`` product per layer and step.
+
+The forward (training and inference) runs :data:`CHUNK_ROWS` rows at a time through one reused hidden buffer
+that stays in cache, instead of writing and reading a fresh ``(M, 4 d)`` tensor (about a fifth of an eval FFN's
+time at the 2M config's batch).
 """
 from __future__ import annotations
 
@@ -18,7 +22,7 @@ import torch.nn as nn
 from ..ops._compat import compiling
 from .dropout import _masked_scale, draw_drop_mask, relu_dropout_
 
-__all__ = ["RECOMPUTE", "feed_forward", "recompute_applies"]
+__all__ = ["CHUNK_ROWS", "RECOMPUTE", "feed_forward", "recompute_applies"]
 
 #: Set to False to keep the hidden layer instead (the plain path: one ``(M, d) x (d, 4 d)`` product less per layer and
 #: step, 84 MiB more memory at the 2M config's batch; see docs/backbone_ops.md, "Fifth round").
@@ -31,6 +35,35 @@ def recompute_applies(x: torch.Tensor, p: float, training: bool) -> bool:
     return (RECOMPUTE and training and torch.is_grad_enabled() and x.device.type == "cpu" and x.dim() == 2
             and x.dtype in (torch.float32, torch.float64) and 0.0 <= p < 1.0
             and not torch.is_autocast_enabled("cpu") and not compiling())
+
+
+#: Rows per chunk where the FFN runs a chunk of rows at a time (the hidden chunk, 1024 x 4 d floats, is reused and
+#: stays in cache instead of a fresh (M, 4 d) tensor; 512-2048 were equally fast on the 2-core box).
+CHUNK_ROWS = 1024
+
+
+def _chunked_applies(x: torch.Tensor, linear1: nn.Linear, linear2: nn.Linear) -> bool:
+    return (x.device.type == "cpu" and x.dim() == 2 and x.dtype in (torch.float32, torch.float64)
+            and linear1.bias is not None and linear2.bias is not None and x.dtype == linear1.weight.dtype
+            and not torch.is_autocast_enabled("cpu") and not compiling())
+
+
+def _forward_rows(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch.Tensor, b2: torch.Tensor,
+                  drop: Optional[torch.Tensor], scale: float) -> torch.Tensor:
+    """``(M, d)`` -> ``(M, d)``: the FFN a chunk of :data:`CHUNK_ROWS` rows at a time through one reused hidden
+    buffer. The same ops on every row; the products' rounding may differ from one whole-tensor product where
+    the BLAS picks another kernel for the chunk's row count (a short last chunk); at the 2M config's batch
+    (28672 rows, 28 full chunks) the output was bit-identical (measured)."""
+    out = x.new_empty(x.shape[0], w2.shape[0])
+    hidden = x.new_empty(min(CHUNK_ROWS, x.shape[0]), w1.shape[0])
+    w1_t, w2_t = w1.t(), w2.t()
+    for r0 in range(0, x.shape[0], CHUNK_ROWS):
+        r1 = min(x.shape[0], r0 + CHUNK_ROWS)
+        h = torch.addmm(b1, x[r0:r1], w1_t, out=hidden[:r1 - r0]).clamp_min_(0.0)
+        if drop is not None:
+            _masked_scale(h, drop[r0:r1], scale, h)
+        torch.addmm(b2, h, w2_t, out=out[r0:r1])
+    return out
 
 
 def feed_forward(x: torch.Tensor, linear1: nn.Linear, linear2: nn.Linear, p: float, training: bool) -> torch.Tensor:
@@ -47,6 +80,10 @@ def feed_forward(x: torch.Tensor, linear1: nn.Linear, linear2: nn.Linear, p: flo
         same generator state); where :func:`recompute_applies`, the hidden layer is recomputed in backward.
     """
     if not recompute_applies(x, p, training) or linear1.bias is None or linear2.bias is None:
+        needs_grad = torch.is_grad_enabled() and (x.requires_grad or linear1.weight.requires_grad
+                                                  or linear2.weight.requires_grad)
+        if not needs_grad and (not training or p == 0.0) and _chunked_applies(x, linear1, linear2):  # inference
+            return _forward_rows(x, linear1.weight, linear1.bias, linear2.weight, linear2.bias, None, 1.0)
         return linear2(relu_dropout_(linear1(x), p, training))
     drop = draw_drop_mask((x.shape[0], linear1.out_features), p, x.device) if p > 0.0 else None  # p = 0: no draw
     return _RecomputedFeedForward.apply(x, linear1.weight, linear1.bias, linear2.weight, linear2.bias, drop,
@@ -66,8 +103,7 @@ class _RecomputedFeedForward(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, w1, b1, w2, b2, drop, scale):
-        hidden = _hidden(x, w1, b1, drop, scale)
-        out = torch.addmm(b2, hidden, w2.t())
+        out = _forward_rows(x.contiguous(), w1, b1, w2, b2, drop, scale)
         ctx.save_for_backward(x, w1, b1, w2, drop)
         ctx.scale = scale
         return out
