@@ -353,6 +353,12 @@ def test_feed_forward_inference_by_chunks_equals_the_modules(dtype, monkeypatch)
         assert len(calls) == 2
     out = ff.feed_forward(x, l1, l2, 0.3, training=False)  # parameters need gradients: the module path
     assert len(calls) == 2 and out.requires_grad and torch.equal(out.detach(), want)
+    for t in (l1.weight, l2.weight, l1.bias):
+        t.requires_grad_(False)
+    out = ff.feed_forward(x, l1, l2, 0.3, training=False)  # only linear2's bias trains: still the module path
+    assert len(calls) == 2 and out.requires_grad
+    out.sum().backward()
+    assert l2.bias.grad is not None
 
 
 def test_feed_forward_recompute_switch(monkeypatch):

@@ -80,8 +80,8 @@ def feed_forward(x: torch.Tensor, linear1: nn.Linear, linear2: nn.Linear, p: flo
         same generator state); where :func:`recompute_applies`, the hidden layer is recomputed in backward.
     """
     if not recompute_applies(x, p, training) or linear1.bias is None or linear2.bias is None:
-        needs_grad = torch.is_grad_enabled() and (x.requires_grad or linear1.weight.requires_grad
-                                                  or linear2.weight.requires_grad)
+        needs_grad = torch.is_grad_enabled() and any(
+            t is not None and t.requires_grad for t in (x, linear1.weight, linear1.bias, linear2.weight, linear2.bias))
         if not needs_grad and (not training or p == 0.0) and _chunked_applies(x, linear1, linear2):  # inference
             return _forward_rows(x, linear1.weight, linear1.bias, linear2.weight, linear2.bias, None, 1.0)
         return linear2(relu_dropout_(linear1(x), p, training))
