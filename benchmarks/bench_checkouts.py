@@ -24,13 +24,14 @@ import subprocess
 import sys
 from pathlib import Path
 
-_CHILD = r"""
+#: The child's set-up, shared with compare_checkouts.py: ``root`` from ``sys.argv[1]``, the package imported from
+#: there (refused otherwise), the 2M config with synthetic intention points, the bench batch, ``model`` (seed 0).
+CHILD_SETUP = r"""
 import copy, json, resource, statistics, sys, tempfile, time
 from pathlib import Path
-root, steps, threads = Path(sys.argv[1]).resolve(), int(sys.argv[2]), int(sys.argv[3])
+root = Path(sys.argv[1]).resolve()
 sys.path.insert(0, str(root))
 import torch
-torch.set_num_threads(threads)
 import mtr_kinematic
 if Path(mtr_kinematic.__file__).resolve().parents[1] != root:
     raise SystemExit(f"imported mtr_kinematic from {mtr_kinematic.__file__}, not from {root}")
@@ -46,6 +47,11 @@ batch = make_random_batch(num_scenes=4, centers_per_scene=8, num_objects=128, nu
                           pad_scenes=False, seed=0)
 torch.manual_seed(0)
 model = MotionTransformer(cfg)
+"""
+
+_CHILD = CHILD_SETUP + r"""
+steps, threads = int(sys.argv[2]), int(sys.argv[3])
+torch.set_num_threads(threads)
 opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
 
 def train():
@@ -73,6 +79,14 @@ print("RESULT " + json.dumps(out))
 """
 
 
+def require_checkouts(roots: list[Path], tool: str) -> None:
+    """Refuse a folder that is not a checkout of this repository, saying how to make one."""
+    for root in roots:
+        if not (root / "mtr_kinematic" / "__init__.py").is_file() or not (root / "cfgs/waymo/_base_/mtr_2m.yaml").is_file():
+            raise SystemExit(f"{tool}: {root} is not a checkout of this repository (no mtr_kinematic/ "
+                             "or cfgs/waymo/_base_/mtr_2m.yaml); make one with `git worktree add PATH COMMIT`")
+
+
 def run_checkout(root: Path, steps: int, threads: int) -> dict:
     """One child process on ``root``; its medians and peak RSS."""
     proc = subprocess.run([sys.executable, "-c", _CHILD, str(root), str(steps), str(threads)], capture_output=True,
@@ -90,10 +104,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--steps", type=int, default=3, help="timed steps per run after one warm-up (default 3)")
     ap.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     args = ap.parse_args(argv)
-    for root in args.checkouts:
-        if not (root / "mtr_kinematic" / "__init__.py").is_file() or not (root / "cfgs/waymo/_base_/mtr_2m.yaml").is_file():
-            raise SystemExit(f"bench_checkouts: {root} is not a checkout of this repository (no mtr_kinematic/ "
-                             "or cfgs/waymo/_base_/mtr_2m.yaml); make one with `git worktree add PATH COMMIT`")
+    require_checkouts(args.checkouts, "bench_checkouts")
     if args.rounds < 1 or args.steps < 1 or args.threads < 1:
         raise SystemExit("bench_checkouts: --rounds, --steps and --threads must be at least 1")
     results: dict[Path, list[dict]] = {root: [] for root in args.checkouts}

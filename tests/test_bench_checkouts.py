@@ -1,4 +1,5 @@
-"""benchmarks/bench_checkouts.py: argument checks, a failing checkout reported with its error, one real run (slow)."""
+"""benchmarks/bench_checkouts.py and compare_checkouts.py: argument checks, a failing checkout reported with its
+error, the comparison's report, one real run of each (slow)."""
 from __future__ import annotations
 
 import importlib.util
@@ -9,8 +10,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _module():
-    spec = importlib.util.spec_from_file_location("bench_checkouts", ROOT / "benchmarks" / "bench_checkouts.py")
+def _module(name: str = "bench_checkouts"):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -52,3 +53,44 @@ def test_one_round_on_this_checkout(capsys):
     _module().main([str(ROOT), "--rounds", "1", "--steps", "1", "--threads", "2"])
     out = capsys.readouterr().out
     assert "round 1" in out and "1.00x  1.00x  RSS +0%" in out
+
+
+# ------------------------------------------------------------------------------------------- compare_checkouts.py
+def test_compare_needs_two_checkouts_and_names_a_failing_one(tmp_path):
+    mod = _module("compare_checkouts")
+    with pytest.raises(SystemExit, match="not a checkout of this repository.*git worktree add"):
+        mod.main([str(tmp_path), str(ROOT)])
+    with pytest.raises(SystemExit, match="at least two checkouts"):
+        mod.main([str(ROOT)])
+    fake = _fake_checkout(tmp_path / "broken", "raise RuntimeError('broken on purpose')\n")
+    with pytest.raises(SystemExit, match=r"(?s)compare_checkouts: the run on .*broken failed.*broken on purpose"):
+        mod.run_checkout(fake, threads=1, out_path=tmp_path / "out.pt")
+
+
+def test_compare_reports_identical_and_different_tensors():
+    import torch
+
+    mod = _module("compare_checkouts")
+    ref = {"eval/pred_trajs": torch.arange(6.0).view(2, 3), "eval/pred_scores": torch.ones(4), "loss": torch.tensor(2.0),
+           "grad/a": torch.full((3,), 4.0, dtype=torch.float64), "grad/b": torch.zeros(2)}
+    same = {k: v.clone() for k, v in ref.items()}
+    assert mod.compare(ref, same) == ["  eval  2/2 bit-identical", "  loss  1/1 bit-identical",
+                                      "  grad  2/2 bit-identical"]
+    other = {k: v.clone() for k, v in ref.items()}
+    other["eval/pred_trajs"][1, 2] += 0.05  # 0.05 / max |5| = 1e-2
+    other["grad/a"][0] = 4.0 + 4e-6  # 1e-6 relative
+    other["grad/b"] = torch.zeros(3)
+    del other["loss"]
+    lines = mod.compare(ref, other)
+    assert lines[0] == "  tensors in only one of the two: loss"
+    assert lines[1] == "  eval  1/2 bit-identical, largest relative difference 1.0e-02 (eval/pred_trajs)"
+    assert lines[2] == "  grad  0/2 bit-identical, largest relative difference 1.0e-06 (grad/a), shapes differ: grad/b"
+
+
+@pytest.mark.slow
+def test_compare_this_checkout_with_itself(capsys):
+    _module("compare_checkouts").main([str(ROOT), str(ROOT), "--threads", "2"])
+    out = capsys.readouterr().out
+    assert "eval  2/2 bit-identical" in out and "loss  1/1 bit-identical" in out
+    grads = [ln for ln in out.splitlines() if ln.strip().startswith("grad")][0].split()[1]
+    assert grads.split("/")[0] == grads.split("/")[1]  # every gradient
