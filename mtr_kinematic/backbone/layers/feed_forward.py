@@ -56,12 +56,10 @@ def _forward_rows(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch
     (28672 rows, 28 full chunks) the output was bit-identical (measured)."""
     out = x.new_empty(x.shape[0], w2.shape[0])
     hidden = x.new_empty(min(CHUNK_ROWS, x.shape[0]), w1.shape[0])
-    w1_t, w2_t = w1.t(), w2.t()
+    w2_t = w2.t()
     for r0 in range(0, x.shape[0], CHUNK_ROWS):
         r1 = min(x.shape[0], r0 + CHUNK_ROWS)
-        h = torch.addmm(b1, x[r0:r1], w1_t, out=hidden[:r1 - r0]).clamp_min_(0.0)
-        if drop is not None:
-            _masked_scale(h, drop[r0:r1], scale, h)
+        h = _hidden(x[r0:r1], w1, b1, None if drop is None else drop[r0:r1], scale, out=hidden[:r1 - r0])
         torch.addmm(b2, h, w2_t, out=out[r0:r1])
     return out
 
@@ -91,10 +89,10 @@ def feed_forward(x: torch.Tensor, linear1: nn.Linear, linear2: nn.Linear, p: flo
 
 
 def _hidden(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, drop: Optional[torch.Tensor],
-            scale: float) -> torch.Tensor:
+            scale: float, out: Optional[torch.Tensor] = None) -> torch.Tensor:
     """``where(drop, 0, relu(x w1^T + b1) * scale)`` (``relu(x w1^T + b1)`` without ``drop``), in the
-    product's own storage (as ``relu_dropout_``)."""
-    h = torch.addmm(b1, x, w1.t()).clamp_min_(0.0)
+    product's own storage (``out`` when given; as ``relu_dropout_``)."""
+    h = torch.addmm(b1, x, w1.t(), out=out).clamp_min_(0.0)
     return h if drop is None else _masked_scale(h, drop, scale, h)
 
 
