@@ -428,6 +428,71 @@ def test_knn_blocking_does_not_change_the_result(monkeypatch, block):
         assert (idx[b][~mask[b]] == -1).all()
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_knn_two_stage_selection_equals_the_full_ranking(monkeypatch, dtype):
+    import mtr_kinematic.backbone.ops.knn as knn_module
+
+    widths = []
+    ranked = knn_module.smallest_k
+
+    def spy(x, k, dim=-1, sorted=True):
+        widths.append(x.shape[-1])
+        return ranked(x, k, dim=dim, sorted=sorted)
+
+    monkeypatch.setattr(knn_module, "smallest_k", spy)
+    g = torch.Generator().manual_seed(5)
+    k, cols = 16, 8 * 40
+    dist = torch.rand(60, cols, generator=g, dtype=dtype) * 100
+    dist[:, 3::7] = float("inf")  # missing columns
+    dist[7, 10:] = float("inf")  # a row with fewer than k finite entries
+    dist[8] = float("inf")  # a row with none
+    dist[9, :5] = 0.0  # zeros, ties among them below the k-th place
+    vals, cols_got = knn_module._smallest_k_two_stage(dist, k)
+    assert widths == [cols // 8, k * 8]  # the group minima, then the chosen groups' entries
+    ref_vals, ref_cols = ranked(dist, k)
+    assert torch.equal(vals, ref_vals)  # the row's own values, sorted
+    assert torch.equal(vals, dist.gather(1, cols_got))
+    finite = torch.isfinite(ref_vals)
+    for r in range(dist.shape[0]):  # random floats: the same columns (order within the zeros of row 9 aside)
+        assert sorted(cols_got[r][finite[r]].tolist()) == sorted(ref_cols[r][finite[r]].tolist())
+    widths.clear()
+    knn_module._smallest_k_two_stage(dist[:, :cols - 1], k)  # not whole groups: the full ranking
+    knn_module._smallest_k_two_stage(dist[:, :8 * (2 * k - 1)], k)  # fewer than 2 k groups: the full ranking
+    assert widths == [cols - 1, 8 * (2 * k - 1)]
+
+
+@pytest.mark.parametrize("block", [1 << 19, 1000])
+def test_knn_dense_on_large_samples_with_ties_returns_k_nearest(monkeypatch, block):
+    # integer coordinates: squared distances exact in float32 and full of ties; samples of 300 (whole groups
+    # after padding to 304), 257, exactly k and fewer than k tokens, an empty one; 1000 floats per block: many
+    # row blocks per sample, of unequal sizes
+    import mtr_kinematic.backbone.ops.knn as knn_module
+
+    monkeypatch.setattr(knn_module, "_BLOCK_ELEMS", block)
+    counts, n, k = [300, 10, 0, 257, 16], 300, 16
+    g = torch.Generator().manual_seed(6)
+    pos = torch.randint(-40, 40, (len(counts), n, 3), generator=g).float()
+    pos[..., 2] = torch.randint(0, 3, (len(counts), n), generator=g).float()
+    mask = torch.zeros(len(counts), n, dtype=torch.bool)
+    for b, c in enumerate(counts):
+        mask[b, torch.randperm(n, generator=g)[:c]] = True
+    idx = knn_dense(pos, mask, k)
+    for b, c in enumerate(counts):
+        pts = pos[b][mask[b]].double()
+        d = ((pts[:, None] - pts[None]) ** 2).sum(-1)  # exact
+        got = idx[b][mask[b]]
+        assert (idx[b][~mask[b]] == -1).all()
+        if c < k:
+            assert (got[:, c:] == -1).all()
+        m = min(c, k)
+        for i in range(c):
+            row = got[i, :m]
+            assert row.min() >= 0 and len(set(row.tolist())) == m  # distinct tokens of the sample
+            chosen = d[i, row]
+            assert torch.equal(chosen, chosen.sort().values)  # sorted by distance
+            assert torch.equal(chosen, d[i].sort().values[:m])  # the k smallest distances (ties: any of them)
+
+
 def test_knn_exact_ties_return_one_of_the_tied_tokens():
     # tokens 1 and 2 are at exactly the same distance from token 0; k=2 must return 0 and one of them
     pos = torch.tensor([[[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, 2.0, 0.0], [9.0, 9.0, 0.0]]])

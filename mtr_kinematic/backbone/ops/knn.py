@@ -9,9 +9,22 @@ come sorted by increasing distance. Neighbours at exactly equal distance may be 
 
 Memory and speed: distances are computed on padded per-sample blocks, a few samples (or a few
 query rows of one sample) at a time, so that one block holds at most about ``_BLOCK_ELEMS`` floats
-(a few MiB: the block stays in cache and the temporaries are reused in place instead of being freshly
-allocated, which on Linux means page faults). The arithmetic is the same in every block layout:
+(about 2 MiB: the block stays in cache and the temporaries are reused in place instead of being freshly
+allocated, which on Linux means page faults). On CPU the blocks are spread over the intra-op threads
+(:func:`._threads.spread_blocks`). The arithmetic is the same in every block layout:
 ``dx*dx + dy*dy + dz*dz`` in the input dtype, so the result does not depend on the blocking.
+
+Selection (:func:`_smallest_k_two_stage`): with many candidates per row (the encoder: 16 of ~900), the
+``k`` smallest are not ranked over the whole row. The row's columns are split into groups of
+:data:`_GROUP` (columns ``b, b + m, b + 2m, ...``) and each group's minimum taken (one vectorised pass);
+the ``k`` groups with the smallest minima hold the ``k`` smallest entries of the row (below), so
+``topk`` runs on those ``k`` minima's ``m`` candidates and then on the ``k * _GROUP`` entries of the chosen
+groups: about a quarter of the ranking work for 16 of 896. Why it is exact: let ``U`` be the k-th
+smallest group minimum and ``T`` the row's k-th smallest entry. The k chosen minima are k entries ``<= U``,
+so ``T <= U``; an entry ``< T`` (or ``<= T`` when ``T < U``) lies in a group whose minimum is below ``U``,
+and every such group is chosen. So the chosen groups hold every entry below ``T`` and at least k entries
+``<= T``: their k smallest are the row's k smallest, up to which of several entries equal to ``T`` is
+returned (a tie at the k-th place, unspecified anyway, see below).
 
 Ties: two candidates at exactly the same squared distance are ordered by ``torch.topk``, which does
 not promise an order between equal values (neither does the CUDA op's heap); when such a tie sits at
@@ -21,10 +34,14 @@ from __future__ import annotations
 
 import torch
 from ._compat import eager_only, smallest_k, stable_argsort
+from ._threads import spread_blocks
 
 __all__ = ["knn_dense", "knn_stacked", "knn_batch_mlogk", "batch_offsets_from_counts"]
 
-_BLOCK_ELEMS = 1 << 20
+_BLOCK_ELEMS = 1 << 19
+
+#: Columns per group of the two-stage selection (4-16 were about equally fast for 16 of 896 on the 2-core box).
+_GROUP = 8
 
 
 def batch_offsets_from_counts(counts: torch.Tensor) -> torch.Tensor:
@@ -33,14 +50,31 @@ def batch_offsets_from_counts(counts: torch.Tensor) -> torch.Tensor:
 
 
 def _squared_distances(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """``(S, Na, 3)``, ``(S, Nb, 3)`` -> ``(S, Na, Nb)`` summed as dx*dx + dy*dy + dz*dz (float32 order of the kernel)."""
-    out = a[:, :, None, 0] - b[:, None, :, 0]
+    """``(S, 3, Na)``, ``(S, 3, Nb)`` channel-major points -> ``(S, Na, Nb)`` summed as dx*dx + dy*dy + dz*dz
+    (float32 order of the kernel). Channel-major so that every broadcast difference reads contiguous rows (with
+    the xyz rows interleaved, the differences were not vectorised: twice the time)."""
+    out = a[:, 0, :, None] - b[:, 0, None, :]
     out.mul_(out)
     diff = torch.empty_like(out)
-    for c in range(1, a.shape[-1]):
-        torch.sub(a[:, :, None, c], b[:, None, :, c], out=diff)
-        out.add_(diff.mul_(diff))  # the same two roundings as ``out + diff * diff``
+    for c in range(1, a.shape[1]):
+        torch.sub(a[:, c, :, None], b[:, c, None, :], out=diff)
+        out.add_(diff.mul_(diff))  # the same two roundings as ``out + diff * diff`` (addcmul_ rounds once)
     return out
+
+
+def _smallest_k_two_stage(dist: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``smallest_k(dist, k, dim=-1, sorted=True)`` of ``dist (R, C)`` (``>= 0``, ``+inf`` allowed), through the
+    group minima (module docstring) where a row has at least ``2 * k`` groups; the values are ``dist``'s own."""
+    rows, cols = dist.shape
+    groups = cols // _GROUP
+    if groups < 2 * k or cols % _GROUP:
+        return smallest_k(dist, k, dim=-1, sorted=True)
+    minima = dist.view(rows, _GROUP, groups).amin(dim=1)  # group b: columns b, b + groups, ...
+    _, chosen = smallest_k(minima, k, dim=-1, sorted=False)  # (R, k)
+    offsets = torch.arange(0, cols, groups, device=dist.device)  # (_GROUP,)
+    candidates = (chosen[:, :, None] + offsets).view(rows, k * _GROUP)
+    values, picked = smallest_k(dist.gather(1, candidates), k, dim=-1, sorted=True)
+    return values, candidates.gather(1, picked)
 
 
 def _knn_padded(query: torch.Tensor, base: torch.Tensor, base_mask: torch.Tensor, k: int) -> torch.Tensor:
@@ -62,18 +96,31 @@ def _knn_padded(query: torch.Tensor, base: torch.Tensor, base_mask: torch.Tensor
     kk = min(k, nb)
     if kk == 0 or nq == 0:
         return out
-    per_block = max(1, _BLOCK_ELEMS // max(1, nq * nb))  # whole samples per block
-    rows = nq if per_block > 1 else max(1, _BLOCK_ELEMS // max(1, nb))  # query rows per block
     # missing columns at infinity: their squared distance to any finite query is inf, as a masked fill would
-    # make it (a bool masked_fill over the (Nq, Nb) block is a scalar loop)
+    # make it (a bool masked_fill over the (Nq, Nb) block is a scalar loop); also the columns that pad the
+    # row to whole groups of the two-stage selection, where it applies
     base = base.masked_fill(~base_mask[:, :, None], float("inf"))
-    for s0 in range(0, num_samples, per_block):
-        s1 = min(num_samples, s0 + per_block)
-        for r0 in range(0, nq, rows):
-            r1 = min(nq, r0 + rows)
-            dist = _squared_distances(query[s0:s1, r0:r1], base[s0:s1])
-            vals, cols = smallest_k(dist, kk, dim=-1, sorted=True)  # squared distances: >= 0
-            out[s0:s1, r0:r1, :kk] = cols.masked_fill_(torch.isinf(vals), -1)
+    padded = -(-nb // _GROUP) * _GROUP
+    if padded != nb and padded // _GROUP >= 2 * kk:
+        base = torch.cat([base, base.new_full((num_samples, padded - nb, base.shape[2]), float("inf"))], dim=1)
+    per_row = base.shape[1]
+    query_t, base_t = query.transpose(1, 2).contiguous(), base.transpose(1, 2).contiguous()  # (B, 3, N)
+    per_block = max(1, _BLOCK_ELEMS // max(1, nq * per_row))  # whole samples per block
+    if per_block > 1:
+        blocks = [(s0, min(num_samples, s0 + per_block), 0, nq) for s0 in range(0, num_samples, per_block)]
+    else:  # query rows of one sample per block, the blocks of a sample of about equal size
+        parts = -(-nq * per_row // _BLOCK_ELEMS)
+        bounds = [nq * i // parts for i in range(parts + 1)]
+        blocks = [(s, s + 1, bounds[i], bounds[i + 1]) for s in range(num_samples) for i in range(parts)]
+
+    def run(part):
+        for s0, s1, r0, r1 in part:
+            dist = _squared_distances(query_t[s0:s1, :, r0:r1], base_t[s0:s1])
+            vals, cols = _smallest_k_two_stage(dist.view(-1, per_row), kk)  # squared distances: >= 0
+            cols = cols.masked_fill_(torch.isinf(vals), -1)  # missing (or padding) columns: -1
+            out[s0:s1, r0:r1, :kk] = cols.view(s1 - s0, r1 - r0, kk)
+
+    spread_blocks(run, blocks, enabled=query.device.type == "cpu")
     return out
 
 
