@@ -81,14 +81,17 @@ _CHUNK_ELEMS = 1 << 18
 
 
 def _masked_scale(x: torch.Tensor, drop: torch.Tensor, scale: float, out: torch.Tensor) -> torch.Tensor:
-    """``out = where(drop, 0, x * scale)``. A bool mask costs ATen a non-vectorised loop (``masked_fill_``:
-    about 1 ns per element); here each chunk of the mask is first turned into a float factor (0 or ``scale``)
-    in a cache-sized buffer, then multiplied in (vectorised). Same values: ``x * scale`` or 0 (-0.0 for a
-    dropped negative element)."""
+    """``out = where(drop, 0, x * scale)``. A bool mask costs ATen a non-vectorised loop (``masked_fill_``, and a
+    bool -> float copy: about 1 ns per element); here each chunk of the mask, read as ``uint8`` (the same 0/1
+    bytes; that copy is vectorised, 6x faster), is first turned into a float factor (0 or ``scale``) in a
+    cache-sized buffer, then multiplied in (vectorised). Same values: ``x * scale`` or 0 (-0.0 for a dropped
+    negative element)."""
     if (not (x.is_contiguous() and drop.is_contiguous() and out.is_contiguous()) or x.dtype != out.dtype
             or x.dtype not in (torch.float32, torch.float64)):  # 16-bit: a 16-bit factor would round the scale
         return torch.mul(x, scale, out=out).masked_fill_(drop, 0.0)
     xs, ds, outs = x.view(-1), drop.view(-1), out.view(-1)
+    if ds.dtype == torch.bool:
+        ds = ds.view(torch.uint8)
     factor = x.new_empty(min(xs.numel(), _CHUNK_ELEMS))
     for start in range(0, xs.numel(), _CHUNK_ELEMS):
         d = ds[start:start + _CHUNK_ELEMS]
