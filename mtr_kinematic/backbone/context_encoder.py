@@ -19,6 +19,7 @@ import torch
 import torch.nn as nn
 
 from .layers.encoder_layer import TransformerEncoderLayer
+from .layers.masked_rows import masked_rows, put_rows, take_rows
 from .layers.polyline_encoder import PointNetPolylineEncoder
 from .layers.position_encoding import gen_sineembed_for_position
 from .ops.knn import knn_dense
@@ -154,17 +155,16 @@ class MTREncoder(nn.Module):
             ``(B, N, d)``; zeros at invalid tokens.
         """
         batch_size, num_tokens, d_model = x.shape
-        neighbours = knn_dense(x_pos, x_mask, num_of_neighbors)[x_mask]  # (T, k), local to the sample
-        tokens = x[x_mask]  # (T, d), row-major order of (sample, token)
-        token_batch = torch.arange(batch_size, device=x.device)[:, None].expand(batch_size, num_tokens)[x_mask]
+        rows = masked_rows(x_mask)  # (T,) flat rows of the valid tokens, row-major order of (sample, token)
+        neighbours = take_rows(knn_dense(x_pos, x_mask, num_of_neighbors), rows, 2)  # (T, k), local to the sample
+        tokens = take_rows(x, rows, 2)  # (T, d)
+        token_batch = torch.div(rows, num_tokens, rounding_mode="floor")
         counts = x_mask.sum(dim=1).int()
-        pos_embedding = gen_sineembed_for_position(x_pos[x_mask][:, 0:2], hidden_dim=d_model)
+        pos_embedding = gen_sineembed_for_position(take_rows(x_pos, rows, 2)[:, 0:2], hidden_dim=d_model)
         for layer in self.self_attn_layers:
             tokens = layer(src=tokens, pos=pos_embedding, index_pair=neighbours, query_batch_cnt=counts,
                            key_batch_cnt=counts, index_pair_batch=token_batch)
-        out = tokens.new_zeros(batch_size, num_tokens, d_model)  # tokens' dtype (bf16/fp16 under autocast)
-        out[x_mask] = tokens
-        return out
+        return put_rows(tokens, rows, (batch_size, num_tokens))  # tokens' dtype (bf16/fp16 under autocast)
 
     def apply_global_attn(self, x: torch.Tensor, x_mask: torch.Tensor, x_pos: torch.Tensor) -> torch.Tensor:
         """Dense self-attention over the valid tokens of each sample (``USE_LOCAL_ATTN: False``).

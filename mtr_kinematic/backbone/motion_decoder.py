@@ -35,6 +35,7 @@ from torch import Tensor, nn
 
 from . import losses, motion_utils
 from .layers.decoder_layer import TransformerDecoderLayer
+from .layers.masked_rows import masked_rows, put_rows, take_rows
 from .layers.mlp import apply_to_valid, build_mlps
 from .layers.position_encoding import gen_sineembed_for_position
 from .ops.point_distance import nearest_set_to_waypoints
@@ -341,8 +342,9 @@ class MTRDecoder(nn.Module):
             channels 0:2 absolute agent-frame positions (offset + the agent's own position).
         """
         num_center, num_obj, _ = obj_feature.shape
-        pos_xy = obj_pos[obj_mask][:, 0:2]
-        feat = obj_feature[obj_mask]
+        rows = masked_rows(obj_mask)
+        pos_xy = take_rows(obj_pos, rows, 2)[:, 0:2]
+        feat = take_rows(obj_feature, rows, 2)
         encoded = torch.cat([self.obj_pos_encoding_layer(pos_xy), feat], dim=-1)
         dense = self.dense_future_head(encoded).view(-1, self.num_future_frames, 7)
         dense = torch.cat([dense[..., 0:2] + pos_xy[:, None, :], dense[..., 2:]], dim=-1)
@@ -350,10 +352,8 @@ class MTRDecoder(nn.Module):
         future_input = dense[..., [0, 1, 5, 6]].flatten(1)  # (valid, 4F): x, y, vx, vy per step
         fused = self.traj_fusion_mlps(torch.cat([feat, self.future_traj_mlps(future_input)], dim=-1))
 
-        out_feature = fused.new_zeros(obj_feature.shape)  # dtypes of the computed rows (autocast)
-        out_feature[obj_mask] = fused
-        out_dense = dense.new_zeros(num_center, num_obj, self.num_future_frames, 7)
-        out_dense[obj_mask] = dense
+        out_feature = put_rows(fused, rows, (num_center, num_obj))  # dtypes of the computed rows (autocast)
+        out_dense = put_rows(dense, rows, (num_center, num_obj))
         self.forward_ret_dict["pred_dense_trajs"] = out_dense
         return out_feature, out_dense
 

@@ -12,6 +12,8 @@ from typing import Sequence
 import torch
 import torch.nn as nn
 
+from .masked_rows import masked_rows, put_rows, take_rows
+
 __all__ = ["build_mlps", "apply_to_valid"]
 
 
@@ -26,10 +28,9 @@ def apply_to_valid(module: nn.Module, x: torch.Tensor, mask: torch.Tensor) -> to
     Returns:
         ``(*mask.shape, C_out)``, same dtype/device as ``x``; rows outside ``mask`` are 0 (no bias added).
     """
-    valid_out = module(x[mask])
-    out = valid_out.new_zeros(*mask.shape, valid_out.shape[-1])  # the module's output dtype (autocast)
-    out[mask] = valid_out
-    return out
+    rows = masked_rows(mask)
+    valid_out = module(take_rows(x, rows, mask.dim()))
+    return put_rows(valid_out, rows, mask.shape)  # the module's output dtype (autocast)
 
 
 def _hidden_block(c_in: int, c_out: int, without_norm: bool) -> list[nn.Module]:

@@ -1,0 +1,37 @@
+"""The rows of a tensor where a bool mask holds, and back, as ``index_select`` / ``index_copy`` on flat rows.
+
+``x[mask]`` and ``out[mask] = rows`` give the same values (the rows in row-major order of the mask's True
+entries), but on CPU their backward passes are an accumulating ``index_put_`` and an advanced-indexing gather,
+elementwise loops on one thread; the gradients of ``index_select`` and ``index_copy`` are an ``index_add_``
+and an ``index_select`` of whole rows (at the decoder's ``(32, 768, 128)`` map features: forward and backward
+about 20 % faster, measured on the 2-core box). One :func:`masked_rows` call serves several gathers and
+scatters with the same mask.
+"""
+from __future__ import annotations
+
+import torch
+
+__all__ = ["masked_rows", "put_rows", "take_rows"]
+
+
+def masked_rows(mask: torch.Tensor) -> torch.Tensor:
+    """``(R,)`` int64: the flat indices of ``mask``'s True entries, in row-major order (as ``x[mask]`` orders them)."""
+    if mask.dtype != torch.bool:
+        raise TypeError(f"masked_rows: mask must be bool, got {mask.dtype}")
+    return mask.reshape(-1).nonzero().squeeze(1)
+
+
+def take_rows(x: torch.Tensor, rows: torch.Tensor, lead_dims: int) -> torch.Tensor:
+    """``x[mask]`` for ``rows = masked_rows(mask)`` with ``mask`` of ``x``'s first ``lead_dims`` dims:
+    ``(R, *x.shape[lead_dims:])``."""
+    return x.reshape(-1, *x.shape[lead_dims:]).index_select(0, rows)
+
+
+def put_rows(values: torch.Tensor, rows: torch.Tensor, lead_shape: torch.Size | tuple[int, ...]) -> torch.Tensor:
+    """The tensor ``out`` of shape ``(*lead_shape, *values.shape[1:])``, zeros but ``out[mask] = values`` (``rows =
+    masked_rows(mask)``, ``mask`` of shape ``lead_shape``); ``values``' dtype and device."""
+    total = 1
+    for s in lead_shape:
+        total *= int(s)
+    out = values.new_zeros(total, *values.shape[1:]).index_copy(0, rows, values)
+    return out.view(*lead_shape, *values.shape[1:])
