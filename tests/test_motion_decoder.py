@@ -340,6 +340,35 @@ def test_dynamic_map_collection_matches_brute_force(intention_file, t):
     assert torch.equal(base2, base) and torch.equal(again, got)
 
 
+def _sort_and_mask_repeats(x):
+    """The definition: sort, then every value equal to the one before it becomes -1."""
+    c = x.sort(dim=-1).values
+    repeated = torch.zeros_like(c, dtype=torch.bool)
+    repeated[..., 1:] = c[..., 1:] == c[..., :-1]
+    return c.masked_fill(repeated, -1)
+
+
+@pytest.mark.parametrize("lead", [(), (5,), (3, 4)])
+def test_sorted_union_equals_sort_and_masked_repeats(lead):
+    from mtr_kinematic.backbone.motion_decoder import sorted_union
+
+    g = torch.Generator().manual_seed(11)
+    p, length = 9, 14  # more entries than values: repeats of up to several copies
+    x = torch.randint(-1, p, (*lead, length), generator=g)
+    got = sorted_union(x, p)
+    assert got.shape == x.shape and got.dtype == x.dtype
+    assert torch.equal(got, _sort_and_mask_repeats(x))
+    # the decoder's case: two sets without repeats of their own, -1 padded; rows of only -1, and of every value
+    base = torch.stack([torch.randperm(30, generator=g)[:12] for _ in range(8)])
+    dyn = torch.stack([torch.randperm(30, generator=g)[:10] for _ in range(8)])
+    dyn[2:4, 6:] = -1
+    both = torch.cat([base, dyn], dim=-1)
+    both[5] = -1
+    both[6] = torch.cat([torch.arange(30), torch.arange(30)[:-8]]).flip(0)[:22]
+    assert torch.equal(sorted_union(both, 30), _sort_and_mask_repeats(both))
+    assert torch.equal(sorted_union(x.int(), p), _sort_and_mask_repeats(x.int()))  # int32 kept
+
+
 # ------------------------------------------------------------------------------------------ losses
 def test_nll_matches_multivariate_normal_and_clips():
     g = torch.Generator().manual_seed(0)
