@@ -49,13 +49,19 @@ def batch_offsets_from_counts(counts: torch.Tensor) -> torch.Tensor:
     return torch.cat([counts.new_zeros(1), counts.cumsum(0).to(counts.dtype)])
 
 
-def _squared_distances(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+def _squared_distances(a: torch.Tensor, b: torch.Tensor, buf: torch.Tensor | None = None) -> torch.Tensor:
     """``(S, 3, Na)``, ``(S, 3, Nb)`` channel-major points -> ``(S, Na, Nb)`` summed as dx*dx + dy*dy + dz*dz
     (float32 order of the kernel). Channel-major so that every broadcast difference reads contiguous rows (with
-    the xyz rows interleaved, the differences were not vectorised: twice the time)."""
-    out = a[:, 0, :, None] - b[:, 0, None, :]
+    the xyz rows interleaved, the differences were not vectorised: twice the time). ``buf``: flat storage of at
+    least ``2 * S * Na * Nb`` elements for the result and a temporary (reused from block to block: fresh
+    MiB-sized tensors cost page faults)."""
+    shape = (a.shape[0], a.shape[2], b.shape[2])
+    size = shape[0] * shape[1] * shape[2]
+    if buf is None:
+        buf = a.new_empty(2 * size)
+    out, diff = buf[:size].view(shape), buf[size:2 * size].view(shape)
+    torch.sub(a[:, 0, :, None], b[:, 0, None, :], out=out)
     out.mul_(out)
-    diff = torch.empty_like(out)
     for c in range(1, a.shape[1]):
         torch.sub(a[:, c, :, None], b[:, c, None, :], out=diff)
         out.add_(diff.mul_(diff))  # the same two roundings as ``out + diff * diff`` (addcmul_ rounds once)
@@ -114,8 +120,9 @@ def _knn_padded(query: torch.Tensor, base: torch.Tensor, base_mask: torch.Tensor
         blocks = [(s, s + 1, bounds[i], bounds[i + 1]) for s in range(num_samples) for i in range(parts)]
 
     def run(part):
+        buf = query.new_empty(2 * max((s1 - s0) * (r1 - r0) for s0, s1, r0, r1 in part) * per_row)
         for s0, s1, r0, r1 in part:
-            dist = _squared_distances(query_t[s0:s1, :, r0:r1], base_t[s0:s1])
+            dist = _squared_distances(query_t[s0:s1, :, r0:r1], base_t[s0:s1], buf)
             vals, cols = _smallest_k_two_stage(dist.view(-1, per_row), kk)  # squared distances: >= 0
             cols = cols.masked_fill_(torch.isinf(vals), -1)  # missing (or padding) columns: -1
             out[s0:s1, r0:r1, :kk] = cols.view(s1 - s0, r1 - r0, kk)

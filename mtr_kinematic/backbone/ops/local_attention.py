@@ -115,9 +115,17 @@ def _row_blocks(num_rows: int, per_row: int):
     return [(r0, min(num_rows, r0 + step)) for r0 in range(0, num_rows, step)]
 
 
-def _gather_block(x: torch.Tensor, rows: torch.Tensor, r0: int, r1: int) -> torch.Tensor:
-    """Rows ``x[rows[r0:r1]]`` of ``x (K, H, C)`` as a fresh ``(r1 - r0, L, H, C)`` tensor."""
-    return x.index_select(0, rows[r0:r1].reshape(-1)).view(r1 - r0, rows.shape[1], *x.shape[1:])
+def _block_buffer(x: torch.Tensor, rows: torch.Tensor, part) -> torch.Tensor:
+    """Flat storage for the largest ``(r1 - r0, L, H, C)`` block of ``part``, reused block after block: a fresh
+    tensor per block (2 MiB) costs page faults each time (a third of the forward products' time, measured)."""
+    return x.new_empty(max(r1 - r0 for r0, r1 in part) * rows.shape[1] * x.shape[1] * x.shape[2])
+
+
+def _gather_block(x: torch.Tensor, rows: torch.Tensor, r0: int, r1: int, buf: torch.Tensor) -> torch.Tensor:
+    """Rows ``x[rows[r0:r1]]`` of ``x (K, H, C)`` as an ``(r1 - r0, L, H, C)`` view of ``buf``."""
+    index = rows[r0:r1].reshape(-1)
+    out = buf[:index.numel() * x.shape[1] * x.shape[2]].view(index.numel(), *x.shape[1:])
+    return torch.index_select(x, 0, index, out=out).view(r1 - r0, rows.shape[1], *x.shape[1:])
 
 
 class _BlockedGather(torch.autograd.Function):
@@ -136,8 +144,9 @@ class _BlockedGather(torch.autograd.Function):
         out = x.new_empty((nq, length, x.shape[1]) if weights else (nq, x.shape[1], x.shape[2]))
 
         def run(part):
+            buf = _block_buffer(x, rows, part)
             for r0, r1 in part:
-                picked = _gather_block(x, rows, r0, r1)
+                picked = _gather_block(x, rows, r0, r1, buf)
                 factor = a[r0:r1, None] if weights else a[r0:r1, :, :, None]
                 torch.sum(picked.mul_(factor), dim=-1 if weights else 1, out=out[r0:r1])
 
@@ -157,13 +166,17 @@ class _BlockedGather(torch.autograd.Function):
 
         def run(part):  # grad_a rows of its own blocks; its own accumulator of grad_x (rows are shared)
             acc = torch.zeros_like(x) if want_x else None
+            buf = _block_buffer(x, rows, part)
             for r0, r1 in part:
                 g = grad[r0:r1, :, :, None] if weights else grad[r0:r1, None]  # (n, L, H, 1) / (n, 1, H, C)
                 if grad_a is not None:  # weights: sum over l; values: sum over channels
-                    torch.sum(_gather_block(x, rows, r0, r1).mul_(g), dim=1 if weights else -1, out=grad_a[r0:r1])
+                    picked = _gather_block(x, rows, r0, r1, buf)
+                    torch.sum(picked.mul_(g), dim=1 if weights else -1, out=grad_a[r0:r1])
                 if acc is not None:
                     other = a[r0:r1, None] if weights else a[r0:r1, :, :, None]
-                    acc.index_add_(0, rows[r0:r1].reshape(-1), (g * other).view(-1, *x.shape[1:]))
+                    n = (r1 - r0) * length
+                    term = torch.mul(g, other, out=buf[:n * x.shape[1] * x.shape[2]].view(r1 - r0, length, *x.shape[1:]))
+                    acc.index_add_(0, rows[r0:r1].reshape(-1), term.view(n, *x.shape[1:]))
             return acc
 
         accs = spread_blocks(run, _row_blocks(nq, length * x.shape[1] * x.shape[2]), enabled=x.device.type == "cpu")
