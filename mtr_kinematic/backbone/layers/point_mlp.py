@@ -143,14 +143,16 @@ def _affine_relu(y: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor, out:
 
 
 def _linear_rows(x: torch.Tensor, weight_t: torch.Tensor, out: torch.Tensor, pool: Optional[torch.Tensor] = None,
-                 local: Optional[torch.Tensor] = None) -> torch.Tensor:
+                 local: Optional[torch.Tensor] = None, scratch: Optional[torch.Tensor] = None) -> torch.Tensor:
     """A block's Linear output for one chunk, written into ``out (n, H)``: ``x @ W^T``, or for the block after the
-    first pooling ``[x | pool[local]] @ W^T`` with the pooled half as one ``(g, H)`` product per polyline."""
+    first pooling ``[x | pool[local]] @ W^T`` with the pooled half as one ``(g, H)`` product per polyline, spread
+    to the rows through ``scratch`` (an ``(n, H)`` tensor the caller reuses chunk after chunk: a fresh one per
+    chunk costs page faults)."""
     if pool is None:
         return torch.mm(x, weight_t, out=out)
     w_point, w_pool = weight_t.split([x.shape[1], pool.shape[1]], dim=0)
     torch.mm(x, w_point, out=out)
-    return out.add_(pool.mm(w_pool).index_select(0, local))
+    return out.add_(torch.index_select(pool.mm(w_pool), 0, local, out=scratch))
 
 
 # ----------------------------------------------------------------------------------------------- eval
@@ -201,6 +203,7 @@ def streamed_point_stages(pre_mlps: nn.Sequential, mlps: nn.Sequential, points: 
     def run(part):
         rows = _max_rows(part)
         bufs = [points.new_empty(rows, w.shape[1]) for w, _ in pre + post]
+        spread = points.new_empty(rows, w_pool.shape[1])  # the pooled half at every row
         for _, (r0, r1, g0, g1) in part:
             n, local = r1 - r0, chunks.local[r0:r1]
             x = points[r0:r1]
@@ -208,7 +211,7 @@ def streamed_point_stages(pre_mlps: nn.Sequential, mlps: nn.Sequential, points: 
                 x = torch.addmm(b, x, w, out=buf[:n]).clamp_min_(0.0)
             pooled = _pool_(points.new_zeros(g1 - g0, width), x, local)
             y = torch.addmm(post[0][1], x, w_point, out=bufs[len(pre)][:n])
-            x = y.add_(pooled.mm(w_pool).index_select(0, local)).clamp_min_(0.0)
+            x = y.add_(torch.index_select(pooled.mm(w_pool), 0, local, out=spread[:n])).clamp_min_(0.0)
             for (w, b), buf in zip(post[1:], bufs[len(pre) + 1:]):
                 x = torch.addmm(b, x, w, out=buf[:n]).clamp_min_(0.0)
             _pool_(out[g0:g1], x, local)
@@ -300,11 +303,15 @@ def _recompute_last(points: torch.Tensor, pooled: torch.Tensor, weight: torch.Te
         k_max = _max_rows(part)
         tmp = points.new_empty(k_max, weight.shape[1] // 2 if i == num_pre else weight.shape[1])
         y_buf = points.new_empty(k_max, first.weight_t.shape[1]) if i == 1 else None
+        spread = points.new_empty(k_max, weight.shape[0]) if i == num_pre else None
         for _, (r0, r1, g0, g1) in part:
             below = first(r0, r1, y_buf) if i == 1 else ys[i - 1][r0:r1]
             x = _affine_relu(below, scales[i - 1], shifts[i - 1], tmp[:r1 - r0])
             local = chunks.local[r0:r1]
-            _linear_rows(x, weight_t, y[r0:r1], pooled[g0:g1] if i == num_pre else None, local)
+            if i == num_pre:
+                _linear_rows(x, weight_t, y[r0:r1], pooled[g0:g1], local, spread[:r1 - r0])
+            else:
+                _linear_rows(x, weight_t, y[r0:r1])
 
     chunks.run(run)
     return y
@@ -352,7 +359,7 @@ class _StreamedPointPath(torch.autograd.Function):
                     else:
                         yc = last_buf[:r1 - r0] if i == last else y[r0:r1]
                         pool = _pool_(pooled[g0:g1], x, local) if i == num_pre else None
-                        _linear_rows(x, weight.t(), yc, pool, local)
+                        _linear_rows(x, weight.t(), yc, pool, local, tmp2[:r1 - r0])  # tmp2: free until the statistics
                     mean = torch.sum(yc, dim=0, out=stats[j, 0]).div_(r1 - r0)
                     dev = torch.sub(yc, mean, out=tmp2[:r1 - r0])
                     torch.sum(dev.mul_(dev), dim=0, out=stats[j, 1])  # (var_mean along rows is 10x slower)
@@ -418,7 +425,7 @@ class _StreamedPointPath(torch.autograd.Function):
                 # the maxima of the recomputed rows themselves (the forward's, unless the recomputed product
                 # differs in a last bit): the gradient goes to a row attaining them in any case
                 maxima = _pool_(h.new_zeros(g1 - g0, h.shape[1]), h, local)
-                segment_max_backward(grad_out[g0:g1], h, maxima, local, buffer=gc)
+                segment_max_backward(grad_out[g0:g1], h, maxima, local, buffer=gc, scratch=tmp2)
                 mask_and_sum(j, gc, h, ys[-1][r0:r1], means[-1], tmp2[:k])
 
         chunks.run(last)
@@ -465,7 +472,8 @@ class _StreamedPointPath(torch.autograd.Function):
                         per_poly = dy.new_zeros(g1 - g0, dy.shape[1]).index_add_(0, local, dy)
                         torch.mm(pool.t(), per_poly, out=partial_pool[j])
                         torch.mm(dy, w_point, out=gc)
-                        gc += segment_max_backward(per_poly.mm(w_pool), h, pool, local, buffer=extra[:k])
+                        gc += segment_max_backward(per_poly.mm(w_pool), h, pool, local, buffer=extra[:k],
+                                                   scratch=dy_buf)  # dy is spent
                     else:
                         torch.mm(dy, weight, out=gc)
                     mask_and_sum(j, gc, h, below, means[i - 1], dy_buf[:k])  # dy is spent

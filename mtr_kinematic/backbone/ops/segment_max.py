@@ -43,7 +43,7 @@ def _forward(x: torch.Tensor, segment_of: torch.Tensor, num_segments: int) -> to
 
 
 def segment_max_backward(grad_out: torch.Tensor, x: torch.Tensor, out: torch.Tensor, segment_of: torch.Tensor,
-                         buffer: Optional[torch.Tensor] = None) -> torch.Tensor:
+                         buffer: Optional[torch.Tensor] = None, scratch: Optional[torch.Tensor] = None) -> torch.Tensor:
     """Gradient of :func:`segment_max` with respect to ``x``.
 
     Args:
@@ -53,6 +53,9 @@ def segment_max_backward(grad_out: torch.Tensor, x: torch.Tensor, out: torch.Ten
         out: ``(G, H)`` the pooled values (``segment_max(x, segment_of, G)``).
         segment_of: ``(M,)`` int64.
         buffer: optional ``(M, H)`` tensor of ``x``'s dtype to write the result into (no fresh allocation).
+        scratch: optional contiguous tensor of ``x``'s dtype with at least ``min(M, 8192) * H`` elements, for the gathered
+            pooled gradient (a caller running this chunk after chunk passes the same one: no fresh MiB-sized
+            tensor, and its page faults, per call).
 
     Returns:
         ``(M, H)`` (``buffer`` when given): ``grad_out[g, h]`` at the first row of segment ``g`` with
@@ -65,9 +68,14 @@ def segment_max_backward(grad_out: torch.Tensor, x: torch.Tensor, out: torch.Ten
     buffer.eq_(x)  # 1 where the row attains its segment's positive maximum, else 0 (in x's dtype)
     if _matches(buffer) != _matches(out > 0):  # a positive maximum attained by two rows of a segment
         _keep_first_hits_(buffer, segment_of, out.shape[0])
+    width = grad_out.shape[1]
+    usable = (scratch is not None and scratch.is_contiguous() and scratch.dtype == grad_out.dtype
+              and scratch.numel() >= min(x.shape[0], _CHUNK_ROWS) * width)
+    flat = scratch.view(-1) if usable else grad_out.new_empty(min(x.shape[0], _CHUNK_ROWS) * width)
     for start in range(0, x.shape[0], _CHUNK_ROWS):  # times the pooled gradient, a cache-sized chunk at a time
         rows = segment_of[start:start + _CHUNK_ROWS]
-        buffer[start:start + rows.shape[0]].mul_(grad_out.index_select(0, rows))
+        picked = torch.index_select(grad_out, 0, rows, out=flat[:rows.shape[0] * width].view(rows.shape[0], width))
+        buffer[start:start + rows.shape[0]].mul_(picked)
     return buffer
 
 
