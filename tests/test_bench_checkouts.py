@@ -94,3 +94,28 @@ def test_compare_this_checkout_with_itself(capsys):
     assert "eval  2/2 bit-identical" in out and "loss  1/1 bit-identical" in out
     grads = [ln for ln in out.splitlines() if ln.strip().startswith("grad")][0].split()[1]
     assert grads.split("/")[0] == grads.split("/")[1]  # every gradient
+
+
+# ------------------------------------------------------------------------------------------- bench_model_ops.py
+def test_model_ops_refuses_non_checkouts_and_bad_counts_and_names_a_failing_checkout(tmp_path):
+    mod = _module("bench_model_ops")
+    with pytest.raises(SystemExit, match="not a checkout of this repository.*git worktree add"):
+        mod.main([str(tmp_path)])
+    with pytest.raises(SystemExit, match="at least 1"):
+        mod.main([str(ROOT), "--repeats", "0"])
+    fake = _fake_checkout(tmp_path / "broken", "raise RuntimeError('broken on purpose')\n")
+    with pytest.raises(SystemExit, match=r"(?s)bench_model_ops: the run on .*broken failed.*broken on purpose"):
+        mod.main([str(fake), "--rounds", "1", "--repeats", "1"])
+
+
+@pytest.mark.slow
+def test_model_ops_one_round_on_this_checkout_records_every_op(capsys):
+    mod = _module("bench_model_ops")
+    res = mod.run_checkout(ROOT, repeats=1, threads=2)
+    # the 2M model: one kNN, a map collection per decoder layer, attention products in encoder and decoder
+    assert res["knn"]["calls"] == 1 and res["map_collection"]["calls"] >= 1
+    assert res["attn_weights"]["calls"] == res["attn_values"]["calls"] >= 2
+    assert all(res[op]["fwd"] > 0 for op in res) and all(res[op]["fwd+bwd"] > 0 for op in mod.BACKWARD_OPS)
+    mod.main([str(ROOT), "--rounds", "1", "--repeats", "1"])
+    out = capsys.readouterr().out
+    assert "round 1" in out and "knn fwd" in out and "attn_values fwd+bwd" in out and "(1.00x)" in out

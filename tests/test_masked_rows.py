@@ -62,3 +62,16 @@ def test_apply_to_valid_equals_the_module_on_the_masked_rows():
     (grad_x,) = torch.autograd.grad(out.square().sum(), x)
     (grad_ref,) = torch.autograd.grad(ref.square().sum(), x)
     torch.testing.assert_close(grad_x, grad_ref, rtol=1e-12, atol=1e-12)
+
+
+def test_put_rows_keeps_only_the_rows_for_backward():
+    # out-of-place index_copy would keep the values as well (its gradient formula reads their shape)
+    mask = torch.tensor([[True, False, True], [True, True, False]])
+    rows = masked_rows(mask)
+    values = torch.randn(4, 8, requires_grad=True)
+    saved = []
+    with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t) or t, lambda t: t):
+        out = put_rows(values, rows, mask.shape)
+    assert len(saved) == 1 and saved[0].dtype == torch.long and torch.equal(saved[0], rows)
+    (grad,) = torch.autograd.grad(out.sum(), values)
+    assert torch.equal(grad, torch.ones(4, 8))

@@ -29,9 +29,22 @@ def take_rows(x: torch.Tensor, rows: torch.Tensor, lead_dims: int) -> torch.Tens
 
 def put_rows(values: torch.Tensor, rows: torch.Tensor, lead_shape: torch.Size | tuple[int, ...]) -> torch.Tensor:
     """The tensor ``out`` of shape ``(*lead_shape, *values.shape[1:])``, zeros but ``out[mask] = values`` (``rows =
-    masked_rows(mask)``, ``mask`` of shape ``lead_shape``); ``values``' dtype and device."""
+    masked_rows(mask)``, ``mask`` of shape ``lead_shape``); ``values``' dtype and device. Keeps only ``rows`` for
+    backward (out-of-place ``index_copy`` would keep ``values`` too: its gradient formula reads their shape)."""
     total = 1
     for s in lead_shape:
         total *= int(s)
-    out = values.new_zeros(total, *values.shape[1:]).index_copy(0, rows, values)
-    return out.view(*lead_shape, *values.shape[1:])
+    return _PutRows.apply(values, rows, total).view(*lead_shape, *values.shape[1:])
+
+
+class _PutRows(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, values: torch.Tensor, rows: torch.Tensor, total: int) -> torch.Tensor:
+        ctx.save_for_backward(rows)
+        return values.new_zeros(total, *values.shape[1:]).index_copy_(0, rows, values)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: torch.Tensor):
+        (rows,) = ctx.saved_tensors
+        return grad.index_select(0, rows), None, None
