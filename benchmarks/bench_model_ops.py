@@ -139,8 +139,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.rounds < 1 or args.repeats < 1 or args.threads < 1:
         raise SystemExit("bench_model_ops: --rounds, --repeats and --threads must be at least 1")
     results: dict[Path, list[dict]] = {root: [] for root in args.checkouts}
-    print(f"{args.rounds} rounds x {len(args.checkouts)} checkouts, {args.repeats} replays each, {args.threads} threads; "
-          "ms for all of an op's calls in one forward", flush=True)
+    print(f"{args.rounds} rounds x {len(args.checkouts)} checkouts, {args.repeats} replays each, "
+          f"{args.threads} threads; ms for all of an op's calls in one forward", flush=True)
     for r in range(args.rounds):
         for root in args.checkouts:
             res = run_checkout(root, args.repeats, args.threads)

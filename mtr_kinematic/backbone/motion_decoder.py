@@ -53,7 +53,7 @@ def sorted_union(indices: Tensor, num_points: int) -> Tensor:
     """``indices.sort(dim=-1).values`` with every repeat of a value (after its first copy) set to -1.
 
     Args:
-        indices: ``(..., L)`` int64 in ``[-1, num_points)`` (-1: none).
+        indices: ``(..., L)`` integers in ``[-1, num_points)`` (-1: none).
         num_points: ``P``.
 
     Returns:
@@ -64,7 +64,7 @@ def sorted_union(indices: Tensor, num_points: int) -> Tensor:
         where each value's first copy lands in the sorted row.
     """
     lead, length = indices.shape[:-1], indices.shape[-1]
-    shifted = indices.reshape(-1, length) + 1  # 0: a -1, 1 + p: the value p
+    shifted = indices.reshape(-1, length).long() + 1  # 0: a -1, 1 + p: the value p (int64: scatter indices)
     rows = shifted.shape[0]
     counts = torch.zeros(rows, num_points + 1, dtype=torch.int32, device=shifted.device)
     counts.scatter_add_(1, shifted, torch.ones(1, 1, dtype=torch.int32, device=shifted.device).expand(rows, length))
@@ -75,7 +75,7 @@ def sorted_union(indices: Tensor, num_points: int) -> Tensor:
     target[:, 0] = length
     torch.cumsum(counts[:, :num_points], dim=1, dtype=torch.int64, out=target[:, 1:])
     out = torch.full((rows, length + 1), -1, dtype=indices.dtype, device=shifted.device)
-    out.scatter_(1, target.gather(1, shifted), shifted - 1)
+    out.scatter_(1, target.gather(1, shifted), (shifted - 1).to(indices.dtype))
     return out[:, :length].reshape(*lead, length)
 
 

@@ -53,9 +53,9 @@ def segment_max_backward(grad_out: torch.Tensor, x: torch.Tensor, out: torch.Ten
         out: ``(G, H)`` the pooled values (``segment_max(x, segment_of, G)``).
         segment_of: ``(M,)`` int64.
         buffer: optional ``(M, H)`` tensor of ``x``'s dtype to write the result into (no fresh allocation).
-        scratch: optional contiguous tensor of ``x``'s dtype with at least ``min(M, 8192) * H`` elements, for the gathered
-            pooled gradient (a caller running this chunk after chunk passes the same one: no fresh MiB-sized
-            tensor, and its page faults, per call).
+        scratch: optional contiguous tensor of ``x``'s dtype with at least ``min(M, 8192) * H`` elements, for
+            the gathered pooled gradient (a caller running this chunk after chunk passes the same one: no fresh
+            MiB-sized tensor, and its page faults, per call).
 
     Returns:
         ``(M, H)`` (``buffer`` when given): ``grad_out[g, h]`` at the first row of segment ``g`` with
