@@ -87,14 +87,31 @@ def require_checkouts(roots: list[Path], tool: str) -> None:
                              "or cfgs/waymo/_base_/mtr_2m.yaml); make one with `git worktree add PATH COMMIT`")
 
 
-def run_checkout(root: Path, steps: int, threads: int) -> dict:
-    """One child process on ``root``; its medians and peak RSS."""
-    proc = subprocess.run([sys.executable, "-c", _CHILD, str(root), str(steps), str(threads)], capture_output=True,
-                          text=True)
+def run_child(tool: str, child: str, root: Path, *args) -> dict:
+    """``child`` (Python source) in a fresh process with argv ``root, *args``; the JSON of its last ``RESULT`` line,
+    or a SystemExit naming ``tool``, the checkout and the child's error."""
+    proc = subprocess.run([sys.executable, "-c", child, str(root), *map(str, args)], capture_output=True, text=True)
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     if proc.returncode or not lines:
-        raise SystemExit(f"bench_checkouts: the run on {root} failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
+        raise SystemExit(f"{tool}: the run on {root} failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
     return json.loads(lines[-1][len("RESULT "):])
+
+
+def alternate(roots: list[Path], rounds: int, run, describe) -> dict[Path, list[dict]]:
+    """Every checkout once per round, in order: ``run(root)`` each time, printed as ``round r  root  describe(res)``;
+    the results per checkout, in round order."""
+    results: dict[Path, list[dict]] = {root: [] for root in roots}
+    for r in range(rounds):
+        for root in roots:
+            res = run(root)
+            results[root].append(res)
+            print(f"round {r + 1}  {str(root):40s} {describe(res)}", flush=True)
+    return results
+
+
+def run_checkout(root: Path, steps: int, threads: int) -> dict:
+    """One child process on ``root``; its medians and peak RSS."""
+    return run_child("bench_checkouts", _CHILD, root, steps, threads)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -107,15 +124,11 @@ def main(argv: list[str] | None = None) -> None:
     require_checkouts(args.checkouts, "bench_checkouts")
     if args.rounds < 1 or args.steps < 1 or args.threads < 1:
         raise SystemExit("bench_checkouts: --rounds, --steps and --threads must be at least 1")
-    results: dict[Path, list[dict]] = {root: [] for root in args.checkouts}
     print(f"{args.rounds} rounds x {len(args.checkouts)} checkouts, {args.steps} timed steps each, "
           f"{args.threads} threads", flush=True)
-    for r in range(args.rounds):
-        for root in args.checkouts:
-            res = run_checkout(root, args.steps, args.threads)
-            results[root].append(res)
-            print(f"round {r + 1}  {str(root):40s} train {res['train']:7.3f} s  eval {res['eval']:7.3f} s  "
-                  f"peak RSS {res['maxrss_mib']:6.0f} MiB", flush=True)
+    results = alternate(args.checkouts, args.rounds, lambda root: run_checkout(root, args.steps, args.threads),
+                        lambda res: f"train {res['train']:7.3f} s  eval {res['eval']:7.3f} s  "
+                                    f"peak RSS {res['maxrss_mib']:6.0f} MiB")
     print(f"\n{'checkout':40s} {'train (s)':>10s} {'eval (s)':>10s} {'peak RSS (MiB)':>15s}   vs first")
     first = None
     for root, runs in results.items():

@@ -24,14 +24,12 @@ rounds and its ratio to the first checkout. Interfaces used exist in every check
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
-import subprocess
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_checkouts import CHILD_SETUP, require_checkouts  # noqa: E402
+from bench_checkouts import CHILD_SETUP, alternate, require_checkouts, run_child  # noqa: E402
 
 #: Ops timed with a backward pass too.
 BACKWARD_OPS = ("attn_weights", "attn_values")
@@ -111,12 +109,7 @@ print("RESULT " + json.dumps(out))
 
 def run_checkout(root: Path, repeats: int, threads: int) -> dict:
     """One child process on ``root``: per op, its calls in one forward and their median times (s)."""
-    proc = subprocess.run([sys.executable, "-c", _CHILD, str(root), str(repeats), str(threads)], capture_output=True,
-                          text=True)
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
-    if proc.returncode or not lines:
-        raise SystemExit(f"bench_model_ops: the run on {root} failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
-    return json.loads(lines[-1][len("RESULT "):])
+    return run_child("bench_model_ops", _CHILD, root, repeats, threads)
 
 
 def _columns(res: dict) -> list[tuple[str, str]]:
@@ -138,15 +131,10 @@ def main(argv: list[str] | None = None) -> None:
     require_checkouts(args.checkouts, "bench_model_ops")
     if args.rounds < 1 or args.repeats < 1 or args.threads < 1:
         raise SystemExit("bench_model_ops: --rounds, --repeats and --threads must be at least 1")
-    results: dict[Path, list[dict]] = {root: [] for root in args.checkouts}
     print(f"{args.rounds} rounds x {len(args.checkouts)} checkouts, {args.repeats} replays each, "
           f"{args.threads} threads; ms for all of an op's calls in one forward", flush=True)
-    for r in range(args.rounds):
-        for root in args.checkouts:
-            res = run_checkout(root, args.repeats, args.threads)
-            results[root].append(res)
-            cells = "  ".join(f"{op} {kind} {res[op][kind] * 1e3:6.1f}" for op, kind in _columns(res))
-            print(f"round {r + 1}  {str(root):32s} {cells}", flush=True)
+    results = alternate(args.checkouts, args.rounds, lambda root: run_checkout(root, args.repeats, args.threads),
+                        lambda res: "  ".join(f"{op} {kind} {res[op][kind] * 1e3:6.1f}" for op, kind in _columns(res)))
     print()
     first = None
     for root, runs in results.items():
