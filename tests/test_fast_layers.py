@@ -319,6 +319,35 @@ def test_recomputed_feed_forward_keeps_no_hidden_float_tensor():
     assert x.grad is not None and l1.weight.grad is not None
 
 
+@pytest.mark.parametrize("p", [0.0, 0.2])
+def test_recomputed_feed_forward_backward_makes_no_hidden_sized_tensor(p, monkeypatch):
+    """Backward runs CHUNK_ROWS rows at a time: no op output there is as large as the (M, 4 d) hidden layer
+    (the recomputed hidden chunk and its gradient live in two reused (CHUNK_ROWS, 4 d) buffers)."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class Sizes(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.largest = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            out = func(*args, **(kwargs or {}))
+            for t in (out if isinstance(out, (tuple, list)) else (out,)):
+                if isinstance(t, torch.Tensor):
+                    self.largest = max(self.largest, t.numel())
+            return out
+
+    monkeypatch.setattr(ff, "CHUNK_ROWS", 64)
+    l1, l2 = _ffn_pair(torch.float32, d=16, f=64)
+    x = torch.randn(500, 16, requires_grad=True)
+    out = ff.feed_forward(x, l1, l2, p, training=True)
+    sizes = Sizes()
+    with sizes:
+        out.backward(torch.randn_like(out))
+    assert 0 < sizes.largest < 500 * 64 // 2  # at most a few chunks' worth of hidden entries
+    assert x.grad is not None and l1.weight.grad is not None and l2.bias.grad is not None
+
+
 def test_feed_forward_uses_the_plain_path_where_recompute_does_not_apply():
     l1, l2 = _ffn_pair(torch.float32, d=8, f=32)
     x = torch.randn(10, 8)

@@ -111,15 +111,33 @@ class _RecomputedFeedForward(torch.autograd.Function):
     def backward(ctx, grad):
         x, w1, b1, w2, drop = ctx.saved_tensors
         grad = grad.contiguous()
-        hidden = _hidden(x, w1, b1, drop, ctx.scale)  # the forward's ops on the forward's operands
-        grad_w2 = grad.t().mm(hidden)
-        grad_b2 = grad.sum(0)
+        return _backward_rows(x.contiguous(), w1, b1, w2, drop, ctx.scale, grad, ctx.needs_input_grad[0])
+
+
+def _backward_rows(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch.Tensor, drop: Optional[torch.Tensor],
+                   scale: float, grad: torch.Tensor, want_x: bool):
+    """The FFN's backward :data:`CHUNK_ROWS` rows at a time: per chunk the hidden layer is recomputed (the forward's
+    ops on the forward's operands) into one reused buffer and its gradient formed in another, so no ``(M, 4 d)``
+    tensor exists (three of them before: 168 MiB a layer at the 2M config's batch, and their page faults); the
+    weight gradients add up chunk by chunk (``addmm_``), the same sums in another order than one whole-tensor
+    product (a few ulps)."""
+    rows = x.shape[0]
+    grad_w1, grad_b1, grad_w2 = torch.zeros_like(w1), torch.zeros_like(b1), torch.zeros_like(w2)
+    grad_x = torch.empty_like(x) if want_x else None
+    chunk = max(1, min(CHUNK_ROWS, rows))
+    hidden, grad_hidden = x.new_empty(chunk, w1.shape[0]), x.new_empty(chunk, w1.shape[0])
+    for r0 in range(0, rows, chunk):
+        r1 = min(rows, r0 + chunk)
+        xc, gc = x[r0:r1], grad[r0:r1]
+        h = _hidden(xc, w1, b1, None if drop is None else drop[r0:r1], scale, out=hidden[:r1 - r0])
+        grad_w2.addmm_(gc.t(), h)
+        gh = torch.mm(gc, w2, out=grad_hidden[:r1 - r0])
         # an entry passes gradient iff it is positive (ReLU active and not dropped), as in relu_dropout_
-        grad_hidden = torch.ops.aten.threshold_backward(grad.mm(w2), hidden, 0.0)
-        del hidden
+        torch.ops.aten.threshold_backward.grad_input(gh, h, 0.0, grad_input=gh)
         if drop is not None:
-            grad_hidden.mul_(ctx.scale)
-        grad_w1 = grad_hidden.t().mm(x)
-        grad_b1 = grad_hidden.sum(0)
-        grad_x = grad_hidden.mm(w1) if ctx.needs_input_grad[0] else None
-        return grad_x, grad_w1, grad_b1, grad_w2, grad_b2, None, None
+            gh.mul_(scale)
+        grad_w1.addmm_(gh.t(), xc)
+        grad_b1 += gh.sum(0)
+        if grad_x is not None:
+            torch.mm(gh, w1, out=grad_x[r0:r1])
+    return grad_x, grad_w1, grad_b1, grad_w2, grad.sum(0), None, None
