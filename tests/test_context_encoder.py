@@ -412,8 +412,9 @@ def test_fused_point_path_equals_the_module_path(monkeypatch, gamma, chunk_rows,
 
 @pytest.mark.parametrize("layers", _POINT_LAYOUTS)
 def test_fused_point_path_keeps_only_the_inner_linear_outputs(layers):
-    """For backward the node keeps one ``(M, H)`` tensor per block but the first (recomputed from the input
-    points) and the last (recomputed from the block below; the forward pools from its per-polyline extremes)."""
+    """For backward the node keeps each block's Linear output (as one ``(rows, H)`` tensor per chunk of whole
+    polylines, ``M`` rows in all) but the first block's (recomputed from the input points) and the last one's
+    (recomputed from the block below; the forward pools from its per-polyline extremes)."""
     from mtr_kinematic.backbone.layers.point_mlp import fused_point_path
 
     enc, _ = _polyline_encoder_pair(5, "negative", layers)
@@ -423,7 +424,9 @@ def test_fused_point_path_keeps_only_the_inner_linear_outputs(layers):
     out = fused_point_path(enc.pre_mlps, enc.mlps, points, rows // 7, 24)
     kept = out.grad_fn.ys
     assert len(kept) == layers[0] and kept[0] is None and kept[-1] is None
-    assert all(y is not None and y.shape == (rows.numel(), 5) for y in kept[1:-1])
+    for y in kept[1:-1]:
+        assert y is not None and all(part.shape[1] == 5 for part in y)
+        assert sum(part.shape[0] for part in y) == rows.numel()
     big = [t for t in out.grad_fn.saved_tensors if t.dim() == 2 and t.shape[0] == rows.numel()]
     assert [t.shape for t in big] == [points.shape]  # of the per-row tensors only the input points are saved
     out.sum().backward()

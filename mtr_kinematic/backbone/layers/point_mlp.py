@@ -16,12 +16,14 @@ chunk before moving on:
   combined exactly (Chan et al.). Two blocks keep nothing: the first block's ``y`` is recomputed from the
   few input channels where needed, and the last block's is pooled as it is computed: ``relu(a * y + b)``
   is monotone in ``y`` per channel (its float evaluation too), so a polyline's maximum comes from the
-  per-polyline maximum (``a > 0``) or minimum (``a < 0``) of ``y``; backward recomputes that ``y`` from
-  the block below (one ``(M, H) x (H, H)`` product a step) and routes the pooled gradient to a row that
-  attains the recomputed maximum. Backward is one pass per layer too: per chunk the BatchNorm input
-  gradient ``dy = a g' + B y + C`` (per-channel ``B, C`` from two column sums), the weight gradient
-  ``h^T dy`` with ``h`` recomputed, the next gradient ``dy W`` and, for the layer below, its ReLU mask and
-  its two column sums.
+  per-polyline maximum (``a > 0``) or minimum (``a < 0``) of ``y``. Backward is one pass per layer too: per
+  chunk the BatchNorm input gradient ``dy = a g' + B y + C`` (per-channel ``B, C`` from two column sums), the
+  weight gradient ``h^T dy`` with ``h`` recomputed, the next gradient ``dy W`` and, for the layer below, its
+  ReLU mask and its two column sums. The last block's pass recomputes its ``y`` per chunk from the block
+  below (one ``(M, H) x (H, H)`` product a step) and routes the pooled gradient to a row that attains the
+  recomputed maximum; its two column sums come before that pass from per-polyline values alone (``g'`` is
+  the pooled gradient at one row per polyline and channel, ``y`` there the extreme the forward kept), so
+  neither that ``y`` nor its gradient is ever an ``(M, H)`` tensor.
 
 Max-pooling needs no care at chunk edges: a chunk holds whole polylines. The chunks of a pass are spread
 over the intra-op threads (:func:`..ops._threads.spread_blocks`); per-chunk partial sums (statistics,
@@ -126,6 +128,13 @@ class _Chunks:
     def run(self, fn) -> list:
         """``fn(part)`` over contiguous parts of ``list(enumerate(ranges))``, one per intra-op thread (CPU)."""
         return spread_blocks(fn, list(enumerate(self.ranges)), enabled=self.parallel)
+
+
+def _chunk_tensors(chunks: "_Chunks", width: int, like: torch.Tensor) -> list[torch.Tensor]:
+    """One ``(rows of chunk j, width)`` tensor per chunk, where an ``(M, width)`` tensor would do: a few hundred KiB
+    each, they come from the allocator's free lists (memory the step's other tensors freed) instead of a fresh
+    ``mmap`` of ~100 MiB whose pages are faulted in anew every step and add to the peak resident set."""
+    return [like.new_empty(r1 - r0, width) for r0, r1, _, _ in chunks.ranges]
 
 
 def _max_rows(part: Sequence[tuple[int, tuple[int, int, int, int]]]) -> int:
@@ -292,35 +301,10 @@ class _FirstLinear:
         return torch.mm(self.points[r0:r1], self.weight_t, out=buf[:r1 - r0])
 
 
-def _recompute_last(points: torch.Tensor, pooled: torch.Tensor, weight: torch.Tensor, ys: list, scales: Sequence[torch.Tensor],
-                    shifts: Sequence[torch.Tensor], chunks: "_Chunks", first: _FirstLinear, num_pre: int) -> torch.Tensor:
-    """The last block's Linear output ``(M, H)``, recomputed by chunk from the block below as the forward computed it."""
-    i = len(ys) - 1
-    y = points.new_empty(points.shape[0], weight.shape[0])
-    weight_t = weight.t()
-
-    def run(part):
-        k_max = _max_rows(part)
-        tmp = points.new_empty(k_max, weight.shape[1] // 2 if i == num_pre else weight.shape[1])
-        y_buf = points.new_empty(k_max, first.weight_t.shape[1]) if i == 1 else None
-        spread = points.new_empty(k_max, weight.shape[0]) if i == num_pre else None
-        for _, (r0, r1, g0, g1) in part:
-            below = first(r0, r1, y_buf) if i == 1 else ys[i - 1][r0:r1]
-            x = _affine_relu(below, scales[i - 1], shifts[i - 1], tmp[:r1 - r0])
-            local = chunks.local[r0:r1]
-            if i == num_pre:
-                _linear_rows(x, weight_t, y[r0:r1], pooled[g0:g1], local, spread[:r1 - r0])
-            else:
-                _linear_rows(x, weight_t, y[r0:r1])
-
-    chunks.run(run)
-    return y
-
-
 class _StreamedPointPath(torch.autograd.Function):
     """Keeps each block's Linear output ``y (M, H)`` (but the first block's, see :class:`_FirstLinear`, and the
-    last one's, see :func:`_recompute_last`) and its BatchNorm as ``(scale, shift)``; backward frees each ``y``
-    once its layer is done and runs on one ``(M, H)`` gradient buffer, updated in place."""
+    last one's, recomputed per chunk in its backward pass) and its BatchNorm as ``(scale, shift)``; backward
+    frees each ``y`` once its layer is done and runs on one ``(M, H)`` gradient buffer, updated in place."""
 
     @staticmethod
     def forward(ctx, points, point_of, num_polylines, num_pre, norms, *params):
@@ -335,11 +319,15 @@ class _StreamedPointPath(torch.autograd.Function):
         for i, bn in enumerate(norms):
             weight, gamma, beta = params[3 * i: 3 * i + 3]
             width = weight.shape[0]
-            y = None if i in (0, last) else points.new_empty(rows, width)  # the first and last: not kept
+            y = None if i in (0, last) else _chunk_tensors(chunks, width, points)  # the first and last: not kept
             stats = points.new_empty(num_chunks, 2, width)
-            if i == last:  # per polyline and channel, the extremes of y (the output pooling, see below)
+            if i == last:  # per polyline and channel, the extremes of y (the output pooling, see below) and y at
+                # the polyline's first row (where the pooled gradient goes when the BatchNorm scale is 0)
                 y_max = points.new_full((num_polylines, width), float("-inf"))
                 y_min = points.new_full((num_polylines, width), float("inf"))
+                y_first = points.new_zeros(num_polylines, width)
+                first_row = torch.searchsorted(point_of, torch.arange(num_polylines, device=point_of.device,
+                                                                      dtype=point_of.dtype))
 
             def run(part, i=i, weight=weight, width=width, y=y, stats=stats):
                 k_max = _max_rows(part)
@@ -352,12 +340,12 @@ class _StreamedPointPath(torch.autograd.Function):
                     if i == 0:
                         x = points[r0:r1]
                     else:
-                        below = first(r0, r1, y_buf) if i == 1 else ys[-1][r0:r1]
+                        below = first(r0, r1, y_buf) if i == 1 else ys[-1][j]
                         x = _affine_relu(below, scales[-1], shifts[-1], tmp[:r1 - r0])
                     if i == 0:
                         yc = first(r0, r1, y_buf)  # only for the statistics
                     else:
-                        yc = last_buf[:r1 - r0] if i == last else y[r0:r1]
+                        yc = last_buf[:r1 - r0] if i == last else y[j]
                         pool = _pool_(pooled[g0:g1], x, local) if i == num_pre else None
                         _linear_rows(x, weight.t(), yc, pool, local, tmp2[:r1 - r0])  # tmp2: free until the statistics
                     mean = torch.sum(yc, dim=0, out=stats[j, 0]).div_(r1 - r0)
@@ -367,6 +355,9 @@ class _StreamedPointPath(torch.autograd.Function):
                         where = local[:, None].expand(yc.shape)
                         y_max[g0:g1].scatter_reduce_(0, where, yc, "amax", include_self=True)
                         y_min[g0:g1].scatter_reduce_(0, where, yc, "amin", include_self=True)
+                        if g1 > g0:  # polylines without points point past their chunk's rows: clamped, masked later
+                            at = (first_row[g0:g1] - r0).clamp_(0, r1 - r0 - 1)
+                            torch.index_select(yc, 0, at, out=y_first[g0:g1])
 
             chunks.run(run)
             mean, var = _combine(stats, chunks.lengths, rows)
@@ -384,8 +375,12 @@ class _StreamedPointPath(torch.autograd.Function):
         out = _affine_relu(extreme, scales[-1], shifts[-1], torch.empty_like(extreme))
         empty = torch.bincount(point_of, minlength=int(num_polylines)) == 0
         out.masked_fill_(empty[:, None], 0.0)  # polylines without points (their extremes are infinite)
+        # for backward: where the pooled output passes gradient (positive), and y at the row it goes to (a row
+        # attaining the extreme; the first row where the scale is 0 and every row attains the maximum)
+        passes = out > 0
+        y_routed = torch.where(scales[-1] == 0, y_first, extreme).masked_fill_(~passes, 0.0)
         ctx.num_pre, ctx.ys, ctx.chunks, ctx.first = num_pre, ys, chunks, first
-        ctx.save_for_backward(points, pooled, *params, *scales, *shifts, *means, *invstds)
+        ctx.save_for_backward(points, pooled, passes, y_routed, *params, *scales, *shifts, *means, *invstds)
         return out
 
     @staticmethod
@@ -397,16 +392,22 @@ class _StreamedPointPath(torch.autograd.Function):
                                "supported); set polyline_encoder.USE_FUSED_POINT_PATH = False for that")
         ctx.ys = ctx.first = None
         n = len(ys)
+        last = n - 1
         saved = ctx.saved_tensors
-        points, pooled = saved[:2]
-        params = saved[2:2 + 3 * n]
-        scales, shifts, means, invstds = (saved[2 + 3 * n + k * n: 2 + 3 * n + (k + 1) * n] for k in range(4))
+        points, pooled, passes, y_routed = saved[:4]
+        params = saved[4:4 + 3 * n]
+        scales, shifts, means, invstds = (saved[4 + 3 * n + k * n: 4 + 3 * n + (k + 1) * n] for k in range(4))
         rows, num_chunks = points.shape[0], len(chunks.ranges)
         grad_out = grad_out.contiguous()
         grads: list[Optional[torch.Tensor]] = [None] * (3 * n)
-        ys[-1] = _recompute_last(points, pooled, params[3 * (n - 1)], ys, scales, shifts, chunks, first, num_pre)
-        g = torch.empty_like(ys[-1])  # the gradient of the current block's ReLU output, then of its BatchNorm output
-        sums = points.new_empty(num_chunks, 2, g.shape[1])  # per chunk: sum(g'), sum(g' * (y - mean))
+        width = params[3 * last].shape[0]
+        g = _chunk_tensors(chunks, width, points)  # the gradient of the current block's ReLU output, then of its BatchNorm output
+        sums = points.new_empty(num_chunks, 2, width)  # per chunk: sum(g'), sum(g' * (y - mean))
+        # The last block's two column sums need no pass over the rows: its ReLU-output gradient is the pooled
+        # gradient at one row per polyline and channel (where the pooled output is positive), and y there is
+        # the extreme kept by the forward.
+        pooled_grad = torch.where(passes, grad_out, 0.0)
+        last_sums = torch.stack([pooled_grad.sum(0), (pooled_grad * torch.where(passes, y_routed - means[-1], 0.0)).sum(0)])
 
         def mask_and_sum(j, gc, h, yc, mean, tmp):
             """ReLU backward on ``gc`` (``h > 0`` where the BatchNorm output is positive), then the sums."""
@@ -414,25 +415,10 @@ class _StreamedPointPath(torch.autograd.Function):
             sums[j, 0] = gc.sum(0)
             sums[j, 1] = torch.sub(yc, mean, out=tmp).mul_(gc).sum(0)
 
-        def last(part):  # the output pooling's backward and the last ReLU
-            tmp = points.new_empty(_max_rows(part), g.shape[1])
-            tmp2 = torch.empty_like(tmp)
-            for j, (r0, r1, g0, g1) in part:
-                k = r1 - r0
-                local = chunks.local[r0:r1]
-                h = _affine_relu(ys[-1][r0:r1], scales[-1], shifts[-1], tmp[:k])
-                gc = g[r0:r1]
-                # the maxima of the recomputed rows themselves (the forward's, unless the recomputed product
-                # differs in a last bit): the gradient goes to a row attaining them in any case
-                maxima = _pool_(h.new_zeros(g1 - g0, h.shape[1]), h, local)
-                segment_max_backward(grad_out[g0:g1], h, maxima, local, buffer=gc, scratch=tmp2)
-                mask_and_sum(j, gc, h, ys[-1][r0:r1], means[-1], tmp2[:k])
-
-        chunks.run(last)
         grad_points = None
         for i in reversed(range(n)):
             weight = params[3 * i]
-            total = sums.sum(0)
+            total = last_sums if i == last else sums.sum(0)
             d_beta, d_gamma = total[0], total[1] * invstds[i]
             grads[3 * i + 1], grads[3 * i + 2] = d_gamma, d_beta
             a = scales[i]
@@ -449,26 +435,42 @@ class _StreamedPointPath(torch.autograd.Function):
             def run(part, i=i, weight=weight, y=y, a=a, coef_y=coef_y, coef_0=coef_0, partial=partial,
                     partial_pool=partial_pool, want_points=want_points):
                 k_max = _max_rows(part)
-                dy_buf = points.new_empty(k_max, g.shape[1])
+                dy_buf = points.new_empty(k_max, width)
                 h_buf = points.new_empty(k_max, h_in) if i else None
                 extra = points.new_empty(k_max, h_in) if i == num_pre else None
-                y0_buf = points.new_empty(k_max, g.shape[1]) if i <= 1 else None
+                y0_buf = points.new_empty(k_max, width) if i <= 1 else None
+                if i == last:  # the last block's y, its ReLU output and their gradient: per chunk, not kept
+                    y_buf, act_buf, g_last = (points.new_empty(k_max, width) for _ in range(3))
+                    spread = points.new_empty(k_max, width) if i == num_pre else None
                 for j, (r0, r1, g0, g1) in part:
                     k = r1 - r0
-                    gc = g[r0:r1]
-                    yc = first(r0, r1, y0_buf) if i == 0 else y[r0:r1]
-                    dy = torch.addcmul(coef_0, yc, coef_y, out=dy_buf[:k]).addcmul_(gc, a)
+                    local = chunks.local[r0:r1]
+                    gc = g[j]
                     if i == 0:
+                        yc = first(r0, r1, y0_buf)
+                        dy = torch.addcmul(coef_0, yc, coef_y, out=dy_buf[:k]).addcmul_(gc, a)
                         torch.mm(points[r0:r1].t(), dy, out=partial[j])
                         if want_points:
                             torch.mm(dy, weight, out=grad_points[r0:r1])
                         continue
-                    below = first(r0, r1, y0_buf) if i == 1 else ys[i - 1][r0:r1]
+                    below = first(r0, r1, y0_buf) if i == 1 else ys[i - 1][j]
                     h = _affine_relu(below, scales[i - 1], shifts[i - 1], h_buf[:k])
+                    if i == last:
+                        # y recomputed as the forward computed it; the pooled gradient to the first row attaining
+                        # the recomputed rows' maximum (the forward's, unless the product differs in a last bit)
+                        pool = pooled[g0:g1] if i == num_pre else None
+                        yc = _linear_rows(h, weight.t(), y_buf[:k], pool, local, spread[:k] if pool is not None else None)
+                        act = _affine_relu(yc, scales[i], shifts[i], act_buf[:k])
+                        maxima = _pool_(act.new_zeros(g1 - g0, width), act, local)
+                        g_in = segment_max_backward(grad_out[g0:g1], act, maxima, local, buffer=g_last[:k],
+                                                    scratch=dy_buf)  # dy is not yet computed
+                    else:
+                        yc, g_in = y[j], gc
+                    dy = torch.addcmul(coef_0, yc, coef_y, out=dy_buf[:k]).addcmul_(g_in, a)
                     torch.mm(h.t(), dy, out=partial[j])
                     if i == num_pre:
                         w_point, w_pool = weight.split([h_in, h_in], dim=1)
-                        local, pool = chunks.local[r0:r1], pooled[g0:g1]
+                        pool = pooled[g0:g1]
                         per_poly = dy.new_zeros(g1 - g0, dy.shape[1]).index_add_(0, local, dy)
                         torch.mm(pool.t(), per_poly, out=partial_pool[j])
                         torch.mm(dy, w_point, out=gc)
