@@ -119,7 +119,7 @@ def _backward_rows(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torc
     """The FFN's backward :data:`CHUNK_ROWS` rows at a time: per chunk the hidden layer is recomputed (the forward's
     ops on the forward's operands) into one reused buffer and its gradient formed in another, so no ``(M, 4 d)``
     tensor exists (three of them before: 168 MiB a layer at the 2M config's batch, and their page faults); the
-    weight gradients add up chunk by chunk (``addmm_``), the same sums in another order than one whole-tensor
+    weight gradients add up chunk by chunk (``addmm`` into the sum), the same sums in another order than one whole-tensor
     product (a few ulps)."""
     rows = x.shape[0]
     grad_w1, grad_b1, grad_w2 = torch.zeros_like(w1), torch.zeros_like(b1), torch.zeros_like(w2)
@@ -130,13 +130,13 @@ def _backward_rows(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torc
         r1 = min(rows, r0 + chunk)
         xc, gc = x[r0:r1], grad[r0:r1]
         h = _hidden(xc, w1, b1, None if drop is None else drop[r0:r1], scale, out=hidden[:r1 - r0])
-        grad_w2.addmm_(gc.t(), h)
+        torch.addmm(grad_w2, gc.t(), h, out=grad_w2)  # addmm_'s kernel; torch's FLOP counter sees addmm
         gh = torch.mm(gc, w2, out=grad_hidden[:r1 - r0])
         # an entry passes gradient iff it is positive (ReLU active and not dropped), as in relu_dropout_
         torch.ops.aten.threshold_backward.grad_input(gh, h, 0.0, grad_input=gh)
         if drop is not None:
             gh.mul_(scale)
-        grad_w1.addmm_(gh.t(), xc)
+        torch.addmm(grad_w1, gh.t(), xc, out=grad_w1)
         grad_b1 += gh.sum(0)
         if grad_x is not None:
             torch.mm(gh, w1, out=grad_x[r0:r1])
