@@ -302,9 +302,10 @@ class _FirstLinear:
 
 
 class _StreamedPointPath(torch.autograd.Function):
-    """Keeps each block's Linear output ``y (M, H)`` (but the first block's, see :class:`_FirstLinear`, and the
-    last one's, recomputed per chunk in its backward pass) and its BatchNorm as ``(scale, shift)``; backward
-    frees each ``y`` once its layer is done and runs on one ``(M, H)`` gradient buffer, updated in place."""
+    """Keeps each block's Linear output ``y`` (``M`` rows as one tensor per chunk, see :func:`_chunk_tensors`; but the
+    first block's, see :class:`_FirstLinear`, and the last one's, recomputed per chunk in its backward pass) and its
+    BatchNorm as ``(scale, shift)``; backward frees each ``y`` once its layer is done and runs on one gradient
+    buffer (per-chunk tensors too), updated in place."""
 
     @staticmethod
     def forward(ctx, points, point_of, num_polylines, num_pre, norms, *params):
