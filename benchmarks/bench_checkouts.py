@@ -97,6 +97,23 @@ def run_child(tool: str, child: str, root: Path, *args) -> dict:
     return json.loads(lines[-1][len("RESULT "):])
 
 
+def parse_checkout_args(tool: str, description: str, argv: list[str] | None, count_flag: str, count_help: str,
+                        count_default: int) -> argparse.Namespace:
+    """The command line both checkout benchmarks share: checkout roots, ``--rounds``, ``--threads`` and one count
+    (``count_flag``), all counts at least 1 and every root a checkout (else a SystemExit naming ``tool``)."""
+    ap = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("checkouts", nargs="+", type=Path, help="roots of checkouts of this repository (worktrees)")
+    ap.add_argument("--rounds", type=int, default=3, help="alternating rounds (default 3)")
+    ap.add_argument(count_flag, type=int, default=count_default, help=count_help)
+    ap.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    args = ap.parse_args(argv)
+    require_checkouts(args.checkouts, tool)
+    count = getattr(args, count_flag.lstrip("-"))
+    if args.rounds < 1 or count < 1 or args.threads < 1:
+        raise SystemExit(f"{tool}: --rounds, {count_flag} and --threads must be at least 1")
+    return args
+
+
 def alternate(roots: list[Path], rounds: int, run, describe) -> dict[Path, list[dict]]:
     """Every checkout once per round, in order: ``run(root)`` each time, printed as ``round r  root  describe(res)``;
     the results per checkout, in round order."""
@@ -115,15 +132,8 @@ def run_checkout(root: Path, steps: int, threads: int) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("checkouts", nargs="+", type=Path, help="roots of checkouts of this repository (worktrees)")
-    ap.add_argument("--rounds", type=int, default=3, help="alternating rounds (default 3)")
-    ap.add_argument("--steps", type=int, default=3, help="timed steps per run after one warm-up (default 3)")
-    ap.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
-    args = ap.parse_args(argv)
-    require_checkouts(args.checkouts, "bench_checkouts")
-    if args.rounds < 1 or args.steps < 1 or args.threads < 1:
-        raise SystemExit("bench_checkouts: --rounds, --steps and --threads must be at least 1")
+    args = parse_checkout_args("bench_checkouts", __doc__, argv, "--steps",
+                               "timed steps per run after one warm-up (default 3)", 3)
     print(f"{args.rounds} rounds x {len(args.checkouts)} checkouts, {args.steps} timed steps each, "
           f"{args.threads} threads", flush=True)
     results = alternate(args.checkouts, args.rounds, lambda root: run_checkout(root, args.steps, args.threads),

@@ -23,13 +23,12 @@ rounds and its ratio to the first checkout. Interfaces used exist in every check
 """
 from __future__ import annotations
 
-import argparse
 import statistics
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_checkouts import CHILD_SETUP, alternate, require_checkouts, run_child  # noqa: E402
+from bench_checkouts import CHILD_SETUP, alternate, parse_checkout_args, run_child  # noqa: E402
 
 #: Ops timed with a backward pass too.
 BACKWARD_OPS = ("attn_weights", "attn_values")
@@ -122,15 +121,8 @@ def _columns(res: dict) -> list[tuple[str, str]]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("checkouts", nargs="+", type=Path, help="roots of checkouts of this repository (worktrees)")
-    ap.add_argument("--rounds", type=int, default=3, help="alternating rounds (default 3)")
-    ap.add_argument("--repeats", type=int, default=5, help="timed replays of each op per run (default 5)")
-    ap.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
-    args = ap.parse_args(argv)
-    require_checkouts(args.checkouts, "bench_model_ops")
-    if args.rounds < 1 or args.repeats < 1 or args.threads < 1:
-        raise SystemExit("bench_model_ops: --rounds, --repeats and --threads must be at least 1")
+    args = parse_checkout_args("bench_model_ops", __doc__, argv, "--repeats",
+                               "timed replays of each op per run (default 5)", 5)
     print(f"{args.rounds} rounds x {len(args.checkouts)} checkouts, {args.repeats} replays each, "
           f"{args.threads} threads; ms for all of an op's calls in one forward", flush=True)
     results = alternate(args.checkouts, args.rounds, lambda root: run_checkout(root, args.repeats, args.threads),
