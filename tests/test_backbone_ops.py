@@ -690,3 +690,103 @@ def test_min_squared_blocked_with_per_query_points_equals_the_shared_points():
     per_query = pd._min_squared_blocked(waypoints, points[:, None].expand(-1, 3, -1, -1))
     assert torch.equal(per_query, shared)
     torch.testing.assert_close(shared.sqrt(), _broadcast_min_distance(waypoints, points), rtol=1e-6, atol=0)
+
+
+# ----------------------------------------------------------------------------- masked dense attention
+def _listed_softmax_reference(q, k, v, ip, qb, kc, blocked=None):
+    """softmax over the (Q, L, H) logits with -inf at -1 / blocked entries (rows without a key: 0), then the
+    value products: the two-product path that :func:`masked_dense_attention` replaces."""
+    logits = ref_local_weights(q, k, ip, qb, kc)
+    listed = ip >= 0 if blocked is None else (ip >= 0) & ~blocked
+    probs = torch.softmax(logits.masked_fill(~listed[:, :, None], float("-inf")), dim=1)
+    probs = torch.nan_to_num(probs, nan=0.0)  # a row with no listed key
+    return ref_local_values(probs, v, ip, qb, kc)
+
+
+@pytest.mark.parametrize("duplicates", [False, True])
+def test_masked_dense_attention_matches_listed_softmax_and_its_gradients(duplicates):
+    """Equal per-sample counts (the map decoder's layout): forward and the hand-written backward against
+    softmax over the listed entries, with -1 entries, blocked entries, a query without any key and (with
+    ``duplicates``) keys listed several times, which weigh as several entries; gradcheck in float64."""
+    from mtr_kinematic.backbone.ops.local_attention import masked_dense_attention
+
+    q, k, v, ip, qb, kc = make_local_problem([7, 7, 7], [4, 4, 4], list_len=5, duplicates=duplicates,
+                                             shuffle_queries=False)
+    ip[5] = -1  # no key at all
+    blocked = torch.zeros(ip.shape, dtype=torch.bool)
+    blocked[2, :2] = True
+    want = _listed_softmax_reference(q, k, v, ip, qb, kc, blocked)
+    got = masked_dense_attention(q, k, v, ip, qb, kc, blocked=blocked)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    assert (got[5] == 0).all()
+    qg, kg, vg = (t.clone().requires_grad_() for t in (q, k, v))
+    assert torch.autograd.gradcheck(lambda a, b, c: masked_dense_attention(a, b, c, ip, qb, kc, blocked=blocked),
+                                    (qg, kg, vg))
+    g = torch.randn_like(want)
+    grads = torch.autograd.grad((masked_dense_attention(qg, kg, vg, ip, qb, kc, blocked=blocked) * g).sum(),
+                                (qg, kg, vg))
+    grads_ref = torch.autograd.grad((_listed_softmax_reference(qg, kg, vg, ip, qb, kc, blocked) * g).sum(),
+                                    (qg, kg, vg))
+    for a, b in zip(grads, grads_ref):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_masked_dense_attention_applies_the_drawn_mask_and_declines_what_it_cannot_do():
+    """With dropout the drawn ``(H, B, Qm, Km)`` mask drops exactly those probabilities (the result equals the
+    listed softmax with the same entries zeroed and the rest scaled); the path returns ``None`` for unequal
+    per-sample counts, other dtypes, and keys listed twice under dropout."""
+    from mtr_kinematic.backbone.ops.local_attention import masked_dense_attention
+
+    q, k, v, ip, qb, kc = make_local_problem([6, 6], [3, 3], list_len=4, shuffle_queries=False)
+    p = 0.3
+    masks = []
+
+    def draw(shape):
+        masks.append(torch.rand(shape, generator=torch.Generator().manual_seed(3)) < p)
+        return masks[-1]
+
+    qg, kg, vg = (t.clone().requires_grad_() for t in (q, k, v))
+    got = masked_dense_attention(qg, kg, vg, ip, qb, kc, dropout_p=p, draw_mask=draw)
+    drop = masks[0]
+    assert drop.shape == (2, 2, 3, 6) and drop.any() and not drop.all()
+    # the reference: every (query, key, head) weight of the listed softmax, dropped where the mask says
+    logits = ref_local_weights(q, k, ip, qb, kc)
+    listed = ip >= 0
+    probs = torch.nan_to_num(torch.softmax(logits.masked_fill(~listed[:, :, None], float("-inf")), dim=1), nan=0.0)
+    b_of = qb.long()
+    rank = torch.arange(ip.shape[0]) - b_of * 3
+    key = ip.long().clamp_min(0)
+    dropped = drop.permute(1, 2, 3, 0)[b_of[:, None], rank[:, None], key]  # (Q, L, H)
+    want = ref_local_values(torch.where(dropped, 0.0, probs / (1 - p)), v, ip, qb, kc)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    assert torch.autograd.gradcheck(
+        lambda a, b, c: masked_dense_attention(a, b, c, ip, qb, kc, dropout_p=p, draw_mask=lambda s: drop),
+        (qg, kg, vg))
+
+    uneven = make_local_problem([6, 5], [3, 3], list_len=4, shuffle_queries=False)
+    assert masked_dense_attention(*uneven) is None
+    assert masked_dense_attention(q.float(), k, v, ip, qb, kc) is None
+    twice = ip.clone()
+    twice[0, :2] = 1
+    assert masked_dense_attention(q, k, v, twice, qb, kc, dropout_p=p, draw_mask=draw) is None
+    assert masked_dense_attention(q, k, v, twice, qb, kc) is not None  # without dropout a count works
+
+
+def test_local_attention_module_without_weights_takes_the_masked_dense_path():
+    """``need_weights=False`` on the dense kernel's layout gives the two-product path's output and gradients
+    (float64, eval and training with dropout 0), and no weights."""
+    torch.manual_seed(4)
+    _, _, _, ip, qb, kc = make_local_problem([9, 9], [4, 4], list_len=6, shuffle_queries=False)
+    attn = MultiheadAttentionLocal(8, 2, dropout=0.0, without_weight=True, vdim=4, kernel="dense").double()
+    query = torch.randn(ip.shape[0], 8, dtype=torch.float64, requires_grad=True)
+    key = torch.randn(int(kc.sum()), 8, dtype=torch.float64, requires_grad=True)
+    value = torch.randn(int(kc.sum()), 4, dtype=torch.float64, requires_grad=True)
+    for training in (False, True):
+        attn.train(training)
+        outs = [attn(query, key, value, ip, None, kc, qb, vdim=4, need_weights=nw) for nw in (True, False)]
+        assert outs[1][1] is None and outs[0][1] is not None
+        torch.testing.assert_close(outs[1][0], outs[0][0], rtol=1e-12, atol=1e-12)
+        g = torch.randn_like(outs[0][0])
+        ga, gb = (torch.autograd.grad((o[0] * g).sum(), (query, key, value)) for o in outs)
+        for a, b in zip(ga, gb):
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)

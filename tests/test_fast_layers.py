@@ -254,13 +254,13 @@ def test_blocked_gather_gradients_do_not_depend_on_the_thread_split():
 def test_masked_scale_equals_multiply_then_masked_fill(dtype):
     """The chunked byte-mask application gives x * scale where kept and 0 where dropped, bit for bit as
     ``x.mul(scale).masked_fill_(drop, 0)`` (16-bit inputs take that path itself), over several chunks."""
-    from mtr_kinematic.backbone.layers import dropout as dr
+    from mtr_kinematic.backbone.ops.masked_scale import CHUNK_ELEMS, masked_scale
 
     torch.manual_seed(12)
-    x = torch.randn(3 * dr._CHUNK_ELEMS + 17).to(dtype)
-    drop = dr.draw_drop_mask(x.shape, 0.3)
+    x = torch.randn(3 * CHUNK_ELEMS + 17).to(dtype)
+    drop = draw_drop_mask(x.shape, 0.3)
     scale = 1.0 / 0.7
-    got = dr._masked_scale(x, drop, scale, torch.empty_like(x))
+    got = masked_scale(x, drop, scale, torch.empty_like(x))
     want = x.mul(scale).masked_fill_(drop, 0.0)
     assert torch.equal(got, want) and not got[drop].any()
 

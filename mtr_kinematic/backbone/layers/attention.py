@@ -21,8 +21,10 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch.nn.init import constant_, xavier_normal_, xavier_uniform_
 
+from .dropout import draw_drop_mask
 from .dropout import dropout as _dropout
-from ..ops.local_attention import LocalAttentionKernel, local_attention_values, local_attention_weights
+from ..ops.local_attention import (LocalAttentionKernel, choose_kernel, local_attention_values,
+                                   local_attention_weights, masked_dense_attention)
 
 __all__ = ["MultiheadAttention", "MultiheadAttentionLocal"]
 
@@ -278,8 +280,9 @@ class MultiheadAttentionLocal(nn.Module):
         ctx_rpe_key=None,
         ctx_rpe_value=None,
         rpe_distance=None,
+        need_weights: bool = True,
         **kwargs,
-    ) -> tuple[Tensor, Tensor]:
+    ) -> tuple[Tensor, Optional[Tensor]]:
         """Local attention over stacked tokens.
 
         Args:
@@ -295,11 +298,14 @@ class MultiheadAttentionLocal(nn.Module):
             relative_atten_weights: ``(Q, L, H)`` added to the logits.
             ctx_rpe_*, rpe_distance: contextual relative position encodings; not supported (MTR does not
                 use them).
+            need_weights: also return the weights. ``False`` lets the dense kernel's case run as one masked
+                dense attention (:func:`~mtr_kinematic.backbone.ops.local_attention.masked_dense_attention`:
+                no gathered logits, same outputs up to float summation order) and returns ``None`` weights.
             **kwargs: ignored (e.g. ``key_padding_mask=None`` passed by encoder layers).
 
         Returns:
-            ``(output (Q, vdim), weights (Q, L))``; weights are the probabilities summed over heads and
-            divided by ``H``. Entries with index -1 get probability 0; a query with no key gets output 0
+            ``(output (Q, vdim), weights (Q, L) or None)``; weights are the probabilities summed over heads
+            and divided by ``H``. Entries with index -1 get probability 0; a query with no key gets output 0
             (as the CUDA kernel, which skips -1 entries) and weights 0 (upstream: NaN).
         """
         if ctx_rpe_query is not None or ctx_rpe_key is not None or ctx_rpe_value is not None:
@@ -331,6 +337,14 @@ class MultiheadAttentionLocal(nn.Module):
         k = k.reshape(-1, h, self.head_dim)
         v = v.reshape(-1, h, vdim // h)
 
+        if (not need_weights and relative_atten_weights is None
+                and choose_kernel(self.kernel, index_pair.shape[1], key_batch_cnt) == "dense"):
+            p = self.dropout if self.training else 0.0
+            out = masked_dense_attention(q, k, v, index_pair, index_pair_batch, key_batch_cnt, blocked=attn_mask,
+                                         dropout_p=p, draw_mask=lambda shape: draw_drop_mask(shape, p, q.device))
+            if out is not None:
+                return F.linear(out.reshape(total_q, vdim), self.out_proj.weight, self.out_proj.bias), None
+
         blocked = index_pair < 0
         if attn_mask is not None:
             blocked = blocked | attn_mask.bool()
@@ -352,4 +366,4 @@ class MultiheadAttentionLocal(nn.Module):
             probs = _dropout(probs, self.dropout)
         out = local_attention_values(probs, v, index_pair, index_pair_batch, key_batch_cnt, kernel=self.kernel)
         out = F.linear(out.reshape(total_q, vdim), self.out_proj.weight, self.out_proj.bias)
-        return out, probs.sum(dim=-1) / h
+        return out, (probs.sum(dim=-1) / h if need_weights else None)

@@ -197,6 +197,7 @@ class TransformerDecoderLayer(nn.Module):
             attended = self.cross_attn(
                 query=q, key=k, value=v, index_pair=index_pair, query_batch_cnt=query_batch_cnt,
                 key_batch_cnt=key_batch_cnt, index_pair_batch=index_pair_batch, attn_mask=None, vdim=width,
+                need_weights=False,
             )[0]
         else:
             attended = self.cross_attn(

@@ -18,6 +18,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..ops._threads import spread_blocks
+from ..ops.masked_scale import masked_scale
 
 __all__ = ["Dropout", "dropout", "draw_drop_mask", "relu_dropout_"]
 
@@ -76,49 +77,25 @@ def relu_dropout_(x: torch.Tensor, p: float, training: bool = True) -> torch.Ten
     return _ReluDropout.apply(x, draw_drop_mask(x.shape, p, x.device), 1.0 / (1.0 - p))
 
 
-#: Elements per cache-sized chunk when a byte mask is applied (1 MiB of float32).
-_CHUNK_ELEMS = 1 << 18
-
-
-def _masked_scale(x: torch.Tensor, drop: torch.Tensor, scale: float, out: torch.Tensor) -> torch.Tensor:
-    """``out = where(drop, 0, x * scale)``. A bool mask costs ATen a non-vectorised loop (``masked_fill_``, and a
-    bool -> float copy: about 1 ns per element); here each chunk of the mask, read as ``uint8`` (the same 0/1
-    bytes; that copy is vectorised, 6x faster), is first turned into a float factor (0 or ``scale``) in a
-    cache-sized buffer, then multiplied in (vectorised). Same values: ``x * scale`` or 0 (-0.0 for a dropped
-    negative element)."""
-    if (not (x.is_contiguous() and drop.is_contiguous() and out.is_contiguous()) or x.dtype != out.dtype
-            or x.dtype not in (torch.float32, torch.float64)):  # 16-bit: a 16-bit factor would round the scale
-        return torch.mul(x, scale, out=out).masked_fill_(drop, 0.0)
-    xs, ds, outs = x.view(-1), drop.view(-1), out.view(-1)
-    if ds.dtype == torch.bool:
-        ds = ds.view(torch.uint8)
-    factor = x.new_empty(min(xs.numel(), _CHUNK_ELEMS))
-    for start in range(0, xs.numel(), _CHUNK_ELEMS):
-        d = ds[start:start + _CHUNK_ELEMS]
-        f = factor[:d.numel()].copy_(d).mul_(-scale).add_(scale)  # 0 where dropped, scale elsewhere
-        torch.mul(xs[start:start + _CHUNK_ELEMS], f, out=outs[start:start + _CHUNK_ELEMS])
-    return out
-
-
 class _MaskedScale(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, drop, scale):
         ctx.save_for_backward(drop)
         ctx.scale = scale
-        return _masked_scale(x, drop, scale, torch.empty_like(x, memory_format=torch.contiguous_format))
+        return masked_scale(x, drop, scale, torch.empty_like(x, memory_format=torch.contiguous_format))
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad):
         (drop,) = ctx.saved_tensors
-        return _masked_scale(grad, drop, ctx.scale, torch.empty_like(grad, memory_format=torch.contiguous_format)), None, None
+        return masked_scale(grad, drop, ctx.scale, torch.empty_like(grad, memory_format=torch.contiguous_format)), None, None
 
 
 class _ReluDropout(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, drop, scale):
         ctx.mark_dirty(x)
-        out = _masked_scale(x.clamp_min_(0.0), drop, scale, x)
+        out = masked_scale(x.clamp_min_(0.0), drop, scale, x)
         ctx.save_for_backward(out)
         ctx.scale = scale
         return out

@@ -20,7 +20,8 @@ import torch
 import torch.nn as nn
 
 from ..ops._compat import compiling
-from .dropout import _masked_scale, draw_drop_mask, relu_dropout_
+from ..ops.masked_scale import masked_scale
+from .dropout import draw_drop_mask, relu_dropout_
 
 __all__ = ["CHUNK_ROWS", "RECOMPUTE", "feed_forward", "recompute_applies"]
 
@@ -93,7 +94,7 @@ def _hidden(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, drop: Optional[
     """``where(drop, 0, relu(x w1^T + b1) * scale)`` (``relu(x w1^T + b1)`` without ``drop``), in the
     product's own storage (``out`` when given; as ``relu_dropout_``)."""
     h = torch.addmm(b1, x, w1.t(), out=out).clamp_min_(0.0)
-    return h if drop is None else _masked_scale(h, drop, scale, h)
+    return h if drop is None else masked_scale(h, drop, scale, h)
 
 
 class _RecomputedFeedForward(torch.autograd.Function):

@@ -22,7 +22,7 @@ from typing import Callable, Iterator, Sequence, TypeVar
 
 import torch
 
-__all__ = ["single_intra_op_thread", "spread_blocks"]
+__all__ = ["autocast_on", "single_intra_op_thread", "spread_blocks"]
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -60,7 +60,8 @@ def _executor(workers: int) -> ThreadPoolExecutor:
         return _pool
 
 
-def _autocast_on() -> bool:
+def autocast_on() -> bool:
+    """Whether autocast is enabled on CPU or CUDA in this thread."""
     try:
         return torch.is_autocast_enabled("cpu") or torch.is_autocast_enabled("cuda")
     except TypeError:  # torch < 2.4
@@ -87,7 +88,7 @@ def spread_blocks(fn: Callable[[Sequence[T]], R], blocks: Sequence[T], enabled: 
         One result per part, in block order (a single one when the work is not split).
     """
     threads = torch.get_num_threads()
-    if not enabled or threads == 1 or len(blocks) < 2 or _autocast_on():
+    if not enabled or threads == 1 or len(blocks) < 2 or autocast_on():
         if not enabled:
             return [fn(blocks)]
         with single_intra_op_thread():

@@ -21,15 +21,21 @@ Two kernels with identical results (up to float summation order):
 
 ``'auto'`` picks ``'dense'`` when ``Kmax <= DENSE_RATIO * L`` (see ``benchmarks/bench_local_attention.py``
 for the measurements behind it), ``'gather'`` otherwise.
+
+:func:`masked_dense_attention` is the whole attention (products, softmax, dropout, weighted values) for the
+dense case as masked per-sample products: each query's list becomes a ``(Kmax,)`` additive bias (0 at a
+listed key, -inf elsewhere), so nothing is gathered or scattered, and the heads are taken as strided
+views of the stacked ``(Q, H, D)`` / ``(K, H, D)`` tensors (no transposed copies).
 """
 from __future__ import annotations
 
-from typing import Literal
+from typing import Callable, Literal, Optional
 
 import torch
 
-from ._threads import spread_blocks
+from ._threads import autocast_on, spread_blocks
 from ._compat import eager_only, stable_argsort
+from .masked_scale import masked_scale
 
 __all__ = [
     "LocalAttentionKernel",
@@ -37,6 +43,7 @@ __all__ = [
     "choose_kernel",
     "local_attention_weights",
     "local_attention_values",
+    "masked_dense_attention",
     "attention_weight_computation",
     "attention_value_computation",
 ]
@@ -289,6 +296,122 @@ def local_attention_values(weights: torch.Tensor, v: torch.Tensor, index_pair: t
     w_full = _pad_rows(w_rows, layout.qbatch, q_rank, b, qmax, eq_q)  # (B, Qmax, H, Kmax)
     out = torch.matmul(w_full.transpose(1, 2), v_pad).transpose(1, 2)  # (B, Qmax, H, Dv)
     return out.reshape(-1, *out.shape[2:]) if eq_q else out[layout.qbatch, q_rank]  # (Q, H, Dv)
+
+
+class _MaskedDense(torch.autograd.Function):
+    """Softmax attention of ``q (B, Qm, H, D)`` over ``k (B, Km, H, D)`` / ``v (B, Km, H, Dv)`` with an additive
+    ``bias (B, Qm, Km)`` shared by the heads -> ``(H, B, Qm, Dv)``.
+
+    Per head ``h`` the products run on the strided views ``q[:, :, h]`` etc. (BLAS takes their row stride;
+    no copy). Kept for backward: the inputs, the probabilities ``(H, B, Qm, Km)`` (rows of ``no_key`` set to
+    0) and the dropout mask (1 byte per entry); the dropped-and-scaled probabilities are recomputed per head.
+    """
+
+    @staticmethod
+    def forward(ctx, q, k, v, bias, keep, drop, scale):
+        b, qm, heads, _ = q.shape
+        probs = q.new_empty(heads, b, qm, k.shape[1])
+        out = q.new_empty(heads, b, qm, v.shape[3])
+        buf = q.new_empty(b, qm, k.shape[1]) if drop is not None else None
+        for h in range(heads):
+            logits = torch.baddbmm(bias, q[:, :, h], k[:, :, h].transpose(1, 2), out=probs[h])
+            p = torch.ops.aten._softmax.out(logits, -1, False, out=logits)  # in place (row by row)
+            if keep is not None:  # queries without a listed key: output 0 (their bias row was 0, finite)
+                p.mul_(keep)
+            if drop is not None:
+                p = masked_scale(p, drop[h], scale, buf)
+            torch.bmm(p, v[:, :, h], out=out[h])
+        ctx.save_for_backward(q, k, v, probs, drop)
+        ctx.scale = scale
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        q, k, v, probs, drop = ctx.saved_tensors
+        grad = grad.contiguous()
+        gq = torch.empty_like(q, memory_format=torch.contiguous_format) if ctx.needs_input_grad[0] else None
+        gk = torch.empty_like(k, memory_format=torch.contiguous_format) if ctx.needs_input_grad[1] else None
+        gv = torch.empty_like(v, memory_format=torch.contiguous_format) if ctx.needs_input_grad[2] else None
+        gp = torch.empty_like(probs[0])
+        buf = torch.empty_like(probs[0]) if drop is not None else None
+        for h in range(probs.shape[0]):
+            g = grad[h]  # (B, Qm, Dv)
+            if gv is not None:
+                p = probs[h] if drop is None else masked_scale(probs[h], drop[h], ctx.scale, buf)
+                torch.bmm(p.transpose(1, 2), g, out=gv[:, :, h])
+            torch.bmm(g, v[:, :, h].transpose(1, 2), out=gp)  # d loss / d (dropped) probabilities
+            if drop is not None:
+                masked_scale(gp, drop[h], ctx.scale, gp)
+            gl = torch._softmax_backward_data(gp, probs[h], -1, probs.dtype)  # 0 on rows set to 0
+            if gq is not None:
+                torch.bmm(gl, k[:, :, h], out=gq[:, :, h])
+            if gk is not None:
+                torch.bmm(gl.transpose(1, 2), q[:, :, h], out=gk[:, :, h])
+        return gq, gk, gv, None, None, None, None
+
+
+@eager_only  # data-dependent checks: always eager (a graph break)
+def masked_dense_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, index_pair: torch.Tensor,
+                           index_pair_batch: torch.Tensor, key_batch_cnt: torch.Tensor,
+                           blocked: Optional[torch.Tensor] = None, dropout_p: float = 0.0,
+                           draw_mask: Optional[Callable[[tuple[int, ...]], torch.Tensor]] = None,
+                           ) -> Optional[torch.Tensor]:
+    """Softmax attention of every query over its listed keys, as masked dense per-sample products.
+
+    The same result (up to float summation order) as ``softmax`` over the ``(Q, L, H)`` logits of
+    :func:`local_attention_weights` (with ``-inf`` at -1 and ``blocked`` entries), dropout on those
+    probabilities, then :func:`local_attention_values`, when every sample has the same number of keys and
+    of queries (queries sorted by sample): the map decoder's layout. A key listed ``c`` times gets the bias
+    ``log c`` (the same weight as ``c`` separate entries); a query without any listed key gets 0.
+
+    Args:
+        q: ``(Q, H, D)`` float queries (already scaled), ``Q = B * Qm``, sample-major.
+        k: ``(K, H, D)`` keys, ``K = B * Km``; v: ``(K, H, Dv)`` values.
+        index_pair: ``(Q, L)`` int, key index local to the query's sample, -1 = none.
+        index_pair_batch: ``(Q,)`` sample of every query; key_batch_cnt: ``(B,)`` keys per sample.
+        blocked: optional ``(Q, L)`` bool, True = entry additionally blocked.
+        dropout_p: dropout probability on the attention probabilities (0 = none).
+        draw_mask: ``shape -> bool mask`` (True = drop), used when ``dropout_p > 0``; the mask covers every
+            ``(head, sample, query, key)`` entry (``(H, B, Qm, Km)``), a listed key's entry as likely as
+            one of the ``(Q, L, H)`` entries.
+
+    Returns:
+        ``(Q, H, Dv)``, differentiable in ``q``, ``k`` and ``v``; or ``None`` where this path does not
+        apply (then use the two products): another device than CPU, dtypes other than one float32/float64,
+        autocast, unequal per-sample counts, or a key listed twice with dropout (whose entries would need
+        separate masks).
+    """
+    if (q.device.type != "cpu" or q.dtype not in (torch.float32, torch.float64) or k.dtype != q.dtype
+            or v.dtype != q.dtype or autocast_on() or q.dim() != 3 or k.dim() != 3 or v.dim() != 3
+            or q.shape[1:] != k.shape[1:] or v.shape[:2] != k.shape[:2] or k.shape[0] == 0):
+        return None
+    layout = _Layout(index_pair, index_pair_batch, key_batch_cnt, k.shape[0])
+    _, _, kmax, _, qmax, eq_k, eq_q = layout.dense()
+    if not (eq_k and eq_q) or qmax == 0:
+        return None
+    listed = layout.valid if blocked is None else layout.valid & ~blocked.bool()
+    column = torch.where(listed, layout.local, torch.full_like(layout.local, kmax))  # kmax: a spare column
+    counts = q.new_zeros(index_pair.shape[0], kmax + 1).scatter_add_(
+        1, column, torch.ones(column.shape, dtype=q.dtype, device=q.device))[:, :kmax]
+    use_dropout = dropout_p > 0.0 and draw_mask is not None
+    if bool((counts > 1).any()):
+        if use_dropout:
+            return None
+        bias = counts.log()  # log c at a key listed c times, -inf at an unlisted one
+    else:  # (log of 0 is slow: ~8 ns an entry)
+        bias = torch.where(counts > 0, 0.0, float("-inf")).to(q.dtype)
+    no_key = ~listed.any(dim=1)
+    keep = None
+    if bool(no_key.any()):
+        bias[no_key] = 0.0
+        keep = (~no_key).to(q.dtype).view(layout.num_samples, qmax, 1)
+    b, heads = layout.num_samples, q.shape[1]
+    drop = draw_mask((heads, b, qmax, kmax)) if use_dropout else None
+    out = _MaskedDense.apply(q.view(b, qmax, heads, q.shape[2]), k.view(b, kmax, heads, k.shape[2]),
+                             v.view(b, kmax, heads, v.shape[2]), bias.view(b, qmax, kmax), keep, drop,
+                             1.0 / (1.0 - dropout_p) if use_dropout else 1.0)
+    return out.permute(1, 2, 0, 3).reshape(q.shape[0], heads, v.shape[2])
 
 
 def attention_weight_computation(query_batch_cnt, key_batch_cnt, index_pair_batch, index_pair,
