@@ -27,6 +27,10 @@ variant's first loss from ``portable``'s, and the data side: ``WaymoDataset.__ge
 per batch of ``--scenes`` scenes on a small synthetic preprocessed set written to a temporary folder,
 and the batch interval of a ``DataLoader`` with ``--workers`` workers.
 
+On CPU the process first calls ``acceleration.tune_cpu_allocator()``, as ``tools/train.py`` and
+``tools/test.py`` do by default (glibc keeps freed blocks for reuse instead of faulting fresh pages in every
+step); ``--no-tune-allocator`` measures what a process that only imports the package gets.
+
 Examples::
 
     python benchmarks/bench_backbone.py --threads 2                          # CPU, 2M config
@@ -259,7 +263,10 @@ def main() -> None:
     ap.add_argument("--variants", default="portable,upstream,bf16",
                     help=f"comma-separated subset of {','.join(VARIANTS)} (upstream needs MTR_ROOT)")
     ap.add_argument("--compile-backend", default="inductor", help="torch.compile backend of the compile variant")
-    ap.add_argument("--tune-allocator", action="store_true", help="acceleration.tune_cpu_allocator() first")
+    ap.add_argument("--tune-allocator", dest="tune_allocator", action="store_true", default=True,
+                    help="acceleration.tune_cpu_allocator() first, as tools/train.py and test.py do on CPU (the default)")
+    ap.add_argument("--no-tune-allocator", dest="tune_allocator", action="store_false",
+                    help="leave glibc's allocator as it is (what a process that imports the package gets)")
     ap.add_argument("--no-eval", action="store_true", help="skip the eval-forward timing")
     ap.add_argument("--no-data", action="store_true", help="skip the data-side figures")
     ap.add_argument("--data-scenarios", type=int, default=16, help="scenarios of the synthetic set")
@@ -296,7 +303,7 @@ def main() -> None:
     print(f"intention    {points_note}")
     print(f"device       {device}" + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else
                                       f" ({torch.get_num_threads()} threads, {os.cpu_count()} cores visible)")
-          + ("; glibc allocator tuned (tune_cpu_allocator)" if allocator else ""))
+          + ("; glibc allocator tuned (tune_cpu_allocator)" if allocator else "; glibc allocator as it is"))
     print(f"batch        {args.scenes} scenes x {args.centers} centres = {n_center} rows, {args.objects} agents, "
           f"{args.polylines} polylines x {args.points} points (built in {t_batch:.1f} s)")
     print(f"torch        {torch.__version__}")

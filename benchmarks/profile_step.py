@@ -47,7 +47,10 @@ def main() -> None:
     ap.add_argument("--rows", type=int, default=30)
     ap.add_argument("--shapes", action="store_true", help="group ops by input shape")
     ap.add_argument("--memory", action="store_true", help="also the live-tensor peak of one step")
-    ap.add_argument("--tune-allocator", action="store_true", help="acceleration.tune_cpu_allocator() first")
+    ap.add_argument("--tune-allocator", dest="tune_allocator", action="store_true", default=True,
+                    help="acceleration.tune_cpu_allocator() first, as the CPU tools do (the default)")
+    ap.add_argument("--no-tune-allocator", dest="tune_allocator", action="store_false",
+                    help="leave glibc's allocator as it is")
     args = ap.parse_args()
     if args.tune_allocator:
         from mtr_kinematic.backbone.acceleration import tune_cpu_allocator

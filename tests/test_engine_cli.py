@@ -138,6 +138,13 @@ def test_flags_keep_upstreams_defaults():
     assert (t.workers, t.max_waiting_mins, t.eval_tag, t.set_cfgs) == (4, 30, "default", ["A", "1"])
 
 
+def test_cpu_allocator_tuning_is_on_by_default_and_can_be_turned_off():
+    for build in (build_train_parser, build_test_parser):
+        assert build().parse_args(["--cfg_file", "x"]).tune_cpu_allocator is True
+        assert build().parse_args(["--cfg_file", "x", "--tune_cpu_allocator"]).tune_cpu_allocator is True
+        assert build().parse_args(["--cfg_file", "x", "--no_tune_cpu_allocator"]).tune_cpu_allocator is False
+
+
 # --------------------------------------------------------------------------------- checkpoint format
 def test_checkpoint_round_trip_and_pruning(tmp_path):
     model = torch.nn.Linear(3, 2)
