@@ -1,7 +1,7 @@
 """Training step, eval forward and peak memory of the portable MTR in several checkouts of this repository, alternating.
 
     git worktree add /tmp/before <commit>
-    python benchmarks/bench_checkouts.py /tmp/before . [--rounds 3] [--steps 3] [--threads 2]
+    python benchmarks/bench_checkouts.py /tmp/before . [--rounds 3] [--steps 3] [--threads 2] [--tune-allocator]
 
 Each round runs every checkout once, in order, each in a fresh process that imports ``mtr_kinematic`` from that
 checkout: the ``bench_backbone.py`` batch (4 scenes x 8 centre agents, 128 agents, 768 polylines x 20 points,
@@ -13,7 +13,9 @@ on a noisy machine: run-to-run drift hits every checkout alike.
 
 The child uses only interfaces every checkout since the portable backbone has (``MotionTransformer``,
 ``load_config``, ``testing.make_random_batch``, ``testing.write_random_intention_points``), so old commits
-can be measured against new ones.
+can be measured against new ones. ``--tune-allocator``: each child calls
+``acceleration.tune_cpu_allocator()`` before its warm-up (as ``tools/train.py`` and ``test.py`` do on CPU), which takes the page faults
+of fresh large blocks, and much of the run-to-run spread, out of the comparison.
 """
 from __future__ import annotations
 
@@ -52,6 +54,9 @@ model = MotionTransformer(cfg)
 _CHILD = CHILD_SETUP + r"""
 steps, threads = int(sys.argv[2]), int(sys.argv[3])
 torch.set_num_threads(threads)
+if sys.argv[4] == "1":
+    from mtr_kinematic.backbone.acceleration import tune_cpu_allocator
+    tune_cpu_allocator()
 opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
 
 def train():
@@ -98,14 +103,18 @@ def run_child(tool: str, child: str, root: Path, *args) -> dict:
 
 
 def parse_checkout_args(tool: str, description: str, argv: list[str] | None, count_flag: str, count_help: str,
-                        count_default: int) -> argparse.Namespace:
+                        count_default: int, allocator_flag: bool = False) -> argparse.Namespace:
     """The command line both checkout benchmarks share: checkout roots, ``--rounds``, ``--threads`` and one count
-    (``count_flag``), all counts at least 1 and every root a checkout (else a SystemExit naming ``tool``)."""
+    (``count_flag``), all counts at least 1 and every root a checkout (else a SystemExit naming ``tool``); with
+    ``allocator_flag`` also ``--tune-allocator``."""
     ap = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("checkouts", nargs="+", type=Path, help="roots of checkouts of this repository (worktrees)")
     ap.add_argument("--rounds", type=int, default=3, help="alternating rounds (default 3)")
     ap.add_argument(count_flag, type=int, default=count_default, help=count_help)
     ap.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    if allocator_flag:
+        ap.add_argument("--tune-allocator", action="store_true",
+                        help="each child calls acceleration.tune_cpu_allocator() before its warm-up, as the CPU tools do")
     args = ap.parse_args(argv)
     require_checkouts(args.checkouts, tool)
     count = getattr(args, count_flag.lstrip("-"))
@@ -126,17 +135,18 @@ def alternate(roots: list[Path], rounds: int, run, describe) -> dict[Path, list[
     return results
 
 
-def run_checkout(root: Path, steps: int, threads: int) -> dict:
+def run_checkout(root: Path, steps: int, threads: int, tune_allocator: bool = False) -> dict:
     """One child process on ``root``; its medians and peak RSS."""
-    return run_child("bench_checkouts", _CHILD, root, steps, threads)
+    return run_child("bench_checkouts", _CHILD, root, steps, threads, int(tune_allocator))
 
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_checkout_args("bench_checkouts", __doc__, argv, "--steps",
-                               "timed steps per run after one warm-up (default 3)", 3)
+                               "timed steps per run after one warm-up (default 3)", 3, allocator_flag=True)
     print(f"{args.rounds} rounds x {len(args.checkouts)} checkouts, {args.steps} timed steps each, "
-          f"{args.threads} threads", flush=True)
-    results = alternate(args.checkouts, args.rounds, lambda root: run_checkout(root, args.steps, args.threads),
+          f"{args.threads} threads" + (", allocator tuned" if args.tune_allocator else ""), flush=True)
+    results = alternate(args.checkouts, args.rounds,
+                        lambda root: run_checkout(root, args.steps, args.threads, args.tune_allocator),
                         lambda res: f"train {res['train']:7.3f} s  eval {res['eval']:7.3f} s  "
                                     f"peak RSS {res['maxrss_mib']:6.0f} MiB")
     print(f"\n{'checkout':40s} {'train (s)':>10s} {'eval (s)':>10s} {'peak RSS (MiB)':>15s}   vs first")
