@@ -8,7 +8,8 @@ Call sites (shapes of the MTR configs; ``--samples`` centre objects per batch, d
   2 * MAP_D_MODEL, value width MAP_D_MODEL; full MAP_D_MODEL = 256 / 8 heads, 2M 64 / 2 heads.
 
 For every case and kernel it times forward + backward of (weights -> masked softmax -> values) and
-reports the peak extra memory: ``torch.cuda.max_memory_allocated`` on CUDA; on CPU the growth of the
+reports the peak extra memory; ``masked`` is the whole attention as ``masked_dense_attention`` (what the map
+decoder's layers run on CPU; n/a where it declines, e.g. the encoder's unequal per-sample counts): ``torch.cuda.max_memory_allocated`` on CUDA; on CPU the growth of the
 process's peak RSS, measured in a fresh subprocess per case. Prints a table and the kernel choice.
 
     python benchmarks/bench_local_attention.py                   # CPU, 32 samples
@@ -27,6 +28,9 @@ import time
 import torch
 
 from mtr_kinematic.backbone.ops import DENSE_RATIO, choose_kernel, local_attention_values, local_attention_weights
+from mtr_kinematic.backbone.ops.local_attention import masked_dense_attention
+
+KERNELS = ("gather", "dense", "masked")
 
 CASES = {
     # name: (queries per sample, keys per sample, list length, heads, q/k width, value width)
@@ -64,6 +68,12 @@ def build_case(name: str, samples: int, device: str, seed: int = 0):
 
 
 def step(q, k, v, ip, qb, kc, kernel):
+    if kernel == "masked":
+        out = masked_dense_attention(q, k, v, ip, qb, kc)
+        if out is None:
+            raise NotImplementedError("masked_dense_attention declines this layout")
+        out.square().sum().backward()
+        return
     logits = local_attention_weights(q, k, ip, qb, kc, kernel=kernel)
     blocked = (ip < 0)[:, :, None].expand_as(logits)
     probs = torch.softmax(logits.masked_fill(blocked, float("-inf")), dim=1).masked_fill(blocked, 0.0)
@@ -83,7 +93,11 @@ def measure(name, kernel, samples, device, repeats):
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
         base_cuda = torch.cuda.memory_allocated()
-    step(*tensors, kernel)  # warm-up (also the memory measurement)
+    try:
+        step(*tensors, kernel)  # warm-up (also the memory measurement)
+    except NotImplementedError:
+        return {"case": name, "kernel": kernel, "ms": float("nan"), "peak_mb": float("nan"),
+                "queries": tensors[0].shape[0], "auto": choose_kernel("auto", tensors[3].shape[1], tensors[5])}
     _sync(device)
     if device.startswith("cuda"):
         peak_mb = (torch.cuda.max_memory_allocated() - base_cuda) / 2**20
@@ -118,7 +132,7 @@ def main():
         return
     rows = []
     for name in args.cases:
-        for kernel in ("gather", "dense"):
+        for kernel in KERNELS:
             if args.device == "cpu":  # fresh process: peak RSS growth belongs to this case alone
                 cmd = [sys.executable, __file__, "--samples", str(args.samples), "--repeats", str(args.repeats),
                        "--device", "cpu", "--threads", str(args.threads), "--one", name, kernel]
@@ -131,13 +145,13 @@ def main():
                   f"({r['queries']} queries)", flush=True)
     print(f"\ndevice={args.device} samples={args.samples} threads={torch.get_num_threads()} "
           f"torch={torch.__version__}; 'auto' = dense when keys/sample <= {DENSE_RATIO} x list length")
-    print(f"{'case':>18} | {'gather ms':>10} {'MiB':>8} | {'dense ms':>10} {'MiB':>8} | faster | auto picks")
+    print(f"{'case':>18} | {'gather ms':>10} {'MiB':>8} | {'dense ms':>10} {'MiB':>8} | {'masked ms':>10} {'MiB':>8} "
+          f"| faster of gather/dense | auto picks")
     for name in args.cases:
-        g = next(r for r in rows if r["case"] == name and r["kernel"] == "gather")
-        d = next(r for r in rows if r["case"] == name and r["kernel"] == "dense")
+        g, d, m = (next(r for r in rows if r["case"] == name and r["kernel"] == kn) for kn in KERNELS)
         faster = "gather" if g["ms"] < d["ms"] else "dense"
         print(f"{name:>18} | {g['ms']:10.1f} {g['peak_mb']:8.1f} | {d['ms']:10.1f} {d['peak_mb']:8.1f} | "
-              f"{faster:>6} | {g['auto']}")
+              f"{m['ms']:10.1f} {m['peak_mb']:8.1f} | {faster:>6} | {g['auto']}")
 
 
 if __name__ == "__main__":
