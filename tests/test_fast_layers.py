@@ -136,6 +136,30 @@ def test_large_drop_masks_in_parts_do_not_depend_on_the_thread_count(monkeypatch
     assert not torch.equal(draw_drop_mask((n,), p), drop)
 
 
+def test_part_streams_give_the_same_mask_for_any_draw_size(monkeypatch):
+    """A part's stream is read in steps of _DRAW_ELEMS entries: any even step size gives the same mask, a mask
+    just above STREAM_MIN_ELEMS (one part) has the drop frequency, and the small-mask path below it is kept."""
+    import mtr_kinematic.backbone.layers.dropout as dr
+
+    monkeypatch.setattr(dr, "PART_ELEMS", 8192)
+    n, p = 5 * 8192 + 11, 0.3
+    masks = []
+    for step in (8192, 1000, 2):
+        monkeypatch.setattr(dr, "_DRAW_ELEMS", step)
+        torch.manual_seed(5)
+        masks.append(draw_drop_mask((n,), p))
+    assert torch.equal(masks[0], masks[1]) and torch.equal(masks[0], masks[2])
+    monkeypatch.undo()
+    m = dr.STREAM_MIN_ELEMS + 1
+    drop = draw_drop_mask((m,), p)
+    assert abs(drop.double().mean().item() - p) < 5 * math.sqrt(p * (1 - p) / m)
+    torch.manual_seed(6)
+    small = draw_drop_mask((dr.STREAM_MIN_ELEMS,), p)
+    torch.manual_seed(6)
+    words = torch.empty(dr.STREAM_MIN_ELEMS // 2, dtype=torch.int64).random_()
+    assert torch.equal(small, words.view(torch.int32).bitwise_and((1 << 31) - 1) < int(p * (1 << 31)))
+
+
 def test_dropout_scales_kept_entries_and_masks_the_gradient():
     x = torch.randn(64, 33, dtype=torch.float64, requires_grad=True)
     torch.manual_seed(4)

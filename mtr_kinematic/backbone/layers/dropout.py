@@ -2,10 +2,10 @@
 
 ``F.dropout`` on CPU draws a float Bernoulli tensor (``bernoulli_``, about 9 ns per element on the 2-core
 box) and keeps it, 4 bytes per element, for backward. :func:`dropout` draws 31 random bits per element
-(``random_`` on int64, two elements per draw; large masks in parts of :data:`PART_ELEMS` entries, each from
-its own generator seeded by the default one, spread over the threads) and keeps a 1-byte mask:
-about 60 % of the time (mask and apply: 90 ms vs 152 ms for 28672 x 512 on the AVX2 box) and a quarter of the
-memory. An element is dropped with probability
+(two elements per 64-bit word: ``random_`` on int64 for small masks; large ones in parts of :data:`PART_ELEMS`
+entries, each from its own NumPy ``PCG64`` stream seeded by torch's default generator, spread over the
+threads) and keeps a 1-byte mask: forward + backward 80 ms against ``F.dropout``'s 210 ms for 28672 x 512 on the
+2-core AVX2 box (``python benchmarks/bench_dropout.py``), a quarter of the memory. An element is dropped with probability
 ``floor(p * 2**31) / 2**31`` (within 5e-10 of ``p``) and the kept ones are scaled by ``1 / (1 - p)``,
 as ``F.dropout`` does. The masks differ from ``F.dropout``'s for the same seed (a different draw);
 runs stay reproducible under ``torch.manual_seed``. On other devices, for ``p`` of 0 or 1 and outside
@@ -13,6 +13,7 @@ training it is ``F.dropout``.
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -29,18 +30,26 @@ _BITS = 31
 #: only, not on the thread count).
 PART_ELEMS = 1 << 21
 
+#: CPU masks above this many entries take the part streams (below it, one ``random_`` on the default generator).
+STREAM_MIN_ELEMS = 1 << 16
+
+#: Entries drawn at a time from a part's stream (even: one stream read in any such steps gives the same bits).
+_DRAW_ELEMS = 1 << 18
+
 
 def draw_drop_mask(shape: torch.Size | tuple[int, ...], p: float, device: torch.device | str = "cpu") -> torch.Tensor:
     """A bool tensor of ``shape``, each entry True (drop) with probability ``floor(p * 2**31) / 2**31``.
 
-    On CPU a mask of more than :data:`PART_ELEMS` entries is drawn in parts of that size, each from its own
-    generator seeded by one draw of the default generator, the parts spread over the intra-op threads (the
-    default generator's ``random_`` runs on one core: 60 % of a large dropout's time with 2 threads)."""
+    On CPU a mask of more than :data:`STREAM_MIN_ELEMS` entries is drawn in parts of :data:`PART_ELEMS`
+    entries, each from its own NumPy ``PCG64`` stream seeded by one draw of torch's default generator (so
+    ``torch.manual_seed`` still fixes it), the parts spread over the intra-op threads and read in cache-sized
+    steps (:data:`_DRAW_ELEMS`). A 28672 x 512 mask takes 35 ms on 2 threads this way, 53 ms with a torch
+    generator per part read at once (``python benchmarks/bench_dropout.py`` on both)."""
     n = 1
     for s in shape:
         n *= int(s)
     threshold = int(p * (1 << _BITS))
-    if torch.device(device).type != "cpu" or n <= PART_ELEMS:
+    if torch.device(device).type != "cpu" or n <= STREAM_MIN_ELEMS:
         words = torch.empty((n + 1) // 2, dtype=torch.int64, device=device).random_()  # 63 uniform bits each
         bits = words.view(torch.int32)[:n].bitwise_and_((1 << _BITS) - 1)  # the low 31 bits of each half
         return (bits < threshold).view(shape)
@@ -49,13 +58,13 @@ def draw_drop_mask(shape: torch.Size | tuple[int, ...], p: float, device: torch.
     drop = torch.empty(n, dtype=torch.bool)
 
     def run(part):
-        words = torch.empty(PART_ELEMS // 2, dtype=torch.int64)
-        gen = torch.Generator()
         for k in part:
-            lo, hi = k * PART_ELEMS, min(n, (k + 1) * PART_ELEMS)
-            w = words[:(hi - lo + 1) // 2].random_(generator=gen.manual_seed(seeds[k]))
-            bits = w.view(torch.int32)[:hi - lo].bitwise_and_((1 << _BITS) - 1)
-            torch.lt(bits, threshold, out=drop[lo:hi])
+            stream = np.random.PCG64(seeds[k])
+            for lo in range(k * PART_ELEMS, min(n, (k + 1) * PART_ELEMS), _DRAW_ELEMS):
+                hi = min(n, (k + 1) * PART_ELEMS, lo + _DRAW_ELEMS)
+                words = torch.from_numpy(stream.random_raw((hi - lo + 1) // 2).view(np.int64))  # 64 bits each
+                bits = words.view(torch.int32)[:hi - lo].bitwise_and_((1 << _BITS) - 1)  # 31 of each half
+                torch.lt(bits, threshold, out=drop[lo:hi])
 
     spread_blocks(run, range(parts))
     return drop.view(shape)
