@@ -56,15 +56,17 @@ def draw_drop_mask(shape: torch.Size | tuple[int, ...], p: float, device: torch.
     parts = -(-n // PART_ELEMS)
     seeds = torch.randint(0, 1 << 62, (parts,), dtype=torch.int64).tolist()
     drop = torch.empty(n, dtype=torch.bool)
+    # the bits stay in NumPy arrays (NumPy's ufuncs, which release the GIL, write into the mask's memory): a torch
+    # tensor over NumPy-allocated memory would confuse torch.profiler's memory timeline
+    drop_np = drop.numpy()
 
     def run(part):
         for k in part:
             stream = np.random.PCG64(seeds[k])
             for lo in range(k * PART_ELEMS, min(n, (k + 1) * PART_ELEMS), _DRAW_ELEMS):
                 hi = min(n, (k + 1) * PART_ELEMS, lo + _DRAW_ELEMS)
-                words = torch.from_numpy(stream.random_raw((hi - lo + 1) // 2).view(np.int64))  # 64 bits each
-                bits = words.view(torch.int32)[:hi - lo].bitwise_and_((1 << _BITS) - 1)  # 31 of each half
-                torch.lt(bits, threshold, out=drop[lo:hi])
+                halves = stream.random_raw((hi - lo + 1) // 2).view(np.int32)[:hi - lo]  # two per 64-bit word
+                np.less(np.bitwise_and(halves, (1 << _BITS) - 1, out=halves), threshold, out=drop_np[lo:hi])
 
     spread_blocks(run, range(parts))
     return drop.view(shape)
