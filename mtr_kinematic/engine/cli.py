@@ -58,7 +58,7 @@ def _common_args(p: argparse.ArgumentParser, workers: int) -> None:
     p.add_argument("--output_root", type=str, default=None, help="root of the output tree (default <repo>/output)")
     p.add_argument("--tune_cpu_allocator", dest="tune_cpu_allocator", action="store_true", default=True,
                    help="CPU (the default): let glibc reuse freed memory instead of faulting fresh pages in every step "
-                        "(acceleration.tune_cpu_allocator; eval forwards ~20%% faster on the 2-core box, same peak)")
+                        "(acceleration.tune_cpu_allocator; fewer page faults, the same peak resident set)")
     p.add_argument("--no_tune_cpu_allocator", dest="tune_cpu_allocator", action="store_false",
                    help="leave glibc's allocator settings as they are")
 
