@@ -408,8 +408,8 @@ def masked_dense_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, in
         keep = (~no_key).to(q.dtype).view(layout.num_samples, qmax, 1)
     b, heads = layout.num_samples, q.shape[1]
     drop = draw_mask((heads, b, qmax, kmax)) if use_dropout else None
-    out = _MaskedDense.apply(q.view(b, qmax, heads, q.shape[2]), k.view(b, kmax, heads, k.shape[2]),
-                             v.view(b, kmax, heads, v.shape[2]), bias.view(b, qmax, kmax), keep, drop,
+    out = _MaskedDense.apply(q.reshape(b, qmax, heads, q.shape[2]), k.reshape(b, kmax, heads, k.shape[2]),
+                             v.reshape(b, kmax, heads, v.shape[2]), bias.reshape(b, qmax, kmax), keep, drop,
                              1.0 / (1.0 - dropout_p) if use_dropout else 1.0)
     return out.permute(1, 2, 0, 3).reshape(q.shape[0], heads, v.shape[2])
 
