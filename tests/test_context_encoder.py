@@ -11,6 +11,7 @@ import pytest
 import torch
 from easydict import EasyDict
 
+from mtr_kinematic.backbone.kernels import use_kernels
 from mtr_kinematic.backbone.context_encoder import ENCODER_CONFIG_KEYS, MTREncoder
 from mtr_kinematic.testing import make_random_batch
 
@@ -317,12 +318,11 @@ def test_compact_polyline_encoder_equals_the_dense_formulation(train):
         torch.testing.assert_close(b1, b2, rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("fused", [False, True])
-def test_compact_polyline_encoder_both_point_paths(monkeypatch, fused):
-    import mtr_kinematic.backbone.layers.polyline_encoder as pe
+@pytest.mark.parametrize("path", ["cpu", "reference", "device"])
+def test_compact_polyline_encoder_every_kernel_path(path):
 
-    monkeypatch.setattr(pe, "USE_FUSED_POINT_PATH", fused)
-    test_compact_polyline_encoder_equals_the_dense_formulation(train=True)
+    with use_kernels(path):
+        test_compact_polyline_encoder_equals_the_dense_formulation(train=True)
 
 
 def _polyline_encoder_pair(seed: int, gamma: str = "positive", layers: tuple = (5, 3)):
@@ -377,12 +377,11 @@ _POINT_LAYOUTS = [(5, 3), (4, 3), (2, 1)]
 @pytest.mark.parametrize("gamma", ["positive", "negative", "zero"])
 def test_fused_point_path_equals_the_module_path(monkeypatch, gamma, chunk_rows, layers):
     """The streamed training path (one autograd node, Linear outputs kept, BatchNorm statistics combined over
-    chunks of whole polylines, the output pooling from per-polyline extremes) equals the module-by-module path
+    chunks of whole polylines, the output pooling from per-polyline extremes) equals the reference path
     in float64: output, input and parameter gradients, running statistics and num_batches_tracked; BatchNorm
     weights away from their initial values (negative and zero ones too), tied maxima, polylines without
     points, one chunk or many (6 rows: shorter than a polyline), three block layouts."""
     import mtr_kinematic.backbone.layers.point_mlp as pm
-    import mtr_kinematic.backbone.layers.polyline_encoder as pe
 
     monkeypatch.setattr(pm, "CHUNK_ROWS", chunk_rows)
     enc, ref = _polyline_encoder_pair(3, gamma, layers)
@@ -391,8 +390,7 @@ def test_fused_point_path_equals_the_module_path(monkeypatch, gamma, chunk_rows,
     assert pm.fused_path_applies(enc.pre_mlps, enc.mlps, x1.reshape(-1, 6))
     for step in range(2):  # the second step runs on updated running statistics
         out = enc(x1, mask)
-        with monkeypatch.context() as m:
-            m.setattr(pe, "USE_FUSED_POINT_PATH", False)
+        with use_kernels("reference"):
             want = ref(x2, mask)
         torch.testing.assert_close(out, want, rtol=1e-12, atol=1e-12)
         g = torch.randn_like(out)
@@ -449,8 +447,7 @@ def test_streamed_eval_equals_the_module_path(monkeypatch, chunk_rows):
     monkeypatch.setattr(pe, "streamed_point_stages", lambda *a: calls.append(1) or pm.streamed_point_stages(*a))
     with torch.no_grad():
         out = enc(polylines, mask)
-        with monkeypatch.context() as m:
-            m.setattr(pe, "USE_FUSED_POINT_PATH", False)
+        with use_kernels("reference"):
             want = ref(polylines, mask)
         dense = _dense_polyline_reference(ref, polylines, mask)
     assert calls == [1]

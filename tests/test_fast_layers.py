@@ -414,8 +414,18 @@ def test_feed_forward_inference_by_chunks_equals_the_modules(dtype, monkeypatch)
     assert l2.bias.grad is not None
 
 
-def test_feed_forward_recompute_switch(monkeypatch):
-    x = torch.randn(10, 8, requires_grad=True)
+@pytest.mark.parametrize("path", ["cpu", "reference", "device"])
+def test_feed_forward_recomputes_on_the_cpu_kernels_only(path):
+    """The recomputing FFN node is the ``cpu`` kernels' (its grad_fn says which path ran); ``reference`` and
+    ``device`` run ``linear2(dropout(relu(linear1(x))))`` with autograd, with the same output without dropout."""
+    from mtr_kinematic.backbone.kernels import use_kernels
+
+    l1, l2 = _ffn_pair(torch.float64, d=8, f=32)
+    x = torch.randn(10, 8, dtype=torch.float64, requires_grad=True)
     assert ff.recompute_applies(x, 0.1, training=True)
-    monkeypatch.setattr(ff, "RECOMPUTE", False)
-    assert not ff.recompute_applies(x, 0.1, training=True)
+    with use_kernels(path):
+        out = ff.feed_forward(x, l1, l2, 0.1, training=True)
+        plain = ff.feed_forward(x, l1, l2, 0.0, training=True)
+    recomputed = type(out.grad_fn).__name__.startswith("_RecomputedFeedForward")
+    assert recomputed == (path == "cpu"), type(out.grad_fn).__name__
+    torch.testing.assert_close(plain, l2(l1(x).relu()), rtol=1e-13, atol=1e-13)

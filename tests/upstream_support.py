@@ -125,7 +125,9 @@ def import_upstream_mtr(mtr_root: str | os.PathLike, intention_points_file: str 
         mtr_root: an upstream work tree (holds ``mtr/models/model.py``); never modified.
         intention_points_file: the ``cluster_64_center_dict.pkl`` to serve as upstream's stock
             ``data/waymo/cluster_64_center_dict.pkl`` (needed to build a decoder).
-        ops: ``"reference"`` (the gathers above) or ``"portable"`` (``mtr_kinematic.backbone.ops``).
+        ops: ``"reference"`` (the gathers above), ``"portable"`` (``mtr_kinematic.backbone.ops``) or
+            ``"compiled"``: upstream's own CUDA extensions, built in the work tree (``python setup.py build_ext
+            --inplace``); nothing is stubbed or patched then but the intention-point root (a CUDA machine only).
 
     Yields:
         A namespace with ``mtr_root``, ``MotionTransformer`` (upstream's class), ``model_module``,
@@ -144,8 +146,8 @@ def import_upstream_mtr(mtr_root: str | os.PathLike, intention_points_file: str 
         knn_fn = portable_ops.knn_batch_mlogk
         weight_fn = portable_ops.attention_weight_computation
         value_fn = portable_ops.attention_value_computation
-    else:
-        raise ValueError(f"ops={ops!r}; allowed values: 'reference', 'portable'")
+    elif ops != "compiled":
+        raise ValueError(f"ops={ops!r}; allowed values: 'reference', 'portable', 'compiled'")
 
     def _is_mtr(name: str) -> bool:
         return name == "mtr" or name.startswith("mtr.")
@@ -159,20 +161,20 @@ def import_upstream_mtr(mtr_root: str | os.PathLike, intention_points_file: str 
     tmp = tempfile.TemporaryDirectory(prefix="mtr_root_")
     try:
         sys.path.insert(0, str(root))
-        for ext in ("mtr.ops.knn.knn_cuda", "mtr.ops.attention.attention_cuda"):
-            sys.modules[ext] = _stub_extension(ext)
-        torch.Tensor.cuda = lambda self, *args, **kwargs: self  # type: ignore[method-assign]
-        torch.nn.Module.cuda = lambda self, *args, **kwargs: self  # type: ignore[method-assign]
-
         import importlib
 
-        knn_utils = importlib.import_module("mtr.ops.knn.knn_utils")
-        attention_v2 = importlib.import_module("mtr.ops.attention.attention_utils_v2")
-        for module, attr, fn in ((knn_utils, "knn_batch_mlogk", knn_fn),
-                                 (attention_v2, "attention_weight_computation", weight_fn),
-                                 (attention_v2, "attention_value_computation", value_fn)):
-            restores.append((module, attr, getattr(module, attr)))
-            setattr(module, attr, fn)
+        if ops != "compiled":
+            for ext in ("mtr.ops.knn.knn_cuda", "mtr.ops.attention.attention_cuda"):
+                sys.modules[ext] = _stub_extension(ext)
+            torch.Tensor.cuda = lambda self, *args, **kwargs: self  # type: ignore[method-assign]
+            torch.nn.Module.cuda = lambda self, *args, **kwargs: self  # type: ignore[method-assign]
+            knn_utils = importlib.import_module("mtr.ops.knn.knn_utils")
+            attention_v2 = importlib.import_module("mtr.ops.attention.attention_utils_v2")
+            for module, attr, fn in ((knn_utils, "knn_batch_mlogk", knn_fn),
+                                     (attention_v2, "attention_weight_computation", weight_fn),
+                                     (attention_v2, "attention_value_computation", value_fn)):
+                restores.append((module, attr, getattr(module, attr)))
+                setattr(module, attr, fn)
 
         config_module = importlib.import_module("mtr.config")
         restores.append((config_module.cfg, "ROOT_DIR", config_module.cfg.ROOT_DIR))

@@ -15,6 +15,8 @@ from typing import Any, Dict, Mapping, Optional, Tuple, Union
 import torch
 from torch import Tensor, nn
 
+from . import kernels
+
 __all__ = ["MotionTransformer", "load_checkpoint"]
 
 _LOG = logging.getLogger(__name__)
@@ -52,7 +54,9 @@ class MotionTransformer(nn.Module):
 
     Args:
         config: the ``MODEL`` EasyDict with ``CONTEXT_ENCODER`` and ``MOTION_DECODER`` sections; their
-            ``NAME`` selects the class in :data:`mtr_kinematic.backbone.ENCODERS` / ``DECODERS``.
+            ``NAME`` selects the class in :data:`mtr_kinematic.backbone.ENCODERS` / ``DECODERS``. The optional
+            ``KERNELS`` key (ours; upstream ignores it) picks the kernel path of the forward pass (``auto``, ``cpu``,
+            ``device`` or ``reference``; see :mod:`mtr_kinematic.backbone.kernels`).
     """
 
     def __init__(self, config: Any) -> None:
@@ -63,20 +67,24 @@ class MotionTransformer(nn.Module):
             if not isinstance(config, Mapping) or section not in config:
                 raise KeyError(f"MODEL.{section} is missing; MotionTransformer needs the MODEL section of the config")
         self.model_cfg = config
+        self.kernels = kernels.check_kernels(config.get("KERNELS", "auto"), where="MODEL.KERNELS")
         self.context_encoder = backbone.build_context_encoder(config.CONTEXT_ENCODER)
         self.motion_decoder = backbone.build_motion_decoder(
             in_channels=self.context_encoder.num_out_channels, config=config.MOTION_DECODER
         )
 
     def forward(self, batch_dict: Dict[str, Any]):
-        """Encoder then decoder; training: ``(loss, tb_dict, disp_dict)``, eval: ``batch_dict``."""
-        batch_dict = self.context_encoder(batch_dict)
-        batch_dict = self.motion_decoder(batch_dict)
-        if self.training:
-            loss, tb_dict, disp_dict = self.get_loss()
-            tb_dict["loss"] = loss.item()
-            disp_dict["loss"] = loss.item()
-            return loss, tb_dict, disp_dict
+        """Encoder then decoder (under ``MODEL.KERNELS``); training: ``(loss, tb_dict, disp_dict)``, eval: ``batch_dict``."""
+        with kernels.configured_kernels(self.kernels):
+            batch_dict = self.context_encoder(batch_dict)
+            batch_dict = self.motion_decoder(batch_dict)
+            if self.training:
+                loss, tb_dict, disp_dict = self.get_loss()
+                value = tb_dict.get("loss")  # the decoder's get_loss reads it back with its other scalars
+                if value is None:
+                    value = loss.item()
+                tb_dict["loss"] = disp_dict["loss"] = value
+                return loss, tb_dict, disp_dict
         return batch_dict
 
     def get_loss(self) -> Tuple[Tensor, Dict[str, float], Dict[str, float]]:

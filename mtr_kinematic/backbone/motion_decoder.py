@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from . import losses, motion_utils
+from . import kernels, losses, motion_utils
 from .layers.decoder_layer import TransformerDecoderLayer
 from .layers.masked_rows import masked_rows, put_rows, take_rows
 from .layers.mlp import apply_to_valid, build_mlps
@@ -58,12 +58,17 @@ def sorted_union(indices: Tensor, num_points: int) -> Tensor:
 
     Returns:
         ``(..., L)`` of ``indices``' dtype: the sorted values, the repeats (and all -1s) as -1, as sorting and
-        masking ``sorted[..., 1:] == sorted[..., :-1]`` give. Computed without a sort (a CPU sort of short rows
-        costs about 9 us a row: 2048 rows of 384 at the 2M config's batch, 19 ms a decoder layer; this, 9 ms):
-        per row, the copies of each value are counted into a ``(P + 1)`` histogram, whose cumulative sum is
-        where each value's first copy lands in the sorted row.
+        masking ``sorted[..., 1:] == sorted[..., :-1]`` give. ``reference`` / ``device`` kernels: exactly that
+        sort. ``cpu`` kernels: without a sort (a CPU sort of short rows costs about 9 us a row): per row, the
+        copies of each value are counted into a ``(P + 1)`` histogram, whose cumulative sum is where each value's
+        first copy lands in the sorted row.
     """
     lead, length = indices.shape[:-1], indices.shape[-1]
+    if kernels.kernel_path(indices) != "cpu":  # reference / device: upstream's sort, repeats masked
+        ordered = indices.sort(dim=-1).values
+        repeat = torch.zeros_like(ordered, dtype=torch.bool)
+        repeat[..., 1:] = ordered[..., 1:] == ordered[..., :-1]
+        return ordered.masked_fill_(repeat | (ordered < 0), -1)
     shifted = indices.reshape(-1, length).long() + 1  # 0: a -1, 1 + p: the value p (int64: scatter indices)
     rows = shifted.shape[0]
     counts = torch.zeros(rows, num_points + 1, dtype=torch.int32, device=shifted.device)
@@ -583,6 +588,14 @@ class MTRDecoder(nn.Module):
         position (the same for every layer). ``layer_loss = mean_n(w_reg * nll_n + w_vel * vel_n) +
         w_cls * sum_n CE_n`` (CE summed over centre objects, as upstream; the tb value reports its mean).
         """
+        log, disp_keys = motion_utils.ScalarLog(), []
+        loss = self._decoder_loss(log, disp_keys, tb_pre_tag)
+        tb_dict = log.floats()
+        return loss, tb_dict, {k: tb_dict[k] for k in disp_keys}
+
+    def _decoder_loss(self, log: "motion_utils.ScalarLog", disp_keys: List[str], tb_pre_tag: str) -> Tensor:
+        """:meth:`get_decoder_loss`'s loss; its logged values go into ``log`` (read back by the caller in one host
+        sync), the keys also shown in the progress bar into ``disp_keys``."""
         pred_list = [[_loss_precision(s), _loss_precision(t)] for s, t in self.forward_ret_dict["pred_list"]]
         like = pred_list[0][1]
         gt = self._gt("center_gt_trajs", like)
@@ -596,8 +609,6 @@ class MTRDecoder(nn.Module):
         positive = torch.linalg.vector_norm(goals[:, None, :] - intention_points, dim=-1).argmin(dim=-1)
 
         w_cls, w_reg, w_vel = self._loss_weight("cls", 1.0), self._loss_weight("reg", 1.0), self._loss_weight("vel", 0.2)
-        tb_dict: Dict[str, float] = {}
-        disp_dict: Dict[str, float] = {}
         total = 0.0
         for layer_idx, (pred_scores, pred_trajs) in enumerate(pred_list):
             if pred_trajs.shape[-1] != 7:
@@ -611,19 +622,19 @@ class MTRDecoder(nn.Module):
             layer_loss = (nll * w_reg + vel * w_vel + ce.sum() * w_cls).mean()
             total = total + layer_loss
             tag = f"{tb_pre_tag}loss_layer{layer_idx}"
-            tb_dict[tag] = layer_loss.item()
-            tb_dict[f"{tag}_reg_gmm"] = nll.mean().item() * w_reg
-            tb_dict[f"{tag}_reg_vel"] = vel.mean().item() * w_vel
-            tb_dict[f"{tag}_cls"] = ce.mean().item() * w_cls
+            log.add(tag, layer_loss)
+            log.add(f"{tag}_reg_gmm", nll.mean(), w_reg)
+            log.add(f"{tag}_reg_vel", vel.mean(), w_vel)
+            log.add(f"{tag}_cls", ce.mean(), w_cls)
             if layer_idx + 1 == len(pred_list):
-                ade = motion_utils.get_ade_of_each_category(
+                ade = motion_utils.ade_terms_of_each_category(
                     pred_trajs=pred_trajs[..., 0:2], gt_trajs=gt[..., 0:2], gt_trajs_mask=gt_mask,
                     object_types=self.forward_ret_dict["center_objects_type"], valid_type_list=self.object_type,
                     post_tag=f"_layer_{layer_idx}", pre_tag=tb_pre_tag,
                 )
-                tb_dict.update(ade)
-                disp_dict.update(ade)
-        return total / self.num_decoder_layers, tb_dict, disp_dict
+                log.add_ade(ade)
+                disp_keys.extend(ade)
+        return total / self.num_decoder_layers
 
     def get_dense_future_prediction_loss(
         self, tb_pre_tag: str = "", tb_dict: Optional[Dict[str, float]] = None, disp_dict: Optional[Dict[str, float]] = None
@@ -633,6 +644,15 @@ class MTRDecoder(nn.Module):
         Averaged over agents with at least one valid future step (per centre object, at least 1),
         then over centre objects; weight 1 (fixed, as upstream).
         """
+        log = motion_utils.ScalarLog()
+        loss = self._dense_future_prediction_loss(log, tb_pre_tag)
+        tb_dict = {} if tb_dict is None else tb_dict
+        disp_dict = {} if disp_dict is None else disp_dict
+        tb_dict.update(log.floats())
+        return loss, tb_dict, disp_dict
+
+    def _dense_future_prediction_loss(self, log: "motion_utils.ScalarLog", tb_pre_tag: str) -> Tensor:
+        """:meth:`get_dense_future_prediction_loss`'s loss, its logged value into ``log``."""
         pred = _loss_precision(self.forward_ret_dict["pred_dense_trajs"])  # (N, A, F, 7)
         future = self._gt("obj_trajs_future_state", pred)
         future_mask = self._gt("obj_trajs_future_mask", pred)
@@ -649,26 +669,36 @@ class MTRDecoder(nn.Module):
         per_obj = vel + nll.view(num_center, num_obj)
         has_future = (future_mask.sum(dim=-1) > 0).to(pred.dtype)
         loss = ((per_obj * has_future).sum(dim=-1) / has_future.sum(dim=-1).clamp_min(1.0)).mean()
-        tb_dict = {} if tb_dict is None else tb_dict
-        disp_dict = {} if disp_dict is None else disp_dict
-        tb_dict[f"{tb_pre_tag}loss_dense_prediction"] = loss.item()
-        return loss, tb_dict, disp_dict
+        log.add(f"{tb_pre_tag}loss_dense_prediction", loss)
+        return loss
 
     def get_loss(self, tb_pre_tag: str = "") -> Tuple[Tensor, Dict[str, float], Dict[str, float]]:
         """Decoder loss + dense prediction loss, from what the last training ``forward`` stashed.
+
+        The logged values of both are read back from the device in one host sync (a subclass that overrides
+        :meth:`get_decoder_loss` or :meth:`get_dense_future_prediction_loss` has its override called instead).
 
         Returns:
             ``(scalar loss, tb_dict, disp_dict)`` with Python-float values (keys listed in docs/backbone.md).
         """
         if "center_gt_trajs" not in self.forward_ret_dict or "pred_list" not in self.forward_ret_dict:
             raise RuntimeError("MTRDecoder.get_loss() needs a forward() in training mode first (model.train())")
-        loss_decoder, tb_dict, disp_dict = self.get_decoder_loss(tb_pre_tag=tb_pre_tag)
-        loss_dense, tb_dict, disp_dict = self.get_dense_future_prediction_loss(
-            tb_pre_tag=tb_pre_tag, tb_dict=tb_dict, disp_dict=disp_dict
-        )
-        total = loss_decoder + loss_dense
-        tb_dict[f"{tb_pre_tag}loss"] = total.item()
-        disp_dict[f"{tb_pre_tag}loss"] = total.item()
+        cls = type(self)
+        if (cls.get_decoder_loss is not MTRDecoder.get_decoder_loss
+                or cls.get_dense_future_prediction_loss is not MTRDecoder.get_dense_future_prediction_loss):
+            loss_decoder, tb_dict, disp_dict = self.get_decoder_loss(tb_pre_tag=tb_pre_tag)
+            loss_dense, tb_dict, disp_dict = self.get_dense_future_prediction_loss(
+                tb_pre_tag=tb_pre_tag, tb_dict=tb_dict, disp_dict=disp_dict
+            )
+            total = loss_decoder + loss_dense
+            tb_dict[f"{tb_pre_tag}loss"] = disp_dict[f"{tb_pre_tag}loss"] = total.item()
+            return total, tb_dict, disp_dict
+        log, disp_keys = motion_utils.ScalarLog(), []
+        total = self._decoder_loss(log, disp_keys, tb_pre_tag) + self._dense_future_prediction_loss(log, tb_pre_tag)
+        log.add(f"{tb_pre_tag}loss", total)
+        tb_dict = log.floats()
+        disp_dict = {k: tb_dict[k] for k in disp_keys}
+        disp_dict[f"{tb_pre_tag}loss"] = tb_dict[f"{tb_pre_tag}loss"]
         return total, tb_dict, disp_dict
 
     # -------------------------------------------------------------------------------- inference

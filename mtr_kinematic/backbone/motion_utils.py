@@ -5,7 +5,7 @@ centre object (metres); the goal of a mode is its position at the last future st
 """
 from __future__ import annotations
 
-from typing import Dict, Sequence, Tuple
+from typing import Dict, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -88,19 +88,27 @@ def get_ade_of_waymo(
         calculate_steps: horizons, in subsampled steps.
 
     Returns:
-        the ADE (m) as a Python float.
+        the ADE (m) as a Python float (the mean of :func:`ade_of_waymo_terms`, summed in horizon order).
     """
+    return sum(ade_of_waymo_terms(pred_trajs, gt_trajs, gt_valid_mask, calculate_steps).tolist()) / len(calculate_steps)
+
+
+def ade_of_waymo_terms(
+    pred_trajs: Tensor, gt_trajs: Tensor, gt_valid_mask: Tensor, calculate_steps: Sequence[int] = (5, 9, 15)
+) -> Tensor:
+    """The per-horizon terms of :func:`get_ade_of_waymo` as a ``(len(calculate_steps),)`` tensor on the input's
+    device (no host sync; the caller reads them back, e.g. with the other logged scalars at once)."""
     if pred_trajs.shape[2] == 80:
         pred_trajs, gt_trajs, gt_valid_mask = pred_trajs[:, :, 4::5], gt_trajs[:, 4::5], gt_valid_mask[:, 4::5]
     mask = gt_valid_mask.to(pred_trajs.dtype)
     err = torch.linalg.vector_norm(pred_trajs - gt_trajs[:, None], dim=-1)  # (B, M, T')
-    total = 0.0
+    terms = []
     for step in calculate_steps:
         h = step + 1
         count = mask[:, :h].sum(dim=-1).clamp_min(1.0)  # (B,)
         per_mode = (err[:, :, :h] * mask[:, None, :h]).sum(dim=-1) / count[:, None]
-        total += per_mode.min(dim=-1).values.mean().item()
-    return total / len(calculate_steps)
+        terms.append(per_mode.min(dim=-1).values.mean())
+    return torch.stack(terms)
 
 
 def get_ade_of_each_category(
@@ -122,16 +130,76 @@ def get_ade_of_each_category(
         object_types: ``(B,)`` type strings (numpy array or sequence).
         valid_type_list: the types to report.
     """
+    terms = ade_terms_of_each_category(pred_trajs, gt_trajs, gt_trajs_mask, object_types, valid_type_list,
+                                       post_tag=post_tag, pre_tag=pre_tag)
+    return {key: -0.0 if t is None else sum(t.tolist()) / t.numel() for key, t in terms.items()}
+
+
+def ade_terms_of_each_category(
+    pred_trajs: Tensor,
+    gt_trajs: Tensor,
+    gt_trajs_mask: Tensor,
+    object_types,
+    valid_type_list: Sequence[str],
+    post_tag: str = "",
+    pre_tag: str = "",
+) -> Dict[str, Optional[Tensor]]:
+    """The :func:`ade_of_waymo_terms` of every type (``None`` for a type without rows), keyed as
+    :func:`get_ade_of_each_category` keys its values; no host sync (the types are host strings)."""
     types = np.asarray(object_types)
-    out: Dict[str, float] = {}
+    out: Dict[str, Optional[Tensor]] = {}
     for obj_type in valid_type_list:
         key = f"{pre_tag}ade_{obj_type}{post_tag}"
-        out[key] = -0.0
         rows = np.nonzero(types == obj_type)[0]
         if rows.size == 0:
+            out[key] = None
             continue
         idx = torch.as_tensor(rows, dtype=torch.long, device=pred_trajs.device)
-        out[key] = get_ade_of_waymo(
+        out[key] = ade_of_waymo_terms(
             pred_trajs[idx, :, :, 0:2].detach(), gt_trajs[idx].detach(), gt_trajs_mask[idx].detach()
         )
     return out
+
+
+class ScalarLog:
+    """Logged scalars (``tb_dict`` / ``disp_dict`` values) kept as tensors and read back in one host sync.
+
+    ``add(key, value, scale=1.0)`` records a 0-dim tensor (or a Python number); ``add_mean(key, terms)`` a 1-D tensor
+    whose float mean (summed in order) is the value; ``add_ade(terms_by_key)`` the output of
+    :func:`ade_terms_of_each_category` (``-0.0`` for ``None``). :meth:`floats` reads every recorded tensor with one
+    ``tolist`` (one device-to-host copy instead of one ``.item()`` per value) and returns ``{key: float}`` in
+    insertion order, each ``float(value) * scale`` exactly as ``value.item() * scale`` would give it.
+    """
+
+    def __init__(self) -> None:
+        self._entries: list = []  # (key, tensor or None, python value, kind, scale)
+
+    def add(self, key: str, value, scale: float = 1.0) -> None:
+        if isinstance(value, torch.Tensor):
+            self._entries.append((key, value.detach().reshape(1), None, "value", scale))
+        else:
+            self._entries.append((key, None, float(value) * scale, "const", 1.0))
+
+    def add_mean(self, key: str, terms: Tensor) -> None:
+        self._entries.append((key, terms.detach().reshape(-1), None, "mean", 1.0))
+
+    def add_ade(self, terms_by_key: Dict[str, Optional[Tensor]]) -> None:
+        for key, terms in terms_by_key.items():
+            if terms is None:
+                self.add(key, -0.0)
+            else:
+                self.add_mean(key, terms)
+
+    def floats(self) -> Dict[str, float]:
+        tensors = [t for _, t, _, _, _ in self._entries if t is not None]
+        flat = torch.cat([t.to(torch.float64) for t in tensors]).tolist() if tensors else []
+        out: Dict[str, float] = {}
+        pos = 0
+        for key, tensor, const, kind, scale in self._entries:
+            if tensor is None:
+                out[key] = const
+                continue
+            values = flat[pos:pos + tensor.numel()]
+            pos += tensor.numel()
+            out[key] = values[0] * scale if kind == "value" else sum(values) / len(values)
+        return out

@@ -32,7 +32,7 @@ def _wheelbase(box_length: torch.Tensor, cfg: KinematicsConfig) -> torch.Tensor:
 def _as_tensor(x, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
     if isinstance(x, np.ndarray):
         x = torch.from_numpy(x)
-    return torch.as_tensor(x).to(device=device, dtype=dtype)
+    return torch.as_tensor(x, device=device, dtype=dtype)  # explicit device: right under any default device
 
 
 def _agent_features(input_dict: Mapping[str, Any], spec: InitialStateConfig, heading: bool) -> torch.Tensor:
@@ -87,7 +87,7 @@ def center_initial_state(
     if spec.function is not None:
         return _from_function(input_dict, cfg, device, dtype)
     obj_trajs = _agent_features(input_dict, spec, heading=False)  # (N, N_obj, T_past, C)
-    track = torch.as_tensor(input_dict["track_index_to_predict"]).to(obj_trajs.device).long()  # (N,)
+    track = torch.as_tensor(input_dict["track_index_to_predict"], device=obj_trajs.device).long()  # (N,)
     rows = torch.arange(obj_trajs.shape[0], device=obj_trajs.device)
     cur = obj_trajs[rows, track, -1]  # (N, C), gathered where the data lives, then moved
     cur = _as_tensor(cur, device, dtype)

@@ -38,6 +38,10 @@ DATA_CONFIG:
 
 
 MODEL:
+    # which implementation of the backbone's ops runs (ours; upstream ignores it): auto (cpu kernels for CPU
+    # tensors, device kernels elsewhere), cpu, device or reference; see docs/backbone_ops.md
+    KERNELS: auto
+
     CONTEXT_ENCODER:
         NAME: MTREncoder
 

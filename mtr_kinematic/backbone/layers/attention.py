@@ -21,10 +21,11 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch.nn.init import constant_, xavier_normal_, xavier_uniform_
 
+from .. import kernels
 from .dropout import draw_drop_mask
 from .dropout import dropout as _dropout
-from ..ops.local_attention import (LocalAttentionKernel, choose_kernel, local_attention_values,
-                                   local_attention_weights, masked_dense_attention)
+from ..ops.local_attention import (LocalAttentionKernel, choose_kernel, dense_layout_attention, gathered_attention,
+                                   local_attention_values, local_attention_weights, masked_dense_attention)
 
 __all__ = ["MultiheadAttention", "MultiheadAttentionLocal"]
 
@@ -281,6 +282,7 @@ class MultiheadAttentionLocal(nn.Module):
         ctx_rpe_value=None,
         rpe_distance=None,
         need_weights: bool = True,
+        dense_layout: Optional[tuple[int, int]] = None,
         **kwargs,
     ) -> tuple[Tensor, Optional[Tensor]]:
         """Local attention over stacked tokens.
@@ -301,6 +303,10 @@ class MultiheadAttentionLocal(nn.Module):
             need_weights: also return the weights. ``False`` lets the dense kernel's case run as one masked
                 dense attention (:func:`~mtr_kinematic.backbone.ops.local_attention.masked_dense_attention`:
                 no gathered logits, same outputs up to float summation order) and returns ``None`` weights.
+            dense_layout: ``(queries per sample, keys per sample)`` when every sample holds exactly that many
+                queries (sorted by sample) and keys and no query lists a key twice (the map decoder's layout); the
+                ``device`` kernels then run the attention as batched dense products
+                (:func:`~mtr_kinematic.backbone.ops.local_attention.dense_layout_attention`). Ours; upstream ignores it.
             **kwargs: ignored (e.g. ``key_padding_mask=None`` passed by encoder layers).
 
         Returns:
@@ -322,8 +328,14 @@ class MultiheadAttentionLocal(nn.Module):
             raise ValueError(f"MultiheadAttentionLocal: vdim={vdim} must be a multiple of num_heads={self.num_heads}")
         h = self.num_heads
         scaling = float(self.head_dim) ** -0.5
+        path = kernels.kernel_path(query)
         if self.without_weight:
             q, k, v = query * scaling, key, value
+        elif path == "reference":  # upstream's order: project, then scale
+            e = self.embed_dim
+            w_q, w_k, w_v = self.in_proj_weight.split([e, e, e])
+            b_q, b_k, b_v = self.in_proj_bias.split([e, e, e])
+            q, k, v = F.linear(query, w_q, b_q) * scaling, F.linear(key, w_k, b_k), F.linear(value, w_v, b_v)
         else:
             e = self.embed_dim
             w_q, w_k, w_v = self.in_proj_weight.split([e, e, e])
@@ -336,6 +348,20 @@ class MultiheadAttentionLocal(nn.Module):
         q = q.reshape(total_q, h, self.head_dim)
         k = k.reshape(-1, h, self.head_dim)
         v = v.reshape(-1, h, vdim // h)
+
+        if path != "cpu":
+            p = self.dropout if self.training else 0.0
+            if (path == "device" and dense_layout is not None and not need_weights
+                    and relative_atten_weights is None):
+                out, probs = dense_layout_attention(q, k, v, index_pair, dense_layout[0], dense_layout[1],
+                                                    blocked=attn_mask, dropout_p=p, training=self.training), None
+            else:
+                out, probs = gathered_attention(q, k, v, index_pair, index_pair_batch, key_batch_cnt, blocked=attn_mask,
+                                                relative_weights=relative_atten_weights, dropout_p=p,
+                                                training=self.training, gather_by_index=path == "device",
+                                                recompute=path == "device")
+            out = F.linear(out.reshape(total_q, vdim), self.out_proj.weight, self.out_proj.bias)
+            return out, (probs.sum(dim=-1) / h if need_weights else None)
 
         if (not need_weights and relative_atten_weights is None
                 and choose_kernel(self.kernel, index_pair.shape[1], key_batch_cnt) == "dense"):

@@ -152,7 +152,9 @@ class TransformerDecoderLayer(nn.Module):
             is_first: first decoder layer (positions added to the contents).
             memory_key_padding_mask: dense: ``(B, K)`` True where a key is padding.
             key_batch_cnt: local: ``(B,)`` int keys per sample.
-            index_pair: local: ``(B * Q, L)`` int key indices (local to the sample) per query, -1 = none.
+            index_pair: local: ``(B * Q, L)`` int key indices (local to the sample) per query, -1 = none; no key
+                listed twice in a row (the decoder's map collection is a sorted union): the ``device`` kernels run
+                this attention on the regular layout, where a repeated key would share one dropout draw.
             index_pair_batch: local: ``(B * Q,)`` int sample of each query.
             memory_valid_mask: local: ``(B * K,)`` bool; invalid keys get zero projections.
 
@@ -197,7 +199,7 @@ class TransformerDecoderLayer(nn.Module):
             attended = self.cross_attn(
                 query=q, key=k, value=v, index_pair=index_pair, query_batch_cnt=query_batch_cnt,
                 key_batch_cnt=key_batch_cnt, index_pair_batch=index_pair_batch, attn_mask=None, vdim=width,
-                need_weights=False,
+                need_weights=False, dense_layout=(num_queries, memory.shape[0] // max(1, batch_size)),
             )[0]
         else:
             attended = self.cross_attn(

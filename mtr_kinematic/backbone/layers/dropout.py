@@ -1,4 +1,4 @@
-"""Dropout with a cheaper mask on CPU.
+"""Dropout with a cheaper mask on CPU (the ``cpu`` kernels; ``F.dropout`` on the ``reference`` and ``device`` paths).
 
 ``F.dropout`` on CPU draws a float Bernoulli tensor (``bernoulli_``, about 9 ns per element on the 2-core
 box) and keeps it, 4 bytes per element, for backward. :func:`dropout` draws 31 random bits per element
@@ -8,8 +8,8 @@ threads) and keeps a 1-byte mask: forward + backward 46 ms against ``F.dropout``
 2-core AVX2 box (``python benchmarks/bench_dropout.py``), a quarter of the memory. An element is dropped with probability
 ``floor(p * 2**31) / 2**31`` (within 5e-10 of ``p``) and the kept ones are scaled by ``1 / (1 - p)``,
 as ``F.dropout`` does. The masks differ from ``F.dropout``'s for the same seed (a different draw);
-runs stay reproducible under ``torch.manual_seed``. On other devices, for ``p`` of 0 or 1 and outside
-training it is ``F.dropout``.
+runs stay reproducible under ``torch.manual_seed``. Where the kernel path (:mod:`..kernels`) is not ``cpu``, for
+``p`` of 0 or 1 and outside training it is ``F.dropout``.
 """
 from __future__ import annotations
 
@@ -18,6 +18,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .. import kernels
 from ..ops._threads import spread_blocks
 from ..ops.masked_scale import masked_scale
 
@@ -74,7 +75,7 @@ def draw_drop_mask(shape: torch.Size | tuple[int, ...], p: float, device: torch.
 
 def dropout(x: torch.Tensor, p: float, training: bool = True) -> torch.Tensor:
     """``F.dropout(x, p, training)``, with the 1-byte-mask CPU path described in the module docstring."""
-    if not training or x.device.type != "cpu" or not 0.0 < p < 1.0 or not x.is_floating_point():
+    if not training or not 0.0 < p < 1.0 or not x.is_floating_point() or kernels.kernel_path(x) != "cpu":
         return F.dropout(x, p=p, training=training)
     return _MaskedScale.apply(x, draw_drop_mask(x.shape, p, x.device), 1.0 / (1.0 - p))
 
@@ -82,9 +83,13 @@ def dropout(x: torch.Tensor, p: float, training: bool = True) -> torch.Tensor:
 def relu_dropout_(x: torch.Tensor, p: float, training: bool = True) -> torch.Tensor:
     """``dropout(relu(x), p, training)`` computed in ``x``'s own storage (``x`` must not be needed elsewhere,
     e.g. a fresh Linear output). Keeps only its output for backward: an element passes gradient iff its
-    output is positive (ReLU active and not dropped), so neither the ReLU output nor the mask is stored."""
-    if not training or x.device.type != "cpu" or not 0.0 < p < 1.0 or not x.is_floating_point():
-        return dropout(F.relu(x, inplace=True), p, training)
+    output is positive (ReLU active and not dropped), so neither the ReLU output nor the mask is stored.
+    ``reference`` kernels: ``F.dropout(F.relu(x))`` out of place."""
+    path = kernels.kernel_path(x)
+    if path == "reference":
+        return F.dropout(F.relu(x), p=p, training=training)
+    if not training or path != "cpu" or not 0.0 < p < 1.0 or not x.is_floating_point():
+        return F.dropout(F.relu(x, inplace=True), p=p, training=training)
     return _ReluDropout.apply(x, draw_drop_mask(x.shape, p, x.device), 1.0 / (1.0 - p))
 
 

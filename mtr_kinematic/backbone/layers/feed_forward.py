@@ -19,21 +19,18 @@ from typing import Optional
 import torch
 import torch.nn as nn
 
+from .. import kernels
 from ..ops._compat import compiling
 from ..ops.masked_scale import masked_scale
 from .dropout import draw_drop_mask, relu_dropout_
 
-__all__ = ["CHUNK_ROWS", "RECOMPUTE", "feed_forward", "recompute_applies"]
-
-#: Set to False to keep the hidden layer instead (the plain path: one ``(M, d) x (d, 4 d)`` product less per layer and
-#: step, 84 MiB more memory at the 2M config's batch; see docs/backbone_ops.md, "Fifth round").
-RECOMPUTE = True
+__all__ = ["CHUNK_ROWS", "feed_forward", "recompute_applies"]
 
 
 def recompute_applies(x: torch.Tensor, p: float, training: bool) -> bool:
-    """Whether :func:`feed_forward` recomputes: :data:`RECOMPUTE` set, training with autograd on a CPU
-    float32/float64 ``(M, d)`` input, ``0 <= p < 1``, no autocast, not compiling (elsewhere the plain path)."""
-    return (RECOMPUTE and training and torch.is_grad_enabled() and x.device.type == "cpu" and x.dim() == 2
+    """Whether :func:`feed_forward` recomputes: the ``cpu`` kernels, training with autograd on a CPU float32/float64
+    ``(M, d)`` input, ``0 <= p < 1``, no autocast, not compiling (elsewhere the plain path)."""
+    return (training and torch.is_grad_enabled() and x.device.type == "cpu" and x.dim() == 2
             and x.dtype in (torch.float32, torch.float64) and 0.0 <= p < 1.0
             and not torch.is_autocast_enabled("cpu") and not compiling())
 
@@ -75,9 +72,14 @@ def feed_forward(x: torch.Tensor, linear1: nn.Linear, linear2: nn.Linear, p: flo
         training: dropout on.
 
     Returns:
-        ``(M, d)``. The dropout mask is drawn as :func:`.dropout.relu_dropout_` draws it (the same mask for the
-        same generator state); where :func:`recompute_applies`, the hidden layer is recomputed in backward.
+        ``(M, d)``. ``cpu`` kernels: the dropout mask is drawn as :func:`.dropout.relu_dropout_` draws it (the same
+        mask for the same generator state); where :func:`recompute_applies`, the hidden layer is recomputed in
+        backward. ``reference``: ``linear2(F.dropout(F.relu(linear1(x))))``; ``device``: the same with the ReLU in
+        place (the Linear output is not needed by its backward).
     """
+    path = kernels.kernel_path(x)
+    if path != "cpu":
+        return linear2(relu_dropout_(linear1(x), p, training))
     if not recompute_applies(x, p, training) or linear1.bias is None or linear2.bias is None:
         needs_grad = torch.is_grad_enabled() and any(
             t is not None and t.requires_grad for t in (x, linear1.weight, linear1.bias, linear2.weight, linear2.bias))

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import torch
 
+from .. import kernels
+
 __all__ = ["masked_rows", "put_rows", "take_rows"]
 
 
@@ -34,6 +36,8 @@ def put_rows(values: torch.Tensor, rows: torch.Tensor, lead_shape: torch.Size | 
     total = 1
     for s in lead_shape:
         total *= int(s)
+    if kernels.kernel_path(values) != "cpu":  # autograd's index_copy (its backward an index_select)
+        return values.new_zeros(total, *values.shape[1:]).index_copy(0, rows, values).view(*lead_shape, *values.shape[1:])
     return _PutRows.apply(values, rows, total).view(*lead_shape, *values.shape[1:])
 
 

@@ -12,6 +12,7 @@ from typing import Sequence
 import torch
 import torch.nn as nn
 
+from .. import kernels
 from .masked_rows import masked_rows, put_rows, take_rows
 
 __all__ = ["build_mlps", "apply_to_valid"]
@@ -27,10 +28,20 @@ def apply_to_valid(module: nn.Module, x: torch.Tensor, mask: torch.Tensor) -> to
 
     Returns:
         ``(*mask.shape, C_out)``, same dtype/device as ``x``; rows outside ``mask`` are 0 (no bias added).
+
+    ``device`` kernels, for a module without BatchNorm (whose rows are independent): ``module(x)`` on every row with
+    the rows outside ``mask`` set to 0 (no gather, no scatter, no host sync); the same values and gradients.
+    Elsewhere the valid rows are gathered (a host sync for their count), mapped and scattered back.
     """
+    if kernels.kernel_path(x) == "device" and not _has_batch_norm(module):
+        return module(x).masked_fill(~mask[..., None], 0.0)
     rows = masked_rows(mask)
     valid_out = module(take_rows(x, rows, mask.dim()))
     return put_rows(valid_out, rows, mask.shape)  # the module's output dtype (autocast)
+
+
+def _has_batch_norm(module: nn.Module) -> bool:
+    return any(isinstance(m, nn.modules.batchnorm._BatchNorm) for m in module.modules())
 
 
 def _hidden_block(c_in: int, c_out: int, without_norm: bool) -> list[nn.Module]:

@@ -7,8 +7,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .. import kernels
+from .masked_rows import masked_rows, put_rows, take_rows
 from .mlp import build_mlps
-from ..ops.segment_max import segment_max
+from ..ops.segment_max import dense_max_pool, segment_max
 from .point_mlp import (folded_linear_bn, fused_path_applies, fused_point_path, streamed_eval_applies,
                         streamed_point_stages)
 
@@ -70,30 +72,43 @@ class PointNetPolylineEncoder(nn.Module):
                 f"{tuple(polylines.shape[:3])}, got {polylines_mask.dtype} {tuple(polylines_mask.shape)}"
             )
         batch, num_poly, num_points, channels = polylines.shape
-        rows = polylines_mask.reshape(-1).nonzero().squeeze(1)  # (M,) flat point rows
-        counts = polylines_mask.sum(dim=-1).reshape(-1)  # (B*P,) valid points per polyline
+        path = kernels.kernel_path(polylines)
+        rows = masked_rows(polylines_mask)  # (M,) flat point rows (a host sync: M depends on the data)
         point_of = rows // num_points  # (M,) polyline of each valid point
-        points = polylines.reshape(-1, channels).index_select(0, rows)  # (M, C)
-        poly_feat = _point_stages(self, points, point_of, batch * num_poly)  # (B*P, H)
+        points = take_rows(polylines, rows, 3)  # (M, C)
+        if path == "cpu":
+            poly_feat = _point_stages(self, points, point_of, batch * num_poly)  # (B*P, H)
+        else:
+            poly_feat = self._point_stages_plain(points, rows, batch * num_poly, num_points)
         if self.out_mlps is not None:
-            poly_rows = (counts > 0).nonzero().squeeze(1)
-            encoded = run_mlp(self.out_mlps, poly_feat.index_select(0, poly_rows))
-            poly_feat = encoded.new_zeros(batch * num_poly, encoded.shape[-1]).index_copy(0, poly_rows, encoded)
+            poly_rows = masked_rows(polylines_mask.any(dim=-1))  # polylines with a valid point (a host sync)
+            picked = poly_feat.index_select(0, poly_rows)
+            encoded = run_mlp(self.out_mlps, picked) if path == "cpu" else self.out_mlps(picked)
+            poly_feat = put_rows(encoded, poly_rows, (batch * num_poly,))
         return poly_feat.view(batch, num_poly, -1)
 
-
-#: Run the point stages through :mod:`.point_mlp` where it applies: in training :func:`.point_mlp.fused_point_path`
-#: (one autograd node, one kept tensor per block), in eval :func:`.point_mlp.streamed_point_stages` (a chunk of
-#: polylines through every layer in cache); same results up to float rounding. ``False``: always the module path.
-USE_FUSED_POINT_PATH = True
+    def _point_stages_plain(self, points: torch.Tensor, rows: torch.Tensor, num_polylines: int,
+                            num_points: int) -> torch.Tensor:
+        """The ``reference`` / ``device`` point stages: ``(M, C)`` valid points (flat rows ``rows`` of the ``(G, N)``
+        dense layout) -> ``(G, H)``, upstream's algorithm with autograd throughout: ``pre_mlps`` on the valid
+        points, the max over each polyline's dense zero-filled ``(N, H)`` slots, ``mlps`` on
+        ``[point | pooled]``, the max again."""
+        point_feat = self.pre_mlps(points)  # (M, H)
+        pooled = dense_max_pool(point_feat, rows, num_polylines, num_points)  # (G, H)
+        point_feat = self.mlps(torch.cat([point_feat, pooled.index_select(0, rows // num_points)], dim=-1))
+        return dense_max_pool(point_feat, rows, num_polylines, num_points)
 
 
 def _point_stages(enc: "PointNetPolylineEncoder", points: torch.Tensor, point_of: torch.Tensor,
                   num_polylines: int) -> torch.Tensor:
-    """``(M, C)`` valid points -> ``(G, H)`` pooled features after both per-point stacks."""
-    if USE_FUSED_POINT_PATH and fused_path_applies(enc.pre_mlps, enc.mlps, points):
+    """The ``cpu`` point stages: ``(M, C)`` valid points -> ``(G, H)`` pooled features after both per-point stacks.
+
+    Through :mod:`.point_mlp` where it applies: in training :func:`.point_mlp.fused_point_path` (one autograd node,
+    one kept tensor per block), in eval :func:`.point_mlp.streamed_point_stages` (a chunk of polylines through every
+    layer in cache); elsewhere the module path with :func:`run_mlp` and :func:`..ops.segment_max.segment_max`."""
+    if fused_path_applies(enc.pre_mlps, enc.mlps, points):
         return fused_point_path(enc.pre_mlps, enc.mlps, points, point_of, num_polylines)
-    if USE_FUSED_POINT_PATH and streamed_eval_applies(enc.pre_mlps, enc.mlps, points):
+    if streamed_eval_applies(enc.pre_mlps, enc.mlps, points):
         return streamed_point_stages(enc.pre_mlps, enc.mlps, points, point_of, num_polylines)
     point_feat = run_mlp(enc.pre_mlps, points)  # (M, H)
     pooled = segment_max(point_feat, point_of, num_polylines)  # (G, H)

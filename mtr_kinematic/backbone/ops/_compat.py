@@ -6,14 +6,17 @@
 - :func:`stable_argsort`: ``torch.sort(x, stable=True).indices`` (torch >= 1.9), the same order as
   ``torch.argsort(x, stable=True)`` (torch >= 1.13).
 - :func:`smallest_k`: ``topk(k, largest=False)`` of non-negative floats, ranked on their bit patterns.
+- :func:`autocast_off`: ``torch.autocast(device_type, enabled=False)`` where the device type has autocast, else a
+  no-op (``meta`` has none: ``torch.autocast('meta', ...)`` raises).
 """
 from __future__ import annotations
 
-from typing import Callable, TypeVar
+import contextlib
+from typing import Callable, ContextManager, TypeVar
 
 import torch
 
-__all__ = ["compiling", "eager_only", "smallest_k", "stable_argsort"]
+__all__ = ["autocast_off", "compiling", "eager_only", "smallest_k", "stable_argsort"]
 
 F = TypeVar("F", bound=Callable)
 
@@ -51,3 +54,11 @@ def smallest_k(x: torch.Tensor, k: int, dim: int = -1, sorted: bool = True) -> t
         return x.topk(k, dim=dim, largest=False, sorted=sorted)
     idx = x.view(key).topk(k, dim=dim, largest=False, sorted=sorted).indices
     return x.gather(dim, idx), idx
+
+
+def autocast_off(device_type: str) -> ContextManager:
+    """A region without autocast for tensors of ``device_type`` (a no-op for device types without autocast)."""
+    try:
+        return torch.autocast(device_type, enabled=False)
+    except (RuntimeError, ValueError):  # e.g. 'meta': "unsupported scalarType"
+        return contextlib.nullcontext()

@@ -34,6 +34,8 @@ the k-th place, which of the two is returned is unspecified.
 from __future__ import annotations
 
 import torch
+
+from .. import kernels
 from ._compat import eager_only, smallest_k, stable_argsort
 from ._threads import spread_blocks
 
@@ -133,6 +135,33 @@ def _knn_padded(query: torch.Tensor, base: torch.Tensor, base_mask: torch.Tensor
     return out
 
 
+def _knn_padded_whole(query: torch.Tensor, base: torch.Tensor, base_mask: torch.Tensor, k: int,
+                      blocked: bool = False) -> torch.Tensor:
+    """The ``reference`` / ``device`` form of :func:`_knn_padded` (same arguments and result): the ``(B, Nq, Nb)``
+    squared distances of the whole batch (``dx*dx + dy*dy + dz*dz``, the cpu form's arithmetic), missing columns
+    at ``+inf``, one ``topk`` per row. ``blocked``: cut the batch into blocks of whole samples sized by
+    :func:`..kernels.sample_blocks` (the device form; one block unless the batch's temporaries exceed the
+    device's share)."""
+    num_samples, nq, _ = query.shape
+    nb = base.shape[1]
+    kk = min(k, nb)
+    if kk == 0 or nq == 0:
+        return torch.full((num_samples, nq, k), -1, dtype=torch.long, device=query.device)
+    ranges = (kernels.sample_blocks(num_samples, 3 * nq * nb * query.element_size(), query.device) if blocked
+              else [(0, num_samples)])
+    parts = []
+    for s0, s1 in ranges:
+        q, b = query[s0:s1], base[s0:s1]
+        dist = (q[:, :, None, 0] - b[:, None, :, 0]).square()
+        dist += (q[:, :, None, 1] - b[:, None, :, 1]).square()
+        dist += (q[:, :, None, 2] - b[:, None, :, 2]).square()
+        dist.masked_fill_(~base_mask[s0:s1, None, :], float("inf"))
+        vals, cols = dist.topk(kk, dim=-1, largest=False, sorted=True)
+        parts.append(cols.masked_fill_(torch.isinf(vals), -1))
+    cols = parts[0] if len(parts) == 1 else torch.cat(parts, dim=0)
+    return cols if kk == k else torch.nn.functional.pad(cols, (0, k - kk), value=-1)
+
+
 @eager_only  # data-dependent shapes and Python loops: always eager (a graph break)
 def knn_dense(pos: torch.Tensor, mask: torch.Tensor, k: int) -> torch.Tensor:
     """kNN among the valid tokens of each sample of a padded batch.
@@ -155,7 +184,11 @@ def knn_dense(pos: torch.Tensor, mask: torch.Tensor, k: int) -> torch.Tensor:
                          f"got {mask.dtype} {tuple(mask.shape)}")
     if k <= 0:
         raise ValueError(f"knn_dense: k must be positive, got {k}")
-    cols = _knn_padded(pos, pos, mask, k)  # (B, N, k), columns of the padded layout
+    path = kernels.kernel_path(pos)
+    if path == "cpu":
+        cols = _knn_padded(pos, pos, mask, k)  # (B, N, k), columns of the padded layout
+    else:
+        cols = _knn_padded_whole(pos, pos, mask, k, blocked=path == "device")
     compact_rank = mask.long().cumsum(dim=1) - 1  # (B, N)
     found = cols >= 0
     local = compact_rank.gather(1, cols.clamp_min(0).flatten(1)).view_as(cols)
@@ -213,7 +246,11 @@ def knn_stacked(query_xyz: torch.Tensor, query_batch: torch.Tensor, base_xyz: to
     base_mask[base_batch, base_rank] = True
     query_pad = query_xyz.new_zeros(num_samples, nq, 3)
     query_pad[query_batch, q_rank] = query_xyz
-    cols = _knn_padded(query_pad, base_pad, base_mask, k)
+    path = kernels.kernel_path(query_xyz)
+    if path == "cpu":
+        cols = _knn_padded(query_pad, base_pad, base_mask, k)
+    else:
+        cols = _knn_padded_whole(query_pad, base_pad, base_mask, k, blocked=path == "device")
     return cols[query_batch, q_rank]
 
 

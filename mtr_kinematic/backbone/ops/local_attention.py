@@ -32,7 +32,10 @@ from __future__ import annotations
 from typing import Callable, Literal, Optional
 
 import torch
+import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
 
+from .. import kernels
 from ._threads import autocast_on, spread_blocks
 from ._compat import eager_only, stable_argsort
 from .masked_scale import masked_scale
@@ -44,6 +47,8 @@ __all__ = [
     "local_attention_weights",
     "local_attention_values",
     "masked_dense_attention",
+    "gathered_attention",
+    "dense_layout_attention",
     "attention_weight_computation",
     "attention_value_computation",
 ]
@@ -239,6 +244,11 @@ def local_attention_weights(q: torch.Tensor, k: torch.Tensor, index_pair: torch.
     if q.dim() != 3 or k.dim() != 3 or q.shape[1:] != k.shape[1:]:
         raise ValueError(f"local_attention_weights: q (Q, H, D) and k (K, H, D) must share (H, D), got "
                          f"{tuple(q.shape)} and {tuple(k.shape)}")
+    path = kernels.kernel_path(q)
+    if path != "cpu":
+        rows, valid = _stacked_rows(index_pair, index_pair_batch, key_batch_cnt, k.shape[0])
+        logits = _gathered_weights(q, k, rows, gather_by_index=path == "device")
+        return logits * valid[:, :, None].to(logits.dtype) if zero_invalid else logits
     layout = _Layout(index_pair, index_pair_batch, key_batch_cnt, k.shape[0])
     mode = choose_kernel(kernel, index_pair.shape[1], layout.key_counts)
     if k.shape[0] == 0:  # no keys at all: every entry must be -1
@@ -281,6 +291,10 @@ def local_attention_values(weights: torch.Tensor, v: torch.Tensor, index_pair: t
     if weights.dim() != 3 or v.dim() != 3 or weights.shape[2] != v.shape[1]:
         raise ValueError(f"local_attention_values: weights (Q, L, H) and v (K, H, Dv) must share H, got "
                          f"{tuple(weights.shape)} and {tuple(v.shape)}")
+    path = kernels.kernel_path(weights)
+    if path != "cpu":
+        rows, valid = _stacked_rows(index_pair, index_pair_batch, key_batch_cnt, v.shape[0])
+        return _gathered_values(weights * valid[:, :, None].to(weights.dtype), v, rows, gather_by_index=path == "device")
     layout = _Layout(index_pair, index_pair_batch, key_batch_cnt, v.shape[0])
     mode = choose_kernel(kernel, index_pair.shape[1], layout.key_counts)
     w = weights.masked_fill(~layout.valid[:, :, None], 0.0)
@@ -412,6 +426,129 @@ def masked_dense_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, in
                              v.reshape(b, kmax, heads, v.shape[2]), bias.reshape(b, qmax, kmax), keep, drop,
                              1.0 / (1.0 - dropout_p) if use_dropout else 1.0)
     return out.permute(1, 2, 0, 3).reshape(q.shape[0], heads, v.shape[2])
+
+
+
+# ------------------------------------------------------------------------------------ reference / device forms
+def _stacked_rows(index_pair: torch.Tensor, index_pair_batch: torch.Tensor, key_batch_cnt: torch.Tensor,
+                  num_keys: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(rows (Q, L) int64, valid (Q, L) bool)``: the stacked key row of every listed entry (``offset[b] + index``)
+    and which entries are listed; a -1 entry points at its sample's first key row (any row would do: it is masked),
+    or at row 0 when there are no keys at all (the caller's products then see an empty key set)."""
+    device = index_pair.device
+    counts = key_batch_cnt.to(device=device, dtype=torch.long).reshape(-1)
+    offsets = counts.cumsum(0) - counts
+    valid = index_pair >= 0
+    rows = offsets.index_select(0, index_pair_batch.to(device=device, dtype=torch.long))[:, None] + \
+        index_pair.long().clamp_min(0)
+    if num_keys == 0:
+        rows = torch.zeros_like(rows)
+    return rows, valid
+
+
+def _gather_keys(x: torch.Tensor, rows: torch.Tensor, by_index: bool) -> torch.Tensor:
+    """``x (K, H, C)`` at ``rows (Q, L)`` -> ``(Q, L, H, C)``: ``x[rows]`` (advanced indexing; the reference form) or
+    one ``index_select`` of the flat rows (the device form: its backward is one ``index_add_``). With no keys
+    (``K == 0``) a zero tensor that keeps the graph."""
+    if x.shape[0] == 0:
+        return x.new_zeros(*rows.shape, *x.shape[1:]) + 0.0 * x.sum()
+    if by_index:
+        return x.index_select(0, rows.reshape(-1)).view(*rows.shape, *x.shape[1:])
+    return x[rows]
+
+
+def _gathered_weights(q: torch.Tensor, k: torch.Tensor, rows: torch.Tensor, gather_by_index: bool) -> torch.Tensor:
+    """``(Q, H, D)`` queries x their listed keys -> ``(Q, L, H)`` dot products (autograd throughout)."""
+    dtype = torch.promote_types(q.dtype, k.dtype)  # mixed under autocast
+    keys = _gather_keys(k.to(dtype), rows, gather_by_index)  # (Q, L, H, D)
+    return (keys * q.to(dtype)[:, None]).sum(dim=-1)
+
+
+def _gathered_values(w: torch.Tensor, v: torch.Tensor, rows: torch.Tensor, gather_by_index: bool) -> torch.Tensor:
+    """``(Q, L, H)`` weights x the listed ``(K, H, Dv)`` values -> ``(Q, H, Dv)`` (autograd throughout)."""
+    dtype = torch.promote_types(w.dtype, v.dtype)
+    values = _gather_keys(v.to(dtype), rows, gather_by_index)  # (Q, L, H, Dv)
+    return (w.to(dtype)[..., None] * values).sum(dim=1)
+
+
+def gathered_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, index_pair: torch.Tensor,
+                       index_pair_batch: torch.Tensor, key_batch_cnt: torch.Tensor,
+                       blocked: Optional[torch.Tensor] = None, relative_weights: Optional[torch.Tensor] = None,
+                       dropout_p: float = 0.0, training: bool = False, gather_by_index: bool = False,
+                       recompute: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """Softmax attention of every query over its listed keys, by gathering them (the ``reference`` form of local
+    attention, and the ``device`` form where the layout is not the decoder's regular one).
+
+    The semantics of upstream MTR's local attention: logits ``<q_i, k_j>`` (+ ``relative_weights``) over the listed
+    entries, ``-inf`` at -1 and ``blocked`` entries, softmax over the list, ``F.dropout``, the weighted sum of the
+    listed values; a query with no listed key gets output 0 and probabilities 0 (upstream: NaN).
+
+    Args:
+        q: ``(Q, H, D)`` queries (already scaled); k: ``(K, H, D)`` and v: ``(K, H, Dv)`` stacked by sample.
+        index_pair: ``(Q, L)`` key index local to the query's sample, -1 = none; index_pair_batch: ``(Q,)`` sample of
+            every query; key_batch_cnt: ``(B,)`` keys per sample.
+        blocked: optional ``(Q, L)`` bool, True = entry additionally blocked.
+        relative_weights: optional ``(Q, L, H)`` added to the logits.
+        dropout_p, training: dropout on the probabilities (``F.dropout``).
+        gather_by_index: gather with one ``index_select`` (device) instead of advanced indexing (reference).
+        recompute: with autograd, keep only the inputs of the two gathered products and gather again in backward
+            (``torch.utils.checkpoint``; the device form: the gathered ``(Q, L, H, D)`` keys and values are the
+            largest tensors of a training step otherwise, 1.2 GB per encoder layer of the 2M config at 10 scenes).
+
+    Returns:
+        ``(out (Q, H, Dv), probs (Q, L, H))``, differentiable in q, k, v (and ``relative_weights``).
+    """
+    rows, valid = _stacked_rows(index_pair, index_pair_batch, key_batch_cnt, k.shape[0])
+    recompute = recompute and torch.is_grad_enabled()
+    logits = (checkpoint(_gathered_weights, q, k, rows, gather_by_index, use_reentrant=False) if recompute
+              else _gathered_weights(q, k, rows, gather_by_index))
+    if relative_weights is not None:
+        logits = logits + relative_weights
+    masked = ~valid if blocked is None else ~valid | blocked.bool()
+    no_key = masked.all(dim=1)  # (Q,): such rows keep finite logits (no NaN in forward or backward), then 0
+    logits = logits.masked_fill((masked & ~no_key[:, None])[:, :, None], float("-inf"))
+    probs = torch.softmax(logits, dim=1) * (~no_key).to(logits.dtype)[:, None, None]
+    if training and dropout_p > 0.0:
+        probs = F.dropout(probs, p=dropout_p, training=True)
+    out = (checkpoint(_gathered_values, probs, v, rows, gather_by_index, use_reentrant=False) if recompute
+           else _gathered_values(probs, v, rows, gather_by_index))
+    return out, probs
+
+
+def dense_layout_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, index_pair: torch.Tensor,
+                           queries_per_sample: int, keys_per_sample: int, blocked: Optional[torch.Tensor] = None,
+                           dropout_p: float = 0.0, training: bool = False) -> torch.Tensor:
+    """Local attention on the regular layout of MTR's map decoder as batched dense products (the ``device`` form).
+
+    Every one of ``B`` samples holds exactly ``Qm = queries_per_sample`` queries (sorted by sample) and
+    ``Km = keys_per_sample`` keys, and no query lists a key twice (the decoder's sorted union guarantees it). Each
+    query's list becomes a ``(Km,)`` additive bias (``log c`` for a key listed ``c`` times: 0 once, ``-inf`` never),
+    and the attention runs as ``softmax(q k^T + bias) v`` per sample and head: two batched matrix products, no
+    gathered keys, autograd throughout. Equal to :func:`gathered_attention` up to summation order (dropout aside:
+    its mask covers every ``(sample, head, query, key)`` entry; a listed key's entry is dropped with probability p).
+
+    Args:
+        q: ``(B * Qm, H, D)`` queries (scaled), k: ``(B * Km, H, D)``, v: ``(B * Km, H, Dv)``, sample-major.
+        index_pair: ``(B * Qm, L)`` key index within the sample, -1 = none.
+        blocked: optional ``(B * Qm, L)`` bool, True = entry additionally blocked.
+
+    Returns:
+        ``(B * Qm, H, Dv)``; a query without a listed key gets 0.
+    """
+    num_q, heads, dim = q.shape
+    b, qm, km = num_q // max(1, queries_per_sample), queries_per_sample, keys_per_sample
+    listed = index_pair >= 0 if blocked is None else (index_pair >= 0) & ~blocked.bool()
+    column = torch.where(listed, index_pair.long(), torch.full_like(index_pair, km, dtype=torch.long))
+    ones = torch.ones((), dtype=q.dtype, device=q.device).expand(column.shape)
+    counts = q.new_zeros(num_q, km + 1).scatter_add_(1, column, ones)[:, :km]
+    no_key = ~listed.any(dim=1)  # (B * Qm,)
+    bias = counts.log_().masked_fill_(no_key[:, None], 0.0).view(b, 1, qm, km)
+    logits = torch.matmul(q.reshape(b, qm, heads, dim).transpose(1, 2), k.reshape(b, km, heads, dim).permute(0, 2, 3, 1))
+    probs = torch.softmax(logits + bias, dim=-1) * (~no_key).to(q.dtype).view(b, 1, qm, 1)
+    if training and dropout_p > 0.0:
+        probs = F.dropout(probs, p=dropout_p, training=True)
+    out = torch.matmul(probs, v.reshape(b, km, heads, v.shape[2]).transpose(1, 2))  # (B, H, Qm, Dv)
+    return out.transpose(1, 2).reshape(num_q, heads, v.shape[2])
 
 
 def attention_weight_computation(query_batch_cnt, key_batch_cnt, index_pair_batch, index_pair,

@@ -34,8 +34,9 @@ from __future__ import annotations
 
 import torch
 
+from .. import kernels
 from ._threads import spread_blocks
-from ._compat import eager_only, smallest_k
+from ._compat import autocast_off, eager_only, smallest_k
 
 __all__ = ["min_waypoint_distance", "nearest_set_to_waypoints", "nearest_to_waypoints"]
 
@@ -50,6 +51,28 @@ def _common_precision(waypoints: torch.Tensor, points: torch.Tensor) -> tuple[to
     if dtype in (torch.float16, torch.bfloat16):
         dtype = torch.float32
     return waypoints.detach().to(dtype).contiguous(), points.detach().to(dtype).contiguous()
+
+
+def _min_distance_whole(waypoints: torch.Tensor, points: torch.Tensor, blocked: bool) -> torch.Tensor:
+    """The ``reference`` / ``device`` forms of :func:`min_waypoint_distance` (same arguments, inputs in their common
+    precision; no gradient).
+
+    ``reference`` (``blocked=False``): upstream's expression, the ``(N, Q, P, T)`` norms of the broadcast difference,
+    then the minimum over T. ``device``: ``torch.cdist`` in its exact (elementwise, ``sqrt(dx*dx + dy*dy)``) mode on
+    ``(N, Q * T, 2)`` x ``(N, P, 2)``, then the minimum over T: the same values without the ``(N, Q, P, T, 2)``
+    difference, in blocks of whole samples sized by :func:`..kernels.sample_blocks` (one block unless the
+    ``(Q * T, P)`` distances of the batch exceed the device's share).
+    """
+    n, q, t, _ = waypoints.shape
+    p = points.shape[1]
+    if not blocked:
+        return torch.linalg.vector_norm(waypoints[:, :, None, :, :] - points[:, None, :, None, :], dim=-1).amin(dim=-1)
+    parts = []
+    for s0, s1 in kernels.sample_blocks(n, q * t * p * waypoints.element_size(), waypoints.device):
+        d = torch.cdist(waypoints[s0:s1].reshape(s1 - s0, q * t, 2), points[s0:s1],
+                        compute_mode="donot_use_mm_for_euclid_dist")
+        parts.append(d.view(s1 - s0, q, t, p).amin(dim=2))
+    return parts[0] if len(parts) == 1 else torch.cat(parts, dim=0)
 
 
 @eager_only  # data-dependent shapes and Python loops: always eager (a graph break)
@@ -70,13 +93,16 @@ def min_waypoint_distance(waypoints: torch.Tensor, points: torch.Tensor) -> torc
         raise ValueError(f"min_waypoint_distance: {waypoints.shape[0]} waypoint samples vs {points.shape[0]} point samples")
     n, q, t, _ = waypoints.shape
     p = points.shape[1]
-    with torch.no_grad(), torch.autocast(waypoints.device.type, enabled=False):
+    path = kernels.kernel_path(waypoints)
+    with torch.no_grad(), autocast_off(waypoints.device.type):
         waypoints, points = _common_precision(waypoints, points)
         out = waypoints.new_empty(n, q, p)
         if n == 0 or q == 0 or p == 0:
             return out
         if t == 0:
             raise ValueError("min_waypoint_distance: every query needs at least one waypoint (T >= 1)")
+        if path != "cpu":
+            return _min_distance_whole(waypoints, points, blocked=path == "device")
         per_sample = q * t * p
         if per_sample <= _BLOCK_ELEMS:  # short trajectories: several whole samples per block
             step = max(1, _BLOCK_ELEMS // per_sample)
@@ -273,8 +299,11 @@ def nearest_to_waypoints(waypoints: torch.Tensor, points: torch.Tensor, k: int) 
         skips the chosen points' distances and the sort.
     """
     _check_nearest_args("nearest_to_waypoints", waypoints, points, k)
-    with torch.no_grad(), torch.autocast(waypoints.device.type, enabled=False):
+    path = kernels.kernel_path(waypoints)
+    with torch.no_grad(), autocast_off(waypoints.device.type):
         waypoints, points = _common_precision(waypoints, points)
+        if path != "cpu":
+            return _min_distance_whole(waypoints, points, blocked=path == "device").topk(k, dim=-1, largest=False)
         q = waypoints.shape[1]
         approx, _, lower, idx, expanded = _ranked(waypoints, points, k)
         if expanded:  # the chosen points' distances, elementwise (the values of the exact path up to ulps)
@@ -314,8 +343,12 @@ def nearest_set_to_waypoints(waypoints: torch.Tensor, points: torch.Tensor, k: i
         ``(N, Q, k)`` int64 indices into ``points``, in no particular order. No gradient.
     """
     _check_nearest_args("nearest_set_to_waypoints", waypoints, points, k)
-    with torch.no_grad(), torch.autocast(waypoints.device.type, enabled=False):
+    path = kernels.kernel_path(waypoints)
+    with torch.no_grad(), autocast_off(waypoints.device.type):
         waypoints, points = _common_precision(waypoints, points)
+        if path != "cpu":  # the exact distances of every pair, then topk: no bounds, no host sync
+            dist, idx = _min_distance_whole(waypoints, points, blocked=path == "device").topk(k, dim=-1, largest=False)
+            return idx if max_distance is None else idx.masked_fill_(dist > max_distance, -1)
         approx, bound, lower, idx, _ = _ranked(waypoints, points, k)
         chosen_approx, chosen_bound = approx.gather(-1, idx), bound.gather(-1, idx)
         unsure = (chosen_approx + chosen_bound).amax(dim=-1) >= lower
