@@ -12,7 +12,12 @@ and the attention forwards: 2 ops, the attention backwards: 3). Per step:
   boolean-mask indexing (an implicit nonzero), other data-dependent shapes, device-to-host copies and ``tolist`` /
   ``numpy`` reads; the breakdown is printed;
 - ``live peak``: the peak of the live tensors during the step (torch's memory profiler, ``torch.profiler`` with
-  ``profile_memory``: its memory timeline), ``--memory`` only (slow).
+  ``profile_memory``: its memory timeline), ``--memory`` only (slow). A batch whose tensors do not fit this machine's
+  memory (the full config at 10 scenes needs about 24 GiB of CPU memory) is measured with ``--memory-fit 1,2,4``:
+  the peak of our model's training step at those scene counts, a least-squares line through them (every tensor of a
+  step is proportional to the batch's centre rows, plus the gradients), its value at ``--scenes`` and the largest
+  residual of the measured points. On the CPU the ``device`` path's dropout keeps float masks, 4 bytes an entry
+  (CUDA's ``native_dropout`` keeps 1-byte masks), so the CPU figure is an upper bound of the GPU's.
 
 The op and sync counts do not depend on the tensor sizes (no data-dependent loops on the device path; upstream's
 ``get_batch_offsets`` loops over the batch's samples), so ``--full`` (upstream's full MTR config, 65.8M parameters)
@@ -25,7 +30,8 @@ Examples::
 
     python benchmarks/bench_device_path.py                         # 2M config, 10 scenes, ours (+ upstream with MTR_ROOT)
     MTR_ROOT=/path/to/MTR python benchmarks/bench_device_path.py --memory
-    python benchmarks/bench_device_path.py --full --memory --modes train
+    python benchmarks/bench_device_path.py --full --objects 16 --polylines 64       # counts (size-independent)
+    python benchmarks/bench_device_path.py --full --no-counts --memory-fit 1,2,4   # memory at 10 scenes, fitted
 """
 from __future__ import annotations
 
@@ -216,6 +222,30 @@ def live_peak(model: torch.nn.Module, batch: dict, mode: str) -> float:
     return float(max(sum(s) for s in sizes)) if sizes else 0.0
 
 
+def memory_fit(model: torch.nn.Module, args: argparse.Namespace, scene_counts) -> Dict[str, Any]:
+    """Our training step's live-tensor peak at each scene count, and the least-squares line's value at
+    ``args.scenes``."""
+    peaks = []
+    for scenes in scene_counts:
+        batch = make_random_batch(num_scenes=scenes, centers_per_scene=args.centers, num_objects=args.objects,
+                                  num_polylines=args.polylines, num_points=args.points, pad_scenes=False, seed=0)
+        with use_kernels(args.kernels):
+            _step(model, batch, "train")
+            peaks.append(live_peak(model, batch, "train"))
+        print(f"memory fit   {scenes:3d} scenes: live-tensor peak {peaks[-1] / 2**30:.3f} GiB", flush=True)
+    n = len(peaks)
+    mx, my = sum(scene_counts) / n, sum(peaks) / n
+    sxx = sum((x - mx) ** 2 for x in scene_counts)
+    slope = sum((x - mx) * (y - my) for x, y in zip(scene_counts, peaks)) / sxx if sxx else 0.0
+    intercept = my - slope * mx
+    residual = max(abs(y - (intercept + slope * x)) / y for x, y in zip(scene_counts, peaks))
+    at = intercept + slope * args.scenes
+    print(f"memory fit   {slope / 2**30:.3f} GiB per scene + {intercept / 2**30:.3f} GiB; at {args.scenes} scenes "
+          f"{at / 2**30:.2f} GiB (largest residual of the measured points {residual:.1%})")
+    return {"scenes": list(scene_counts), "peak_bytes": peaks, "slope_bytes_per_scene": slope,
+            "intercept_bytes": intercept, "max_relative_residual": residual, "at_scenes_bytes": at}
+
+
 def _syncs_text(c: Dict[str, Any]) -> str:
     reasons = c["syncs_by_reason"]
     return ", ".join(f"{k.replace('aten::', '')} {v}" for k, v in sorted(reasons.items(), key=lambda kv: -kv[1])) or "-"
@@ -233,7 +263,10 @@ def main() -> None:
     ap.add_argument("--modes", default="train,eval", help="comma-separated: train (forward + loss + backward), eval")
     ap.add_argument("--kernels", default="device", help="kernel path of our model (device; cpu or reference to compare)")
     ap.add_argument("--memory", action="store_true", help="also the live-tensor peak (torch.profiler; slow)")
+    ap.add_argument("--memory-fit", default=None, metavar="S1,S2,...",
+                    help="our training step's live-tensor peak at these scene counts, extrapolated to --scenes")
     ap.add_argument("--no-upstream", action="store_true", help="skip upstream even with MTR_ROOT set")
+    ap.add_argument("--no-counts", action="store_true", help="skip the op counts (e.g. only --memory-fit)")
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
     ap.add_argument("--json", default=None, help="write every figure to this JSON file")
     args = ap.parse_args()
@@ -278,14 +311,15 @@ def main() -> None:
             print(f"{name:18s} {mode:5s} {c['compute']:8d} {c['views']:7d} {c['allocations']:7d} {c['syncs']:6d} "
                   f"{peak}  {c['seconds']:6.1f} s  syncs: {_syncs_text(c)}", flush=True)
 
-    print(f"{'model':18s} {'step':5s} {'compute':>8s} {'views':>7s} {'allocs':>7s} {'syncs':>6s} {'live peak':>12s}  "
-          f"{'time':>8s}")
-    measure(f"ours ({args.kernels})", ours, lambda: use_kernels(args.kernels))
-    if os.environ.get("MTR_ROOT") and not args.no_upstream:
-        with upstream_model(cfg, points, ours) as theirs:
-            measure("upstream", theirs, contextlib.nullcontext)
-    else:
-        print("upstream   skipped (set MTR_ROOT to an upstream MTR work tree)")
+    if not args.no_counts:
+        print(f"{'model':18s} {'step':5s} {'compute':>8s} {'views':>7s} {'allocs':>7s} {'syncs':>6s} {'live peak':>12s}  "
+              f"{'time':>8s}")
+        measure(f"ours ({args.kernels})", ours, lambda: use_kernels(args.kernels))
+        if os.environ.get("MTR_ROOT") and not args.no_upstream:
+            with upstream_model(cfg, points, ours) as theirs:
+                measure("upstream", theirs, contextlib.nullcontext)
+        else:
+            print("upstream   skipped (set MTR_ROOT to an upstream MTR work tree)")
 
     for mode in modes:
         a, b = results.get(f"ours ({args.kernels}) {mode}"), results.get(f"upstream {mode}")
@@ -296,11 +330,16 @@ def main() -> None:
                 ok = ratio <= TARGET_OPS_RATIO and a["syncs"] <= b["syncs"]
                 line += f"  (targets: <= {TARGET_OPS_RATIO}x and <= upstream's: {'met' if ok else 'NOT met'})"
             print(line)
-    if args.full and args.memory:
-        peak = results.get(f"ours ({args.kernels}) train", {}).get("live_peak_bytes")
+    fit = None
+    if args.memory_fit:
+        fit = memory_fit(ours, args, [int(v) for v in args.memory_fit.split(",") if v.strip()])
+        results[f"ours ({args.kernels}) train memory fit"] = fit
+    if args.full:
+        peak = fit["at_scenes_bytes"] if fit else results.get(f"ours ({args.kernels}) train", {}).get("live_peak_bytes")
         if peak is not None:
-            print(f"full config training step live-tensor peak {peak / 2**30:.2f} GiB at these sizes "
-                  f"(target at 10 scenes of 128 agents x 768 polylines: <= {TARGET_FULL_PEAK_GIB:.0f} GiB)")
+            how = f"extrapolated from {fit['scenes']} scenes" if fit else "measured"
+            print(f"full config training step live-tensor peak at {args.scenes} scenes: {peak / 2**30:.2f} GiB ({how}; "
+                  f"target <= {TARGET_FULL_PEAK_GIB:.0f} GiB: {'met' if peak / 2**30 <= TARGET_FULL_PEAK_GIB else 'NOT met'})")
     for name, c in results.items():
         print(f"top compute ops, {name}: " + ", ".join(f"{k.replace('aten::', '')} {v}" for k, v in
                                                     list(c["top_compute_ops"].items())[:10]))

@@ -184,6 +184,8 @@ def test_input_errors_name_the_field():
     bad["input_dict"]["map_polylines_mask"][0] = False
     with pytest.raises(ValueError, match=r"rows \[0\] have no valid"):
         enc(bad)
+    with use_kernels("device"), pytest.raises(RuntimeError, match="have no valid"):  # a device assert, no sync
+        enc(bad)
 
 
 @pytest.mark.parametrize("name, stem", [("full", "full"), ("2M", "2m")])

@@ -112,7 +112,8 @@ def test_decoder_layers_on_meta(local, on_meta):
     _backward(out, tgt, memory)
 
 
-def test_polyline_point_stages_after_compaction_on_meta(on_meta):
+@pytest.mark.parametrize("split", [False, True])
+def test_polyline_point_stages_after_compaction_on_meta(split, on_meta):
     from mtr_kinematic.backbone.layers import PointNetPolylineEncoder
 
     enc = PointNetPolylineEncoder(in_channels=9, hidden_dim=32, num_layers=5, num_pre_layers=3, out_channels=64)
@@ -120,7 +121,7 @@ def test_polyline_point_stages_after_compaction_on_meta(on_meta):
     points = _meta_randn(300, 9, requires_grad=True)
     rows = torch.empty(300, dtype=torch.long, device=META)
     with use_kernels("device"):
-        out = enc._point_stages_plain(points, rows, num_polylines=40, num_points=20)
+        out = enc._point_stages_plain(points, rows, num_polylines=40, num_points=20, split_first_linear=split)
     assert out.device == META and out.shape == (40, 32)
     _backward(out, points)
 

@@ -18,6 +18,7 @@ from typing import Any, Mapping
 import torch
 import torch.nn as nn
 
+from . import kernels
 from .layers.encoder_layer import TransformerEncoderLayer
 from .layers.masked_rows import masked_rows, put_rows, take_rows
 from .layers.polyline_encoder import PointNetPolylineEncoder
@@ -94,6 +95,21 @@ def validate_encoder_config(config: Mapping[str, Any]) -> dict[str, Any]:
         raise ValueError(f"{_SECTION}.LOCAL_ATTN_KERNEL must be 'auto', 'gather' or 'dense', "
                          f"got {cfg['LOCAL_ATTN_KERNEL']!r}")
     return cfg
+
+
+_EMPTY_ROWS = ("have no valid agent or map token (obj_trajs_mask and map_polylines_mask are all False); every "
+               "centre-object row needs one")
+
+
+def _check_rows_have_tokens(token_mask: torch.Tensor) -> None:
+    """Every row of ``token_mask (N, T)`` has a valid token. On the ``device`` kernels an asynchronous device assert
+    (no host sync; on a GPU a failure surfaces as a device-side assert); elsewhere a ``ValueError`` naming the rows."""
+    if kernels.kernel_path(token_mask) == "device":
+        torch._assert_async(token_mask.any(dim=1).all(), f"MTREncoder: some centre-object rows {_EMPTY_ROWS}")
+        return
+    empty = (~token_mask.any(dim=1)).nonzero().flatten()
+    if empty.numel():
+        raise ValueError(f"MTREncoder: centre-object rows {empty.tolist()[:10]} {_EMPTY_ROWS}")
 
 
 class MTREncoder(nn.Module):
@@ -253,10 +269,7 @@ class MTREncoder(nn.Module):
         token_feat = torch.cat([obj_feat, map_feat], dim=1)
         token_mask = torch.cat([obj_valid, map_valid], dim=1)
         token_pos = torch.cat([t["obj_trajs_last_pos"], t["map_polylines_center"]], dim=1)
-        empty = (~token_mask.any(dim=1)).nonzero().flatten()
-        if empty.numel():
-            raise ValueError(f"MTREncoder: centre-object rows {empty.tolist()[:10]} have no valid agent or map "
-                             "token (obj_trajs_mask and map_polylines_mask are all False)")
+        _check_rows_have_tokens(token_mask)
         if self.use_local_attn:
             token_feat = self.apply_local_attn(token_feat, token_mask, token_pos,
                                                num_of_neighbors=self._cfg["NUM_OF_ATTN_NEIGHBORS"])

@@ -356,12 +356,14 @@ class MTRDecoder(nn.Module):
         return {t: self.intention_points_table[i] for t, i in self._intention_type_index.items()}
 
     def _type_rows(self, center_objects_type: Sequence[str]) -> Tensor:
-        try:
-            rows = [self._intention_type_index[str(t)] for t in center_objects_type]
-        except KeyError as err:
-            raise KeyError(
-                f"center object type {err.args[0]!r} has no intention points; MOTION_DECODER.OBJECT_TYPE allows {self.object_type}"
-            ) from None
+        """``(N,)`` row of each centre object's type in ``intention_points_table``, on its device (one small host to
+        device copy; the types are host strings, looked up once per distinct type)."""
+        types, inverse = np.unique(np.asarray(center_objects_type).astype(str), return_inverse=True)
+        unknown = [t for t in types if t not in self._intention_type_index]
+        if unknown:
+            raise KeyError(f"center object type {unknown[0]!r} has no intention points; MOTION_DECODER.OBJECT_TYPE "
+                           f"allows {self.object_type}")
+        rows = np.asarray([self._intention_type_index[t] for t in types], dtype=np.int64)[inverse.reshape(-1)]
         return torch.as_tensor(rows, dtype=torch.long, device=self.intention_points_table.device)
 
     # -------------------------------------------------------------------------------- forward parts

@@ -9,7 +9,7 @@ import torch.nn.functional as F
 
 from .. import kernels
 from .masked_rows import masked_rows, put_rows, take_rows
-from .mlp import build_mlps
+from .mlp import apply_to_valid, build_mlps
 from ..ops.segment_max import dense_max_pool, segment_max
 from .point_mlp import (folded_linear_bn, fused_path_applies, fused_point_path, streamed_eval_applies,
                         streamed_point_stages)
@@ -79,23 +79,38 @@ class PointNetPolylineEncoder(nn.Module):
         if path == "cpu":
             poly_feat = _point_stages(self, points, point_of, batch * num_poly)  # (B*P, H)
         else:
-            poly_feat = self._point_stages_plain(points, rows, batch * num_poly, num_points)
+            poly_feat = self._point_stages_plain(points, rows, batch * num_poly, num_points,
+                                                 split_first_linear=path == "device")
         if self.out_mlps is not None:
-            poly_rows = masked_rows(polylines_mask.any(dim=-1))  # polylines with a valid point (a host sync)
-            picked = poly_feat.index_select(0, poly_rows)
-            encoded = run_mlp(self.out_mlps, picked) if path == "cpu" else self.out_mlps(picked)
-            poly_feat = put_rows(encoded, poly_rows, (batch * num_poly,))
+            has_points = polylines_mask.any(dim=-1).reshape(-1)  # (B*P,)
+            if path == "cpu":  # the polylines with a valid point gathered (a host sync), mapped, scattered back
+                poly_rows = masked_rows(has_points)
+                poly_feat = put_rows(run_mlp(self.out_mlps, poly_feat.index_select(0, poly_rows)), poly_rows,
+                                     (batch * num_poly,))
+            else:  # out_mlps has no BatchNorm: every row mapped, the empty polylines zeroed (device: no host sync)
+                poly_feat = apply_to_valid(self.out_mlps, poly_feat, has_points)
         return poly_feat.view(batch, num_poly, -1)
 
     def _point_stages_plain(self, points: torch.Tensor, rows: torch.Tensor, num_polylines: int,
-                            num_points: int) -> torch.Tensor:
+                            num_points: int, split_first_linear: bool = False) -> torch.Tensor:
         """The ``reference`` / ``device`` point stages: ``(M, C)`` valid points (flat rows ``rows`` of the ``(G, N)``
         dense layout) -> ``(G, H)``, upstream's algorithm with autograd throughout: ``pre_mlps`` on the valid
         points, the max over each polyline's dense zero-filled ``(N, H)`` slots, ``mlps`` on
-        ``[point | pooled]``, the max again."""
+        ``[point | pooled]``, the max again.
+
+        ``split_first_linear`` (the device form): ``mlps``' first Linear applied as ``W_point @ point +
+        (W_pool @ pooled)[polyline]``, the pooled half once per polyline, so that no ``(M, 2H)`` concatenation is
+        made and kept for backward (the same function, another summation order)."""
         point_feat = self.pre_mlps(points)  # (M, H)
         pooled = dense_max_pool(point_feat, rows, num_polylines, num_points)  # (G, H)
-        point_feat = self.mlps(torch.cat([point_feat, pooled.index_select(0, rows // num_points)], dim=-1))
+        point_of = rows // num_points
+        first = self.mlps[0]
+        if split_first_linear and isinstance(first, nn.Linear) and first.in_features == 2 * point_feat.shape[1]:
+            w_point, w_pool = first.weight.split([point_feat.shape[1], pooled.shape[1]], dim=1)
+            y = F.linear(point_feat, w_point, first.bias) + F.linear(pooled, w_pool).index_select(0, point_of)
+            point_feat = self.mlps[1:](y)
+        else:
+            point_feat = self.mlps(torch.cat([point_feat, pooled.index_select(0, point_of)], dim=-1))
         return dense_max_pool(point_feat, rows, num_polylines, num_points)
 
 
