@@ -40,3 +40,19 @@ def mtr_root() -> Path:
     if not (path / "mtr" / "models" / "motion_decoder" / "mtr_decoder.py").is_file():
         pytest.skip(f"MTR_ROOT={path} is not an upstream MTR work tree (mtr/models/motion_decoder/mtr_decoder.py missing)")
     return path
+
+
+def pytest_terminal_summary(terminalreporter) -> None:
+    """The counts of faults injected, inputs fuzzed and refusals checked by this run (tests/fault_report.py)."""
+    import sys
+
+    report = getattr(sys.modules.get("fault_report"), "REPORT", None)
+    if not report:
+        return
+    from collections import Counter
+
+    terminalreporter.write_sep("-", "faults injected, inputs fuzzed, refusals checked")
+    for category, items in sorted(report.items()):
+        outcomes = Counter(item for item in items if item.startswith("outcome "))
+        detail = ", ".join(f"{k[len('outcome '):]}: {n}" for k, n in sorted(outcomes.items()))
+        terminalreporter.write_line(f"{category}: {len(items)}" + (f" ({detail})" if detail else ""))

@@ -83,3 +83,17 @@ def run_dir(out: Path, tag: str) -> Path:
 
 def load_ckpt(path: Path) -> dict:
     return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def assert_same_checkpoint(a: dict, b: dict) -> None:
+    """Bit-identical training state: iteration, epoch, seed, every model entry, the LR and Adam's moments."""
+    assert a["it"] == b["it"] and a["epoch"] == b["epoch"] and a["seed"] == b["seed"]
+    assert a["model_state"].keys() == b["model_state"].keys()
+    for key in a["model_state"]:
+        assert torch.equal(a["model_state"][key], b["model_state"][key]), key
+    sa, sb = a["optimizer_state"], b["optimizer_state"]
+    assert [g["lr"] for g in sa["param_groups"]] == [g["lr"] for g in sb["param_groups"]]
+    assert sa["state"].keys() == sb["state"].keys()
+    for pid in sa["state"]:
+        for key, value in sa["state"][pid].items():
+            assert torch.equal(torch.as_tensor(value), torch.as_tensor(sb["state"][pid][key])), (pid, key)

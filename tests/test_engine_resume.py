@@ -2,9 +2,8 @@
 from __future__ import annotations
 
 import pytest
-import torch
 
-from engine_support import load_ckpt, make_workspace, run_dir, train_args
+from engine_support import assert_same_checkpoint, load_ckpt, make_workspace, run_dir, train_args
 from mtr_kinematic.engine.cli import train_main
 
 
@@ -17,18 +16,6 @@ def _record(log):
     def hook(state):
         log.append((state.accumulated_iter, tuple(state.last_scenario_ids)))
     return hook
-
-
-def _assert_same_checkpoint(a: dict, b: dict) -> None:
-    assert a["it"] == b["it"] and a["epoch"] == b["epoch"] and a["seed"] == b["seed"]
-    assert a["model_state"].keys() == b["model_state"].keys()
-    for key in a["model_state"]:
-        assert torch.equal(a["model_state"][key], b["model_state"][key]), key
-    sa, sb = a["optimizer_state"], b["optimizer_state"]
-    assert [g["lr"] for g in sa["param_groups"]] == [g["lr"] for g in sb["param_groups"]]
-    for pid in sa["state"]:
-        for key, value in sa["state"][pid].items():
-            assert torch.equal(torch.as_tensor(value), torch.as_tensor(sb["state"][pid][key])), (pid, key)
 
 
 def test_stop_and_resume_mid_epoch_equals_uninterrupted(ws, tmp_path):
@@ -46,7 +33,7 @@ def test_stop_and_resume_mid_epoch_equals_uninterrupted(ws, tmp_path):
     assert [it for it, _ in full_log] == [1, 2, 3, 4, 5, 6]
     assert part_log == full_log  # the same batches in the same order, resumed mid-epoch
     for name in ("checkpoint_epoch_1.pth", "checkpoint_epoch_2.pth"):
-        _assert_same_checkpoint(load_ckpt(run_dir(tmp_path, "full") / "ckpt" / name), load_ckpt(ckpt_dir / name))
+        assert_same_checkpoint(load_ckpt(run_dir(tmp_path, "full") / "ckpt" / name), load_ckpt(ckpt_dir / name))
     lr = load_ckpt(ckpt_dir / "checkpoint_epoch_2.pth")["optimizer_state"]["param_groups"][0]["lr"]
     assert lr == pytest.approx(1e-4)
 

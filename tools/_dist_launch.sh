@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Shared body of tools/dist_train.sh and tools/dist_test.sh (not meant to be called directly):
 #   _dist_launch.sh SCRIPT NPROC [ARGS...]
-# Runs `torchrun --nproc_per_node=NPROC SCRIPT --launcher pytorch ARGS...` with a free local port.
+# Runs `torchrun --nproc_per_node=NPROC --max-restarts=R SCRIPT --launcher pytorch ARGS...` with a free local port.
+# Elastic restarts: when a worker dies, torchrun stops the group and starts it again, up to R times
+# (MAX_RESTARTS; default 3 for train.py, whose restarted group resumes from the newest checkpoint, 0 for test.py).
 # Multi-node: set NNODES, NODE_RANK, MASTER_ADDR and MASTER_PORT (the same on every node).
 # Interpreter: $PYTHON, else the repository's .venv, else python3 on PATH.
 set -euo pipefail
@@ -25,6 +27,11 @@ else
   port="$("$py" -c 'import socket; s = socket.socket(); s.bind(("", 0)); print(s.getsockname()[1]); s.close()')"
 fi
 world=$((nproc * nnodes))
+if [ "$script" = train.py ]; then restarts="${MAX_RESTARTS:-3}"; else restarts="${MAX_RESTARTS:-0}"; fi
+if ! [[ "$restarts" =~ ^[0-9]+$ ]]; then
+  echo "tools/dist_${script%.py}.sh: error: MAX_RESTARTS=$restarts must be an integer >= 0" >&2
+  exit 2
+fi
 prev=""
 for arg in "$@"; do  # the total batch must split evenly: say so before torchrun starts any process
   if [ "$prev" = "--batch_size" ] && [[ "$arg" =~ ^[0-9]+$ ]] && [ $((arg % world)) -ne 0 ]; then
@@ -34,6 +41,7 @@ for arg in "$@"; do  # the total batch must split evenly: say so before torchrun
   [ "$arg" = "--set" ] && break
   prev="$arg"
 done
-echo "[dist] $nproc process(es) per node x $nnodes node(s), node rank $node_rank, master $addr:$port ($py)" >&2
+echo "[dist] $nproc process(es) per node x $nnodes node(s), node rank $node_rank, master $addr:$port," \
+  "up to $restarts restart(s) ($py)" >&2
 exec "$py" -m torch.distributed.run --nproc_per_node="$nproc" --nnodes="$nnodes" --node_rank="$node_rank" \
-  --master_addr="$addr" --master_port="$port" "$repo/tools/$script" --launcher pytorch "$@"
+  --master_addr="$addr" --master_port="$port" --max-restarts="$restarts" "$repo/tools/$script" --launcher pytorch "$@"

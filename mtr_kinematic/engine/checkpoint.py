@@ -26,6 +26,7 @@ from torch import nn
 
 from mtr_kinematic import __version__
 from mtr_kinematic.utils.atomic import atomic_open
+from mtr_kinematic.utils.safe_pickle import TRUST_ENV, CorruptPickleError, load_torch, trust_requested
 
 __all__ = [
     "VERSION", "TEMP_PREFIX", "unwrap", "checkpoint_state", "save_checkpoint", "read_checkpoint",
@@ -61,8 +62,9 @@ def unwrap(model: nn.Module) -> nn.Module:
 
 def checkpoint_state(model: Optional[nn.Module] = None, optimizer: Optional[torch.optim.Optimizer] = None,
                      epoch: Optional[int] = None, it: Optional[int] = None,
-                     seed: Optional[int] = None) -> Dict[str, Any]:
-    """Upstream's checkpoint dict (model state on the CPU) plus our ``seed``."""
+                     seed: Optional[int] = None, extra: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
+    """Upstream's checkpoint dict (model state on the CPU) plus our ``seed`` and the ``extra`` keys (the
+    training loop's counters: ``skipped_steps``, ``nonfinite_streak``, ``grad_scaler_state``)."""
     model_state = None
     if model is not None:
         model_state = {k: v.detach().cpu() for k, v in unwrap(model).state_dict().items()}
@@ -75,7 +77,20 @@ def checkpoint_state(model: Optional[nn.Module] = None, optimizer: Optional[torc
     }
     if seed is not None:
         state["seed"] = int(seed)
+    state.update(extra or {})
     return state
+
+
+def _os_error_in(err: BaseException) -> Optional[OSError]:
+    """The ``OSError`` among ``err``'s causes and contexts (torch's zip writer turns a failed write, such as
+    ``ENOSPC``, into a ``RuntimeError`` when it then cannot finish the archive)."""
+    seen = set()
+    while err is not None and id(err) not in seen:
+        if isinstance(err, OSError):
+            return err
+        seen.add(id(err))
+        err = err.__cause__ or err.__context__
+    return None
 
 
 def save_checkpoint(state: Mapping[str, Any], filename: PathLike) -> Path:
@@ -83,39 +98,46 @@ def save_checkpoint(state: Mapping[str, Any], filename: PathLike) -> Path:
 
     Returns:
         the path written.
+
+    Raises:
+        OSError: the write failed (a full disk, ...); ``filename`` is left as it was.
     """
     path = Path(os.fspath(filename))
     if path.suffix != ".pth":
         path = path.with_name(path.name + ".pth")
-    with atomic_open(path, prefix=TEMP_PREFIX + path.stem + "_") as f:
-        torch.save(dict(state), f)
+    try:
+        with atomic_open(path, prefix=TEMP_PREFIX + path.stem + "_") as f:
+            torch.save(dict(state), f)
+    except RuntimeError as err:
+        os_error = _os_error_in(err)
+        if os_error is None:
+            raise
+        raise os_error from err
     return path
 
 
 def read_checkpoint(filename: PathLike, map_location: Any = "cpu") -> Dict[str, Any]:
-    """``torch.load`` with ``weights_only=True``; falls back to ``weights_only=False`` with a warning.
+    """``torch.load`` with ``weights_only=True``, NumPy arrays and scalars allowed (forks pickle those).
 
-    The fallback serves checkpoints of forks that pickled numpy scalars or EasyDicts; only load files
-    you trust.
+    A checkpoint that needs other objects (an EasyDict, a class of a fork) is refused, since loading it
+    could run code, unless the user trusts it (``--trust_pickles`` / ``MTR_KINEMATIC_TRUST_PICKLES=1``;
+    see :func:`mtr_kinematic.utils.safe_pickle.load_torch`).
 
     Raises:
         FileNotFoundError: no such file.
         KeyError: the file is not a checkpoint dict with ``model_state``.
+        UnsafePickleError: the file names a global outside the allowlist (the message names it).
         RuntimeError: the file cannot be read (truncated, corrupt).
     """
     path = Path(os.fspath(filename))
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
     try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as safe_err:  # noqa: BLE001 - a pickled object, or a torn file: find out which
-        try:
-            ckpt = torch.load(path, map_location=map_location, weights_only=False)
-        except Exception as err:  # noqa: BLE001
-            raise RuntimeError(f"checkpoint {path} cannot be read ({type(err).__name__}: {err}); is it truncated "
-                               "or not a torch checkpoint?") from err
-        _LOG.warning("checkpoint %s holds non-tensor objects (%s); loaded it with weights_only=False",
-                     path, str(safe_err).splitlines()[0][:200])
+        ckpt = load_torch(path, map_location=map_location)
+    except CorruptPickleError as err:
+        raise RuntimeError(f"checkpoint {err}") from err
+    if trust_requested():
+        _LOG.warning("checkpoint %s loaded with weights_only=False (%s is set: the file is trusted)", path, TRUST_ENV)
     if not isinstance(ckpt, Mapping) or "model_state" not in ckpt:
         found = sorted(ckpt) if isinstance(ckpt, Mapping) else type(ckpt).__name__
         raise KeyError(f"checkpoint {path} has no 'model_state' (found {found}); expected MTR's checkpoint dict")
@@ -148,8 +170,10 @@ def load_model_state(model: nn.Module, model_state: Mapping[str, torch.Tensor], 
 
 
 def load_params_with_optimizer(model: nn.Module, filename: PathLike, optimizer: Optional[torch.optim.Optimizer] = None,
-                               logger: Optional[logging.Logger] = None) -> Tuple[int, int, Optional[int]]:
-    """Resume: the model strictly, the optimizer state when given.
+                               logger: Optional[logging.Logger] = None,
+                               extra_out: Optional[Dict[str, Any]] = None) -> Tuple[int, int, Optional[int]]:
+    """Resume: the model strictly, the optimizer state when given; ``extra_out`` (a dict) receives the
+    checkpoint's other keys (everything but ``model_state`` and ``optimizer_state``).
 
     Returns:
         ``(it, epoch, seed)``; ``seed`` is ``None`` for checkpoints written by upstream.
@@ -164,6 +188,8 @@ def load_params_with_optimizer(model: nn.Module, filename: PathLike, optimizer: 
         optimizer.load_state_dict(ckpt["optimizer_state"])  # casts the state onto the parameters' device
     it = int(ckpt.get("it") or 0)
     epoch = int(ckpt["epoch"]) if ckpt.get("epoch") is not None else -1
+    if extra_out is not None:
+        extra_out.update({k: v for k, v in ckpt.items() if k not in ("model_state", "optimizer_state")})
     logger.info("resumed from %s (epoch %d, iteration %d, written by %s)", filename, epoch, it, ckpt.get("version"))
     return it, epoch, ckpt.get("seed")
 

@@ -11,8 +11,10 @@ Both run from any working directory. Output goes to
 * testing: ``eval/epoch_<N>/<eval_tag>/{log_eval_<time>.txt,result.pkl,eval_metrics.json}``, with
   ``--eval_all`` ``eval/eval_all_default/<eval_tag>/...``.
 
-Errors a user can fix (a missing file, a bad flag, a checkpoint of another model) end the process with
-exit code 2 and one line on stderr.
+Exit codes: 0 done; 2 an error the user can fix (a missing or malformed file, a bad flag or config
+value, a checkpoint of another model, a pickle refused as unsafe), with one line on stderr; 3 (train)
+``OPTIMIZATION.MAX_NONFINITE_STEPS`` non-finite steps in a row; 75 (train) stopped by ``SIGTERM`` /
+``SIGUSR1`` after writing a checkpoint (restart to resume); 130 interrupted; 1 anything else (traceback).
 """
 from __future__ import annotations
 
@@ -61,6 +63,9 @@ def _common_args(p: argparse.ArgumentParser, workers: int) -> None:
                         "(acceleration.tune_cpu_allocator; fewer page faults, the same peak resident set)")
     p.add_argument("--no_tune_cpu_allocator", dest="tune_cpu_allocator", action="store_false",
                    help="leave glibc's allocator settings as they are")
+    from mtr_kinematic.utils.safe_pickle import add_trust_argument
+
+    add_trust_argument(p)
 
 
 def build_train_parser() -> argparse.ArgumentParser:
@@ -105,17 +110,25 @@ def build_test_parser() -> argparse.ArgumentParser:
 
 # ----------------------------------------------------------------------------------------------- set-up
 def _load_cfg(args: argparse.Namespace) -> Any:
-    from mtr_kinematic.config import ConfigError, experiment_group_and_tag, load_config, resolve_path
+    from mtr_kinematic.config import ConfigError, experiment_group_and_tag, load_config, require, resolve_path
 
     if args.cfg_file is None:
         raise UserError("--cfg_file is required, e.g. --cfg_file cfgs/waymo/mtr_f3_100pct.yaml")
     try:
         cfg = load_config(args.cfg_file, args.set_cfgs)
+        for key in ("DATA_CONFIG", "MODEL", "OPTIMIZATION"):  # the sections the launchers read
+            require(cfg, key, dict)
+        for key in ("CONTEXT_ENCODER", "MOTION_DECODER"):
+            require(cfg.MODEL, key, dict)
+        require(cfg.DATA_CONFIG, "DATA_ROOT", str)
     except ConfigError as err:
         raise UserError(str(err)) from err
     cfg.EXP_GROUP_PATH, cfg.TAG = experiment_group_and_tag(_config_path(args.cfg_file))
-    decoder = cfg.get("MODEL", {}).get("MOTION_DECODER", {})
+    decoder = cfg.MODEL.MOTION_DECODER
     if decoder.get("INTENTION_POINTS_FILE") is not None:  # absolute, for upstream's ROOT_DIR join too
+        if not isinstance(decoder.INTENTION_POINTS_FILE, str):
+            raise UserError(f"MODEL.MOTION_DECODER.INTENTION_POINTS_FILE must be a path, got "
+                            f"{decoder.INTENTION_POINTS_FILE!r}")
         decoder.INTENTION_POINTS_FILE = str(resolve_path(decoder.INTENTION_POINTS_FILE))
     return cfg
 
@@ -240,30 +253,85 @@ def _log_args(logger: Any, args: argparse.Namespace, cfg: Any) -> None:
     log_config_to_file(cfg, logger=logger)
 
 
+_USER_ERROR_NAMES = ("DataFileError", "UnsafePickleError", "CorruptPickleError", "FileNotFoundError")
+
+
+def _worker_error(err: BaseException) -> Optional[tuple]:
+    """``(class name, message)`` of the original error when ``err`` was re-raised from a data-loader worker
+    (its message then carries the worker's traceback, the original error on the last line), else None."""
+    text = str(err).strip()
+    if "Original Traceback" not in text:
+        return None
+    cls, _, message = text.splitlines()[-1].partition(": ")
+    return cls.rsplit(".", 1)[-1], message
+
+
+def _one_line(err: BaseException) -> str:
+    """The message of ``err`` on one line (for a data-loader worker's error, the original one's)."""
+    original = _worker_error(err)
+    return " ".join((original[1] if original else str(err)).split())
+
+
 def _run(main: Callable[[argparse.Namespace], int], parser: argparse.ArgumentParser,
          argv: Optional[Sequence[str]]) -> int:
     from mtr_kinematic.config import ConfigError
+    from mtr_kinematic.data.file_check import DataFileError
     from mtr_kinematic.engine.backend import BackendError
     from mtr_kinematic.engine.checkpoint import CheckpointMismatch
     from mtr_kinematic.engine.distributed import LaunchError
     from mtr_kinematic.engine.preflight import PreflightError
+    from mtr_kinematic.engine.step_guard import NONFINITE_EXIT_CODE, NonFiniteStepsError
+    from mtr_kinematic.heads.config import KinematicsConfigError
+    from mtr_kinematic.utils.safe_pickle import PickleLoadError, set_trust
 
     args = parser.parse_args(argv)
+    if getattr(args, "trust_pickles", False):
+        set_trust(True)  # the environment, so that data-loader workers and torchrun's other ranks see it too
     try:
         return main(args)
-    except (UserError, ConfigError, PreflightError, LaunchError, BackendError, CheckpointMismatch) as err:
-        print(f"{parser.prog}: error: {err}", file=sys.stderr)
+    except (UserError, ConfigError, PreflightError, LaunchError, BackendError, CheckpointMismatch,
+            KinematicsConfigError, PickleLoadError, DataFileError, FileNotFoundError) as err:
+        print(f"{parser.prog}: error: {_one_line(err)}", file=sys.stderr)
         return 2
+    except NonFiniteStepsError as err:
+        print(f"{parser.prog}: error: {_one_line(err)}", file=sys.stderr)
+        return NONFINITE_EXIT_CODE
     except KeyboardInterrupt:
         print(f"{parser.prog}: interrupted", file=sys.stderr)
         return 130
-    except Exception:
+    except Exception as err:  # noqa: BLE001 - the last resort: a traceback
+        original = _worker_error(err)  # a worker's error whose class could not be rebuilt from its message
+        if original is not None and original[0] in _USER_ERROR_NAMES:
+            print(f"{parser.prog}: error: {_one_line(err)}", file=sys.stderr)
+            return 2
         traceback.print_exc()
         return 1
 
 
 # -------------------------------------------------------------------------------------------- training
 def _train(args: argparse.Namespace, hook: Any = None) -> int:
+    from mtr_kinematic.engine.preemption import PreemptionWatch
+
+    with PreemptionWatch() as watch:  # from the start: a signal during set-up stops after the first iteration
+        return _train_watched(args, watch, hook)
+
+
+def _resume_candidates(ckpt_dir: Path, given: Optional[Path], logger: Any) -> list:
+    """Checkpoints to resume from, in order: ``--ckpt`` when given, else the run's newest; a restarted or
+    requeued job (torchrun, Slurm) takes the run's newest before ``--ckpt``, which only seeds the first start."""
+    from mtr_kinematic.engine import checkpoint as ck
+    from mtr_kinematic.engine.preemption import restart_count
+
+    own = ck.list_resume_candidates(ckpt_dir)
+    restarts = restart_count()
+    if restarts:
+        logger.info("restart %d of this job: resuming from the newest checkpoint of %s", restarts, ckpt_dir)
+    if given is None:
+        return own
+    return (own + [given]) if restarts and own else [given]
+
+
+def _train_watched(args: argparse.Namespace, watch: Any, hook: Any = None) -> int:
     import torch
 
     from mtr_kinematic.engine import checkpoint as ck
@@ -273,9 +341,12 @@ def _train(args: argparse.Namespace, hook: Any = None) -> int:
     from mtr_kinematic.engine.eval_loop import default_evaluator, eval_one_epoch, repeat_eval_ckpt
     from mtr_kinematic.engine.logging_utils import create_logger
     from mtr_kinematic.engine.optimization import build_optimizer, build_scheduler
+    from mtr_kinematic.engine.preemption import PREEMPTED_EXIT_CODE
     from mtr_kinematic.engine.preflight import check_inputs
+    from mtr_kinematic.engine.step_guard import max_nonfinite_steps
     from mtr_kinematic.engine.sync_bn import convert_sync_batchnorm
-    from mtr_kinematic.engine.train_loop import TrainSettings, TrainState, iterations_per_epoch, train_model
+    from mtr_kinematic.engine.train_loop import (TrainSettings, TrainState, iterations_per_epoch, resume_counters,
+                                                 train_model)
 
     _check_choices(args)
     cfg = _load_cfg(args)
@@ -284,6 +355,10 @@ def _train(args: argparse.Namespace, hook: Any = None) -> int:
     if args.pretrained_model is not None and not Path(args.pretrained_model).is_file():
         raise UserError(f"--pretrained_model {args.pretrained_model} does not exist")
     check_inputs(cfg, ["train"] if args.not_eval_with_train else ["train", "test"])
+    try:
+        max_nonfinite = max_nonfinite_steps(cfg.OPTIMIZATION)
+    except ValueError as err:
+        raise UserError(str(err)) from err
     info = init_distributed(args.launcher, args.tcp_port, args.local_rank, args.device)
     try:
         cfg.LOCAL_RANK = info.rank
@@ -312,25 +387,26 @@ def _train(args: argparse.Namespace, hook: Any = None) -> int:
 
         seed = _seed(args)
         resume_path: Optional[Path] = Path(args.ckpt) if args.ckpt else None
-        if resume_path is None:
-            candidates = ck.list_resume_candidates(ckpt_dir)
-        else:
-            candidates = [resume_path]
+        candidates = _resume_candidates(ckpt_dir, resume_path, logger)
         _seed_everything(seed)
         model = build_model(cfg.MODEL, args.backend)
         if not args.without_sync_bn and args.launcher != "none":
             model = convert_sync_batchnorm(model, info.device)
         model.to(info.device)
-        optimizer = build_optimizer(model, cfg.OPTIMIZATION)
+        try:
+            optimizer = build_optimizer(model, cfg.OPTIMIZATION)
+        except ValueError as err:
+            raise UserError(str(err)) from err
         if args.pretrained_model is not None:
             ck.load_params_from_file(model, args.pretrained_model, logger)
 
         it, start_epoch = 0, 0
+        resumed: Dict[str, Any] = {}
         for path in candidates:
             try:
-                it, start_epoch, ck_seed = ck.load_params_with_optimizer(model, path, optimizer, logger)
-            except (RuntimeError, KeyError, EOFError, OSError) as err:
-                if resume_path is not None:
+                it, start_epoch, ck_seed = ck.load_params_with_optimizer(model, path, optimizer, logger, resumed)
+            except (RuntimeError, KeyError, EOFError, OSError, ValueError) as err:
+                if path == resume_path and path == candidates[-1]:
                     raise UserError(f"--ckpt {path}: {err}") from err
                 logger.warning("cannot resume from %s (%s); trying an older checkpoint", path, err)
                 continue
@@ -341,7 +417,10 @@ def _train(args: argparse.Namespace, hook: Any = None) -> int:
             cfg.DATA_CONFIG, batch_size, info, workers, seed, logger, args.add_worker_init_fn)
         drop_last = bool(cfg.DATA_CONFIG.get("DATALOADER_DROP_LAST", False))
         iters = iterations_per_epoch(sampler, drop_last)
-        schedule = build_scheduler(optimizer, cfg.OPTIMIZATION, iters, epochs)
+        try:
+            schedule = build_scheduler(optimizer, cfg.OPTIMIZATION, iters, epochs)
+        except ValueError as err:
+            raise UserError(str(err)) from err
         state = TrainState(seed=seed, accumulated_iter=int(it), epoch=max(int(start_epoch), 0))
         if state.accumulated_iter == (state.epoch + 1) * iters:  # a latest_model.pth written at an epoch's end
             state.epoch += 1
@@ -353,6 +432,10 @@ def _train(args: argparse.Namespace, hook: Any = None) -> int:
         except TypeError as err:
             raise UserError(str(err)) from err
         autocast, scaler = _amp_tools(args.amp, info.device)
+        resume_counters(state, resumed, scaler)
+        if state.skipped_steps:
+            logger.info("%d non-finite steps were skipped before (%d in a row at the checkpoint)",
+                        state.skipped_steps, state.nonfinite_streak)
         model.train()
         net: Any = model
         if compiled:
@@ -369,7 +452,10 @@ def _train(args: argparse.Namespace, hook: Any = None) -> int:
         def evaluate(trained_epoch: int) -> Dict[str, Any]:
             metrics = eval_one_epoch(model, test_loader, test_set, info, eval_dir, trained_epoch, logger,
                                      evaluator, autocast=autocast, record_meta=_record_meta(cfg, args))
-            evaluated[trained_epoch] = dict(metrics)
+            if metrics.write_error is None:  # else the final evaluation runs again instead of reusing it
+                evaluated[trained_epoch] = dict(metrics)
+            else:
+                evaluated.pop(trained_epoch, None)
             return metrics
 
         if not args.not_eval_with_train:
@@ -379,12 +465,20 @@ def _train(args: argparse.Namespace, hook: Any = None) -> int:
             total_epochs=epochs, ckpt_save_interval=args.ckpt_save_interval, max_ckpt_save_num=args.max_ckpt_save_num,
             ckpt_save_time_interval=args.ckpt_save_time_interval, logger_iter_interval=args.logger_iter_interval,
             grad_norm_clip=float(cfg.OPTIMIZATION.get("GRAD_NORM_CLIP", 1000.0)), max_iterations=args.max_iters,
-            sync_check_interval=args.sync_check_interval,
+            sync_check_interval=args.sync_check_interval, max_nonfinite_steps=max_nonfinite,
             time_budget_s=None if args.max_minutes is None else 60.0 * args.max_minutes)
         logger.info("**********************Start training %s/%s(%s)**********************", cfg.EXP_GROUP_PATH,
                     cfg.TAG, args.extra_tag)
         train_model(net, optimizer, train_loader, sampler, schedule, state, settings, info, ckpt_dir, iters, tb_log,
-                    logger, evaluate if test_loader is not None else None, eval_dir, autocast, scaler, hook)
+                    logger, evaluate if test_loader is not None else None, eval_dir, autocast, scaler, hook,
+                    preempt=lambda: watch.requested)
+        if state.preempted:
+            logger.warning("stopped by %s after iteration %d with a checkpoint in %s; exit code %d: restart the same "
+                           "command to resume", watch.received.name if watch.received else "a signal on another rank",
+                           state.accumulated_iter, ckpt_dir, PREEMPTED_EXIT_CODE)
+            if tb_log is not None:
+                tb_log.close()
+            return PREEMPTED_EXIT_CODE
         logger.info("**********************End training %s/%s(%s)**********************", cfg.EXP_GROUP_PATH,
                     cfg.TAG, args.extra_tag)
         epochs = settings.total_epochs  # a time budget may have shortened the run
@@ -496,13 +590,12 @@ def _test(args: argparse.Namespace) -> int:
                     ckpt.get("epoch"), ckpt.get("it"))
         result = eval_one_epoch(model, test_loader, test_set, info, eval_dir, ck.epoch_id_from_path(args.ckpt), logger,
                                 evaluator, autocast=autocast, record_meta=_record_meta(cfg, args))
+        if result.write_error is not None:
+            raise UserError(result.write_error)
         if info.is_main and args.submission is not None:
-            import pickle
+            from mtr_kinematic.evaluation import load_result_file, write_submission
 
-            from mtr_kinematic.evaluation import write_submission
-
-            with open(result.result_path, "rb") as f:
-                pred_dicts = pickle.load(f)
+            pred_dicts = load_result_file(result.result_path)
             # the split's whole info file: scenes left out by SAMPLE_INTERVAL or INFO_FILTER_DICT count as missing
             count = None if meta.get("num_model_parameters") else sum(p.numel() for p in model.parameters())
             try:

@@ -19,6 +19,7 @@ import torch
 from torch.utils.data import DataLoader, Sampler
 
 from mtr_kinematic.engine.distributed import DistInfo
+from mtr_kinematic.engine.preemption import ignore_in_worker
 
 __all__ = ["EpochSampler", "ShardSampler", "IndexedDataset", "build_train_loader", "build_eval_loader",
            "mix_seed"]
@@ -117,13 +118,26 @@ class IndexedDataset(torch.utils.data.Dataset):
         return batch
 
 
+class _WorkerInit:
+    """Every worker ignores the preemption signals (the main process saves and stops the workers itself),
+    then runs ``then(worker_id)`` if given. A class, so that it pickles for spawned workers."""
+
+    def __init__(self, then: Any = None) -> None:
+        self.then = then
+
+    def __call__(self, worker_id: int) -> None:
+        ignore_in_worker(worker_id)
+        if self.then is not None:
+            self.then(worker_id)
+
+
 def _loader(dataset: Any, batch_size: int, sampler: Sampler, workers: int, seed: int, drop_last: bool,
             worker_init_fn: Any = None) -> DataLoader:
     g = torch.Generator().manual_seed(mix_seed(seed, 0x5EED))
     return DataLoader(
         dataset, batch_size=batch_size, sampler=sampler, num_workers=workers, collate_fn=dataset.collate_batch,
         pin_memory=torch.cuda.is_available(), drop_last=drop_last, generator=g,
-        worker_init_fn=worker_init_fn, persistent_workers=False,
+        worker_init_fn=_WorkerInit(worker_init_fn), persistent_workers=False,
     )
 
 

@@ -7,6 +7,11 @@ gloo otherwise, so two CPU processes on a laptop train through the same code.
 
 Unlike upstream's ``init_dist_pytorch``, :class:`DistInfo` carries the true world size (not the
 number of visible GPUs) and the local rank (not the global one) picks the GPU.
+
+Elastic restarts (``torchrun --max-restarts``): torchrun's static rendezvous keeps one key-value store
+for all attempts, so a restarted group could read the dead group's connection keys (gloo's addresses,
+NCCL's unique id) and wait for peers that are gone; :func:`init_distributed` therefore prefixes the
+store with the attempt (``TORCHELASTIC_RESTART_COUNT``).
 """
 from __future__ import annotations
 
@@ -14,13 +19,13 @@ import datetime
 import os
 import subprocess
 from dataclasses import dataclass
-from typing import Any, List, Optional
+from typing import Any, List, Optional, Tuple
 
 import torch
 import torch.distributed as dist
 
 __all__ = ["DistInfo", "LAUNCHERS", "LaunchError", "init_distributed", "barrier", "gather_to_main",
-           "broadcast_object", "shutdown"]
+           "broadcast_object", "any_rank", "shutdown"]
 
 LAUNCHERS = ("none", "pytorch", "slurm")
 
@@ -105,6 +110,16 @@ def _slurm_environment(tcp_port: int) -> None:
     os.environ["LOCAL_RANK"] = str(proc_id % num_gpus)
 
 
+def _attempt_store(timeout: datetime.timedelta) -> Optional[Any]:
+    """Under torchrun's agent store, a client of it whose keys are this attempt's alone (None otherwise)."""
+    if os.environ.get("TORCHELASTIC_USE_AGENT_STORE") != str(True):
+        return None
+    attempt = os.environ.get("TORCHELASTIC_RESTART_COUNT", "0")
+    base = dist.TCPStore(os.environ["MASTER_ADDR"], int(os.environ["MASTER_PORT"]), int(os.environ["WORLD_SIZE"]),
+                         is_master=False, timeout=timeout)
+    return dist.PrefixStore(f"mtr_kinematic/attempt_{attempt}", base)
+
+
 def init_distributed(launcher: str = "none", tcp_port: int = 18888, local_rank: Optional[int] = None,
                      device: Optional[str] = None, timeout_min: int = 30) -> DistInfo:
     """Initialise the process group for ``launcher`` and return this process's :class:`DistInfo`.
@@ -133,7 +148,11 @@ def init_distributed(launcher: str = "none", tcp_port: int = 18888, local_rank: 
     dev = _pick_device(lrank, device)
     backend = "nccl" if dev.type == "cuda" else "gloo"
     if not dist.is_initialized():
-        kwargs: dict[str, Any] = {"backend": backend, "timeout": datetime.timedelta(minutes=timeout_min)}
+        timeout = datetime.timedelta(minutes=timeout_min)
+        kwargs: dict[str, Any] = {"backend": backend, "timeout": timeout}
+        store = _attempt_store(timeout)
+        if store is not None:
+            kwargs.update(store=store, rank=int(os.environ["RANK"]), world_size=int(os.environ["WORLD_SIZE"]))
         if backend == "nccl":
             kwargs["device_id"] = dev
         try:
@@ -170,6 +189,18 @@ def broadcast_object(obj: Any, info: DistInfo) -> Any:
     box = [obj if info.is_main else None]
     dist.broadcast_object_list(box, src=0)
     return box[0]
+
+
+def any_rank(info: DistInfo, *flags: Any) -> Tuple[bool, ...]:
+    """Each flag OR-ed over the ranks: one all-reduce (MAX) of ``len(flags)`` values and one host sync.
+
+    A flag is a Python bool or a 0-d tensor on any device (e.g. ``~torch.isfinite(loss)``: no sync before
+    the collective). Every rank must call it at the same point with the same number of flags.
+    """
+    values = torch.stack([torch.as_tensor(f, device=info.device).reshape(()).to(torch.float32) for f in flags])
+    if info.distributed and info.world_size > 1:
+        dist.all_reduce(values, op=dist.ReduceOp.MAX)
+    return tuple(bool(v) for v in values.tolist())
 
 
 def shutdown(info: DistInfo) -> None:

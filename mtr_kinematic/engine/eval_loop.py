@@ -4,7 +4,9 @@ Each rank predicts its :class:`~mtr_kinematic.engine.data.ShardSampler` shard (n
 the dataset index of every scene; rank 0 gathers the shards, orders them by index, checks that every
 scene of the split is there once, writes ``result.pkl`` (upstream's schema: a list over scenes of
 lists of per-object dicts), evaluates it and writes ``eval_metrics.json`` beside it. Every rank
-returns (the others with ``{}``), unlike upstream's multi-GPU evaluation.
+returns (the others with ``{}``), unlike upstream's multi-GPU evaluation. A write that fails (a full
+disk) leaves the previous file intact, is logged and recorded in :attr:`EvalResult.write_error`; the
+metrics are still computed from memory.
 """
 from __future__ import annotations
 
@@ -31,9 +33,11 @@ Evaluator = Callable[[List[List[dict]]], Tuple[Dict[str, Any], str]]
 
 
 class EvalResult(dict):
-    """The metrics dict (rank 0) with the ``result.pkl`` path as attribute ``result_path``."""
+    """The metrics dict (rank 0) with the ``result.pkl`` path as attribute ``result_path`` (None when it
+    could not be written; ``write_error`` then says why)."""
 
     result_path: Optional[Path] = None
+    write_error: Optional[str] = None
 
 
 def predict_split(model: nn.Module, loader: Any, dataset: Any, info: DistInfo, progress: bool = True,
@@ -148,7 +152,12 @@ def eval_one_epoch(model: nn.Module, loader: Any, dataset: Any, info: DistInfo, 
         n_obj = sum(len(s) for s in pred_dicts)
         logger.info("predicted %d scenes, %d objects (%.4f s per scene, %d process(es))", len(pred_dicts), n_obj,
                     (time.monotonic() - start) / max(len(pred_dicts), 1), info.world_size)
-        result.result_path = write_pickle_atomic(pred_dicts, Path(result_dir) / "result.pkl")
+        target = Path(result_dir) / "result.pkl"
+        try:
+            result.result_path = write_pickle_atomic(pred_dicts, target)
+        except OSError as err:
+            result.write_error = f"could not write {target} ({err}); the previous file is intact"
+            logger.error("%s", result.write_error)
         if evaluator is not None:
             metrics, text = evaluator(pred_dicts)
             result.update(metrics)
@@ -156,9 +165,15 @@ def eval_one_epoch(model: nn.Module, loader: Any, dataset: Any, info: DistInfo, 
             logger.info("\n%s", text if "mAP: " in text else f"{text}\n{headline}")
             from mtr_kinematic.evaluation import write_eval_json
 
-            write_eval_json(Path(result_dir) / "eval_metrics.json", metrics, result_pkl=result.result_path,
-                            **(record_meta or {}))
-        logger.info("result is saved to %s", result.result_path)
+            if result.result_path is not None:  # never a record that points at another epoch's result.pkl
+                try:
+                    write_eval_json(Path(result_dir) / "eval_metrics.json", metrics, result_pkl=result.result_path,
+                                    **(record_meta or {}))
+                except OSError as err:
+                    result.write_error = f"could not write {Path(result_dir) / 'eval_metrics.json'} ({err})"
+                    logger.error("%s", result.write_error)
+        if result.result_path is not None:
+            logger.info("result is saved to %s", result.result_path)
     barrier(info)
     return result
 

@@ -2,7 +2,19 @@
 
 Per iteration, in upstream's order: set the LR for the accumulated iteration, ``zero_grad``, forward
 (training mode returns ``(loss, tb_dict, disp_dict)``), backward, clip the gradient norm to
-``OPTIMIZATION.GRAD_NORM_CLIP``, ``optimizer.step``.
+``OPTIMIZATION.GRAD_NORM_CLIP``, ``optimizer.step``. Between the clip and the step the ranks agree
+(one all-reduce of two flags) on whether any rank's loss or gradient norm is non-finite, and whether
+any rank received a preemption signal:
+
+* a non-finite step is skipped everywhere (:mod:`mtr_kinematic.engine.step_guard`): no update, the
+  buffers restored, counted in ``skipped_steps`` / ``nonfinite_streak`` (log and tensorboard), and
+  :class:`~mtr_kinematic.engine.step_guard.NonFiniteStepsError` after ``max_nonfinite_steps`` in a row;
+* a preemption request (:mod:`mtr_kinematic.engine.preemption`) ends the run after this iteration with
+  ``latest_model.pth`` (and the epoch checkpoint when the iteration ended a saved epoch); the caller
+  exits with the preemption code.
+
+A checkpoint write that fails (``ENOSPC``, ...) leaves the previous file intact, is logged, and is
+retried as ``latest_model.pth`` at the next iteration; training goes on.
 
 What makes a resumed run equal an uninterrupted one (bit for bit on the CPU):
 
@@ -10,8 +22,10 @@ What makes a resumed run equal an uninterrupted one (bit for bit on the CPU):
   starts a resumed epoch at its next batch;
 * randomness inside the model (dropout): torch's generator is re-seeded with ``(seed, iteration,
   rank)`` before every forward, so it does not depend on what ran before;
-* the LR: a closed form of the iteration (:class:`~mtr_kinematic.engine.optimization.IterationSchedule`);
-* the run seed travels in every checkpoint (``'seed'``).
+* the LR: a closed form of the applied updates (iterations less skipped steps,
+  :class:`~mtr_kinematic.engine.optimization.IterationSchedule`);
+* the run seed and the skip counters travel in every checkpoint (``'seed'``, ``'skipped_steps'``,
+  ``'nonfinite_streak'``; ``'grad_scaler_state'`` with ``--amp fp16``).
 
 Checkpoints (rank 0): ``checkpoint_epoch_N.pth`` after epoch N when ``N % ckpt_save_interval == 0``,
 ``N in (1, 2, 4)`` or ``N > epochs - 10`` (upstream's rule), at most ``max_ckpt_save_num`` kept;
@@ -35,11 +49,12 @@ from torch import nn
 from mtr_kinematic.engine.checkpoint import (checkpoint_state, epoch_checkpoint_name, prune_epoch_checkpoints,
                                              save_checkpoint)
 from mtr_kinematic.engine.data import EpochSampler, mix_seed
-from mtr_kinematic.engine.distributed import DistInfo
+from mtr_kinematic.engine.distributed import DistInfo, any_rank, barrier, broadcast_object, gather_to_main
 from mtr_kinematic.engine.optimization import IterationSchedule
+from mtr_kinematic.engine.step_guard import DEFAULT_MAX_NONFINITE_STEPS, BufferSnapshot, NonFiniteStepsError
 
 __all__ = ["TrainState", "TrainSettings", "iterations_per_epoch", "should_save_epoch", "train_one_epoch",
-           "train_model", "update_best_record", "check_ranks_in_sync", "StopTraining"]
+           "train_model", "update_best_record", "check_ranks_in_sync", "StopTraining", "resume_counters"]
 
 
 class StopTraining(Exception):
@@ -60,6 +75,7 @@ class TrainSettings:
     sync_check_interval: int = 0  # every N iterations assert identical parameters on all ranks (0: off)
     time_budget_s: Optional[float] = None  # the epoch that ends past this many seconds becomes the last one
     progress: bool = True
+    max_nonfinite_steps: int = DEFAULT_MAX_NONFINITE_STEPS  # skipped non-finite steps in a row before stopping
 
 
 @dataclass
@@ -73,6 +89,48 @@ class TrainState:
     last_scenario_ids: List[str] = field(default_factory=list)
     last_data_time: float = 0.0  # seconds the last iteration waited for its batch
     last_step_time: float = 0.0  # seconds from the batch's arrival to the end of the iteration's bookkeeping
+    skipped_steps: int = 0  # non-finite steps skipped in the whole run (in checkpoints)
+    nonfinite_streak: int = 0  # non-finite steps skipped in a row up to now (in checkpoints)
+    last_step_skipped: bool = False
+    preempted: bool = False  # a preemption signal ended the run (latest_model.pth written)
+    save_pending: bool = False  # a checkpoint write failed: write latest_model.pth at the next iteration
+
+    @property
+    def applied_updates(self) -> int:
+        """Optimizer updates made so far: the LR schedule's position."""
+        return self.accumulated_iter - self.skipped_steps
+
+
+def _counters(state: TrainState, grad_scaler: Any) -> Dict[str, Any]:
+    """The checkpoint keys besides upstream's and ``seed`` that exact resume needs."""
+    extra: Dict[str, Any] = {"skipped_steps": state.skipped_steps, "nonfinite_streak": state.nonfinite_streak}
+    if grad_scaler is not None:
+        extra["grad_scaler_state"] = grad_scaler.state_dict()
+    return extra
+
+
+def resume_counters(state: TrainState, ckpt: Dict[str, Any], grad_scaler: Any = None) -> None:
+    """Put a checkpoint's :func:`_counters` back into ``state`` (and ``grad_scaler``); upstream's have none."""
+    state.skipped_steps = int(ckpt.get("skipped_steps") or 0)
+    state.nonfinite_streak = int(ckpt.get("nonfinite_streak") or 0)
+    if grad_scaler is not None and ckpt.get("grad_scaler_state"):
+        grad_scaler.load_state_dict(ckpt["grad_scaler_state"])
+
+
+def _try_save(model: nn.Module, optimizer: Optional[torch.optim.Optimizer], epoch: int, state: TrainState,
+              grad_scaler: Any, path: Path, logger: logging.Logger) -> Optional[Path]:
+    """Write a checkpoint; on ``OSError`` (a full disk, ...) log it, leave the previous file as it was,
+    mark a retry (:attr:`TrainState.save_pending`) and return None."""
+    try:
+        out = save_checkpoint(checkpoint_state(model, optimizer, epoch, state.accumulated_iter, state.seed,
+                                               _counters(state, grad_scaler)), path)
+    except OSError as err:
+        state.save_pending = True
+        logger.error("could not write %s (%s); the previous file is intact, training goes on and "
+                     "latest_model.pth is retried at the next iteration", path, err)
+        return None
+    state.save_pending = False
+    return out
 
 
 def iterations_per_epoch(sampler: EpochSampler, drop_last: bool) -> int:
@@ -98,8 +156,14 @@ def train_one_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, loader: 
                     schedule: IterationSchedule, state: TrainState, settings: TrainSettings, info: DistInfo,
                     ckpt_dir: Path, iters_per_epoch: int, tb_log: Any = None, logger: Optional[logging.Logger] = None,
                     autocast: Callable[[], Any] = contextlib.nullcontext, grad_scaler: Any = None,
-                    hook: Optional[Callable[[TrainState], None]] = None) -> bool:
-    """Train the rest of epoch ``state.epoch``; return False when ``max_iterations`` or a hook stopped it."""
+                    hook: Optional[Callable[[TrainState], None]] = None,
+                    preempt: Optional[Callable[[], bool]] = None) -> bool:
+    """Train the rest of epoch ``state.epoch``; return False when ``max_iterations``, a hook or a preemption
+    request (``preempt()`` true on any rank; sets ``state.preempted``) stopped it before the epoch's end.
+
+    Raises:
+        NonFiniteStepsError: ``settings.max_nonfinite_steps`` skipped non-finite steps in a row.
+    """
     logger = logger or logging.getLogger(__name__)
     start_batch = state.accumulated_iter - state.epoch * iters_per_epoch
     if not 0 <= start_batch < iters_per_epoch:
@@ -109,6 +173,7 @@ def train_one_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, loader: 
         loader.generator.manual_seed(mix_seed(state.seed, state.epoch, 0x5EED))
     bar = _progress_bar(iters_per_epoch, start_batch, f"train epoch {state.epoch + 1}/{settings.total_epochs}",
                         settings.progress and info.is_main, leave=False)
+    buffers = BufferSnapshot(model)
     last_save = time.monotonic()
     epoch_start = time.monotonic()
     data_time = 0.0
@@ -119,31 +184,38 @@ def train_one_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, loader: 
             t_batch = time.monotonic()
             state.last_data_time = t_batch - t_fetch
             data_time += state.last_data_time
-            lr = schedule.step(state.accumulated_iter)
+            lr = schedule.step(state.applied_updates)
             torch.manual_seed(mix_seed(state.seed, state.accumulated_iter, info.rank))
             model.train()
             optimizer.zero_grad(set_to_none=True)
+            buffers.save()
             with autocast():
                 loss, tb_dict, disp_dict = model(batch)
-            if not torch.isfinite(loss):
-                raise FloatingPointError(
-                    f"loss is {loss.item()} at iteration {state.accumulated_iter} (epoch {state.epoch}); the run "
-                    f"stopped before the update. Resume from {ckpt_dir} with a lower OPTIMIZATION.LR or check the data"
-                )
             if grad_scaler is not None:
                 grad_scaler.scale(loss).backward()
                 grad_scaler.unscale_(optimizer)
             else:
-                loss.backward()
+                loss.backward()  # on every rank, finite or not: DDP's all-reduce needs all of them
             total_norm = nn.utils.clip_grad_norm_(model.parameters(), settings.grad_norm_clip)
-            if grad_scaler is not None:
+            local_bad = ~torch.isfinite(loss.detach())
+            if grad_scaler is None:  # with a GradScaler non-finite gradients are its business (it skips, rescales)
+                local_bad = local_bad | ~torch.isfinite(total_norm)
+            bad, stop = any_rank(info, local_bad, bool(preempt is not None and preempt()))
+            scenario_ids = [str(x) for x in batch["input_dict"]["scenario_id"]]
+            if bad:
+                _skip_step(state, settings, info, buffers, optimizer, grad_scaler, bool(local_bad), scenario_ids,
+                           float(loss.detach()), float(total_norm), tb_log, logger)
+            elif grad_scaler is not None:
                 grad_scaler.step(optimizer)
                 grad_scaler.update()
             else:
                 optimizer.step()
+            if not bad:
+                state.nonfinite_streak = 0
+            state.last_step_skipped = bad
             state.accumulated_iter += 1
             state.last_losses = {k: float(v) for k, v in disp_dict.items()}
-            state.last_scenario_ids = [str(x) for x in batch["input_dict"]["scenario_id"]]
+            state.last_scenario_ids = scenario_ids
             if settings.sync_check_interval and state.accumulated_iter % settings.sync_check_interval == 0:
                 check_ranks_in_sync(model, info, state.accumulated_iter, logger)
             if info.is_main:
@@ -164,21 +236,26 @@ def train_one_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, loader: 
                     losses = ", ".join(f"{k}={v:.3f}" for k, v in disp_dict.items() if k != "lr")
                     logger.info(
                         "epoch: %d/%d, acc_iter=%d, cur_iter=%d/%d, batch_size=%s, iter_cost=%.2fs, data=%.2fs/it, "
-                        "eta(all)=%s, %s, lr=%g", state.epoch, settings.total_epochs, state.accumulated_iter, cur_it,
-                        iters_per_epoch, batch.get("batch_size"), per_iter, data_time / done,
-                        _format_seconds(left_all), losses, lr)
-                if time.monotonic() - last_save >= settings.ckpt_save_time_interval:
-                    path = save_checkpoint(
-                        checkpoint_state(model, optimizer, state.epoch, state.accumulated_iter, state.seed),
-                        ckpt_dir / "latest_model")
-                    logger.info("saved %s (iteration %d)", path, state.accumulated_iter)
-                    last_save = time.monotonic()
+                        "eta(all)=%s, %s, lr=%g, skipped_steps=%d", state.epoch, settings.total_epochs,
+                        state.accumulated_iter, cur_it, iters_per_epoch, batch.get("batch_size"), per_iter,
+                        data_time / done, _format_seconds(left_all), losses, lr, state.skipped_steps)
+                due = time.monotonic() - last_save >= settings.ckpt_save_time_interval
+                if (due or state.save_pending) and not (stop and cur_it + 1 < iters_per_epoch):
+                    path = _try_save(model, optimizer, state.epoch, state, grad_scaler, ckpt_dir / "latest_model",
+                                     logger)
+                    if path is not None:
+                        logger.info("saved %s (iteration %d)", path, state.accumulated_iter)
+                        last_save = time.monotonic()
             state.last_step_time = time.monotonic() - t_batch
             if hook is not None:
                 try:
                     hook(state)
                 except StopTraining:
                     return False
+            if stop:
+                state.preempted = True
+                logger.warning("preemption requested: stopping after iteration %d", state.accumulated_iter)
+                return cur_it + 1 == iters_per_epoch  # the epoch's end still gets its checkpoint
             if settings.max_iterations is not None and state.accumulated_iter >= settings.max_iterations:
                 return False
             t_fetch = time.monotonic()
@@ -186,6 +263,36 @@ def train_one_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, loader: 
         if bar is not None:
             bar.close()
     return True
+
+
+def _skip_step(state: TrainState, settings: TrainSettings, info: DistInfo, buffers: BufferSnapshot,
+               optimizer: torch.optim.Optimizer, grad_scaler: Any, local_bad: bool, scenario_ids: List[str],
+               loss: float, total_norm: float, tb_log: Any, logger: logging.Logger) -> None:
+    """A step some rank found non-finite: no update, buffers back, counted, logged with the scenarios of the
+    ranks that found it; :class:`NonFiniteStepsError` when the streak reaches its limit."""
+    buffers.restore()
+    optimizer.zero_grad(set_to_none=True)
+    if grad_scaler is not None:
+        grad_scaler.update()  # closes the unscale_ of this step (and backs its scale off: it saw non-finite values)
+    state.skipped_steps += 1
+    state.nonfinite_streak += 1
+    reports = gather_to_main((info.rank, local_bad, loss, total_norm, scenario_ids), info)
+    if info.is_main:
+        where = "; ".join(f"rank {r}: loss={lo}, grad_norm={gn}, scenarios {ids}"
+                          for r, flagged, lo, gn, ids in reports or [] if flagged)
+        logger.warning("iteration %d: non-finite loss or gradient norm (%s); step skipped on every rank "
+                       "(%d in a row, %d in the run)", state.accumulated_iter + 1, where or "another rank",
+                       state.nonfinite_streak, state.skipped_steps)
+        if tb_log is not None:
+            tb_log.add_scalar("train/skipped_steps", state.skipped_steps, state.accumulated_iter + 1)
+            tb_log.add_scalar("train/nonfinite_streak", state.nonfinite_streak, state.accumulated_iter + 1)
+    if state.nonfinite_streak >= settings.max_nonfinite_steps:
+        raise NonFiniteStepsError(
+            f"{state.nonfinite_streak} training steps in a row had a non-finite loss or gradient norm (iterations "
+            f"{state.accumulated_iter - state.nonfinite_streak + 2}-{state.accumulated_iter + 1}, scenarios of the "
+            f"last: {scenario_ids}); stopped (OPTIMIZATION.MAX_NONFINITE_STEPS = {settings.max_nonfinite_steps}). "
+            "The checkpoints hold the weights before them: resume with a lower OPTIMIZATION.LR or check those "
+            "scenarios")
 
 
 def check_ranks_in_sync(model: nn.Module, info: DistInfo, iteration: int, logger: logging.Logger) -> None:
@@ -247,32 +354,65 @@ def update_best_record(eval_dir: Path, trained_epoch: int, metrics: Dict[str, An
     return improved
 
 
+def _evaluated_epochs(eval_dir: Optional[Path]) -> List[str]:
+    """The ``epoch_N`` entries of ``best_eval_record.txt`` (evaluations made during training)."""
+    record = None if eval_dir is None else eval_dir / "best_eval_record.txt"
+    if record is None or not record.is_file():
+        return []
+    return [ln.split(" ")[0] for ln in record.read_text().splitlines() if ln.startswith("epoch_")]
+
+
 def train_model(model: nn.Module, optimizer: torch.optim.Optimizer, loader: Any, sampler: EpochSampler,
                 schedule: IterationSchedule, state: TrainState, settings: TrainSettings, info: DistInfo,
                 ckpt_dir: Path, iters_per_epoch: int, tb_log: Any = None, logger: Optional[logging.Logger] = None,
                 evaluate: Optional[Callable[[int], Dict[str, Any]]] = None, eval_dir: Optional[Path] = None,
                 autocast: Callable[[], Any] = contextlib.nullcontext, grad_scaler: Any = None,
-                hook: Optional[Callable[[TrainState], None]] = None) -> TrainState:
-    """Train from ``state`` to ``settings.total_epochs`` epochs (or ``max_iterations``).
+                hook: Optional[Callable[[TrainState], None]] = None,
+                preempt: Optional[Callable[[], bool]] = None) -> TrainState:
+    """Train from ``state`` to ``settings.total_epochs`` epochs (or ``max_iterations``, or a preemption).
 
     ``evaluate(trained_epoch)`` runs after every saved epoch (every rank calls it; rank 0 gets the
     metrics, the others ``{}``); the metrics go to tensorboard as ``eval/<key>`` and pick ``best_model.pth``.
+    A run resumed right after a saved epoch whose evaluation never happened (stopped in between)
+    evaluates it first. On a preemption request (``preempt()``), ``state.preempted`` is set on return.
     """
     logger = logger or logging.getLogger(__name__)
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     started = time.monotonic()
     epochs_bar = _progress_bar(settings.total_epochs, state.epoch, "epochs", settings.progress and info.is_main,
                                leave=True)
+
+    def evaluate_epoch(trained_epoch: int) -> None:
+        metrics = evaluate(trained_epoch)
+        if info.is_main and metrics:
+            if tb_log is not None:
+                for key, val in metrics.items():
+                    if isinstance(val, (int, float)) and math.isfinite(float(val)):
+                        tb_log.add_scalar("eval/" + key, float(val), trained_epoch)
+            if eval_dir is not None and update_best_record(eval_dir, trained_epoch, metrics):
+                path = _try_save(model, None, trained_epoch - 1, state, None, ckpt_dir / "best_model", logger)
+                if path is not None:
+                    logger.info("saved %s (mAP %s)", path, metrics.get("mAP"))
+
+    resumed_at = state.epoch
+    if (evaluate is not None and 0 < resumed_at < settings.total_epochs + 1
+            and state.accumulated_iter == resumed_at * iters_per_epoch
+            and should_save_epoch(resumed_at, settings.total_epochs, settings.ckpt_save_interval)
+            and epoch_checkpoint_name(ckpt_dir, resumed_at).is_file()
+            and f"epoch_{resumed_at}" not in broadcast_object(_evaluated_epochs(eval_dir) if info.is_main else [],
+                                                               info)):
+        logger.info("epoch %d was saved but not evaluated before the run stopped: evaluating it now", resumed_at)
+        evaluate_epoch(resumed_at)
     try:
         while state.epoch < settings.total_epochs:
             finished = train_one_epoch(model, optimizer, loader, sampler, schedule, state, settings, info, ckpt_dir,
-                                       iters_per_epoch, tb_log, logger, autocast, grad_scaler, hook)
+                                       iters_per_epoch, tb_log, logger, autocast, grad_scaler, hook, preempt)
             if not finished:
                 if info.is_main:
-                    path = save_checkpoint(
-                        checkpoint_state(model, optimizer, state.epoch, state.accumulated_iter, state.seed),
-                        ckpt_dir / "latest_model")
+                    path = _try_save(model, optimizer, state.epoch, state, grad_scaler, ckpt_dir / "latest_model",
+                                     logger)
                     logger.info("stopped at iteration %d; saved %s", state.accumulated_iter, path)
+                barrier(info)  # no rank leaves before rank 0 has written the checkpoint
                 break
             trained_epoch = state.epoch + 1
             state.epoch = trained_epoch
@@ -283,26 +423,23 @@ def train_model(model: nn.Module, optimizer: torch.optim.Optimizer, loader: Any,
                 logger.info("time budget of %.0f s reached: epoch %d is the last one", settings.time_budget_s,
                             trained_epoch)
                 settings.total_epochs = trained_epoch
-            if not should_save_epoch(trained_epoch, settings.total_epochs, settings.ckpt_save_interval):
-                continue
-            if info.is_main:
+            saved = None
+            if should_save_epoch(trained_epoch, settings.total_epochs, settings.ckpt_save_interval) and info.is_main:
                 prune_epoch_checkpoints(ckpt_dir, settings.max_ckpt_save_num)
-                path = save_checkpoint(
-                    checkpoint_state(model, optimizer, trained_epoch, state.accumulated_iter, state.seed),
-                    epoch_checkpoint_name(ckpt_dir, trained_epoch))
-                logger.info("saved %s", path)
-            if evaluate is not None:
-                metrics = evaluate(trained_epoch)
-                if info.is_main and metrics:
-                    if tb_log is not None:
-                        for key, val in metrics.items():
-                            if isinstance(val, (int, float)) and math.isfinite(float(val)):
-                                tb_log.add_scalar("eval/" + key, float(val), trained_epoch)
-                    if eval_dir is not None and update_best_record(eval_dir, trained_epoch, metrics):
-                        path = save_checkpoint(
-                            checkpoint_state(model, None, trained_epoch - 1, state.accumulated_iter, state.seed),
-                            ckpt_dir / "best_model")
-                        logger.info("saved %s (mAP %s)", path, metrics.get("mAP"))
+                saved = _try_save(model, optimizer, trained_epoch, state, grad_scaler,
+                                  epoch_checkpoint_name(ckpt_dir, trained_epoch), logger)
+                if saved is not None:
+                    logger.info("saved %s", saved)
+            if state.preempted:  # at an epoch's end: the epoch checkpoint (or latest_model.pth), no evaluation
+                if info.is_main and saved is None:
+                    path = _try_save(model, optimizer, trained_epoch - 1, state, grad_scaler,
+                                     ckpt_dir / "latest_model", logger)
+                    logger.info("stopped at iteration %d; saved %s", state.accumulated_iter, path)
+                barrier(info)
+                break
+            if evaluate is not None and should_save_epoch(trained_epoch, settings.total_epochs,
+                                                          settings.ckpt_save_interval):
+                evaluate_epoch(trained_epoch)
     finally:
         if epochs_bar is not None:
             epochs_bar.close()

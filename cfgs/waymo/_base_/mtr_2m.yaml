@@ -101,3 +101,4 @@ OPTIMIZATION:
     LR_CLIP: 0.000001
 
     GRAD_NORM_CLIP: 1000.0
+    MAX_NONFINITE_STEPS: 10            # ours: skipped non-finite steps in a row before the run stops (docs/engine.md)
