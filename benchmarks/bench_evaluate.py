@@ -40,8 +40,9 @@ def _rss_mb() -> float:
 def child(kind: str, result: str, batch_size: int) -> None:
     """Run one evaluation in this (fresh) process and print one JSON line."""
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-    with open(result, "rb") as f:
-        pred_dicts = pickle.load(f)
+    from mtr_kinematic.utils.safe_pickle import load_file
+
+    pred_dicts = load_file(result)
     if kind == "upstream":
         import importlib.util
 

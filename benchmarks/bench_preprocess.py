@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import pickle
 import shutil
 import subprocess
 import sys
@@ -31,6 +30,7 @@ try:
 except ImportError:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from mtr_kinematic.data import preprocess
+from mtr_kinematic.utils.safe_pickle import load_file  # noqa: E402
 
 _UPSTREAM = textwrap.dedent(
     """
@@ -49,8 +49,7 @@ _UPSTREAM = textwrap.dedent(
 
 
 def _load(path: Path):
-    with open(path, "rb") as fh:
-        return pickle.load(fh)
+    return load_file(path)
 
 
 def _same(a, b) -> bool:

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import pickle
 import sys
 import time
 from pathlib import Path
@@ -48,6 +47,7 @@ def main(argv=None) -> int:
         iter_scenes_from_infos,
         save_intention_points,
     )
+    from mtr_kinematic.utils.safe_pickle import load_file
 
     root = args.data_root.expanduser().resolve()
     info_path, data_path = root / args.info_file, root / args.split_dir
@@ -59,8 +59,7 @@ def main(argv=None) -> int:
     if args.num_points < 1 or args.sample_interval < 1:
         print("error: --num-points and --sample-interval must be >= 1", file=sys.stderr)
         return 2
-    with open(info_path, "rb") as f:
-        infos = pickle.load(f)[:: args.sample_interval]
+    infos = load_file(info_path)[:: args.sample_interval]
     t0 = time.time()
     endpoints = endpoints_by_type(iter_scenes_from_infos(data_path, infos))
     points = compute_intention_points(endpoints, num_points=args.num_points, seed=args.seed,

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import pickle
 import shutil
 import sys
 import time
@@ -109,10 +108,10 @@ def run_demo(args: argparse.Namespace) -> Dict[str, Any]:
 
     _step(5, steps, "figures: predictions with 1-sigma ellipses, training curves")
     from mtr_kinematic.visualization.curves import plot_training_curves
+    from mtr_kinematic.evaluation import load_result_file
     from mtr_kinematic.visualization.scenario import plot_result_file
 
-    with open(val_dir / "result.pkl", "rb") as f:
-        pred_dicts = pickle.load(f)
+    pred_dicts = load_result_file(val_dir / "result.pkl")
     fig_dir = run_dir / "figures"
     scene_pngs = plot_result_file(pred_dicts, fig_dir, scenes_dir=ws.data_root / "processed_scenarios_validation",
                                   num=2)

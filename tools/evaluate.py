@@ -5,7 +5,9 @@
 
 Prints upstream's table, the ``mAP: / minADE: / minFDE: / MissRate:`` lines and the calibration, and
 writes the evaluation JSON (default: ``eval_metrics.json`` beside RESULT_PKL; schema in
-mtr_kinematic/evaluation/report.py), which tools/make_tables.py reads.
+mtr_kinematic/evaluation/report.py), which tools/make_tables.py reads. A missing, malformed or unsafe
+RESULT_PKL (or an unwritable JSON) ends with exit code 2 and one line on stderr naming the file and the
+field; result.pkl is read with the restricted unpickler (--trust_pickles to lift it for a trusted file).
 """
 from __future__ import annotations
 
@@ -29,16 +31,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--name", default=None, help="method name for the tables (default: derived from the path)")
     p.add_argument("--input_noise", default=None,
                    help="DATA_CONFIG.INPUT_NOISE the predictions were made with (recorded for the noise table)")
+    from mtr_kinematic.utils.safe_pickle import add_trust_argument
+
+    add_trust_argument(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from mtr_kinematic.evaluation import evaluate_predictions, load_result_file, write_eval_json
+    from mtr_kinematic.utils.tool_errors import run_reporting_errors
 
-    pred_dicts = load_result_file(args.result_pkl)
-    result, text = evaluate_predictions(pred_dicts, num_modes_for_eval=args.num_modes_for_eval,
-                                        eval_second=args.eval_second, batch_size=args.batch_size)
+    return run_reporting_errors("tools/evaluate.py", lambda: _evaluate(args), args.trust_pickles)
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from mtr_kinematic.evaluation import evaluate_predictions, load_result_file, write_eval_json
+    from mtr_kinematic.utils.tool_errors import about
+
+    with about(args.result_pkl):
+        pred_dicts = load_result_file(args.result_pkl)
+        result, text = evaluate_predictions(pred_dicts, num_modes_for_eval=args.num_modes_for_eval,
+                                            eval_second=args.eval_second, batch_size=args.batch_size)
     print(text)
     noise = args.input_noise
     if noise is not None:

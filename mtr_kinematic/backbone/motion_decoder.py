@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import copy
 import numbers
-import pickle
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
@@ -107,8 +106,9 @@ def load_intention_points(path: Path, object_types: Sequence[str]) -> Tensor:
             f"{key}: intention-point file {path} does not exist; give an absolute path or one relative to the "
             "repository root (upstream's file is data/waymo/cluster_64_center_dict.pkl, see docs/backbone.md)"
         )
-    with open(path, "rb") as f:
-        table = pickle.load(f)
+    from mtr_kinematic.utils.safe_pickle import load_file
+
+    table = load_file(path)  # refuses a pickle that would run code
     if not isinstance(table, Mapping):
         raise ValueError(f"{key}: {path} must hold a dict {{object type: (Q, 2) array}}, got {type(table).__name__}")
     rows = []

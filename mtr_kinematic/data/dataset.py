@@ -26,7 +26,6 @@ Everything in this module is CPU numpy/torch; the heavy lifting is in pure funct
 from __future__ import annotations
 
 import logging
-import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -36,7 +35,9 @@ import torch
 import torch.utils.data as torch_data
 
 from mtr_kinematic.data.collate import collate_batch as _collate_batch
+from mtr_kinematic.data.file_check import DataFileError, check_infos, check_scene
 from mtr_kinematic.data.noise import InputNoiseConfig, perturb_history_positions
+from mtr_kinematic.utils.safe_pickle import load_file
 
 AGENT_ATTRIBUTES: tuple[str, ...] = (
     "x", "y", "z", "length", "width", "height",
@@ -726,10 +727,8 @@ class WaymoDataset(torch_data.Dataset):
     def get_all_infos(self, info_path: Path) -> list[dict]:
         """Load the info list, stride it by ``SAMPLE_INTERVAL[mode]``, then apply ``INFO_FILTER_DICT``."""
         self.logger.info("reading the info list %s", info_path)
-        with open(info_path, "rb") as f:
-            src = pickle.load(f)
-        if not isinstance(src, list):
-            raise TypeError(f"{info_path}: an info file must hold a list of per-scenario dicts, got {type(src).__name__}")
+        src = load_file(info_path)
+        check_infos(src, str(info_path))
         infos = src[:: self.sample_interval]
         self.logger.info("%d of %d scenes kept by SAMPLE_INTERVAL.%s = %d", len(infos), len(src), self.mode, self.sample_interval)
         for name, arg in self.info_filters.items():
@@ -762,13 +761,19 @@ class WaymoDataset(torch_data.Dataset):
                 f"scene pickle {path} (listed in {self.info_path}) does not exist; the info file and "
                 f"DATA_CONFIG.SPLIT_DIR.{self.mode} do not match; {_PREPROCESS_HINT}"
             )
-        with open(path, "rb") as f:
-            return pickle.load(f)
+        return load_file(path)
 
     def __getitem__(self, index: int) -> dict[str, np.ndarray]:
+        """The sample of item ``index``; :class:`~mtr_kinematic.data.file_check.DataFileError` naming the scene
+        pickle and the key when the file does not hold a readable scene."""
         scene = self.load_scene(index)
+        path = self.scene_path(index)
+        check_scene(scene, str(path), self.sample_cfg.without_hdmap)
         centers = self.infos[index]["tracks_to_predict"]["track_index"] if self.use_filtered_tracks else None
-        return build_scene_sample(scene, self.sample_cfg, centers, self.logger)
+        try:
+            return build_scene_sample(scene, self.sample_cfg, centers, self.logger)
+        except (KeyError, IndexError, ValueError, TypeError) as err:  # consistent in shape, not in content
+            raise DataFileError(f"{path}: {err}") from err
 
     collate_batch: Callable[..., dict[str, Any]] = staticmethod(_collate_batch)  # type: ignore[assignment]
 

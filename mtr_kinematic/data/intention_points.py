@@ -28,6 +28,8 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from mtr_kinematic.utils.safe_pickle import UnsafePickleError, load_file
+
 INTENTION_TYPES: tuple[str, ...] = ("TYPE_VEHICLE", "TYPE_PEDESTRIAN", "TYPE_CYCLIST")
 NUM_INTENTION_POINTS = 64
 
@@ -90,8 +92,9 @@ def load_intention_points(path: str | os.PathLike, num_points: int | None = NUM_
             "with `python tools/compute_intention_points.py DATA_ROOT --out FILE.pkl`"
         )
     try:
-        with open(p, "rb") as f:
-            obj = pickle.load(f)
+        obj = load_file(p)
+    except UnsafePickleError:
+        raise
     except Exception as exc:  # noqa: BLE001 - report which file is broken
         raise ValueError(f"intention points file {p} is not a readable pickle: {exc}") from exc
     return validate_intention_points(obj, source=str(p), num_points=num_points)
@@ -274,8 +277,7 @@ def iter_scenes_from_infos(data_path: str | os.PathLike, infos: Sequence[Mapping
         path = data_path / f"sample_{info['scenario_id']}.pkl"
         if not path.is_file():
             raise FileNotFoundError(f"scene pickle {path} listed in the info file does not exist")
-        with open(path, "rb") as f:
-            yield pickle.load(f)
+        yield load_file(path)
 
 
 def compute_intention_points(

@@ -67,6 +67,7 @@ from typing import Any, Dict, Iterable, Iterator, List, Mapping, Optional, Seque
 import numpy as np
 
 from mtr_kinematic.data.tfrecord import TFRecordError, iter_tfrecord_checked
+from mtr_kinematic.utils.safe_pickle import load_file
 from mtr_kinematic.data.waymo_types import (
     LANE_TYPE,
     OBJECT_TYPE,
@@ -452,9 +453,8 @@ def _source_stamp(source: Path) -> Tuple[int, int]:
 def _load_manifest(path: Path, source: Path, out_dir: Path) -> Optional[Dict[str, Any]]:
     """A manifest that proves ``source`` complete and unchanged with every sample on disk, else None."""
     try:
-        with open(path, "rb") as fh:
-            manifest = pickle.load(fh)
-    except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ValueError):
+        manifest = load_file(path)
+    except (OSError, pickle.UnpicklingError):  # unreadable, or a pickle this tool did not write: redo the file
         return None
     if not isinstance(manifest, dict) or manifest.get("version") != _MANIFEST_VERSION:
         return None
@@ -739,6 +739,5 @@ def load_infos(out_root: PathLike, split: str) -> List[Dict[str, Any]]:
     path = Path(out_root) / split_layout(split).infos_name
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no infos file; run tools/preprocess_waymo.py RAW_ROOT {out_root}")
-    with open(path, "rb") as fh:
-        return pickle.load(fh)
+    return load_file(path)
 

@@ -24,12 +24,13 @@ valid state count as static.
 """
 from __future__ import annotations
 
-import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
+
+from mtr_kinematic.utils.safe_pickle import load_file
 
 __all__ = [
     "MOVING_EXTENT_M",
@@ -264,8 +265,7 @@ def sample_paths(root: PathLike, split: str = "training", max_scenes: Optional[i
 
 
 def _stats_of_path(path: Union[str, Path]) -> SceneStats:
-    with open(path, "rb") as f:
-        sample = pickle.load(f)
+    sample = load_file(path)
     try:
         return scene_stats(sample)
     except (KeyError, ValueError) as err:
@@ -275,8 +275,7 @@ def _stats_of_path(path: Union[str, Path]) -> SceneStats:
 def iter_samples(root: PathLike, split: str = "training", max_scenes: Optional[int] = None) -> Iterator[dict]:
     """The sample dicts of ``split`` under ``root``, in file-name order."""
     for path in sample_paths(root, split, max_scenes):
-        with open(path, "rb") as f:
-            yield pickle.load(f)
+        yield load_file(path)
 
 
 def collect_stats(root: PathLike, split: str = "training", max_scenes: Optional[int] = None,

@@ -290,7 +290,7 @@ def build_batch(scenes: Sequence[Sequence[Mapping[str, Any]]], setup: MetricsSet
                 )
             order = sorted_modes(obj)
             total = scores.sum()
-            if not total > 0 or scores.min() < 0:
+            if not (np.isfinite(total) and total > 0) or scores.min() < 0:
                 raise ValueError(
                     f"scenario {obj['scenario_id']} object {obj['object_id']}: pred_scores must be finite, >= 0 and "
                     f"not all 0, got {scores.tolist()}"

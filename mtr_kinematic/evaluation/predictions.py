@@ -14,11 +14,12 @@ Nothing here imports TensorFlow.
 """
 from __future__ import annotations
 
-import pickle
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
+
+from mtr_kinematic.utils.safe_pickle import load_file
 
 OBJECT_TYPE_IDS: dict[str, int] = {
     "TYPE_UNSET": 0,
@@ -35,22 +36,52 @@ CURRENT_STEP = 10
 
 
 def load_result_file(path: str | Path) -> list:
-    """Load a ``result.pkl`` (a pickle of the list described in the module docstring)."""
+    """Load a ``result.pkl`` (a pickle of the list described in the module docstring) with the
+    restricted unpickler (:mod:`mtr_kinematic.utils.safe_pickle`: it refuses files that would run code)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"result file {path} does not exist")
-    with path.open("rb") as f:
-        data = pickle.load(f)
+    data = load_file(path)
     if not isinstance(data, (list, tuple)):
         raise ValueError(f"{path}: expected a list of per-scene lists of prediction dicts, got {type(data).__name__}")
     return list(data)
 
 
+def _check_identity(obj: Mapping[str, Any], where: str) -> None:
+    """``scenario_id`` a non-empty string, ``object_id`` an integer, ``object_type`` a string."""
+    sid, oid, otype = obj["scenario_id"], obj["object_id"], obj["object_type"]
+    if not isinstance(sid, (str, np.str_)) or not str(sid):
+        raise ValueError(f"{where}: scenario_id must be a non-empty string, got {sid!r:.80}")
+    as_array = np.asarray(oid) if isinstance(oid, np.ndarray) else None
+    if isinstance(oid, bool) or not (isinstance(oid, (int, np.integer))
+                                     or (as_array is not None and as_array.ndim == 0
+                                         and np.issubdtype(as_array.dtype, np.integer))):
+        raise ValueError(f"{where} (scenario {sid}): object_id must be an integer track id, got {oid!r:.80}")
+    if not isinstance(otype, (str, np.str_)):
+        raise ValueError(f"{where} (scenario {sid}): object_type must be a string such as 'TYPE_VEHICLE', "
+                         f"got {otype!r:.80}")
+
+
+def check_unique_objects(flat: Sequence[Mapping[str, Any]]) -> None:
+    """Refuse an object predicted twice (the same ``scenario_id`` and ``object_id``): the metrics would count
+    it twice. ValueError naming the first such pair and how often it occurs."""
+    seen: dict[tuple[str, int], int] = {}
+    for obj in flat:
+        key = (str(obj["scenario_id"]), int(obj["object_id"]))
+        seen[key] = seen.get(key, 0) + 1
+    twice = [(k, n) for k, n in seen.items() if n > 1]
+    if twice:
+        (sid, oid), n = twice[0]
+        raise ValueError(f"scenario {sid} object {oid} is predicted {n} times ({len(twice)} object(s) more than "
+                         "once); every object must appear once")
+
+
 def flatten_predictions(pred_dicts: Sequence[Any]) -> list[Mapping[str, Any]]:
     """Flatten per-scene lists into one list of per-object dicts (a flat list passes through).
 
-    Checks that every element carries :data:`REQUIRED_KEYS` and raises ``ValueError`` naming the
-    element (its position and scenario) and the missing key otherwise.
+    Checks that every element carries :data:`REQUIRED_KEYS`, with a string ``scenario_id`` and
+    ``object_type`` and an integer ``object_id``, and raises ``ValueError`` naming the element (its
+    position and scenario) and the key otherwise.
     """
     if isinstance(pred_dicts, Mapping):
         raise ValueError("pred_dicts must be a list (over scenes) of lists of per-object dicts, got a single dict")
@@ -63,9 +94,10 @@ def flatten_predictions(pred_dicts: Sequence[Any]) -> list[Mapping[str, Any]]:
             missing = [k for k in REQUIRED_KEYS if k not in obj]
             if missing:
                 raise ValueError(
-                    f"pred_dicts[{i}][{j}] (scenario {obj.get('scenario_id', '?')}) lacks key(s) {missing}; "
+                    f"pred_dicts[{i}][{j}] (scenario {obj.get('scenario_id', '?')!r:.80}) lacks key(s) {missing}; "
                     f"a prediction dict needs {list(REQUIRED_KEYS)}"
                 )
+            _check_identity(obj, f"pred_dicts[{i}][{j}]")
             flat.append(obj)
     if not flat:
         raise ValueError("pred_dicts holds no prediction dicts")

@@ -34,7 +34,8 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from mtr_kinematic.evaluation.calibration import calibration_metrics
-from mtr_kinematic.evaluation.predictions import flatten_predictions, group_by_scenario, has_future_ground_truth
+from mtr_kinematic.evaluation.predictions import (check_unique_objects, flatten_predictions, group_by_scenario,
+                                                   has_future_ground_truth)
 from mtr_kinematic.evaluation.official_metrics import (
     DEFAULT_BATCH_SIZE,
     EVAL_TYPES,
@@ -70,6 +71,7 @@ def evaluate_predictions(
     """
     MetricsSetup(eval_second, num_modes_for_eval)  # validates the arguments before any work
     flat = flatten_predictions(pred_dicts)
+    check_unique_objects(flat)
     if not has_future_ground_truth(flat):
         result = {"has_ground_truth": 0.0, **{k: math.nan for k in HEADLINE},
                   "num_scenarios": float(len(group_by_scenario(flat))), "num_objects": float(len(flat))}

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import io
 import os
-import pickle
 import re
 import tarfile
 import tempfile
@@ -24,6 +23,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from mtr_kinematic.evaluation.predictions import flatten_predictions, group_by_scenario, sorted_modes
+from mtr_kinematic.utils.safe_pickle import load_file
 
 MAX_TRAJECTORIES = 6
 """Trajectories per object (the challenge evaluates 6; the proto accepts up to 8)."""
@@ -107,9 +107,9 @@ def count_checkpoint_parameters(ckpt: str | Path) -> int:
     BatchNorm statistics (``running_mean``, ``running_var``, ``num_batches_tracked``) are buffers, not
     parameters, and are not counted.
     """
-    import torch
+    from mtr_kinematic.utils.safe_pickle import load_torch
 
-    state = torch.load(str(ckpt), map_location="cpu", weights_only=False)
+    state = load_torch(ckpt)  # weights only: refuses a checkpoint that would run code
     if isinstance(state, Mapping) and "model_state" in state:
         state = state["model_state"]
     if not isinstance(state, Mapping):
@@ -124,8 +124,9 @@ def load_infos(infos: Sequence[Mapping[str, Any]] | str | Path) -> list[Mapping[
         path = Path(infos)
         if not path.is_file():
             raise FileNotFoundError(f"info file {path} does not exist")
-        with path.open("rb") as f:
-            infos = pickle.load(f)
+        infos = load_file(path)
+        if not isinstance(infos, (list, tuple)):
+            raise ValueError(f"info file {path}: expected a list of per-scenario dicts, got {type(infos).__name__}")
     return list(infos)
 
 
@@ -160,10 +161,17 @@ def scenario_prediction(objects: Sequence[Mapping[str, Any]]) -> Any:
             continue
         seen.add(oid)
         trajs = np.asarray(obj["pred_trajs"])
-        if trajs.ndim != 3 or trajs.shape[1] != 80 or trajs.shape[2] != 2:
-            raise ValueError(f"scenario {out.scenario_id} object {oid}: pred_trajs must be (K, 80, 2), got {trajs.shape}")
+        where = f"scenario {out.scenario_id} object {oid}"
+        if trajs.ndim != 3 or trajs.shape[1] != 80 or trajs.shape[2] != 2 or not np.issubdtype(trajs.dtype, np.number):
+            raise ValueError(f"{where}: pred_trajs must be (K, 80, 2) numbers, got {trajs.shape} {trajs.dtype}")
+        scores = np.asarray(obj["pred_scores"])
+        if scores.shape != (trajs.shape[0],) or not np.issubdtype(scores.dtype, np.number):
+            raise ValueError(f"{where}: pred_scores must be ({trajs.shape[0]},) numbers, got {scores.shape} {scores.dtype}")
+        for key, values in (("pred_trajs", trajs), ("pred_scores", scores)):
+            if not np.isfinite(values).all():
+                raise ValueError(f"{where}: {key} has NaN or inf values; the server rejects them")
         order = sorted_modes(obj)[:MAX_TRAJECTORIES]
-        scores = np.asarray(obj["pred_scores"], np.float64)
+        scores = scores.astype(np.float64)
         pred = out.single_predictions.predictions.add(object_id=oid)
         for k in order:
             points = trajs[k, 4::5].astype(np.float32)

@@ -9,13 +9,13 @@ matplotlib is imported inside the functions (object-oriented Agg canvas, no pypl
 from __future__ import annotations
 
 import math
-import pickle
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from mtr_kinematic.evaluation.predictions import CURRENT_STEP, flatten_predictions, group_by_scenario, sorted_modes
+from mtr_kinematic.utils.safe_pickle import load_file
 
 MAP_STYLE: dict[str, dict[str, Any]] = {
     "lane": {"color": "#b0b0b0", "lw": 0.6, "ls": "-"},
@@ -32,8 +32,7 @@ def load_scene(scenes_dir: str | Path, scenario_id: str) -> dict[str, Any] | Non
     path = Path(scenes_dir) / f"sample_{scenario_id}.pkl"
     if not path.is_file():
         return None
-    with path.open("rb") as f:
-        return pickle.load(f)
+    return load_file(path)
 
 
 def ellipse_patch(cov: np.ndarray, centre: Sequence[float], k: float = 1.0, **style: Any) -> Any:
