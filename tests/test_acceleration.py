@@ -4,6 +4,9 @@ from __future__ import annotations
 import copy
 from pathlib import Path
 
+import subprocess
+import sys
+
 import pytest
 import torch
 from easydict import EasyDict
@@ -158,11 +161,43 @@ def test_compile_model_on_a_layer_matches_eager():
         torch.testing.assert_close(a, b, rtol=COMPILE_RTOL, atol=1e-6)
 
 
-def test_tune_cpu_allocator_is_harmless():
-    applied = acc.tune_cpu_allocator()
-    assert isinstance(applied, bool)
-    x = torch.randn(1 << 22)  # a 16 MiB block after the change
-    assert float((x * 2).sum()) == pytest.approx(2 * float(x.sum()), rel=1e-4)
+_MALLINFO_CHILD = r"""
+import ctypes, sys, torch
+from mtr_kinematic.backbone import acceleration as acc
+
+class MallInfo2(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_size_t) for name in
+                ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks",
+                 "keepcost")]
+
+libc = ctypes.CDLL("libc.so.6")
+libc.mallinfo2.restype = MallInfo2
+applied = acc.tune_cpu_allocator() if sys.argv[1] == "tuned" else False
+x = torch.ones(1 << 24)  # 64 MiB: above glibc's largest dynamic mmap threshold (32 MiB)
+mmapped = libc.mallinfo2().hblkhd  # bytes held in mmap'd blocks while x lives
+total = float(x.sum())
+del x
+kept = libc.mallinfo2().fordblks  # free bytes the heap keeps after x is freed
+print(applied, mmapped, kept, total)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt: Linux only")
+def test_tune_cpu_allocator_serves_large_blocks_from_the_heap():
+    """What the tuning promises, read from glibc's own statistics (``mallinfo2``) in fresh processes (the setting
+    is process-wide): untuned, a 64 MiB tensor is an ``mmap`` of its own, unmapped when freed (its pages faulted in
+    afresh on every such allocation); tuned, it comes from the heap, and the heap keeps it when it is freed.
+    Numbers are unaffected."""
+    out = {}
+    for mode in ("plain", "tuned"):
+        res = subprocess.run([sys.executable, "-c", _MALLINFO_CHILD, mode], capture_output=True, text=True, check=True)
+        applied, mmapped, kept, total = res.stdout.split()
+        out[mode] = (applied == "True", int(mmapped), int(kept), float(total))
+    size = (1 << 24) * 4
+    assert out["tuned"][0] and not out["plain"][0]
+    assert out["plain"][1] >= size and out["tuned"][1] < size // 16, out  # an mmap'd block vs none
+    assert out["tuned"][2] >= size > out["plain"][2], out  # the freed 64 MiB kept in the heap vs returned
+    assert out["plain"][3] == out["tuned"][3] == float(1 << 24)
 
 
 # ----------------------------------------------------------------------------- whole model (slow on CPU)

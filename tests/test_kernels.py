@@ -226,3 +226,18 @@ def test_training_step_with_dropout_runs_on_every_path(path, tmp_path: Path):
         loss_a.backward()
     assert torch.isfinite(loss_a) and loss_a.item() == loss_b.item()  # the same masks for the same seed
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_launchers_refuse_bad_kernel_settings_in_one_line(capsys, monkeypatch):
+    from mtr_kinematic.engine.cli import test_main, train_main
+
+    cfg_file = str(ROOT_DIR / "cfgs" / "waymo" / "mtr_f3_100pct.yaml")
+    monkeypatch.delenv(ENV_VAR, raising=False)
+    assert train_main(["--cfg_file", cfg_file, "--set", "MODEL.KERNELS", "gpu"]) == 2
+    assert "MODEL.KERNELS='gpu' is invalid; allowed values: auto, cpu, device, reference" in capsys.readouterr().err
+    monkeypatch.setenv(ENV_VAR, "fast")
+    assert test_main(["--cfg_file", cfg_file, "--ckpt", cfg_file]) == 2
+    assert f"environment variable {ENV_VAR}='fast' is invalid" in capsys.readouterr().err
+    monkeypatch.setenv(ENV_VAR, "cpu")
+    assert train_main(["--cfg_file", cfg_file, "--device", "cuda"]) == 2
+    assert "runs CPU tensors only, but --device cuda" in capsys.readouterr().err

@@ -1,8 +1,8 @@
-"""Opt-in speed-ups for training and inference: ``torch.compile``, mixed precision, CPU allocator tuning.
+"""Speed-ups around the model: ``torch.compile`` and mixed precision (opt-in), CPU allocator tuning (on by default).
 
-Everything here is off unless asked for; the float32 eager model is the reference the tests compare
-against. What the engine calls (``tools/train.py`` / ``tools/test.py`` flags ``--compile`` and
-``--amp {off,bf16,fp16}``)::
+Compiling and autocast are off unless asked for (``--compile``, ``--amp {off,bf16,fp16}``); the float32 eager model
+is what the tests compare against. :func:`tune_cpu_allocator` is called on CPU by ``tools/train.py`` and
+``tools/test.py`` unless ``--no_tune_cpu_allocator`` is given. What the engine calls::
 
     from mtr_kinematic.backbone import acceleration as acc
 
@@ -13,9 +13,8 @@ against. What the engine calls (``tools/train.py`` / ``tools/test.py`` flags ``-
         loss, tb_dict, disp_dict = net(batch)
     (scaler.scale(loss) if scaler else loss).backward()      # then scaler.unscale_/step/update
 
-Numerics (measured, ``benchmarks/bench_backbone.py`` and ``tests/test_acceleration.py``): compiling
-changes float summation order only; ``bf16`` / ``fp16`` autocast run the matrix products in 16-bit
-floats and change the loss by about a percent (see the README for the figures).
+Numerics (``tests/test_acceleration.py``): compiling changes float summation order only; ``bf16`` / ``fp16``
+autocast run the matrix products in 16-bit floats (figures: ``benchmarks/bench_backbone.py``, docs/performance.md).
 """
 from __future__ import annotations
 

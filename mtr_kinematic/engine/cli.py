@@ -58,11 +58,12 @@ def _common_args(p: argparse.ArgumentParser, workers: int) -> None:
     p.add_argument("--device", default="auto", help="auto (CUDA when available), cpu or cuda")
     p.add_argument("--amp", default="off", help="mixed precision: off (default), bf16 or fp16")
     p.add_argument("--output_root", type=str, default=None, help="root of the output tree (default <repo>/output)")
-    p.add_argument("--tune_cpu_allocator", dest="tune_cpu_allocator", action="store_true", default=True,
-                   help="CPU (the default): let glibc reuse freed memory instead of faulting fresh pages in every step "
-                        "(acceleration.tune_cpu_allocator; fewer page faults, the same peak resident set)")
+    p.set_defaults(tune_cpu_allocator=True)  # on CPU, glibc reuses freed memory (acceleration.tune_cpu_allocator)
+    p.add_argument("--tune_cpu_allocator", dest="tune_cpu_allocator", action="store_const", const=True,
+                   help=argparse.SUPPRESS)  # the default; accepted for the command lines that spelled it out
     p.add_argument("--no_tune_cpu_allocator", dest="tune_cpu_allocator", action="store_false",
-                   help="leave glibc's allocator settings as they are")
+                   help="on CPU, leave glibc's allocator as it is (default: let it reuse freed memory instead of "
+                        "faulting fresh pages in every step: acceleration.tune_cpu_allocator)")
     from mtr_kinematic.utils.safe_pickle import add_trust_argument
 
     add_trust_argument(p)
@@ -109,6 +110,22 @@ def build_test_parser() -> argparse.ArgumentParser:
 
 
 # ----------------------------------------------------------------------------------------------- set-up
+def _check_kernels(cfg: Any, device: str) -> None:
+    """``MODEL.KERNELS`` and ``$MTR_KINEMATIC_KERNELS`` are valid, and the ``cpu`` kernels are not asked for a GPU run
+    (one-line errors before anything is built)."""
+    from mtr_kinematic.backbone import kernels
+    from mtr_kinematic.config import key_description
+
+    try:
+        configured = kernels.check_kernels(cfg.MODEL.get("KERNELS", "auto"), where=key_description(cfg.MODEL, "KERNELS"))
+        requested = kernels.requested_kernels() if os.environ.get(kernels.ENV_VAR) else configured
+    except ValueError as err:
+        raise UserError(str(err)) from err
+    if requested == "cpu" and device not in ("cpu", "auto"):
+        raise UserError(f"MODEL.KERNELS / {kernels.ENV_VAR} = cpu runs CPU tensors only, but --device {device} was "
+                        "given; use auto (the device kernels on a GPU), device or reference")
+
+
 def _load_cfg(args: argparse.Namespace) -> Any:
     from mtr_kinematic.config import ConfigError, experiment_group_and_tag, load_config, require, resolve_path
 
@@ -123,6 +140,7 @@ def _load_cfg(args: argparse.Namespace) -> Any:
         require(cfg.DATA_CONFIG, "DATA_ROOT", str)
     except ConfigError as err:
         raise UserError(str(err)) from err
+    _check_kernels(cfg, getattr(args, "device", "auto"))
     cfg.EXP_GROUP_PATH, cfg.TAG = experiment_group_and_tag(_config_path(args.cfg_file))
     decoder = cfg.MODEL.MOTION_DECODER
     if decoder.get("INTENTION_POINTS_FILE") is not None:  # absolute, for upstream's ROOT_DIR join too

@@ -1,15 +1,13 @@
-"""Dropout with a cheaper mask on CPU (the ``cpu`` kernels; ``F.dropout`` on the ``reference`` and ``device`` paths).
+"""Dropout for the ``cpu`` kernels: 1-byte masks from cheap random bits (``F.dropout`` on the other paths).
 
-``F.dropout`` on CPU draws a float Bernoulli tensor (``bernoulli_``, about 9 ns per element on the 2-core
-box) and keeps it, 4 bytes per element, for backward. :func:`dropout` draws 31 random bits per element
-(two elements per 64-bit word: ``random_`` on int64 for small masks; large ones in parts of :data:`PART_ELEMS`
-entries, each from its own NumPy ``PCG64`` stream seeded by torch's default generator, spread over the
-threads) and keeps a 1-byte mask: forward + backward 46 ms against ``F.dropout``'s 119 ms for 28672 x 512 on the
-2-core AVX2 box (``python benchmarks/bench_dropout.py``), a quarter of the memory. An element is dropped with probability
-``floor(p * 2**31) / 2**31`` (within 5e-10 of ``p``) and the kept ones are scaled by ``1 / (1 - p)``,
-as ``F.dropout`` does. The masks differ from ``F.dropout``'s for the same seed (a different draw);
-runs stay reproducible under ``torch.manual_seed``. Where the kernel path (:mod:`..kernels`) is not ``cpu``, for
-``p`` of 0 or 1 and outside training it is ``F.dropout``.
+:func:`dropout` draws 31 random bits per element (two elements per 64-bit word: ``random_`` on int64 for small
+masks; large ones in parts of :data:`PART_ELEMS` entries, each from its own NumPy ``PCG64`` stream seeded by torch's
+default generator, spread over the threads) and keeps a 1-byte mask for backward (``F.dropout`` on CPU keeps a
+4-byte float one). An element is dropped with probability ``floor(p * 2**31) / 2**31`` (within 5e-10 of ``p``) and
+the kept ones are scaled by ``1 / (1 - p)``, as ``F.dropout`` does. The masks differ from ``F.dropout``'s for the
+same seed (a different draw, the same distribution); runs stay reproducible under ``torch.manual_seed`` and do not
+depend on the thread count. Where the kernel path (:mod:`..kernels`) is not ``cpu``, for ``p`` of 0 or 1 and
+outside training it is ``F.dropout``. Speed and memory: ``benchmarks/bench_dropout.py``.
 """
 from __future__ import annotations
 
@@ -44,8 +42,7 @@ def draw_drop_mask(shape: torch.Size | tuple[int, ...], p: float, device: torch.
     On CPU a mask of more than :data:`STREAM_MIN_ELEMS` entries is drawn in parts of :data:`PART_ELEMS`
     entries, each from its own NumPy ``PCG64`` stream seeded by one draw of torch's default generator (so
     ``torch.manual_seed`` still fixes it), the parts spread over the intra-op threads and read in cache-sized
-    steps (:data:`_DRAW_ELEMS`). A 28672 x 512 mask takes 18-19 ms on 2 threads this way, 24 ms with a torch
-    generator per part read at once (``python benchmarks/bench_dropout.py`` on both, alternating)."""
+    steps (:data:`_DRAW_ELEMS`)."""
     n = 1
     for s in shape:
         n *= int(s)

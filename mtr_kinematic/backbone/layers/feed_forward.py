@@ -1,16 +1,12 @@
-"""The transformer FFN ``linear2(dropout(relu(linear1(x))))`` with its hidden layer recomputed in backward.
+"""The transformer FFN ``linear2(dropout(relu(linear1(x))))``; on the ``cpu`` kernels with its hidden layer recomputed.
 
-Autograd keeps the FFN's hidden activation for ``linear2``'s weight gradient: an ``(M, 4 d)`` float tensor,
-the largest a training step keeps per encoder layer (28672 x 512 float32 = 56 MiB at the 2M config's batch,
-a quarter of the layer). :func:`feed_forward` keeps instead the dropout mask it draws, one byte per hidden
-entry (nothing at ``p = 0``), and recomputes ``linear1(x)`` in backward from the input ``x``, which the encoder
-layer keeps anyway (it is ``norm1``'s output, the residual). The recomputation is the same product
-on the same operands, so the gradients are those of the plain path (tested against it); it costs one
-``(M, d) x (d, 4 d)`` product per layer and step.
-
-The forward (training and inference) runs :data:`CHUNK_ROWS` rows at a time through one reused hidden buffer
-that stays in cache, instead of writing and reading a fresh ``(M, 4 d)`` tensor (about a fifth of an eval FFN's
-time at the 2M config's batch).
+Autograd keeps the FFN's hidden activation for ``linear2``'s weight gradient: an ``(M, 4 d)`` float tensor per
+encoder layer. On the ``cpu`` kernels :func:`feed_forward` keeps instead the dropout mask it draws (one byte per
+hidden entry, nothing at ``p = 0``) and recomputes ``linear1(x)`` in backward from the input ``x``, which the encoder
+layer keeps anyway (``norm1``'s output, the residual): the same product on the same operands, so the gradients are
+those of the plain path (tested against it), for one ``(M, d) x (d, 4 d)`` product more per layer and step. Forward
+and backward run :data:`CHUNK_ROWS` rows at a time through reused hidden buffers instead of fresh ``(M, 4 d)``
+tensors. The ``reference`` and ``device`` kernels run the plain expression with autograd.
 """
 from __future__ import annotations
 
@@ -36,7 +32,7 @@ def recompute_applies(x: torch.Tensor, p: float, training: bool) -> bool:
 
 
 #: Rows per chunk where the FFN runs a chunk of rows at a time (the hidden chunk, 1024 x 4 d floats, is reused and
-#: stays in cache instead of a fresh (M, 4 d) tensor; 512-2048 were equally fast on the 2-core box).
+#: stays in cache instead of a fresh (M, 4 d) tensor).
 CHUNK_ROWS = 1024
 
 
@@ -50,8 +46,7 @@ def _forward_rows(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch
                   drop: Optional[torch.Tensor], scale: float) -> torch.Tensor:
     """``(M, d)`` -> ``(M, d)``: the FFN a chunk of :data:`CHUNK_ROWS` rows at a time through one reused hidden
     buffer. The same ops on every row; the products' rounding may differ from one whole-tensor product where
-    the BLAS picks another kernel for the chunk's row count (a short last chunk); at the 2M config's batch
-    (28672 rows, 28 full chunks) the output was bit-identical (measured)."""
+    the BLAS picks another kernel for the chunk's row count (a short last chunk)."""
     out = x.new_empty(x.shape[0], w2.shape[0])
     hidden = x.new_empty(min(CHUNK_ROWS, x.shape[0]), w1.shape[0])
     w2_t = w2.t()
@@ -121,9 +116,8 @@ def _backward_rows(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torc
                    scale: float, grad: torch.Tensor, want_x: bool):
     """The FFN's backward :data:`CHUNK_ROWS` rows at a time: per chunk the hidden layer is recomputed (the forward's
     ops on the forward's operands) into one reused buffer and its gradient formed in another, so no ``(M, 4 d)``
-    tensor exists (three of them before: 168 MiB a layer at the 2M config's batch, and their page faults); the
-    weight gradients add up chunk by chunk (``addmm`` into the sum), the same sums in another order than one whole-tensor
-    product (a few ulps)."""
+    tensor exists; the weight gradients add up chunk by chunk (``addmm`` into the sum), the same sums in another
+    order than one whole-tensor product (a few ulps)."""
     rows = x.shape[0]
     grad_w1, grad_b1, grad_w2 = torch.zeros_like(w1), torch.zeros_like(b1), torch.zeros_like(w2)
     grad_x = torch.empty_like(x) if want_x else None

@@ -3,9 +3,9 @@
 ``x[mask]`` and ``out[mask] = rows`` give the same values (the rows in row-major order of the mask's True
 entries), but on CPU their backward passes are an accumulating ``index_put_`` and an advanced-indexing gather,
 elementwise loops on one thread; the gradients of ``index_select`` and ``index_copy`` are an ``index_add_``
-and an ``index_select`` of whole rows (at the decoder's ``(32, 768, 128)`` map features: forward and backward
-about 20 % faster, measured on the 2-core box). One :func:`masked_rows` call serves several gathers and
-scatters with the same mask.
+and an ``index_select`` of whole rows. One :func:`masked_rows` call serves several gathers and scatters with the
+same mask. :func:`put_rows` keeps only the rows for backward on the ``cpu`` kernels (an ``index_copy_`` node of its
+own) and is autograd's ``index_copy`` elsewhere.
 """
 from __future__ import annotations
 

@@ -1,11 +1,9 @@
-"""The point stages of a polyline encoder (stack, max-pool, stack, max-pool), streamed in chunks.
+"""The ``cpu`` kernels' point stages of a polyline encoder (stack, max-pool, stack, max-pool), streamed in chunks.
 
-The polyline encoders run ``[Linear(bias=False), BatchNorm1d, ReLU]`` stacks over every valid map point
-(~400k rows x 64 channels at the 2M config's batch: 100 MiB per tensor). Layer by layer, every op reads
-and writes such tensors, and the arithmetic per byte is small (64 x 64 products): the stages are bound by
-memory traffic. Here the rows are cut into chunks of whole polylines (about :data:`CHUNK_ROWS` rows, a
-few hundred KiB per ``(rows, H)`` tile, in cache) and every pass over the rows does all it can on a
-chunk before moving on:
+The polyline encoders run ``[Linear(bias=False), BatchNorm1d, ReLU]`` stacks over every valid point, ``(M, H)``
+tensors with little arithmetic per byte (``H x H`` products). Here the rows are cut into chunks of whole polylines
+(about :data:`CHUNK_ROWS` rows, a ``(rows, H)`` tile in cache) and every pass over the rows does all it can on a chunk
+before moving on:
 
 - **eval** (:func:`streamed_point_stages`): each BatchNorm is folded into its Linear and a chunk goes
   through both stacks and both poolings in cache; only the input points are read from memory.
@@ -27,9 +25,8 @@ chunk before moving on:
 
 Max-pooling needs no care at chunk edges: a chunk holds whole polylines. The chunks of a pass are spread
 over the intra-op threads (:func:`..ops._threads.spread_blocks`); per-chunk partial sums (statistics,
-weight gradients) are reduced in chunk order, so results do not depend on the thread count. On a
-non-CPU device there is one chunk (the whole tensor). Results equal the module path up to float rounding
-(tested in float64, and against upstream). Maxima and their gradient follow :mod:`..ops.segment_max`
+weight gradients) are reduced in chunk order, so results do not depend on the thread count. Results equal the
+``reference`` point stages up to float rounding (tested in float64, and against upstream). Maxima and their gradient follow :mod:`..ops.segment_max`
 (ties: the first row). The training path applies where it is exact to do so (:func:`fused_path_applies`):
 training with autograd, no autocast, not under ``torch.compile``, blocks of exactly that form.
 """
@@ -46,7 +43,7 @@ from ..ops.segment_max import segment_max_backward  # no graph inside forward
 
 __all__ = ["CHUNK_ROWS", "folded_linear_bn", "fused_path_applies", "fused_point_path", "streamed_eval_applies", "streamed_point_stages"]
 
-#: Rows per chunk, rounded to whole polylines (4096 x 64 float32 = 1 MiB; as fast as any of 1024-16384 on the 2-core box).
+#: Rows per chunk, rounded to whole polylines (4096 x 64 float32 = 1 MiB).
 CHUNK_ROWS = 4096
 
 

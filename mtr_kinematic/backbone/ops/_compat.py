@@ -45,7 +45,7 @@ def smallest_k(x: torch.Tensor, k: int, dim: int = -1, sorted: bool = True) -> t
     """``x.topk(k, dim, largest=False, sorted=sorted)`` for ``x >= 0`` (``+inf`` allowed; squared distances, norms).
 
     Non-negative IEEE floats order as their bit patterns read as integers of the same width, and
-    ``torch.topk`` ranks integers about 30 % faster than floats on CPU (measured, 896 x 896 blocks). The
+    ``torch.topk`` ranks integers faster than floats on CPU (``cpu`` kernels). The
     values are gathered back from ``x``, so they are exactly ``x``'s. Ties at the k-th place are
     resolved by ``topk`` as for floats (no promised order). Other dtypes and devices use ``topk`` itself.
     """

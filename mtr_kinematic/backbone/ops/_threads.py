@@ -1,11 +1,10 @@
 """Run a loop of small, cache-sized tensor ops on one intra-op thread, or split it over Python threads.
 
-The blocked kernels (:mod:`.local_attention` gather, :mod:`.knn`, :mod:`.point_distance`) issue hundreds
-of small ops per call. Each op with an OpenMP parallel region ends in a barrier; when another process
-holds one of the cores (the shared 2-core box, DataLoader workers), the barrier waits for the preempted
-thread and a 0.1 ms op takes several ms: measured on the 2-core box under load, the encoder's gather
-went from 0.03 s to 1.9 s with 2 threads. On one thread the ops keep their cost (they are memory-bound
-and cache-resident; 1 thread was also faster without load for these sizes).
+Used by the ``cpu`` kernels only. Their blocked loops (:mod:`.local_attention` gather, :mod:`.knn`,
+:mod:`.point_distance`, the point stages) issue hundreds of small ops per call. Each op with an OpenMP parallel
+region ends in a barrier; when another process holds one of the cores (DataLoader workers, other jobs), the barrier
+waits for the preempted thread and a sub-millisecond op takes milliseconds. On one intra-op thread the ops keep their
+cost (they are memory-bound and cache-resident).
 
 :func:`spread_blocks` uses the other cores without those barriers: the blocks are split into as many
 contiguous parts as ``torch.get_num_threads()``, each part runs on its own Python thread (the caller's

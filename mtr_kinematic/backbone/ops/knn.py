@@ -19,8 +19,7 @@ Selection (:func:`_smallest_k_two_stage`): with many candidates per row (the enc
 :data:`_GROUP` (columns ``b, b + m, b + 2m, ...``) and each group's minimum taken (one vectorised pass);
 the ``k`` groups with the smallest minima hold the ``k`` smallest entries of the row (below), so
 ``topk`` runs on the ``m`` group minima and then on the ``k * _GROUP`` entries of the chosen groups instead
-of on the whole row (16 of 896: 240 entries a row instead of 896; the ranking's time 2.2x lower, measured on a
-448 x 896 block; CPU ``topk`` costs about 1.6 us a row however short). Why it is exact: let ``U`` be the k-th
+of on the whole row (16 of 896: 240 entries a row instead of 896). Why it is exact: let ``U`` be the k-th
 smallest group minimum and ``T`` the row's k-th smallest entry. The k chosen minima are k entries ``<= U``,
 so ``T <= U``; an entry ``< T`` (or ``<= T`` when ``T < U``) lies in a group whose minimum is below ``U``,
 and every such group is chosen. So the chosen groups hold every entry below ``T`` and at least k entries
@@ -44,7 +43,7 @@ __all__ = ["knn_dense", "knn_stacked", "knn_batch_mlogk", "batch_offsets_from_co
 #: Floats per distance block (2 MiB: two blocks of the encoder's 896 columns per sample).
 _BLOCK_ELEMS = 1 << 19
 
-#: Columns per group of the two-stage selection (4 and 8 about equally fast for 16 of 896 on the 2-core box, 16 slower).
+#: Columns per group of the two-stage selection.
 _GROUP = 8
 
 

@@ -129,7 +129,7 @@ def _row_blocks(num_rows: int, per_row: int):
 
 def _block_buffer(x: torch.Tensor, rows: torch.Tensor, part) -> torch.Tensor:
     """Flat storage for the largest ``(r1 - r0, L, H, C)`` block of ``part``, reused block after block: a fresh
-    tensor per block (2 MiB) costs page faults each time (a third of the forward products' time, measured)."""
+    tensor per block (2 MiB) costs page faults each time."""
     return x.new_empty(max(r1 - r0 for r0, r1 in part) * rows.shape[1] * x.shape[1] * x.shape[2])
 
 
