@@ -1,9 +1,10 @@
 """mtr_kinematic: stochastic kinematic motion-decoder heads for the Motion Transformer (MTR).
 
-Layout (data flows one way: kinematics <- heads <- backbone/registry <- engine <- tools):
+Layout (data flows one way: kinematics <- heads <- backbone/plugin <- engine <- tools):
 
 - :mod:`mtr_kinematic.kinematics`: Gaussian rollouts of F1-F4 and the DKM baselines (pure tensor math).
 - :mod:`mtr_kinematic.heads`: the kinematic decoder adapter that produces MTR's 7-channel output.
+- :mod:`mtr_kinematic.plugin`: registers the kinematic decoder into the portable and upstream registries.
 - :mod:`mtr_kinematic.backbone`: a portable, pure-PyTorch MTR (encoder, decoder, model).
 - :mod:`mtr_kinematic.config`: MTR-style YAML configs (``_BASE_CONFIG_``, ``--set``).
 - :mod:`mtr_kinematic.data`: WOMD preprocessing, dataset, intention points, synthetic scenarios.
@@ -27,7 +28,7 @@ def register(import_upstream: bool = True) -> None:
     ``MTRDecoder`` into ``mtr.models.motion_decoder.__all__``: now, if that package is imported (or, with
     ``import_upstream``, importable), else as soon as it is imported. Safe to call any number of times.
     """
-    from mtr_kinematic.registry import register_all
+    from mtr_kinematic.plugin import register_all
 
     register_all(import_upstream=import_upstream)
 

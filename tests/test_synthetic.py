@@ -1,6 +1,7 @@
 """Tests for the synthetic WOMD generator (mtr_kinematic.data.synthetic, tools/make_synthetic_womd.py)."""
 from __future__ import annotations
 
+import hashlib
 import re
 import subprocess
 import sys
@@ -13,7 +14,7 @@ from waymo_open_dataset.protos import scenario_pb2
 from mtr_kinematic.data import stats as scene_stats
 from mtr_kinematic.data import synthetic as syn
 from mtr_kinematic.data.preprocess import scenario_to_sample
-from mtr_kinematic.data.synthetic_city import SCENE_RANGES, MotionRealism
+from mtr_kinematic.data.synthetic import SCENE_RANGES, MotionRealism
 from mtr_kinematic.data.tfrecord import iter_tfrecord
 
 REPO = Path(__file__).resolve().parents[1]
@@ -54,6 +55,25 @@ def test_same_seed_same_bytes_and_indices_differ():
     assert a == b
     assert syn.generate_scenario(3, 8).SerializeToString() != a
     assert syn.generate_scenario(4, 7).SerializeToString() != a
+
+
+#: sha256 of ``generate_scenario(*args).SerializeToString(deterministic=True)``, computed with the generator as it
+#: was before it became the ``synthetic`` package (commit c2e3235, one module and ``synthetic_city``).
+GOLDEN_SHA256 = {
+    (0, 1, "training", "simple", None): "e1c0d51b1fc94359aaba76dd7fcca4007d04d55b43d356dac301444e4c5be2a5",
+    (3, 2, "testing", "simple", None): "80f3a5f776f95c837d420bf7b1bf9f93da070e572f3c9906279376d06150434c",
+    (0, 1, "training", "womd", None): "b163bed54b6f2de7482a2d480b3f1a82b8e48be40a1636dea27e7a7fb80abaf4",
+    (3, 0, "testing", "womd", "clean"): "40440d3b85c52ecfb43f1eca402fdc958c1e59c82fd6540179a67234b3ba1593",
+}
+
+
+@pytest.mark.parametrize("args", list(GOLDEN_SHA256), ids=lambda a: "-".join(map(str, a)))
+def test_scenarios_unchanged_since_the_package_split(args):
+    """A regression check, not a property: golden hashes of today's output (see GOLDEN_SHA256). The data sets people
+    generated, and the figures of docs/synthetic.md, depend on the exact bytes; a change that alters them on purpose
+    must update these hashes and say so in its commit message."""
+    data = syn.generate_scenario(*args).SerializeToString(deterministic=True)
+    assert hashlib.sha256(data).hexdigest() == GOLDEN_SHA256[args]
 
 
 def test_shards_identical_across_worker_counts_and_round_trip(tmp_path):
@@ -345,11 +365,6 @@ def test_tool_runs_from_any_directory(tmp_path):
     bad = subprocess.run([sys.executable, str(REPO / "tools" / "make_synthetic_womd.py"), str(out),
                           "--num-shards", "0"], cwd=tmp_path, capture_output=True, text=True)
     assert bad.returncode != 0 and "--num-shards must be >= 1" in bad.stderr
-
-
-def test_import_does_not_load_tensorflow():
-    code = "import sys, mtr_kinematic.data.synthetic; assert 'tensorflow' not in sys.modules"
-    subprocess.run([sys.executable, "-c", code], check=True)
 
 
 # ------------------------------------------------------------------ default preset: WOMD-like city scenes

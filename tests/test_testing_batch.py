@@ -1,4 +1,4 @@
-"""Invariants of mtr_kinematic.testing.make_random_batch against the dataset contract (notes §3.3-§3.6)."""
+"""Invariants of mtr_kinematic.testing.make_random_batch against the dataset contract (docs/dataset.md, "Sample layout")."""
 from __future__ import annotations
 
 import numpy as np

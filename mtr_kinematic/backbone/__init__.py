@@ -15,7 +15,7 @@ from typing import Any
 
 from torch import nn
 
-from mtr_kinematic.utils.registry import Registry
+from mtr_kinematic.utils.class_registry import Registry
 
 from .context_encoder import MTREncoder
 from .motion_decoder import MTRDecoder

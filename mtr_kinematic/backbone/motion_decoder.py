@@ -32,6 +32,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mtr_kinematic.data.intention_points import load_intention_points as _load_intention_table
+
 from . import kernels, losses, motion_utils
 from .layers.decoder_layer import TransformerDecoderLayer
 from .layers.masked_rows import masked_rows, put_rows, take_rows
@@ -99,34 +101,16 @@ def load_intention_points(path: Path, object_types: Sequence[str]) -> Tensor:
     """Load MTR's intention-point pickle as a ``(len(object_types), Q, 2)`` float32 tensor.
 
     The pickle is a dict ``{type name: array (Q, 2)}`` of 8 s goal points (agent frame, m), as
-    upstream's ``cluster_64_center_dict.pkl``. Rows follow ``object_types``.
+    upstream's ``cluster_64_center_dict.pkl``. Rows follow ``object_types``. The decoder's call form of
+    :func:`mtr_kinematic.data.intention_points.load_intention_points` (any Q, the same for every type).
 
     Raises:
         FileNotFoundError / ValueError naming ``MOTION_DECODER.INTENTION_POINTS_FILE`` on a missing
         file, a missing type or inconsistent shapes.
     """
-    key = "MOTION_DECODER.INTENTION_POINTS_FILE"
-    if not path.is_file():
-        raise FileNotFoundError(
-            f"{key}: intention-point file {path} does not exist; give an absolute path or one relative to the "
-            "repository root (upstream's file is data/waymo/cluster_64_center_dict.pkl, see docs/backbone.md)"
-        )
-    from mtr_kinematic.utils.safe_pickle import load_file
-
-    table = load_file(path)  # refuses a pickle that would run code
-    if not isinstance(table, Mapping):
-        raise ValueError(f"{key}: {path} must hold a dict {{object type: (Q, 2) array}}, got {type(table).__name__}")
-    rows = []
-    for obj_type in object_types:
-        if obj_type not in table:
-            raise ValueError(
-                f"{key}: {path} has no intention points for OBJECT_TYPE entry {obj_type!r}; it has {sorted(table)}"
-            )
-        rows.append(torch.as_tensor(np.asarray(table[obj_type]), dtype=torch.float32).reshape(-1, 2))
-    counts = {t: int(r.shape[0]) for t, r in zip(object_types, rows)}
-    if len(set(counts.values())) != 1 or min(counts.values()) == 0:
-        raise ValueError(f"{key}: every object type needs the same, non-zero number of intention points; {path} has {counts}")
-    return torch.stack(rows, dim=0)
+    table = _load_intention_table(path, num_points=None, object_types=object_types,
+                                  key="MOTION_DECODER.INTENTION_POINTS_FILE")
+    return torch.stack([torch.as_tensor(table[t], dtype=torch.float32) for t in object_types], dim=0)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -41,7 +41,7 @@ _registry = None
 def _datasets():
     global _registry
     if _registry is None:
-        from mtr_kinematic.utils.registry import Registry
+        from mtr_kinematic.utils.class_registry import Registry
 
         reg = Registry("dataset")
         reg.register(importlib.import_module("mtr_kinematic.data.dataset").WaymoDataset, "WaymoDataset")
@@ -65,7 +65,8 @@ def build_dataset(dataset_cfg: Mapping[str, Any], training: bool = True, logger:
     return cls(dataset_cfg=dataset_cfg, training=training, logger=logger)
 
 
-def _seed_numpy_in_worker(worker_id: int) -> None:
+def seed_numpy_in_worker(worker_id: int) -> None:
+    """A ``DataLoader`` ``worker_init_fn``: seeds numpy's global generator from torch's per-worker seed."""
     import numpy as np
     import torch
 
@@ -126,6 +127,6 @@ def build_dataloader(
         drop_last=drop_last,
         sampler=sampler,
         timeout=0,
-        worker_init_fn=_seed_numpy_in_worker if add_worker_init_fn and training else None,
+        worker_init_fn=seed_numpy_in_worker if add_worker_init_fn and training else None,
     )
     return dataset, loader, sampler

@@ -40,64 +40,109 @@ _log = logging.getLogger(__name__)
 # file format
 
 
+class IntentionPointsError(ValueError):
+    """A malformed intention-points table or file (the message names the file, or the config key and the file)."""
+
+
+class MissingIntentionTypeError(IntentionPointsError, KeyError):
+    """An object type the caller needs has no entry (a ``KeyError`` too, as for a missing dict key)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+
+class IntentionPointsTypeError(IntentionPointsError, TypeError):
+    """The table is not a dict, or an entry is not numeric (a ``TypeError`` too)."""
+
+
 def validate_intention_points(
-    points: Any, source: str = "intention points", num_points: int | None = NUM_INTENTION_POINTS
+    points: Any, source: str = "intention points", num_points: int | None = NUM_INTENTION_POINTS,
+    object_types: Sequence[str] = INTENTION_TYPES,
 ) -> dict[str, np.ndarray]:
-    """Check upstream's format and return ``{type: float64 (num_points, 2)}`` (copies).
+    """Check upstream's format and return ``{type: float64 (K, 2)}`` (copies) for every type in ``object_types``.
 
     Args:
         points: the unpickled object.
         source: what to name in error messages (e.g. the file path).
-        num_points: required number of rows (``None`` accepts any ``K >= 1``, same K for all types).
+        num_points: required number of rows K (``None`` accepts any ``K >= 1``, the same K for all types).
+        object_types: the keys that must be there (other keys are ignored); default the three WOMD types.
+
+    Raises:
+        IntentionPointsTypeError: not a dict, or a non-numeric entry.
+        MissingIntentionTypeError: a type of ``object_types`` is missing.
+        IntentionPointsError: an entry that is not ``(K, 2)``, has the wrong K or non-finite values, or
+            types with different K.
     """
     if not isinstance(points, Mapping):
-        raise TypeError(
-            f"{source}: expected a dict {{type: array (64, 2)}} with keys {list(INTENTION_TYPES)}, "
+        raise IntentionPointsTypeError(
+            f"{source}: expected a dict {{type: array (64, 2)}} with keys {list(object_types)}, "
             f"got {type(points).__name__}"
         )
-    missing = [t for t in INTENTION_TYPES if t not in points]
+    missing = [t for t in object_types if t not in points]
     if missing:
-        raise KeyError(f"{source}: missing key(s) {missing}; required keys: {list(INTENTION_TYPES)}, found {sorted(map(str, points))}")
+        raise MissingIntentionTypeError(
+            f"{source}: missing key(s) {missing}; required keys: {list(object_types)}, found {sorted(map(str, points))}")
     out: dict[str, np.ndarray] = {}
     sizes = set()
-    for t in INTENTION_TYPES:
+    for t in object_types:
         arr = np.asarray(points[t])
         if arr.ndim != 2 or arr.shape[1] != 2 or arr.shape[0] < 1:
-            raise ValueError(f"{source}: {t} must be an array of shape ({num_points or 'K'}, 2), got {arr.shape}")
+            raise IntentionPointsError(
+                f"{source}: {t} must be an array of shape ({num_points or 'K'}, 2), got {arr.shape}")
         if num_points is not None and arr.shape[0] != num_points:
-            raise ValueError(f"{source}: {t} has {arr.shape[0]} points, expected {num_points}")
+            raise IntentionPointsError(f"{source}: {t} has {arr.shape[0]} points, expected {num_points}")
         if not np.issubdtype(arr.dtype, np.number):
-            raise TypeError(f"{source}: {t} must be numeric, got dtype {arr.dtype}")
+            raise IntentionPointsTypeError(f"{source}: {t} must be numeric, got dtype {arr.dtype}")
         arr = arr.astype(np.float64)
         if not np.all(np.isfinite(arr)):
-            raise ValueError(f"{source}: {t} contains NaN or inf")
+            raise IntentionPointsError(f"{source}: {t} contains NaN or inf")
         sizes.add(arr.shape[0])
         out[t] = arr
     if len(sizes) != 1:
-        raise ValueError(f"{source}: all types must have the same number of points, got {sorted(sizes)}")
+        raise IntentionPointsError(f"{source}: all types must have the same number of points, got {sorted(sizes)}")
     return out
 
 
-def load_intention_points(path: str | os.PathLike, num_points: int | None = NUM_INTENTION_POINTS) -> dict[str, np.ndarray]:
-    """Load and validate an intention-points pickle (upstream's or ours).
+def load_intention_points(
+    path: str | os.PathLike, num_points: int | None = NUM_INTENTION_POINTS,
+    object_types: Sequence[str] = INTENTION_TYPES, key: str | None = None,
+) -> dict[str, np.ndarray]:
+    """Load and validate an intention-points pickle (upstream's or ours); the project's one loader of them.
+
+    The pickle is read with :func:`mtr_kinematic.utils.safe_pickle.load_file` (a pickle that would run code is
+    refused) and checked by :func:`validate_intention_points`. The portable decoder's
+    ``mtr_kinematic.backbone.motion_decoder.load_intention_points(path, object_types)`` is this with
+    ``num_points=None`` and ``key="MOTION_DECODER.INTENTION_POINTS_FILE"``, stacked into a tensor.
+
+    Args:
+        path: the pickle.
+        num_points: required number of points per type (``None``: any, the same for every type).
+        object_types: the types that must be there; default the three WOMD types.
+        key: the config key the path came from, named first in every error message.
 
     Returns:
-        ``{'TYPE_VEHICLE' | 'TYPE_PEDESTRIAN' | 'TYPE_CYCLIST': float64 (64, 2)}``, agent frame, metres.
-        Extra keys in the file are ignored.
+        ``{type: float64 (num_points, 2)}`` for every type of ``object_types``, agent frame, metres. Other keys in
+        the file are ignored.
+
+    Raises:
+        FileNotFoundError: no file at ``path``; ``UnsafePickleError``: a pickle that would run code;
+        IntentionPointsError (a ``ValueError``, see :func:`validate_intention_points`): unreadable or malformed.
     """
     p = Path(path)
+    where = f"{key}: " if key else ""
     if not p.is_file():
         raise FileNotFoundError(
-            f"intention points file {p} does not exist; use upstream's cluster_64_center_dict.pkl or create one "
-            "with `python tools/compute_intention_points.py DATA_ROOT --out FILE.pkl`"
+            f"{where}intention points file {p} does not exist; give an absolute path or one relative to the repository "
+            "root: upstream's data/waymo/cluster_64_center_dict.pkl, or a file made with "
+            "`python tools/compute_intention_points.py DATA_ROOT --out FILE.pkl`"
         )
     try:
         obj = load_file(p)
     except UnsafePickleError:
         raise
     except Exception as exc:  # noqa: BLE001 - report which file is broken
-        raise ValueError(f"intention points file {p} is not a readable pickle: {exc}") from exc
-    return validate_intention_points(obj, source=str(p), num_points=num_points)
+        raise IntentionPointsError(f"{where}intention points file {p} is not a readable pickle: {exc}") from exc
+    return validate_intention_points(obj, source=f"{where}{p}", num_points=num_points, object_types=object_types)
 
 
 def save_intention_points(points: Mapping[str, np.ndarray], path: str | os.PathLike) -> Path:

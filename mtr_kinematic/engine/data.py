@@ -145,14 +145,13 @@ def build_train_loader(data_cfg: Mapping[str, Any], batch_size: int, info: DistI
                        logger: Optional[logging.Logger] = None, add_worker_init_fn: bool = False
                        ) -> Tuple[Any, DataLoader, EpochSampler]:
     """``(dataset, loader, sampler)`` for training; call ``sampler.set_epoch(epoch, start_batch)`` per epoch."""
-    from mtr_kinematic.data import build_dataset
-    from mtr_kinematic.data import _seed_numpy_in_worker  # noqa: PLC2701 (the package's own worker seeding)
+    from mtr_kinematic.data import build_dataset, seed_numpy_in_worker
 
     dataset = build_dataset(data_cfg, training=True, logger=logger)
     sampler = EpochSampler(len(dataset), batch_size, info.rank, info.world_size, seed=seed, shuffle=True)
     drop_last = bool(data_cfg.get("DATALOADER_DROP_LAST", False))
     loader = _loader(dataset, batch_size, sampler, workers, seed, drop_last,
-                     _seed_numpy_in_worker if add_worker_init_fn else None)
+                     seed_numpy_in_worker if add_worker_init_fn else None)
     return dataset, loader, sampler
 
 

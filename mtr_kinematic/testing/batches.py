@@ -1,8 +1,8 @@
 """Random but well-formed MTR batches for tests and benchmarks (no data needed).
 
 :func:`make_random_batch` builds a collated ``batch_dict`` with exactly the keys, dtypes, shapes and frames
-that upstream MTR's ``WaymoDataset`` + ``collate_batch`` produce (see ``shared/notes/mtr_interface.md``
-§3.3-§3.6). It simulates a small world per scene (agents driving smooth random paths, map polylines
+that upstream MTR's ``WaymoDataset`` + ``collate_batch`` produce (the table "Sample layout" of
+``docs/dataset.md``, which the dataset's own tests check too). It simulates a small world per scene (agents driving smooth random paths, map polylines
 sampled along random curves), then derives every field from that world the way the dataset does:
 
 - agent-centric frame per centre object: translate by the centre's (x, y, z) at the current step,
@@ -17,21 +17,16 @@ Everything is deterministic in ``seed`` and lives on the CPU; nothing here impor
 """
 from __future__ import annotations
 
-import os
-from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-import torch
 
 from mtr_kinematic.data.collate import collate_batch
-from mtr_kinematic.data.intention_points import save_intention_points
 
 __all__ = [
     "WOMD_PREDICTED_TYPES",
     "MAP_TYPE_IDS",
     "make_random_batch",
-    "write_random_intention_points",
     "num_agent_attributes",
 ]
 
@@ -53,7 +48,6 @@ _TYPE_PROFILE = {
     "TYPE_UNSET": ((0.0, 1.0), (1.0, 1.0, 1.0)),
 }
 _DT = 0.1
-
 
 
 def num_agent_attributes(num_past: int = 11) -> int:
@@ -206,7 +200,7 @@ def _agent_frame_scene(
     attrs = np.zeros((num_centers, num_agents, num_past, num_attr), dtype=np.float64)
     attrs[..., 0:6] = past[..., 0:6]
     attrs[:, types == "TYPE_VEHICLE", :, 6] = 1.0
-    # channel 7 (pedestrian) stays 0: upstream compares with a misspelt type name (notes §3.4)
+    # channel 7 (pedestrian) stays 0: upstream compares with a misspelt type name (docs/dataset.md, quirks)
     attrs[:, types == "TYPE_CYCLIST", :, 8] = 1.0
     attrs[np.arange(num_centers), center_idx, :, 9] = 1.0
     attrs[:, sdc_idx, :, 10] = 1.0
@@ -305,7 +299,7 @@ def make_random_batch(
         ``{'batch_size': S, 'input_dict': dict, 'batch_sample_count': list[int]}``. With N the total number
         of centre objects, ``input_dict`` holds (agent frame of each row's centre object unless noted):
 
-        - ``obj_trajs`` (N, N_obj, num_past, 29) float32, attributes as in the notes §3.4; zero where invalid;
+        - ``obj_trajs`` (N, N_obj, num_past, 29) float32, attributes as ``AGENT_ATTRIBUTES`` (docs/dataset.md); zero where invalid;
         - ``obj_trajs_mask`` (N, N_obj, num_past) bool; ``obj_trajs_pos`` (N, N_obj, num_past, 3) float32;
         - ``obj_trajs_last_pos`` (N, N_obj, 3) float32; ``track_index_to_predict`` (N,) int64 tensor;
         - ``obj_trajs_future_state`` (N, N_obj, F, 4) float32 [x, y, vx, vy]; ``obj_trajs_future_mask``
@@ -376,18 +370,3 @@ def make_random_batch(
         scene["center_objects_type"] = types[center_idx]
         scenes.append(scene)
     return collate_batch(scenes)  # the dataset's own collate (padding, numpy keys)
-
-
-def write_random_intention_points(
-    path: str | os.PathLike, seed: int = 0, object_types: Sequence[str] = WOMD_PREDICTED_TYPES,
-    num_points: int = 64, x_range: tuple[float, float] = (-5.0, 60.0), y_range: tuple[float, float] = (-20.0, 20.0),
-) -> Path:
-    """Write a well-formed intention-points pickle (upstream's format) and return its path.
-
-    ``{type: float64 (num_points, 2)}`` goal points drawn uniformly in ``x_range`` x ``y_range`` (agent frame,
-    metres), deterministic in ``seed``; for building models in tests and benchmarks without real data.
-    """
-    rng = np.random.default_rng(seed)
-    points = {t: np.stack([rng.uniform(*x_range, num_points), rng.uniform(*y_range, num_points)], axis=-1)
-              for t in object_types}
-    return save_intention_points(points, path)
