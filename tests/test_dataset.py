@@ -218,14 +218,6 @@ def test_registry_and_layout_names():
         build_dataset(EasyDict({"DATASET": "NuScenes"}), True)
 
 
-def test_import_does_not_load_tensorflow():
-    import subprocess
-
-    code = ("import sys, mtr_kinematic.data as d, mtr_kinematic.data.dataset, mtr_kinematic.data.intention_points;"
-            "d.DATASETS; assert 'tensorflow' not in sys.modules, 'tensorflow imported'")
-    subprocess.run([sys.executable, "-c", code], check=True)
-
-
 def test_collated_shapes_and_dtypes(small_root):
     root, scenes = small_root
     ds = WaymoDataset(make_cfg(root, NUM_OF_SRC_POLYLINES=8), training=True)

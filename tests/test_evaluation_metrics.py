@@ -6,8 +6,6 @@ from __future__ import annotations
 import copy
 import importlib.util
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -190,12 +188,6 @@ def test_evaluate_predictions_text_and_testing_split():
     test_result, test_text = evaluate_predictions(synthetic_result(3, seed=2, with_future=False))
     assert test_result["has_ground_truth"] == 0.0 and math.isnan(test_result["mAP"])
     assert "mAP: nan" in test_text
-
-
-def test_import_does_not_load_tensorflow():
-    code = ("import sys, mtr_kinematic.evaluation as e; e.evaluate_predictions, e.write_submission, e.calibration_metrics; "
-            "import mtr_kinematic.evaluation.tables; assert 'tensorflow' not in sys.modules, 'tensorflow imported'")
-    subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO)
 
 
 def test_real_scenario_end_to_end(womd_scenario_path, tmp_path):

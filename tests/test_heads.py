@@ -17,7 +17,7 @@ REPO = Path(__file__).resolve().parents[1]
 CFG_DIR = REPO / "cfgs" / "waymo"
 METHODS = ("base", "dkm_uniform", "dkm_learnable", "f1", "f2", "f3", "f4")
 CONFIGS = [f"mtr_{m}_{frac}.yaml" for m in METHODS for frac in ("100pct", "1pct")]
-BASE_PARAMS = 2_211_922  # the MTRDecoder baseline, measured on upstream's own model (DESIGN §6)
+BASE_PARAMS = 2_211_922  # the MTRDecoder baseline, measured on upstream's own model (the ~2M configuration)
 
 
 # ----------------------------------------------------------------------------------------- config

@@ -2,8 +2,6 @@
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 
 import pytest
 import torch
@@ -279,8 +277,3 @@ def test_lagrange_bound_of_the_trig_linearisation_holds_empirically():
     x_lin = torch.cumsum(s * (torch.cos(mth) - torch.sin(mth) * (th - mth)), -1) * dt
     accumulated = torch.cumsum(s.abs() * sth**2 * e**2 / 2, -1) * dt
     assert torch.all((x_nl - x_lin).abs() <= accumulated + 1e-12)
-
-
-def test_importing_the_kinematics_does_not_import_tensorflow():
-    code = "import sys, mtr_kinematic.kinematics; sys.exit('tensorflow' in sys.modules)"
-    assert subprocess.run([sys.executable, "-c", code]).returncode == 0

@@ -4,8 +4,6 @@ from __future__ import annotations
 import copy
 import json
 import logging
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +36,7 @@ def one_thread():
 
 
 def model_cfg(intention_file: Path, size: str) -> EasyDict:
-    """MODEL section: the repo's 2M base config, or upstream's full sizes (notes §7.1) on top of it."""
+    """MODEL section: the repo's 2M base config, or upstream's full sizes (its 100% yaml) on top of it."""
     cfg = copy.deepcopy(load_config(BASE_2M).MODEL)
     cfg.MOTION_DECODER.INTENTION_POINTS_FILE = str(intention_file)
     if size == "full":
@@ -228,8 +226,3 @@ def test_custom_decoder_via_registry(intention_file):
         assert type(MotionTransformer(cfg).motion_decoder) is EchoDecoder
     finally:
         dict.pop(DECODERS, name)
-
-
-def test_import_does_not_pull_tensorflow():
-    code = "import sys, mtr_kinematic.backbone; sys.exit(int('tensorflow' in sys.modules))"
-    assert subprocess.run([sys.executable, "-c", code], timeout=120).returncode == 0

@@ -183,9 +183,12 @@ def test_every_module_imports_in_a_fresh_interpreter_without_tensorflow():
     "import mtr_kinematic.data as d, mtr_kinematic.data.dataset, mtr_kinematic.data.intention_points; d.DATASETS",
     "import mtr_kinematic.evaluation as e; e.evaluate_predictions, e.write_submission, e.calibration_metrics; "
     "import mtr_kinematic.evaluation.tables",
-], ids=["package", "tfrecord", "synthetic", "testing", "data", "evaluation"])
+    "import mtr_kinematic.backbone",
+    "import mtr_kinematic.kinematics",
+], ids=["package", "tfrecord", "synthetic", "testing", "data", "evaluation", "backbone", "kinematics"])
 def test_entry_points_do_not_import_tensorflow(code):
-    """What users import without TensorFlow installed (it is needed for the official metrics only)."""
+    """What users import without TensorFlow installed (it is needed for the official metrics only); the one place
+    this is checked per entry point (the test above checks every module together)."""
     probe = f"import sys\n{code}\nassert 'tensorflow' not in sys.modules, 'tensorflow imported'"
     proc = subprocess.run([sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr

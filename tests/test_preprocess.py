@@ -281,7 +281,7 @@ _UPSTREAM_SCRIPT = textwrap.dedent(
     os.environ["TF_CPP_MIN_LOG_LEVEL"] = "2"
     sys.path.insert(0, sys.argv[1])
     import data_preprocess, waymo_types
-    data_preprocess.bytearray = bytes  # protobuf >= 4 rejects bytearray (notes §8.13); module-level override only
+    data_preprocess.bytearray = bytes  # protobuf >= 4 rejects bytearray (patches/0007-protobuf4-preprocessing.patch); module-level override only
     os.makedirs(sys.argv[3], exist_ok=True)
     infos = data_preprocess.process_waymo_data_with_scenario_proto(sys.argv[2], output_path=sys.argv[3])
     tables = {k: dict(getattr(waymo_types, k)) for k in ("object_type", "lane_type", "road_line_type",

@@ -25,11 +25,3 @@ def test_registry_lookup_error_lists_allowed():
     reg = Registry("motion decoder", {"A": A})
     with pytest.raises(KeyError, match=r"allowed values: \['A'\]"):
         reg.get_checked("Nope")
-
-
-def test_import_does_not_import_tensorflow():
-    import subprocess
-    import sys
-
-    code = "import sys, mtr_kinematic; assert 'tensorflow' not in sys.modules, 'tensorflow imported'"
-    subprocess.run([sys.executable, "-c", code], check=True)

@@ -195,11 +195,3 @@ def test_object_types_and_validation():
     assert b["input_dict"]["obj_trajs"].shape[-2:] == (5, num_agent_attributes(5))
     assert b["input_dict"]["map_polylines"].shape[1:] == (6, 8, 9)
     assert b["input_dict"]["center_gt_trajs"].shape[1] == 30
-
-
-def test_no_tensorflow_import():
-    import subprocess
-    import sys
-
-    code = "import sys, mtr_kinematic.testing; assert 'tensorflow' not in sys.modules"
-    subprocess.run([sys.executable, "-c", code], check=True)

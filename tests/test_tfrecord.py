@@ -4,8 +4,6 @@ from __future__ import annotations
 import os
 import pickle
 import struct
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -156,11 +154,6 @@ def test_gzip_file_rejected(tmp_path):
 def test_missing_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="nope.tfrecord"):
         list(iter_tfrecord(tmp_path / "nope.tfrecord"))
-
-
-def test_import_does_not_load_tensorflow():
-    code = "import sys, mtr_kinematic.data.tfrecord; assert 'tensorflow' not in sys.modules"
-    subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_interoperates_with_tensorflow(tmp_path):

@@ -44,7 +44,7 @@ import torch
 STOCK_INTENTION_POINTS = "data/waymo/cluster_64_center_dict.pkl"
 UPSTREAM_100PCT_YAML = Path("tools") / "cfgs" / "waymo" / "mtr+100_percent_data.yaml"
 
-#: The ~2M configuration of DESIGN §6 (overrides of upstream's 100% yaml MODEL section).
+#: The project's ~2M configuration (``cfgs/waymo/_base_/mtr_2m.yaml``; overrides of upstream's 100% yaml MODEL section).
 TWO_M_OVERRIDES: dict[str, dict[str, Any]] = {
     "CONTEXT_ENCODER": {
         "D_MODEL": 128, "NUM_ATTN_LAYERS": 2, "NUM_ATTN_HEAD": 2, "USE_LOCAL_ATTN": True,
@@ -221,7 +221,7 @@ def apply_overrides(section: Mapping, overrides: Mapping) -> Any:
 
 
 def two_m_model_config(model_cfg: Mapping) -> Any:
-    """The MODEL section of DESIGN §6's ~2M configuration, from the 100% yaml's MODEL section."""
+    """The MODEL section of the project's ~2M configuration, from the 100% yaml's MODEL section."""
     return apply_overrides(model_cfg, TWO_M_OVERRIDES)
 
 

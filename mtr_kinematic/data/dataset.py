@@ -76,20 +76,11 @@ _PREPROCESS_HINT = (
 # configuration
 
 
-def _repo_root() -> Path:
-    return Path(__file__).resolve().parents[2]
-
-
 def resolve_data_path(path: str | Path) -> Path:
     """An absolute path as is; a relative one against the repository root (upstream's ``cfg.ROOT_DIR``)."""
-    try:  # the project's single definition once it exists
-        from mtr_kinematic.config import resolve_path  # type: ignore[attr-defined]
-    except ImportError:
-        resolve_path = None
-    if resolve_path is not None:
-        return Path(resolve_path(path))
-    p = Path(path).expanduser()
-    return p if p.is_absolute() else _repo_root() / p
+    from mtr_kinematic.config import resolve_path  # the project's one definition
+
+    return Path(resolve_path(path))
 
 
 def _cfg_get(cfg: Mapping[str, Any], key: str, default: Any) -> Any:
