@@ -19,6 +19,7 @@ value, a checkpoint of another model, a pickle refused as unsafe), with one line
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import math
 import os
@@ -350,21 +351,74 @@ def _resume_candidates(ckpt_dir: Path, given: Optional[Path], logger: Any) -> li
 
 
 def _train_watched(args: argparse.Namespace, watch: Any, hook: Any = None) -> int:
-    import torch
+    """One training run (``tools/train.py``) under ``watch``: checks, set-up, resume, the loop, the final evaluation.
 
-    from mtr_kinematic.engine import checkpoint as ck
-    from mtr_kinematic.engine.backend import build_model
-    from mtr_kinematic.engine.data import build_eval_loader, build_train_loader
+    Returns the exit code: 0, or ``PREEMPTED_EXIT_CODE`` after a stop by signal (a checkpoint was written).
+    """
     from mtr_kinematic.engine.distributed import init_distributed, shutdown
-    from mtr_kinematic.engine.eval_loop import default_evaluator, eval_one_epoch, repeat_eval_ckpt
-    from mtr_kinematic.engine.logging_utils import create_logger
-    from mtr_kinematic.engine.optimization import build_optimizer, build_scheduler
-    from mtr_kinematic.engine.preemption import PREEMPTED_EXIT_CODE
+    from mtr_kinematic.engine.train_loop import train_model
+
+    cfg, max_nonfinite = _checked_train_inputs(args)
+    info = init_distributed(args.launcher, args.tcp_port, args.local_rank, args.device)
+    try:
+        cfg.LOCAL_RANK = info.rank
+        _maybe_tune_allocator(args, info)
+        run = _open_train_run(args, cfg, info)
+        resume_path: Optional[Path] = Path(args.ckpt) if args.ckpt else None
+        candidates = _resume_candidates(run.ckpt_dir, resume_path, run.logger)
+        _seed_everything(run.seed)
+        model, optimizer = _build_model_and_optimizer(args, cfg, info, run.logger)
+        start, resumed = _resume(run, model, optimizer, candidates, resume_path)
+        train_loader, sampler, iters, schedule, state = _train_data_and_schedule(run, optimizer, start)
+        net, autocast, scaler = _training_net(run, model, state, resumed)
+        evaluator, test_set, test_loader, evaluate, evaluated = _eval_with_train(run, model, autocast)
+        settings = _train_settings(args, cfg, run.epochs, max_nonfinite)
+        run.logger.info("**********************Start training %s/%s(%s)**********************", cfg.EXP_GROUP_PATH,
+                        cfg.TAG, args.extra_tag)
+        train_model(net, optimizer, train_loader, sampler, schedule, state, settings, info, run.ckpt_dir, iters,
+                    run.tb_log, run.logger, evaluate if test_loader is not None else None, run.eval_dir, autocast,
+                    scaler, hook, preempt=lambda: watch.requested)
+        if state.preempted:
+            return _report_preempted(run, watch, state)
+        run.logger.info("**********************End training %s/%s(%s)**********************", cfg.EXP_GROUP_PATH,
+                        cfg.TAG, args.extra_tag)
+        epochs = settings.total_epochs  # a time budget may have shortened the run
+        if test_loader is not None and state.epoch >= epochs:
+            _final_evaluation(run, model, test_loader, test_set, evaluator, evaluated, epochs, autocast)
+        if run.tb_log is not None:
+            run.tb_log.close()
+        run.logger.info("outputs: %s", run.output_dir)
+        return 0
+    finally:
+        shutdown(info)
+
+
+@dataclasses.dataclass
+class _TrainRun:
+    """What every step of a training run reads: its inputs, its folders, its logger and its seed."""
+
+    args: argparse.Namespace
+    cfg: Any
+    info: Any  # engine.distributed.DistInfo
+    batch_size: int  # per process
+    epochs: int
+    output_dir: Path
+    ckpt_dir: Path
+    eval_dir: Path
+    logger: Any
+    tb_log: Any  # tensorboardX SummaryWriter on the main process, else None
+    workers: int
+    seed: int  # the run's seed; a resumed checkpoint's seed replaces it
+
+
+def _checked_train_inputs(args: argparse.Namespace) -> tuple:
+    """``(cfg, max_nonfinite_steps)`` after the checks that need no process group: flags, config, files, inputs.
+
+    Raises:
+        UserError: a bad flag or config value, a missing ``--ckpt`` / ``--pretrained_model``, missing inputs.
+    """
     from mtr_kinematic.engine.preflight import check_inputs
     from mtr_kinematic.engine.step_guard import max_nonfinite_steps
-    from mtr_kinematic.engine.sync_bn import convert_sync_batchnorm
-    from mtr_kinematic.engine.train_loop import (TrainSettings, TrainState, iterations_per_epoch, resume_counters,
-                                                 train_model)
 
     _check_choices(args)
     cfg = _load_cfg(args)
@@ -377,142 +431,206 @@ def _train_watched(args: argparse.Namespace, watch: Any, hook: Any = None) -> in
         max_nonfinite = max_nonfinite_steps(cfg.OPTIMIZATION)
     except ValueError as err:
         raise UserError(str(err)) from err
-    info = init_distributed(args.launcher, args.tcp_port, args.local_rank, args.device)
+    return cfg, max_nonfinite
+
+
+def _open_train_run(args: argparse.Namespace, cfg: Any, info: Any) -> _TrainRun:
+    """The run's folders (made on the main process), its log file, config copies and TensorBoard writer."""
+    from mtr_kinematic.engine.logging_utils import create_logger
+
+    batch_size = _per_process_batch(args, cfg, info.world_size)
+    epochs = cfg.OPTIMIZATION.NUM_EPOCHS if args.epochs is None else args.epochs
+    output_dir = _output_dir(cfg, args)
+    ckpt_dir = output_dir / "ckpt"
+    eval_dir = output_dir / "eval" / "eval_with_train"
+    if info.is_main:
+        for d in (ckpt_dir, eval_dir):
+            d.mkdir(parents=True, exist_ok=True)
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    logger = create_logger(output_dir / f"log_train_{stamp}.txt", rank=info.rank)
+    _log_args(logger, args, cfg)
+    logger.info("processes: %d (backend %s, device %s), batch %d per process, total batch %d",
+                info.world_size, info.backend or "none", info.device, batch_size, batch_size * info.world_size)
+    if info.is_main:
+        _write_config_copies(cfg, args, output_dir)
+    tb_log = None
+    if info.is_main:
+        from tensorboardX import SummaryWriter
+
+        tb_log = SummaryWriter(log_dir=str(output_dir / "tensorboard"))
+    workers = _workers(args.workers, logger)
+    return _TrainRun(args, cfg, info, batch_size, epochs, output_dir, ckpt_dir, eval_dir, logger, tb_log, workers,
+                     _seed(args))
+
+
+def _build_model_and_optimizer(args: argparse.Namespace, cfg: Any, info: Any, logger: Any) -> tuple:
+    """``(model, optimizer)``: the model on its device (SyncBatchNorm under a launcher unless
+    ``--without_sync_bn``), the optimizer, and ``--pretrained_model``'s weights loaded."""
+    from mtr_kinematic.engine import checkpoint as ck
+    from mtr_kinematic.engine.backend import build_model
+    from mtr_kinematic.engine.optimization import build_optimizer
+    from mtr_kinematic.engine.sync_bn import convert_sync_batchnorm
+
+    model = build_model(cfg.MODEL, args.backend)
+    if not args.without_sync_bn and args.launcher != "none":
+        model = convert_sync_batchnorm(model, info.device)
+    model.to(info.device)
     try:
-        cfg.LOCAL_RANK = info.rank
-        _maybe_tune_allocator(args, info)
-        batch_size = _per_process_batch(args, cfg, info.world_size)
-        epochs = cfg.OPTIMIZATION.NUM_EPOCHS if args.epochs is None else args.epochs
-        output_dir = _output_dir(cfg, args)
-        ckpt_dir = output_dir / "ckpt"
-        eval_dir = output_dir / "eval" / "eval_with_train"
-        if info.is_main:
-            for d in (ckpt_dir, eval_dir):
-                d.mkdir(parents=True, exist_ok=True)
-        stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-        logger = create_logger(output_dir / f"log_train_{stamp}.txt", rank=info.rank)
-        _log_args(logger, args, cfg)
-        logger.info("processes: %d (backend %s, device %s), batch %d per process, total batch %d",
-                    info.world_size, info.backend or "none", info.device, batch_size, batch_size * info.world_size)
-        if info.is_main:
-            _write_config_copies(cfg, args, output_dir)
-        tb_log = None
-        if info.is_main:
-            from tensorboardX import SummaryWriter
+        optimizer = build_optimizer(model, cfg.OPTIMIZATION)
+    except ValueError as err:
+        raise UserError(str(err)) from err
+    if args.pretrained_model is not None:
+        ck.load_params_from_file(model, args.pretrained_model, logger)
+    return model, optimizer
 
-            tb_log = SummaryWriter(log_dir=str(output_dir / "tensorboard"))
-        workers = _workers(args.workers, logger)
 
-        seed = _seed(args)
-        resume_path: Optional[Path] = Path(args.ckpt) if args.ckpt else None
-        candidates = _resume_candidates(ckpt_dir, resume_path, logger)
-        _seed_everything(seed)
-        model = build_model(cfg.MODEL, args.backend)
-        if not args.without_sync_bn and args.launcher != "none":
-            model = convert_sync_batchnorm(model, info.device)
-        model.to(info.device)
+def _resume(run: _TrainRun, model: Any, optimizer: Any, candidates: list, resume_path: Optional[Path]) -> tuple:
+    """Load the first candidate checkpoint that loads (model, optimizer; its seed replaces ``run.seed``).
+
+    Returns ``((accumulated_iter, epoch), resumed)`` (``((0, 0), {})`` with no candidate), ``resumed`` the
+    checkpoint's counters for :func:`~mtr_kinematic.engine.train_loop.resume_counters`.
+
+    Raises:
+        UserError: ``--ckpt`` is the last candidate and does not load.
+    """
+    from mtr_kinematic.engine import checkpoint as ck
+
+    it, start_epoch = 0, 0
+    resumed: Dict[str, Any] = {}
+    for path in candidates:
         try:
-            optimizer = build_optimizer(model, cfg.OPTIMIZATION)
-        except ValueError as err:
-            raise UserError(str(err)) from err
-        if args.pretrained_model is not None:
-            ck.load_params_from_file(model, args.pretrained_model, logger)
+            it, start_epoch, ck_seed = ck.load_params_with_optimizer(model, path, optimizer, run.logger, resumed)
+        except (RuntimeError, KeyError, EOFError, OSError, ValueError) as err:
+            if path == resume_path and path == candidates[-1]:
+                raise UserError(f"--ckpt {path}: {err}") from err
+            run.logger.warning("cannot resume from %s (%s); trying an older checkpoint", path, err)
+            continue
+        if ck_seed is not None:
+            run.seed = int(ck_seed)
+        break
+    return (it, start_epoch), resumed
 
-        it, start_epoch = 0, 0
-        resumed: Dict[str, Any] = {}
-        for path in candidates:
-            try:
-                it, start_epoch, ck_seed = ck.load_params_with_optimizer(model, path, optimizer, logger, resumed)
-            except (RuntimeError, KeyError, EOFError, OSError, ValueError) as err:
-                if path == resume_path and path == candidates[-1]:
-                    raise UserError(f"--ckpt {path}: {err}") from err
-                logger.warning("cannot resume from %s (%s); trying an older checkpoint", path, err)
-                continue
-            if ck_seed is not None:
-                seed = int(ck_seed)
-            break
-        train_set, train_loader, sampler = build_train_loader(
-            cfg.DATA_CONFIG, batch_size, info, workers, seed, logger, args.add_worker_init_fn)
-        drop_last = bool(cfg.DATA_CONFIG.get("DATALOADER_DROP_LAST", False))
-        iters = iterations_per_epoch(sampler, drop_last)
-        try:
-            schedule = build_scheduler(optimizer, cfg.OPTIMIZATION, iters, epochs)
-        except ValueError as err:
-            raise UserError(str(err)) from err
-        state = TrainState(seed=seed, accumulated_iter=int(it), epoch=max(int(start_epoch), 0))
-        if state.accumulated_iter == (state.epoch + 1) * iters:  # a latest_model.pth written at an epoch's end
-            state.epoch += 1
-        logger.info("run seed %d; starting at epoch %d, iteration %d (%d iterations per epoch)", seed, state.epoch,
-                    state.accumulated_iter, iters)
 
-        try:
-            compiled = _acceleration().compile_requested(cfg, args.compile or None)
-        except TypeError as err:
-            raise UserError(str(err)) from err
-        autocast, scaler = _amp_tools(args.amp, info.device)
-        resume_counters(state, resumed, scaler)
-        if state.skipped_steps:
-            logger.info("%d non-finite steps were skipped before (%d in a row at the checkpoint)",
-                        state.skipped_steps, state.nonfinite_streak)
-        model.train()
-        net: Any = model
-        if compiled:
-            net = _acceleration().compile_model(model, enabled=True)
-        if info.distributed:
-            device_ids = [info.device.index] if info.device.type == "cuda" else None
-            net = torch.nn.parallel.DistributedDataParallel(net, device_ids=device_ids, find_unused_parameters=True)
-        logger.info("Total number of parameters: %d", sum(p.numel() for p in model.parameters()))
+def _train_data_and_schedule(run: _TrainRun, optimizer: Any, start: tuple) -> tuple:
+    """``(train_loader, sampler, iterations per epoch, schedule, TrainState)`` from the resumed ``start``
+    ``(accumulated_iter, epoch)``; a checkpoint written at an epoch's end starts the next epoch."""
+    from mtr_kinematic.engine.data import build_train_loader
+    from mtr_kinematic.engine.optimization import build_scheduler
+    from mtr_kinematic.engine.train_loop import TrainState, iterations_per_epoch
 
-        test_set = test_loader = None
-        evaluator = default_evaluator()
-        evaluated: Dict[int, Dict[str, Any]] = {}
+    cfg, logger = run.cfg, run.logger
+    it, start_epoch = start
+    train_set, train_loader, sampler = build_train_loader(
+        cfg.DATA_CONFIG, run.batch_size, run.info, run.workers, run.seed, logger, run.args.add_worker_init_fn)
+    drop_last = bool(cfg.DATA_CONFIG.get("DATALOADER_DROP_LAST", False))
+    iters = iterations_per_epoch(sampler, drop_last)
+    try:
+        schedule = build_scheduler(optimizer, cfg.OPTIMIZATION, iters, run.epochs)
+    except ValueError as err:
+        raise UserError(str(err)) from err
+    state = TrainState(seed=run.seed, accumulated_iter=int(it), epoch=max(int(start_epoch), 0))
+    if state.accumulated_iter == (state.epoch + 1) * iters:  # a latest_model.pth written at an epoch's end
+        state.epoch += 1
+    logger.info("run seed %d; starting at epoch %d, iteration %d (%d iterations per epoch)", run.seed, state.epoch,
+                state.accumulated_iter, iters)
+    return train_loader, sampler, iters, schedule, state
 
-        def evaluate(trained_epoch: int) -> Dict[str, Any]:
-            metrics = eval_one_epoch(model, test_loader, test_set, info, eval_dir, trained_epoch, logger,
-                                     evaluator, autocast=autocast, record_meta=_record_meta(cfg, args))
-            if metrics.write_error is None:  # else the final evaluation runs again instead of reusing it
-                evaluated[trained_epoch] = dict(metrics)
-            else:
-                evaluated.pop(trained_epoch, None)
-            return metrics
 
-        if not args.not_eval_with_train:
-            test_set, test_loader = build_eval_loader(cfg.DATA_CONFIG, batch_size, info, workers, logger)
+def _training_net(run: _TrainRun, model: Any, state: Any, resumed: Dict[str, Any]) -> tuple:
+    """``(net, autocast, scaler)``: the module the loop calls (compiled with ``--compile`` /
+    ``OPTIMIZATION.COMPILE``, wrapped in DistributedDataParallel when distributed), the autocast context
+    factory and the fp16 GradScaler (or None); the checkpoint's skipped-step counters and scaler state restored."""
+    import torch
 
-        settings = TrainSettings(
-            total_epochs=epochs, ckpt_save_interval=args.ckpt_save_interval, max_ckpt_save_num=args.max_ckpt_save_num,
-            ckpt_save_time_interval=args.ckpt_save_time_interval, logger_iter_interval=args.logger_iter_interval,
-            grad_norm_clip=float(cfg.OPTIMIZATION.get("GRAD_NORM_CLIP", 1000.0)), max_iterations=args.max_iters,
-            sync_check_interval=args.sync_check_interval, max_nonfinite_steps=max_nonfinite,
-            time_budget_s=None if args.max_minutes is None else 60.0 * args.max_minutes)
-        logger.info("**********************Start training %s/%s(%s)**********************", cfg.EXP_GROUP_PATH,
-                    cfg.TAG, args.extra_tag)
-        train_model(net, optimizer, train_loader, sampler, schedule, state, settings, info, ckpt_dir, iters, tb_log,
-                    logger, evaluate if test_loader is not None else None, eval_dir, autocast, scaler, hook,
-                    preempt=lambda: watch.requested)
-        if state.preempted:
-            logger.warning("stopped by %s after iteration %d with a checkpoint in %s; exit code %d: restart the same "
-                           "command to resume", watch.received.name if watch.received else "a signal on another rank",
-                           state.accumulated_iter, ckpt_dir, PREEMPTED_EXIT_CODE)
-            if tb_log is not None:
-                tb_log.close()
-            return PREEMPTED_EXIT_CODE
-        logger.info("**********************End training %s/%s(%s)**********************", cfg.EXP_GROUP_PATH,
-                    cfg.TAG, args.extra_tag)
-        epochs = settings.total_epochs  # a time budget may have shortened the run
-        if test_loader is not None and state.epoch >= epochs:
-            logger.info("**********************Start evaluation %s/%s(%s)**********************",
-                        cfg.EXP_GROUP_PATH, cfg.TAG, args.extra_tag)
-            _reuse_in_training_eval(evaluated, eval_dir, info)
-            repeat_eval_ckpt(model, test_loader, test_set, info, eval_dir, ckpt_dir, start_epoch=epochs,
-                             logger=logger, evaluator=evaluator, wait_for_new=False, autocast=autocast,
-                             record_meta=_record_meta(cfg, args))
-        if tb_log is not None:
-            tb_log.close()
-        logger.info("outputs: %s", output_dir)
-        return 0
-    finally:
-        shutdown(info)
+    from mtr_kinematic.engine.train_loop import resume_counters
+
+    args, info, logger = run.args, run.info, run.logger
+    try:
+        compiled = _acceleration().compile_requested(run.cfg, args.compile or None)
+    except TypeError as err:
+        raise UserError(str(err)) from err
+    autocast, scaler = _amp_tools(args.amp, info.device)
+    resume_counters(state, resumed, scaler)
+    if state.skipped_steps:
+        logger.info("%d non-finite steps were skipped before (%d in a row at the checkpoint)",
+                    state.skipped_steps, state.nonfinite_streak)
+    model.train()
+    net: Any = model
+    if compiled:
+        net = _acceleration().compile_model(model, enabled=True)
+    if info.distributed:
+        device_ids = [info.device.index] if info.device.type == "cuda" else None
+        net = torch.nn.parallel.DistributedDataParallel(net, device_ids=device_ids, find_unused_parameters=True)
+    logger.info("Total number of parameters: %d", sum(p.numel() for p in model.parameters()))
+    return net, autocast, scaler
+
+
+def _eval_with_train(run: _TrainRun, model: Any, autocast: Any) -> tuple:
+    """``(evaluator, test_set, test_loader, evaluate, evaluated)`` for the evaluations during training.
+
+    ``test_set`` / ``test_loader`` are None with ``--not_eval_with_train``. ``evaluate(trained_epoch)`` evaluates
+    ``model`` into ``run.eval_dir`` and records the metrics in ``evaluated[trained_epoch]`` (dropped again if the
+    result could not be written, so that the final evaluation runs instead of reusing it).
+    """
+    from mtr_kinematic.engine.data import build_eval_loader
+    from mtr_kinematic.engine.eval_loop import default_evaluator, eval_one_epoch
+
+    cfg, args, info = run.cfg, run.args, run.info
+    test_set = test_loader = None
+    evaluator = default_evaluator()
+    evaluated: Dict[int, Dict[str, Any]] = {}
+
+    def evaluate(trained_epoch: int) -> Dict[str, Any]:
+        metrics = eval_one_epoch(model, test_loader, test_set, info, run.eval_dir, trained_epoch, run.logger,
+                                 evaluator, autocast=autocast, record_meta=_record_meta(cfg, args))
+        if metrics.write_error is None:  # else the final evaluation runs again instead of reusing it
+            evaluated[trained_epoch] = dict(metrics)
+        else:
+            evaluated.pop(trained_epoch, None)
+        return metrics
+
+    if not args.not_eval_with_train:
+        test_set, test_loader = build_eval_loader(cfg.DATA_CONFIG, run.batch_size, info, run.workers, run.logger)
+    return evaluator, test_set, test_loader, evaluate, evaluated
+
+
+def _train_settings(args: argparse.Namespace, cfg: Any, epochs: int, max_nonfinite: int) -> Any:
+    """The loop's :class:`~mtr_kinematic.engine.train_loop.TrainSettings` from the flags and ``OPTIMIZATION``."""
+    from mtr_kinematic.engine.train_loop import TrainSettings
+
+    return TrainSettings(
+        total_epochs=epochs, ckpt_save_interval=args.ckpt_save_interval, max_ckpt_save_num=args.max_ckpt_save_num,
+        ckpt_save_time_interval=args.ckpt_save_time_interval, logger_iter_interval=args.logger_iter_interval,
+        grad_norm_clip=float(cfg.OPTIMIZATION.get("GRAD_NORM_CLIP", 1000.0)), max_iterations=args.max_iters,
+        sync_check_interval=args.sync_check_interval, max_nonfinite_steps=max_nonfinite,
+        time_budget_s=None if args.max_minutes is None else 60.0 * args.max_minutes)
+
+
+def _report_preempted(run: _TrainRun, watch: Any, state: Any) -> int:
+    """Log the stop by signal (the checkpoint is written by the loop), close TensorBoard, return the exit code."""
+    from mtr_kinematic.engine.preemption import PREEMPTED_EXIT_CODE
+
+    run.logger.warning("stopped by %s after iteration %d with a checkpoint in %s; exit code %d: restart the same "
+                       "command to resume", watch.received.name if watch.received else "a signal on another rank",
+                       state.accumulated_iter, run.ckpt_dir, PREEMPTED_EXIT_CODE)
+    if run.tb_log is not None:
+        run.tb_log.close()
+    return PREEMPTED_EXIT_CODE
+
+
+def _final_evaluation(run: _TrainRun, model: Any, test_loader: Any, test_set: Any, evaluator: Any,
+                      evaluated: Dict[int, Dict[str, Any]], epochs: int, autocast: Any) -> None:
+    """After the last epoch: file the last in-training evaluation as ``epoch_N``, then evaluate every
+    checkpoint from ``epochs`` on that has no result yet (upstream's ``repeat_eval_ckpt``)."""
+    from mtr_kinematic.engine.eval_loop import repeat_eval_ckpt
+
+    cfg, args = run.cfg, run.args
+    run.logger.info("**********************Start evaluation %s/%s(%s)**********************",
+                    cfg.EXP_GROUP_PATH, cfg.TAG, args.extra_tag)
+    _reuse_in_training_eval(evaluated, run.eval_dir, run.info)
+    repeat_eval_ckpt(model, test_loader, test_set, run.info, run.eval_dir, run.ckpt_dir, start_epoch=epochs,
+                     logger=run.logger, evaluator=evaluator, wait_for_new=False, autocast=autocast,
+                     record_meta=_record_meta(cfg, args))
 
 
 def _reuse_in_training_eval(evaluated: Dict[int, Dict[str, Any]], eval_dir: Path, info: Any) -> None:
