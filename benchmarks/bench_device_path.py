@@ -341,6 +341,8 @@ def main() -> None:
             print(f"full config training step live-tensor peak at {args.scenes} scenes: {peak / 2**30:.2f} GiB ({how}; "
                   f"target <= {TARGET_FULL_PEAK_GIB:.0f} GiB: {'met' if peak / 2**30 <= TARGET_FULL_PEAK_GIB else 'NOT met'})")
     for name, c in results.items():
+        if "top_compute_ops" not in c:
+            continue
         print(f"top compute ops, {name}: " + ", ".join(f"{k.replace('aten::', '')} {v}" for k, v in
                                                     list(c["top_compute_ops"].items())[:10]))
     if args.json:

@@ -72,7 +72,7 @@ class TransformerEncoderLayer(nn.Module):
                                  "and index_pair_batch")
             return self.self_attn(qk, qk, value, index_pair=index_pair, query_batch_cnt=query_batch_cnt,
                                   key_batch_cnt=key_batch_cnt, index_pair_batch=index_pair_batch,
-                                  attn_mask=src_mask)[0]
+                                  attn_mask=src_mask, need_weights=False)[0]
         return self.self_attn(qk, qk, value, attn_mask=src_mask, key_padding_mask=src_key_padding_mask,
                               need_weights=False)[0]
 
