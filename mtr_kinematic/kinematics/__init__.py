@@ -27,12 +27,15 @@ Example::
     raw = torch.randn(3, T, P, requires_grad=True)
     pred_trajs = decode_raw("F4", "paper", raw, init).to_mtr() # (3, 80, 7), finite, differentiable
 
+:func:`inverse` fits the per-step quantities of a formulation to a trajectory.
+
 ``learnable`` takes the directly predicted log sigma and rho: ``rollout(..., variance="learnable",
 learned=(log_std (..., T, 2), rho (..., T)))``; :func:`decode_raw` clamps them to MTR's loss ranges.
 """
 from __future__ import annotations
 
 from .decode import decode_actions, decode_raw, num_raw_channels
+from .inverse import InverseResult, inverse
 from .params import (
     ANGLE_STD_MAX,
     DEFAULT_DT,
@@ -61,6 +64,8 @@ from .state import InitialState, RolloutResult, signed_speed
 
 __all__ = [
     "rollout",
+    "inverse",
+    "InverseResult",
     "decode_raw",
     "decode_actions",
     "num_raw_channels",
