@@ -27,7 +27,8 @@ Example::
     raw = torch.randn(3, T, P, requires_grad=True)
     pred_trajs = decode_raw("F4", "paper", raw, init).to_mtr() # (3, 80, 7), finite, differentiable
 
-:func:`inverse` fits the per-step quantities of a formulation to a trajectory.
+``decode_raw(..., residual=True)`` predicts relative to the current state (zero raw output = constant
+velocity). :func:`inverse` fits the per-step quantities of a formulation to a trajectory.
 
 ``learnable`` takes the directly predicted log sigma and rho: ``rollout(..., variance="learnable",
 learned=(log_std (..., T, 2), rho (..., T)))``; :func:`decode_raw` clamps them to MTR's loss ranges.
@@ -60,7 +61,7 @@ from .params import (
     check_variance,
 )
 from .rollout import rollout
-from .state import InitialState, RolloutResult, signed_speed
+from .state import InitialState, RolloutResult, motion_heading, signed_speed
 
 __all__ = [
     "rollout",
@@ -72,6 +73,7 @@ __all__ = [
     "InitialState",
     "RolloutResult",
     "signed_speed",
+    "motion_heading",
     "check_formulation",
     "check_variance",
     "FORMULATIONS",

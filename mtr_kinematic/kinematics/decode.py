@@ -21,6 +21,14 @@ raw input, in float32 and float64):
 - learnable: log sigma clamped to ``LEARNED_LOG_STD_RANGE``, rho to ``+-LEARNED_RHO_LIMIT`` (MTR's loss
   clips to the same ranges);
 - initial velocity components clamped to ``+-MAX_SPEED``; length floored at ``min_length``.
+
+Residual parameterisation (``decode_raw(..., residual=True)``, the heads' ``KINEMATICS.RESIDUAL``): the
+means are predicted relative to the current state, so a zero raw output is the constant-velocity
+extrapolation of the initial velocity in every formulation. F1: ``v_k = clamp(v0 + raw)``; F3:
+``s_k = clamp(s0 + raw)`` and the heading relative to the current *motion* heading ``psi0``
+(:func:`~.state.motion_heading`: the direction of ``v0``, or of ``-v0`` for a reversing agent); F4 integrates
+its heading from ``psi0`` instead of ``heading0``; F2 is unchanged (it already starts from ``v0``). The
+bounds apply to the sum; the standard deviations are decoded as without it.
 """
 from __future__ import annotations
 
@@ -48,7 +56,7 @@ from .params import (
     check_variance,
 )
 from .rollout import InitLike, rollout
-from .state import InitialState, RolloutResult
+from .state import InitialState, RolloutResult, motion_heading, signed_speed
 
 _RAW_CHANNELS = {"paper": 4, "independent": 4, "ekf": 4, "uniform": 2, "learnable": 5}
 
@@ -62,7 +70,9 @@ def num_raw_channels(formulation: str, variance: str) -> int:
     return _RAW_CHANNELS[check_variance(variance)]
 
 
-def _mean_of(kind: str, raw: Tensor, steer_bound: float) -> Tensor:
+def _mean_of(kind: str, raw: Tensor, steer_bound: float, base: Optional[Tensor] = None) -> Tensor:
+    if base is not None:  # residual: the bounds apply to the sum
+        raw = raw + base
     if kind == "speed":
         return torch.clamp(raw, -MAX_SPEED, MAX_SPEED)
     if kind == "accel":
@@ -83,11 +93,14 @@ def decode_actions(
     raw: Tensor,
     steer_bound: float = DEFAULT_STEER_BOUND,
     std_floor: float = STD_FLOOR,
+    base: Optional[Tensor] = None,
 ) -> tuple[Tensor, Optional[Tensor], Optional[tuple[Tensor, Tensor]]]:
     """Map raw outputs ``(..., T, P)`` to ``(mean (..., T, 2), std (..., T, 2) or None, learned or None)``.
 
     ``learned`` is ``(log_std (..., T, 2), rho (..., T))`` for ``learnable``, else ``None``; ``std`` is
-    ``None`` for ``uniform`` and ``learnable``. See the module docstring for the bounds.
+    ``None`` for ``uniform`` and ``learnable``. ``base`` (``(..., 2)``, optional) is added to the raw means
+    of every step before the bounds (the residual reference, see the module docstring); the std does not
+    depend on it. See the module docstring for the bounds.
     """
     P = num_raw_channels(formulation, variance)
     if not isinstance(raw, Tensor) or raw.dim() < 2 or raw.shape[-1] != P:
@@ -101,10 +114,12 @@ def decode_actions(
         raise ValueError(f"std_floor must be > 0, got {std_floor!r}")
     k1, k2 = _KINDS[formulation]
     same = k1 == k2  # F1, F2: one op on both channels
+    b = None if base is None else base.to(raw).unsqueeze(-2)  # (..., 1, 2): the same for every step
     if same:
-        mean = _mean_of(k1, raw[..., 0:2], steer_bound)
+        mean = _mean_of(k1, raw[..., 0:2], steer_bound, b)
     else:
-        mean = torch.stack([_mean_of(k1, raw[..., 0], steer_bound), _mean_of(k2, raw[..., 1], steer_bound)], dim=-1)
+        mean = torch.stack([_mean_of(k1, raw[..., 0], steer_bound, None if b is None else b[..., 0]),
+                            _mean_of(k2, raw[..., 1], steer_bound, None if b is None else b[..., 1])], dim=-1)
     std = learned = None
     if variance in PROPAGATING_MODES:
         if same:
@@ -129,19 +144,32 @@ def decode_raw(
     steer_bound: float = DEFAULT_STEER_BOUND,
     std_floor: float = STD_FLOOR,
     min_length: float = MIN_LENGTH,
+    residual: bool = False,
 ) -> RolloutResult:
     """Decode raw reg-head outputs ``(..., T, P)`` and roll them out (see :func:`rollout`).
 
     ``init`` as in :func:`rollout`; its velocity is clamped to ``+-MAX_SPEED`` and its length floored at
-    ``min_length``. Returns a :class:`RolloutResult`; ``.to_mtr()`` gives ``(..., T, 7)``.
+    ``min_length``. ``residual``: predict relative to the current state (module docstring). Returns a
+    :class:`RolloutResult`; ``.to_mtr()`` gives ``(..., T, 7)``.
     """
-    mean, std, learned = decode_actions(formulation, variance, raw, steer_bound=steer_bound, std_floor=std_floor)
     state = InitialState.from_any(init)
 
-    def clamp_speed(v):
-        return torch.clamp(torch.as_tensor(v, dtype=raw.dtype, device=raw.device), -MAX_SPEED, MAX_SPEED)
+    def as_tensor(v):
+        return torch.as_tensor(v, dtype=raw.dtype, device=raw.device)
 
-    safe = InitialState(
-        vx0=clamp_speed(state.vx0), vy0=clamp_speed(state.vy0), heading0=state.heading0, length=state.length
-    )
+    vx0 = torch.clamp(as_tensor(state.vx0), -MAX_SPEED, MAX_SPEED)
+    vy0 = torch.clamp(as_tensor(state.vy0), -MAX_SPEED, MAX_SPEED)
+    heading0, base = state.heading0, None
+    if residual:
+        vx0, vy0 = torch.broadcast_tensors(vx0, vy0)
+        h = torch.broadcast_to(as_tensor(heading0), vx0.shape)
+        if formulation == "F1":
+            base = torch.stack([vx0, vy0], dim=-1)
+        elif formulation in ("F3", "F4"):
+            heading0 = motion_heading(vx0, vy0, h)
+            if formulation == "F3":
+                base = torch.stack([signed_speed(vx0, vy0, heading0), torch.zeros_like(h)], dim=-1)
+    mean, std, learned = decode_actions(formulation, variance, raw, steer_bound=steer_bound, std_floor=std_floor,
+                                        base=base)
+    safe = InitialState(vx0=vx0, vy0=vy0, heading0=heading0, length=state.length)
     return rollout(formulation, mean, std, safe, dt=dt, variance=variance, learned=learned, min_length=min_length)

@@ -80,6 +80,25 @@ def signed_speed(vx: Tensor, vy: Tensor, heading: Tensor) -> Tensor:
     return sign * norm
 
 
+def motion_heading(vx: Tensor, vy: Tensor, heading: Tensor) -> Tensor:
+    """The heading ``psi`` along which the signed speed moves the agent at ``v = (vx, vy)``.
+
+    ``signed_speed(vx, vy, heading) * (cos psi, sin psi) = (vx, vy)``: ``psi`` is the direction of ``v``
+    (moving forward) or of ``-v`` (reversing), whichever is within pi/2 of ``heading``, and ``heading``
+    itself where ``v = 0``. The gradient is finite (zero) at ``v = 0``.
+
+    Shapes: all ``(...)``; returns ``(...)``, rad, ``heading + rel`` with ``|rel| <= pi/2``.
+    """
+    c, s = torch.cos(heading), torch.sin(heading)
+    along = vx * c + vy * s  # v in the frame of heading
+    across = -vx * s + vy * c
+    moving = (vx * vx + vy * vy) > 0
+    flip = torch.where(along < 0, -torch.ones_like(along), torch.ones_like(along))
+    rel = torch.atan2(torch.where(moving, flip * across, torch.zeros_like(across)),
+                      torch.where(moving, flip * along, torch.ones_like(along)))
+    return heading + rel
+
+
 def resolve_init(
     init: Union[InitialState, Mapping[str, ScalarOrTensor]],
     batch_shape: torch.Size,
