@@ -10,8 +10,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from mtr_kinematic.heads.config import KinematicsConfig
-from mtr_kinematic.kinematics import InitialState, decode_raw, num_raw_channels
+from mtr_kinematic.heads.config import KinematicsConfig, TypeRollout
+from mtr_kinematic.kinematics import InitialState, decode_raw
 
 
 class KinematicAdapter(nn.Module):
@@ -20,6 +20,11 @@ class KinematicAdapter(nn.Module):
     R rows are ``repeat`` consecutive rows per initial state (centre-major: the decoder's N * Q rows,
     with the state of centre n repeated for its Q queries; the dense head uses ``repeat = 1``).
     Positions start at the origin of the row's frame (the decoder adds offsets where MTR does).
+
+    With ``KINEMATICS.PER_TYPE`` each row is rolled out with its centre object's type's formulation,
+    variance mode, residual flag and steering bound: P is the largest of the types' raw channels (a
+    type with fewer reads the first ones), every distinct rollout runs on all rows and each row keeps
+    its type's (static shapes, no host sync; at most three rollouts).
 
     Args:
         cfg: the validated ``KINEMATICS`` block.
@@ -30,21 +35,35 @@ class KinematicAdapter(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.num_future_frames = int(num_future_frames)
-        self.num_raw = num_raw_channels(cfg.formulation, cfg.variance)
+        self.num_raw = cfg.num_raw
         self._init: InitialState | None = None
+        self._types: torch.Tensor | None = None
 
     @property
     def out_channels(self) -> int:
         """Width of the MLP output this adapter expects: F * P."""
         return self.num_future_frames * self.num_raw
 
-    def set_initial_state(self, init: InitialState | None) -> None:
-        """Set (or clear, with None) the initial state used by the next forward; fields (N,)."""
+    def set_initial_state(self, init: InitialState | None, types: torch.Tensor | None = None) -> None:
+        """Set (or clear, with None) the initial state used by the next forward; fields (N,).
+
+        ``types``: (N,) int64 index into :data:`~mtr_kinematic.heads.config.OBJECT_TYPES` of each centre
+        object's type; required with ``PER_TYPE``, ignored without.
+        """
         self._init = init
+        self._types = types
 
     def extra_repr(self) -> str:
         c = self.cfg
-        return f"formulation={c.formulation}, variance={c.variance}, dt={c.dt}, F={self.num_future_frames}, P={self.num_raw}"
+        kinds = "/".join(f"{r.formulation}-{r.variance}{'-residual' if r.residual else ''}" for r in c.per_type) \
+            if c.per_type else f"formulation={c.formulation}, variance={c.variance}, residual={c.residual}"
+        return f"{kinds}, dt={c.dt}, F={self.num_future_frames}, P={self.num_raw}"
+
+    def _decode(self, spec: TypeRollout, raw: torch.Tensor, init: InitialState) -> torch.Tensor:
+        kwargs = {} if spec.steer_bound is None else {"steer_bound": spec.steer_bound}
+        result = decode_raw(spec.formulation, spec.variance, raw[..., : spec.num_raw], init, dt=self.cfg.dt,
+                            residual=spec.residual, **kwargs)
+        return result.to_mtr()
 
     def forward(self, raw: torch.Tensor) -> torch.Tensor:
         """raw (R, F * P) -> (R, F * 7), agent frame, metres / m/s."""
@@ -53,7 +72,10 @@ class KinematicAdapter(nn.Module):
                 "KinematicAdapter has no initial state: the kinematic decoder sets it in forward(); "
                 "call the decoder, not the reg head alone, or call set_initial_state() first"
             )
-        init = self._init
+        init, types, per_type = self._init, self._types, self.cfg.per_type
+        if per_type is not None and types is None:
+            raise RuntimeError("KinematicAdapter with KINEMATICS.PER_TYPE needs the centre objects' types: "
+                               "set_initial_state(init, types)")
         rows = raw.shape[0]
         n = init.vx0.shape[0]
         if n == 0 or rows % n != 0:
@@ -62,7 +84,21 @@ class KinematicAdapter(nn.Module):
         if repeat != 1:
             init = InitialState(**{f: getattr(init, f).repeat_interleave(repeat, dim=0)
                                    for f in ("vx0", "vy0", "heading0", "length")})
+            if per_type is not None:
+                types = types.repeat_interleave(repeat, dim=0)
         raw = raw.view(rows, self.num_future_frames, self.num_raw)
-        kwargs = {} if self.cfg.steer_bound is None else {"steer_bound": self.cfg.steer_bound}
-        result = decode_raw(self.cfg.formulation, self.cfg.variance, raw, init, dt=self.cfg.dt, **kwargs)
-        return result.to_mtr().reshape(rows, self.num_future_frames * 7)
+        if per_type is None:
+            out = self._decode(self.cfg.default_rollout, raw, init)
+        else:
+            out = None
+            for spec in self.cfg.rollouts:  # each distinct rollout on every row; each row keeps its type's
+                decoded = self._decode(spec, raw, init)
+                if out is None:
+                    out = decoded
+                    continue
+                mine = torch.zeros_like(types, dtype=torch.bool)
+                for index, type_spec in enumerate(per_type):
+                    if type_spec == spec:
+                        mine = mine | (types == index)
+                out = torch.where(mine[:, None, None], decoded, out)
+        return out.reshape(rows, self.num_future_frames * 7)

@@ -14,6 +14,13 @@ YAML block (every key optional except ``FORMULATION``; defaults shown)::
                                  # Whatever the rule, L is floored at kinematics.MIN_LENGTH (1 m).
         STEER_BOUND: null        # F4 only: |steering| bound in rad; null = the kinematic core's default
         DENSE_HEAD: False        # also make the dense future head kinematic (off in the paper)
+        RESIDUAL: False          # predict relative to the current state: F1 velocity minus v0, F3 speed and
+                                 # heading minus the current speed and motion heading (F4 integrates from the
+                                 # motion heading); a zero output is then constant-velocity extrapolation in
+                                 # every formulation. Off in the paper.
+        PER_TYPE:                # optional: another rollout per centre-object type; every key defaults to
+          PEDESTRIAN:            # the block's own value (VEHICLE, PEDESTRIAN, CYCLIST; not with DENSE_HEAD)
+            FORMULATION: F3      #   FORMULATION, VARIANCE, RESIDUAL, STEER_BOUND, WHEELBASE_RULE, WHEELBASE_VALUE
         INITIAL_STATE:           # where the rollout's initial state comes from (defaults: upstream's layout)
           TRAJS_KEY: obj_trajs   # input_dict key of the (N, N_obj, T_past, C) agent features
           VELOCITY_CHANNELS: [25, 26]   # channels of (vx, vy) in the centre's frame, m/s
@@ -32,11 +39,16 @@ import dataclasses
 import importlib
 from typing import Any, Callable, Mapping, Optional, Tuple
 
-from mtr_kinematic.kinematics import FORMULATIONS, MAX_STEER_BOUND, VARIANCE_MODES
+from mtr_kinematic.kinematics import FORMULATIONS, MAX_STEER_BOUND, VARIANCE_MODES, num_raw_channels
 
 WHEELBASE_RULES = ("length", "scaled", "fixed")
 _KEYS = ("FORMULATION", "VARIANCE", "DT", "WHEELBASE_RULE", "WHEELBASE_VALUE", "STEER_BOUND", "DENSE_HEAD",
-         "INITIAL_STATE")
+         "INITIAL_STATE", "RESIDUAL", "PER_TYPE")
+#: The keys a ``PER_TYPE`` entry may set (each defaults to the block's own value).
+TYPE_KEYS = ("FORMULATION", "VARIANCE", "RESIDUAL", "STEER_BOUND", "WHEELBASE_RULE", "WHEELBASE_VALUE")
+#: The centre-object types of ``PER_TYPE``, in the order of :attr:`KinematicsConfig.per_type`
+#: (``center_objects_type`` spells them ``TYPE_VEHICLE`` etc.; both spellings are accepted as keys).
+OBJECT_TYPES = ("VEHICLE", "PEDESTRIAN", "CYCLIST")
 _STATE_KEYS = ("TRAJS_KEY", "VELOCITY_CHANNELS", "LENGTH_CHANNEL", "HEADING_CHANNELS", "FUNCTION")
 CONFIG_PATH = "MODEL.MOTION_DECODER.KINEMATICS"
 
@@ -62,8 +74,30 @@ class InitialStateConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class TypeRollout:
+    """How the rows of one centre-object type are rolled out (one ``PER_TYPE`` entry, defaults filled in)."""
+
+    formulation: str = "F3"
+    variance: str = "paper"
+    residual: bool = False
+    steer_bound: float | None = None
+    wheelbase_rule: str = "length"
+    wheelbase_value: float = 1.0
+
+    @property
+    def num_raw(self) -> int:
+        """Raw channels per step this rollout reads (:func:`~mtr_kinematic.kinematics.num_raw_channels`)."""
+        return num_raw_channels(self.formulation, self.variance)
+
+
+@dataclasses.dataclass(frozen=True)
 class KinematicsConfig:
-    """Validated settings of one kinematic head (see the module docstring for the YAML keys)."""
+    """Validated settings of one kinematic head (see the module docstring for the YAML keys).
+
+    ``per_type`` is None without ``PER_TYPE``; with it, one :class:`TypeRollout` per type of
+    :data:`OBJECT_TYPES` (in that order), the types ``PER_TYPE`` leaves out taking the block's own keys.
+    ``formulation`` is the block's ``FORMULATION`` (VEHICLE's when only ``PER_TYPE`` sets it).
+    """
 
     formulation: str = "F3"
     variance: str = "paper"
@@ -73,6 +107,25 @@ class KinematicsConfig:
     steer_bound: float | None = None
     dense_head: bool = False
     initial_state: InitialStateConfig = InitialStateConfig()
+    residual: bool = False
+    per_type: Optional[Tuple[TypeRollout, ...]] = None
+
+    @property
+    def default_rollout(self) -> TypeRollout:
+        """The block's own rollout settings (every row's without ``PER_TYPE``)."""
+        return TypeRollout(self.formulation, self.variance, self.residual, self.steer_bound, self.wheelbase_rule,
+                           self.wheelbase_value)
+
+    @property
+    def rollouts(self) -> Tuple[TypeRollout, ...]:
+        """The distinct rollouts of the head (one without ``PER_TYPE``), in first-use order."""
+        specs = self.per_type or (self.default_rollout,)
+        return tuple(dict.fromkeys(specs))
+
+    @property
+    def num_raw(self) -> int:
+        """Raw channels per step of the reg head: the largest of its rollouts'."""
+        return max(r.num_raw for r in self.rollouts)
 
 
 def _choice(block: Mapping[str, Any], key: str, allowed: tuple[str, ...], default: str | None, where: str) -> str:
@@ -163,12 +216,93 @@ def parse_initial_state_config(block: Mapping[str, Any] | None, where: str) -> I
     )
 
 
+def _flag(block: Mapping[str, Any], key: str, default: bool, where: str) -> bool:
+    value = block.get(key, default)
+    if not isinstance(value, bool):
+        raise KinematicsConfigError(f"{where}.{key} must be true or false, got {value!r}")
+    return value
+
+
+def _steer_bound(block: Mapping[str, Any], default: float | None, where: str) -> float | None:
+    steer = block.get("STEER_BOUND", default)
+    if steer is None:
+        return None
+    steer = _positive(block, "STEER_BOUND", steer, where)
+    if steer > MAX_STEER_BOUND:
+        raise KinematicsConfigError(
+            f"{where}.STEER_BOUND={steer} exceeds the kinematic core's MAX_STEER_BOUND={MAX_STEER_BOUND} rad "
+            "(tan(steering) must stay finite)"
+        )
+    return steer
+
+
+def _rollout(block: Mapping[str, Any], default: TypeRollout | None, where: str) -> TypeRollout:
+    """The rollout keys of ``block`` (the top-level block or a ``PER_TYPE`` entry) over ``default``."""
+    d = default or TypeRollout()
+    return TypeRollout(
+        formulation=_choice(block, "FORMULATION", FORMULATIONS, None if default is None else d.formulation, where),
+        variance=_choice(block, "VARIANCE", VARIANCE_MODES, d.variance, where),
+        residual=_flag(block, "RESIDUAL", d.residual, where),
+        steer_bound=_steer_bound(block, d.steer_bound, where),
+        wheelbase_rule=_choice(block, "WHEELBASE_RULE", WHEELBASE_RULES, d.wheelbase_rule, where),
+        wheelbase_value=_positive(block, "WHEELBASE_VALUE", d.wheelbase_value, where),
+    )
+
+
+def canonical_type(name: Any) -> str | None:
+    """``'TYPE_VEHICLE'`` / ``'VEHICLE'`` (any case) -> ``'VEHICLE'``; None for a type not in :data:`OBJECT_TYPES`."""
+    text = str(name).upper()
+    text = text[5:] if text.startswith("TYPE_") else text
+    return text if text in OBJECT_TYPES else None
+
+
+def _parse_per_type(block: Any, top: Mapping[str, Any], where: str) -> Tuple[TypeRollout, Tuple[TypeRollout, ...]]:
+    """``(the block's own rollout, one rollout per type of OBJECT_TYPES)``."""
+    if not isinstance(block, Mapping) or not block:
+        raise KinematicsConfigError(f"{where} must be a mapping from object types {list(OBJECT_TYPES)} to rollout "
+                                    f"settings (keys {list(TYPE_KEYS)}), got {block!r}")
+    entries: dict[str, Mapping[str, Any]] = {}
+    for key, entry in block.items():
+        name = canonical_type(key)
+        if name is None:
+            raise KinematicsConfigError(f"{where}: unknown object type {key!r}; allowed: {list(OBJECT_TYPES)}")
+        if name in entries:
+            raise KinematicsConfigError(f"{where}: object type {name} is given twice")
+        if not isinstance(entry, Mapping):
+            raise KinematicsConfigError(f"{where}.{key} must be a mapping with keys {list(TYPE_KEYS)}, got {entry!r}")
+        unknown = sorted(set(entry) - set(TYPE_KEYS))
+        if unknown:
+            raise KinematicsConfigError(f"{where}.{key}: unknown key(s) {unknown}; allowed keys: {list(TYPE_KEYS)}")
+        entries[name] = entry
+    parent = where.rsplit(".", 1)[0]
+    missing = [t for t in OBJECT_TYPES if t not in entries]
+    if missing and "FORMULATION" not in top:
+        raise KinematicsConfigError(f"{parent}.FORMULATION is required: {where} leaves out {missing}, which take the "
+                                    f"block's own settings; allowed values: {list(FORMULATIONS)}")
+    if "FORMULATION" in top or missing:
+        default = _rollout(top, None, parent)
+    else:  # every type sets its own formulation: the block's other keys are still the defaults
+        default = _rollout({**top, "FORMULATION": entries["VEHICLE"].get("FORMULATION", "F3")}, None, parent)
+    out = []
+    for name in OBJECT_TYPES:
+        entry = entries.get(name)
+        if entry is None:
+            out.append(default)
+            continue
+        if "FORMULATION" not in entry and "FORMULATION" not in top:
+            raise KinematicsConfigError(f"{where}.{name}.FORMULATION is required (the block sets no FORMULATION); "
+                                        f"allowed values: {list(FORMULATIONS)}")
+        out.append(_rollout(entry, default, f"{where}.{name}"))
+    return default, tuple(out)
+
+
 def parse_kinematics_config(block: Mapping[str, Any] | None, where: str = CONFIG_PATH) -> KinematicsConfig:
     """Validate a ``KINEMATICS`` block and return a :class:`KinematicsConfig`.
 
     Raises:
         KinematicsConfigError: naming the key path and the allowed values, for a missing block, an
-            unknown key, an unknown formulation / variance mode / wheelbase rule, or a non-positive number.
+            unknown key, an unknown formulation / variance mode / wheelbase rule / object type, or a
+            non-positive number.
     """
     if block is None:
         raise KinematicsConfigError(
@@ -180,31 +314,29 @@ def parse_kinematics_config(block: Mapping[str, Any] | None, where: str = CONFIG
     unknown = sorted(set(block) - set(_KEYS))
     if unknown:
         raise KinematicsConfigError(f"{where}: unknown key(s) {unknown}; allowed keys: {list(_KEYS)}")
-    formulation = _choice(block, "FORMULATION", FORMULATIONS, None, where)
-    variance = _choice(block, "VARIANCE", VARIANCE_MODES, "paper", where)
-    rule = _choice(block, "WHEELBASE_RULE", WHEELBASE_RULES, "length", where)
-    steer = block.get("STEER_BOUND", None)
-    if steer is not None:
-        steer = _positive(block, "STEER_BOUND", 0.0, where)
-        if steer > MAX_STEER_BOUND:
-            raise KinematicsConfigError(
-                f"{where}.STEER_BOUND={steer} exceeds the kinematic core's MAX_STEER_BOUND={MAX_STEER_BOUND} rad "
-                "(tan(steering) must stay finite)"
-            )
-    dense = block.get("DENSE_HEAD", False)
-    if not isinstance(dense, bool):
-        raise KinematicsConfigError(f"{where}.DENSE_HEAD must be true or false, got {dense!r}")
+    per_type = None
+    if block.get("PER_TYPE") is not None:
+        top, per_type = _parse_per_type(block["PER_TYPE"], block, f"{where}.PER_TYPE")
+    else:
+        top = _rollout(block, None, where)
+    dense = _flag(block, "DENSE_HEAD", False, where)
     initial_state = parse_initial_state_config(block.get("INITIAL_STATE"), f"{where}.INITIAL_STATE")
     if dense and initial_state.function is not None:
         raise KinematicsConfigError(f"{where}.DENSE_HEAD: true needs the channel reader, but "
                                     f"{where}.INITIAL_STATE.FUNCTION is set (it gives the centre agents only)")
+    if dense and per_type is not None:
+        raise KinematicsConfigError(f"{where}.DENSE_HEAD: true cannot be combined with {where}.PER_TYPE: the dense "
+                                    "head rolls out every object, and the decoder knows the types of the centre "
+                                    "objects only; drop one of them")
     return KinematicsConfig(
-        formulation=formulation,
-        variance=variance,
+        formulation=top.formulation,
+        variance=top.variance,
         dt=_positive(block, "DT", 0.1, where),
-        wheelbase_rule=rule,
-        wheelbase_value=_positive(block, "WHEELBASE_VALUE", 1.0, where),
-        steer_bound=steer,
+        wheelbase_rule=top.wheelbase_rule,
+        wheelbase_value=top.wheelbase_value,
+        steer_bound=top.steer_bound,
         dense_head=dense,
         initial_state=initial_state,
+        residual=top.residual,
+        per_type=per_type,
     )

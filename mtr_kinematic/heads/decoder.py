@@ -8,7 +8,8 @@ into (the portable one, upstream's, or a fork's that keeps upstream's method nam
   channels; the cls heads are untouched.
 - ``build_dense_future_prediction_layers`` (only with ``KINEMATICS.DENSE_HEAD: True``): the same for
   the dense future head, rolled out from each object's own last valid state.
-- ``forward``: reads the initial states from ``input_dict`` and hands them to the adapters, then runs
+- ``forward``: reads the initial states (and, with ``KINEMATICS.PER_TYPE``, the centre objects' types)
+  from ``input_dict`` and hands them to the adapters, then runs
   the base decoder unchanged, so the decoder loop, the next layer's dynamic query centre (the
   kinematic 8 s endpoint), map collection, losses and NMS stay the base class's.
 """
@@ -22,7 +23,7 @@ from torch import nn
 
 from mtr_kinematic.heads.adapter import KinematicAdapter
 from mtr_kinematic.heads.config import KinematicsConfig, parse_kinematics_config
-from mtr_kinematic.heads.initial_state import center_initial_state, dense_initial_state
+from mtr_kinematic.heads.initial_state import center_initial_state, center_type_rows, dense_initial_state
 
 
 def _kinematic_mlp(mlp: nn.Sequential, adapter: KinematicAdapter) -> nn.Sequential:
@@ -74,12 +75,15 @@ class KinematicDecoderMixin:
         feature = batch_dict.get("obj_feature")
         if feature is None:  # a fork that names the encoder output differently: follow the parameters
             feature = next(self.parameters())
-        center = center_initial_state(input_dict, self.kinematics, feature.device, feature.dtype)
+        types = None
+        if self.kinematics.per_type is not None:
+            types = center_type_rows(input_dict, feature.device)
+        center = center_initial_state(input_dict, self.kinematics, feature.device, feature.dtype, types)
         dense = None
         if self.kinematics.dense_head:
             dense = dense_initial_state(input_dict, batch_dict["obj_mask"], self.kinematics, feature.dtype)
         for adapter, kind in self._adapters():
-            adapter.set_initial_state(center if kind == "center" else dense)
+            adapter.set_initial_state(center, types) if kind == "center" else adapter.set_initial_state(dense)
         try:
             return super().forward(batch_dict)
         finally:

@@ -13,20 +13,50 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
-from mtr_kinematic.heads.config import CONFIG_PATH, InitialStateConfig, KinematicsConfig
+from mtr_kinematic.heads.config import CONFIG_PATH, OBJECT_TYPES, InitialStateConfig, KinematicsConfig, canonical_type
 from mtr_kinematic.kinematics import InitialState
 
 _FIELDS = ("vx0", "vy0", "heading0", "length")
 _WHERE = CONFIG_PATH + ".INITIAL_STATE"
 
 
-def _wheelbase(box_length: torch.Tensor, cfg: KinematicsConfig) -> torch.Tensor:
-    """The bicycle model's L (..., ) from the box length by ``cfg.wheelbase_rule``."""
-    if cfg.wheelbase_rule == "length":
+def _rule(box_length: torch.Tensor, rule: str, value: float) -> torch.Tensor:
+    if rule == "length":
         return box_length
-    if cfg.wheelbase_rule == "scaled":
-        return box_length * cfg.wheelbase_value
-    return torch.full_like(box_length, cfg.wheelbase_value)
+    if rule == "scaled":
+        return box_length * value
+    return torch.full_like(box_length, value)
+
+
+def _wheelbase(box_length: torch.Tensor, cfg: KinematicsConfig, types: torch.Tensor | None = None) -> torch.Tensor:
+    """The bicycle model's L (..., ) from the box length by ``cfg.wheelbase_rule``, or with ``PER_TYPE`` and
+    ``types`` (the rows' type indices, :func:`center_type_rows`) by each row's type's rule."""
+    if cfg.per_type is None or types is None:
+        return _rule(box_length, cfg.wheelbase_rule, cfg.wheelbase_value)
+    out = _rule(box_length, cfg.per_type[0].wheelbase_rule, cfg.per_type[0].wheelbase_value)
+    for index, spec in enumerate(cfg.per_type[1:], start=1):
+        out = torch.where(types == index, _rule(box_length, spec.wheelbase_rule, spec.wheelbase_value), out)
+    return out
+
+
+def center_type_rows(input_dict: Mapping[str, Any], device: torch.device) -> torch.Tensor:
+    """(N,) int64: each centre object's type as an index into :data:`~mtr_kinematic.heads.config.OBJECT_TYPES`,
+    from ``input_dict['center_objects_type']`` (host strings, as MTR's own intention-point lookup reads them).
+
+    Raises:
+        KeyError: ``input_dict`` has no ``center_objects_type``.
+        ValueError: a centre object of a type ``KINEMATICS.PER_TYPE`` has no rollout for (named).
+    """
+    if "center_objects_type" not in input_dict:
+        raise KeyError(f"{CONFIG_PATH}.PER_TYPE needs input_dict['center_objects_type'] (the centre objects' types); "
+                       f"its keys: {sorted(input_dict)}")
+    rows = []
+    for name in input_dict["center_objects_type"]:
+        canon = canonical_type(name)
+        if canon is None:
+            raise ValueError(f"{CONFIG_PATH}.PER_TYPE: centre object type {name!r} is not one of {list(OBJECT_TYPES)}")
+        rows.append(OBJECT_TYPES.index(canon))
+    return torch.as_tensor(rows, dtype=torch.long, device=device)
 
 
 def _as_tensor(x, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
@@ -58,7 +88,7 @@ def _agent_features(input_dict: Mapping[str, Any], spec: InitialStateConfig, hea
 
 
 def _from_function(input_dict: Mapping[str, Any], cfg: KinematicsConfig, device: torch.device,
-                   dtype: torch.dtype) -> InitialState:
+                   dtype: torch.dtype, types: torch.Tensor | None = None) -> InitialState:
     spec = cfg.initial_state
     out = spec.function(input_dict)
     fields = {f: getattr(out, f) for f in _FIELDS} if isinstance(out, InitialState) else out
@@ -71,21 +101,23 @@ def _from_function(input_dict: Mapping[str, Any], cfg: KinematicsConfig, device:
     if bad:
         raise ValueError(f"{_WHERE}.FUNCTION={spec.function_path!r}: {bad} must be 1-D of the same length "
                          f"(one value per centre agent), got {[tuple(values[f].shape) for f in _FIELDS]}")
-    values["length"] = _wheelbase(values["length"], cfg)
+    values["length"] = _wheelbase(values["length"], cfg, types)
     return InitialState(**values)
 
 
 def center_initial_state(
-    input_dict: Mapping[str, Any], cfg: KinematicsConfig, device: torch.device, dtype: torch.dtype = torch.float32
+    input_dict: Mapping[str, Any], cfg: KinematicsConfig, device: torch.device, dtype: torch.dtype = torch.float32,
+    types: torch.Tensor | None = None,
 ) -> InitialState:
     """State of each row's centre object at the current step, fields of shape (N,).
 
     Velocity is the centre's (vx, vy) in its own agent frame (not assumed aligned with the box);
-    heading is 0 by construction of the frame; length follows ``cfg.wheelbase_rule``.
+    heading is 0 by construction of the frame; length follows ``cfg.wheelbase_rule`` (with ``PER_TYPE``
+    and ``types``, each row's type's rule).
     """
     spec = cfg.initial_state
     if spec.function is not None:
-        return _from_function(input_dict, cfg, device, dtype)
+        return _from_function(input_dict, cfg, device, dtype, types)
     obj_trajs = _agent_features(input_dict, spec, heading=False)  # (N, N_obj, T_past, C)
     track = torch.as_tensor(input_dict["track_index_to_predict"]).to(obj_trajs.device).long()  # (N,)
     rows = torch.arange(obj_trajs.shape[0], device=obj_trajs.device)
@@ -96,7 +128,7 @@ def center_initial_state(
         vx0=cur[:, vx],
         vy0=cur[:, vy],
         heading0=torch.zeros_like(cur[:, vx]),
-        length=_wheelbase(cur[:, spec.length_channel], cfg),
+        length=_wheelbase(cur[:, spec.length_channel], cfg, types),
     )
 
 
