@@ -12,7 +12,8 @@ upstream's ``mtr/config.py`` the rules here are a superset:
   follow those); a cycle raises :class:`ConfigError`.
 - :func:`cfg_from_list` implements ``--set KEY VALUE ...`` (dotted key paths that must exist, values
   through ``ast.literal_eval``, type checks against the current value, ``a,b,c`` for lists and
-  ``k:v,k2:v2`` for sections) with clear errors instead of assertions.
+  ``k:v,k2:v2`` for sections) with clear errors instead of assertions. The keys of the sections in
+  :data:`SECTION_DEFAULTS` (``DATA_CONFIG.INPUT_NOISE``) may be set on a config that leaves them out.
 - :data:`ROOT_DIR` is the repository root of this package; ``load_config`` stores it as ``cfg.ROOT_DIR``
   (with ``cfg.LOCAL_RANK = 0``), and :func:`resolve_path` joins relative data/intention-point paths to it,
   so every config works from any working directory.
@@ -57,6 +58,10 @@ ROOT_DIR: Path = Path(__file__).resolve().parents[1]
 BASE_KEY = "_BASE_CONFIG_"
 
 _ORIGIN_ATTR = "_mtrk_origin"  # (file or None, key path) stored outside the dict items
+
+#: Sections whose every key ``--set`` accepts even where a config leaves the key (or the section) out:
+#: dotted path -> ``"module:function"`` returning the section's defaults (imported on first use).
+SECTION_DEFAULTS: dict[str, str] = {"DATA_CONFIG.INPUT_NOISE": "mtr_kinematic.data.noise:default_section"}
 
 
 class ConfigError(ValueError):
@@ -275,6 +280,7 @@ def cfg_from_list(set_cfgs: Sequence[str], config: EasyDict) -> EasyDict:
     if len(items) % 2 != 0:
         raise ConfigError(f"--set expects KEY VALUE pairs, got an odd number of items: {items}")
     for key, raw in zip(items[0::2], items[1::2]):
+        _fill_section_defaults(config, key)
         parts = key.split(".")
         node: Any = config
         for depth, part in enumerate(parts[:-1]):
@@ -317,6 +323,32 @@ def cfg_from_list(set_cfgs: Sequence[str], config: EasyDict) -> EasyDict:
         else:
             node[leaf] = _coerce_text(raw, current, key) if isinstance(raw, str) else _coerce(value, current, key)
     return config
+
+
+def _fill_section_defaults(config: Any, key: str) -> None:
+    """Before ``--set key``: give a :data:`SECTION_DEFAULTS` section its missing keys' defaults (the key set,
+    or every key when the whole section is set), creating the section under an existing parent."""
+    import importlib
+
+    for section, target in SECTION_DEFAULTS.items():
+        if key != section and not key.startswith(section + "."):
+            continue
+        *parents, name = section.split(".")
+        node = config
+        for part in parents:
+            if not isinstance(node, dict) or part not in node:
+                return
+            node = node[part]
+        if not isinstance(node, dict) or (name in node and not isinstance(node[name], dict)):
+            return
+        module, _, function = target.partition(":")
+        defaults = getattr(importlib.import_module(module), function)()
+        leaf = key[len(section) + 1:].split(".")[0] if key != section else None
+        if name not in node:
+            node[name] = EasyDict()
+        for k in ([leaf] if leaf in defaults else defaults):  # an unknown key: all, so its error lists them
+            if k not in node[name]:
+                node[name][k] = defaults[k]
 
 
 def _unknown(full_key: str, parent: str, part: str, node: Any) -> None:

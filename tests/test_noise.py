@@ -8,7 +8,10 @@ import torch
 from mtr_kinematic.data.collate import collate_batch
 from mtr_kinematic.data.dataset import WaymoDataset
 from mtr_kinematic.data.noise import (
+    ALLOWED_KEYS,
     InputNoiseConfig,
+    default_section,
+    finite_difference_noise,
     history_position_noise,
     perturb_history_positions,
 )
@@ -35,6 +38,97 @@ def test_config_parsing_and_errors():
         InputNoiseConfig.from_config({"SEED": 1.5})
     with pytest.raises(TypeError, match=r"INPUT_NOISE\.ENABLED"):
         InputNoiseConfig.from_config({"ENABLED": "yes"})
+    full = InputNoiseConfig.from_config({"CONSISTENT_VELOCITY": True, "VELOCITY_WINDOW": 3})
+    assert (full.consistent_velocity, full.velocity_window) == (True, 3)
+    assert InputNoiseConfig.from_config(full.section()) == full and set(default_section()) == set(ALLOWED_KEYS)
+    with pytest.raises(TypeError, match=r"INPUT_NOISE\.CONSISTENT_VELOCITY must be True or False"):
+        InputNoiseConfig.from_config({"CONSISTENT_VELOCITY": 1})
+    with pytest.raises(ValueError, match=r"INPUT_NOISE\.VELOCITY_WINDOW must be an int >= 1"):
+        InputNoiseConfig.from_config({"VELOCITY_WINDOW": 0})
+
+
+def test_every_noise_key_is_settable_with_set(tmp_path):
+    """On the shipped configs and on a config whose INPUT_NOISE leaves keys (or the section) out."""
+    from mtr_kinematic.config import ConfigError, load_config
+
+    values = {"ENABLED": "True", "STD": "0.5", "SEED": "3", "KEEP_CLEAN_FRAME": "True", "CONSISTENT_VELOCITY": "True",
+              "VELOCITY_WINDOW": "2"}
+    sets = [x for k, v in values.items() for x in (f"DATA_CONFIG.INPUT_NOISE.{k}", v)]
+    bare = tmp_path / "bare.yaml"
+    bare.write_text("DATA_CONFIG:\n    DATA_ROOT: data/waymo\n")
+    partial = tmp_path / "partial.yaml"
+    partial.write_text("DATA_CONFIG:\n    INPUT_NOISE: {ENABLED: False}\n")
+    for cfg_file in ("cfgs/waymo/mtr_f3_100pct.yaml", bare, partial):
+        cfg = load_config(cfg_file, sets)
+        parsed = InputNoiseConfig.from_config(cfg.DATA_CONFIG.INPUT_NOISE)
+        assert parsed == InputNoiseConfig(True, 0.5, 3, True, True, 2), cfg_file
+    with pytest.raises(ConfigError, match=r"no key 'SIGMA' under DATA_CONFIG.INPUT_NOISE; allowed keys there: "
+                                          r"\['CONSISTENT_VELOCITY', 'ENABLED'"):
+        load_config(bare, ["DATA_CONFIG.INPUT_NOISE.SIGMA", "1.0"])
+    with pytest.raises(ConfigError, match=r"VELOCITY_WINDOW: value 'x'"):
+        load_config(bare, ["DATA_CONFIG.INPUT_NOISE.VELOCITY_WINDOW", "x"])
+
+
+def test_finite_difference_noise_pairs_valid_steps():
+    noise = np.zeros((1, 6, 2))
+    noise[0, :, 0] = [0.0, 1.0, 3.0, 6.0, 10.0, 15.0]
+    valid = np.array([[True, True, False, True, True, True]])
+    out = finite_difference_noise(noise, valid, window=1, dt=0.1)
+    # step 0: no earlier fix -> the next one (step 1); step 3 pairs with step 1 across the gap; step 2 invalid
+    np.testing.assert_allclose(out[0, :, 0], [10.0, 10.0, 0.0, 25.0, 40.0, 50.0])
+    out2 = finite_difference_noise(noise, valid, window=2, dt=0.1)
+    np.testing.assert_allclose(out2[0, :, 0], [20.0, 25.0, 0.0, 25.0, 30.0, 45.0])  # step 0 pairs with step 3
+    lonely = finite_difference_noise(noise, np.array([[False, False, True, False, False, False]]))
+    assert not lonely.any()
+
+
+def test_consistent_velocity_matches_the_noisy_positions_differences():
+    scene = make_scene(9)
+    trajs = scene["track_infos"]["trajs"]
+    plain = perturb_history_positions(trajs, 10, 1.0, 0, scene["scenario_id"])
+    out = perturb_history_positions(trajs, 10, 1.0, 0, scene["scenario_id"], consistent_velocity=True)
+    np.testing.assert_array_equal(out[..., [0, 1, 2, 3, 4, 5, 6, 9]], plain[..., [0, 1, 2, 3, 4, 5, 6, 9]])
+    np.testing.assert_array_equal(out[:, 11:], trajs[:, 11:])  # the future untouched
+    valid = trajs[:, :11, 9] > 0
+    both = valid[:, 1:] & valid[:, :-1]  # consecutive valid history steps: a backward difference
+    dv = (out[:, 1:11, 7:9].astype(np.float64) - trajs[:, 1:11, 7:9])[both]
+    dp_noisy = np.diff(out[:, :11, 0:2].astype(np.float64), axis=1)[both] / 0.1
+    dp_clean = np.diff(trajs[:, :11, 0:2].astype(np.float64), axis=1)[both] / 0.1
+    np.testing.assert_allclose(dv, dp_noisy - dp_clean, atol=2e-3)
+    assert np.abs(dv).mean() > 5.0  # sqrt(2) * 1 m / 0.1 s per component
+
+
+def test_consistent_velocity_through_the_dataset_and_the_initial_state(tmp_path):
+    from mtr_kinematic.heads.config import parse_kinematics_config
+    from mtr_kinematic.heads.initial_state import center_initial_state
+
+    sigma = 0.5
+    scenes = [make_scene(200 + k, num_objects=30) for k in range(5)]
+    data_root = write_data_root(tmp_path / "d", scenes)
+    base = {"ENABLED": True, "STD": sigma, "SEED": 2, "KEEP_CLEAN_FRAME": True}
+    pos_only = WaymoDataset(make_cfg(data_root, INPUT_NOISE=base), True)
+    both = WaymoDataset(make_cfg(data_root, INPUT_NOISE={**base, "CONSISTENT_VELOCITY": True}), True)
+    clean = WaymoDataset(make_cfg(data_root), True)
+    kin = parse_kinematics_config({"FORMULATION": "F2"})
+    dv = []
+    for k in range(len(scenes)):
+        a, b, c = pos_only[k], both[k], clean[k]
+        np.testing.assert_array_equal(a["obj_trajs"][..., 0:2], b["obj_trajs"][..., 0:2])  # the same position noise
+        np.testing.assert_array_equal(a["obj_trajs"][..., 25:27], c["obj_trajs"][..., 25:27])  # the second reading
+        valid = b["obj_trajs_mask"]
+        d = (b["obj_trajs"][..., 25:27] - c["obj_trajs"][..., 25:27])[valid]
+        assert (np.abs(b["obj_trajs"][..., 27:29] - c["obj_trajs"][..., 27:29])[valid] > 0).any()  # ax, ay follow
+        dv.append(d[np.abs(d).sum(-1) > 0])
+        # the kinematic initial state reads the perturbed velocity channels
+        batch = collate_batch([b])["input_dict"]
+        init = center_initial_state(batch, kin, torch.device("cpu"))
+        rows = np.arange(len(b["track_index_to_predict"]))
+        cur = b["obj_trajs"][rows, b["track_index_to_predict"], -1]
+        np.testing.assert_array_equal(init.vx0.numpy(), cur[:, 25])
+        assert not np.array_equal(cur[:, 25:27], c["obj_trajs"][rows, c["track_index_to_predict"], -1, 25:27])
+    d = np.concatenate(dv).astype(np.float64).ravel()
+    expect = np.sqrt(2.0) * sigma / 0.1  # per component, window 1 (gaps make a few differences smaller)
+    assert d.size > 1000 and abs(d.std() - expect) < 0.1 * expect
 
 
 def test_noise_is_deterministic_per_scenario_and_seed():

@@ -479,7 +479,8 @@ def build_scene_sample(
 
     noise = cfg.noise
     if noise.enabled and noise.std > 0:
-        trajs = perturb_history_positions(trajs_clean, cur, noise.std, noise.seed, str(scene_id))
+        trajs = perturb_history_positions(trajs_clean, cur, noise.std, noise.seed, str(scene_id),
+                                          noise.consistent_velocity, noise.velocity_window, DT)
     else:
         trajs = trajs_clean
     frame_src = trajs_clean if noise.keep_clean_frame else trajs

@@ -29,11 +29,16 @@ DATA_CONFIG:
     NUM_OF_SRC_POLYLINES: 768
     CENTER_OFFSET_OF_MAP: &center_offset [30.0, 0]
 
-    # the paper's robustness study: N(0, STD^2) metres on the history x, y of all agents (off by default)
+    # the paper's robustness study: N(0, STD^2) metres on the history x, y of all agents (off by default);
+    # KEEP_CLEAN_FRAME: the agent frame from the clean state; CONSISTENT_VELOCITY: velocities as finite
+    # differences (over VELOCITY_WINDOW steps) of the noisy positions would report them (docs/dataset.md)
     INPUT_NOISE: {
         'ENABLED': False,
         'STD': 1.0,
-        'SEED': 0
+        'SEED': 0,
+        'KEEP_CLEAN_FRAME': False,
+        'CONSISTENT_VELOCITY': False,
+        'VELOCITY_WINDOW': 1
     }
 
 
