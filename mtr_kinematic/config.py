@@ -13,7 +13,8 @@ upstream's ``mtr/config.py`` the rules here are a superset:
 - :func:`cfg_from_list` implements ``--set KEY VALUE ...`` (dotted key paths that must exist, values
   through ``ast.literal_eval``, type checks against the current value, ``a,b,c`` for lists and
   ``k:v,k2:v2`` for sections) with clear errors instead of assertions. The keys of the sections in
-  :data:`SECTION_DEFAULTS` (``DATA_CONFIG.INPUT_NOISE``) may be set on a config that leaves them out.
+  :data:`SECTION_DEFAULTS` (``DATA_CONFIG.INPUT_NOISE``, the scalar keys of ``KINEMATICS``) may be set on
+  a config that leaves them out.
 - :data:`ROOT_DIR` is the repository root of this package; ``load_config`` stores it as ``cfg.ROOT_DIR``
   (with ``cfg.LOCAL_RANK = 0``), and :func:`resolve_path` joins relative data/intention-point paths to it,
   so every config works from any working directory.
@@ -61,7 +62,8 @@ _ORIGIN_ATTR = "_mtrk_origin"  # (file or None, key path) stored outside the dic
 
 #: Sections whose every key ``--set`` accepts even where a config leaves the key (or the section) out:
 #: dotted path -> ``"module:function"`` returning the section's defaults (imported on first use).
-SECTION_DEFAULTS: dict[str, str] = {"DATA_CONFIG.INPUT_NOISE": "mtr_kinematic.data.noise:default_section"}
+SECTION_DEFAULTS: dict[str, str] = {"DATA_CONFIG.INPUT_NOISE": "mtr_kinematic.data.noise:default_section",
+                                    "MODEL.MOTION_DECODER.KINEMATICS": "mtr_kinematic.heads.config:default_section"}
 
 
 class ConfigError(ValueError):
@@ -344,6 +346,8 @@ def _fill_section_defaults(config: Any, key: str) -> None:
         module, _, function = target.partition(":")
         defaults = getattr(importlib.import_module(module), function)()
         leaf = key[len(section) + 1:].split(".")[0] if key != section else None
+        if leaf is not None and leaf not in defaults and leaf in node.get(name, {}):
+            return  # a key the defaults do not cover (a sub-section the config has)
         if name not in node:
             node[name] = EasyDict()
         for k in ([leaf] if leaf in defaults else defaults):  # an unknown key: all, so its error lists them

@@ -128,6 +128,14 @@ class KinematicsConfig:
         return max(r.num_raw for r in self.rollouts)
 
 
+def default_section() -> dict:
+    """The scalar ``KINEMATICS`` keys at their defaults (what ``--set`` accepts on a config without them);
+    ``FORMULATION`` (required), ``INITIAL_STATE`` and ``PER_TYPE`` (sections) are not among them."""
+    d = KinematicsConfig()
+    return {"VARIANCE": d.variance, "DT": d.dt, "WHEELBASE_RULE": d.wheelbase_rule, "WHEELBASE_VALUE": d.wheelbase_value,
+            "STEER_BOUND": d.steer_bound, "DENSE_HEAD": d.dense_head, "RESIDUAL": d.residual}
+
+
 def _choice(block: Mapping[str, Any], key: str, allowed: tuple[str, ...], default: str | None, where: str) -> str:
     value = block.get(key, default)
     if value is None:
