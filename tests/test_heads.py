@@ -1,4 +1,4 @@
-"""Kinematic decoder heads: config validation, the 14 paper configs, adapter == core, data flow."""
+"""Kinematic decoder heads: config validation, the 14 paper configs and the per-type ones, adapter == core, data flow."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -15,7 +15,7 @@ from mtr_kinematic.heads.config import (
 
 REPO = Path(__file__).resolve().parents[1]
 CFG_DIR = REPO / "cfgs" / "waymo"
-METHODS = ("base", "dkm_uniform", "dkm_learnable", "f1", "f2", "f3", "f4")
+METHODS = ("base", "dkm_uniform", "dkm_learnable", "f1", "f2", "f3", "f4", "mixed")
 CONFIGS = [f"mtr_{m}_{frac}.yaml" for m in METHODS for frac in ("100pct", "1pct")]
 BASE_PARAMS = 2_211_922  # the MTRDecoder baseline, measured on upstream's own model (DESIGN §6)
 
@@ -72,7 +72,8 @@ def _expected_params(cfg) -> int:
     if dec.NAME == "MTRDecoder":
         return BASE_PARAMS
     kin = parse_kinematics_config(dec.KINEMATICS)
-    p = kinematics.num_raw_channels(kin.formulation, kin.variance)
+    p = kin.num_raw  # the widest of the types' rollouts (one rollout without PER_TYPE)
+    assert p == max(kinematics.num_raw_channels(r.formulation, r.variance) for r in kin.rollouts)
     # only the last Linear of each reg head changes width: F*7 -> F*P outputs, each with D weights + 1 bias
     return BASE_PARAMS - dec.NUM_DECODER_LAYERS * (7 - p) * dec.NUM_FUTURE_FRAMES * (dec.D_MODEL + 1)
 
@@ -81,7 +82,7 @@ def _small_batch(seed: int = 0):
     return make_random_batch(num_scenes=2, centers_per_scene=(2, 1), num_objects=10, num_polylines=30, seed=seed)
 
 
-def test_all_fourteen_configs_exist():
+def test_all_sixteen_configs_exist():
     assert sorted(p.name for p in CFG_DIR.glob("mtr_*.yaml")) == sorted(CONFIGS)
 
 

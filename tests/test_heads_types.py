@@ -132,6 +132,22 @@ def test_config_errors_name_the_key(block, match):
         parse_kinematics_config(block)
 
 
+def test_kinematics_keys_are_settable_with_set():
+    from mtr_kinematic.config import ConfigError, load_config
+
+    cfg = load_config(REPO / "cfgs" / "waymo" / "mtr_f1_100pct.yaml",
+                      ["MODEL.MOTION_DECODER.KINEMATICS.RESIDUAL", "True", "MODEL.MOTION_DECODER.KINEMATICS.DT", "0.2",
+                       "MODEL.MOTION_DECODER.KINEMATICS.STEER_BOUND", "0.5"])
+    kin = parse_kinematics_config(cfg.MODEL.MOTION_DECODER.KINEMATICS)
+    assert (kin.residual, kin.dt, kin.steer_bound) == (True, 0.2, 0.5)
+    mixed = load_config(REPO / "cfgs" / "waymo" / "mtr_mixed_100pct.yaml",
+                        ["MODEL.MOTION_DECODER.KINEMATICS.PER_TYPE.PEDESTRIAN.FORMULATION", "F3"])
+    assert parse_kinematics_config(mixed.MODEL.MOTION_DECODER.KINEMATICS).per_type[1].formulation == "F3"
+    with pytest.raises(ConfigError, match=r"no key 'RESIDUL' under MODEL.MOTION_DECODER.KINEMATICS; allowed keys "
+                                          r"there: \['DENSE_HEAD', 'DT', 'FORMULATION', 'RESIDUAL'"):
+        load_config(REPO / "cfgs" / "waymo" / "mtr_f1_100pct.yaml", ["MODEL.MOTION_DECODER.KINEMATICS.RESIDUL", "1"])
+
+
 # ----------------------------------------------------------------------------------- adapter and model
 
 backbone = pytest.importorskip("mtr_kinematic.backbone")
@@ -236,3 +252,36 @@ def test_per_type_needs_the_centre_types(intention_points_file):
 
     with pytest.raises(ValueError, match=r"centre object type 'TYPE_OTHER' is not one of"):
         center_type_rows({"center_objects_type": ["TYPE_VEHICLE", "TYPE_OTHER"]}, torch.device("cpu"))
+
+
+@pytest.mark.slow
+def test_mixed_residual_trains_evaluates_and_reloads_through_the_tools(tmp_path):
+    """tools/train.py and tools/test.py with cfgs/waymo/mtr_mixed_100pct.yaml and RESIDUAL (in-process; ~30 s)."""
+    import json
+
+    from engine_support import eval_args, make_workspace, train_args
+    from mtr_kinematic.engine import checkpoint as ck
+    from mtr_kinematic.engine.cli import test_main as eval_main
+    from mtr_kinematic.engine.cli import train_main
+
+    ws = make_workspace(tmp_path / "ws", num_train=4, num_val=2)
+    out = tmp_path / "out"
+    sets = ["MODEL.MOTION_DECODER.KINEMATICS.RESIDUAL", "True"]
+
+    def mixed(args):
+        args[args.index("--cfg_file") + 1] = "cfgs/waymo/mtr_mixed_100pct.yaml"
+        return args
+
+    assert train_main(mixed(train_args(ws, out, "mixed", "--batch_size", "2", "--epochs", "1", "--seed", "1",
+                                       "--not_eval_with_train", sets=sets))) == 0
+    run = out / "waymo" / "mtr_mixed_100pct" / "mixed"
+    ckpt = run / "ckpt" / "checkpoint_epoch_1.pth"
+    assert eval_main(mixed(eval_args(ws, out, "mixed", "--ckpt", str(ckpt), "--batch_size", "2", sets=sets))) == 0
+    record = json.loads((run / "eval" / "epoch_1" / "default" / "eval_metrics.json").read_text())
+    assert record["metrics"]["minADE"] == pytest.approx(record["metrics"]["minADE"])  # a number, not NaN
+    # the checkpoint loads strictly into the model the merged config builds
+    merged = load_config(run / "config_merged.yaml")
+    kin = parse_kinematics_config(merged.MODEL.MOTION_DECODER.KINEMATICS)
+    assert kin.residual and kin.per_type[1].formulation == "F2"
+    model = backbone.MotionTransformer(merged.MODEL)
+    ck.load_model_state(model, ck.read_checkpoint(str(ckpt))["model_state"], str(ckpt))

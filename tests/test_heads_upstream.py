@@ -12,13 +12,16 @@ from mtr_kinematic.heads.adapter import KinematicAdapter
 from mtr_kinematic.testing import make_random_batch
 from upstream_support import STOCK_INTENTION_POINTS, import_upstream_mtr
 
-CFG = Path(__file__).resolve().parents[1] / "cfgs" / "waymo" / "mtr_f3_1pct.yaml"
+CFG_DIR = Path(__file__).resolve().parents[1] / "cfgs" / "waymo"
 
 
 @pytest.mark.upstream
-def test_upstream_builder_trains_and_evaluates_kinematic_head(mtr_root, upstream_intention_points_path):
-    cfg = load_config(CFG)
+@pytest.mark.parametrize("name, residual", [("mtr_f3_1pct.yaml", False), ("mtr_mixed_1pct.yaml", True)])
+def test_upstream_builder_trains_and_evaluates_kinematic_head(name, residual, mtr_root, upstream_intention_points_path):
+    """The paper's F3 head, and the per-type head (KINEMATICS.PER_TYPE) with KINEMATICS.RESIDUAL."""
+    cfg = load_config(CFG_DIR / name)
     cfg.MODEL.MOTION_DECODER.INTENTION_POINTS_FILE = STOCK_INTENTION_POINTS  # served by the harness
+    cfg.MODEL.MOTION_DECODER.KINEMATICS.RESIDUAL = residual
     with import_upstream_mtr(mtr_root, upstream_intention_points_path) as up:
         mtr_kinematic.register()
         mtr_kinematic.register()  # idempotent
@@ -34,7 +37,8 @@ def test_upstream_builder_trains_and_evaluates_kinematic_head(mtr_root, upstream
         assert type(model.motion_decoder) is cls
         assert isinstance(model.motion_decoder.motion_reg_heads[0][-1], KinematicAdapter)
 
-        batch = make_random_batch(num_scenes=2, centers_per_scene=(2, 1), num_objects=10, num_polylines=30, seed=3)
+        # centre types V, P | P | C: every type's rollout runs
+        batch = make_random_batch(num_scenes=3, centers_per_scene=(2, 1, 1), num_objects=10, num_polylines=30, seed=3)
         opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
         model.train()
         loss, tb_dict, disp_dict = model(batch)
@@ -49,6 +53,7 @@ def test_upstream_builder_trains_and_evaluates_kinematic_head(mtr_root, upstream
 
         model.eval()
         with torch.no_grad():
-            out = model(make_random_batch(num_scenes=2, centers_per_scene=(2, 1), num_objects=10, num_polylines=30, seed=4))
-        assert out["pred_trajs"].shape == (3, 6, 80, 7)
+            out = model(make_random_batch(num_scenes=3, centers_per_scene=(2, 1, 1), num_objects=10, num_polylines=30,
+                                          seed=4))
+        assert out["pred_trajs"].shape == (4, 6, 80, 7)
         assert torch.isfinite(out["pred_trajs"]).all() and torch.isfinite(out["pred_scores"]).all()
