@@ -232,7 +232,7 @@ def markdown_table(summary: Mapping[str, Any], title: str) -> str:
 
 
 def save_histograms(fits: Mapping[str, Mapping[str, np.ndarray]], types: np.ndarray, out_dir: Any,
-                    floor: float = 1e-3) -> List[Any]:
+                    floor: float = 1e-4) -> List[Any]:
     """``ade_hist.png`` and ``fde8_hist.png``: a panel per object type, a histogram per formulation
     (measured initial state; log x axis, errors below ``floor`` metres counted at ``floor``)."""
     from pathlib import Path
@@ -250,7 +250,9 @@ def save_histograms(fits: Mapping[str, Mapping[str, np.ndarray]], types: np.ndar
         fig = Figure(figsize=(4.6 * len(groups), 3.6), dpi=110)
         FigureCanvasAgg(fig)
         axes = fig.subplots(1, len(groups), squeeze=False)[0]
-        bins = np.logspace(math.log10(floor), 2.5, 40)
+        every = np.concatenate([fits[f"{f}/measured"].get(metric, np.zeros(0)) for f in FORMULATIONS])
+        top = max(100.0 * floor, 1.5 * float(np.nanmax(every))) if np.isfinite(every).any() else 100.0 * floor
+        bins = np.logspace(math.log10(floor), math.log10(top), 40)
         for ax, group in zip(axes, groups):
             sel = np.ones(len(names), bool) if group == "ALL" else names == group
             for i, formulation in enumerate(FORMULATIONS):

@@ -1,7 +1,8 @@
 """Stochastic kinematic rollouts: per-step Gaussians of kinematic quantities -> Gaussian positions.
 
 Pure tensor math (no model code, no MTR import), differentiable, float32/float64, CPU/CUDA, vectorised
-over time with cumulative sums (no Python loop over agents, modes or steps). Agent frame (the centre
+over time with cumulative sums (no Python loop over agents, modes or steps; only :func:`inverse`'s bounded
+F2 / F4 fits recurse over the steps, vectorised over everything else). Agent frame (the centre
 agent at the origin, facing +x), metres, m/s, rad; output step ``k`` is ``(k + 1) * dt`` after now.
 
 Formulations: ``F1`` (vx, vy), ``F2`` (ax, ay), ``F3`` (speed, heading), ``F4`` (acceleration, steering;

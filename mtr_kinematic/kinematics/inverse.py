@@ -243,9 +243,12 @@ def _inverse_f4(target: Tensor, init: TensorInit, dt: float, steer_bound: float)
         a = _f4_candidate(near, v_des, pos, s, th, gain, tan_max, dt)
         b = _f4_candidate(far, v_des, pos, s, th, gain, tan_max, dt)
         scale = 1.0 + (v_des * v_des).sum(-1) * dt * dt
-        use_b = b[5] < a[5] - tol * scale
-        accel, steer, s, th, pos, _, a_hit, d_hit = (torch.where(use_b.unsqueeze(-1) if x.dim() > use_b.dim() else use_b,
-                                                                 y, x) for x, y in zip(a, b))
+        use_b = b[5] < a[5] - tol * scale  # the other branch only when it is clearly better
+
+        def pick(x: Tensor, y: Tensor) -> Tensor:
+            return torch.where(use_b.unsqueeze(-1) if x.dim() > use_b.dim() else use_b, y, x)
+
+        accel, steer, s, th, pos, _, a_hit, d_hit = (pick(x, y) for x, y in zip(a, b))
         actions.append(torch.stack([accel, steer], dim=-1))
         hits.append(torch.stack([a_hit, d_hit], dim=-1))
     acts = torch.stack(actions, dim=-2)
