@@ -1,20 +1,24 @@
 """The paper's experiment matrix as suites of runs: (method x data fraction x seed), each evaluated clean and
-with input noise, through the engine's launchers, resumable run by run.
+under three readings of input noise, through the engine's launchers, resumable run by run.
 
 A suite is a list of :class:`RunSpec`. :func:`run_suite` trains every run that has no final checkpoint
-(an interrupted run resumes from its own ``ckpt/``), evaluates the last checkpoint clean and with
-``DATA_CONFIG.INPUT_NOISE`` (``STD`` 1 m, the paper's), skips evaluations whose ``eval_metrics.json``
-exists, records a failed run and goes on with the others, and finally writes the tables
-(``tables.md`` / ``tables.tex``), the training curves (``curves.png``) and ``results.json`` with every
-number. Runs live in the engine's layout under ``OUT/runs/``.
+(an interrupted run resumes from its own ``ckpt/``), evaluates the last checkpoint clean and under each
+reading of ``DATA_CONFIG.INPUT_NOISE`` in :data:`READINGS` (``STD`` 1 m, the paper's: the world frame,
+the clean frame, velocities consistent with the noisy positions), and, where the in-training evaluation
+found a better epoch (lowest ``eval/minADE``), that epoch's checkpoint the same way; it skips evaluations
+whose ``eval_metrics.json`` exists, records a failed run and goes on with the others, and finally writes
+the tables (``tables.md``; with the verdicts and how many seeds agree at the best and at the last epoch),
+the training curves (``curves.png``) and ``results.json`` with every number. Runs live in the engine's
+layout under ``OUT/runs/``.
 
 Suites (:data:`SUITES`):
 
 * ``paper``: WOMD, the 7 methods of ``cfgs/waymo`` x ``100pct`` / ``1pct``, seed 0, the configs'
   schedules, on ``--gpus N`` through ``tools/dist_train.sh`` (one process without ``--gpus``);
 * ``cpu``: a miniature on synthetic WOMD that fits 2 CPU cores (a smaller model and set, a short
-  schedule, 3 seeds, two runs at a time; see :data:`CPU_MINIATURE`), plus, beyond the paper, F2-F4 with the
-  ``ekf`` variance propagation instead of the printed one (:data:`VARIANTS`);
+  schedule that ends settled, 3 seeds, two runs at a time; see :data:`CPU_MINIATURE`), plus, beyond the
+  paper (:data:`VARIANTS`, 100pct): F2-F4 with the ``ekf`` variance propagation instead of the printed
+  one, F1 and F3 with ``KINEMATICS.RESIDUAL``, and the per-type head of ``cfgs/waymo/mtr_mixed_*.yaml``;
 * ``smoke``: two methods for a few iterations on a tiny synthetic set (CI).
 """
 from __future__ import annotations
@@ -32,21 +36,43 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
-from mtr_kinematic.engine.checkpoint import epoch_of, last_epoch_checkpoint
+from mtr_kinematic.engine.checkpoint import epoch_checkpoint_name, epoch_of, last_epoch_checkpoint
 
-__all__ = ["RunSpec", "SuiteSpec", "SUITES", "METHODS", "VARIANTS", "ALL_METHODS", "CPU_MINIATURE", "build_suite",
-           "run_suite", "write_reports", "mean_entry"]
+__all__ = ["RunSpec", "SuiteSpec", "SUITES", "METHODS", "VARIANTS", "REFERENCES", "ALL_METHODS", "READINGS",
+           "CPU_MINIATURE", "build_suite", "run_suite", "write_reports", "mean_entry", "best_epoch", "verdicts"]
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 METHODS = ("base", "dkm_uniform", "dkm_learnable", "f1", "f2", "f3", "f4")
-#: Beyond the paper: ``name -> (method whose config it starts from, extra --set pairs)``. The printed F2/F4
-#: variance recursions are over-confident against Monte Carlo (docs/kinematics.md); ``ekf`` propagates the
-#: first-order covariance of the same integrator.
+#: Beyond the paper: ``name -> (config cfgs/waymo/mtr_<name>_<fraction>.yaml it starts from, extra --set
+#: pairs)``. The printed F2/F4 variance recursions are over-confident against Monte Carlo (docs/kinematics.md);
+#: ``ekf`` propagates the first-order covariance of the same integrator. ``*_residual`` predict relative to
+#: the current state (``KINEMATICS.RESIDUAL``: they start at constant velocity, as F2 and F4 do); ``mixed``
+#: is the per-type head (``KINEMATICS.PER_TYPE``) of ``cfgs/waymo/mtr_mixed_*.yaml``.
+_RESIDUAL = ("MODEL.MOTION_DECODER.KINEMATICS.RESIDUAL", "True")
 VARIANTS: Dict[str, tuple] = {
-    f"{m}_ekf": (m, ("MODEL.MOTION_DECODER.KINEMATICS.VARIANCE", "ekf")) for m in ("f2", "f3", "f4")
+    **{f"{m}_ekf": (m, ("MODEL.MOTION_DECODER.KINEMATICS.VARIANCE", "ekf")) for m in ("f2", "f3", "f4")},
+    **{f"{m}_residual": (m, _RESIDUAL) for m in ("f1", "f3")},
+    "mixed": ("mixed", ()),
 }
+#: What each variant is compared with, paired by seed (``mixed``: the single formulation F1-F4 with the
+#: lowest seed-mean minADE, chosen per fraction and per epoch kind).
+REFERENCES: Dict[str, str] = {"f2_ekf": "f2", "f3_ekf": "f3", "f4_ekf": "f4", "f1_residual": "f1",
+                              "f3_residual": "f3", "mixed": "best single formulation"}
+SINGLE_FORMULATIONS = ("f1", "f2", "f3", "f4")
 ALL_METHODS = METHODS + tuple(VARIANTS)
 NOISE = ["DATA_CONFIG.INPUT_NOISE.ENABLED", "True", "DATA_CONFIG.INPUT_NOISE.STD", "1.0"]
+#: The readings of the input noise every run is evaluated under: eval tag -> (label, extra --set pairs).
+#: ``noisy`` (the world frame): the agent frame is built from the noisy current position (the frame, hence
+#: every rollout's origin, moves with the noise); ``noisy_clean_frame``: the frame from the clean state;
+#: ``noisy_consistent_velocity``: the world frame, and velocities (so the kinematic initial state) as finite
+#: differences of the noisy positions (docs/dataset.md). The position noise is the same in all three.
+READINGS: Dict[str, tuple] = {
+    "noisy": ("world frame", tuple(NOISE)),
+    "noisy_clean_frame": ("clean frame", tuple(NOISE) + ("DATA_CONFIG.INPUT_NOISE.KEEP_CLEAN_FRAME", "True")),
+    "noisy_consistent_velocity": ("consistent velocity",
+                                  tuple(NOISE) + ("DATA_CONFIG.INPUT_NOISE.CONSISTENT_VELOCITY", "True")),
+}
+CONDITIONS: Dict[str, tuple] = {"clean": (), **{k: v[1] for k, v in READINGS.items()}}
 
 #: The CPU miniature's model and schedule (the same for every method, so only the head differs).
 CPU_MINIATURE = {
@@ -55,8 +81,11 @@ CPU_MINIATURE = {
               "MODEL.MOTION_DECODER.NUM_DECODER_LAYERS", "1", "MODEL.MOTION_DECODER.MAP_D_MODEL", "32",
               "DATA_CONFIG.NUM_OF_SRC_POLYLINES", "256", "MODEL.MOTION_DECODER.NUM_BASE_MAP_POLYLINES", "64",
               "MODEL.MOTION_DECODER.NUM_WAYPOINT_MAP_POLYLINES", "32"],
-    # the configs' 1e-4 barely moves a model this small in a few hundred iterations (minADE stays ~11 m)
-    "schedule": ["OPTIMIZATION.LR", "0.003"],
+    # the configs' 1e-4 barely moves a model this small in a few hundred iterations (minADE stays ~11 m); at a
+    # constant 3e-3 the last epoch is luck (F3, seed 0: last 3.03 m, best 2.33 m at epoch 7); decayed linearly
+    # to 1e-6 over the run, the last epoch is the best one (F3 2.28 m, base 8.28 m; measured against two step
+    # decays, see the commit that set it)
+    "schedule": ["OPTIMIZATION.LR", "0.003", "OPTIMIZATION.SCHEDULER", "linearLR", "OPTIMIZATION.LR_CLIP", "0.000001"],
     "scenes": {"train": 96, "val": 48},
     "fractions": {"100pct": 1, "10pct": 10},
     "variant_fractions": ("100pct",),
@@ -137,7 +166,7 @@ def build_suite(name: str, out: Path, gpus: int = 0, methods: Optional[Sequence[
     if name == "smoke":
         data = _synthetic(out, 4, 2, "simple")
         for seed in seeds or (0,):
-            for method in [m for m in (methods or ("base", "f3")) if m in ("base", "f3")]:
+            for method in methods or ("base", "f3"):
                 cfg, extra = _method_config(method, "100pct")
                 suite.runs.append(RunSpec(method, "100pct", seed, cfg, tuple(data + small) + extra, epochs=1,
                                           batch_size=2, max_iters=None))
@@ -190,8 +219,39 @@ def _train_done(run: RunSpec, run_dir: Path) -> bool:
     return epoch_of(ckpt) >= run.epochs
 
 
+def best_epoch(run_dir: Path, key: str = "eval/minADE") -> Optional[int]:
+    """The epoch of the lowest in-training ``key`` (``run_dir/tensorboard``; the earliest on a tie), or None
+    when the run logged none (evaluations after training write elsewhere and are not read)."""
+    from mtr_kinematic.visualization.curves import read_scalars
+
+    board = Path(run_dir) / "tensorboard"
+    if not board.is_dir():
+        return None
+    points = [(v, e) for e, v in read_scalars(board).get(key, []) if math.isfinite(v)]
+    return min(points)[1] if points else None
+
+
+def _evaluate(run: RunSpec, ckpt: Path, run_dir: Path, common: List[str], gpus: int, logfile: Path,
+              threads: Optional[int], log, label: str) -> Dict[str, str]:
+    """Evaluate ``ckpt`` under every condition of :data:`CONDITIONS` (skipping finished ones)."""
+    evals = {}
+    for cond, extra in CONDITIONS.items():
+        eval_dir = run_dir / "eval" / f"epoch_{epoch_of(ckpt)}" / cond
+        if not (eval_dir / "eval_metrics.json").is_file():
+            log(f"{run.name}: evaluating the {label} epoch ({cond})")
+            args = [*common, "--ckpt", str(ckpt), "--eval_tag", cond, "--workers", str(run.workers)]
+            if run.batch_size is not None:
+                args += ["--batch_size", str(run.batch_size)]
+            code = _launch("test", [*args, "--set", *run.sets, *extra], gpus, logfile, threads)
+            if code != 0:
+                raise RuntimeError(f"evaluation ({cond}, epoch {epoch_of(ckpt)}) exited with code {code}; see {logfile}")
+        evals[cond] = str(eval_dir / "eval_metrics.json")
+    return evals
+
+
 def _run_one(run: RunSpec, out: Path, gpus: int, threads: Optional[int], log) -> Dict[str, Any]:
-    """Train (unless finished) and evaluate one run clean and noisy; failures are recorded, not raised."""
+    """Train (unless finished) and evaluate one run under every condition, at the last and at the best epoch;
+    failures are recorded, not raised."""
     run_dir = _run_dir(out, run)
     logfile = out / "logs" / f"{run.name}.log"
     common = ["--cfg_file", run.cfg_file, "--extra_tag", run.name, "--output_root", str(out / "runs")]
@@ -203,8 +263,9 @@ def _run_one(run: RunSpec, out: Path, gpus: int, threads: Optional[int], log) ->
         else:
             log(f"{run.name}: training (log: {logfile})")
             args = [*common, "--seed", str(run.seed), "--workers", str(run.workers)]  # eval with train: the curves
-            if run.epochs is not None:  # the short schedules: evaluate (and save) every epoch
-                args += ["--ckpt_save_interval", "1", "--epochs", str(run.epochs)]
+            if run.epochs is not None:  # the short schedules: evaluate (and keep) every epoch
+                args += ["--ckpt_save_interval", "1", "--epochs", str(run.epochs),
+                         "--max_ckpt_save_num", str(run.epochs)]
             if run.batch_size is not None:
                 args += ["--batch_size", str(run.batch_size)]
             if run.max_iters is not None:
@@ -213,17 +274,17 @@ def _run_one(run: RunSpec, out: Path, gpus: int, threads: Optional[int], log) ->
             if code != 0 or not _train_done(run, run_dir):
                 raise RuntimeError(f"training exited with code {code}; see {logfile}")
         ckpt = last_epoch_checkpoint(run_dir / "ckpt")
-        for cond, extra in (("clean", []), ("noisy", NOISE)):
-            eval_dir = run_dir / "eval" / f"epoch_{epoch_of(ckpt)}" / cond
-            if not (eval_dir / "eval_metrics.json").is_file():
-                log(f"{run.name}: evaluating ({cond})")
-                args = [*common, "--ckpt", str(ckpt), "--eval_tag", cond, "--workers", str(run.workers)]
-                if run.batch_size is not None:
-                    args += ["--batch_size", str(run.batch_size)]
-                code = _launch("test", [*args, "--set", *run.sets, *extra], gpus, logfile, threads)
-                if code != 0:
-                    raise RuntimeError(f"evaluation ({cond}) exited with code {code}; see {logfile}")
-            entry["evals"][cond] = str(eval_dir / "eval_metrics.json")
+        entry["evals"] = _evaluate(run, ckpt, run_dir, common, gpus, logfile, threads, log, "last")
+        last, best = epoch_of(ckpt), best_epoch(run_dir)
+        entry["epochs"] = {"last": last, "best": last if best is None else best}
+        best_ckpt = epoch_checkpoint_name(run_dir / "ckpt", best) if best is not None else None
+        if best is not None and best != last and not best_ckpt.is_file():
+            log(f"{run.name}: the best epoch {best} has no checkpoint left; its verdicts use the last epoch")
+            entry["epochs"]["best"] = last
+        elif best is not None and best != last:
+            entry["evals_best"] = _evaluate(run, best_ckpt, run_dir, common, gpus, logfile, threads, log, "best")
+        if "evals_best" not in entry:
+            entry["evals_best"] = dict(entry["evals"])
     except Exception as err:  # noqa: BLE001 - one failed run must not stop the others
         entry["status"] = f"failed: {err}"
         log(f"{run.name}: FAILED ({err})")
@@ -342,19 +403,157 @@ def _paired_change_table(groups: Dict[str, List[Any]], seeds: Dict[str, List[int
                  "(%, mean ± std over seeds; mAP higher is better, the others lower)", ["Method", *METRICS], rows)
 
 
-def _paired_noise_table(clean: Dict[str, List[Any]], noisy: Dict[str, List[Any]], cls: Optional[str] = None) -> Any:
-    """Per run, ``100 * (noisy - clean) / clean``; mean ± std over the seeds of each method."""
+def _readings_table(clean: Dict[str, List[Any]], noisy: Dict[str, Dict[str, List[Any]]], cls: Optional[str] = None,
+                    epoch: str = "last") -> Any:
+    """Per run, ``100 * (noisy - clean) / clean`` under each reading side by side; mean ± std over the seeds."""
     from mtr_kinematic.evaluation.tables import METRICS, Table, percent_change
 
     rows = []
     for method in clean:
         row = [method]
         for m in METRICS:
-            st = _mean_spread([percent_change(n.metric(m, cls), c.metric(m, cls)) for c, n in zip(clean[method], noisy[method])])
-            row.append("-" if st["mean"] is None else f"{st['mean']:+.1f}% ± {st['std']:.1f}")
+            for cond in READINGS:
+                pairs = zip(clean[method], noisy.get(cond, {}).get(method, []))
+                st = _mean_spread([percent_change(n.metric(m, cls), c.metric(m, cls)) for c, n in pairs])
+                row.append("-" if st["mean"] is None else f"{st['mean']:+.1f}% ± {st['std']:.1f}")
         rows.append(row)
-    return Table(f"{cls.capitalize() if cls else 'Average over types'}: degradation under input noise per run "
-                 "(noisy vs clean, %, mean ± std over seeds)", ["Method", *METRICS], rows)
+    labels = [READINGS[c][0] for c in READINGS]
+    return Table(f"{cls.capitalize() if cls else 'Average over types'}: degradation under input noise per run at the "
+                 f"{epoch} epoch, three readings side by side ({', '.join(labels)}; noisy vs clean, %, mean ± std over "
+                 "seeds)", ["Method"] + [lab for _ in METRICS for lab in labels], rows,
+                 groups=[(m, len(READINGS)) for m in METRICS])
+
+
+def _readings_metres_table(clean: Dict[str, List[Any]], noisy: Dict[str, Dict[str, List[Any]]]) -> Any:
+    """minADE in metres, seed means: clean and under each reading."""
+    from mtr_kinematic.evaluation.tables import Table
+
+    def mean(entries):
+        st = _mean_spread([e.metric("minADE") for e in entries])
+        return "-" if st["mean"] is None else f"{st['mean']:.3f}"
+
+    rows = [[m, mean(clean[m])] + [mean(noisy.get(c, {}).get(m, [])) for c in READINGS] for m in clean]
+    return Table("minADE (m, seed means; average over types) clean and under each reading of the noise",
+                 ["Method", "clean"] + [READINGS[c][0] for c in READINGS], rows)
+
+
+def _better(metric: str, value: Optional[float], ref: Optional[float]) -> Optional[bool]:
+    if value is None or ref is None:
+        return None
+    return value > ref if metric == "mAP" else value < ref
+
+
+def _agreement(method: List[Any], ref: List[Any], seeds_m: List[int], seeds_r: List[int], metric: str,
+               cls: Optional[str] = None) -> tuple:
+    """(seeds where ``method`` beats ``ref`` in ``metric``, paired seeds)."""
+    base = dict(zip(seeds_r, ref))
+    outcomes = [_better(metric, e.metric(metric, cls), base[s].metric(metric, cls)) for s, e in zip(seeds_m, method)
+                if s in base]
+    outcomes = [o for o in outcomes if o is not None]
+    return sum(outcomes), len(outcomes)
+
+
+def _noise_agreement(clean_m, noisy_m, clean_r, noisy_r, seeds_m, seeds_r, metric: str = "minADE") -> tuple:
+    """(seeds where ``method`` degrades less than ``ref`` in ``metric`` under a reading, paired seeds)."""
+    from mtr_kinematic.evaluation.tables import percent_change
+
+    ref = {s: percent_change(n.metric(metric), c.metric(metric)) for s, c, n in zip(seeds_r, clean_r, noisy_r)}
+    outcomes = []
+    for s, c, n in zip(seeds_m, clean_m, noisy_m):
+        mine = percent_change(n.metric(metric), c.metric(metric))
+        if s in ref and mine is not None and ref[s] is not None:
+            outcomes.append(mine < ref[s])
+    return sum(outcomes), len(outcomes)
+
+
+def _verdict(last: tuple, best: tuple) -> str:
+    (a, n), (b, m) = last, best
+    if n == 0 or m == 0:
+        return "not measured"
+    if a == n and b == m:
+        return "holds (every seed, best and last epoch)"
+    if a == n:
+        return "last epoch only"
+    if b == m:
+        return "best epoch only"
+    if a == 0 and b == 0:
+        return "reversed (no seed, either epoch)"
+    if 2 * a > n and 2 * b > m:
+        return "most seeds, not all"
+    return "does not hold"
+
+
+def _best_single(groups: Dict[str, List[Any]]) -> Optional[str]:
+    means = {m: _mean_spread([e.metric("minADE") for e in groups[m]])["mean"] for m in SINGLE_FORMULATIONS
+             if m in groups}
+    means = {m: v for m, v in means.items() if v is not None}
+    return min(means, key=means.get) if means else None
+
+
+def verdicts(last: Dict[str, Dict[str, List[Any]]], best: Dict[str, Dict[str, List[Any]]],
+             seeds: Dict[str, List[int]]) -> List[Dict[str, Any]]:
+    """The claims a suite tests, each with how many seeds agree at the last and at the best epoch.
+
+    ``last`` / ``best``: ``condition -> method -> [EvalEntry per seed]`` (conditions of :data:`CONDITIONS`),
+    ``seeds``: ``method -> [seed per entry]``. Claims: every method against ``base`` (minADE lower, mAP
+    higher; clean inputs), every variant against its :data:`REFERENCES` entry (``mixed``: the best single
+    formulation, chosen per epoch kind), and every method degrading less than ``base`` in minADE under each
+    reading of the noise. Returns rows ``{claim, reading, metric, last: [agree, n], best: [agree, n],
+    verdict}``.
+    """
+    rows: List[Dict[str, Any]] = []
+    methods = list(last["clean"])
+
+    def add(claim, reading, metric, a, b):
+        rows.append({"claim": claim, "reading": reading, "metric": metric, "last": list(a), "best": list(b),
+                     "verdict": _verdict(a, b)})
+
+    pairs = [(m, "base") for m in methods if m != "base" and "base" in methods]
+    for m, ref in REFERENCES.items():
+        if m not in methods:
+            continue
+        if m == "mixed":
+            ref_last, ref_best = _best_single(last["clean"]), _best_single(best["clean"])
+            if ref_last is None:
+                continue
+            for metric in ("minADE", "mAP"):
+                a = _agreement(last["clean"][m], last["clean"][ref_last], seeds[m], seeds[ref_last], metric)
+                b = _agreement(best["clean"][m], best["clean"][ref_best], seeds[m], seeds[ref_best], metric)
+                name = ref_last if ref_last == ref_best else f"{ref_last} (last) / {ref_best} (best)"
+                add(f"mixed better than the best single formulation, {name}", "clean", metric, a, b)
+        elif ref in methods:
+            pairs.append((m, ref))
+    for m, ref in pairs:
+        for metric in ("minADE", "mAP"):
+            a = _agreement(last["clean"][m], last["clean"][ref], seeds[m], seeds[ref], metric)
+            b = _agreement(best["clean"][m], best["clean"][ref], seeds[m], seeds[ref], metric)
+            add(f"{m} better than {ref}", "clean", metric, a, b)
+    if "base" in methods:
+        for cond, (label, _) in READINGS.items():
+            if cond not in last:
+                continue
+            for m in methods:
+                if m == "base" or m not in last[cond]:
+                    continue
+                a = _noise_agreement(last["clean"][m], last[cond][m], last["clean"]["base"], last[cond]["base"],
+                                     seeds[m], seeds["base"])
+                b = _noise_agreement(best["clean"][m], best[cond][m], best["clean"]["base"], best[cond]["base"],
+                                     seeds[m], seeds["base"])
+                add(f"{m} degrades less than base", label, "minADE", a, b)
+    return rows
+
+
+def _verdict_table(rows: List[Dict[str, Any]], noise: bool) -> Any:
+    from mtr_kinematic.evaluation.tables import Table
+
+    sel = [r for r in rows if (r["reading"] != "clean") == noise]
+    body = [[r["claim"], r["reading"], r["metric"], f"{r['last'][0]}/{r['last'][1]}", f"{r['best'][0]}/{r['best'][1]}",
+             r["verdict"]] for r in sel]
+    what = "robustness to input noise (minADE degradation against base's, per reading)" if noise else \
+        "accuracy (clean inputs)"
+    return Table(f"Verdicts, {what}: seeds in which the claim holds, at the last epoch and at each run's best epoch "
+                 "(lowest in-training minADE)", ["Claim", "reading", "metric", "last epoch", "best epoch", "verdict"],
+                 body)
 
 
 def _curve_table(curves: Dict[str, Dict[str, Any]], key: str = "eval/minADE") -> tuple:
@@ -372,13 +571,16 @@ def _curve_table(curves: Dict[str, Dict[str, Any]], key: str = "eval/minADE") ->
 
 
 def write_reports(suite: SuiteSpec, out: Path, status: Dict[str, Dict[str, Any]], log=print) -> Dict[str, Any]:
-    """``tables.md`` (per fraction: seed means and spreads, change against base, noise degradation,
-    calibration, minADE by epoch; then every run), ``curves.png`` and ``results.json``."""
+    """``tables.md`` (per fraction: seed means and spreads at the last and at the best epoch, change against
+    base, the variants against their references, the noise degradation under each reading, calibration,
+    minADE by epoch, the verdicts with how many seeds agree; then every run), ``curves.png`` and
+    ``results.json``."""
     from mtr_kinematic.evaluation import tables
     from mtr_kinematic.visualization.curves import DEFAULT_EVAL_KEYS, mean_curves, plot_mean_curves
 
     done = {k: v for k, v in status.items() if v["status"] == "ok"}
-    results: Dict[str, Any] = {"suite": suite.name, "runs": status, "aggregate": {}, "curves_by_epoch": {}}
+    results: Dict[str, Any] = {"suite": suite.name, "runs": status, "aggregate": {}, "curves_by_epoch": {},
+                               "verdicts": {}, "readings": {c: v[0] for c, v in READINGS.items()}}
     md: List[str] = [f"# Suite {suite.name}: {len(done)} of {len(status)} runs finished\n"]
     per_run: List[str] = ["# Every run\n"]
     panels: Dict[str, Dict[str, Any]] = {}  # fraction -> method -> eval key -> curve over the seeds
@@ -387,48 +589,75 @@ def write_reports(suite: SuiteSpec, out: Path, status: Dict[str, Dict[str, Any]]
         names = [k for k, v in done.items() if v["spec"]["fraction"] == fraction]
         methods = sorted({done[k]["spec"]["method"] for k in names}, key=lambda m: order.get(m, len(order)))
         by = {m: [k for k in names if done[k]["spec"]["method"] == m] for m in methods}
-        clean = {m: [tables.load_entry(Path(done[k]["evals"]["clean"]), k) for k in ks] for m, ks in by.items()}
-        noisy = {m: [tables.load_entry(Path(done[k]["evals"]["noisy"]), k) for k in ks] for m, ks in by.items()}
+        conds = [c for c in CONDITIONS if all(c in done[k]["evals"] for k in names)]
+        last = {c: {m: [tables.load_entry(Path(done[k]["evals"][c]), k) for k in ks] for m, ks in by.items()}
+                for c in conds}
+        best = {c: {m: [tables.load_entry(Path(done[k].get("evals_best", done[k]["evals"])[c]), k) for k in ks]
+                    for m, ks in by.items()} for c in conds}
+        clean, noisy = last["clean"], last.get("noisy")
+        readings = {c: last[c] for c in conds if c in READINGS}
         seeds = {m: [done[k]["spec"]["seed"] for k in ks] for m, ks in by.items()}
         mean_clean = [mean_entry(clean[m], m) for m in methods]
-        mean_noisy = [mean_entry(noisy[m], m) for m in methods]
         md.append(f"## {fraction}\n")
         md.append(_spread_table(clean, "clean").to_markdown())
-        md.append(_spread_table(noisy, "noisy").to_markdown())
+        best_epochs = {m: [done[k].get("epochs", {}).get("best") for k in ks] for m, ks in by.items()}
+        spread_best = _spread_table(best["clean"], "clean")
+        spread_best.caption = spread_best.caption.replace("over seeds", "over seeds at each run's best epoch")
+        spread_best.columns.insert(2, "best epochs")
+        for row, m in zip(spread_best.rows, best["clean"]):
+            row.insert(2, ", ".join(str(e) for e in best_epochs[m]))
+        md.append(spread_best.to_markdown())
+        if noisy is not None:
+            md.append(_spread_table(noisy, "noisy (world frame)").to_markdown())
         if "base" in methods:
             for cls in (None, "VEHICLE"):
                 md.append(_paired_change_table(clean, seeds, "base", cls).to_markdown())
             seed_means = tables.change_table(mean_clean, "base")
             seed_means.caption = "Seed means: " + seed_means.caption[0].lower() + seed_means.caption[1:]
             md.append(seed_means.to_markdown())
-        variants = {m: VARIANTS[m][0] for m in methods if m in VARIANTS and VARIANTS[m][0] in methods}
+        variants = {m: REFERENCES[m] for m in methods if m in REFERENCES and REFERENCES[m] in methods}
+        single = _best_single(clean)
+        if "mixed" in methods and single is not None:
+            variants["mixed"] = single
         if variants:
             for cls in (None, "VEHICLE"):
                 md.append(_paired_change_table(clean, seeds, cls=cls, pairs=variants).to_markdown())
-        md.append(tables.noise_table(mean_clean, mean_noisy).to_markdown())
-        for cls in (None, "VEHICLE"):
-            md.append(_paired_noise_table(clean, noisy, cls).to_markdown())
+        if readings:
+            md.append(_readings_metres_table(clean, readings).to_markdown())
+            for cls in (None, "VEHICLE"):
+                md.append(_readings_table(clean, readings, cls).to_markdown())
+            md.append(_readings_table(best["clean"], {c: best[c] for c in readings}, None, "best").to_markdown())
         if any(e.calibration("nll_mixture") is not None for e in mean_clean):
             md.append(tables.calibration_table(mean_clean).to_markdown())
         panels[fraction] = {m: mean_curves([done[k]["run_dir"] for k in ks], DEFAULT_EVAL_KEYS) for m, ks in by.items()}
         curve_md, curve_json = _curve_table(panels[fraction])
         md.append(curve_md.to_markdown())
         results["curves_by_epoch"][fraction] = curve_json
+        rows = verdicts(last, best, seeds)
+        results["verdicts"][fraction] = rows
+        for noise_rows in (False, True):
+            if any((r["reading"] != "clean") == noise_rows for r in rows):
+                md.append(_verdict_table(rows, noise_rows).to_markdown())
         flat_clean = [e for m in methods for e in clean[m]]
         per_run.append(f"## {fraction}\n")
         per_run.append(tables.absolute_table(flat_clean).to_markdown())
         if any(e.calibration("nll_mixture") is not None for e in flat_clean):
             per_run.append(tables.calibration_table(flat_clean).to_markdown())
-        for m, e_clean, e_noisy in zip(methods, mean_clean, mean_noisy):
-            results["aggregate"][f"{m}_{fraction}"] = {
+        for m, e_clean in zip(methods, mean_clean):
+            agg = {
                 "seeds": seeds[m],
-                "clean": {x: _mean_spread([e.metric(x) for e in clean[m]]) for x in tables.METRICS},
-                "noisy": {x: _mean_spread([e.metric(x) for e in noisy[m]]) for x in tables.METRICS},
+                "epochs": [done[k].get("epochs") for k in by[m]],
+                **{c: {x: _mean_spread([e.metric(x) for e in last[c][m]]) for x in tables.METRICS} for c in conds},
+                "best_epoch": {c: {x: _mean_spread([e.metric(x) for e in best[c][m]]) for x in tables.METRICS}
+                               for c in conds},
                 "per_type_clean": {cls: {x: e_clean.metric(x, cls) for x in tables.METRICS}
                                    for _, cls in tables.CLASSES if cls},
                 "calibration_clean": {key: e_clean.calibration(key) for _, key in tables.CALIBRATION_COLUMNS},
-                "calibration_noisy": {key: e_noisy.calibration(key) for _, key in tables.CALIBRATION_COLUMNS},
             }
+            if noisy is not None:
+                e_noisy = mean_entry(noisy[m], m)
+                agg["calibration_noisy"] = {key: e_noisy.calibration(key) for _, key in tables.CALIBRATION_COLUMNS}
+            results["aggregate"][f"{m}_{fraction}"] = agg
     (out / "tables.md").write_text("\n".join(md + per_run))
     curves = None
     if panels:

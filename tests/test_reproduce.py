@@ -10,7 +10,19 @@ import pytest
 
 from engine_support import REPO_ROOT
 from mtr_kinematic.evaluation.tables import EvalEntry
-from mtr_kinematic.study import ALL_METHODS, VARIANTS, RunSpec, SuiteSpec, build_suite, mean_entry, run_suite
+from mtr_kinematic.study import (
+    ALL_METHODS,
+    CONDITIONS,
+    READINGS,
+    VARIANTS,
+    RunSpec,
+    SuiteSpec,
+    best_epoch,
+    build_suite,
+    mean_entry,
+    run_suite,
+    verdicts,
+)
 
 
 @pytest.fixture(scope="module")
@@ -28,15 +40,26 @@ def test_smoke_suite_writes_tables_curves_and_results(smoke):
     results = json.loads((out / "results.json").read_text())
     assert results["suite"] == "smoke" and set(results["runs"]) == {"base_100pct_s0", "f3_100pct_s0"}
     for run in results["runs"].values():
-        assert run["status"] == "ok" and set(run["evals"]) == {"clean", "noisy"}
+        assert run["status"] == "ok" and set(run["evals"]) == set(CONDITIONS) == set(run["evals_best"])
+        assert run["epochs"] == {"last": 1, "best": 1}  # one epoch: the best is the last
         for path in run["evals"].values():
             record = json.loads(open(path).read())
             assert "mAP" in record["metrics"]
-    noisy = json.loads(open(results["runs"]["f3_100pct_s0"]["evals"]["noisy"]).read())
-    assert noisy["input_noise"]["ENABLED"] is True and noisy["input_noise"]["STD"] == 1.0
+    evals = results["runs"]["f3_100pct_s0"]["evals"]
+    noise = {cond: json.loads(open(evals[cond]).read())["input_noise"] for cond in READINGS}
+    assert all(n["ENABLED"] is True and n["STD"] == 1.0 for n in noise.values())
+    assert [(n["KEEP_CLEAN_FRAME"], n["CONSISTENT_VELOCITY"]) for n in noise.values()] == \
+        [(False, False), (True, False), (False, True)]
+    assert json.loads(open(evals["clean"]).read())["input_noise"] is None
     assert set(results["aggregate"]) == {"base_100pct", "f3_100pct"}
+    assert set(results["aggregate"]["f3_100pct"]["best_epoch"]) == set(CONDITIONS)
+    claims = {(v["claim"], v["reading"], v["metric"]) for v in results["verdicts"]["100pct"]}
+    assert ("f3 better than base", "clean", "minADE") in claims
+    assert {("f3 degrades less than base", label, "minADE") for label, _ in READINGS.values()} <= claims
     tables = (out / "tables.md").read_text()
     assert "base_100pct_s0" in tables and "f3_100pct_s0" in tables
+    assert "three readings side by side (world frame, clean frame, consistent velocity" in tables
+    assert "Verdicts, accuracy (clean inputs)" in tables and "Verdicts, robustness to input noise" in tables
     assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
@@ -88,12 +111,75 @@ def test_cpu_suite_matrix(tmp_path, monkeypatch):
     ekf = [r for r in suite.runs if r.method == "f4_ekf"][0]
     assert ekf.cfg_file == "cfgs/waymo/mtr_f4_100pct.yaml"
     assert ekf.sets[-2:] == ("MODEL.MOTION_DECODER.KINEMATICS.VARIANCE", "ekf")
+    res = [r for r in suite.runs if r.method == "f3_residual"][0]
+    assert res.cfg_file == "cfgs/waymo/mtr_f3_100pct.yaml" and res.sets[-2:] == ("MODEL.MOTION_DECODER.KINEMATICS.RESIDUAL", "True")
+    mixed = [r for r in suite.runs if r.method == "mixed"]
+    assert len(mixed) == len(mini["seeds"]) and mixed[0].cfg_file == "cfgs/waymo/mtr_mixed_100pct.yaml"
+    assert {"f1_residual", "f3_residual", "mixed"} <= set(VARIANTS)
+    # the schedule ends settled (an LR decay), the same for every run
+    from mtr_kinematic.config import load_config
+
+    import torch
+
+    from mtr_kinematic.engine.optimization import build_scheduler
+
+    cfg = load_config(mixed[0].cfg_file, list(mixed[0].sets[2:]))  # without the synthetic data root
+    opt = torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=1.0)
+    sched = build_scheduler(opt, cfg.OPTIMIZATION, iters_per_epoch=24, total_epochs=mini["epochs"])
+    assert sched.lr_at(0) == 0.003 and sched.lr_at(24 * mini["epochs"] - 1) <= 0.1 * 0.003
     ten = [r for r in suite.runs if r.fraction == "10pct"][0]
     i = ten.sets.index("DATA_CONFIG.SAMPLE_INTERVAL.train")
     assert ten.sets[i + 1] == "10"
     assert set(ALL_METHODS) >= {r.method for r in suite.runs}
     with pytest.raises(ValueError, match="unknown method"):
         build_suite("cpu", tmp_path, methods=["f5"])
+
+
+def _record(ade, mAP):
+    return {"metrics": {"mAP": mAP, "minADE": ade}, "per_type": {}}
+
+
+def _entries(values):
+    return [EvalEntry(f"r{i}", _record(*v)) for i, v in enumerate(values)]
+
+
+def test_verdicts_count_seeds_at_the_last_and_the_best_epoch():
+    seeds = {m: [0, 1, 2] for m in ("base", "f1", "f3", "f3_residual", "mixed")}
+    clean_last = {"base": _entries([(10, 0.1)] * 3), "f1": _entries([(3, 0.2), (4, 0.2), (5, 0.2)]),
+                  "f3": _entries([(2, 0.3), (12, 0.05), (3, 0.3)]), "f3_residual": _entries([(1, 0.4)] * 3),
+                  "mixed": _entries([(1.5, 0.1), (1.5, 0.1), (1.5, 0.1)])}
+    clean_best = {**clean_last, "f3": _entries([(2, 0.3), (2.5, 0.3), (2.2, 0.3)])}  # f3's bad seed had a good epoch
+    # noise, world frame: base +10 %, f1 +20 %, f3 +5 %, f3_residual +15 %
+    factors = (("base", 1.1), ("f1", 1.2), ("f3", 1.05), ("f3_residual", 1.15), ("mixed", 1.0))
+    last = {"clean": clean_last, "noisy": {m: _entries([(e.metric("minADE") * f, 0.0) for e in clean_last[m]])
+                                           for m, f in factors}}
+    best = {"clean": clean_best, "noisy": {m: _entries([(e.metric("minADE") * f, 0.0) for e in clean_best[m]])
+                                           for m, f in factors}}
+    rows = {(r["claim"], r["reading"], r["metric"]): r for r in verdicts(last, best, seeds)}
+    f3 = rows[("f3 better than base", "clean", "minADE")]
+    assert (f3["last"], f3["best"], f3["verdict"]) == ([2, 3], [3, 3], "best epoch only")
+    assert rows[("f1 better than base", "clean", "minADE")]["verdict"] == "holds (every seed, best and last epoch)"
+    assert rows[("f3_residual better than f3", "clean", "minADE")]["last"] == [3, 3]
+    # mixed against the best single formulation: f1 (mean 4) at the last epoch, f3 (2.23) at the best
+    mixed = [r for r in rows.values() if r["claim"].startswith("mixed better than the best single")]
+    assert mixed and "f1 (last) / f3 (best)" in mixed[0]["claim"] and mixed[0]["last"] == [3, 3]
+    assert rows[("f1 degrades less than base", "world frame", "minADE")]["last"] == [0, 3]
+    assert rows[("f3 degrades less than base", "world frame", "minADE")]["verdict"].startswith("holds")
+    assert rows[("f3_residual degrades less than base", "world frame", "minADE")]["verdict"] == \
+        "reversed (no seed, either epoch)"
+
+
+def test_best_epoch_reads_the_in_training_curve(tmp_path):
+    from tensorboardX import SummaryWriter
+
+    run = tmp_path / "run"
+    with SummaryWriter(log_dir=str(run / "tensorboard")) as tb:
+        for epoch, ade in enumerate([9.0, 4.0, 2.5, 3.0, 2.5], start=1):
+            tb.add_scalar("eval/minADE", ade, epoch)
+    with SummaryWriter(log_dir=str(run / "eval" / "epoch_5" / "noisy" / "tensorboard_val")) as tb:
+        tb.add_scalar("eval/minADE", 1.0, 5)  # an evaluation after training: not the curve
+    assert best_epoch(run) == 3  # the lowest, the earliest on a tie
+    assert best_epoch(tmp_path / "none") is None
 
 
 def test_jobs_flag_is_validated(capsys):

@@ -1,9 +1,11 @@
 #!/usr/bin/env python
 """Reproduce the paper's experiments: every (method x data fraction x seed) run, evaluated clean and with
-N(0, 1 m^2) input noise, then the tables, the training curves and one JSON of every number.
+N(0, 1 m^2) input noise under three readings (world frame, clean frame, consistent velocities), at the last
+and at the best epoch, then the tables with the verdicts and how many seeds agree, the training curves and
+one JSON of every number.
 
     python tools/reproduce.py --suite paper --out output/study_paper --gpus 8     # WOMD, on a GPU box
-    python tools/reproduce.py --suite cpu --out output/study_cpu                   # the CPU miniature (76 min, 2 cores)
+    python tools/reproduce.py --suite cpu --out output/study_cpu                   # the CPU miniature (2 cores)
     python tools/reproduce.py --suite smoke --out /tmp/smoke                       # CI-sized
 
 Resumable: finished runs and evaluations are skipped, an interrupted run resumes from its checkpoints;
@@ -28,7 +30,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="folder for the runs, logs, tables and results.json")
     p.add_argument("--gpus", type=int, default=0, help="processes per run through tools/dist_train.sh (0/1: one)")
     p.add_argument("--methods", nargs="+", default=None, choices=ALL_METHODS,
-                   help="default: the suite's (paper: the 7 methods; cpu: those and f2_ekf f3_ekf f4_ekf; smoke: base f3)")
+                   help="default: the suite's (paper: the 7 methods; cpu: those and, at 100pct, f2_ekf f3_ekf f4_ekf "
+                        "f1_residual f3_residual mixed; smoke: base f3)")
     p.add_argument("--seeds", nargs="+", type=int, default=None, help="default: the suite's")
     p.add_argument("--jobs", type=int, default=None,
                    help="runs at a time, the CPU cores split between them (default: cpu suite 2, others 1)")

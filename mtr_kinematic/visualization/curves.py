@@ -124,7 +124,8 @@ def plot_mean_curves(
         raise ValueError(f"none of the tags {list(eval_keys)} in the runs' event files")
     labels = sorted({g for groups in curves.values() for g in groups})
     colors = {g: f"C{i % 10}" for i, g in enumerate(labels)}
-    styles = {g: "--" if g.endswith("_ekf") else "-" for g in labels}
+    styles = {g: "--" if g.endswith("_ekf") else ":" if g.endswith("_residual") else "-." if g == "mixed" else "-"
+              for g in labels}
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig = Figure(figsize=(5.2 * len(eval_keys), 4.0 * len(curves)), dpi=110)
