@@ -2,7 +2,8 @@
 under three readings of input noise, through the engine's launchers, resumable run by run.
 
 A suite is a list of :class:`RunSpec`. :func:`run_suite` trains every run that has no final checkpoint
-(an interrupted run resumes from its own ``ckpt/``), evaluates the last checkpoint clean and under each
+(an interrupted run resumes from its own ``ckpt/``; a folder trained with other settings is refused, see
+:data:`SPEC_FILE`), evaluates the last checkpoint clean and under each
 reading of ``DATA_CONFIG.INPUT_NOISE`` in :data:`READINGS` (``STD`` 1 m, the paper's: the world frame,
 the clean frame, velocities consistent with the noisy positions), and, where the in-training evaluation
 found a better epoch (lowest ``eval/minADE``), that epoch's checkpoint the same way; it skips evaluations
@@ -249,6 +250,29 @@ def _evaluate(run: RunSpec, ckpt: Path, run_dir: Path, common: List[str], gpus: 
     return evals
 
 
+SPEC_FILE = "study_run.json"
+"""Written into each run folder before training: the :class:`RunSpec` it was trained with."""
+
+
+def _check_spec(run: RunSpec, run_dir: Path) -> None:
+    """Refuse a run folder trained with other settings (another suite definition, e.g. another schedule), so that
+    an old checkpoint is never reported as this suite's; record the spec in a new folder."""
+    path = run_dir / SPEC_FILE
+    mine = json.loads(json.dumps(asdict(run)))
+    if path.is_file():
+        theirs = json.loads(path.read_text())
+        if theirs != mine:
+            diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+            raise RuntimeError(f"{run_dir} was trained with other settings ({', '.join(diff)} differ, see {path}); "
+                               "give the suite a new --out, or delete that folder to retrain it")
+        return
+    if last_epoch_checkpoint(run_dir / "ckpt") is not None:
+        raise RuntimeError(f"{run_dir} holds checkpoints but no {SPEC_FILE} (trained by an older definition of the "
+                           "suite); give the suite a new --out, or delete that folder to retrain it")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(mine, indent=1))
+
+
 def _run_one(run: RunSpec, out: Path, gpus: int, threads: Optional[int], log) -> Dict[str, Any]:
     """Train (unless finished) and evaluate one run under every condition, at the last and at the best epoch;
     failures are recorded, not raised."""
@@ -258,6 +282,7 @@ def _run_one(run: RunSpec, out: Path, gpus: int, threads: Optional[int], log) ->
     entry: Dict[str, Any] = {"spec": asdict(run), "run_dir": str(run_dir), "status": "ok", "evals": {}}
     t0 = time.monotonic()
     try:
+        _check_spec(run, run_dir)
         if _train_done(run, run_dir):
             log(f"{run.name}: trained (skipped)")
         else:

@@ -135,6 +135,25 @@ def test_cpu_suite_matrix(tmp_path, monkeypatch):
         build_suite("cpu", tmp_path, methods=["f5"])
 
 
+def test_a_run_folder_trained_with_other_settings_is_refused(tmp_path):
+    import mtr_kinematic.study as study
+
+    run = RunSpec("f3", "100pct", 0, "cfgs/waymo/mtr_f3_100pct.yaml", ("OPTIMIZATION.LR", "0.003"), epochs=8)
+    run_dir = study._run_dir(tmp_path, run)
+    study._check_spec(run, run_dir)  # a new folder: the spec is recorded
+    study._check_spec(run, run_dir)  # the same settings again: fine
+    other = RunSpec("f3", "100pct", 0, run.cfg_file, ("OPTIMIZATION.LR", "0.003", "OPTIMIZATION.SCHEDULER", "linearLR"),
+                    epochs=8)
+    lines = []
+    results = run_suite(SuiteSpec("cpu", runs=[other]), tmp_path, log=lines.append)
+    assert "trained with other settings (sets differ" in results["runs"]["f3_100pct_s0"]["status"]
+    old = tmp_path / "old"
+    (study._run_dir(old, run) / "ckpt").mkdir(parents=True)
+    (study._run_dir(old, run) / "ckpt" / "checkpoint_epoch_8.pth").write_bytes(b"")
+    with pytest.raises(RuntimeError, match="holds checkpoints but no study_run.json"):
+        study._check_spec(run, study._run_dir(old, run))
+
+
 def _record(ade, mAP):
     return {"metrics": {"mAP": mAP, "minADE": ade}, "per_type": {}}
 
