@@ -11,7 +11,7 @@ import pytest
 
 from mtr_kinematic.evaluation.synthetic_results import synthetic_result
 from mtr_kinematic.visualization.curves import plot_training_curves, read_scalars
-from mtr_kinematic.visualization.scenario import plot_result_file, plot_scenario
+from mtr_kinematic.visualization.scenario import plot_result_file, plot_scenario, plot_scenario_panels
 from evaluation_support import real_predictions
 
 REPO = Path(__file__).resolve().parents[1]
@@ -39,6 +39,25 @@ def test_real_scenario_figure_with_map(womd_scenario_path, tmp_path):
     paths = plot_result_file(pred_dicts, tmp_path / "fig2", root / "processed_scenarios_validation", num=1)
     assert [p.name for p in paths] == [f"{pred_dicts[0][0]['scenario_id']}.png"]
     assert_png(paths[0], min_colours=50)
+
+
+def test_scenario_panels_share_one_scenario_and_view(tmp_path):
+    import copy
+
+    a = synthetic_result(2, seed=4)
+    b = copy.deepcopy(a)
+    for obj in b[0]:
+        obj["pred_trajs"] = obj["pred_trajs"][:1] + 1.0  # another predictor: one mode, no covariance
+        obj["pred_scores"] = obj["pred_scores"][:1]
+        obj.pop("pred_covs", None)
+    out = plot_scenario_panels([("six modes", a[0]), ("one mode", b[0])], tmp_path / "panels.png", panel_inches=4,
+                               dpi=50)
+    img = assert_png(out)
+    assert img.shape[:2] == (int((4 + 0.4) * 50), 2 * 4 * 50)
+    with pytest.raises(ValueError, match="one scenario"):
+        plot_scenario_panels([("a", a[0]), ("b", a[1])], tmp_path / "bad.png")
+    with pytest.raises(ValueError, match="at least one panel"):
+        plot_scenario_panels([("a", [])], tmp_path / "bad.png")
 
 
 def tool(name: str):

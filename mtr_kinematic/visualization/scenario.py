@@ -59,34 +59,12 @@ def _draw_map(ax: Any, scene: Mapping[str, Any]) -> None:
                 ax.plot(points[start, 0], points[start, 1], ".", color=style["color"], ms=2, zorder=1)
 
 
-def plot_scenario(
-    objects: Sequence[Mapping[str, Any]],
-    out_path: str | Path,
-    scene: Mapping[str, Any] | None = None,
-    num_modes: int = 3,
-    every: int = 10,
-    margin: float = 15.0,
-) -> Path:
-    """Write the figure of one scenario to ``out_path`` (PNG; parent folders created); returns it.
+def _draw_scenario(ax: Any, objects: Sequence[Mapping[str, Any]], scene: Mapping[str, Any] | None, num_modes: int,
+                   every: int) -> tuple[list[np.ndarray], bool]:
+    """Draw one scenario's map, histories, ground truth and top modes into ``ax``.
 
-    Args:
-        objects: the prediction dicts of one scenario (``pred_trajs (K, 80, 2)``, ``pred_scores (K,)``,
-            ``gt_trajs (91, 10)``, optional ``pred_covs (K, 80, 2, 2)``), world frame.
-        scene: the scenario pickle (map and every agent's history); None draws the predicted objects only.
-        num_modes: modes drawn per object (highest scores first).
-        every: ellipse spacing in 10 Hz steps (10 = every second).
-        margin: metres of view around the predicted objects' trajectories.
+    Returns the points the view must contain (world xy, m) and whether any 1-sigma ellipse was drawn.
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-    from matplotlib.lines import Line2D
-    from matplotlib.patches import Patch
-
-    out = Path(out_path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig = Figure(figsize=(9, 9), dpi=110)
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot(1, 1, 1)
     if scene is not None:
         _draw_map(ax, scene)
         trajs = np.asarray(scene.get("track_infos", {}).get("trajs", np.zeros((0, 91, 10))))
@@ -126,7 +104,11 @@ def plot_scenario(
                     ax.add_patch(ellipse_patch(np.asarray(covs)[k, t], pred[k, t], 1.0, facecolor=col, alpha=0.18,
                                                edgecolor=col, lw=0.7, zorder=6))
         extent.append(cur[None, 0:2])
-    pts = np.concatenate(extent, 0)
+    return extent, has_covs
+
+
+def _set_view(ax: Any, pts: np.ndarray, margin: float) -> None:
+    """A square, equal-aspect view of ``pts (P, 2)`` with ``margin`` metres around them."""
     lo, hi = pts.min(0) - margin, pts.max(0) + margin
     span = max(hi - lo)
     mid = 0.5 * (lo + hi)
@@ -136,6 +118,12 @@ def plot_scenario(
     ax.set_xlabel("x [m] (world)")
     ax.set_ylabel("y [m]")
     ax.grid(True, lw=0.3, alpha=0.5)
+
+
+def _legend_handles(num_modes: int, has_covs: bool, every: int) -> list:
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
     handles = [
         Line2D([], [], color="0.45", lw=1.0, label="agents' history"),
         Line2D([], [], color="k", lw=1.6, label="predicted agent's history"),
@@ -144,9 +132,91 @@ def plot_scenario(
     ]
     if has_covs:
         handles.append(Patch(facecolor="gray", alpha=0.3, label=f"1-sigma every {every / 10:g} s"))
-    ax.legend(handles=handles, loc="upper left", fontsize=7, framealpha=0.85)
+    return handles
+
+
+def plot_scenario(
+    objects: Sequence[Mapping[str, Any]],
+    out_path: str | Path,
+    scene: Mapping[str, Any] | None = None,
+    num_modes: int = 3,
+    every: int = 10,
+    margin: float = 15.0,
+) -> Path:
+    """Write the figure of one scenario to ``out_path`` (PNG; parent folders created); returns it.
+
+    Args:
+        objects: the prediction dicts of one scenario (``pred_trajs (K, 80, 2)``, ``pred_scores (K,)``,
+            ``gt_trajs (91, 10)``, optional ``pred_covs (K, 80, 2, 2)``), world frame.
+        scene: the scenario pickle (map and every agent's history); None draws the predicted objects only.
+        num_modes: modes drawn per object (highest scores first).
+        every: ellipse spacing in 10 Hz steps (10 = every second).
+        margin: metres of view around the predicted objects' trajectories.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig = Figure(figsize=(9, 9), dpi=110)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    extent, has_covs = _draw_scenario(ax, objects, scene, num_modes, every)
+    _set_view(ax, np.concatenate(extent, 0), margin)
+    ax.legend(handles=_legend_handles(num_modes, has_covs, every), loc="upper left", fontsize=7, framealpha=0.85)
     ax.set_title(f"scenario {objects[0]['scenario_id']}: {len(objects)} predicted agent(s), top {num_modes} modes",
                  fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out)
+    return out
+
+
+def plot_scenario_panels(
+    panels: Sequence[tuple[str, Sequence[Mapping[str, Any]]]],
+    out_path: str | Path,
+    scene: Mapping[str, Any] | None = None,
+    num_modes: int = 3,
+    every: int = 10,
+    margin: float = 15.0,
+    panel_inches: float = 5.0,
+    dpi: int = 90,
+) -> Path:
+    """One scenario drawn side by side for several predictors (same view in every panel); returns the PNG.
+
+    Args:
+        panels: ``(title, objects)`` per panel: each predictor's prediction dicts of the *same* scenario
+            (same ``scenario_id``; world frame), e.g. a baseline's, the MTR head's and a kinematic head's.
+        scene, num_modes, every, margin: as :func:`plot_scenario`.
+        panel_inches, dpi: size of one panel.
+
+    Raises:
+        ValueError: no panel, an empty panel, or panels of different scenarios.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    if not panels or any(not objects for _, objects in panels):
+        raise ValueError("plot_scenario_panels needs at least one panel, each with the prediction dicts of a scenario")
+    ids = {str(obj["scenario_id"]) for _, objects in panels for obj in objects}
+    if len(ids) != 1:
+        raise ValueError(f"the panels must show one scenario; got scenario ids {sorted(ids)}")
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig = Figure(figsize=(panel_inches * len(panels), panel_inches + 0.4), dpi=dpi)
+    FigureCanvasAgg(fig)
+    axes = [fig.add_subplot(1, len(panels), i + 1) for i in range(len(panels))]
+    extent: list[np.ndarray] = []
+    any_covs = False
+    for ax, (title, objects) in zip(axes, panels):
+        pts, has_covs = _draw_scenario(ax, objects, scene, num_modes, every)
+        extent += pts
+        any_covs |= has_covs
+        ax.set_title(title, fontsize=10)
+    view = np.concatenate(extent, 0)
+    for ax in axes:
+        _set_view(ax, view, margin)
+    axes[0].legend(handles=_legend_handles(num_modes, any_covs, every), loc="upper left", fontsize=6, framealpha=0.85)
+    fig.suptitle(f"scenario {ids.pop()}: {len(panels[0][1])} predicted agent(s), top {num_modes} modes", fontsize=10)
     fig.tight_layout()
     fig.savefig(out)
     return out
