@@ -1,16 +1,27 @@
 #!/usr/bin/env python
-"""The end-to-end demo: synthetic WOMD -> preprocessing -> intention points -> train a 2M F3 model on the CPU
--> evaluate (official Waymo metrics, calibration) -> figures -> a leaderboard submission of the testing split.
+"""The end-to-end demo: the MTR head against a kinematic head and constant velocity, on the CPU.
 
-    python tools/demo.py            # about 10 minutes on 2 cores (training gets --minutes 6)
+    python tools/demo.py            # about 9 minutes on 2 cores (training gets --minutes 6 for both models)
     python tools/demo.py --quick    # about 2 minutes (a smaller set, 1 minute of training)
 
-Training and evaluation go through tools/train.py's and tools/test.py's code (``train_main`` /
-``test_main``) with the stock config ``cfgs/waymo/mtr_f3_100pct.yaml``, so the run lands where
-``tools/train.py`` puts it: ``output/waymo/mtr_f3_100pct/demo/``. The data goes to ``output/demo/``.
-An interrupted demo resumes its training when started again; a finished one starts afresh.
-At the end it prints every output and where it went (also written to ``output/demo/summary.json``).
-The kinematic rollout plot of the paper's formulations is its own tool: ``tools/plot_rollouts.py``.
+Synthetic WOMD (training, validation, testing splits) -> preprocessing -> intention points -> the MTR head
+(``cfgs/waymo/demo/mtr_base_demo.yaml``) and a kinematic head (``--head``, default F2:
+``cfgs/waymo/demo/mtr_f2_demo.yaml``) trained one after the other with ``tools/train.py``'s engine, each for
+half of ``--minutes`` (the epoch that ends past it is the last; at most the config's ``NUM_EPOCHS``) ->
+both evaluated on the validation split with the official Waymo metrics and the calibration -> constant
+velocity through the same evaluation (``mtr_kinematic.evaluation.baselines``: one mode from the current
+position and velocity; its covariance an isotropic sigma per step and type fitted on the training split)
+-> a three-row table (minADE, minFDE, MissRate, mAP, 2-sigma coverage) -> the same validation scenes drawn
+for the three predictors side by side, the training curves -> a leaderboard submission of the testing
+split from the kinematic head -> a summary of every output and where it went.
+
+The demo's configs are the CPU study's miniature of the 2M model (``mtr_kinematic.study.CPU_MINIATURE``:
+64 wide, one layer, LR 3e-3, batch 4); both models get the same run seed (random unless ``--seed``), so they
+see the same scenes in the same order. The runs land where ``tools/train.py`` puts them:
+``output/waymo/demo/<config>/demo/`` (``demo_quick`` with ``--quick``), constant velocity in
+``output/waymo/demo/constant_velocity/demo/``; the data and the summary go to ``output/demo/``. An
+interrupted demo resumes (a finished training is not repeated, an unfinished one resumes from its last
+checkpoint with its time budget afresh); a finished demo starts afresh when run again.
 """
 from __future__ import annotations
 
@@ -18,31 +29,44 @@ import argparse
 import json
 import os
 import pickle
+import secrets
 import shutil
 import sys
 import time
 from pathlib import Path
-from typing import Any, Dict, List
+from typing import Any, Dict, List, Mapping, Sequence, Tuple
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:  # run from a checkout without an install
     sys.path.insert(0, str(REPO_ROOT))
 
-CFG = "cfgs/waymo/mtr_f3_100pct.yaml"
+MTR_CFG = "cfgs/waymo/demo/mtr_base_demo.yaml"
+#: the kinematic heads the demo can train (``--head``), each the miniature with that head
+HEAD_CFGS = {f"f{i}": f"cfgs/waymo/demo/mtr_f{i}_demo.yaml" for i in (1, 2, 3, 4)}
+DEFAULT_HEAD = "f2"
 META = REPO_ROOT / "cfgs" / "submission_meta_example.yaml"
 
-#: (train, validation, testing scenes, training minutes, total batch)
-SIZES = {"full": (48, 16, 8, 6.0, 4), "quick": (12, 6, 4, 1.0, 4)}
+#: (training, validation, testing scenes, training minutes for both models together)
+SIZES = {"full": (96, 48, 8, 6.0), "quick": (16, 8, 4, 1.0)}
+FIGURE_SCENES = 2
+CURVE_KEY = "train/ade_TYPE_VEHICLE_layer_0"
+COLUMNS = ("minADE", "minFDE", "MissRate", "mAP", "2-sigma coverage")
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="a smaller set and 1 minute of training (about 2 minutes)")
-    p.add_argument("--minutes", type=float, default=None, help="training time budget (default 6, --quick 1)")
+    p.add_argument("--minutes", type=float, default=None,
+                   help="training time budget of both models together, half each (default 6, --quick 1)")
+    p.add_argument("--head", choices=sorted(HEAD_CFGS), default=DEFAULT_HEAD,
+                   help=f"the kinematic head to train against the MTR head (default {DEFAULT_HEAD})")
+    p.add_argument("--seed", type=int, default=None, help="run seed of both trainings (default: random, recorded)")
+    p.add_argument("--scenes", type=int, nargs=3, default=None, metavar=("TRAIN", "VAL", "TEST"),
+                   help="synthetic scenes per split (default 96 48 8, --quick 16 8 4)")
     p.add_argument("--data-root", type=Path, default=REPO_ROOT / "output" / "demo",
-                   help="where the synthetic data and the summary go (default output/demo)")
+                   help="where the synthetic data, the demo's state and the summary go (default output/demo)")
     p.add_argument("--output_root", type=Path, default=None,
-                   help="root of the run's output tree (default: tools/train.py's, <repo>/output)")
+                   help="root of the runs' output tree (default: tools/train.py's, <repo>/output)")
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                    help="processes for generating and preprocessing the data (default min(2, CPUs))")
     p.add_argument("--preset", default=None, help="synthetic scene preset (default: the generator's, WOMD-like)")
@@ -58,107 +82,253 @@ def _check(code: int, what: str) -> None:
         raise SystemExit(f"demo: {what} failed (exit code {code}); see the messages above")
 
 
+def _write_json(path: Path, data: Any) -> None:
+    from mtr_kinematic.utils.atomic import atomic_open
+
+    with atomic_open(path) as f:
+        f.write(json.dumps(data, indent=1).encode())
+
+
+def _head_name(head: str) -> str:
+    return f"{head.upper()} head"
+
+
+def train_and_evaluate(cfg: str, run_dir: Path, common: List[str], sets: List[str], minutes: float, seed: int,
+                       state: Dict[str, Any], key: str, state_file: Path) -> Tuple[Path, Path]:
+    """Train one model (unless the demo's state says it is trained) and evaluate its last checkpoint on the
+    validation split with ``tools/test.py``'s code; returns ``(checkpoint, eval folder)``."""
+    from mtr_kinematic.engine.checkpoint import epoch_of, last_epoch_checkpoint
+    from mtr_kinematic.engine.cli import test_main, train_main
+
+    done = state.setdefault("trained", {}).get(key)
+    if done is None:
+        t0 = time.monotonic()
+        code = train_main(["--cfg_file", cfg, *common, "--seed", str(seed), "--max_minutes", f"{minutes:g}",
+                           "--not_eval_with_train", "--ckpt_save_interval", "1", "--logger_iter_interval", "10",
+                           "--ckpt_save_time_interval", "60", "--set", *sets])
+        _check(code, f"training {cfg}")
+        ckpt = last_epoch_checkpoint(run_dir / "ckpt")
+        if ckpt is None:
+            raise SystemExit(f"demo: training wrote no checkpoint_epoch_*.pth into {run_dir / 'ckpt'}")
+        done = {"checkpoint": str(ckpt), "epochs": epoch_of(ckpt), "train_minutes": round((time.monotonic() - t0) / 60, 2)}
+        state["trained"][key] = done
+        _write_json(state_file, state)
+    ckpt = Path(done["checkpoint"])
+    val_dir = run_dir / "eval" / f"epoch_{done['epochs']}" / "validation"
+    if not (val_dir / "eval_metrics.json").is_file():
+        _check(test_main(["--cfg_file", cfg, *common, "--ckpt", str(ckpt), "--eval_tag", "validation",
+                          "--set", *sets]), f"evaluating {ckpt}")
+    return ckpt, val_dir
+
+
+def constant_velocity(cfg: str, sets: List[str], out_dir: Path) -> Path:
+    """Fit the baseline's sigma on the training split, predict the validation split, evaluate it as the
+    models are evaluated (``evaluate_predictions``, ``eval_metrics.json``); returns the folder."""
+    from mtr_kinematic.config import load_config
+    from mtr_kinematic.evaluation.baselines import (constant_velocity_predictions, dataset_scene_samples,
+                                                    fit_isotropic_sigma, sigma_to_json)
+    from mtr_kinematic.evaluation.report import evaluate_predictions, write_eval_json
+    from mtr_kinematic.utils.atomic import atomic_open
+
+    if (out_dir / "eval_metrics.json").is_file():
+        return out_dir
+    data_cfg = load_config(cfg, sets).DATA_CONFIG
+    sigma = fit_isotropic_sigma(dataset_scene_samples(data_cfg, training=True))
+    _write_json(out_dir / "sigma.json", {"what": "constant velocity's isotropic sigma (m) per future step 1..80, "
+                                                 "ML fit on the training split's residuals", **sigma_to_json(sigma)})
+    preds = constant_velocity_predictions(dataset_scene_samples(data_cfg, training=False), sigma)
+    with atomic_open(out_dir / "result.pkl") as f:
+        pickle.dump(preds, f)
+    result, text = evaluate_predictions(preds, num_modes_for_eval=1)
+    print(text, flush=True)
+    write_eval_json(out_dir / "eval_metrics.json", result, name="constant velocity", result_pkl=out_dir / "result.pkl",
+                    num_modes_for_eval=1)
+    return out_dir
+
+
+def table_row(metrics: Mapping[str, Any]) -> Dict[str, Any]:
+    """The table's numbers from an ``eval_metrics.json`` record (coverage None without ``pred_covs``)."""
+    m, calib = metrics["metrics"], metrics.get("calibration") or {}
+    cover = calib.get("within_2sigma_all") if calib.get("available") else None
+    return {"minADE": m["minADE"], "minFDE": m["minFDE"], "MissRate": m["MissRate"], "mAP": m["mAP"],
+            "2-sigma coverage": cover}
+
+
+def format_table(rows: Sequence[Tuple[str, Any, Mapping[str, Any]]]) -> str:
+    """A Markdown table: ``(name, epochs or None, table_row(...))`` per row."""
+    def num(key: str, v: Any) -> str:
+        if v is None:
+            return "-"
+        return f"{100 * v:.1f} %" if key == "2-sigma coverage" else (f"{v:.3f}" if key != "mAP" else f"{v:.4f}")
+
+    lines = ["| predictor | epochs | minADE (m) | minFDE (m) | MissRate | mAP | 2-sigma coverage |",
+             "|---|---|---|---|---|---|---|"]
+    for name, epochs, row in rows:
+        lines.append(f"| {name} | {'-' if epochs is None else epochs} | "
+                     + " | ".join(num(k, row[k]) for k in COLUMNS) + " |")
+    return "\n".join(lines)
+
+
+def verdict(head: str, rows: Mapping[str, Mapping[str, Any]]) -> str:
+    """One line: is the kinematic head ahead of both others on minADE?"""
+    k = rows[head]["minADE"]
+    others = {n: r["minADE"] for n, r in rows.items() if n != head}
+    ahead = all(k < v for v in others.values())
+    detail = ", ".join(f"{n} {v:.3f} m" for n, v in others.items())
+    return (f"{head} minADE {k:.3f} m: {'ahead of' if ahead else 'NOT ahead of both'} {detail}")
+
+
+def scene_figures(results: Sequence[Tuple[str, list]], scenes_dir: Path, out_dir: Path, num: int) -> List[Path]:
+    """The first ``num`` validation scenes of the first result, drawn for every predictor side by side."""
+    from mtr_kinematic.evaluation.predictions import flatten_predictions, group_by_scenario
+    from mtr_kinematic.visualization.scenario import load_scene, plot_scenario_panels
+
+    by_id = [{str(s[0]["scenario_id"]): s for s in group_by_scenario(flatten_predictions(r))} for _, r in results]
+    out = []
+    for sid in list(by_id[0])[:num]:
+        panels = [(name, scenes[sid]) for (name, _), scenes in zip(results, by_id) if sid in scenes]
+        out.append(plot_scenario_panels(panels, out_dir / f"{sid}.png", scene=load_scene(scenes_dir, sid)))
+    return out
+
+
 def run_demo(args: argparse.Namespace) -> Dict[str, Any]:
     from mtr_kinematic.config import ROOT_DIR
     from mtr_kinematic.data.workspace import build_synthetic_workspace, workspace_overrides
-    from mtr_kinematic.engine.cli import test_main, train_main
+    from mtr_kinematic.engine.cli import test_main
+    from mtr_kinematic.evaluation.predictions import load_result_file
 
     size = "quick" if args.quick else "full"
-    n_train, n_val, n_test, minutes, batch = SIZES[size]
+    n_train, n_val, n_test, minutes = SIZES[size]
+    if args.scenes is not None:
+        n_train, n_val, n_test = args.scenes
+        if min(n_train, n_val, n_test) < 1:
+            raise SystemExit(f"demo: --scenes needs at least 1 scene per split; got {args.scenes}")
     minutes = args.minutes if args.minutes is not None else minutes
+    if not minutes > 0:
+        raise SystemExit(f"demo: --minutes must be > 0; got {minutes}")
     tag = "demo_quick" if args.quick else "demo"
     out_root = (args.output_root or ROOT_DIR / "output").resolve()
-    run_dir = out_root / "waymo" / "mtr_f3_100pct" / tag
-    data_root = args.data_root.resolve() / size
-    summary_file = args.data_root.resolve() / f"summary_{size}.json"
+    head_cfg = HEAD_CFGS[args.head]
+    head = _head_name(args.head)
+    runs = {"mtr": out_root / "waymo" / "demo" / Path(MTR_CFG).stem / tag,
+            "head": out_root / "waymo" / "demo" / Path(head_cfg).stem / tag}
+    cv_dir = out_root / "waymo" / "demo" / "constant_velocity" / tag / "eval" / "validation"
+    demo_root = args.data_root.resolve()
+    data_root = demo_root / size
+    summary_file = demo_root / f"summary_{size}.json"
+    state_file = demo_root / f"state_{size}.json"
     t_start = time.monotonic()
-    steps = 6
+    steps = 8
+
+    if summary_file.is_file():  # a finished demo: start afresh
+        for folder in (*runs.values(), cv_dir.parents[1]):
+            shutil.rmtree(folder, ignore_errors=True)
+        state_file.unlink(missing_ok=True)
+        summary_file.unlink()
+    state: Dict[str, Any] = json.loads(state_file.read_text()) if state_file.is_file() else {}
+    if state.get("scenes") not in (None, [n_train, n_val, n_test]):
+        raise SystemExit(f"demo: {state_file} belongs to an unfinished demo with scenes {state['scenes']}; "
+                         f"finish it with the same settings or delete that file to start afresh")
+    if "seed" not in state:
+        state.update(seed=args.seed if args.seed is not None else secrets.randbelow(2 ** 31), scenes=[n_train, n_val, n_test])
+        _write_json(state_file, state)
+    elif args.seed is not None and args.seed != state["seed"]:
+        print(f"demo: resuming an unfinished demo with its seed {state['seed']} (not --seed {args.seed})")
+    seed = int(state["seed"])
 
     _step(1, steps, f"synthetic WOMD: {n_train} training, {n_val} validation, {n_test} testing scenes -> "
                     f"preprocessing -> intention points ({data_root})")
     ws = build_synthetic_workspace(data_root, num_train=n_train, num_val=n_val, num_test=n_test, seed=0,
                                    workers=max(1, args.workers), preset=args.preset, progress=True)
-
-    if summary_file.is_file() and run_dir.exists():  # a finished demo: start the run afresh
-        shutil.rmtree(run_dir)
-    _step(2, steps, f"training the 2M F3 model on the CPU for about {minutes:g} minutes (tools/train.py's engine; "
-                    "an interrupted demo resumes here)")
-    common = ["--cfg_file", CFG, "--extra_tag", tag, "--workers", "1", "--tune_cpu_allocator"]
+    sets = workspace_overrides(ws)
+    common = ["--extra_tag", tag, "--workers", "1", "--tune_cpu_allocator"]
     if args.output_root is not None:
         common += ["--output_root", str(out_root)]
-    code = train_main([*common, "--batch_size", str(batch), "--max_minutes", str(minutes), "--ckpt_save_interval", "1",
-                       "--logger_iter_interval", "10", "--ckpt_save_time_interval", "60",
-                       "--set", *workspace_overrides(ws)])
-    _check(code, "training")
-    from mtr_kinematic.engine.checkpoint import epoch_of, last_epoch_checkpoint
 
-    ckpt = last_epoch_checkpoint(run_dir / "ckpt")
-    if ckpt is None:
-        raise SystemExit(f"demo: training wrote no checkpoint_epoch_*.pth into {run_dir / 'ckpt'}")
-    epoch_id = str(epoch_of(ckpt))
+    half = minutes / 2
+    _step(2, steps, f"training the MTR head ({MTR_CFG}, seed {seed}) for about {half:g} minutes, then evaluating it "
+                    "(tools/train.py's and tools/test.py's code; an interrupted demo resumes here)")
+    mtr_ckpt, mtr_val = train_and_evaluate(MTR_CFG, runs["mtr"], common, sets, half, seed, state, "mtr", state_file)
+    _step(3, steps, f"training the {head} ({head_cfg}, seed {seed}) for about {half:g} minutes, then evaluating it")
+    head_ckpt, head_val = train_and_evaluate(head_cfg, runs["head"], common, sets, half, seed, state, args.head,
+                                             state_file)
 
-    _step(3, steps, f"evaluating {ckpt.name} on the validation split (tools/test.py: official Waymo metrics, calibration)")
-    _check(test_main([*common, "--ckpt", str(ckpt), "--batch_size", str(batch), "--eval_tag", "validation",
-                      "--set", *workspace_overrides(ws)]), "evaluation")
-    val_dir = run_dir / "eval" / f"epoch_{epoch_id}" / "validation"
+    _step(4, steps, "constant velocity: sigma fitted on the training split, the validation split predicted and "
+                    "evaluated as the models are (official Waymo metrics, calibration)")
+    constant_velocity(MTR_CFG, sets, cv_dir)
 
-    _step(4, steps, "predicting the testing split and writing a submission (tools/test.py --submission)")
-    _check(test_main([*common, "--ckpt", str(ckpt), "--batch_size", str(batch), "--eval_tag", "testing",
-                      "--submission", str(META), "--set", *workspace_overrides(ws, "testing")]), "the submission")
-    test_dir = run_dir / "eval" / f"epoch_{epoch_id}" / "testing"
+    _step(5, steps, "the table (validation split; metrics averaged over vehicles, pedestrians, cyclists)")
+    records = {"constant velocity": json.loads((cv_dir / "eval_metrics.json").read_text()),
+               "MTR head": json.loads((mtr_val / "eval_metrics.json").read_text()),
+               head: json.loads((head_val / "eval_metrics.json").read_text())}
+    epochs = {"constant velocity": None, "MTR head": state["trained"]["mtr"]["epochs"],
+              head: state["trained"][args.head]["epochs"]}
+    rows = {name: table_row(rec) for name, rec in records.items()}
+    table = format_table([(name, epochs[name], rows[name]) for name in records])
+    counts = records[head].get("object_counts", {})
+    print(f"{records[head].get('num_scenarios')} validation scenes, {records[head].get('num_objects')} objects "
+          f"({', '.join(f'{k[5:].lower()} {v}' for k, v in counts.items() if v)}); 2-sigma coverage: share of "
+          "ground-truth points inside the nearest mode's 2-sigma ellipse (calibrated: 86.5 %)")
+    print(table)
+    line = verdict(head, rows)
+    print(line, flush=True)
+    (demo_root / f"table_{size}.md").write_text(table + "\n\n" + line + "\n")
 
-    _step(5, steps, "figures: predictions with 1-sigma ellipses, training curves")
+    _step(6, steps, f"predicting the testing split with the {head} and writing a submission (tools/test.py --submission)")
+    test_dir = runs["head"] / "eval" / f"epoch_{epochs[head]}" / "testing"
+    if not (test_dir / "submission.tar.gz").is_file():
+        _check(test_main(["--cfg_file", head_cfg, *common, "--ckpt", str(head_ckpt), "--eval_tag", "testing",
+                          "--submission", str(META), "--set", *workspace_overrides(ws, "testing")]), "the submission")
+
+    _step(7, steps, f"figures: the first {FIGURE_SCENES} validation scenes for the three predictors (1-sigma "
+                    "ellipses), the training curves")
     from mtr_kinematic.visualization.curves import plot_training_curves
-    from mtr_kinematic.visualization.scenario import plot_result_file
 
-    with open(val_dir / "result.pkl", "rb") as f:
-        pred_dicts = pickle.load(f)
-    fig_dir = run_dir / "figures"
-    scene_pngs = plot_result_file(pred_dicts, fig_dir, scenes_dir=ws.data_root / "processed_scenarios_validation",
-                                  num=2)
-    iters_per_epoch = -(-n_train // batch)
-    curve_png = plot_training_curves([run_dir], fig_dir / "training_curves.png", names=["F3 (demo)"],
-                                     iters_per_epoch=iters_per_epoch)
+    fig_dir = demo_root / f"figures_{size}"
+    results = [("constant velocity (sigma fitted on training)", load_result_file(cv_dir / "result.pkl")),
+               (f"MTR head, {epochs['MTR head']} epochs", load_result_file(mtr_val / "result.pkl")),
+               (f"{head}, {epochs[head]} epochs", load_result_file(head_val / "result.pkl"))]
+    scene_pngs = scene_figures(results, ws.data_root / "processed_scenarios_validation", fig_dir, FIGURE_SCENES)
+    # the training batches' vehicle ADE (metres, both models' losses log it; the losses are not comparable)
+    curve_png = plot_training_curves([runs["mtr"], runs["head"]], fig_dir / "training_curves.png",
+                                     names=["MTR head", head], eval_keys=(), train_key=CURVE_KEY)
 
-    _step(6, steps, "summary")
-    metrics = json.loads((val_dir / "eval_metrics.json").read_text())
+    _step(8, steps, "summary")
     outputs: List[tuple] = [
         ("synthetic Scenario TFRecords", ws.raw_root),
         ("preprocessed data (DATA_ROOT)", ws.data_root),
         ("intention points", ws.intention_points),
-        ("training log", sorted(run_dir.glob("log_train_*.txt"))[-1]),
-        ("tensorboard", run_dir / "tensorboard"),
-        ("checkpoint", ckpt),
-        ("validation predictions", val_dir / "result.pkl"),
-        ("validation metrics (JSON)", val_dir / "eval_metrics.json"),
-        ("testing-split predictions", test_dir / "result.pkl"),
-        ("submission (tar.gz)", test_dir / "submission.tar.gz"),
-        *[(f"prediction figure {i + 1}", p) for i, p in enumerate(scene_pngs)],
+        ("MTR head: run (log, tensorboard, ckpt)", runs["mtr"]),
+        ("MTR head: checkpoint", mtr_ckpt),
+        ("MTR head: validation predictions", mtr_val / "result.pkl"),
+        ("MTR head: validation metrics (JSON)", mtr_val / "eval_metrics.json"),
+        (f"{head}: run (log, tensorboard, ckpt)", runs["head"]),
+        (f"{head}: checkpoint", head_ckpt),
+        (f"{head}: validation predictions", head_val / "result.pkl"),
+        (f"{head}: validation metrics (JSON)", head_val / "eval_metrics.json"),
+        ("constant velocity: validation predictions", cv_dir / "result.pkl"),
+        ("constant velocity: validation metrics (JSON)", cv_dir / "eval_metrics.json"),
+        ("constant velocity: fitted sigma (JSON)", cv_dir / "sigma.json"),
+        ("the table (Markdown)", demo_root / f"table_{size}.md"),
+        (f"{head}: testing-split predictions", test_dir / "result.pkl"),
+        (f"{head}: submission (tar.gz)", test_dir / "submission.tar.gz"),
+        *[(f"scene figure {i + 1}", p) for i, p in enumerate(scene_pngs)],
         ("training curves", curve_png),
     ]
-    headline = {k: metrics["metrics"].get(k) for k in ("mAP", "minADE", "minFDE", "MissRate")}
-    calib = metrics.get("calibration", {})
     summary = {
-        "run": str(run_dir), "checkpoint": str(ckpt), "epochs_trained": int(epoch_id),
-        "minutes": round((time.monotonic() - t_start) / 60, 1), "validation": headline,
-        "calibration": {k: calib.get(k) for k in sorted(calib) if not isinstance(calib.get(k), dict)},
+        "seed": seed, "head": args.head, "scenes": {"train": n_train, "val": n_val, "test": n_test},
+        "minutes_budget": minutes, "minutes": round((time.monotonic() - t_start) / 60, 1),
+        "trained": state["trained"],
+        "validation": {name: {"epochs": epochs[name], **rows[name]} for name in records},
+        "verdict": line,
         "outputs": {name: str(path) for name, path in outputs},
     }
     width = max(len(name) for name, _ in outputs)
-    print(f"\ndemo finished in {summary['minutes']} min: {epoch_id} epoch(s) of {n_train} synthetic scenes")
-    print("validation: " + ", ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}"
-                                      for k, v in headline.items()))
-    for type_name, values in metrics.get("per_type", {}).items():
-        count = metrics.get("object_counts", {}).get(f"TYPE_{type_name}", 0)
-        if not count:  # the op reports -1 for a type without objects; upstream's averages include it
-            print(f"  {type_name}: no objects in this validation set (its -1 enters the averages, as upstream's)")
-        else:
-            print(f"  {type_name} ({count} objects): " + ", ".join(
-                f"{k} {v:.4f}" for k, v in values.items() if k in headline and isinstance(v, float)))
+    print(f"\ndemo finished in {summary['minutes']} min (seed {seed}): MTR head {epochs['MTR head']} epoch(s), "
+          f"{head} {epochs[head]} epoch(s) of {n_train} synthetic scenes")
     for name, path in outputs:
         print(f"  {name:<{width}}  {path}")
-    summary_file.parent.mkdir(parents=True, exist_ok=True)
-    summary_file.write_text(json.dumps(summary, indent=1))
+    _write_json(summary_file, summary)
     print(f"  {'this summary (JSON)':<{width}}  {summary_file}")
     return summary
 

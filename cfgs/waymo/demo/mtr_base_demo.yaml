@@ -1,0 +1,21 @@
+# The demo's MTR baseline (tools/demo.py): the CPU study's miniature of the 2M model
+# (mtr_kinematic.study.CPU_MINIATURE: a 64-wide one-layer encoder and decoder, map width 32, 256 map polylines)
+# at LR 3e-3 and batch 4, sized to train in about 3 minutes on 2 CPU cores.
+_BASE_CONFIG_: ../_base_/mtr_2m.yaml
+DATA_CONFIG:
+    NUM_OF_SRC_POLYLINES: 256
+MODEL:
+    CONTEXT_ENCODER:
+        D_MODEL: 64
+        NUM_ATTN_LAYERS: 1
+        NUM_CHANNEL_IN_MLP_AGENT: 64
+    MOTION_DECODER:
+        D_MODEL: 64
+        NUM_DECODER_LAYERS: 1
+        MAP_D_MODEL: 32
+        NUM_BASE_MAP_POLYLINES: 64
+        NUM_WAYPOINT_MAP_POLYLINES: 32
+OPTIMIZATION:
+    BATCH_SIZE_PER_GPU: 4
+    NUM_EPOCHS: 8
+    LR: 0.003

@@ -1,0 +1,74 @@
+"""tools/demo.py end to end on a tiny set: the three-row table (constant velocity, the MTR head, the
+kinematic head) agrees with the evaluation files, every listed output exists, and a demo whose summary is
+missing (interrupted after training) resumes without training again."""
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from engine_support import REPO_ROOT, run_tool
+
+
+def _demo_module():
+    spec = importlib.util.spec_from_file_location("tool_demo", REPO_ROOT / "tools" / "demo.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _table_rows(stdout: str) -> list[list[str]]:
+    lines = [ln for ln in stdout.splitlines() if ln.startswith("| ")]
+    assert lines and lines[0].startswith("| predictor | epochs | minADE"), stdout[-3000:]
+    return [[c.strip() for c in ln.strip("|").split("|")] for ln in lines[1:]]
+
+
+def test_table_formatting_and_verdict():
+    demo = _demo_module()
+    record = {"metrics": {"minADE": 2.5, "minFDE": 5.0, "MissRate": 0.5, "mAP": 0.1},
+              "calibration": {"available": True, "within_2sigma_all": 0.8647}}
+    row = demo.table_row(record)
+    assert row["2-sigma coverage"] == 0.8647
+    assert demo.table_row({**record, "calibration": {"available": False}})["2-sigma coverage"] is None
+    text = demo.format_table([("a", None, row), ("b", 3, {**row, "2-sigma coverage": None})])
+    assert text.splitlines()[2] == "| a | - | 2.500 | 5.000 | 0.500 | 0.1000 | 86.5 % |"
+    assert text.splitlines()[3].endswith("| 0.1000 | - |")
+    rows = {"cv": row, "mtr": {**row, "minADE": 9.0}, "F2 head": {**row, "minADE": 2.0}}
+    assert "ahead of" in demo.verdict("F2 head", rows) and "NOT" not in demo.verdict("F2 head", rows)
+    assert "NOT ahead" in demo.verdict("F2 head", {**rows, "cv": {**row, "minADE": 1.0}})
+
+
+def test_demo_end_to_end_and_resume(tmp_path):
+    args = ["python", "tools/demo.py", "--quick", "--minutes", "0.05", "--scenes", "4", "2", "2", "--seed", "7",
+            "--data-root", str(tmp_path / "demo"), "--output_root", str(tmp_path / "out")]
+    first = run_tool(args, timeout=900)
+    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+    rows = _table_rows(first.stdout)
+    assert [r[0] for r in rows] == ["constant velocity", "MTR head", "F2 head"]
+    assert all(len(r) == 7 for r in rows) and rows[0][1] == "-"
+    summary = json.loads((tmp_path / "demo" / "summary_quick.json").read_text())
+    assert summary["seed"] == 7 and summary["head"] == "f2"
+    for name, path in summary["outputs"].items():
+        assert Path(path).exists(), name
+    # the table's numbers are those of the evaluation files, each predictor's own
+    files = {"constant velocity": summary["outputs"]["constant velocity: validation metrics (JSON)"],
+             "MTR head": summary["outputs"]["MTR head: validation metrics (JSON)"],
+             "F2 head": summary["outputs"]["F2 head: validation metrics (JSON)"]}
+    for row in rows:
+        record = json.loads(Path(files[row[0]]).read_text())
+        assert row[2] == f"{record['metrics']['minADE']:.3f}" and row[5] == f"{record['metrics']['mAP']:.4f}"
+        assert row[6] == f"{100 * record['calibration']['within_2sigma_all']:.1f} %"
+        if row[0] != "constant velocity":
+            assert int(row[1]) == summary["trained"]["mtr" if row[0] == "MTR head" else "f2"]["epochs"] >= 1
+    cv = json.loads(Path(files["constant velocity"]).read_text())
+    assert cv["num_modes_for_eval"] == 1 and cv["num_objects"] == json.loads(Path(files["F2 head"]).read_text())["num_objects"]
+    assert summary["verdict"] in first.stdout
+
+    # interrupted after its trainings (no summary yet): the rerun trains and evaluates nothing again
+    (tmp_path / "demo" / "summary_quick.json").unlink()
+    second = run_tool(args, timeout=600)
+    assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-3000:]
+    assert "Start training" not in second.stdout + second.stderr and "EVALUATION" not in second.stdout + second.stderr
+    assert _table_rows(second.stdout) == rows
