@@ -1,7 +1,8 @@
 """Stochastic kinematic rollouts: per-step Gaussians of kinematic quantities -> Gaussian positions.
 
 Pure tensor math (no model code, no MTR import), differentiable, float32/float64, CPU/CUDA, vectorised
-over time with cumulative sums (no Python loop over agents, modes or steps). Agent frame (the centre
+over time with cumulative sums (no Python loop over agents, modes or steps; only :func:`inverse`'s bounded
+F2 / F4 fits recurse over the steps, vectorised over everything else). Agent frame (the centre
 agent at the origin, facing +x), metres, m/s, rad; output step ``k`` is ``(k + 1) * dt`` after now.
 
 Formulations: ``F1`` (vx, vy), ``F2`` (ax, ay), ``F3`` (speed, heading), ``F4`` (acceleration, steering;
@@ -27,12 +28,16 @@ Example::
     raw = torch.randn(3, T, P, requires_grad=True)
     pred_trajs = decode_raw("F4", "paper", raw, init).to_mtr() # (3, 80, 7), finite, differentiable
 
+``decode_raw(..., residual=True)`` predicts relative to the current state (zero raw output = constant
+velocity). :func:`inverse` fits the per-step quantities of a formulation to a trajectory.
+
 ``learnable`` takes the directly predicted log sigma and rho: ``rollout(..., variance="learnable",
 learned=(log_std (..., T, 2), rho (..., T)))``; :func:`decode_raw` clamps them to MTR's loss ranges.
 """
 from __future__ import annotations
 
 from .decode import decode_actions, decode_raw, num_raw_channels
+from .inverse import InverseResult, inverse
 from .params import (
     ANGLE_STD_MAX,
     DEFAULT_DT,
@@ -57,16 +62,19 @@ from .params import (
     check_variance,
 )
 from .rollout import rollout
-from .state import InitialState, RolloutResult, signed_speed
+from .state import InitialState, RolloutResult, motion_heading, signed_speed
 
 __all__ = [
     "rollout",
+    "inverse",
+    "InverseResult",
     "decode_raw",
     "decode_actions",
     "num_raw_channels",
     "InitialState",
     "RolloutResult",
     "signed_speed",
+    "motion_heading",
     "check_formulation",
     "check_variance",
     "FORMULATIONS",
