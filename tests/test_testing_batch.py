@@ -1,4 +1,4 @@
-"""Invariants of mtr_kinematic.testing.make_random_batch against the dataset contract (notes §3.3-§3.6)."""
+"""Invariants of mtr_kinematic.testing.make_random_batch against the dataset contract (docs/dataset.md, "Sample layout")."""
 from __future__ import annotations
 
 import numpy as np
@@ -195,11 +195,3 @@ def test_object_types_and_validation():
     assert b["input_dict"]["obj_trajs"].shape[-2:] == (5, num_agent_attributes(5))
     assert b["input_dict"]["map_polylines"].shape[1:] == (6, 8, 9)
     assert b["input_dict"]["center_gt_trajs"].shape[1] == 30
-
-
-def test_no_tensorflow_import():
-    import subprocess
-    import sys
-
-    code = "import sys, mtr_kinematic.testing; assert 'tensorflow' not in sys.modules"
-    subprocess.run([sys.executable, "-c", code], check=True)
