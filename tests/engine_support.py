@@ -3,8 +3,10 @@ from __future__ import annotations
 
 import os
 import pickle
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Dict, List, Sequence
 
@@ -68,12 +70,71 @@ def eval_args(ws: SyntheticWorkspace, out: Path, tag: str, *extra: str, sets: Se
             "--set", *workspace_overrides(ws, split), *SMALL_MODEL, *sets]
 
 
+def process_tree(pid: int) -> List[int]:
+    """``pid``'s descendants (children first, then theirs), read from ``/proc`` (empty where there is none).
+
+    torchrun starts its workers in sessions of their own, so a process-group kill of the launcher misses them.
+    """
+    parents: Dict[int, List[int]] = {}
+    for entry in os.listdir("/proc") if os.path.isdir("/proc") else []:
+        if entry.isdigit():
+            try:
+                stat = Path(f"/proc/{entry}/stat").read_text()
+            except OSError:
+                continue
+            parents.setdefault(int(stat.rsplit(")", 1)[1].split()[1]), []).append(int(entry))
+    out, todo = [], [pid]
+    while todo:
+        kids = parents.get(todo.pop(0), [])
+        out += kids
+        todo += kids
+    return out
+
+
+def kill_tree(pid: int, sig: int = signal.SIGKILL) -> None:
+    """Send ``sig`` to ``pid`` and every descendant (collected first: orphans are re-parented once it dies)."""
+    for target in [*process_tree(pid), pid]:
+        try:
+            os.kill(target, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+
 def run_tool(args: Sequence[str], timeout: float = 600, env: Dict[str, str] | None = None) -> subprocess.CompletedProcess:
-    """Run a command from the repository root with tqdm quiet (``python``: this interpreter); returns the result."""
-    full_env = dict(os.environ, TQDM_DISABLE="1", OMP_NUM_THREADS="1", PYTHON=sys.executable)
+    """Run a command from the repository root with tqdm quiet (``python``: this interpreter); returns the result.
+
+    Past ``timeout`` seconds every process of the command's tree (torchrun's workers included) first dumps its
+    Python stack (faulthandler on SIGABRT) into the captured stderr, then is killed, and the test fails with the
+    stacks: a hung run neither outlives the test nor leaves without saying where it hung.
+    """
+    full_env = dict(os.environ, TQDM_DISABLE="1", OMP_NUM_THREADS="1", PYTHON=sys.executable, PYTHONFAULTHANDLER="1")
     full_env.update(env or {})
     args = [sys.executable if a == "python" else a for a in args]
-    return subprocess.run(args, cwd=REPO_ROOT, capture_output=True, text=True, timeout=timeout, env=full_env)
+    proc = subprocess.Popen(args, cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=full_env)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        tree = process_tree(proc.pid)
+        for target in [*tree, proc.pid]:
+            try:
+                os.kill(target, signal.SIGABRT)
+            except ProcessLookupError:
+                pass
+        time.sleep(3)
+        kill_tree(proc.pid)
+        for target in tree:
+            try:
+                os.kill(target, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        out, err = proc.communicate()
+        raise AssertionError(f"{' '.join(args[:4])} ... ran past {timeout:g} s; the stacks of its processes "
+                             f"(SIGABRT) and the end of its stderr:\n{err[-12000:]}") from None
+    finally:
+        if proc.poll() is None:
+            kill_tree(proc.pid)
+    return subprocess.CompletedProcess(args, proc.returncode, out, err)
 
 
 def run_dir(out: Path, tag: str) -> Path:

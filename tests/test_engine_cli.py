@@ -115,6 +115,8 @@ def test_bad_flags_are_one_line(ws, tmp_path, trained, capsys):
     _fails_with(train_main, train_args(ws, tmp_path, "x", "--backend", "tensorflow"), capsys, "--backend", "portable")
     _fails_with(train_main, train_args(ws, tmp_path, "x", "--ckpt", str(tmp_path / "no.pth")), capsys, "no.pth")
     _fails_with(train_main, train_args(ws, tmp_path, "x", "--amp", "fp8"), capsys, "--amp", "bf16")
+    _fails_with(train_main, train_args(ws, tmp_path, "x", "--dist_timeout_min", "0"), capsys, "--dist_timeout_min",
+                "positive")
     _fails_with(eval_main, eval_args(ws, tmp_path, "x"), capsys, "--ckpt")
     _fails_with(train_main, ["--cfg_file", "cfgs/waymo/nope.yaml"], capsys, "nope.yaml")
     _fails_with(train_main, train_args(ws, tmp_path, "x", sets=["OPTIMIZATION.NO_SUCH_KEY", "1"]), capsys,

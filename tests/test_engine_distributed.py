@@ -23,6 +23,10 @@ EQUAL_OBJECTIVE = [*NO_DROPOUT, "MODEL.MOTION_DECODER.LOSS_WEIGHTS.cls", "0.0",
                    "OPTIMIZATION.LR", "1e-8", "OPTIMIZATION.LR_CLIP", "1e-10"]
 
 
+#: a collective that waits this long fails its process (and torchrun restarts the group) instead of hanging the test
+DIST_TIMEOUT = ("--dist_timeout_min", "3")
+
+
 @pytest.fixture(scope="module")
 def ws(tmp_path_factory):
     # one track to predict per scene: each process then holds the same number of centre objects
@@ -37,6 +41,7 @@ def test_two_gloo_processes_train_like_one_process(ws, tmp_path):
     common = ("--epochs", "1", "--not_eval_with_train", "--seed", "7", "--ckpt_save_interval", "1")
     dist_run = run_tool(["bash", "tools/dist_train.sh", "2",
                          *train_args(ws, tmp_path, "ddp", "--batch_size", "4", "--sync_check_interval", "1", *common,
+                                     *DIST_TIMEOUT,
                                      sets=EQUAL_OBJECTIVE)])
     assert dist_run.returncode == 0, dist_run.stderr[-3000:]
     log = dist_run.stderr
@@ -85,7 +90,8 @@ def test_dist_test_predicts_every_object_once_like_one_process(ws, tmp_path):
                                                            "--eval_tag", "one")])
     assert one.returncode == 0, one.stderr[-3000:]
     two = run_tool(["bash", "tools/dist_test.sh", "2", *eval_args(ws, tmp_path, "m", "--ckpt", str(ckpt),
-                                                                  "--batch_size", "2", "--eval_tag", "two")])
+                                                                  "--batch_size", "2", "--eval_tag", "two",
+                                                                  *DIST_TIMEOUT)])
     assert two.returncode == 0, two.stderr[-3000:]
     base = run_dir(tmp_path, "m") / "eval" / "epoch_1"
     res_one = pickle.loads((base / "one" / "result.pkl").read_bytes())

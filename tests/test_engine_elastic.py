@@ -19,12 +19,12 @@ from pathlib import Path
 
 import pytest
 
-from engine_support import REPO_ROOT, assert_same_checkpoint, load_ckpt, make_workspace, run_dir, train_args
+from engine_support import REPO_ROOT, assert_same_checkpoint, kill_tree, load_ckpt, make_workspace, run_dir, train_args
 from fault_report import record
 from mtr_kinematic.engine.preemption import PREEMPTED_EXIT_CODE
 
 SEED = int(os.environ.get("MTRK_FAULT_SEED", random.SystemRandom().randrange(10**6)))
-COMMON = ("--epochs", "2", "--not_eval_with_train", "--seed", "21", "--logger_iter_interval", "1")
+COMMON = ("--epochs", "2", "--not_eval_with_train", "--seed", "21", "--logger_iter_interval", "1", "--dist_timeout_min", "3")
 
 
 @pytest.fixture(scope="module")
@@ -79,8 +79,7 @@ def _dist_train(args, kill_rank_at=None, timeout=420):
         rc = proc.wait(timeout=60)
     finally:
         if proc.poll() is None:
-            for child in _children(proc.pid):
-                os.kill(child, signal.SIGKILL)
+            kill_tree(proc.pid)
             os.killpg(proc.pid, signal.SIGKILL)
     return rc, "".join(lines), killed
 
@@ -184,6 +183,7 @@ def test_slurm_job_near_its_time_limit_saves_requeues_and_resumes(ws, fake_slurm
         rc = proc.wait(timeout=120)
     finally:
         if proc.poll() is None:
+            kill_tree(proc.pid)
             os.killpg(proc.pid, signal.SIGKILL)
     log = "".join(lines)
     where = f"SIGUSR1 to the job after iteration {k} (MTRK_FAULT_SEED={SEED})"

@@ -364,3 +364,29 @@ def test_result_pkl_on_a_full_disk_keeps_the_previous_file(ws, reference, tmp_pa
     assert (result.parent / "eval_metrics.json").read_bytes() == metrics_before  # not pointed at a missing result
     assert not [p for p in result.parent.iterdir() if p.name.startswith(".tmp_")]
     _survived("ENOSPC on result.pkl")
+
+
+_LIVE_WORKERS_AT_EXIT = """
+import sys, time, torch
+from mtr_kinematic.engine.data import EpochSampler, _loader
+
+class Slow(torch.utils.data.Dataset):
+    def __len__(self): return 64
+    def __getitem__(self, i): time.sleep(0.01); return i
+    def collate_batch(self, items): return items
+
+loader = _loader(Slow(), 2, EpochSampler(64, 2, 0, 1, seed=0, shuffle=False), 2, 0, False)
+it = iter(loader)
+next(it)
+KEPT = [it]  # as a traceback keeps an iterator alive when training fails mid-epoch
+print("workers alive at exit:", len(it._workers), flush=True)
+"""
+
+
+def test_process_exits_with_data_loader_workers_alive():
+    """Workers ignore SIGTERM (preemption), so multiprocessing's exit handler could never end them: ours kills them."""
+    res = subprocess.run([sys.executable, "-c", _LIVE_WORKERS_AT_EXIT], cwd=REPO_ROOT, capture_output=True, text=True,
+                         timeout=120, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert res.returncode == 0 and "workers alive at exit: 2" in res.stdout, res.stderr[-2000:]
+    assert "Traceback" not in res.stderr and "Exception ignored" not in res.stderr, res.stderr[-2000:]
+    record("faults injected and survived with nothing lost", "exit with data-loader workers alive")

@@ -49,6 +49,9 @@ def _common_args(p: argparse.ArgumentParser, workers: int) -> None:
     p.add_argument("--ckpt", type=str, default=None, help="checkpoint to start from")
     p.add_argument("--launcher", choices=["none", "pytorch", "slurm"], default="none")
     p.add_argument("--tcp_port", type=int, default=18888, help="master port (slurm)")
+    p.add_argument("--dist_timeout_min", type=float, default=30.0,
+                   help="minutes a collective may wait for the other processes before this one fails (default 30): "
+                        "under tools/dist_train.sh a hung process group then restarts from the newest checkpoint")
     p.add_argument("--local_rank", "--local-rank", type=int, default=None,
                    help="local rank (default: $LOCAL_RANK; --local-rank is what torch.distributed.launch passes)")
     p.add_argument("--fix_random_seed", action="store_true", default=False, help="seed 666 (upstream's)")
@@ -68,6 +71,14 @@ def _common_args(p: argparse.ArgumentParser, workers: int) -> None:
     from mtr_kinematic.utils.safe_pickle import add_trust_argument
 
     add_trust_argument(p)
+
+
+def _dist_timeout(args: argparse.Namespace) -> float:
+    """``--dist_timeout_min``, checked (a positive, finite number of minutes)."""
+    value = float(args.dist_timeout_min)
+    if not (math.isfinite(value) and value > 0):
+        raise UserError(f"--dist_timeout_min must be a positive number of minutes; got {args.dist_timeout_min}")
+    return value
 
 
 def build_train_parser() -> argparse.ArgumentParser:
@@ -359,7 +370,8 @@ def _train_watched(args: argparse.Namespace, watch: Any, hook: Any = None) -> in
     from mtr_kinematic.engine.train_loop import train_model
 
     cfg, max_nonfinite = _checked_train_inputs(args)
-    info = init_distributed(args.launcher, args.tcp_port, args.local_rank, args.device)
+    info = init_distributed(args.launcher, args.tcp_port, args.local_rank, args.device, _dist_timeout(args))
+    every_rank_done = False  # set on the paths every rank takes: the process group is then left at a barrier
     try:
         cfg.LOCAL_RANK = info.rank
         _maybe_tune_allocator(args, info)
@@ -379,6 +391,7 @@ def _train_watched(args: argparse.Namespace, watch: Any, hook: Any = None) -> in
                     run.tb_log, run.logger, evaluate if test_loader is not None else None, run.eval_dir, autocast,
                     scaler, hook, preempt=lambda: watch.requested)
         if state.preempted:
+            every_rank_done = True
             return _report_preempted(run, watch, state)
         run.logger.info("**********************End training %s/%s(%s)**********************", cfg.EXP_GROUP_PATH,
                         cfg.TAG, args.extra_tag)
@@ -388,9 +401,10 @@ def _train_watched(args: argparse.Namespace, watch: Any, hook: Any = None) -> in
         if run.tb_log is not None:
             run.tb_log.close()
         run.logger.info("outputs: %s", run.output_dir)
+        every_rank_done = True
         return 0
     finally:
-        shutdown(info)
+        shutdown(info, synchronize=every_rank_done)
 
 
 @dataclasses.dataclass
@@ -690,7 +704,8 @@ def _test(args: argparse.Namespace) -> int:
         except (ValueError, KeyError, TypeError) as err:
             raise UserError(f"--submission {args.submission}: {err}") from err
     check_inputs(cfg, ["test"])
-    info = init_distributed(args.launcher, args.tcp_port, args.local_rank, args.device)
+    info = init_distributed(args.launcher, args.tcp_port, args.local_rank, args.device, _dist_timeout(args))
+    every_rank_done = False  # set on the paths every rank takes: the process group is then left at a barrier
     try:
         cfg.LOCAL_RANK = info.rank
         _maybe_tune_allocator(args, info)
@@ -719,6 +734,7 @@ def _test(args: argparse.Namespace) -> int:
             repeat_eval_ckpt(model, test_loader, test_set, info, eval_dir, ckpt_dir, start_epoch=args.start_epoch,
                              max_waiting_mins=args.max_waiting_mins, logger=logger, evaluator=evaluator,
                              autocast=autocast, record_meta=_record_meta(cfg, args))
+            every_rank_done = True
             return 0
         ckpt = ck.read_checkpoint(args.ckpt)
         ck.load_model_state(model, ckpt["model_state"], args.ckpt)
@@ -740,9 +756,10 @@ def _test(args: argparse.Namespace) -> int:
             except ValueError as err:
                 raise UserError(f"submission not written: {err}") from err
             logger.info("submission written to %s", out)
+        every_rank_done = True
         return 0
     finally:
-        shutdown(info)
+        shutdown(info, synchronize=every_rank_done)
 
 
 def test_main(argv: Optional[Sequence[str]] = None) -> int:

@@ -131,8 +131,42 @@ class _WorkerInit:
             self.then(worker_id)
 
 
+_REAPER_REGISTERED = False
+
+
+def _reap_workers_at_exit() -> None:
+    """At interpreter exit, SIGKILL the daemonic children still alive: data-loader workers of an iterator that an
+    exception kept alive.
+
+    They ignore SIGTERM (:func:`~mtr_kinematic.engine.preemption.ignore_in_worker`), so ``multiprocessing``'s own
+    exit handler, which terminates daemonic children with SIGTERM and then joins them, would wait for them forever.
+    Registered after ``multiprocessing``'s handler, so it runs before it; it does what that handler means to do.
+    """
+    import multiprocessing
+    import signal
+
+    children = [child for child in multiprocessing.active_children() if child.daemon]
+    if children:
+        signal.signal(signal.SIGCHLD, signal.SIG_DFL)  # torch's SIGCHLD handler would raise for a killed worker
+    for child in children:
+        child.kill()
+        child.join(timeout=5)
+
+
+def _register_reaper() -> None:
+    global _REAPER_REGISTERED
+    if not _REAPER_REGISTERED:
+        import atexit
+        import multiprocessing.util  # noqa: F401 - its exit handler first, so that ours runs before it
+
+        atexit.register(_reap_workers_at_exit)
+        _REAPER_REGISTERED = True
+
+
 def _loader(dataset: Any, batch_size: int, sampler: Sampler, workers: int, seed: int, drop_last: bool,
             worker_init_fn: Any = None) -> DataLoader:
+    if workers > 0:
+        _register_reaper()
     g = torch.Generator().manual_seed(mix_seed(seed, 0x5EED))
     return DataLoader(
         dataset, batch_size=batch_size, sampler=sampler, num_workers=workers, collate_fn=dataset.collate_batch,

@@ -18,6 +18,8 @@ from __future__ import annotations
 import datetime
 import os
 import subprocess
+import time
+import weakref
 from dataclasses import dataclass
 from typing import Any, List, Optional, Tuple
 
@@ -121,7 +123,7 @@ def _attempt_store(timeout: datetime.timedelta) -> Optional[Any]:
 
 
 def init_distributed(launcher: str = "none", tcp_port: int = 18888, local_rank: Optional[int] = None,
-                     device: Optional[str] = None, timeout_min: int = 30) -> DistInfo:
+                     device: Optional[str] = None, timeout_min: float = 30.0) -> DistInfo:
     """Initialise the process group for ``launcher`` and return this process's :class:`DistInfo`.
 
     Args:
@@ -129,7 +131,8 @@ def init_distributed(launcher: str = "none", tcp_port: int = 18888, local_rank: 
         tcp_port: master port for slurm (torchrun passes its own).
         local_rank: overrides ``LOCAL_RANK`` (upstream's ``--local_rank``); ``None`` reads the environment.
         device: ``'auto'`` / ``None`` (CUDA when available), ``'cpu'`` or ``'cuda'``.
-        timeout_min: collective timeout.
+        timeout_min: how long a collective (and the rendezvous) may wait for the other processes, minutes;
+            past it the waiting process raises (gloo and NCCL), and torchrun restarts the group.
 
     Raises:
         LaunchError: unknown launcher, or the launcher's environment is missing.
@@ -203,7 +206,34 @@ def any_rank(info: DistInfo, *flags: Any) -> Tuple[bool, ...]:
     return tuple(bool(v) for v in values.tolist())
 
 
-def shutdown(info: DistInfo) -> None:
-    """Destroy the process group (if this process created one)."""
+def shutdown(info: DistInfo, synchronize: bool = False) -> None:
+    """Destroy the process group (if this process created one).
+
+    ``synchronize``: first let every collective's work be released (:func:`_drain_collectives`); pass it only on a
+    path that every rank takes (a finished run), never after an error.
+    """
     if info.distributed and dist.is_initialized():
+        if synchronize and info.world_size > 1:
+            _drain_collectives(info)
         dist.destroy_process_group()
+
+
+def _drain_collectives(info: DistInfo, limit_s: float = 10.0) -> None:
+    """Meet every rank, then wait (GIL released) until gloo's worker threads have released the work of a last
+    collective.
+
+    A gloo worker thread releases a finished collective's work, and with it the Python tensors the work holds,
+    which takes the GIL. The group's destructor joins those threads while holding the GIL (it runs when the last
+    reference goes, e.g. with the DDP wrapper): if a thread still had a work to release, neither could go on, and a
+    finished rank never exited. A barrier (its work holds the works still pending), then one all-reduce of a
+    tensor watched through a weak reference: once the tensor is gone, the threads have caught up.
+    """
+    barrier(info)
+    probe = torch.zeros(1, device=info.device)
+    gone = weakref.ref(probe)
+    dist.all_reduce(probe)
+    del probe
+    deadline = time.monotonic() + limit_s
+    while gone() is not None and time.monotonic() < deadline:
+        time.sleep(0.002)
+    time.sleep(0.02)  # the other worker thread, if it still held a work of its own
