@@ -173,8 +173,9 @@ class MallInfo2(ctypes.Structure):
 libc = ctypes.CDLL("libc.so.6")
 libc.mallinfo2.restype = MallInfo2
 applied = acc.tune_cpu_allocator() if sys.argv[1] == "tuned" else False
+before = libc.mallinfo2().hblkhd  # bytes in mmap'd blocks already (imports, earlier allocations)
 x = torch.ones(1 << 24)  # 64 MiB: above glibc's largest dynamic mmap threshold (32 MiB)
-mmapped = libc.mallinfo2().hblkhd  # bytes held in mmap'd blocks while x lives
+mmapped = libc.mallinfo2().hblkhd - before  # bytes x added to the mmap'd blocks
 total = float(x.sum())
 del x
 kept = libc.mallinfo2().fordblks  # free bytes the heap keeps after x is freed
@@ -195,7 +196,7 @@ def test_tune_cpu_allocator_serves_large_blocks_from_the_heap():
         out[mode] = (applied == "True", int(mmapped), int(kept), float(total))
     size = (1 << 24) * 4
     assert out["tuned"][0] and not out["plain"][0]
-    assert out["plain"][1] >= size and out["tuned"][1] < size // 16, out  # an mmap'd block vs none
+    assert out["plain"][1] >= size and out["tuned"][1] < size // 16, out  # x an mmap'd block of its own vs not
     assert out["tuned"][2] >= size > out["plain"][2], out  # the freed 64 MiB kept in the heap vs returned
     assert out["plain"][3] == out["tuned"][3] == float(1 << 24)
 
