@@ -91,13 +91,18 @@ def process_tree(pid: int) -> List[int]:
     return out
 
 
-def kill_tree(pid: int, sig: int = signal.SIGKILL) -> None:
-    """Send ``sig`` to ``pid`` and every descendant (collected first: orphans are re-parented once it dies)."""
-    for target in [*process_tree(pid), pid]:
+def signal_all(pids: Sequence[int], sig: int) -> None:
+    """Send ``sig`` to every process of ``pids`` that still exists."""
+    for target in pids:
         try:
             os.kill(target, sig)
         except (ProcessLookupError, PermissionError):
             pass
+
+
+def kill_tree(pid: int, sig: int = signal.SIGKILL) -> None:
+    """Send ``sig`` to ``pid`` and every descendant (collected first: orphans are re-parented once it dies)."""
+    signal_all([*process_tree(pid), pid], sig)
 
 
 def run_tool(args: Sequence[str], timeout: float = 600, env: Dict[str, str] | None = None) -> subprocess.CompletedProcess:
@@ -115,19 +120,10 @@ def run_tool(args: Sequence[str], timeout: float = 600, env: Dict[str, str] | No
     try:
         out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
-        tree = process_tree(proc.pid)
-        for target in [*tree, proc.pid]:
-            try:
-                os.kill(target, signal.SIGABRT)
-            except ProcessLookupError:
-                pass
+        tree = [*process_tree(proc.pid), proc.pid]  # collected once: the aborted processes' children re-parent
+        signal_all(tree, signal.SIGABRT)
         time.sleep(3)
-        kill_tree(proc.pid)
-        for target in tree:
-            try:
-                os.kill(target, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+        signal_all(tree, signal.SIGKILL)
         out, err = proc.communicate()
         raise AssertionError(f"{' '.join(args[:4])} ... ran past {timeout:g} s; the stacks of its processes "
                              f"(SIGABRT) and the end of its stderr:\n{err[-12000:]}") from None

@@ -19,7 +19,8 @@ from pathlib import Path
 
 import pytest
 
-from engine_support import REPO_ROOT, assert_same_checkpoint, kill_tree, load_ckpt, make_workspace, run_dir, train_args
+from engine_support import (REPO_ROOT, assert_same_checkpoint, kill_tree, load_ckpt, make_workspace, process_tree,
+                            run_dir, train_args)
 from fault_report import record
 from mtr_kinematic.engine.preemption import PREEMPTED_EXIT_CODE
 
@@ -35,19 +36,6 @@ def ws(tmp_path_factory):
 
 def _env() -> dict:
     return dict(os.environ, TQDM_DISABLE="1", OMP_NUM_THREADS="1", PYTHON=sys.executable)
-
-
-def _children(pid: int) -> list:
-    kids = []
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                stat = Path(f"/proc/{entry}/stat").read_text()
-            except OSError:
-                continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                kids.append(int(entry))
-    return kids
 
 
 def _rank_of(pid: int):
@@ -71,7 +59,7 @@ def _dist_train(args, kill_rank_at=None, timeout=420):
         for line in proc.stderr:
             lines.append(line)
             if kill_rank_at and not killed and f"acc_iter={kill_rank_at[1]}," in line:
-                for child in _children(proc.pid):  # torchrun's workers
+                for child in process_tree(proc.pid):  # torchrun's workers
                     if _rank_of(child) == kill_rank_at[0]:
                         os.kill(child, signal.SIGKILL)
                         killed = True
