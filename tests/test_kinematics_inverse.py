@@ -70,9 +70,11 @@ def test_round_trip_property(formulation, T, B, seed, scale):
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(formulation=st.sampled_from(FORMULATIONS), seed=st.integers(0, 2**31 - 1))
-def test_any_trajectory_f1_f3_exact_f2_f4_never_worse_than_standing_still(formulation, seed):
+def test_any_trajectory_f1_f3_exact_f2_f4_first_step_never_worse_than_coasting(formulation, seed):
     """Arbitrary (not necessarily representable) random walks: F1 and F3 are exact; every fit's first
-    step is no farther from the target than the origin is (a greedy step towards it, bounded)."""
+    step is no farther from the target than coasting (the zero action, inside the bounds) would put it: the step is
+    the best bounded one. (Not "than the origin": a bounded F2 / F4 step cannot always cancel the initial velocity;
+    2 and 59 of 3,000 seeds' batches are farther than the origin.)"""
     g = torch.Generator().manual_seed(seed)
     x = torch.cumsum(torch.randn(3, 30, 2, generator=g, dtype=F64), dim=-2)
     init = InitialState(vx0=torch.randn(3, generator=g, dtype=F64), vy0=torch.randn(3, generator=g, dtype=F64),
@@ -81,7 +83,8 @@ def test_any_trajectory_f1_f3_exact_f2_f4_never_worse_than_standing_still(formul
     assert torch.isfinite(fit.actions).all() and torch.isfinite(fit.mu).all()
     if formulation in ("F1", "F3"):
         assert fit.error.max() < 1e-9
-    assert (fit.error[:, 0] <= x[:, 0].norm(dim=-1) + 1e-9).all()
+    coast = _roll(formulation, torch.zeros_like(x), init)[:, 0]
+    assert (fit.error[:, 0] <= (coast - x[:, 0]).norm(dim=-1) + 1e-9).all()
 
 
 def test_batch_axes_and_float32():
