@@ -125,3 +125,18 @@ def test_mean_curves_average_seeds(tmp_path):
     assert_png(plot_mean_curves(panels, tmp_path / "m.png"), min_colours=20)
     with pytest.raises(ValueError, match="none of the tags"):
         plot_mean_curves({"x": {"base": both}}, tmp_path / "y.png", eval_keys=["eval/brierFDE"])
+
+
+def test_curve_looks_tell_every_study_method_apart():
+    """The cpu suite's 13 groups: no two share colour and style, every method (a variant's family) has its own
+    colour, and a variant keeps its method's colour."""
+    from mtr_kinematic.study import ALL_METHODS
+    from mtr_kinematic.visualization.curves import line_looks
+
+    looks = line_looks(ALL_METHODS)
+    assert len(set(looks.values())) == len(ALL_METHODS)
+    plain = {m: looks[m][0] for m in ALL_METHODS if looks[m][1] == "-"}
+    assert len(set(plain.values())) == len(plain)
+    assert looks["f4_ekf"][0] == looks["f4"][0] and looks["f4_ekf"][1] == "--"
+    assert looks["f3_residual"][0] == looks["f3"][0] and looks["f3_residual"][1] == ":"
+    assert looks["base"][0] != looks["f4"][0]

@@ -9,7 +9,7 @@ to put them on the iteration axis of the loss.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Dict, Mapping, Sequence, Tuple
 
 DEFAULT_EVAL_KEYS: tuple[str, ...] = ("eval/minADE", "eval/mAP")
 DEFAULT_TRAIN_KEY = "train/loss"
@@ -102,6 +102,27 @@ def mean_curve(run_dirs: Sequence[str | Path], key: str) -> Curve:
     return mean_curves(run_dirs, [key])[key]
 
 
+def _family(label: str) -> str:
+    """The method a group label belongs to: ``f4_ekf`` -> ``f4``, ``f3_residual`` -> ``f3``."""
+    for suffix in ("_ekf", "_residual"):
+        if label.endswith(suffix):
+            return label[: -len(suffix)]
+    return label
+
+
+def line_looks(labels) -> Dict[str, Tuple[str, str]]:
+    """``label -> (matplotlib colour, line style)`` for the groups of a curves figure.
+
+    A variant (``f4_ekf``, ``f3_residual``) takes its method's colour and its own style (``--`` ekf, ``:``
+    residual; ``-.`` for ``mixed``), so the 10-colour cycle is spent on methods: up to 10 methods get distinct
+    colours, and no two labels share both colour and style.
+    """
+    families = sorted({_family(g) for g in labels})
+    return {g: (f"C{families.index(_family(g)) % 10}",
+                "--" if g.endswith("_ekf") else ":" if g.endswith("_residual") else "-." if g == "mixed" else "-")
+            for g in labels}
+
+
 def plot_mean_curves(
     curves: Mapping[str, Mapping[str, Mapping[str, Curve]]],
     out_path: str | Path,
@@ -122,10 +143,9 @@ def plot_mean_curves(
 
     if not any(g.get(k) for groups in curves.values() for g in groups.values() for k in eval_keys):
         raise ValueError(f"none of the tags {list(eval_keys)} in the runs' event files")
-    labels = sorted({g for groups in curves.values() for g in groups})
-    colors = {g: f"C{i % 10}" for i, g in enumerate(labels)}
-    styles = {g: "--" if g.endswith("_ekf") else ":" if g.endswith("_residual") else "-." if g == "mixed" else "-"
-              for g in labels}
+    looks = line_looks({g for groups in curves.values() for g in groups})
+    colors = {g: c for g, (c, _) in looks.items()}
+    styles = {g: st for g, (_, st) in looks.items()}
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig = Figure(figsize=(5.2 * len(eval_keys), 4.0 * len(curves)), dpi=110)
