@@ -9,7 +9,7 @@ to put them on the iteration axis of the loss.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Dict, Mapping, Sequence, Tuple
+from typing import Dict, Iterable, Mapping, Sequence, Tuple
 
 DEFAULT_EVAL_KEYS: tuple[str, ...] = ("eval/minADE", "eval/mAP")
 DEFAULT_TRAIN_KEY = "train/loss"
@@ -110,7 +110,7 @@ def _family(label: str) -> str:
     return label
 
 
-def line_looks(labels) -> Dict[str, Tuple[str, str]]:
+def line_looks(labels: Iterable[str]) -> Dict[str, Tuple[str, str]]:
     """``label -> (matplotlib colour, line style)`` for the groups of a curves figure.
 
     A variant (``f4_ekf``, ``f3_residual``) takes its method's colour and its own style (``--`` ekf, ``:``
@@ -144,8 +144,6 @@ def plot_mean_curves(
     if not any(g.get(k) for groups in curves.values() for g in groups.values() for k in eval_keys):
         raise ValueError(f"none of the tags {list(eval_keys)} in the runs' event files")
     looks = line_looks({g for groups in curves.values() for g in groups})
-    colors = {g: c for g, (c, _) in looks.items()}
-    styles = {g: st for g, (_, st) in looks.items()}
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig = Figure(figsize=(5.2 * len(eval_keys), 4.0 * len(curves)), dpi=110)
@@ -159,8 +157,9 @@ def plot_mean_curves(
                 if not pts:
                     continue
                 steps, mean, lo, hi, n = zip(*pts)
-                ax.plot(steps, mean, styles[g], color=colors[g], marker="o", ms=3, lw=1.3, label=f"{g} (n={max(n)})")
-                ax.fill_between(steps, lo, hi, color=colors[g], alpha=0.12, lw=0)
+                color, style = looks[g]
+                ax.plot(steps, mean, style, color=color, marker="o", ms=3, lw=1.3, label=f"{g} (n={max(n)})")
+                ax.fill_between(steps, lo, hi, color=color, alpha=0.12, lw=0)
             ax.set_title(f"{row}: {key} (mean, min-max band)")
             ax.set_xlabel("epoch")
             ax.grid(True, lw=0.3)
