@@ -9,7 +9,7 @@ Two ways to install (see docs/upstream.md):
   the extras add what other parts import when they are used:
   ``[train]`` tqdm, tensorboardX (engine, launchers); ``[viz]`` matplotlib (demo, dataset statistics);
   ``[waymo]`` TensorFlow 2.13 + the Waymo package (official metrics, submissions, synthetic data;
-  Python 3.8-3.11); ``[test]`` pytest, hypothesis, vermin.
+  Python 3.8-3.11); ``[test]`` pytest, hypothesis, vermin, threadpoolctl.
 
 The oldest torch the plugin path (kinematics, heads, registration, config) is kept to is 1.10.
 """
@@ -33,7 +33,7 @@ setup(
         "train": ["tqdm", "tensorboardX"],
         "viz": ["matplotlib"],
         "waymo": ["tensorflow-cpu==2.13.1", "waymo-open-dataset-tf-2-12-0==1.6.7", "protobuf>=4.25,<4.26"],
-        "test": ["pytest", "hypothesis", "vermin"],
+        "test": ["pytest", "hypothesis", "vermin", "threadpoolctl"],
     },
     entry_points={"console_scripts": ["mtr-kinematic-patches=mtr_kinematic.patches.__main__:main"]},
     classifiers=[

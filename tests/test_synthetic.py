@@ -1,7 +1,8 @@
 """Tests for the synthetic WOMD generator (mtr_kinematic.data.synthetic, tools/make_synthetic_womd.py)."""
 from __future__ import annotations
 
-import hashlib
+import json
+import os
 import re
 import subprocess
 import sys
@@ -16,6 +17,9 @@ from mtr_kinematic.data import synthetic as syn
 from mtr_kinematic.data.preprocess import scenario_to_sample
 from mtr_kinematic.data.synthetic import SCENE_RANGES, MotionRealism
 from mtr_kinematic.data.tfrecord import iter_tfrecord
+
+sys.path.insert(0, str(Path(__file__).resolve().parent / "fixtures"))
+from synthetic_support import fingerprint_differences, scenario_fingerprint  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SEED = 11
@@ -57,23 +61,99 @@ def test_same_seed_same_bytes_and_indices_differ():
     assert syn.generate_scenario(4, 7).SerializeToString() != a
 
 
-#: sha256 of ``generate_scenario(*args).SerializeToString(deterministic=True)``, computed with the generator as it
-#: was before it became the ``synthetic`` package (commit c2e3235, one module and ``synthetic_city``).
-GOLDEN_SHA256 = {
-    (0, 1, "training", "simple", None): "e1c0d51b1fc94359aaba76dd7fcca4007d04d55b43d356dac301444e4c5be2a5",
-    (3, 2, "testing", "simple", None): "80f3a5f776f95c837d420bf7b1bf9f93da070e572f3c9906279376d06150434c",
-    (0, 1, "training", "womd", None): "b163bed54b6f2de7482a2d480b3f1a82b8e48be40a1636dea27e7a7fb80abaf4",
-    (3, 0, "testing", "womd", "clean"): "40440d3b85c52ecfb43f1eca402fdc958c1e59c82fd6540179a67234b3ba1593",
-}
+FINGERPRINTS = REPO / "tests" / "fixtures" / "synthetic_fingerprints.json"
 
 
-@pytest.mark.parametrize("args", list(GOLDEN_SHA256), ids=lambda a: "-".join(map(str, a)))
-def test_scenarios_unchanged_since_the_package_split(args):
-    """A regression check, not a property: golden hashes of today's output (see GOLDEN_SHA256). The data sets people
-    generated, and the figures of docs/synthetic.md, depend on the exact bytes; a change that alters them on purpose
-    must update these hashes and say so in its commit message."""
-    data = syn.generate_scenario(*args).SerializeToString(deterministic=True)
-    assert hashlib.sha256(data).hexdigest() == GOLDEN_SHA256[args]
+def _regression_scenarios():
+    from make_synthetic_fingerprints import SCENARIOS, key
+
+    return [(key(a), a) for a in SCENARIOS]
+
+
+@pytest.mark.parametrize("name,args", _regression_scenarios(), ids=[k for k, _ in _regression_scenarios()])
+def test_scenarios_match_their_fingerprints(name, args):
+    """A regression check, not a property: today's scenarios against the fingerprints written by
+    ``tests/fixtures/make_synthetic_fingerprints.py`` (the generator of commit c2e3235, whose bytes these are on the
+    machine that wrote them). Non-float fields must match exactly, floats to a tolerance that holds across BLAS
+    kernels (``tests/synthetic_support.py`` says why it is enough). A change that alters the scenarios on purpose
+    reruns that script and says so in its commit message."""
+    want = json.loads(FINGERPRINTS.read_text())[name]
+    assert fingerprint_differences(scenario_fingerprint(syn.generate_scenario(*args)), want) == []
+
+
+def test_fingerprint_tolerates_rounding_and_catches_changes():
+    """The fingerprint's tolerance lies between the two: one float32 ulp on a size and 1e-12 m on every coordinate
+    pass; 1 mm on one coordinate, one more vertex or another object type fail."""
+    sc = syn.generate_scenario(0, 1, "training", "womd")
+    want = scenario_fingerprint(sc)
+
+    rounded = scenario_pb2.Scenario.FromString(sc.SerializeToString())
+    for track in rounded.tracks:
+        for s in track.states:
+            if s.HasField("center_x"):  # only fields that are set: setting one changes the exact part
+                s.center_x += 1e-12
+                s.center_y -= 1e-12
+            if s.HasField("length"):
+                s.length = float(np.nextafter(np.float32(s.length), np.float32(np.inf)))
+    assert fingerprint_differences(scenario_fingerprint(rounded), want) == []
+
+    moved = scenario_pb2.Scenario.FromString(sc.SerializeToString())
+    moved.tracks[3].states[40].center_x += 1e-3
+    problems = fingerprint_differences(scenario_fingerprint(moved), want)
+    assert problems and {p.split(":")[0].rsplit(".", 1)[0] for p in problems} == {"tracks.states.center_x"}, problems
+
+    extra = scenario_pb2.Scenario.FromString(sc.SerializeToString())
+    lane = next(f for f in extra.map_features if f.WhichOneof("feature_data") == "lane").lane
+    lane.polyline.add(x=lane.polyline[-1].x, y=lane.polyline[-1].y, z=lane.polyline[-1].z)
+    assert any("non-float" in p for p in fingerprint_differences(scenario_fingerprint(extra), want))
+
+    retyped = scenario_pb2.Scenario.FromString(sc.SerializeToString())
+    retyped.tracks[0].object_type = 3 if retyped.tracks[0].object_type != 3 else 1
+    assert fingerprint_differences(scenario_fingerprint(retyped), want) == [
+        "the non-float fields (ids, types, valid flags, enums, float counts) differ"]
+
+
+def _openblas_architecture(env: dict) -> str | None:
+    """The OpenBLAS kernel NumPy runs under ``env`` (threadpoolctl's ``architecture``), or None without OpenBLAS."""
+    code = ("import json, numpy, threadpoolctl; print(json.dumps([i.get('architecture') for i in "
+            "threadpoolctl.threadpool_info() if i.get('internal_api') == 'openblas']))")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
+    archs = json.loads(out)
+    return archs[0] if archs else None
+
+
+def _other_kernel(parent: str) -> dict:
+    """OPENBLAS_CORETYPE (and OPENBLAS_L2_SIZE) of a kernel this CPU runs that is not ``parent``: generic ones first,
+    which every CPU of the architecture supports."""
+    import platform
+
+    machine = platform.machine().lower()
+    if machine in ("x86_64", "amd64"):
+        flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").is_file() else ""
+        candidates = (["Haswell"] if " avx2" in flags else []) + ["Sandybridge", "Prescott"]
+    elif machine in ("aarch64", "arm64"):
+        candidates = ["ARMV8", "CORTEXA57"]
+    else:
+        pytest.skip(f"no known OpenBLAS kernel names for {machine}")
+    name = next(c for c in candidates if c.lower() != parent.lower())
+    return {"OPENBLAS_CORETYPE": name, **({"OPENBLAS_L2_SIZE": "512"} if name == "Haswell" else {})}
+
+
+def test_fingerprints_hold_under_another_blas_kernel():
+    """The regression check passes in a subprocess whose NumPy runs another OpenBLAS kernel than this process
+    (the case where byte hashes failed: Haswell with OPENBLAS_L2_SIZE=512 on an AVX-512 machine)."""
+    pytest.importorskip("threadpoolctl", reason="threadpoolctl is in requirements/lock.txt (bash scripts/setup_env.sh)")
+    parent = _openblas_architecture(dict(os.environ))
+    if parent is None:
+        pytest.skip("NumPy is not linked against OpenBLAS here")
+    env = {**os.environ, **_other_kernel(parent)}
+    child = _openblas_architecture(env)
+    assert child is not None and child.lower() != parent.lower(), (parent, child, env["OPENBLAS_CORETYPE"])
+    result = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(Path(__file__)),
+                             "-k", "test_scenarios_match_their_fingerprints"], env=env, cwd=REPO,
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, (parent, child, result.stdout[-3000:])
+    assert f"{len(_regression_scenarios())} passed" in result.stdout
 
 
 def test_shards_identical_across_worker_counts_and_round_trip(tmp_path):
