@@ -1,6 +1,7 @@
 """tools/demo.py end to end on a tiny set: the three-row table (constant velocity, the MTR head, the
-kinematic head) agrees with the evaluation files, every listed output exists, and a demo whose summary is
-missing (interrupted after training) resumes without training again."""
+kinematic head) agrees with the evaluation files, each model trains the epochs asked, every listed output exists, a
+demo whose summary is missing (interrupted after training) resumes without training again, and ``--minutes`` cuts
+training short only as an upper bound that the demo reports."""
 from __future__ import annotations
 
 import importlib.util
@@ -41,15 +42,17 @@ def test_table_formatting_and_verdict():
 
 
 def test_demo_end_to_end_and_resume(tmp_path):
-    args = ["python", "tools/demo.py", "--quick", "--minutes", "0.05", "--scenes", "4", "2", "2", "--seed", "7",
-            "--data-root", str(tmp_path / "demo"), "--output_root", str(tmp_path / "out")]
+    common = ["python", "tools/demo.py", "--quick", "--scenes", "4", "2", "2", "--seed", "7",
+              "--data-root", str(tmp_path / "demo"), "--output_root", str(tmp_path / "out")]
+    args = common + ["--epochs", "2"]
     first = run_tool(args, timeout=900)
     assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
     rows = _table_rows(first.stdout)
     assert [r[0] for r in rows] == ["constant velocity", "MTR head", "F2 head"]
     assert all(len(r) == 7 for r in rows) and rows[0][1] == "-"
     summary = json.loads((tmp_path / "demo" / "summary_quick.json").read_text())
-    assert summary["seed"] == 7 and summary["head"] == "f2"
+    assert summary["seed"] == 7 and summary["head"] == "f2" and summary["epochs"] == 2
+    assert [r[1] for r in rows] == ["-", "2", "2"] and "training short" not in first.stdout
     for name, path in summary["outputs"].items():
         assert Path(path).exists(), name
     # the table's numbers are those of the evaluation files, each predictor's own
@@ -72,3 +75,17 @@ def test_demo_end_to_end_and_resume(tmp_path):
     assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-3000:]
     assert "Start training" not in second.stdout + second.stderr and "EVALUATION" not in second.stdout + second.stderr
     assert _table_rows(second.stdout) == rows
+
+    # a finished demo starts afresh; a time bound that every epoch overruns leaves one epoch, and the demo says so
+    bounded = run_tool(common + ["--epochs", "3", "--minutes", "0.001"], timeout=600)
+    assert bounded.returncode == 0, bounded.stdout[-3000:] + bounded.stderr[-3000:]
+    assert [r[1] for r in _table_rows(bounded.stdout)] == ["-", "1", "1"]
+    assert bounded.stdout.count("training short: 1 of 3 epochs") == 2
+
+
+def test_demo_refuses_to_resume_with_other_settings(tmp_path):
+    demo = _demo_module()
+    state = tmp_path / "state_quick.json"
+    state.write_text(json.dumps({"scenes": [16, 8, 4], "epochs": 2, "seed": 0}))
+    with pytest.raises(SystemExit, match=r"state_quick.json belongs to an unfinished demo .*epochs 2 there, 5 now"):
+        demo.run_demo(demo.build_parser().parse_args(["--quick", "--epochs", "5", "--data-root", str(tmp_path)]))

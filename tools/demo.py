@@ -1,13 +1,14 @@
 #!/usr/bin/env python
 """The end-to-end demo: the MTR head against a kinematic head and constant velocity, on the CPU.
 
-    python tools/demo.py            # about 9 minutes on 2 cores (training gets --minutes 6 for both models)
-    python tools/demo.py --quick    # about 2 minutes (a smaller set, 1 minute of training)
+    python tools/demo.py            # about 8 minutes on 2 quiet cores (8 epochs per model)
+    python tools/demo.py --quick    # about 2 minutes (a smaller set, 2 epochs per model)
 
 Synthetic WOMD (training, validation, testing splits) -> preprocessing -> intention points -> the MTR head
 (``cfgs/waymo/demo/mtr_base_demo.yaml``) and a kinematic head (``--head``, default F2:
-``cfgs/waymo/demo/mtr_f2_demo.yaml``) trained one after the other with ``tools/train.py``'s engine, each for
-half of ``--minutes`` (the epoch that ends past it is the last; at most the config's ``NUM_EPOCHS``) ->
+``cfgs/waymo/demo/mtr_f2_demo.yaml``) trained one after the other with ``tools/train.py``'s engine for
+``--epochs`` epochs each (``--minutes`` may bound both trainings together, half each: the epoch that ends past it is
+the last, and the demo says so) ->
 both evaluated on the validation split with the official Waymo metrics and the calibration -> constant
 velocity through the same evaluation (``mtr_kinematic.evaluation.baselines``: one mode from the current
 position and velocity; its covariance an isotropic sigma per step and type fitted on the training split)
@@ -16,12 +17,13 @@ for the three predictors side by side, the training curves -> a leaderboard subm
 split from the kinematic head -> a summary of every output and where it went.
 
 The demo's configs are the CPU study's miniature of the 2M model (``mtr_kinematic.study.CPU_MINIATURE``:
-64 wide, one layer, LR 3e-3, batch 4); both models get the same run seed (random unless ``--seed``), so they
-see the same scenes in the same order. The runs land where ``tools/train.py`` puts them:
+64 wide, one layer, LR 3e-3, batch 4); both models get the same run seed (``--seed``, default
+:data:`DEFAULT_SEED`), so they see the same scenes in the same order, and the same seed gives the same table on any
+machine up to float rounding. The runs land where ``tools/train.py`` puts them:
 ``output/waymo/demo/<config>/demo/`` (``demo_quick`` with ``--quick``), constant velocity in
 ``output/waymo/demo/constant_velocity/demo/``; the data and the summary go to ``output/demo/``. An
 interrupted demo resumes (a finished training is not repeated, an unfinished one resumes from its last
-checkpoint with its time budget afresh); a finished demo starts afresh when run again.
+checkpoint); a finished demo starts afresh when run again.
 """
 from __future__ import annotations
 
@@ -29,7 +31,6 @@ import argparse
 import json
 import os
 import pickle
-import secrets
 import shutil
 import sys
 import time
@@ -46,8 +47,14 @@ HEAD_CFGS = {f"f{i}": f"cfgs/waymo/demo/mtr_f{i}_demo.yaml" for i in (1, 2, 3, 4
 DEFAULT_HEAD = "f2"
 META = REPO_ROOT / "cfgs" / "submission_meta_example.yaml"
 
-#: (training, validation, testing scenes, training minutes for both models together)
-SIZES = {"full": (96, 48, 8, 6.0), "quick": (16, 8, 4, 1.0)}
+#: epochs each model trains by default (the full demo, ``--quick``); the full demo's 2 x EPOCHS_FULL epochs and the
+#: rest take about 8 minutes on 2 quiet cores (README, "Quick start")
+EPOCHS_FULL = 8
+EPOCHS_QUICK = 2
+#: (training, validation, testing scenes, epochs per model)
+SIZES = {"full": (96, 48, 8, EPOCHS_FULL), "quick": (16, 8, 4, EPOCHS_QUICK)}
+#: the run seed of both trainings unless ``--seed``
+DEFAULT_SEED = 0
 FIGURE_SCENES = 2
 CURVE_KEY = "train/ade_TYPE_VEHICLE_layer_0"
 COLUMNS = ("minADE", "minFDE", "MissRate", "mAP", "2-sigma coverage")
@@ -55,12 +62,17 @@ COLUMNS = ("minADE", "minFDE", "MissRate", "mAP", "2-sigma coverage")
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--quick", action="store_true", help="a smaller set and 1 minute of training (about 2 minutes)")
+    p.add_argument("--quick", action="store_true",
+                   help=f"a smaller set and {EPOCHS_QUICK} epochs per model (about 2 minutes)")
+    p.add_argument("--epochs", type=int, default=None,
+                   help=f"epochs each model trains (default {EPOCHS_FULL}, --quick {EPOCHS_QUICK})")
     p.add_argument("--minutes", type=float, default=None,
-                   help="training time budget of both models together, half each (default 6, --quick 1)")
+                   help="an upper bound on both trainings together, half each: the epoch that ends past it is the "
+                        "last, and the demo says so (default: none)")
     p.add_argument("--head", choices=sorted(HEAD_CFGS), default=DEFAULT_HEAD,
                    help=f"the kinematic head to train against the MTR head (default {DEFAULT_HEAD})")
-    p.add_argument("--seed", type=int, default=None, help="run seed of both trainings (default: random, recorded)")
+    p.add_argument("--seed", type=int, default=DEFAULT_SEED,
+                   help=f"run seed of both trainings (default {DEFAULT_SEED})")
     p.add_argument("--scenes", type=int, nargs=3, default=None, metavar=("TRAIN", "VAL", "TEST"),
                    help="synthetic scenes per split (default 96 48 8, --quick 16 8 4)")
     p.add_argument("--data-root", type=Path, default=REPO_ROOT / "output" / "demo",
@@ -93,26 +105,33 @@ def _head_name(head: str) -> str:
     return f"{head.upper()} head"
 
 
-def train_and_evaluate(cfg: str, run_dir: Path, common: List[str], sets: List[str], minutes: float, seed: int,
-                       state: Dict[str, Any], key: str, state_file: Path) -> Tuple[Path, Path]:
-    """Train one model (unless the demo's state says it is trained) and evaluate its last checkpoint on the
-    validation split with ``tools/test.py``'s code; returns ``(checkpoint, eval folder)``."""
+def train_and_evaluate(cfg: str, run_dir: Path, common: List[str], sets: List[str], epochs: int,
+                       minutes: float | None, seed: int, state: Dict[str, Any], key: str,
+                       state_file: Path) -> Tuple[Path, Path]:
+    """Train one model for ``epochs`` epochs (at most ``minutes``, unless the demo's state says it is trained) and
+    evaluate its last checkpoint on the validation split with ``tools/test.py``'s code; returns
+    ``(checkpoint, eval folder)``."""
     from mtr_kinematic.engine.checkpoint import epoch_of, last_epoch_checkpoint
     from mtr_kinematic.engine.cli import test_main, train_main
 
     done = state.setdefault("trained", {}).get(key)
     if done is None:
         t0 = time.monotonic()
-        code = train_main(["--cfg_file", cfg, *common, "--seed", str(seed), "--max_minutes", f"{minutes:g}",
+        budget = [] if minutes is None else ["--max_minutes", f"{minutes:g}"]
+        code = train_main(["--cfg_file", cfg, *common, "--seed", str(seed), "--epochs", str(epochs), *budget,
                            "--not_eval_with_train", "--ckpt_save_interval", "1", "--logger_iter_interval", "10",
                            "--ckpt_save_time_interval", "60", "--set", *sets])
         _check(code, f"training {cfg}")
         ckpt = last_epoch_checkpoint(run_dir / "ckpt")
         if ckpt is None:
             raise SystemExit(f"demo: training wrote no checkpoint_epoch_*.pth into {run_dir / 'ckpt'}")
-        done = {"checkpoint": str(ckpt), "epochs": epoch_of(ckpt), "train_minutes": round((time.monotonic() - t0) / 60, 2)}
+        done = {"checkpoint": str(ckpt), "epochs": epoch_of(ckpt), "epochs_asked": epochs, "minutes_bound": minutes,
+                "train_minutes": round((time.monotonic() - t0) / 60, 2)}
         state["trained"][key] = done
         _write_json(state_file, state)
+    if done["epochs"] < epochs:
+        print(f"demo: the time bound ({done.get('minutes_bound')} minutes per model, --minutes) cut {cfg}'s training "
+              f"short: {done['epochs']} of {epochs} epochs", flush=True)
     ckpt = Path(done["checkpoint"])
     val_dir = run_dir / "eval" / f"epoch_{done['epochs']}" / "validation"
     if not (val_dir / "eval_metrics.json").is_file():
@@ -198,14 +217,16 @@ def run_demo(args: argparse.Namespace) -> Dict[str, Any]:
     from mtr_kinematic.evaluation.predictions import load_result_file
 
     size = "quick" if args.quick else "full"
-    n_train, n_val, n_test, minutes = SIZES[size]
+    n_train, n_val, n_test, n_epochs = SIZES[size]
     if args.scenes is not None:
         n_train, n_val, n_test = args.scenes
         if min(n_train, n_val, n_test) < 1:
             raise SystemExit(f"demo: --scenes needs at least 1 scene per split; got {args.scenes}")
-    minutes = args.minutes if args.minutes is not None else minutes
-    if not minutes > 0:
-        raise SystemExit(f"demo: --minutes must be > 0; got {minutes}")
+    n_epochs = args.epochs if args.epochs is not None else n_epochs
+    if n_epochs < 1:
+        raise SystemExit(f"demo: --epochs must be at least 1; got {n_epochs}")
+    if args.minutes is not None and not args.minutes > 0:
+        raise SystemExit(f"demo: --minutes must be > 0; got {args.minutes}")
     tag = "demo_quick" if args.quick else "demo"
     out_root = (args.output_root or ROOT_DIR / "output").resolve()
     head_cfg = HEAD_CFGS[args.head]
@@ -226,14 +247,15 @@ def run_demo(args: argparse.Namespace) -> Dict[str, Any]:
         state_file.unlink(missing_ok=True)
         summary_file.unlink()
     state: Dict[str, Any] = json.loads(state_file.read_text()) if state_file.is_file() else {}
-    if state.get("scenes") not in (None, [n_train, n_val, n_test]):
-        raise SystemExit(f"demo: {state_file} belongs to an unfinished demo with scenes {state['scenes']}; "
-                         f"finish it with the same settings or delete that file to start afresh")
+    settings = {"scenes": [n_train, n_val, n_test], "epochs": n_epochs, "seed": args.seed}
     if "seed" not in state:
-        state.update(seed=args.seed if args.seed is not None else secrets.randbelow(2 ** 31), scenes=[n_train, n_val, n_test])
+        state.update(settings)
         _write_json(state_file, state)
-    elif args.seed is not None and args.seed != state["seed"]:
-        print(f"demo: resuming an unfinished demo with its seed {state['seed']} (not --seed {args.seed})")
+    changed = {k: (state.get(k), v) for k, v in settings.items() if state.get(k) != v}
+    if changed:
+        raise SystemExit(f"demo: {state_file} belongs to an unfinished demo with other settings ("
+                         + ", ".join(f"{k} {old} there, {new} now" for k, (old, new) in changed.items())
+                         + "); finish it with its settings or delete that file to start afresh")
     seed = int(state["seed"])
 
     _step(1, steps, f"synthetic WOMD: {n_train} training, {n_val} validation, {n_test} testing scenes -> "
@@ -245,13 +267,15 @@ def run_demo(args: argparse.Namespace) -> Dict[str, Any]:
     if args.output_root is not None:
         common += ["--output_root", str(out_root)]
 
-    half = minutes / 2
-    _step(2, steps, f"training the MTR head ({MTR_CFG}, seed {seed}) for about {half:g} minutes, then evaluating it "
+    half = None if args.minutes is None else args.minutes / 2
+    bound = "" if half is None else f", at most {half:g} minutes"
+    _step(2, steps, f"training the MTR head ({MTR_CFG}, seed {seed}) for {n_epochs} epochs{bound}, then evaluating it "
                     "(tools/train.py's and tools/test.py's code; an interrupted demo resumes here)")
-    mtr_ckpt, mtr_val = train_and_evaluate(MTR_CFG, runs["mtr"], common, sets, half, seed, state, "mtr", state_file)
-    _step(3, steps, f"training the {head} ({head_cfg}, seed {seed}) for about {half:g} minutes, then evaluating it")
-    head_ckpt, head_val = train_and_evaluate(head_cfg, runs["head"], common, sets, half, seed, state, args.head,
-                                             state_file)
+    mtr_ckpt, mtr_val = train_and_evaluate(MTR_CFG, runs["mtr"], common, sets, n_epochs, half, seed, state, "mtr",
+                                           state_file)
+    _step(3, steps, f"training the {head} ({head_cfg}, seed {seed}) for {n_epochs} epochs{bound}, then evaluating it")
+    head_ckpt, head_val = train_and_evaluate(head_cfg, runs["head"], common, sets, n_epochs, half, seed, state,
+                                             args.head, state_file)
 
     _step(4, steps, "constant velocity: sigma fitted on the training split, the validation split predicted and "
                     "evaluated as the models are (official Waymo metrics, calibration)")
@@ -317,7 +341,7 @@ def run_demo(args: argparse.Namespace) -> Dict[str, Any]:
     ]
     summary = {
         "seed": seed, "head": args.head, "scenes": {"train": n_train, "val": n_val, "test": n_test},
-        "minutes_budget": minutes, "minutes": round((time.monotonic() - t_start) / 60, 1),
+        "epochs": n_epochs, "minutes_bound": args.minutes, "minutes": round((time.monotonic() - t_start) / 60, 1),
         "trained": state["trained"],
         "validation": {name: {"epochs": epochs[name], **rows[name]} for name in records},
         "verdict": line,
