@@ -1,8 +1,10 @@
-"""tools/reproduce.py --suite smoke end to end; resuming re-runs nothing; a failed run does not stop the others."""
+"""tools/reproduce.py --suite smoke end to end; resuming re-runs nothing; a failed run does not stop the others;
+the per-run records rebuild the tables alone and a record of other settings is refused."""
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -13,13 +15,18 @@ from mtr_kinematic.evaluation.tables import EvalEntry
 from mtr_kinematic.study import (
     ALL_METHODS,
     CONDITIONS,
+    CONSTANT_VELOCITY,
+    METHODS,
     READINGS,
     VARIANTS,
+    WINDOWED_READING,
+    RecordError,
     RunSpec,
     SuiteSpec,
     best_epoch,
     build_suite,
     mean_entry,
+    records_folder,
     run_suite,
     verdicts,
 )
@@ -27,11 +34,15 @@ from mtr_kinematic.study import (
 
 @pytest.fixture(scope="module")
 def smoke(tmp_path_factory):
+    """The smoke suite run once with ``--records OUT/records``; its first tables and results are kept as
+    ``tables_first.md`` and ``results_first.json`` (later tests write ``tables.md`` and ``results.json`` again)."""
     out = tmp_path_factory.mktemp("smoke")
-    proc = subprocess.run([sys.executable, "tools/reproduce.py", "--suite", "smoke", "--out", str(out), "--jobs", "2"],
-                          cwd=REPO_ROOT,
+    proc = subprocess.run([sys.executable, "tools/reproduce.py", "--suite", "smoke", "--out", str(out), "--jobs", "2",
+                           "--records", str(out / "records")], cwd=REPO_ROOT,
                           capture_output=True, text=True, timeout=1200, env=dict(os.environ, TQDM_DISABLE="1"))
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    shutil.copy(out / "tables.md", out / "tables_first.md")
+    shutil.copy(out / "results.json", out / "results_first.json")
     return out, proc.stdout
 
 
@@ -210,3 +221,118 @@ def test_jobs_flag_is_validated(capsys):
         with pytest.raises(SystemExit) as exc:
             reproduce.main(["--suite", "paper", "--out", "/nonexistent/never-made", *argv])
         assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
+RUN_NAMES = ("base_100pct_s0", "f3_100pct_s0")
+
+
+def test_smoke_suite_writes_a_record_per_run_and_for_constant_velocity(smoke):
+    out, stdout = smoke
+    records = out / "records"
+    assert sorted(p.name for p in records.iterdir()) == sorted([f"{n}.json" for n in RUN_NAMES]
+                                                               + ["constant_velocity.json"])
+    results = json.loads((out / "results_first.json").read_text())
+    for name in RUN_NAMES:
+        path = records / f"{name}.json"
+        assert path.stat().st_size < 50_000  # no weights, no predictions
+        record = json.loads(path.read_text())
+        assert (record["schema"], record["kind"], record["suite"], record["name"]) == \
+            ("mtr_kinematic.study_record/1", "run", "smoke", name)
+        assert record["spec"]["sets"][1] == "<out>/data/processed"  # portable across machines
+        settings = record["settings"]
+        assert (settings["epochs"], settings["batch_size"], settings["seed"], settings["scenes"]) == \
+            (1, 2, 0, {"train": 4, "val": 2})
+        assert record["epochs"] == {"last": 1, "best": 1} and "evals_best" not in record  # the best is the last
+        assert [e for e, _ in record["curves"]["eval/minADE"]] == [1] and all(
+            tag.startswith("eval/") for tag in record["curves"])
+        assert set(record["evals"]) == set(CONDITIONS)
+        evaluated = json.loads(open(results["runs"][name]["evals"]["clean"]).read())
+        clean = record["evals"]["clean"]
+        assert clean["metrics"] == evaluated["metrics"] and clean["per_type"] == evaluated["per_type"]
+        assert clean["calibration"] == evaluated["calibration"] and "result_dict" not in clean
+        assert record["evals"]["noisy"]["input_noise"]["STD"] == 1.0 and clean["input_noise"] is None
+        assert results["runs"][name]["record"] == str(path)
+    cv = json.loads((records / "constant_velocity.json").read_text())
+    assert cv["kind"] == "constant_velocity" and set(cv["evals"]) == set(CONDITIONS) and len(cv["sigma"]["ALL"]) == 80
+    assert cv["evals"]["clean"]["num_modes_for_eval"] == 1 and cv["evals"]["noisy"]["input_noise"]["ENABLED"] is True
+    assert results["constant_velocity"]["status"] == "ok"
+    assert results["constant_velocity"]["clean"]["minADE"] == pytest.approx(cv["evals"]["clean"]["metrics"]["minADE"])
+    tables = (out / "tables_first.md").read_text()
+    assert f"| {CONSTANT_VELOCITY} | - |" in tables and "Seed means against constant velocity" in tables
+
+
+def _elsewhere(smoke, tmp_path, monkeypatch):
+    """A second machine: another suite folder, the same synthetic data (the records' paths under ``<out>``),
+    not generated again."""
+    import mtr_kinematic.study as study
+
+    out, _ = smoke
+    data = json.loads((out / "records" / "base_100pct_s0.json").read_text())["spec"]["sets"][:4]
+    there = tmp_path / "elsewhere"
+    there.mkdir()
+    monkeypatch.setattr(study, "_synthetic", lambda folder, *a: [s.replace("<out>", str(folder)) for s in data])
+    return there
+
+
+def test_a_rerun_rebuilds_the_tables_from_the_records_alone(smoke, tmp_path, monkeypatch):
+    out, _ = smoke
+    there = _elsewhere(smoke, tmp_path, monkeypatch)
+    lines = []
+    results = run_suite(build_suite("smoke", there), there, log=lines.append, records=out / "records")
+    assert sum("recorded (skipped" in line for line in lines) == 3  # the two runs and constant velocity
+    assert not any(word in line for line in lines for word in ("training", "evaluating", "trained (skipped)",
+                                                                "fitting"))
+    assert not (there / "runs").exists()  # no run folder was made
+    assert all(results["runs"][n]["status"] == "ok" and results["runs"][n]["skipped"] == "record" for n in RUN_NAMES)
+    assert (there / "tables.md").read_text() == (out / "tables_first.md").read_text()
+    assert (there / "curves.png").is_file()
+
+
+@pytest.mark.parametrize("record, field, edit", [
+    ("f3_100pct_s0.json", "spec.seed", lambda r: r["spec"].update(seed=1)),
+    ("base_100pct_s0.json", "spec.cfg_file", lambda r: r["spec"].update(cfg_file="cfgs/waymo/mtr_f1_100pct.yaml")),
+    ("base_100pct_s0.json", "settings.scenes.train", lambda r: r["settings"]["scenes"].update(train=8)),
+    ("f3_100pct_s0.json", "evals.noisy", lambda r: r["evals"].pop("noisy")),
+    ("constant_velocity.json", "settings.data_config.SAMPLE_INTERVAL.train",
+     lambda r: r["settings"]["data_config"]["SAMPLE_INTERVAL"].update(train=10)),
+])
+def test_a_record_of_other_settings_is_refused(smoke, tmp_path, monkeypatch, capsys, record, field, edit):
+    out, _ = smoke
+    there = _elsewhere(smoke, tmp_path, monkeypatch)
+    records = shutil.copytree(out / "records", tmp_path / "records")
+    content = json.loads((records / record).read_text())
+    edit(content)
+    (records / record).write_text(json.dumps(content))
+    with pytest.raises(RecordError) as err:
+        run_suite(build_suite("smoke", there), there, log=lambda line: None, records=records)
+    assert str(records / record) in str(err.value) and f"{field} (" in str(err.value)
+    sys.path.insert(0, str(REPO_ROOT / "tools"))
+    import reproduce
+
+    assert reproduce.main(["--suite", "smoke", "--out", str(there), "--records", str(records)]) == 2
+    assert str(records / record) in capsys.readouterr().err
+    assert not (there / "runs").exists() and not (there / "tables.md").exists()  # refused before anything ran
+
+
+def test_converged_suite_matrix_and_its_records_folder(tmp_path, monkeypatch):
+    import mtr_kinematic.study as study
+
+    monkeypatch.setattr(study, "_synthetic", lambda *a, **k: ["DATA_CONFIG.DATA_ROOT", str(tmp_path)])
+    suite = build_suite("converged", tmp_path)
+    assert {(r.method, r.fraction, r.seed) for r in suite.runs} == \
+        {(m, f, s) for m in METHODS for f in ("100pct", "10pct") for s in (0, 1)}
+    assert len(suite.runs) == 2 * 2 * 7 and {(r.epochs, r.batch_size) for r in suite.runs} == {(12, 4)}
+    assert [r.seed for r in suite.runs[:14]] == [0] * 14  # seed by seed
+    assert suite.scenes == study.CONVERGED["scenes"] and suite.jobs == 1
+    tag, (label, sets) = WINDOWED_READING
+    assert list(suite.conditions) == [*CONDITIONS, tag] and suite.conditions[tag] == sets
+    assert sets[-2:] == ("DATA_CONFIG.INPUT_NOISE.VELOCITY_WINDOW", "10")
+    assert records_folder("converged") == REPO_ROOT / "docs" / "results" / "converged"
+    assert records_folder("cpu") is None and records_folder("cpu", tmp_path) == tmp_path
+    # the extra reading is judged and tabled as the others are
+    clean = {"base": _entries([(10, 0.1)] * 2), "f3": _entries([(5, 0.2)] * 2)}
+    windowed = {"base": _entries([(11, 0.1)] * 2), "f3": _entries([(5.1, 0.2)] * 2)}
+    rows = verdicts({"clean": clean, tag: windowed}, {"clean": clean, tag: windowed}, {"base": [0, 1], "f3": [0, 1]})
+    assert [r["verdict"] for r in rows if r["reading"] == label] == ["holds (every seed, best and last epoch)"]
+    table = study._readings_table(clean, {"noisy": windowed, tag: windowed}).to_markdown()
+    assert f"two readings side by side (world frame, {label};" in table

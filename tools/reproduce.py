@@ -6,10 +6,19 @@ one JSON of every number.
 
     python tools/reproduce.py --suite paper --out output/study_paper --gpus 8     # WOMD, on a GPU box
     python tools/reproduce.py --suite cpu --out output/study_cpu                   # the CPU miniature (2 cores)
+    python tools/reproduce.py --suite converged --out output/study_converged       # trained to convergence
     python tools/reproduce.py --suite smoke --out /tmp/smoke                       # CI-sized
 
 Resumable: finished runs and evaluations are skipped, an interrupted run resumes from its checkpoints;
 a failed run is reported at the end and does not stop the others. See mtr_kinematic/study.py.
+
+Records (--records DIR; --suite converged: docs/results/converged/ unless given, the other suites none): each
+finished run writes DIR/<run name>.json (its settings, per-epoch validation metrics, every evaluation's metrics,
+per type, calibration; no weights), and constant velocity, fitted on the suite's training split, writes
+DIR/constant_velocity.json. A run with a record in DIR is skipped, even without its run folder, so a suite can be
+finished on several machines; the tables, curves and results.json are rebuilt from the records, with constant
+velocity as a row. A record written with other settings than the suite's stops the command (exit code 2) with
+the file and the fields that differ.
 """
 from __future__ import annotations
 
@@ -35,6 +44,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", nargs="+", type=int, default=None, help="default: the suite's")
     p.add_argument("--jobs", type=int, default=None,
                    help="runs at a time, the CPU cores split between them (default: cpu suite 2, others 1)")
+    p.add_argument("--records", type=Path, default=None, metavar="DIR",
+                   help="folder of the per-run records (and constant_velocity.json): runs recorded there are skipped "
+                        "and the tables are built from the records (default: --suite converged "
+                        "docs/results/converged/, the other suites none)")
     return p
 
 
@@ -45,14 +58,20 @@ def main(argv=None) -> int:
         parser.error(f"--jobs must be >= 1, got {args.jobs}")
     if args.jobs is not None and args.jobs > 1 and args.gpus > 1:
         parser.error(f"--jobs {args.jobs} with --gpus {args.gpus}: each run already uses all the GPUs; use --jobs 1")
-    from mtr_kinematic.study import build_suite, run_suite
+    from mtr_kinematic.study import RecordError, build_suite, records_folder, run_suite
 
     out = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
+    records = records_folder(args.suite, args.records)
     suite = build_suite(args.suite, out, gpus=args.gpus, methods=args.methods, seeds=args.seeds)
-    results = run_suite(suite, out, jobs=args.jobs)
+    try:
+        results = run_suite(suite, out, jobs=args.jobs, records=None if records is None else records.resolve())
+    except RecordError as err:
+        print(f"reproduce: {err}", file=sys.stderr)
+        return 2
     failed = [k for k, v in results["runs"].items() if v["status"] != "ok"]
-    return 1 if failed else 0
+    baseline = results.get("constant_velocity", {}).get("status", "ok")
+    return 1 if failed or baseline != "ok" else 0
 
 
 if __name__ == "__main__":

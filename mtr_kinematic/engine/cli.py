@@ -268,9 +268,9 @@ def _write_config_copies(cfg: Any, args: argparse.Namespace, output_dir: Path) -
 
 def _record_meta(cfg: Any, args: argparse.Namespace) -> Dict[str, Any]:
     """``name`` and ``input_noise`` of the evaluation JSON (``tools/make_tables.py`` groups runs by them)."""
-    noise = cfg.DATA_CONFIG.get("INPUT_NOISE")
-    noise = dict(noise) if noise is not None and noise.get("ENABLED", False) else None
-    return {"name": f"{cfg.TAG}/{args.extra_tag}", "input_noise": noise}
+    from mtr_kinematic.evaluation.report import input_noise_of
+
+    return {"name": f"{cfg.TAG}/{args.extra_tag}", "input_noise": input_noise_of(cfg.DATA_CONFIG)}
 
 
 def _log_args(logger: Any, args: argparse.Namespace, cfg: Any) -> None:

@@ -20,7 +20,9 @@ The functions here take the per-scene samples of
 (N, 10)``, ``center_objects_id (N,)``, ``center_objects_type (N,)``, ``center_gt_trajs_src (N, 91, 10)``,
 ``track_index_to_predict (N,)``), the same rows a model's ``generate_prediction_dicts`` reads, so a
 baseline predicts exactly the objects a model is evaluated on. :func:`dataset_scene_samples` reads them
-from a ``DATA_CONFIG``. Nothing here imports TensorFlow; only :func:`dataset_scene_samples` imports torch.
+from a ``DATA_CONFIG``; :func:`evaluate_constant_velocity` fits, predicts and evaluates from one. Nothing here
+imports TensorFlow at import time (only :func:`evaluate_constant_velocity`, through the official metrics); only
+the two functions that read a dataset import torch.
 """
 from __future__ import annotations
 
@@ -32,7 +34,8 @@ import numpy as np
 from mtr_kinematic.evaluation.predictions import CURRENT_STEP
 
 __all__ = ["NUM_FUTURE", "DT", "constant_velocity_trajectories", "constant_velocity_predictions",
-           "fit_isotropic_sigma", "dataset_scene_samples", "sigma_to_json", "sigma_from_json"]
+           "fit_isotropic_sigma", "dataset_scene_samples", "sigma_to_json", "sigma_from_json",
+           "evaluate_constant_velocity"]
 
 NUM_FUTURE = 80
 """Future steps of a prediction (8 s at 10 Hz)."""
@@ -188,3 +191,29 @@ def dataset_scene_samples(data_cfg: Mapping[str, Any], training: bool) -> Iterat
     for i in range(len(ds)):
         centers = ds.infos[i]["tracks_to_predict"]["track_index"] if ds.use_filtered_tracks else None
         yield build_scene_sample(ds.load_scene(i), cfg, centers)
+
+
+def evaluate_constant_velocity(train_cfg: Mapping[str, Any], eval_cfgs: Mapping[str, Mapping[str, Any]],
+                               name: str = "constant velocity") -> tuple[dict[str, np.ndarray], dict[str, dict]]:
+    """Constant velocity fitted and evaluated as a model is, under several evaluation settings.
+
+    Args:
+        train_cfg: ``DATA_CONFIG`` whose training split the sigma is fitted on (:func:`fit_isotropic_sigma`).
+        eval_cfgs: ``tag -> DATA_CONFIG`` whose validation (``test``) split is predicted and evaluated (e.g. clean,
+            and with ``INPUT_NOISE``: the baseline then starts from the noisy current state, as a model does).
+        name: the records' ``name``.
+
+    Returns:
+        ``(sigma, {tag: eval record})``: the fitted sigma and, per tag, the ``eval_metrics.json`` record
+        (:func:`~mtr_kinematic.evaluation.report.build_eval_record`; one mode, ``num_modes_for_eval=1``;
+        ``input_noise`` as the engine records it), not written.
+    """
+    from mtr_kinematic.evaluation.report import build_eval_record, evaluate_predictions, input_noise_of
+
+    sigma = fit_isotropic_sigma(dataset_scene_samples(train_cfg, training=True))
+    records = {}
+    for tag, data_cfg in eval_cfgs.items():
+        preds = constant_velocity_predictions(dataset_scene_samples(data_cfg, training=False), sigma)
+        result, _ = evaluate_predictions(preds, num_modes_for_eval=1)
+        records[tag] = build_eval_record(result, name=name, num_modes_for_eval=1, input_noise=input_noise_of(data_cfg))
+    return sigma, records

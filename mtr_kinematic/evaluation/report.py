@@ -132,6 +132,13 @@ def _clean(value: Any) -> Any:
     return value
 
 
+def input_noise_of(data_cfg: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The ``input_noise`` field of an evaluation of ``data_cfg`` (``DATA_CONFIG``): its ``INPUT_NOISE`` as a
+    dict when enabled, else None (clean inputs)."""
+    noise = data_cfg.get("INPUT_NOISE")
+    return dict(noise) if noise is not None and noise.get("ENABLED", False) else None
+
+
 def build_eval_record(
     result: Mapping[str, float],
     name: str | None = None,

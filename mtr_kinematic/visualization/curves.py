@@ -87,12 +87,18 @@ Curve = list[tuple[int, float, float, float, int]]
 def mean_curves(run_dirs: Sequence[str | Path], keys: Sequence[str]) -> dict[str, Curve]:
     """``key -> Curve`` of each scalar in ``keys`` over several runs (e.g. seeds); every run's event files
     are read once."""
+    return mean_scalar_curves([read_scalars(r) for r in run_dirs], keys)
+
+
+def mean_scalar_curves(runs: Sequence[Mapping[str, Sequence[Sequence[float]]]],
+                       keys: Sequence[str]) -> dict[str, Curve]:
+    """``key -> Curve`` of each scalar in ``keys`` over several runs given as :func:`read_scalars`' dicts
+    (``tag -> [(step, value), ...]``; e.g. the per-epoch scalars a study record keeps)."""
     per_step: dict[str, dict[int, list[float]]] = {k: {} for k in keys}
-    for r in run_dirs:
-        scalars = read_scalars(r)
+    for scalars in runs:
         for k in keys:
             for step, value in scalars.get(k, []):
-                per_step[k].setdefault(step, []).append(value)
+                per_step[k].setdefault(int(step), []).append(float(value))
     return {k: [(s, sum(v) / len(v), min(v), max(v), len(v)) for s, v in sorted(steps.items())]
             for k, steps in per_step.items()}
 
