@@ -53,6 +53,7 @@ def test_demo_end_to_end_and_resume(tmp_path):
     summary = json.loads((tmp_path / "demo" / "summary_quick.json").read_text())
     assert summary["seed"] == 7 and summary["head"] == "f2" and summary["epochs"] == 2
     assert [r[1] for r in rows] == ["-", "2", "2"] and "training short" not in first.stdout
+    assert "after 2 (MTR head) and 2 (F2 head) epochs: early training" in first.stdout
     for name, path in summary["outputs"].items():
         assert Path(path).exists(), name
     # the table's numbers are those of the evaluation files, each predictor's own

@@ -293,10 +293,13 @@ def run_demo(args: argparse.Namespace) -> Dict[str, Any]:
     print(f"{records[head].get('num_scenarios')} validation scenes, {records[head].get('num_objects')} objects "
           f"({', '.join(f'{k[5:].lower()} {v}' for k, v in counts.items() if v)}); 2-sigma coverage: share of "
           "ground-truth points inside the nearest mode's 2-sigma ellipse (calibrated: 86.5 %)")
+    caption = (f"Validation split after {epochs['MTR head']} (MTR head) and {epochs[head]} ({head}) epochs: early "
+               "training; docs/results.md has the converged suite")
+    print(caption)
     print(table)
     line = verdict(head, rows)
     print(line, flush=True)
-    (demo_root / f"table_{size}.md").write_text(table + "\n\n" + line + "\n")
+    (demo_root / f"table_{size}.md").write_text(caption + "\n\n" + table + "\n\n" + line + "\n")
 
     _step(6, steps, f"predicting the testing split with the {head} and writing a submission (tools/test.py --submission)")
     test_dir = runs["head"] / "eval" / f"epoch_{epochs[head]}" / "testing"
@@ -310,8 +313,8 @@ def run_demo(args: argparse.Namespace) -> Dict[str, Any]:
 
     fig_dir = demo_root / f"figures_{size}"
     results = [("constant velocity (sigma fitted on training)", load_result_file(cv_dir / "result.pkl")),
-               (f"MTR head, {epochs['MTR head']} epochs", load_result_file(mtr_val / "result.pkl")),
-               (f"{head}, {epochs[head]} epochs", load_result_file(head_val / "result.pkl"))]
+               (f"MTR head, {epochs['MTR head']} epochs (early training)", load_result_file(mtr_val / "result.pkl")),
+               (f"{head}, {epochs[head]} epochs (early training)", load_result_file(head_val / "result.pkl"))]
     scene_pngs = scene_figures(results, ws.data_root / "processed_scenarios_validation", fig_dir, FIGURE_SCENES)
     # the training batches' vehicle ADE (metres, both models' losses log it; the losses are not comparable)
     curve_png = plot_training_curves([runs["mtr"], runs["head"]], fig_dir / "training_curves.png",
