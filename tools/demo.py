@@ -1,8 +1,8 @@
 #!/usr/bin/env python
 """The end-to-end demo: the MTR head against a kinematic head and constant velocity, on the CPU.
 
-    python tools/demo.py            # about 8 minutes on 2 quiet cores (8 epochs per model)
-    python tools/demo.py --quick    # about 2 minutes (a smaller set, 2 epochs per model)
+    python tools/demo.py            # 4 to 8 minutes on 2 quiet cores (8 epochs per model)
+    python tools/demo.py --quick    # under a minute on 2 quiet cores (a smaller set, 2 epochs per model)
 
 Synthetic WOMD (training, validation, testing splits) -> preprocessing -> intention points -> the MTR head
 (``cfgs/waymo/demo/mtr_base_demo.yaml``) and a kinematic head (``--head``, default F2:
@@ -63,7 +63,7 @@ COLUMNS = ("minADE", "minFDE", "MissRate", "mAP", "2-sigma coverage")
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true",
-                   help=f"a smaller set and {EPOCHS_QUICK} epochs per model (about 2 minutes)")
+                   help=f"a smaller set and {EPOCHS_QUICK} epochs per model (under a minute on 2 quiet cores)")
     p.add_argument("--epochs", type=int, default=None,
                    help=f"epochs each model trains (default {EPOCHS_FULL}, --quick {EPOCHS_QUICK})")
     p.add_argument("--minutes", type=float, default=None,
