@@ -55,6 +55,7 @@ from mtr_kinematic.engine.checkpoint import epoch_checkpoint_name, epoch_of, las
 __all__ = ["RunSpec", "SuiteSpec", "SUITES", "METHODS", "VARIANTS", "REFERENCES", "ALL_METHODS", "READINGS",
            "CPU_MINIATURE", "CONVERGED", "WINDOWED_READING", "READING_LABELS", "DEFAULT_RECORDS", "RECORD_SCHEMA",
            "CONSTANT_VELOCITY", "RecordError", "build_suite", "run_suite", "run_record", "constant_velocity_record",
+           "scene_figures", "method_title",
            "load_record", "records_folder", "write_reports", "mean_entry", "best_epoch", "verdicts"]
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -927,6 +928,55 @@ def _curve_table(curves: Dict[str, Dict[str, Any]], key: str = "eval/minADE") ->
                   "faster convergence)", ["Method"] + [f"ep {e}" for e in epochs] + ["mean"], rows)
     return table, {m: [{"epoch": p[0], "mean": p[1], "min": p[2], "max": p[3], "n": p[4]} for p in c]
                    for m, c in per_method.items()}
+
+
+def method_title(method: str) -> str:
+    """How figures name a method: ``base`` is the MTR head, ``f2`` the F2 head; others as they are spelled."""
+    return "MTR head" if method == "base" else f"{method.upper()} head" if method in ("f1", "f2", "f3", "f4") else method
+
+
+def scene_figures(suite: SuiteSpec, out: Path, ids: Sequence[str], methods: Sequence[str] = ("base", "f2"),
+                  fraction: str = "100pct", seed: int = 0, records: Optional[Path] = None,
+                  fig_dir: Optional[Path] = None) -> List[Path]:
+    """The validation scenes ``ids`` drawn side by side for constant velocity and each of ``methods`` (the
+    ``fraction`` / ``seed`` run, its last epoch, clean inputs): ``<fig_dir or out/scenes>/<id>.png``, world frame.
+
+    The runs' clean predictions are read from their folders under ``out`` (a run known only by its record has none);
+    constant velocity predicts the same split with the sigma of its record in ``records`` (fitted again without one).
+
+    Raises:
+        ValueError: a method or fraction the suite has no run of, or a scenario not in the validation split.
+        FileNotFoundError: a run without its last epoch's clean predictions (names the file and the command).
+    """
+    from mtr_kinematic.config import load_config
+    from mtr_kinematic.evaluation import load_result_file
+    from mtr_kinematic.evaluation.baselines import (constant_velocity_predictions, dataset_scene_samples,
+                                                    fit_isotropic_sigma, sigma_from_json)
+    from mtr_kinematic.visualization.scenario import plot_side_by_side
+
+    source = _constant_velocity_source(suite)
+    data_cfg = load_config(source.cfg_file, list(source.sets)).DATA_CONFIG
+    cv_path = None if records is None else Path(records) / CONSTANT_VELOCITY_RECORD
+    sigma = (sigma_from_json(json.loads(cv_path.read_text())["sigma"]) if cv_path is not None and cv_path.is_file()
+             else fit_isotropic_sigma(dataset_scene_samples(data_cfg, training=True)))
+    panels = [("constant velocity (sigma fitted on training)",
+               constant_velocity_predictions(dataset_scene_samples(data_cfg, training=False), sigma))]
+    for method in methods:
+        run = next((r for r in suite.runs if (r.method, r.fraction, r.seed) == (method, fraction, seed)), None)
+        if run is None:
+            raise ValueError(f"suite {suite.name} has no run of method {method!r} at {fraction}, seed {seed}; "
+                             f"its runs: {sorted(r.name for r in suite.runs)}")
+        run_dir = _run_dir(out, run)
+        ckpt = last_epoch_checkpoint(run_dir / "ckpt") if (run_dir / "ckpt").is_dir() else None
+        result = None if ckpt is None else run_dir / "eval" / f"epoch_{epoch_of(ckpt)}" / "clean" / "result.pkl"
+        if result is None or not result.is_file():
+            raise FileNotFoundError(
+                f"{run.name}: no clean predictions of its last epoch under {run_dir}; train and evaluate it first "
+                f"(python tools/reproduce.py --suite {suite.name} --out {out} --methods {method} --seeds {seed})")
+        panels.append((f"{method_title(method)}, {epoch_of(ckpt)} epochs ({suite.name} suite)",
+                       load_result_file(result)))
+    scenes_dir = Path(data_cfg.DATA_ROOT) / data_cfg.SPLIT_DIR["test"]
+    return plot_side_by_side(panels, fig_dir or out / "scenes", scenes_dir, ids=ids)
 
 
 def write_reports(suite: SuiteSpec, out: Path, status: Dict[str, Dict[str, Any]], records: Mapping[str, Mapping],

@@ -336,3 +336,26 @@ def test_converged_suite_matrix_and_its_records_folder(tmp_path, monkeypatch):
     assert [r["verdict"] for r in rows if r["reading"] == label] == ["holds (every seed, best and last epoch)"]
     table = study._readings_table(clean, {"noisy": windowed, tag: windowed}).to_markdown()
     assert f"two readings side by side (world frame, {label};" in table
+
+
+def test_scenes_flag_draws_the_finished_runs_side_by_side_and_trains_nothing(smoke, capsys):
+    out, _ = smoke
+    from mtr_kinematic.evaluation import load_result_file
+
+    sys.path.insert(0, str(REPO_ROOT / "tools"))
+    import reproduce
+
+    run_dir = out / "runs" / "waymo" / "mtr_base_100pct" / "base_100pct_s0"
+    ckpts = sorted((run_dir / "ckpt").iterdir())
+    sid = str(load_result_file(run_dir / "eval" / "epoch_1" / "clean" / "result.pkl")[0][0]["scenario_id"])
+    common = ["--suite", "smoke", "--out", str(out), "--records", str(out / "records")]
+    assert reproduce.main([*common, "--scenes", sid, "--methods", "base", "f3"]) == 0
+    png = out / "scenes" / f"{sid}.png"
+    assert f"wrote {png}" in capsys.readouterr().out and png.stat().st_size > 10_000
+    assert sorted((run_dir / "ckpt").iterdir()) == ckpts  # nothing trained
+
+    assert reproduce.main([*common, "--scenes", "ffffffffffffffff", "--methods", "base"]) == 2  # not in the split
+    assert "scenario ffffffffffffffff is not in the predictions of constant velocity" in capsys.readouterr().err
+    assert reproduce.main([*common, "--scenes", sid, "--methods", "f2"]) == 2  # a run that was never trained
+    err = capsys.readouterr().err
+    assert "f2_100pct_s0: no clean predictions of its last epoch" in err and "--methods f2 --seeds 0" in err

@@ -197,19 +197,6 @@ def verdict(head: str, rows: Mapping[str, Mapping[str, Any]]) -> str:
     return (f"{head} minADE {k:.3f} m: {'ahead of' if ahead else 'NOT ahead of both'} {detail}")
 
 
-def scene_figures(results: Sequence[Tuple[str, list]], scenes_dir: Path, out_dir: Path, num: int) -> List[Path]:
-    """The first ``num`` validation scenes of the first result, drawn for every predictor side by side."""
-    from mtr_kinematic.evaluation.predictions import flatten_predictions, group_by_scenario
-    from mtr_kinematic.visualization.scenario import load_scene, plot_scenario_panels
-
-    by_id = [{str(s[0]["scenario_id"]): s for s in group_by_scenario(flatten_predictions(r))} for _, r in results]
-    out = []
-    for sid in list(by_id[0])[:num]:
-        panels = [(name, scenes[sid]) for (name, _), scenes in zip(results, by_id) if sid in scenes]
-        out.append(plot_scenario_panels(panels, out_dir / f"{sid}.png", scene=load_scene(scenes_dir, sid)))
-    return out
-
-
 def run_demo(args: argparse.Namespace) -> Dict[str, Any]:
     from mtr_kinematic.config import ROOT_DIR
     from mtr_kinematic.data.workspace import build_synthetic_workspace, workspace_overrides
@@ -310,12 +297,14 @@ def run_demo(args: argparse.Namespace) -> Dict[str, Any]:
     _step(7, steps, f"figures: the first {FIGURE_SCENES} validation scenes for the three predictors (1-sigma "
                     "ellipses), the training curves")
     from mtr_kinematic.visualization.curves import plot_training_curves
+    from mtr_kinematic.visualization.scenario import plot_side_by_side
 
     fig_dir = demo_root / f"figures_{size}"
     results = [("constant velocity (sigma fitted on training)", load_result_file(cv_dir / "result.pkl")),
                (f"MTR head, {epochs['MTR head']} epochs (early training)", load_result_file(mtr_val / "result.pkl")),
                (f"{head}, {epochs[head]} epochs (early training)", load_result_file(head_val / "result.pkl"))]
-    scene_pngs = scene_figures(results, ws.data_root / "processed_scenarios_validation", fig_dir, FIGURE_SCENES)
+    scene_pngs = plot_side_by_side(results, fig_dir, ws.data_root / "processed_scenarios_validation",
+                                   num=FIGURE_SCENES)
     # the training batches' vehicle ADE (metres, both models' losses log it; the losses are not comparable)
     curve_png = plot_training_curves([runs["mtr"], runs["head"]], fig_dir / "training_curves.png",
                                      names=["MTR head", head], eval_keys=(), train_key=CURVE_KEY)

@@ -19,6 +19,12 @@ DIR/constant_velocity.json. A run with a record in DIR is skipped, even without 
 finished on several machines; the tables, curves and results.json are rebuilt from the records, with constant
 velocity as a row. A record written with other settings than the suite's stops the command (exit code 2) with
 the file and the fields that differ.
+
+Scene figures (--scenes ID [ID ...]): trains nothing; draws those validation scenes for constant velocity and each
+of --methods (default base f2; the 100pct run of the first --seeds, last epoch, clean inputs) side by side into
+OUT/scenes/<id>.png, from the finished runs' folders under OUT:
+
+    python tools/reproduce.py --suite converged --out output/study_converged --scenes 8cd55fb21ab3a8e4
 """
 from __future__ import annotations
 
@@ -48,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="folder of the per-run records (and constant_velocity.json): runs recorded there are skipped "
                         "and the tables are built from the records (default: --suite converged "
                         "docs/results/converged/, the other suites none)")
+    p.add_argument("--scenes", nargs="+", default=None, metavar="ID",
+                   help="draw these validation scenes from the finished runs (constant velocity and --methods, "
+                        "default base f2) into OUT/scenes/ and exit; trains nothing")
     return p
 
 
@@ -58,11 +67,23 @@ def main(argv=None) -> int:
         parser.error(f"--jobs must be >= 1, got {args.jobs}")
     if args.jobs is not None and args.jobs > 1 and args.gpus > 1:
         parser.error(f"--jobs {args.jobs} with --gpus {args.gpus}: each run already uses all the GPUs; use --jobs 1")
-    from mtr_kinematic.study import RecordError, build_suite, records_folder, run_suite
+    from mtr_kinematic.study import RecordError, build_suite, records_folder, run_suite, scene_figures
 
     out = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
     records = records_folder(args.suite, args.records)
+    if args.scenes:
+        methods = args.methods or ["base", "f2"]
+        seed = (args.seeds or [0])[0]
+        suite = build_suite(args.suite, out, gpus=args.gpus, methods=methods, seeds=[seed])
+        try:
+            paths = scene_figures(suite, out, args.scenes, methods, seed=seed, records=records)
+        except (ValueError, FileNotFoundError) as err:
+            print(f"reproduce: {err}", file=sys.stderr)
+            return 2
+        for path in paths:
+            print(f"wrote {path}")
+        return 0
     suite = build_suite(args.suite, out, gpus=args.gpus, methods=args.methods, seeds=args.seeds)
     try:
         results = run_suite(suite, out, jobs=args.jobs, records=None if records is None else records.resolve())

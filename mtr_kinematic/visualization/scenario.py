@@ -239,3 +239,37 @@ def plot_result_file(
         scene = load_scene(scenes_dir, sid) if scenes_dir is not None else None
         out.append(plot_scenario(objects, Path(out_dir) / f"{sid}.png", scene=scene, num_modes=num_modes))
     return out
+
+
+def plot_side_by_side(
+    results: Sequence[tuple[str, Sequence[Any]]],
+    out_dir: str | Path,
+    scenes_dir: str | Path | None = None,
+    ids: Sequence[str] | None = None,
+    num: int = 2,
+    num_modes: int = 3,
+) -> list[Path]:
+    """One PNG ``<out_dir>/<scenario_id>.png`` per scenario, a panel per predictor (:func:`plot_scenario_panels`).
+
+    Args:
+        results: ``(title, pred_dicts)`` per predictor, in panel order: a result file's content (world frame, m).
+        scenes_dir: the split's processed folder (``sample_<id>.pkl``) for the map and the other agents.
+        ids: the scenarios to draw (default: the first ``num`` of the first result).
+
+    Raises:
+        ValueError: no result, or a scenario that one of the results does not hold (named, with the result's title).
+    """
+    if not results:
+        raise ValueError("plot_side_by_side needs at least one (title, pred_dicts) result")
+    by_id = [{str(objs[0]["scenario_id"]): objs for objs in group_by_scenario(flatten_predictions(r))}
+             for _, r in results]
+    wanted = [str(i) for i in ids] if ids else list(by_id[0])[:num]
+    out = []
+    for sid in wanted:
+        missing = [title for (title, _), scenes in zip(results, by_id) if sid not in scenes]
+        if missing:
+            raise ValueError(f"scenario {sid} is not in the predictions of {', '.join(missing)}")
+        panels = [(title, scenes[sid]) for (title, _), scenes in zip(results, by_id)]
+        scene = load_scene(scenes_dir, sid) if scenes_dir is not None else None
+        out.append(plot_scenario_panels(panels, Path(out_dir) / f"{sid}.png", scene=scene, num_modes=num_modes))
+    return out
