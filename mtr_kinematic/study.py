@@ -55,7 +55,7 @@ from mtr_kinematic.engine.checkpoint import epoch_checkpoint_name, epoch_of, las
 __all__ = ["RunSpec", "SuiteSpec", "SUITES", "METHODS", "VARIANTS", "REFERENCES", "ALL_METHODS", "READINGS",
            "CPU_MINIATURE", "CONVERGED", "WINDOWED_READING", "READING_LABELS", "DEFAULT_RECORDS", "RECORD_SCHEMA",
            "CONSTANT_VELOCITY", "RecordError", "build_suite", "run_suite", "run_record", "constant_velocity_record",
-           "scene_figures", "method_title",
+           "scene_figures",
            "load_record", "records_folder", "write_reports", "mean_entry", "best_epoch", "verdicts"]
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -930,7 +930,7 @@ def _curve_table(curves: Dict[str, Dict[str, Any]], key: str = "eval/minADE") ->
                    for m, c in per_method.items()}
 
 
-def method_title(method: str) -> str:
+def _method_title(method: str) -> str:
     """How figures name a method: ``base`` is the MTR head, ``f2`` the F2 head; others as they are spelled."""
     return "MTR head" if method == "base" else f"{method.upper()} head" if method in ("f1", "f2", "f3", "f4") else method
 
@@ -954,13 +954,7 @@ def scene_figures(suite: SuiteSpec, out: Path, ids: Sequence[str], methods: Sequ
                                                     fit_isotropic_sigma, sigma_from_json)
     from mtr_kinematic.visualization.scenario import plot_side_by_side
 
-    source = _constant_velocity_source(suite)
-    data_cfg = load_config(source.cfg_file, list(source.sets)).DATA_CONFIG
-    cv_path = None if records is None else Path(records) / CONSTANT_VELOCITY_RECORD
-    sigma = (sigma_from_json(json.loads(cv_path.read_text())["sigma"]) if cv_path is not None and cv_path.is_file()
-             else fit_isotropic_sigma(dataset_scene_samples(data_cfg, training=True)))
-    panels = [("constant velocity (sigma fitted on training)",
-               constant_velocity_predictions(dataset_scene_samples(data_cfg, training=False), sigma))]
+    models = []  # every run's predictions are found before constant velocity predicts the split
     for method in methods:
         run = next((r for r in suite.runs if (r.method, r.fraction, r.seed) == (method, fraction, seed)), None)
         if run is None:
@@ -973,8 +967,15 @@ def scene_figures(suite: SuiteSpec, out: Path, ids: Sequence[str], methods: Sequ
             raise FileNotFoundError(
                 f"{run.name}: no clean predictions of its last epoch under {run_dir}; train and evaluate it first "
                 f"(python tools/reproduce.py --suite {suite.name} --out {out} --methods {method} --seeds {seed})")
-        panels.append((f"{method_title(method)}, {epoch_of(ckpt)} epochs ({suite.name} suite)",
-                       load_result_file(result)))
+        models.append((f"{_method_title(method)}, {epoch_of(ckpt)} epochs ({suite.name} suite)", result))
+    source = _constant_velocity_source(suite)
+    data_cfg = load_config(source.cfg_file, list(source.sets)).DATA_CONFIG
+    cv_path = None if records is None else Path(records) / CONSTANT_VELOCITY_RECORD
+    sigma = (sigma_from_json(json.loads(cv_path.read_text())["sigma"]) if cv_path is not None and cv_path.is_file()
+             else fit_isotropic_sigma(dataset_scene_samples(data_cfg, training=True)))
+    panels = [("constant velocity (sigma fitted on training)",
+               constant_velocity_predictions(dataset_scene_samples(data_cfg, training=False), sigma)),
+              *[(title, load_result_file(path)) for title, path in models]]
     scenes_dir = Path(data_cfg.DATA_ROOT) / data_cfg.SPLIT_DIR["test"]
     return plot_side_by_side(panels, fig_dir or out / "scenes", scenes_dir, ids=ids)
 
