@@ -4,7 +4,7 @@ Compares, for N centre agents x Q modes x T steps (default 256 x 64 x 80, the MT
 
 - ``vectorised``: :func:`mtr_kinematic.kinematics.decode_raw` on raw reg-head outputs (N*Q, T, P);
 - ``loop``: the same math as a straightforward Python loop over the T steps
-  (:func:`mtr_kinematic.kinematics.stepwise.rollout_stepwise`);
+  (:func:`mtr_kinematic.testing.stepwise.rollout_stepwise`);
 - ``head+kin`` vs ``head 7ch``: a reg-head MLP (D -> D -> D -> T*P) followed by the rollout, against the
   same MLP producing MTR's 7 channels directly (D -> D -> D -> T*7) with no kinematics.
 
@@ -29,7 +29,7 @@ import torch
 from torch import nn
 
 from mtr_kinematic.kinematics import FORMULATIONS, VARIANCE_MODES, decode_actions, decode_raw, num_raw_channels
-from mtr_kinematic.kinematics.stepwise import rollout_stepwise
+from mtr_kinematic.testing.stepwise import rollout_stepwise
 
 
 def _sync(device: torch.device) -> None:

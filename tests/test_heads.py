@@ -6,12 +6,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from mtr_kinematic.heads.config import (
-    FORMULATIONS,
-    VARIANCE_MODES,
-    KinematicsConfigError,
-    parse_kinematics_config,
-)
+from mtr_kinematic.heads.config import KinematicsConfigError, parse_kinematics_config
+from mtr_kinematic.kinematics import FORMULATIONS, VARIANCE_MODES
 
 REPO = Path(__file__).resolve().parents[1]
 CFG_DIR = REPO / "cfgs" / "waymo"

@@ -14,7 +14,7 @@ from mtr_kinematic.kinematics import (
     InitialState,
     rollout,
 )
-from mtr_kinematic.kinematics.stepwise import rollout_stepwise
+from mtr_kinematic.testing.stepwise import rollout_stepwise
 from test_kinematics_montecarlo import euler_reference
 
 DT = 0.1

@@ -30,20 +30,40 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from mtr_kinematic.kinematics import FORMULATIONS, InitialState, inverse, motion_heading, signed_speed
+from mtr_kinematic.kinematics import (
+    FORMULATIONS,
+    Formulation,
+    InitialState,
+    get_formulation,
+    inverse,
+    motion_heading,
+    signed_speed,
+)
 
 HORIZONS_S: tuple[int, ...] = (3, 5, 8)
 """FDE horizons, seconds (steps ``10 h - 1`` at 10 Hz)."""
 TYPES: tuple[str, ...] = ("VEHICLE", "PEDESTRIAN", "CYCLIST")
 INITS: tuple[str, ...] = ("measured", "free")
-FREE_INIT_FORMULATIONS: tuple[str, ...] = ("F2", "F4")
 REVERSE_MIN_SPEED: float = 0.5
 """F3's reverse share counts the steps whose ground-truth speed is above this (m/s): a stop's jitter has no sign."""
 _F4_HEADING_OFFSETS = (0.0, -0.15, 0.15, -0.3, 0.3)
 _F4_SPEED_FACTORS = (1.0, 0.9, 1.1)
 
 
-def _track_metrics(formulation: str, result: Any, valid: Tensor, moving: Tensor, dt: float) -> Dict[str, Tensor]:
+def _has_free_init(form: Formulation) -> bool:
+    """Whether a free initial state can change the fit: the formulation integrates from the velocity or speed."""
+    return "velocity" in form.needs or "speed" in form.needs
+
+
+def _bound_kind(form: Formulation, bound: Tensor, kind: str) -> Tensor:
+    """``(..., T)`` bool: a quantity of bound kind ``kind`` hit its bound (False where it has none)."""
+    channels = [i for i, k in enumerate(form.kinds) if k == kind]
+    if not channels:
+        return torch.zeros_like(bound[..., 0])
+    return bound[..., channels].any(-1)
+
+
+def _track_metrics(form: Formulation, result: Any, valid: Tensor, moving: Tensor, dt: float) -> Dict[str, Tensor]:
     """Per-track numbers ``(..., )`` of one fit: errors and how often the bounds bind (numerators and
     denominators, so that :func:`summarize` can pool the shares over steps)."""
     v = valid.to(result.error.dtype)
@@ -56,9 +76,8 @@ def _track_metrics(formulation: str, result: Any, valid: Tensor, moving: Tensor,
         k = int(round(h / dt)) - 1
         if k < T:
             out[f"fde{h}"] = torch.where(valid[..., k], result.error[..., k], torch.full_like(n_valid, math.nan))
-    steer = result.bound[..., 1] if formulation == "F4" else torch.zeros_like(valid)
-    accel = result.bound.any(-1) if formulation == "F2" else (result.bound[..., 0] if formulation == "F4"
-                                                                 else torch.zeros_like(valid))
+    steer = _bound_kind(form, result.bound, "steer")
+    accel = _bound_kind(form, result.bound, "accel")
     out["steer_steps"] = (steer & valid).sum(-1).to(v.dtype)
     out["accel_steps"] = (accel & valid).sum(-1).to(v.dtype)
     out["steer_moving_steps"] = (steer & valid & moving).sum(-1).to(v.dtype)
@@ -67,10 +86,11 @@ def _track_metrics(formulation: str, result: Any, valid: Tensor, moving: Tensor,
     return out
 
 
-def _free_inits(formulation: str, init: InitialState, target: Tensor, dt: float) -> InitialState:
-    """Candidate initial states ``(N, C)`` (see the module docstring)."""
+def _free_inits(form: Formulation, init: InitialState, target: Tensor, dt: float) -> InitialState:
+    """Candidate initial states ``(N, C)`` (see the module docstring): velocities for a formulation that
+    integrates from the velocity, a heading x speed grid for one that integrates from the speed."""
     v1 = target[:, 0] / dt  # (N, 2): the first future step's velocity
-    if formulation == "F2":
+    if "speed" not in form.needs:
         v5 = target[:, min(4, target.shape[1] - 1)] / (dt * min(5, target.shape[1]))
         vx = torch.stack([init.vx0, v1[:, 0], v5[:, 0]], dim=1)
         vy = torch.stack([init.vy0, v1[:, 1], v5[:, 1]], dim=1)
@@ -110,19 +130,20 @@ def fit_tracks(positions: Tensor, valid: Tensor, init: InitialState, dt: float =
     moving = step_speed > REVERSE_MIN_SPEED
     out: Dict[str, Dict[str, np.ndarray]] = {}
     for formulation in FORMULATIONS:
-        result = inverse(formulation, positions, init, dt=dt, valid=valid, **kwargs)
-        metrics = _track_metrics(formulation, result, valid, moving, dt)
+        form = get_formulation(formulation)
+        result = inverse(form, positions, init, dt=dt, valid=valid, **kwargs)
+        metrics = _track_metrics(form, result, valid, moving, dt)
         out[f"{formulation}/measured"] = {k: v.detach().cpu().double().numpy() for k, v in metrics.items()}
         if not free_init:
             continue
-        if formulation not in FREE_INIT_FORMULATIONS:
+        if not _has_free_init(form):
             out[f"{formulation}/free"] = out[f"{formulation}/measured"]  # the initial state does not enter
             continue
-        cands = _free_inits(formulation, init, result.target, dt)
+        cands = _free_inits(form, init, result.target, dt)
         C = cands.vx0.shape[1]
-        many = inverse(formulation, positions[:, None].expand(-1, C, -1, -1), cands, dt=dt,
+        many = inverse(form, positions[:, None].expand(-1, C, -1, -1), cands, dt=dt,
                        valid=valid[:, None].expand(-1, C, -1), **kwargs)
-        m = _track_metrics(formulation, many, valid[:, None].expand(-1, C, -1), moving[:, None].expand(-1, C, -1), dt)
+        m = _track_metrics(form, many, valid[:, None].expand(-1, C, -1), moving[:, None].expand(-1, C, -1), dt)
         ade = torch.nan_to_num(m["ade"], nan=math.inf)
         best = ade.argmin(dim=1, keepdim=True)  # (N, 1)
         out[f"{formulation}/free"] = {k: torch.gather(v, 1, best).squeeze(1).detach().cpu().double().numpy()
@@ -194,15 +215,16 @@ def _pct(value: Optional[float]) -> str:
     return "-" if value is None else f"{100.0 * value:.1f} %"
 
 
-def _binds(formulation: str, row: Mapping[str, Any]) -> str:
-    if formulation == "F2":
-        return f"accel {_pct(row['accel_share'])}"
-    if formulation == "F3":
-        return f"reverse {_pct(row['reverse_share'])}"
-    if formulation == "F4":
-        return (f"steer {_pct(row['steer_share'])} (moving {_pct(row['steer_moving_share'])}), "
-                f"accel {_pct(row['accel_share'])}")
-    return "-"
+def _binds(form: Formulation, row: Mapping[str, Any]) -> str:
+    """The bound shares worth a column for ``form``: steering and acceleration bounds, else reversing."""
+    parts = []
+    if "steer" in form.kinds:
+        parts.append(f"steer {_pct(row['steer_share'])} (moving {_pct(row['steer_moving_share'])})")
+    if "accel" in form.kinds:
+        parts.append(f"accel {_pct(row['accel_share'])}")
+    if not parts and form.signed_speed:
+        parts.append(f"reverse {_pct(row['reverse_share'])}")
+    return ", ".join(parts) or "-"
 
 
 def markdown_table(summary: Mapping[str, Any], title: str) -> str:
@@ -217,11 +239,12 @@ def markdown_table(summary: Mapping[str, Any], title: str) -> str:
         for formulation in FORMULATIONS:
             row = entry[f"{formulation}/measured"]
             free = entry.get(f"{formulation}/free")
-            free_ade = "= measured" if formulation not in FREE_INIT_FORMULATIONS else (_m(free, "ade") if free else "-")
-            free_fde = "= measured" if formulation not in FREE_INIT_FORMULATIONS else (_m(free, "fde8") if free else "-")
+            form = get_formulation(formulation)
+            free_ade = "= measured" if not _has_free_init(form) else (_m(free, "ade") if free else "-")
+            free_fde = "= measured" if not _has_free_init(form) else (_m(free, "fde8") if free else "-")
             lines.append(f"| {group} | {entry['tracks']} | {formulation} | {_m(row, 'ade')} | {_m(row, 'fde3')} | "
                          f"{_m(row, 'fde5')} | {_m(row, 'fde8')} | {_m(row, 'ade', 'p95')} | {_m(row, 'ade', 'max')} | "
-                         f"{_binds(formulation, row)} "
+                         f"{_binds(form, row)} "
                          f"| {free_ade} | {free_fde} |")
     lines.append("")
     lines.append("Metres, agent frame, mean over tracks (ADE p95: the 95th percentile over tracks); FDE@h s over the "

@@ -13,8 +13,6 @@ This package imports no backbone: the concrete classes are made in :mod:`mtr_kin
 """
 from .adapter import KinematicAdapter
 from .config import (
-    FORMULATIONS,
-    VARIANCE_MODES,
     WHEELBASE_RULES,
     InitialStateConfig,
     KinematicsConfig,
@@ -29,9 +27,7 @@ __all__ = [
     "KinematicDecoderMixin",
     "KinematicsConfig",
     "KinematicsConfigError",
-    "FORMULATIONS",
     "REQUIRED_METHODS",
-    "VARIANCE_MODES",
     "WHEELBASE_RULES",
     "make_kinematic_decoder",
     "parse_kinematics_config",

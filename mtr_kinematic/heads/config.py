@@ -6,6 +6,7 @@ YAML block (every key optional except ``FORMULATION``; defaults shown)::
       NAME: KinematicMTRDecoder
       KINEMATICS:
         FORMULATION: F3          # F1 (vx, vy) | F2 (ax, ay) | F3 (speed, heading) | F4 (accel, steering)
+                                 # | any name added with kinematics.register_formulation
         VARIANCE: paper          # paper | independent | ekf | uniform (DKM) | learnable (DKM)
         DT: 0.1                  # seconds per future step (WOMD: 10 Hz)
         WHEELBASE_RULE: length   # F4 only: length (L = box length) | scaled (L = WHEELBASE_VALUE * length)
@@ -39,7 +40,7 @@ import dataclasses
 import importlib
 from typing import Any, Callable, Mapping, Optional, Tuple
 
-from mtr_kinematic.kinematics import FORMULATIONS, MAX_STEER_BOUND, VARIANCE_MODES, num_raw_channels
+from mtr_kinematic.kinematics import MAX_STEER_BOUND, VARIANCE_MODES, formulation_names, num_raw_channels
 
 WHEELBASE_RULES = ("length", "scaled", "fixed")
 _KEYS = ("FORMULATION", "VARIANCE", "DT", "WHEELBASE_RULE", "WHEELBASE_VALUE", "STEER_BOUND", "DENSE_HEAD",
@@ -247,9 +248,15 @@ def _steer_bound(block: Mapping[str, Any], default: float | None, where: str) ->
 def _rollout(block: Mapping[str, Any], default: TypeRollout | None, where: str) -> TypeRollout:
     """The rollout keys of ``block`` (the top-level block or a ``PER_TYPE`` entry) over ``default``."""
     d = default or TypeRollout()
+    formulation = _choice(block, "FORMULATION", formulation_names(), None if default is None else d.formulation, where)
+    variance = _choice(block, "VARIANCE", VARIANCE_MODES, d.variance, where)
+    try:
+        num_raw_channels(formulation, variance)
+    except ValueError as err:  # a registered formulation that does not implement this propagating mode
+        raise KinematicsConfigError(f"{where}.VARIANCE={variance!r}: {err}") from err
     return TypeRollout(
-        formulation=_choice(block, "FORMULATION", FORMULATIONS, None if default is None else d.formulation, where),
-        variance=_choice(block, "VARIANCE", VARIANCE_MODES, d.variance, where),
+        formulation=formulation,
+        variance=variance,
         residual=_flag(block, "RESIDUAL", d.residual, where),
         steer_bound=_steer_bound(block, d.steer_bound, where),
         wheelbase_rule=_choice(block, "WHEELBASE_RULE", WHEELBASE_RULES, d.wheelbase_rule, where),
@@ -286,7 +293,7 @@ def _parse_per_type(block: Any, top: Mapping[str, Any], where: str) -> Tuple[Typ
     missing = [t for t in OBJECT_TYPES if t not in entries]
     if missing and "FORMULATION" not in top:
         raise KinematicsConfigError(f"{parent}.FORMULATION is required: {where} leaves out {missing}, which take the "
-                                    f"block's own settings; allowed values: {list(FORMULATIONS)}")
+                                    f"block's own settings; allowed values: {list(formulation_names())}")
     if "FORMULATION" in top or missing:
         default = _rollout(top, None, parent)
     else:  # every type sets its own formulation: the block's other keys are still the defaults
@@ -299,7 +306,7 @@ def _parse_per_type(block: Any, top: Mapping[str, Any], where: str) -> Tuple[Typ
             continue
         if "FORMULATION" not in entry and "FORMULATION" not in top:
             raise KinematicsConfigError(f"{where}.{name}.FORMULATION is required (the block sets no FORMULATION); "
-                                        f"allowed values: {list(FORMULATIONS)}")
+                                        f"allowed values: {list(formulation_names())}")
         out.append(_rollout(entry, default, f"{where}.{name}"))
     return default, tuple(out)
 
@@ -315,7 +322,7 @@ def parse_kinematics_config(block: Mapping[str, Any] | None, where: str = CONFIG
     if block is None:
         raise KinematicsConfigError(
             f"{where} is missing: a KinematicMTRDecoder needs at least {where}.FORMULATION "
-            f"(one of {list(FORMULATIONS)})"
+            f"(one of {list(formulation_names())})"
         )
     if not isinstance(block, Mapping):
         raise KinematicsConfigError(f"{where} must be a mapping, got {type(block).__name__}")

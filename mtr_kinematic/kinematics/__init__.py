@@ -6,7 +6,10 @@ F2 / F4 fits recurse over the steps, vectorised over everything else). Agent fra
 agent at the origin, facing +x), metres, m/s, rad; output step ``k`` is ``(k + 1) * dt`` after now.
 
 Formulations: ``F1`` (vx, vy), ``F2`` (ax, ay), ``F3`` (speed, heading), ``F4`` (acceleration, steering;
-bicycle model with the agent length). Variance modes: ``paper``, ``independent``, ``ekf``, and the DKM
+bicycle model with the agent length), one :class:`Formulation` object per module (:mod:`.f1_velocity`,
+:mod:`.f2_acceleration`, :mod:`.f3_speed_heading`, :mod:`.f4_bicycle`) in one registry
+(:func:`get_formulation`, :func:`register_formulation`; see :mod:`.formulation`). Everything below takes a
+registered name or the object. Variance modes: ``paper``, ``independent``, ``ekf``, and the DKM
 modes ``uniform`` and ``learnable`` (see :mod:`.variance` and ``docs/kinematics.md``).
 
 Example::
@@ -36,7 +39,18 @@ learned=(log_std (..., T, 2), rho (..., T)))``; :func:`decode_raw` clamps them t
 """
 from __future__ import annotations
 
+from . import f1_velocity, f2_acceleration, f3_speed_heading, f4_bicycle  # noqa: F401  (register the four)
 from .decode import decode_actions, decode_raw, num_raw_channels
+from .formulation import (
+    INITIAL_QUANTITIES,
+    KINDS,
+    Fit,
+    Formulation,
+    formulation_names,
+    get_formulation,
+    register_formulation,
+    unregister_formulation,
+)
 from .inverse import InverseResult, inverse
 from .params import (
     ANGLE_STD_MAX,
@@ -52,19 +66,25 @@ from .params import (
     MIN_LENGTH,
     POSITION_STD_FLOOR,
     PROPAGATING_MODES,
-    QUANTITIES,
     RHO_MAX,
     STD_FLOOR,
     STD_MAX,
     UNIFORM_LOG_STD,
     VARIANCE_MODES,
-    check_formulation,
     check_variance,
 )
 from .rollout import rollout
 from .state import InitialState, RolloutResult, motion_heading, signed_speed
 
 __all__ = [
+    "Formulation",
+    "Fit",
+    "KINDS",
+    "INITIAL_QUANTITIES",
+    "get_formulation",
+    "register_formulation",
+    "unregister_formulation",
+    "formulation_names",
     "rollout",
     "inverse",
     "InverseResult",
@@ -75,12 +95,10 @@ __all__ = [
     "RolloutResult",
     "signed_speed",
     "motion_heading",
-    "check_formulation",
     "check_variance",
     "FORMULATIONS",
     "VARIANCE_MODES",
     "PROPAGATING_MODES",
-    "QUANTITIES",
     "DEFAULT_DT",
     "DEFAULT_STEER_BOUND",
     "MAX_STEER_BOUND",

@@ -22,73 +22,61 @@ raw input, in float32 and float64):
   clips to the same ranges);
 - initial velocity components clamped to ``+-MAX_SPEED``; length floored at ``min_length``.
 
+The bounds follow each quantity's kind (:attr:`~.formulation.Formulation.kinds`); a formulation may
+override :meth:`~.formulation.Formulation.decode_mean` / ``decode_std``.
+
 Residual parameterisation (``decode_raw(..., residual=True)``, the heads' ``KINEMATICS.RESIDUAL``): the
-means are predicted relative to the current state, so a zero raw output is the constant-velocity
-extrapolation of the initial velocity in every formulation. F1: ``v_k = clamp(v0 + raw)``; F3:
-``s_k = clamp(s0 + raw)`` and the heading relative to the current *motion* heading ``psi0``
-(:func:`~.state.motion_heading`: the direction of ``v0``, or of ``-v0`` for a reversing agent); F4 integrates
-its heading from ``psi0`` instead of ``heading0``; F2 is unchanged (it already starts from ``v0``). The
-bounds apply to the sum; the standard deviations are decoded as without it.
+means are predicted relative to the current state (each formulation's
+:meth:`~.formulation.Formulation.residual_reference`), so a zero raw output is the constant-velocity
+extrapolation of the initial velocity. F1: ``v_k = clamp(v0 + raw)``; F3: ``s_k = clamp(s0 + raw)`` and the
+heading relative to the current *motion* heading ``psi0`` (:func:`~.state.motion_heading`: the direction of
+``v0``, or of ``-v0`` for a reversing agent); F4 integrates its heading from ``psi0`` instead of ``heading0``;
+F2 is unchanged (it already starts from ``v0``). The bounds apply to the sum; the standard deviations are
+decoded as without it.
 """
 from __future__ import annotations
 
 from typing import Optional
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
+from .formulation import Formulation, check_variance_for, get_formulation
 from .params import (
-    ANGLE_STD_MAX,
     DEFAULT_DT,
     DEFAULT_STEER_BOUND,
-    HEADING_BOUND,
     LEARNED_LOG_STD_RANGE,
     LEARNED_RHO_LIMIT,
-    MAX_ACCEL,
     MAX_SPEED,
     MAX_STEER_BOUND,
     MIN_LENGTH,
     PROPAGATING_MODES,
     STD_FLOOR,
-    STD_MAX,
-    check_formulation,
     check_variance,
 )
-from .rollout import InitLike, rollout
-from .state import InitialState, RolloutResult, motion_heading, signed_speed
+from .rollout import InitLike, check_dt, rollout_resolved
+from .state import InitialState, RolloutResult, resolve_init
 
 _RAW_CHANNELS = {"paper": 4, "independent": 4, "ekf": 4, "uniform": 2, "learnable": 5}
 
-# per formulation: (bound kind of quantity 1, bound kind of quantity 2); "angle" quantities get ANGLE_STD_MAX
-_KINDS = {"F1": ("speed", "speed"), "F2": ("accel", "accel"), "F3": ("speed", "heading"), "F4": ("accel", "steer")}
 
-
-def num_raw_channels(formulation: str, variance: str) -> int:
+def num_raw_channels(formulation: "str | Formulation", variance: str) -> int:
     """Raw channels per step the reg head must output: 4 (paper/independent/ekf), 2 (uniform), 5 (learnable)."""
-    check_formulation(formulation)
-    return _RAW_CHANNELS[check_variance(variance)]
+    check_variance_for(get_formulation(formulation), check_variance(variance))
+    return _RAW_CHANNELS[variance]
 
 
-def _mean_of(kind: str, raw: Tensor, steer_bound: float, base: Optional[Tensor] = None) -> Tensor:
-    if base is not None:  # residual: the bounds apply to the sum
-        raw = raw + base
-    if kind == "speed":
-        return torch.clamp(raw, -MAX_SPEED, MAX_SPEED)
-    if kind == "accel":
-        return torch.clamp(raw, -MAX_ACCEL, MAX_ACCEL)
-    if kind == "heading":
-        return torch.clamp(raw, -HEADING_BOUND, HEADING_BOUND)
-    return steer_bound * torch.tanh(raw)
-
-
-def _std_of(kind: str, raw: Tensor, std_floor: float) -> Tensor:
-    ceiling = ANGLE_STD_MAX if kind in ("heading", "steer") else STD_MAX
-    return torch.clamp(F.softplus(raw) + std_floor, max=ceiling)
+def _check_raw(form: Formulation, variance: str, raw: object) -> None:
+    P = num_raw_channels(form, variance)
+    if not isinstance(raw, Tensor) or raw.dim() < 2 or raw.shape[-1] != P:
+        shape = tuple(raw.shape) if isinstance(raw, Tensor) else type(raw).__name__
+        raise ValueError(
+            f"raw must have shape (..., T, {P}) for formulation={form.name!r}, variance={variance!r}; got {shape}"
+        )
 
 
 def decode_actions(
-    formulation: str,
+    formulation: "str | Formulation",
     variance: str,
     raw: Tensor,
     steer_bound: float = DEFAULT_STEER_BOUND,
@@ -102,30 +90,17 @@ def decode_actions(
     of every step before the bounds (the residual reference, see the module docstring); the std does not
     depend on it. See the module docstring for the bounds.
     """
-    P = num_raw_channels(formulation, variance)
-    if not isinstance(raw, Tensor) or raw.dim() < 2 or raw.shape[-1] != P:
-        shape = tuple(raw.shape) if isinstance(raw, Tensor) else type(raw).__name__
-        raise ValueError(
-            f"raw must have shape (..., T, {P}) for formulation={formulation!r}, variance={variance!r}; got {shape}"
-        )
+    form = get_formulation(formulation)
+    _check_raw(form, variance, raw)
     if not (0.0 < steer_bound <= MAX_STEER_BOUND):
         raise ValueError(f"steer_bound must be in (0, {MAX_STEER_BOUND}] rad, got {steer_bound!r}")
     if not (std_floor > 0.0):
         raise ValueError(f"std_floor must be > 0, got {std_floor!r}")
-    k1, k2 = _KINDS[formulation]
-    same = k1 == k2  # F1, F2: one op on both channels
     b = None if base is None else base.to(raw).unsqueeze(-2)  # (..., 1, 2): the same for every step
-    if same:
-        mean = _mean_of(k1, raw[..., 0:2], steer_bound, b)
-    else:
-        mean = torch.stack([_mean_of(k1, raw[..., 0], steer_bound, None if b is None else b[..., 0]),
-                            _mean_of(k2, raw[..., 1], steer_bound, None if b is None else b[..., 1])], dim=-1)
+    mean = form.decode_mean(raw[..., 0:2], steer_bound, b)
     std = learned = None
     if variance in PROPAGATING_MODES:
-        if same:
-            std = _std_of(k1, raw[..., 2:4], std_floor)
-        else:
-            std = torch.stack([_std_of(k1, raw[..., 2], std_floor), _std_of(k2, raw[..., 3], std_floor)], dim=-1)
+        std = form.decode_std(raw[..., 2:4], std_floor)
     elif variance == "learnable":
         lo, hi = LEARNED_LOG_STD_RANGE
         learned = (
@@ -136,7 +111,7 @@ def decode_actions(
 
 
 def decode_raw(
-    formulation: str,
+    formulation: "str | Formulation",
     variance: str,
     raw: Tensor,
     init: InitLike,
@@ -152,24 +127,19 @@ def decode_raw(
     ``min_length``. ``residual``: predict relative to the current state (module docstring). Returns a
     :class:`RolloutResult`; ``.to_mtr()`` gives ``(..., T, 7)``.
     """
+    form = get_formulation(formulation)
+    _check_raw(form, variance, raw)
+    dt = check_dt(dt)
     state = InitialState.from_any(init)
 
-    def as_tensor(v):
-        return torch.as_tensor(v, dtype=raw.dtype, device=raw.device)
+    def clamped(v: object) -> Tensor:
+        return torch.clamp(torch.as_tensor(v, dtype=raw.dtype, device=raw.device), -MAX_SPEED, MAX_SPEED)
 
-    vx0 = torch.clamp(as_tensor(state.vx0), -MAX_SPEED, MAX_SPEED)
-    vy0 = torch.clamp(as_tensor(state.vy0), -MAX_SPEED, MAX_SPEED)
-    heading0, base = state.heading0, None
+    safe = InitialState(vx0=clamped(state.vx0), vy0=clamped(state.vy0), heading0=state.heading0, length=state.length)
+    tinit = resolve_init(safe, raw.shape[:-2], raw, min_length=min_length)
+    base = None
     if residual:
-        vx0, vy0 = torch.broadcast_tensors(vx0, vy0)
-        h = torch.broadcast_to(as_tensor(heading0), vx0.shape)
-        if formulation == "F1":
-            base = torch.stack([vx0, vy0], dim=-1)
-        elif formulation in ("F3", "F4"):
-            heading0 = motion_heading(vx0, vy0, h)
-            if formulation == "F3":
-                base = torch.stack([signed_speed(vx0, vy0, heading0), torch.zeros_like(h)], dim=-1)
-    mean, std, learned = decode_actions(formulation, variance, raw, steer_bound=steer_bound, std_floor=std_floor,
+        base, tinit = form.residual_reference(tinit)
+    mean, std, learned = decode_actions(form, variance, raw, steer_bound=steer_bound, std_floor=std_floor,
                                         base=base)
-    safe = InitialState(vx0=vx0, vy0=vy0, heading0=heading0, length=state.length)
-    return rollout(formulation, mean, std, safe, dt=dt, variance=variance, learned=learned, min_length=min_length)
+    return rollout_resolved(form, mean, std, tinit, dt, variance, learned)

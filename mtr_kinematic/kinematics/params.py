@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import math
 
-#: The four kinematic formulations (what the head predicts per step):
+#: The paper's four kinematic formulations (what the head predicts per step), the built-in entries of the
+#: formulation registry (:func:`~.formulation.formulation_names` lists every registered one):
 #: F1 (vx, vy) m/s; F2 (ax, ay) m/s^2; F3 (speed m/s, heading rad); F4 (acceleration m/s^2, steering rad).
 FORMULATIONS: tuple[str, ...] = ("F1", "F2", "F3", "F4")
 
@@ -73,24 +74,6 @@ LEARNED_LOG_STD_RANGE: tuple[float, float] = (-1.609, 5.0)
 
 #: DKM ``learnable``: :func:`decode_raw` clamps the directly predicted rho to +-LEARNED_RHO_LIMIT, as MTR's loss.
 LEARNED_RHO_LIMIT: float = 0.5
-
-#: Names of the two per-step quantities of each formulation, with units (for docs and error messages).
-QUANTITIES: dict[str, tuple[str, str]] = {
-    "F1": ("vx [m/s]", "vy [m/s]"),
-    "F2": ("ax [m/s^2]", "ay [m/s^2]"),
-    "F3": ("speed [m/s]", "heading [rad]"),
-    "F4": ("acceleration [m/s^2]", "steering [rad]"),
-}
-
-
-def check_formulation(formulation: str) -> str:
-    """Return ``formulation`` if it is one of :data:`FORMULATIONS`, else raise ``ValueError`` naming them."""
-    if formulation not in FORMULATIONS:
-        raise ValueError(
-            f"unknown kinematic formulation {formulation!r}; allowed: {', '.join(FORMULATIONS)} "
-            "(F1 velocity, F2 acceleration, F3 speed+heading, F4 acceleration+steering)"
-        )
-    return formulation
 
 
 def check_variance(variance: str) -> str:

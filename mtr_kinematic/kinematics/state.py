@@ -63,6 +63,10 @@ class TensorInit:
     length: Tensor  # already floored at min_length
     speed0: Tensor  # signed initial speed, see :func:`signed_speed`
 
+    def with_heading(self, heading0: Tensor) -> "TensorInit":
+        """The same state with another heading ``(...)`` rad (the signed speed recomputed for it)."""
+        return TensorInit(self.vx0, self.vy0, heading0, self.length, signed_speed(self.vx0, self.vy0, heading0))
+
 
 def signed_speed(vx: Tensor, vy: Tensor, heading: Tensor) -> Tensor:
     """Signed speed ``s0 = sign(v . h) * |v|`` with ``h = (cos heading, sin heading)``, sign(0) = +1.

@@ -17,13 +17,13 @@ from typing import Union
 
 import torch
 
-from mtr_kinematic.kinematics import QUANTITIES, InitialState, RolloutResult, rollout
+from mtr_kinematic.kinematics import InitialState, RolloutResult, get_formulation, rollout
 
 DT = 0.1
 T = 80
 #: Initial state of the demo agent (agent frame).
 DEMO_INIT = InitialState(vx0=10.0, vy0=0.0, heading0=0.0, length=4.5)
-#: Per-step standard deviations of the two quantities of each formulation (units as in QUANTITIES).
+#: Per-step standard deviations of the two quantities of each formulation (units as in each formulation's ``quantities``).
 DEMO_STD = {"F1": (3.0, 3.0), "F2": (0.5, 0.5), "F3": (3.0, 0.25), "F4": (0.5, 0.02)}
 
 
@@ -101,7 +101,7 @@ def run_rollout_demo(out_path: Union[str, Path], variance: str = "ekf", every: i
             ax.plot(*c, "o", color=col, ms=3)
             ax.annotate(f"{(t + 1) * DT:.0f}s", c, textcoords="offset points", xytext=(4, -10), fontsize=7)
         ax.plot(0, 0, marker=(3, 0, -90), color="k", ms=10)
-        q1, q2 = QUANTITIES[f]
+        q1, q2 = get_formulation(f).quantities
         s1, s2 = DEMO_STD[f]
         ax.set_title(f"{f}: per-step ({q1}, {q2}), sigma = ({s1}, {s2})", fontsize=10)
         ax.set_aspect("equal", adjustable="datalim")
