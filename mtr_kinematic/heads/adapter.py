@@ -77,28 +77,32 @@ class KinematicAdapter(nn.Module):
             raise RuntimeError("KinematicAdapter with KINEMATICS.PER_TYPE needs the centre objects' types: "
                                "set_initial_state(init, types)")
         rows = raw.shape[0]
-        n = init.vx0.shape[0]
+        n = torch.as_tensor(init.vx0).shape[0]
         if n == 0 or rows % n != 0:
             raise ValueError(f"KinematicAdapter: {rows} rows are not a multiple of {n} initial states")
         repeat = rows // n
         if repeat != 1:
-            init = InitialState(**{f: getattr(init, f).repeat_interleave(repeat, dim=0)
+            init = InitialState(**{f: torch.as_tensor(getattr(init, f)).repeat_interleave(repeat, dim=0)
                                    for f in ("vx0", "vy0", "heading0", "length")})
-            if per_type is not None:
+            if types is not None:
                 types = types.repeat_interleave(repeat, dim=0)
         raw = raw.view(rows, self.num_future_frames, self.num_raw)
-        if per_type is None:
+        if per_type is None or types is None:
             out = self._decode(self.cfg.default_rollout, raw, init)
         else:
-            out = None
-            for spec in self.cfg.rollouts:  # each distinct rollout on every row; each row keeps its type's
-                decoded = self._decode(spec, raw, init)
-                if out is None:
-                    out = decoded
-                    continue
-                mine = torch.zeros_like(types, dtype=torch.bool)
-                for index, type_spec in enumerate(per_type):
-                    if type_spec == spec:
-                        mine = mine | (types == index)
-                out = torch.where(mine[:, None, None], decoded, out)
+            out = self._decode_per_type(raw, init, types, per_type)
         return out.reshape(rows, self.num_future_frames * 7)
+
+    def _decode_per_type(self, raw: torch.Tensor, init: InitialState, types: torch.Tensor,
+                         per_type: tuple[TypeRollout, ...]) -> torch.Tensor:
+        """Each distinct rollout on every row ``(R, F, P)``; each row keeps its type's ``(R, F, 7)``."""
+        rollouts = self.cfg.rollouts
+        out = self._decode(rollouts[0], raw, init)
+        for spec in rollouts[1:]:
+            decoded = self._decode(spec, raw, init)
+            mine = torch.zeros_like(types, dtype=torch.bool)
+            for index, type_spec in enumerate(per_type):
+                if type_spec == spec:
+                    mine = mine | (types == index)
+            out = torch.where(mine[:, None, None], decoded, out)
+        return out

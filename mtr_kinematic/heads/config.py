@@ -129,7 +129,7 @@ class KinematicsConfig:
         return max(r.num_raw for r in self.rollouts)
 
 
-def default_section() -> dict:
+def default_section() -> dict[str, Any]:
     """The scalar ``KINEMATICS`` keys at their defaults (what ``--set`` accepts on a config without them);
     ``FORMULATION`` (required), ``INITIAL_STATE`` and ``PER_TYPE`` (sections) are not among them."""
     d = KinematicsConfig()

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import copy
 from functools import cached_property
-from typing import Dict, Tuple
+from typing import TYPE_CHECKING, Any, Dict, Iterator, Mapping, Tuple
 
 from torch import nn
 
@@ -42,13 +42,23 @@ class KinematicDecoderMixin:
     #: extra ``MOTION_DECODER`` keys this subclass reads (the portable decoder's config check honours it)
     CONFIG_KEYS = ("KINEMATICS",)
 
+    if TYPE_CHECKING:  # what the decoder class it is mixed into provides (see make_kinematic_decoder)
+        model_cfg: Mapping[str, Any]
+        num_future_frames: int
+        motion_reg_heads: nn.ModuleList
+        dense_future_head: nn.Sequential
+
+        def parameters(self) -> Iterator[nn.Parameter]: ...
+
     @cached_property
     def kinematics(self) -> KinematicsConfig:
         """The validated ``MODEL.MOTION_DECODER.KINEMATICS`` block (parsed on first use, at build time)."""
         return parse_kinematics_config(self.model_cfg.get("KINEMATICS"))
 
-    def build_motion_head(self, in_channels, hidden_size, num_decoder_layers):
-        reg_heads, cls_heads, vel_heads = super().build_motion_head(
+    def build_motion_head(self, in_channels: int, hidden_size: int,
+                          num_decoder_layers: int) -> Tuple[nn.ModuleList, nn.ModuleList, Any]:
+        """The base's heads with each reg head rebuilt to F * P raw outputs and the adapter appended."""
+        reg_heads, cls_heads, vel_heads = super().build_motion_head(  # type: ignore[misc]  # the base decoder's
             in_channels=in_channels, hidden_size=hidden_size, num_decoder_layers=num_decoder_layers
         )
         if vel_heads is not None:
@@ -58,19 +68,25 @@ class KinematicDecoderMixin:
         reg_heads = nn.ModuleList([copy.deepcopy(head) for _ in range(num_decoder_layers)])
         return reg_heads, cls_heads, vel_heads
 
-    def build_dense_future_prediction_layers(self, hidden_dim, num_future_frames):
-        super().build_dense_future_prediction_layers(hidden_dim=hidden_dim, num_future_frames=num_future_frames)
+    def build_dense_future_prediction_layers(self, hidden_dim: int, num_future_frames: int) -> None:
+        """The base's dense head; with ``DENSE_HEAD`` its MLP rebuilt to raw kinematic outputs + adapter."""
+        super().build_dense_future_prediction_layers(  # type: ignore[misc]  # the base decoder's
+            hidden_dim=hidden_dim, num_future_frames=num_future_frames)
         if self.kinematics.dense_head:
             adapter = KinematicAdapter(self.kinematics, num_future_frames)
             self.dense_future_head = _kinematic_mlp(self.dense_future_head, adapter)
 
-    def _adapters(self):
-        for head in self.motion_reg_heads:
-            yield head[-1], "center"
+    def _adapters(self) -> Iterator[Tuple[KinematicAdapter, str]]:
+        heads = [(head, "center") for head in self.motion_reg_heads]
         if self.kinematics.dense_head:
-            yield self.dense_future_head[-1], "dense"
+            heads.append((self.dense_future_head, "dense"))
+        for head, kind in heads:
+            adapter = head[-1]  # type: ignore[index]  # an nn.Sequential that _kinematic_mlp built
+            assert isinstance(adapter, KinematicAdapter)
+            yield adapter, kind
 
-    def forward(self, batch_dict):
+    def forward(self, batch_dict: Dict[str, Any]) -> Any:
+        """Set the adapters' initial states from ``batch_dict['input_dict']``, then run the base's forward."""
         input_dict = batch_dict["input_dict"]
         feature = batch_dict.get("obj_feature")
         if feature is None:  # a fork that names the encoder output differently: follow the parameters
@@ -85,7 +101,7 @@ class KinematicDecoderMixin:
         for adapter, kind in self._adapters():
             adapter.set_initial_state(center, types) if kind == "center" else adapter.set_initial_state(dense)
         try:
-            return super().forward(batch_dict)
+            return super().forward(batch_dict)  # type: ignore[misc]  # the base decoder's
         finally:
             for adapter, _ in self._adapters():
                 adapter.set_initial_state(None)

@@ -62,7 +62,7 @@ def center_type_rows(input_dict: Mapping[str, Any], device: torch.device) -> tor
     return torch.as_tensor(rows, dtype=torch.long, device=device)  # one small host-to-device copy
 
 
-def _as_tensor(x, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+def _as_tensor(x: Any, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
     if isinstance(x, np.ndarray):
         x = torch.from_numpy(x)
     return torch.as_tensor(x, device=device, dtype=dtype)  # explicit device: right under any default device
@@ -73,7 +73,7 @@ def _agent_features(input_dict: Mapping[str, Any], spec: InitialStateConfig, hea
     if spec.trajs_key not in input_dict:
         raise KeyError(f"input_dict has no {spec.trajs_key!r} (set by {_WHERE}.TRAJS_KEY); "
                        f"its keys: {sorted(input_dict)}")
-    trajs = input_dict[spec.trajs_key]
+    trajs: torch.Tensor = input_dict[spec.trajs_key]
     if isinstance(trajs, np.ndarray):
         trajs = torch.from_numpy(trajs)
     if trajs.dim() != 4:
@@ -93,6 +93,7 @@ def _agent_features(input_dict: Mapping[str, Any], spec: InitialStateConfig, hea
 def _from_function(input_dict: Mapping[str, Any], cfg: KinematicsConfig, device: torch.device,
                    dtype: torch.dtype, types: torch.Tensor | None = None) -> InitialState:
     spec = cfg.initial_state
+    assert spec.function is not None, "called only when INITIAL_STATE.FUNCTION is set"
     out = spec.function(input_dict)
     fields = {f: getattr(out, f) for f in _FIELDS} if isinstance(out, InitialState) else out
     if not isinstance(fields, Mapping) or any(f not in fields for f in _FIELDS):

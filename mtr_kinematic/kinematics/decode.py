@@ -54,8 +54,8 @@ from .params import (
     STD_FLOOR,
     check_variance,
 )
-from .rollout import InitLike, check_dt, rollout_resolved
-from .state import InitialState, RolloutResult, resolve_init
+from .rollout import check_dt, rollout_resolved
+from .state import InitialState, InitLike, RolloutResult, resolve_init
 
 _RAW_CHANNELS = {"paper": 4, "independent": 4, "ekf": 4, "uniform": 2, "learnable": 5}
 

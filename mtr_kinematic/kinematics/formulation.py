@@ -212,7 +212,7 @@ def get_formulation(formulation: "str | Formulation") -> Formulation:
     """
     if isinstance(formulation, Formulation):
         return formulation
-    found = _REGISTRY.get(formulation) if isinstance(formulation, str) else None
+    found: Optional[Formulation] = _REGISTRY.get(formulation) if isinstance(formulation, str) else None
     if found is None:
         described = ", ".join(f"{f.name} {' + '.join(q.split(' [')[0] for q in f.quantities)}"
                               for f in _REGISTRY.values())

@@ -45,8 +45,8 @@ from torch import Tensor
 
 from .formulation import Formulation, get_formulation
 from .params import DEFAULT_DT, DEFAULT_STEER_BOUND, MAX_STEER_BOUND, MIN_LENGTH
-from .rollout import InitLike, check_dt
-from .state import resolve_init
+from .rollout import check_dt
+from .state import InitLike, resolve_init
 from .steps import backward_fill_index, forward_fill_index, gather_steps, step_indices
 
 #: F3: steps slower than this (m/s) keep the reference heading of the forward / reverse decision.

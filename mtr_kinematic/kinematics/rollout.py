@@ -6,7 +6,7 @@ modes, the position moments; the DKM modes ``uniform`` and ``learnable`` are the
 from __future__ import annotations
 
 import math
-from typing import Mapping, Optional, Union
+from typing import Optional
 
 import torch
 from torch import Tensor
@@ -21,9 +21,7 @@ from .params import (
     UNIFORM_LOG_STD,
     check_variance,
 )
-from .state import InitialState, RolloutResult, TensorInit, resolve_init
-
-InitLike = Union[InitialState, Mapping[str, object]]
+from .state import InitLike, RolloutResult, TensorInit, resolve_init
 
 
 def _check_pair(name: str, t: object, formulation: Formulation) -> None:

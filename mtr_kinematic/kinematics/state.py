@@ -15,6 +15,8 @@ from torch import Tensor
 from .params import MIN_LENGTH
 
 ScalarOrTensor = Union[float, int, Tensor]
+#: What ``rollout`` / ``decode_raw`` / ``inverse`` accept as an initial state.
+InitLike = Union["InitialState", Mapping[str, ScalarOrTensor]]
 
 _FIELDS = ("vx0", "vy0", "heading0", "length")
 

@@ -14,8 +14,8 @@ import torch
 from torch import Tensor
 
 from mtr_kinematic.kinematics import DEFAULT_DT, MIN_LENGTH, UNIFORM_LOG_STD, RolloutResult, check_variance
-from mtr_kinematic.kinematics.rollout import InitLike, gaussian_from_moments
-from mtr_kinematic.kinematics.state import resolve_init
+from mtr_kinematic.kinematics.rollout import gaussian_from_moments
+from mtr_kinematic.kinematics.state import InitLike, resolve_init
 
 
 @dataclass
