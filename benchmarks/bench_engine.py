@@ -62,11 +62,11 @@ def main() -> int:
     args = parse_args()
     import torch
 
-    from mtr_kinematic.data.workspace import build_synthetic_workspace, workspace_overrides
-    from mtr_kinematic.engine.cli import train_main
+    from mtr_kinematic.engine.commands.train import train_main
     from mtr_kinematic.engine.data import build_train_loader
     from mtr_kinematic.engine.distributed import DistInfo
     from mtr_kinematic.config import load_config
+    from mtr_kinematic.synthetic.workspace import build_synthetic_workspace, workspace_overrides
 
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:

@@ -10,8 +10,9 @@ import torch
 
 from engine_support import CFG, eval_args, load_ckpt, make_workspace, run_dir, train_args
 from mtr_kinematic.engine import checkpoint as ck
-from mtr_kinematic.engine.cli import build_test_parser, build_train_parser, train_main
-from mtr_kinematic.engine.cli import test_main as eval_main  # not test_*: pytest would collect it
+from mtr_kinematic.engine.commands.test import build_test_parser
+from mtr_kinematic.engine.commands.test import test_main as eval_main  # not test_*: pytest would collect it
+from mtr_kinematic.engine.commands.train import build_train_parser, train_main
 from mtr_kinematic.engine.data import EpochSampler, ShardSampler
 from mtr_kinematic.engine.eval_loop import merge_shards
 from mtr_kinematic.engine.optimization import build_optimizer, build_scheduler

@@ -14,7 +14,7 @@ import torch
 
 from engine_support import REPO_ROOT, load_ckpt, make_workspace, run_dir, train_args
 from mtr_kinematic.engine.checkpoint import TEMP_PREFIX, list_resume_candidates
-from mtr_kinematic.engine.cli import train_main
+from mtr_kinematic.engine.commands.train import train_main
 
 WRITER = textwrap.dedent("""
     import sys, torch

@@ -27,8 +27,8 @@ import torch.multiprocessing as mp
 
 from engine_support import (REPO_ROOT, assert_same_checkpoint, eval_args, load_ckpt, make_workspace, run_dir,
                             train_args)
-from mtr_kinematic.engine.cli import test_main as eval_main  # not test_*: pytest would collect it
-from mtr_kinematic.engine.cli import train_main
+from mtr_kinematic.engine.commands.test import test_main as eval_main  # not test_*: pytest would collect it
+from mtr_kinematic.engine.commands.train import train_main
 from mtr_kinematic.engine.preemption import PREEMPTED_EXIT_CODE
 from mtr_kinematic.engine.step_guard import NONFINITE_EXIT_CODE
 from fault_report import record

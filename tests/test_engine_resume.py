@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 
 from engine_support import assert_same_checkpoint, load_ckpt, make_workspace, run_dir, train_args
-from mtr_kinematic.engine.cli import train_main
+from mtr_kinematic.engine.commands.train import train_main
 
 
 @pytest.fixture(scope="module")

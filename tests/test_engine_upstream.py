@@ -14,7 +14,7 @@ import torch
 
 from engine_support import load_ckpt, make_workspace, run_dir, train_args
 from mtr_kinematic.engine import checkpoint as ck
-from mtr_kinematic.engine.cli import train_main
+from mtr_kinematic.engine.commands.train import train_main
 from upstream_support import import_upstream_mtr
 
 pytestmark = pytest.mark.upstream

@@ -261,8 +261,8 @@ def test_mixed_residual_trains_evaluates_and_reloads_through_the_tools(tmp_path)
 
     from engine_support import eval_args, make_workspace, train_args
     from mtr_kinematic.engine import checkpoint as ck
-    from mtr_kinematic.engine.cli import test_main as eval_main
-    from mtr_kinematic.engine.cli import train_main
+    from mtr_kinematic.engine.commands.test import test_main as eval_main
+    from mtr_kinematic.engine.commands.train import train_main
 
     ws = make_workspace(tmp_path / "ws", num_train=4, num_val=2)
     out = tmp_path / "out"

@@ -229,7 +229,8 @@ def test_training_step_with_dropout_runs_on_every_path(path, tmp_path: Path):
 
 
 def test_launchers_refuse_bad_kernel_settings_in_one_line(capsys, monkeypatch):
-    from mtr_kinematic.engine.cli import test_main, train_main
+    from mtr_kinematic.engine.commands.test import test_main
+    from mtr_kinematic.engine.commands.train import train_main
 
     cfg_file = str(ROOT_DIR / "cfgs" / "waymo" / "mtr_f3_100pct.yaml")
     monkeypatch.delenv(ENV_VAR, raising=False)

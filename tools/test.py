@@ -16,7 +16,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:  # run from a checkout without an install
     sys.path.insert(0, str(REPO_ROOT))
 
-from mtr_kinematic.engine.cli import test_main  # noqa: E402
+from mtr_kinematic.engine.commands.test import test_main  # noqa: E402
 
 if __name__ == "__main__":
     sys.exit(test_main())

@@ -1,6 +1,7 @@
 """Training and evaluation engine behind ``tools/train.py`` and ``tools/test.py``.
 
-- :mod:`~mtr_kinematic.engine.cli`: the launchers' flags (upstream MTR's) and their main functions;
+- :mod:`~mtr_kinematic.engine.commands`: the launchers' commands (upstream MTR's flags): ``commands.train``,
+  ``commands.test``, their shared set-up (``commands.common``) and exit codes (``commands.runner``);
 - :mod:`~mtr_kinematic.engine.train_loop`: the training loop, checkpoint cadence, best-model record;
 - :mod:`~mtr_kinematic.engine.eval_loop`: exact (distributed) prediction of a split, ``result.pkl``, metrics;
 - :mod:`~mtr_kinematic.engine.checkpoint`: upstream's checkpoint format, atomic writes, resume;

@@ -44,6 +44,7 @@ from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional
 
 import torch
+import torch.distributed as dist
 from torch import nn
 
 from mtr_kinematic.engine.checkpoint import (checkpoint_state, epoch_checkpoint_name, prune_epoch_checkpoints,
@@ -145,11 +146,36 @@ def should_save_epoch(trained_epoch: int, total_epochs: int, interval: int) -> b
 
 
 def _progress_bar(total: int, initial: int, desc: str, enabled: bool, leave: bool) -> Any:
+    """A tqdm bar at ``initial`` of ``total`` when ``enabled``, else None."""
     if not enabled:
         return None
-    from tqdm import tqdm
+    from tqdm import tqdm  # lazy: the optional [train] extra, needed only when a bar is shown
 
     return tqdm(total=total, initial=initial, desc=desc, dynamic_ncols=True, leave=leave)
+
+
+@dataclass
+class _EpochProgress:
+    """Where the epoch being trained stands: its first batch (not 0 in a resumed epoch), timings, progress bar."""
+
+    start_batch: int
+    iters_per_epoch: int
+    bar: Any  # tqdm on the main process with settings.progress, else None
+    started: float = field(default_factory=time.monotonic)
+    last_save: float = field(default_factory=time.monotonic)  # the last latest_model.pth (or the epoch's start)
+    data_time: float = 0.0  # seconds this epoch's iterations waited for their batches
+
+
+@dataclass
+class _Step:
+    """What the bookkeeping after one iteration's update reads."""
+
+    lr: float
+    loss: torch.Tensor
+    total_norm: torch.Tensor
+    tb_dict: Dict[str, Any]
+    disp_dict: Dict[str, Any]
+    stop: bool  # some rank received a preemption request: end after this iteration
 
 
 def train_one_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, loader: Any, sampler: EpochSampler,
@@ -165,94 +191,37 @@ def train_one_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, loader: 
         NonFiniteStepsError: ``settings.max_nonfinite_steps`` skipped non-finite steps in a row.
     """
     logger = logger or logging.getLogger(__name__)
-    start_batch = state.accumulated_iter - state.epoch * iters_per_epoch
-    if not 0 <= start_batch < iters_per_epoch:
-        start_batch = state.accumulated_iter % iters_per_epoch
-    sampler.set_epoch(state.epoch, start_batch)
-    if getattr(loader, "generator", None) is not None:  # worker seeds: a function of (seed, epoch) too
-        loader.generator.manual_seed(mix_seed(state.seed, state.epoch, 0x5EED))
+    start_batch = _start_epoch(loader, sampler, state, iters_per_epoch)
     bar = _progress_bar(iters_per_epoch, start_batch, f"train epoch {state.epoch + 1}/{settings.total_epochs}",
                         settings.progress and info.is_main, leave=False)
     buffers = BufferSnapshot(model)
-    last_save = time.monotonic()
-    epoch_start = time.monotonic()
-    data_time = 0.0
+    progress = _EpochProgress(start_batch, iters_per_epoch, bar)
     t_fetch = time.monotonic()
-    cur_it = start_batch
     try:
         for cur_it, batch in enumerate(loader, start=start_batch):
             t_batch = time.monotonic()
             state.last_data_time = t_batch - t_fetch
-            data_time += state.last_data_time
-            lr = schedule.step(state.applied_updates)
-            torch.manual_seed(mix_seed(state.seed, state.accumulated_iter, info.rank))
-            model.train()
-            optimizer.zero_grad(set_to_none=True)
-            buffers.save()
-            with autocast():
-                loss, tb_dict, disp_dict = model(batch)
-            if grad_scaler is not None:
-                grad_scaler.scale(loss).backward()
-                grad_scaler.unscale_(optimizer)
-            else:
-                loss.backward()  # on every rank, finite or not: DDP's all-reduce needs all of them
-            total_norm = nn.utils.clip_grad_norm_(model.parameters(), settings.grad_norm_clip)
-            local_bad = ~torch.isfinite(loss.detach())
-            if grad_scaler is None:  # with a GradScaler non-finite gradients are its business (it skips, rescales)
-                local_bad = local_bad | ~torch.isfinite(total_norm)
-            bad, stop = any_rank(info, local_bad, bool(preempt is not None and preempt()))
-            scenario_ids = [str(x) for x in batch["input_dict"]["scenario_id"]]
-            if bad:
-                _skip_step(state, settings, info, buffers, optimizer, grad_scaler, bool(local_bad), scenario_ids,
-                           float(loss.detach()), float(total_norm), tb_log, logger)
-            elif grad_scaler is not None:
-                grad_scaler.step(optimizer)
-                grad_scaler.update()
-            else:
-                optimizer.step()
-            if not bad:
-                state.nonfinite_streak = 0
-            state.last_step_skipped = bad
-            state.accumulated_iter += 1
-            state.last_losses = {k: float(v) for k, v in disp_dict.items()}
-            state.last_scenario_ids = scenario_ids
+            progress.data_time += state.last_data_time
+            step = _train_step(model, optimizer, batch, schedule, state, settings, info, buffers, autocast,
+                               grad_scaler, preempt, tb_log, logger)
             if settings.sync_check_interval and state.accumulated_iter % settings.sync_check_interval == 0:
                 check_ranks_in_sync(model, info, state.accumulated_iter, logger)
             if info.is_main:
-                if tb_log is not None:
-                    tb_log.add_scalar("meta_data/learning_rate", lr, state.accumulated_iter)
-                    for key, val in tb_dict.items():
-                        tb_log.add_scalar("train/" + key, val, state.accumulated_iter)
-                    tb_log.add_scalar("train/total_norm", float(total_norm), state.accumulated_iter)
-                if bar is not None:
-                    bar.set_postfix(loss=f"{loss.item():.3f}", lr=f"{lr:.2e}", refresh=False)
-                    bar.update(1)
-                done = cur_it - start_batch + 1
-                if (state.accumulated_iter % settings.logger_iter_interval == 0 or cur_it == start_batch
-                        or cur_it + 1 == iters_per_epoch):
-                    spent = time.monotonic() - epoch_start
-                    per_iter = spent / done
-                    left_all = per_iter * ((settings.total_epochs - state.epoch) * iters_per_epoch - cur_it - 1)
-                    losses = ", ".join(f"{k}={v:.3f}" for k, v in disp_dict.items() if k != "lr")
-                    logger.info(
-                        "epoch: %d/%d, acc_iter=%d, cur_iter=%d/%d, batch_size=%s, iter_cost=%.2fs, data=%.2fs/it, "
-                        "eta(all)=%s, %s, lr=%g, skipped_steps=%d", state.epoch, settings.total_epochs,
-                        state.accumulated_iter, cur_it, iters_per_epoch, batch.get("batch_size"), per_iter,
-                        data_time / done, _format_seconds(left_all), losses, lr, state.skipped_steps)
-                due = time.monotonic() - last_save >= settings.ckpt_save_time_interval
-                if (due or state.save_pending) and not (stop and cur_it + 1 < iters_per_epoch):
+                _report_step(step, batch, cur_it, progress, state, settings, tb_log, logger)
+                due = time.monotonic() - progress.last_save >= settings.ckpt_save_time_interval
+                if (due or state.save_pending) and not (step.stop and cur_it + 1 < iters_per_epoch):
                     path = _try_save(model, optimizer, state.epoch, state, grad_scaler, ckpt_dir / "latest_model",
                                      logger)
                     if path is not None:
                         logger.info("saved %s (iteration %d)", path, state.accumulated_iter)
-                        last_save = time.monotonic()
+                        progress.last_save = time.monotonic()
             state.last_step_time = time.monotonic() - t_batch
             if hook is not None:
                 try:
                     hook(state)
                 except StopTraining:
                     return False
-            if stop:
+            if step.stop:
                 state.preempted = True
                 logger.warning("preemption requested: stopping after iteration %d", state.accumulated_iter)
                 return cur_it + 1 == iters_per_epoch  # the epoch's end still gets its checkpoint
@@ -263,6 +232,89 @@ def train_one_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, loader: 
         if bar is not None:
             bar.close()
     return True
+
+
+def _start_epoch(loader: Any, sampler: EpochSampler, state: TrainState, iters_per_epoch: int) -> int:
+    """Position the sampler (and the loader's worker seeds) at epoch ``state.epoch``; return its first batch,
+    past the batches a resumed run already trained."""
+    start_batch = state.accumulated_iter - state.epoch * iters_per_epoch
+    if not 0 <= start_batch < iters_per_epoch:
+        start_batch = state.accumulated_iter % iters_per_epoch
+    sampler.set_epoch(state.epoch, start_batch)
+    if getattr(loader, "generator", None) is not None:  # worker seeds: a function of (seed, epoch) too
+        loader.generator.manual_seed(mix_seed(state.seed, state.epoch, 0x5EED))
+    return start_batch
+
+
+def _train_step(model: nn.Module, optimizer: torch.optim.Optimizer, batch: Dict[str, Any],
+                schedule: IterationSchedule, state: TrainState, settings: TrainSettings, info: DistInfo,
+                buffers: BufferSnapshot, autocast: Callable[[], Any], grad_scaler: Any,
+                preempt: Optional[Callable[[], bool]], tb_log: Any, logger: logging.Logger) -> _Step:
+    """One iteration in upstream's order (LR, ``zero_grad``, forward, backward, clip, step), the step skipped on
+    every rank when some rank's loss or gradient norm is non-finite; advances ``state``'s counters.
+
+    Raises:
+        NonFiniteStepsError: from :func:`_skip_step`.
+    """
+    lr = schedule.step(state.applied_updates)
+    torch.manual_seed(mix_seed(state.seed, state.accumulated_iter, info.rank))
+    model.train()
+    optimizer.zero_grad(set_to_none=True)
+    buffers.save()
+    with autocast():
+        loss, tb_dict, disp_dict = model(batch)
+    if grad_scaler is not None:
+        grad_scaler.scale(loss).backward()
+        grad_scaler.unscale_(optimizer)
+    else:
+        loss.backward()  # on every rank, finite or not: DDP's all-reduce needs all of them
+    total_norm = nn.utils.clip_grad_norm_(model.parameters(), settings.grad_norm_clip)
+    local_bad = ~torch.isfinite(loss.detach())
+    if grad_scaler is None:  # with a GradScaler non-finite gradients are its business (it skips, rescales)
+        local_bad = local_bad | ~torch.isfinite(total_norm)
+    bad, stop = any_rank(info, local_bad, bool(preempt is not None and preempt()))
+    scenario_ids = [str(x) for x in batch["input_dict"]["scenario_id"]]
+    if bad:
+        _skip_step(state, settings, info, buffers, optimizer, grad_scaler, bool(local_bad), scenario_ids,
+                   float(loss.detach()), float(total_norm), tb_log, logger)
+    elif grad_scaler is not None:
+        grad_scaler.step(optimizer)
+        grad_scaler.update()
+    else:
+        optimizer.step()
+    if not bad:
+        state.nonfinite_streak = 0
+    state.last_step_skipped = bad
+    state.accumulated_iter += 1
+    state.last_losses = {k: float(v) for k, v in disp_dict.items()}
+    state.last_scenario_ids = scenario_ids
+    return _Step(lr, loss, total_norm, tb_dict, disp_dict, stop)
+
+
+def _report_step(step: _Step, batch: Dict[str, Any], cur_it: int, progress: _EpochProgress, state: TrainState,
+                 settings: TrainSettings, tb_log: Any, logger: logging.Logger) -> None:
+    """The main process's record of iteration ``cur_it``: TensorBoard scalars, the progress bar and, every
+    ``logger_iter_interval`` iterations and at the epoch's first and last, upstream's log line."""
+    if tb_log is not None:
+        tb_log.add_scalar("meta_data/learning_rate", step.lr, state.accumulated_iter)
+        for key, val in step.tb_dict.items():
+            tb_log.add_scalar("train/" + key, val, state.accumulated_iter)
+        tb_log.add_scalar("train/total_norm", float(step.total_norm), state.accumulated_iter)
+    if progress.bar is not None:
+        progress.bar.set_postfix(loss=f"{step.loss.item():.3f}", lr=f"{step.lr:.2e}", refresh=False)
+        progress.bar.update(1)
+    done = cur_it - progress.start_batch + 1
+    if (state.accumulated_iter % settings.logger_iter_interval == 0 or cur_it == progress.start_batch
+            or cur_it + 1 == progress.iters_per_epoch):
+        spent = time.monotonic() - progress.started
+        per_iter = spent / done
+        left_all = per_iter * ((settings.total_epochs - state.epoch) * progress.iters_per_epoch - cur_it - 1)
+        losses = ", ".join(f"{k}={v:.3f}" for k, v in step.disp_dict.items() if k != "lr")
+        logger.info(
+            "epoch: %d/%d, acc_iter=%d, cur_iter=%d/%d, batch_size=%s, iter_cost=%.2fs, data=%.2fs/it, "
+            "eta(all)=%s, %s, lr=%g, skipped_steps=%d", state.epoch, settings.total_epochs,
+            state.accumulated_iter, cur_it, progress.iters_per_epoch, batch.get("batch_size"), per_iter,
+            progress.data_time / done, _format_seconds(left_all), losses, step.lr, state.skipped_steps)
 
 
 def _skip_step(state: TrainState, settings: TrainSettings, info: DistInfo, buffers: BufferSnapshot,
@@ -303,8 +355,6 @@ def check_ranks_in_sync(model: nn.Module, info: DistInfo, iteration: int, logger
     """
     if not (info.distributed and info.world_size > 1):
         return
-    import torch.distributed as dist
-
     names, params = zip(*[(n, p) for n, p in model.named_parameters()])
     local = torch.stack([torch.stack([p.detach().double().sum(), p.detach().double().abs().sum()]) for p in params])
     local = local.to(info.device)
@@ -319,6 +369,7 @@ def check_ranks_in_sync(model: nn.Module, info: DistInfo, iteration: int, logger
 
 
 def _format_seconds(seconds: float) -> str:
+    """``H:MM:SS`` (``?`` for a non-finite number)."""
     if not math.isfinite(seconds):
         return "?"
     seconds = int(max(seconds, 0))
@@ -383,36 +434,18 @@ def train_model(model: nn.Module, optimizer: torch.optim.Optimizer, loader: Any,
                                leave=True)
 
     def evaluate_epoch(trained_epoch: int) -> None:
-        metrics = evaluate(trained_epoch)
-        if info.is_main and metrics:
-            if tb_log is not None:
-                for key, val in metrics.items():
-                    if isinstance(val, (int, float)) and math.isfinite(float(val)):
-                        tb_log.add_scalar("eval/" + key, float(val), trained_epoch)
-            if eval_dir is not None and update_best_record(eval_dir, trained_epoch, metrics):
-                path = _try_save(model, None, trained_epoch - 1, state, None, ckpt_dir / "best_model", logger)
-                if path is not None:
-                    logger.info("saved %s (mAP %s)", path, metrics.get("mAP"))
+        _record_evaluation(evaluate(trained_epoch), trained_epoch, model, state, info, ckpt_dir, eval_dir, tb_log,
+                           logger)
 
-    resumed_at = state.epoch
-    if (evaluate is not None and 0 < resumed_at < settings.total_epochs + 1
-            and state.accumulated_iter == resumed_at * iters_per_epoch
-            and should_save_epoch(resumed_at, settings.total_epochs, settings.ckpt_save_interval)
-            and epoch_checkpoint_name(ckpt_dir, resumed_at).is_file()
-            and f"epoch_{resumed_at}" not in broadcast_object(_evaluated_epochs(eval_dir) if info.is_main else [],
-                                                               info)):
-        logger.info("epoch %d was saved but not evaluated before the run stopped: evaluating it now", resumed_at)
-        evaluate_epoch(resumed_at)
+    if evaluate is not None and _saved_but_not_evaluated(state, settings, info, ckpt_dir, iters_per_epoch, eval_dir):
+        logger.info("epoch %d was saved but not evaluated before the run stopped: evaluating it now", state.epoch)
+        evaluate_epoch(state.epoch)
     try:
         while state.epoch < settings.total_epochs:
             finished = train_one_epoch(model, optimizer, loader, sampler, schedule, state, settings, info, ckpt_dir,
                                        iters_per_epoch, tb_log, logger, autocast, grad_scaler, hook, preempt)
             if not finished:
-                if info.is_main:
-                    path = _try_save(model, optimizer, state.epoch, state, grad_scaler, ckpt_dir / "latest_model",
-                                     logger)
-                    logger.info("stopped at iteration %d; saved %s", state.accumulated_iter, path)
-                barrier(info)  # no rank leaves before rank 0 has written the checkpoint
+                _stop_with_latest(model, optimizer, state.epoch, state, grad_scaler, ckpt_dir, info, logger)
                 break
             trained_epoch = state.epoch + 1
             state.epoch = trained_epoch
@@ -423,19 +456,11 @@ def train_model(model: nn.Module, optimizer: torch.optim.Optimizer, loader: Any,
                 logger.info("time budget of %.0f s reached: epoch %d is the last one", settings.time_budget_s,
                             trained_epoch)
                 settings.total_epochs = trained_epoch
-            saved = None
-            if should_save_epoch(trained_epoch, settings.total_epochs, settings.ckpt_save_interval) and info.is_main:
-                prune_epoch_checkpoints(ckpt_dir, settings.max_ckpt_save_num)
-                saved = _try_save(model, optimizer, trained_epoch, state, grad_scaler,
-                                  epoch_checkpoint_name(ckpt_dir, trained_epoch), logger)
-                if saved is not None:
-                    logger.info("saved %s", saved)
+            saved = _save_epoch_checkpoint(model, optimizer, trained_epoch, state, settings, grad_scaler, ckpt_dir,
+                                           info, logger)
             if state.preempted:  # at an epoch's end: the epoch checkpoint (or latest_model.pth), no evaluation
-                if info.is_main and saved is None:
-                    path = _try_save(model, optimizer, trained_epoch - 1, state, grad_scaler,
-                                     ckpt_dir / "latest_model", logger)
-                    logger.info("stopped at iteration %d; saved %s", state.accumulated_iter, path)
-                barrier(info)
+                _stop_with_latest(model, optimizer, trained_epoch - 1, state, grad_scaler, ckpt_dir, info, logger,
+                                  write=saved is None)
                 break
             if evaluate is not None and should_save_epoch(trained_epoch, settings.total_epochs,
                                                           settings.ckpt_save_interval):
@@ -444,3 +469,61 @@ def train_model(model: nn.Module, optimizer: torch.optim.Optimizer, loader: Any,
         if epochs_bar is not None:
             epochs_bar.close()
     return state
+
+
+def _saved_but_not_evaluated(state: TrainState, settings: TrainSettings, info: DistInfo, ckpt_dir: Path,
+                             iters_per_epoch: int, eval_dir: Optional[Path]) -> bool:
+    """The run resumes right after saved epoch ``state.epoch`` whose evaluation never happened (stopped in between).
+
+    Every rank calls it: the last test broadcasts rank 0's record of the evaluated epochs, and the tests before it
+    give the same answer on every rank, so all ranks reach that broadcast or none does.
+    """
+    resumed_at = state.epoch
+    return (0 < resumed_at < settings.total_epochs + 1
+            and state.accumulated_iter == resumed_at * iters_per_epoch
+            and should_save_epoch(resumed_at, settings.total_epochs, settings.ckpt_save_interval)
+            and epoch_checkpoint_name(ckpt_dir, resumed_at).is_file()
+            and f"epoch_{resumed_at}" not in broadcast_object(_evaluated_epochs(eval_dir) if info.is_main else [],
+                                                               info))
+
+
+def _record_evaluation(metrics: Dict[str, Any], trained_epoch: int, model: nn.Module, state: TrainState,
+                       info: DistInfo, ckpt_dir: Path, eval_dir: Optional[Path], tb_log: Any,
+                       logger: logging.Logger) -> None:
+    """On the main process: the metrics of the evaluation after ``trained_epoch`` epochs to TensorBoard, the
+    record in ``best_eval_record.txt`` and, on a new best ``mAP``, ``best_model.pth``."""
+    if info.is_main and metrics:
+        if tb_log is not None:
+            for key, val in metrics.items():
+                if isinstance(val, (int, float)) and math.isfinite(float(val)):
+                    tb_log.add_scalar("eval/" + key, float(val), trained_epoch)
+        if eval_dir is not None and update_best_record(eval_dir, trained_epoch, metrics):
+            path = _try_save(model, None, trained_epoch - 1, state, None, ckpt_dir / "best_model", logger)
+            if path is not None:
+                logger.info("saved %s (mAP %s)", path, metrics.get("mAP"))
+
+
+def _save_epoch_checkpoint(model: nn.Module, optimizer: torch.optim.Optimizer, trained_epoch: int,
+                           state: TrainState, settings: TrainSettings, grad_scaler: Any, ckpt_dir: Path,
+                           info: DistInfo, logger: logging.Logger) -> Optional[Path]:
+    """``checkpoint_epoch_N.pth`` after a saved epoch (upstream's rule; the oldest beyond ``max_ckpt_save_num``
+    pruned), written by the main process; its path, or None (not a saved epoch, another rank, a failed write)."""
+    if not (should_save_epoch(trained_epoch, settings.total_epochs, settings.ckpt_save_interval) and info.is_main):
+        return None
+    prune_epoch_checkpoints(ckpt_dir, settings.max_ckpt_save_num)
+    saved = _try_save(model, optimizer, trained_epoch, state, grad_scaler,
+                      epoch_checkpoint_name(ckpt_dir, trained_epoch), logger)
+    if saved is not None:
+        logger.info("saved %s", saved)
+    return saved
+
+
+def _stop_with_latest(model: nn.Module, optimizer: torch.optim.Optimizer, epoch: int, state: TrainState,
+                      grad_scaler: Any, ckpt_dir: Path, info: DistInfo, logger: logging.Logger,
+                      write: bool = True) -> None:
+    """End the run early (a stop or a preemption): the main process writes ``latest_model.pth`` (at ``epoch``;
+    unless ``write`` is false) and no rank returns before it has."""
+    if info.is_main and write:
+        path = _try_save(model, optimizer, epoch, state, grad_scaler, ckpt_dir / "latest_model", logger)
+        logger.info("stopped at iteration %d; saved %s", state.accumulated_iter, path)
+    barrier(info)  # no rank leaves before rank 0 has written the checkpoint
