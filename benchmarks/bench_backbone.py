@@ -185,7 +185,7 @@ def data_side(data_cfg: Any, scenes_per_batch: int, num_scenarios: int, workers:
     from mtr_kinematic.data.collate import collate_batch
     from mtr_kinematic.data.dataset import WaymoDataset
     from mtr_kinematic.data.preprocess import preprocess_dataset
-    from mtr_kinematic.data.synthetic import write_synthetic_shards
+    from mtr_kinematic.synthetic import write_synthetic_shards
 
     lines = []
     with tempfile.TemporaryDirectory(prefix="bench_backbone_data_") as tmp:

@@ -6,8 +6,8 @@ the same for upstream MTR's model with its two compiled ops replaced by stand-in
 extension's launches: per call one kernel plus the ``zero_`` of each buffer upstream's Python wrapper allocates (kNN
 and the attention forwards: 2 ops, the attention backwards: 3). Per step:
 
-- ``compute``: compute ops dispatched (:class:`mtr_kinematic.utils.dispatch_count.DispatchCounter`): on a GPU each
-  is about one kernel launch; ``views`` (no kernel) and ``allocs`` (``empty*``) apart;
+- ``compute``: compute ops dispatched (``DispatchCounter`` of ``benchmarks/dispatch_count.py``): on a GPU each is
+  about one kernel launch; ``views`` (no kernel) and ``allocs`` (``empty*``) apart;
 - ``syncs``: host-device synchronisations: ``_local_scalar_dense`` (``.item()``, ``bool(t)``), ``nonzero``,
   boolean-mask indexing (an implicit nonzero), other data-dependent shapes, device-to-host copies and ``tolist`` /
   ``numpy`` reads; the breakdown is printed;
@@ -55,7 +55,9 @@ from mtr_kinematic.backbone import MotionTransformer  # noqa: E402
 from mtr_kinematic.backbone.kernels import use_kernels  # noqa: E402
 from mtr_kinematic.config import load_config  # noqa: E402
 from mtr_kinematic.testing import make_random_batch, write_random_intention_points  # noqa: E402
-from mtr_kinematic.utils.dispatch_count import DispatchCounter  # noqa: E402
+
+sys.path.insert(0, str(REPO / "benchmarks"))
+from dispatch_count import DispatchCounter  # noqa: E402
 
 #: Upstream MTR's full model (tools/cfgs/waymo/mtr+100_percent_data.yaml) over our 2M config.
 FULL_OVERRIDES: Dict[str, Dict[str, Any]] = {

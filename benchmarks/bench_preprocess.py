@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Preprocessing throughput (scenarios per second) on synthetic WOMD shards.
 
-Generates ``--num-scenarios`` synthetic scenarios (``mtr_kinematic.data.synthetic``) into
+Generates ``--num-scenarios`` synthetic scenarios (``mtr_kinematic.synthetic``) into
 ``--num-shards`` TFRecord shards under ``--work-dir``, then times ``mtr_kinematic``'s preprocessing
 from scratch. With ``MTR_ROOT`` set (an upstream MTR work tree, and TensorFlow installed) it also
 times upstream's ``data_preprocess.get_infos_from_protos`` on the same files with the same worker count
@@ -79,7 +79,7 @@ def main() -> int:
                              "the womd preset, so the comparison needs simple scenes)")
     args = parser.parse_args()
 
-    from mtr_kinematic.data.synthetic import write_synthetic_shards
+    from mtr_kinematic.synthetic import write_synthetic_shards
 
     raw = args.work_dir / f"raw_{args.preset}_n{args.num_scenarios}_s{args.num_shards}_seed{args.seed}" / "training"
     if not raw.is_dir() or len(preprocess.list_sources(raw)) != args.num_shards:

@@ -7,7 +7,9 @@ Layout (data flows one way: kinematics <- heads <- backbone/plugin <- engine <- 
 - :mod:`mtr_kinematic.plugin`: registers the kinematic decoder into the portable and upstream registries.
 - :mod:`mtr_kinematic.backbone`: a portable, pure-PyTorch MTR (encoder, decoder, model).
 - :mod:`mtr_kinematic.config`: MTR-style YAML configs (``_BASE_CONFIG_``, ``--set``).
-- :mod:`mtr_kinematic.data`: WOMD preprocessing, dataset, intention points, synthetic scenarios.
+- :mod:`mtr_kinematic.data`: WOMD preprocessing, dataset, intention points.
+- :mod:`mtr_kinematic.synthetic`: the synthetic WOMD scenario generator and ready-to-train workspaces (uses data).
+- :mod:`mtr_kinematic.study`: the research harness: the paper's suites of runs, their records, tables and figures.
 
 Importing the package never imports TensorFlow or upstream MTR code; it registers the kinematic decoder
 into the portable registry and into upstream's decoder registry: at once if upstream's

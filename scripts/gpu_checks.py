@@ -129,7 +129,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     data = out / "data"
     sizes = (4, 2) if dry else (40, 16)
     rec = checks.run("data", [py, "-c", (
-        "import json, sys; from mtr_kinematic.data.workspace import build_synthetic_workspace, workspace_overrides; "
+        "import json, sys; "
+        "from mtr_kinematic.synthetic.workspace import build_synthetic_workspace, workspace_overrides; "
         f"ws = build_synthetic_workspace({str(data)!r}, num_train={sizes[0]}, num_val={sizes[1]}, seed=0, workers=2, "
         "progress=False); print('OVERRIDES ' + json.dumps(workspace_overrides(ws)))")], timeout=600)
     overrides: List[str] = []

@@ -12,7 +12,7 @@ from typing import Dict, List, Sequence
 
 import torch
 
-from mtr_kinematic.data.workspace import SyntheticWorkspace, build_synthetic_workspace, workspace_overrides
+from mtr_kinematic.synthetic.workspace import SyntheticWorkspace, build_synthetic_workspace, workspace_overrides
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CFG = "cfgs/waymo/mtr_f3_100pct.yaml"

@@ -131,7 +131,7 @@ def test_scene_endpoints_agree_with_dataset_ground_truth(tmp_path):
 
 
 def test_compute_tool_on_synthetic_womd(tmp_path):
-    synthetic = pytest.importorskip("mtr_kinematic.data.synthetic")
+    synthetic = pytest.importorskip("mtr_kinematic.synthetic")
     preprocess = pytest.importorskip("mtr_kinematic.data.preprocess")
     raw = tmp_path / "raw"
     synthetic.write_synthetic_shards(raw / "training", num_scenarios=12, num_shards=2, seed=3, workers=1)

@@ -324,8 +324,8 @@ def test_upstream_train_py_and_dist_test_sh_with_f3_head_on_cpu(patched, tmp_pat
     from mtr_kinematic.data import build_dataloader
     from mtr_kinematic.data.intention_points import compute_intention_points, save_intention_points
     from mtr_kinematic.data.preprocess import preprocess_dataset
-    from mtr_kinematic.data.synthetic import write_synthetic_shards
     from mtr_kinematic.kinematics import num_raw_channels
+    from mtr_kinematic.synthetic import write_synthetic_shards
 
     data = tmp_path / "womd"
     write_synthetic_shards(data / "raw" / "training", num_scenarios=4, num_shards=1, seed=11, split="training",
@@ -401,7 +401,7 @@ except TypeError as err:
 
 def test_patched_preprocessing_runs_with_protobuf_4(patched, mtr_root, tmp_path):
     pytest.importorskip("waymo_open_dataset", reason="the [waymo] extra (TensorFlow 2.13, protobuf 4) is needed")
-    from mtr_kinematic.data.synthetic import write_synthetic_shards
+    from mtr_kinematic.synthetic import write_synthetic_shards
 
     shard = write_synthetic_shards(tmp_path / "raw", num_scenarios=2, num_shards=1, seed=3, split="validation",
                                    preset="simple")[0]  # "womd" has driveways, which upstream rejects

@@ -11,7 +11,7 @@ from mtr_kinematic.config import ROOT_DIR, load_config
 from mtr_kinematic.data import build_dataloader
 from mtr_kinematic.data.intention_points import compute_intention_points, load_intention_points, save_intention_points
 from mtr_kinematic.data.preprocess import preprocess_dataset
-from mtr_kinematic.data.synthetic import write_synthetic_shards
+from mtr_kinematic.synthetic import write_synthetic_shards
 
 
 @pytest.fixture(scope="module")

@@ -491,7 +491,7 @@ def test_missing_split_folder_is_a_clear_error(tmp_path):
 
 @pytest.mark.parametrize("split", ["training", "testing"])
 def test_synthetic_shards_preprocess(tmp_path, split):
-    synthetic = pytest.importorskip("mtr_kinematic.data.synthetic", reason="synthetic WOMD generator not available")
+    synthetic = pytest.importorskip("mtr_kinematic.synthetic", reason="synthetic WOMD generator not available")
     raw = tmp_path / "raw" / split
     synthetic.write_synthetic_shards(raw, num_scenarios=4, num_shards=2, seed=0, workers=1, split=split)
     (report,) = pp.preprocess_dataset(tmp_path / "raw", tmp_path / "out", workers=2, progress=False)

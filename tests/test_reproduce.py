@@ -109,12 +109,12 @@ def test_mean_entry_averages_metrics_per_type_and_calibration():
 
 
 def test_cpu_suite_matrix(tmp_path, monkeypatch):
-    import mtr_kinematic.study as study
+    import mtr_kinematic.study.suites as suites
 
-    monkeypatch.setattr(study, "_synthetic", lambda *a, **k: ["DATA_CONFIG.DATA_ROOT", str(tmp_path)])
+    monkeypatch.setattr(suites, "_synthetic", lambda *a, **k: ["DATA_CONFIG.DATA_ROOT", str(tmp_path)])
     suite = build_suite("cpu", tmp_path)
-    mini = study.CPU_MINIATURE
-    per_seed = len(mini["fractions"]) * len(study.METHODS) + len(mini["variant_fractions"]) * len(VARIANTS)
+    mini = suites.CPU_MINIATURE
+    per_seed = len(mini["fractions"]) * len(suites.METHODS) + len(mini["variant_fractions"]) * len(VARIANTS)
     assert len(suite.runs) == len(mini["seeds"]) * per_seed and len(mini["seeds"]) >= 3
     assert len({r.name for r in suite.runs}) == len(suite.runs)
     first = suite.runs[:per_seed]  # seed by seed: an interrupted suite has whole seeds
@@ -147,22 +147,23 @@ def test_cpu_suite_matrix(tmp_path, monkeypatch):
 
 
 def test_a_run_folder_trained_with_other_settings_is_refused(tmp_path):
-    import mtr_kinematic.study as study
+    from mtr_kinematic.study import runner
+    from mtr_kinematic.study.suites import run_folder
 
     run = RunSpec("f3", "100pct", 0, "cfgs/waymo/mtr_f3_100pct.yaml", ("OPTIMIZATION.LR", "0.003"), epochs=8)
-    run_dir = study._run_dir(tmp_path, run)
-    study._check_spec(run, run_dir)  # a new folder: the spec is recorded
-    study._check_spec(run, run_dir)  # the same settings again: fine
+    run_dir = run_folder(tmp_path, run)
+    runner._check_spec(run, run_dir)  # a new folder: the spec is recorded
+    runner._check_spec(run, run_dir)  # the same settings again: fine
     other = RunSpec("f3", "100pct", 0, run.cfg_file, ("OPTIMIZATION.LR", "0.003", "OPTIMIZATION.SCHEDULER", "linearLR"),
                     epochs=8)
     lines = []
     results = run_suite(SuiteSpec("cpu", runs=[other]), tmp_path, log=lines.append)
     assert "trained with other settings (sets differ" in results["runs"]["f3_100pct_s0"]["status"]
     old = tmp_path / "old"
-    (study._run_dir(old, run) / "ckpt").mkdir(parents=True)
-    (study._run_dir(old, run) / "ckpt" / "checkpoint_epoch_8.pth").write_bytes(b"")
+    (run_folder(old, run) / "ckpt").mkdir(parents=True)
+    (run_folder(old, run) / "ckpt" / "checkpoint_epoch_8.pth").write_bytes(b"")
     with pytest.raises(RuntimeError, match="holds checkpoints but no study_run.json"):
-        study._check_spec(run, study._run_dir(old, run))
+        runner._check_spec(run, run_folder(old, run))
 
 
 def _record(ade, mAP):
@@ -264,13 +265,13 @@ def test_smoke_suite_writes_a_record_per_run_and_for_constant_velocity(smoke):
 def _elsewhere(smoke, tmp_path, monkeypatch):
     """A second machine: another suite folder, the same synthetic data (the records' paths under ``<out>``),
     not generated again."""
-    import mtr_kinematic.study as study
+    import mtr_kinematic.study.suites as suites
 
     out, _ = smoke
     data = json.loads((out / "records" / "base_100pct_s0.json").read_text())["spec"]["sets"][:4]
     there = tmp_path / "elsewhere"
     there.mkdir()
-    monkeypatch.setattr(study, "_synthetic", lambda folder, *a: [s.replace("<out>", str(folder)) for s in data])
+    monkeypatch.setattr(suites, "_synthetic", lambda folder, *a: [s.replace("<out>", str(folder)) for s in data])
     return there
 
 
@@ -315,15 +316,16 @@ def test_a_record_of_other_settings_is_refused(smoke, tmp_path, monkeypatch, cap
 
 
 def test_converged_suite_matrix_and_its_records_folder(tmp_path, monkeypatch):
-    import mtr_kinematic.study as study
+    import mtr_kinematic.study.suites as suites
+    from mtr_kinematic.study.tables import readings_table
 
-    monkeypatch.setattr(study, "_synthetic", lambda *a, **k: ["DATA_CONFIG.DATA_ROOT", str(tmp_path)])
+    monkeypatch.setattr(suites, "_synthetic", lambda *a, **k: ["DATA_CONFIG.DATA_ROOT", str(tmp_path)])
     suite = build_suite("converged", tmp_path)
     assert {(r.method, r.fraction, r.seed) for r in suite.runs} == \
         {(m, f, s) for m in METHODS for f in ("100pct", "10pct") for s in (0, 1)}
     assert len(suite.runs) == 2 * 2 * 7 and {(r.epochs, r.batch_size) for r in suite.runs} == {(12, 4)}
     assert [r.seed for r in suite.runs[:14]] == [0] * 14  # seed by seed
-    assert suite.scenes == study.CONVERGED["scenes"] and suite.jobs == 1
+    assert suite.scenes == suites.CONVERGED["scenes"] and suite.jobs == 1
     tag, (label, sets) = WINDOWED_READING
     assert list(suite.conditions) == [*CONDITIONS, tag] and suite.conditions[tag] == sets
     assert sets[-2:] == ("DATA_CONFIG.INPUT_NOISE.VELOCITY_WINDOW", "10")
@@ -334,7 +336,7 @@ def test_converged_suite_matrix_and_its_records_folder(tmp_path, monkeypatch):
     windowed = {"base": _entries([(11, 0.1)] * 2), "f3": _entries([(5.1, 0.2)] * 2)}
     rows = verdicts({"clean": clean, tag: windowed}, {"clean": clean, tag: windowed}, {"base": [0, 1], "f3": [0, 1]})
     assert [r["verdict"] for r in rows if r["reading"] == label] == ["holds (every seed, best and last epoch)"]
-    table = study._readings_table(clean, {"noisy": windowed, tag: windowed}).to_markdown()
+    table = readings_table(clean, {"noisy": windowed, tag: windowed}).to_markdown()
     assert f"two readings side by side (world frame, {label};" in table
 
 

@@ -1,4 +1,4 @@
-"""Tests for the synthetic WOMD generator (mtr_kinematic.data.synthetic, tools/make_synthetic_womd.py)."""
+"""Tests for the synthetic WOMD generator (mtr_kinematic.synthetic, tools/make_synthetic_womd.py)."""
 from __future__ import annotations
 
 import json
@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 from waymo_open_dataset.protos import scenario_pb2
 
+from mtr_kinematic import synthetic as syn
 from mtr_kinematic.data import stats as scene_stats
-from mtr_kinematic.data import synthetic as syn
 from mtr_kinematic.data.preprocess import scenario_to_sample
-from mtr_kinematic.data.synthetic import SCENE_RANGES, MotionRealism
 from mtr_kinematic.data.tfrecord import iter_tfrecord
+from mtr_kinematic.synthetic import SCENE_RANGES, MotionRealism
 
 sys.path.insert(0, str(Path(__file__).resolve().parent / "fixtures"))
 from synthetic_support import fingerprint_differences, scenario_fingerprint  # noqa: E402

@@ -16,7 +16,7 @@ position and velocity; its covariance an isotropic sigma per step and type fitte
 for the three predictors side by side, the training curves -> a leaderboard submission of the testing
 split from the kinematic head -> a summary of every output and where it went.
 
-The demo's configs are the CPU study's miniature of the 2M model (``mtr_kinematic.study.CPU_MINIATURE``:
+The demo's configs are the CPU study's miniature of the 2M model (``mtr_kinematic.study.suites.CPU_MINIATURE``:
 64 wide, one layer, LR 3e-3, batch 4); both models get the same run seed (``--seed``, default
 :data:`DEFAULT_SEED`), so they see the same scenes in the same order, and the same seed gives the same table on any
 machine up to float rounding. The runs land where ``tools/train.py`` puts them:
@@ -112,7 +112,8 @@ def train_and_evaluate(cfg: str, run_dir: Path, common: List[str], sets: List[st
     evaluate its last checkpoint on the validation split with ``tools/test.py``'s code; returns
     ``(checkpoint, eval folder)``."""
     from mtr_kinematic.engine.checkpoint import epoch_of, last_epoch_checkpoint
-    from mtr_kinematic.engine.cli import test_main, train_main
+    from mtr_kinematic.engine.commands.test import test_main
+    from mtr_kinematic.engine.commands.train import train_main
 
     done = state.setdefault("trained", {}).get(key)
     if done is None:
@@ -199,9 +200,9 @@ def verdict(head: str, rows: Mapping[str, Mapping[str, Any]]) -> str:
 
 def run_demo(args: argparse.Namespace) -> Dict[str, Any]:
     from mtr_kinematic.config import ROOT_DIR
-    from mtr_kinematic.data.workspace import build_synthetic_workspace, workspace_overrides
-    from mtr_kinematic.engine.cli import test_main
+    from mtr_kinematic.engine.commands.test import test_main
     from mtr_kinematic.evaluation.predictions import load_result_file
+    from mtr_kinematic.synthetic.workspace import build_synthetic_workspace, workspace_overrides
 
     size = "quick" if args.quick else "full"
     n_train, n_val, n_test, n_epochs = SIZES[size]

@@ -18,7 +18,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from any working directory
 
-from mtr_kinematic.data.synthetic import PRESETS, REALISM_LEVELS, SPLITS, write_synthetic_shards  # noqa: E402
+from mtr_kinematic.synthetic import PRESETS, REALISM_LEVELS, SPLITS, write_synthetic_shards  # noqa: E402
 
 _DEFAULT_SEED = {"training": 0, "validation": 1, "testing": 2}
 

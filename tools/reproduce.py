@@ -10,7 +10,7 @@ one JSON of every number.
     python tools/reproduce.py --suite smoke --out /tmp/smoke                       # CI-sized
 
 Resumable: finished runs and evaluations are skipped, an interrupted run resumes from its checkpoints;
-a failed run is reported at the end and does not stop the others. See mtr_kinematic/study.py.
+a failed run is reported at the end and does not stop the others. See mtr_kinematic/study/ (runner.py, records.py).
 
 Records (--records DIR; --suite converged: docs/results/converged/ unless given, the other suites none): each
 finished run writes DIR/<run name>.json (its settings, per-epoch validation metrics, every evaluation's metrics,

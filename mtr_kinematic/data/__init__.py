@@ -1,4 +1,6 @@
-"""WOMD data: preprocessing, the scene dataset, batching, input noise, intention points, synthetic scenes.
+"""WOMD data: preprocessing, the scene dataset, batching, input noise, intention points.
+
+The synthetic scene generator is :mod:`mtr_kinematic.synthetic` (it imports this package, never the reverse).
 
 Importing this package is cheap: it imports neither torch nor TensorFlow. The dataset classes and the
 registry are loaded on first use (``mtr_kinematic.data.WaymoDataset``, ``DATASETS``,

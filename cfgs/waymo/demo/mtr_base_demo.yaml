@@ -1,5 +1,5 @@
 # The demo's MTR baseline (tools/demo.py): the CPU study's miniature of the 2M model
-# (mtr_kinematic.study.CPU_MINIATURE: a 64-wide one-layer encoder and decoder, map width 32, 256 map polylines)
+# (mtr_kinematic.study.suites.CPU_MINIATURE: a 64-wide one-layer encoder and decoder, map width 32, 256 map polylines)
 # at LR 3e-3 and batch 4, sized to train in about 3 minutes on 2 CPU cores.
 _BASE_CONFIG_: ../_base_/mtr_2m.yaml
 DATA_CONFIG:

@@ -37,7 +37,13 @@ Modules (each imports only the ones above it in this list):
 - :mod:`.city_network`, :mod:`.city_traffic`, :mod:`.city_agents`, :mod:`.observation`, :mod:`.city`: the
   ``"womd"`` preset;
 - :mod:`.generator`: :func:`generate_scenario`;
-- :mod:`.shards`: :func:`write_synthetic_shards`, :func:`shard_file_names`.
+- :mod:`.shards`: :func:`write_synthetic_shards`, :func:`shard_file_names`;
+- :mod:`.workspace`: :func:`~.workspace.build_synthetic_workspace`, a generated set preprocessed and clustered, ready
+  to train (not imported by this package: it loads the preprocessing on use).
+
+The data flows one way: this package uses :mod:`mtr_kinematic.data`'s writers and preprocessing
+(:mod:`.shards` the TFRecord writer, :mod:`.workspace` the preprocessing and intention points), and
+:mod:`mtr_kinematic.data` never imports it.
 """
 from __future__ import annotations
 

@@ -18,6 +18,8 @@ reaches the dispatcher (forward and backward; the autograd engine carries the mo
 :meth:`DispatchCounter.as_ops` counts a block of code as a given number of compute ops (e.g. a compiled CUDA
 extension's kernel replaced on the CPU by a pure-torch stand-in). Counts are per thread: code that spreads work
 over Python threads must run on the counting thread (e.g. ``torch.set_num_threads(1)``).
+
+A benchmark helper (``benchmarks/bench_device_path.py`` imports it from this folder), not part of the package.
 """
 from __future__ import annotations
 

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Union
 
+from .shards import write_synthetic_shards
+
 __all__ = ["SyntheticWorkspace", "build_synthetic_workspace", "workspace_overrides"]
 
 SPLITS = ("training", "validation", "testing")
@@ -36,8 +38,6 @@ class SyntheticWorkspace:
 
 
 def _generator_kwargs(preset: Optional[str]) -> Dict[str, Any]:
-    from mtr_kinematic.data.synthetic import write_synthetic_shards
-
     if preset is None:
         return {}
     if "preset" not in inspect.signature(write_synthetic_shards).parameters:
@@ -61,7 +61,6 @@ def build_synthetic_workspace(root: Union[str, Path], num_train: int = 64, num_v
     """
     from mtr_kinematic.data.intention_points import compute_intention_points, save_intention_points
     from mtr_kinematic.data.preprocess import preprocess_dataset
-    from mtr_kinematic.data.synthetic import write_synthetic_shards
 
     if num_train < 1:
         raise ValueError(f"num_train must be >= 1 (the intention points come from the training split); got {num_train}")

@@ -49,11 +49,11 @@ def generate_scenario(seed: int, index: int, split: str = "training", preset: st
             91 states per track, but every state after ``current_time_index`` 10 is invalid and zeroed,
             as in WOMD's test set, whose future is withheld).
         preset: ``"womd"`` (default: city networks, WOMD-like density, parked traffic and observation
-            noise, :mod:`mtr_kinematic.data.synthetic_city`) or ``"simple"`` (one road or intersection,
+            noise, :mod:`mtr_kinematic.synthetic.city`) or ``"simple"`` (one road or intersection,
             bicycle-model vehicles, no noise; small and fast, for tests).
         realism: motion/observation knobs of the ``"womd"`` preset: None (the default level), a name of
-            ``synthetic_city.REALISM_LEVELS`` (``"clean"``, ``"womd"``, ``"noisy"``) or a
-            ``synthetic_city.MotionRealism``; ignored by ``"simple"``.
+            ``realism.REALISM_LEVELS`` (``"clean"``, ``"womd"``, ``"noisy"``) or a
+            ``realism.MotionRealism``; ignored by ``"simple"``.
 
     Returns:
         A ``scenario_pb2.Scenario`` in a world frame (metres, rad), see the module docstring.
