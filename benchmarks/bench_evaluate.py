@@ -4,7 +4,7 @@
                                         [--result PATH] [--keep]
 
 Writes a synthetic result.pkl (ground truth from kinematic paths, predictions by perturbing it; see
-mtr_kinematic/evaluation/synthetic_results.py), then evaluates it in fresh subprocesses, one per
+mtr_kinematic/testing/results.py), then evaluates it in fresh subprocesses, one per
 configuration, each loading the pickle first: ours (``evaluate_predictions``: official metrics plus, with
 --with_covs, calibration) at each batch size, and, when MTR_ROOT names an upstream checkout, upstream's
 ``waymo_evaluation`` (NumPy shims for np.int/np.bool/np.object) on the same file. Prints, per
@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         child(args.child[0], args.child[1], int(args.child[2]))
         return 0
 
-    from mtr_kinematic.evaluation.synthetic_results import synthetic_result
+    from mtr_kinematic.testing import synthetic_result
 
     tmpdir = None
     path = args.result

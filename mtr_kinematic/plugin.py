@@ -1,7 +1,7 @@
 """The plugin hook: registration of the kinematic decoder into the portable backend and into upstream MTR.
 
-(Also importable as :mod:`mtr_kinematic.registry`; the ``Registry`` dict class that the
-portable backend's registries are made of is :mod:`mtr_kinematic.utils.class_registry`.)
+(The ``Registry`` dict class that the portable backend's registries are made of is
+:mod:`mtr_kinematic.utils.class_registry`.)
 
 ``register_all()`` (called by ``import mtr_kinematic`` and by :func:`mtr_kinematic.register`) is
 idempotent and puts ``KinematicMTRDecoder`` into two registries:

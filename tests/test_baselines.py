@@ -11,7 +11,7 @@ import pytest
 from mtr_kinematic.evaluation import baselines as B
 from mtr_kinematic.evaluation.calibration import CALIBRATED_WITHIN_2SIGMA, calibration_metrics
 from mtr_kinematic.evaluation.predictions import REQUIRED_KEYS, check_object_arrays, flatten_predictions
-from mtr_kinematic.evaluation.synthetic_results import synthetic_track
+from mtr_kinematic.testing import synthetic_track
 
 
 def straight_tracks(n: int, speed: float = 8.0) -> np.ndarray:
@@ -139,7 +139,7 @@ def test_dataset_rows_are_the_models_rows(tmp_path):
 
     from mtr_kinematic.config import load_config
     from mtr_kinematic.data.dataset import WaymoDataset
-    from mtr_kinematic.data.workspace import workspace_overrides
+    from mtr_kinematic.synthetic.workspace import workspace_overrides
 
     ws = make_workspace(tmp_path / "ws", num_train=2, num_val=2)
     data_cfg = load_config("cfgs/waymo/demo/mtr_base_demo.yaml", workspace_overrides(ws)).DATA_CONFIG

@@ -119,19 +119,3 @@ def test_model_ops_one_round_on_this_checkout_records_every_op(capsys):
     mod.main([str(ROOT), "--rounds", "1", "--repeats", "1"])
     out = capsys.readouterr().out
     assert "round 1" in out and "knn fwd" in out and "attn_values fwd+bwd" in out and "(1.00x)" in out
-
-
-# ------------------------------------------------------------------------------------------- the old paths
-@pytest.mark.parametrize("name", ["bench_checkouts", "compare_checkouts", "bench_model_ops"])
-def test_the_old_paths_run_the_dev_tools(name, tmp_path):
-    """``benchmarks/NAME.py`` imports as the tool under ``benchmarks/dev/`` and answers ``--help`` as it does."""
-    import subprocess
-    import sys
-
-    old = _module(name, "benchmarks")
-    assert old.__doc__ == _module(name).__doc__ and callable(old.main)
-    with pytest.raises(SystemExit, match="not a checkout of this repository"):
-        old.main([str(tmp_path), str(tmp_path)])
-    helps = [subprocess.run([sys.executable, str(ROOT / folder / f"{name}.py"), "--help"], capture_output=True,
-                            text=True, timeout=120, cwd=tmp_path) for folder in ("benchmarks", "benchmarks/dev")]
-    assert [h.returncode for h in helps] == [0, 0] and helps[0].stdout == helps[1].stdout, helps[0].stderr

@@ -13,7 +13,7 @@ import pytest
 
 from mtr_kinematic.evaluation import evaluate_predictions, waymo_metrics
 from mtr_kinematic.evaluation import official_metrics as wm
-from mtr_kinematic.evaluation.synthetic_results import synthetic_result
+from mtr_kinematic.testing import synthetic_result
 from evaluation_support import SCORES, real_predictions
 
 REPO = Path(__file__).resolve().parents[1]

@@ -244,7 +244,7 @@ def _check_config_file(tmp_path_factory, data: bytes, via_cli: bool) -> None:
     assert cfg is None or isinstance(cfg, EasyDict)
     record("inputs fuzzed: load_config (config files)", "outcome refused" if cfg is None else "outcome loaded")
     if via_cli:
-        from mtr_kinematic.engine.cli import train_main
+        from mtr_kinematic.engine.commands.train import train_main
 
         record("inputs fuzzed: tools/train.py --cfg_file", "")
         rc, _, lines = run_main(train_main, ["--cfg_file", str(path), "--output_root", str(folder / "out"),
@@ -270,7 +270,7 @@ def _check_set(items, tmp_path_factory, via_cli: bool) -> None:
                 (key, old, new)
     record("inputs fuzzed: --set overrides", "outcome refused" if cfg is None else "outcome applied")
     if via_cli:
-        from mtr_kinematic.engine.cli import train_main
+        from mtr_kinematic.engine.commands.train import train_main
 
         record("inputs fuzzed: tools/train.py --set", "")
         out = tmp_path_factory.mktemp("set")
@@ -305,7 +305,7 @@ def ws(tmp_path_factory):
 def test_kinematics_through_train_py(ws, tmp_path_factory, key, value):
     """A rejected KINEMATICS value given to tools/train.py: exit code 2 and one line naming the key."""
     from mtr_kinematic.heads import KinematicsConfigError, parse_kinematics_config
-    from mtr_kinematic.engine.cli import train_main
+    from mtr_kinematic.engine.commands.train import train_main
 
     block = dict(BASE_CFG.MODEL.MOTION_DECODER.KINEMATICS, **{key: value})
     try:
@@ -324,7 +324,7 @@ def test_kinematics_through_train_py(ws, tmp_path_factory, key, value):
 
 # ============================================================================================ result.pkl
 def _base_result(seed: int):
-    from mtr_kinematic.evaluation.synthetic_results import synthetic_result
+    from mtr_kinematic.testing import synthetic_result
 
     return synthetic_result(2, objects_per_scene=(1, 3), seed=seed)
 
@@ -582,7 +582,7 @@ def _check_infos(env, data: bytes) -> None:
 @pytest.mark.parametrize("workers", ["0", "1"])
 def test_training_on_a_corrupt_scene_is_one_line(ws, tmp_path, workers):
     """Through tools/train.py (and a data-loader worker, which re-raises the dataset's error): exit 2, one line."""
-    from mtr_kinematic.engine.cli import train_main
+    from mtr_kinematic.engine.commands.train import train_main
 
     data = tmp_path / "processed"
     shutil.copytree(ws.data_root, data)
@@ -604,7 +604,7 @@ def test_training_on_a_corrupt_scene_is_one_line(ws, tmp_path, workers):
 @pytest.fixture(scope="module")
 def tfrecord(tmp_path_factory):
     pytest.importorskip("waymo_open_dataset.protos.scenario_pb2")
-    from mtr_kinematic.data.synthetic import write_synthetic_shards
+    from mtr_kinematic.synthetic import write_synthetic_shards
 
     (path,) = write_synthetic_shards(tmp_path_factory.mktemp("tfr") / "training", 3, preset="simple")
     return path.read_bytes()

@@ -168,7 +168,7 @@ def test_kinematic_dense_head_rolls_out_from_each_object(intention_points_file):
 
 def test_registration_is_idempotent():
     import mtr_kinematic
-    from mtr_kinematic.registry import KinematicMTRDecoder
+    from mtr_kinematic.plugin import KinematicMTRDecoder
 
     mtr_kinematic.register()
     mtr_kinematic.register()

@@ -1,6 +1,6 @@
-"""The package's structure: no import cycles, no module reaching into another's private names, every module
-importable without TensorFlow, and the import paths that issues and docs named (aliases) still resolving to the
-objects they name today."""
+"""The package's structure: the layers import downwards only, no import cycles, no module reaching into another's
+private names, every module importable without TensorFlow, package exports that are the defining modules' objects,
+and no alias left behind where a module moved."""
 from __future__ import annotations
 
 import ast
@@ -100,8 +100,37 @@ def _cycles(graph: Dict[str, Set[str]]) -> List[List[str]]:
 
 def test_the_import_graph_is_acyclic():
     graph = _import_graph()
-    assert "mtr_kinematic.data.synthetic.city" in graph and graph["mtr_kinematic.data.synthetic.generator"]
+    assert "mtr_kinematic.synthetic.city" in graph and graph["mtr_kinematic.synthetic.generator"]
     assert _cycles(graph) == []
+
+
+#: The package's units (subpackages and top-level modules) by layer: a unit imports units of lower layers only.
+#: kinematics <- heads; heads and backbone never import each other (the plugin joins them); data <- synthetic;
+#: evaluation reads result files, never the model; the harness (engine, study) and the fixtures sit on top.
+LAYERS = {
+    "utils": 0, "patches": 0,
+    "config": 1, "kinematics": 1,
+    "heads": 2, "data": 2,
+    "backbone": 3, "evaluation": 3, "synthetic": 3,
+    "plugin": 4, "compat": 4, "visualization": 4, "testing": 4,
+    "mtr_kinematic": 5,  # the package's __init__: registers the plugin
+    "engine": 6,
+    "study": 7,
+}
+
+
+def _unit(module: str) -> str:
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else parts[0]
+
+
+def test_units_import_only_lower_layers():
+    graph = _import_graph()
+    units = {_unit(m) for m in graph}
+    assert units == set(LAYERS), f"units without a layer: {sorted(units - set(LAYERS))}"
+    upward = sorted(f"{m} -> {t}" for m, targets in graph.items() for t in targets
+                    if _unit(t) != _unit(m) and LAYERS[_unit(t)] >= LAYERS[_unit(m)])
+    assert upward == [], "imports of a unit of the same or a higher layer"
 
 
 def test_the_cycle_finder_finds_a_cycle():
@@ -152,6 +181,47 @@ def test_no_module_imports_another_modules_private_names():
     assert _private_name_uses() == []
 
 
+COMMANDS = "mtr_kinematic.engine.commands"
+
+
+def _reachable(graph: Dict[str, Set[str]], start: str) -> Set[str]:
+    """The modules ``start`` imports, directly or through others (top level and inside functions)."""
+    seen: Set[str] = set()
+    todo = [start]
+    while todo:
+        for target in graph[todo.pop()] - seen:
+            seen.add(target)
+            todo.append(target)
+    return seen
+
+
+def test_the_launcher_commands_are_the_top_layer():
+    """``engine.commands`` (what ``tools/train.py`` / ``tools/test.py`` call) is imported by no other module of the
+    package, and the test command reaches no training code (the train command's module, the training loop)."""
+    graph = _import_graph()
+    assert {f"{COMMANDS}.train", f"{COMMANDS}.test", f"{COMMANDS}.common", f"{COMMANDS}.runner"} <= set(graph)
+    below = sorted(m for m, targets in graph.items()
+                   if not (m == COMMANDS or m.startswith(COMMANDS + "."))
+                   and any(t == COMMANDS or t.startswith(COMMANDS + ".") for t in targets))
+    assert below == [], "modules below the launcher commands that import them"
+    reached = _reachable(graph, f"{COMMANDS}.test")
+    assert {f"{COMMANDS}.common", f"{COMMANDS}.runner", "mtr_kinematic.engine.eval_loop"} <= reached  # the control
+    assert sorted(reached & {f"{COMMANDS}.train", "mtr_kinematic.engine.train_loop"}) == []
+
+
+def test_the_package_imports_no_repository_scripts():
+    """The data flow is one-way: ``tools/``, ``benchmarks/``, ``scripts/`` and ``tests/`` import the package, never
+    the reverse (they are not packages; an import of them works only from a checkout, by accident of sys.path)."""
+    scripts = {"tools", "benchmarks", "scripts", "tests", "engine_support", "conftest"}
+    offences = []
+    for name, (path, is_pkg) in _modules().items():
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            for target, _ in _imported_names(node, name, is_pkg, {}):
+                if target.split(".")[0] in scripts:
+                    offences.append(f"{path.relative_to(REPO)}:{node.lineno} imports {target}")
+    assert offences == []
+
+
 _EVERY_MODULE = r"""
 import importlib, json, pkgutil, sys
 import mtr_kinematic
@@ -178,7 +248,7 @@ def test_every_module_imports_in_a_fresh_interpreter_without_tensorflow():
 @pytest.mark.parametrize("code", [
     "import mtr_kinematic",
     "import mtr_kinematic.data.tfrecord",
-    "import mtr_kinematic.data.synthetic",
+    "import mtr_kinematic.synthetic",
     "import mtr_kinematic.testing",
     "import mtr_kinematic.data as d, mtr_kinematic.data.dataset, mtr_kinematic.data.intention_points; d.DATASETS",
     "import mtr_kinematic.evaluation as e; e.evaluate_predictions, e.write_submission, e.calibration_metrics; "
@@ -194,51 +264,33 @@ def test_entry_points_do_not_import_tensorflow(code):
     assert proc.returncode == 0, proc.stderr
 
 
-# ------------------------------------------------------------------------------------------- kept import paths
-ALIASES = [  # (old module, name, the module that holds it now)
-    ("mtr_kinematic.data.synthetic_city", "MotionRealism", "mtr_kinematic.data.synthetic.realism"),
-    ("mtr_kinematic.data.synthetic_city", "REALISM_LEVELS", "mtr_kinematic.data.synthetic.realism"),
-    ("mtr_kinematic.data.synthetic_city", "SCENE_RANGES", "mtr_kinematic.data.synthetic.city"),
-    ("mtr_kinematic.data.synthetic_city", "MIN_TRACKS", "mtr_kinematic.data.synthetic.city"),
-    ("mtr_kinematic.data.synthetic_city", "MAX_TRACKS", "mtr_kinematic.data.synthetic.city"),
-    ("mtr_kinematic.data.synthetic_city", "generate_city_scenario", "mtr_kinematic.data.synthetic.city"),
-    ("mtr_kinematic.data.synthetic_city", "build_city", "mtr_kinematic.data.synthetic.city_network"),
-    ("mtr_kinematic.data.synthetic", "generate_scenario", "mtr_kinematic.data.synthetic.generator"),
-    ("mtr_kinematic.data.synthetic", "write_synthetic_shards", "mtr_kinematic.data.synthetic.shards"),
-    ("mtr_kinematic.data.synthetic", "shard_file_names", "mtr_kinematic.data.synthetic.shards"),
-    ("mtr_kinematic.data.synthetic", "scenario_id_for", "mtr_kinematic.data.synthetic.proto_writer"),
-    ("mtr_kinematic.data.synthetic", "PRESETS", "mtr_kinematic.data.synthetic.constants"),
-    ("mtr_kinematic.data.synthetic", "SPLITS", "mtr_kinematic.data.synthetic.constants"),
-    ("mtr_kinematic.data.synthetic", "MAX_ACCEL", "mtr_kinematic.data.synthetic.constants"),
+# ------------------------------------------------------------------------------------------- package exports
+EXPORTS = [  # (package, name, the module that defines it): what a package's __init__ re-exports is that object
+    ("mtr_kinematic.synthetic", "generate_scenario", "mtr_kinematic.synthetic.generator"),
+    ("mtr_kinematic.synthetic", "write_synthetic_shards", "mtr_kinematic.synthetic.shards"),
+    ("mtr_kinematic.synthetic", "PRESETS", "mtr_kinematic.synthetic.constants"),
     ("mtr_kinematic.testing", "make_random_batch", "mtr_kinematic.testing.batches"),
-    ("mtr_kinematic.testing", "num_agent_attributes", "mtr_kinematic.testing.batches"),
-    ("mtr_kinematic.testing", "MAP_TYPE_IDS", "mtr_kinematic.testing.batches"),
     ("mtr_kinematic.testing", "write_random_intention_points", "mtr_kinematic.testing.intention_points"),
-    ("mtr_kinematic.evaluation.synthetic_results", "synthetic_result", "mtr_kinematic.testing.results"),
-    ("mtr_kinematic.evaluation.synthetic_results", "synthetic_track", "mtr_kinematic.testing.results"),
-    ("mtr_kinematic.evaluation.synthetic_results", "synthetic_predictions", "mtr_kinematic.testing.results"),
-    ("mtr_kinematic.registry", "register_all", "mtr_kinematic.plugin"),
-    ("mtr_kinematic.registry", "register_portable", "mtr_kinematic.plugin"),
-    ("mtr_kinematic.registry", "register_upstream", "mtr_kinematic.plugin"),
-    ("mtr_kinematic.utils.registry", "Registry", "mtr_kinematic.utils.class_registry"),
+    ("mtr_kinematic.testing", "synthetic_result", "mtr_kinematic.testing.results"),
+    ("mtr_kinematic.kinematics", "get_formulation", "mtr_kinematic.kinematics.formulation"),
 ]
 
 
-@pytest.mark.parametrize("old,name,home", ALIASES, ids=lambda v: str(v).rsplit(".", 1)[-1])
-def test_old_import_paths_give_the_same_objects(old, name, home):
-    assert getattr(importlib.import_module(old), name) is getattr(importlib.import_module(home), name)
+@pytest.mark.parametrize("package,name,home", EXPORTS, ids=lambda v: str(v).rsplit(".", 1)[-1])
+def test_package_exports_are_the_defining_modules_objects(package, name, home):
+    assert getattr(importlib.import_module(package), name) is getattr(importlib.import_module(home), name)
 
 
-def test_the_registry_alias_shares_the_plugin_modules_state():
-    """``mtr_kinematic.registry.KinematicMTRDecoder`` (made on first access) and the import hook are the plugin's."""
-    import mtr_kinematic.backbone as backbone
-    import mtr_kinematic.plugin as plugin
-    import mtr_kinematic.registry as registry
+REMOVED = ["mtr_kinematic.registry", "mtr_kinematic.utils.registry", "mtr_kinematic.data.synthetic_city",
+           "mtr_kinematic.evaluation.synthetic_results", "mtr_kinematic.engine.cli", "mtr_kinematic.data.synthetic",
+           "mtr_kinematic.kinematics.stepwise", "mtr_kinematic.data.workspace", "mtr_kinematic.utils.dispatch_count"]
 
-    assert registry._hook is plugin._hook
-    assert registry.KinematicMTRDecoder is plugin.KinematicMTRDecoder is backbone.DECODERS["KinematicMTRDecoder"]
-    with pytest.raises(AttributeError, match="no attribute 'nothing_here'"):
-        registry.nothing_here  # noqa: B018
+
+@pytest.mark.parametrize("name", REMOVED)
+def test_moved_modules_leave_no_alias_behind(name):
+    """A module that moved is imported from its one place (no re-exporting shim under the old path)."""
+    with pytest.raises(ModuleNotFoundError):
+        importlib.import_module(name)
 
 
 def test_both_intention_point_loaders_read_one_file_alike(tmp_path):

@@ -1,8 +1,7 @@
 """The plugin path installs into an old MTR environment: Python 3.8 syntax, only torch/numpy/easydict/pyyaml.
 
 The plugin path is what an MTR checkout or fork uses: ``import mtr_kinematic`` (which registers the heads),
-:mod:`mtr_kinematic.kinematics`, :mod:`mtr_kinematic.heads`, :mod:`mtr_kinematic.plugin` (and its alias
-:mod:`mtr_kinematic.registry`),
+:mod:`mtr_kinematic.kinematics`, :mod:`mtr_kinematic.heads`, :mod:`mtr_kinematic.plugin`,
 :mod:`mtr_kinematic.config`, :mod:`mtr_kinematic.utils`, the op fallbacks of patch 0001
 (:mod:`mtr_kinematic.compat.upstream_ops`) and the patch tool (:mod:`mtr_kinematic.patches`).
 """
@@ -24,11 +23,9 @@ PLUGIN_MODULES = (
     "mtr_kinematic.kinematics",
     "mtr_kinematic.heads",
     "mtr_kinematic.plugin",
-    "mtr_kinematic.registry",
     "mtr_kinematic.config",
     "mtr_kinematic.utils",
     "mtr_kinematic.utils.class_registry",
-    "mtr_kinematic.utils.registry",
     "mtr_kinematic.compat.upstream_ops",
     "mtr_kinematic.patches",
     "mtr_kinematic.patches.__main__",
@@ -136,7 +133,7 @@ def test_setup_py_declares_the_plugin_dependencies_only() -> None:
 _OLD_PROBE = r"""
 import json, sys
 import torch
-import mtr_kinematic, mtr_kinematic.kinematics, mtr_kinematic.heads, mtr_kinematic.registry, mtr_kinematic.config
+import mtr_kinematic, mtr_kinematic.kinematics, mtr_kinematic.heads, mtr_kinematic.plugin, mtr_kinematic.config
 import mtr_kinematic.utils, mtr_kinematic.compat.upstream_ops, mtr_kinematic.patches
 from mtr_kinematic.config import load_config
 from mtr_kinematic.heads import KinematicAdapter, parse_kinematics_config

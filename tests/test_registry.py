@@ -1,6 +1,6 @@
 import pytest
 
-from mtr_kinematic.utils.registry import Registry
+from mtr_kinematic.utils.class_registry import Registry
 
 
 class A:  # noqa: D101

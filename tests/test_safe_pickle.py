@@ -156,7 +156,7 @@ def test_tools_refuse_a_result_pkl_that_would_run_a_command(tmp_path, tool):
 
 def test_training_refuses_an_unsafe_intention_point_file(tmp_path_factory, tmp_path, capsys):
     from engine_support import train_args
-    from mtr_kinematic.engine.cli import train_main
+    from mtr_kinematic.engine.commands.train import train_main
 
     ws = make_workspace(tmp_path_factory.mktemp("ws_unsafe"), num_train=2, num_val=1)
     marker = tmp_path / "ran"
@@ -230,7 +230,7 @@ def test_every_file_our_tools_write_loads(tmp_path):
     """The synthetic workspace (preprocessing's samples, infos and manifests; intention points) and a result.pkl
     written by the evaluation loop's writer load as plain pickle.load loads them."""
     from mtr_kinematic.engine.eval_loop import write_pickle_atomic
-    from mtr_kinematic.evaluation.synthetic_results import synthetic_result
+    from mtr_kinematic.testing import synthetic_result
 
     make_workspace(tmp_path / "ws", num_train=2, num_val=1, num_test=1)
     write_pickle_atomic(synthetic_result(3, seed=1), tmp_path / "eval" / "result.pkl")

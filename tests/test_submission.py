@@ -14,7 +14,7 @@ import yaml
 
 from mtr_kinematic.evaluation import load_meta, write_submission
 from mtr_kinematic.evaluation.submission import META_FIELDS, count_checkpoint_parameters, read_submission
-from mtr_kinematic.evaluation.synthetic_results import synthetic_result
+from mtr_kinematic.testing import synthetic_result
 from evaluation_support import real_predictions
 
 REPO = Path(__file__).resolve().parents[1]

@@ -102,7 +102,7 @@ def test_evaluate_then_make_tables(tmp_path, capsys):
     """tools/evaluate.py writes the schema JSON; make_tables reads it and a bare engine-style record."""
     import importlib.util
 
-    from mtr_kinematic.evaluation.synthetic_results import synthetic_result
+    from mtr_kinematic.testing import synthetic_result
 
     repo = Path(__file__).resolve().parents[1]
 

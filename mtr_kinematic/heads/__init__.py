@@ -9,7 +9,7 @@
   a fork with another agent-feature layout sets ``KINEMATICS.INITIAL_STATE`` (see docs/upstream.md).
 
 This package imports no backbone: the concrete classes are made in :mod:`mtr_kinematic.plugin`
-(``mtr_kinematic.plugin.KinematicMTRDecoder`` for the portable backend; also as ``mtr_kinematic.registry``).
+(``mtr_kinematic.plugin.KinematicMTRDecoder`` for the portable backend).
 """
 from .adapter import KinematicAdapter
 from .config import (

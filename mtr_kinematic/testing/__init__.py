@@ -3,8 +3,8 @@
 - :mod:`.batches`: :func:`make_random_batch` (a collated ``batch_dict`` as the dataset makes it),
   :func:`num_agent_attributes`, :data:`MAP_TYPE_IDS`, :data:`WOMD_PREDICTED_TYPES`;
 - :mod:`.intention_points`: :func:`write_random_intention_points` (upstream's pickle format);
-- :mod:`.results`: :func:`synthetic_result`, :func:`synthetic_track`, :func:`synthetic_predictions`
-  (also importable as :mod:`mtr_kinematic.evaluation.synthetic_results`).
+- :mod:`.results`: :func:`synthetic_result`, :func:`synthetic_track`, :func:`synthetic_predictions`;
+- :mod:`.stepwise`: :func:`~.stepwise.rollout_stepwise`, the per-step oracle of the kinematic rollouts.
 
 Nothing here imports TensorFlow.
 """

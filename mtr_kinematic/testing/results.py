@@ -1,7 +1,5 @@
 """Synthetic ``result.pkl`` contents for tests and benchmarks: kinematic ground truth, perturbed predictions.
 
-(Also importable as :mod:`mtr_kinematic.evaluation.synthetic_results`, its earlier place.)
-
 Ground truth: the objects of a scene start within 40 m of the scene's origin and drive a
 constant-acceleration (speed clipped at 0), constant-yaw-rate path at 10 Hz for 91 steps (type dependent
 speeds and box sizes, some steps invalid, some tracks ending early). Predictions: K modes, each the

@@ -1,8 +1,0 @@
-"""The old path of ``benchmarks/dev/bench_model_ops.py`` (a developer tool); runs that file, with the same arguments.
-
-    python benchmarks/dev/bench_model_ops.py --help
-"""
-from pathlib import Path
-
-__file__ = str(Path(__file__).resolve().parent / "dev" / "bench_model_ops.py")  # the tool finds its siblings from here
-exec(compile(Path(__file__).read_text(encoding="utf-8"), __file__, "exec"))
