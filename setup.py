@@ -13,6 +13,7 @@ Two ways to install (see docs/upstream.md):
 
 The oldest torch the plugin path (kinematics, heads, registration, config) is kept to is 1.10.
 """
+
 from setuptools import find_packages, setup
 
 setup(

@@ -37,6 +37,7 @@ Examples::
     MTR_ROOT=/path/to/MTR python benchmarks/bench_backbone.py --threads 2    # + upstream
     python benchmarks/bench_backbone.py --device cuda --steps 10 --variants portable,bf16,fp16,compile
 """
+
 from __future__ import annotations
 
 import argparse
@@ -96,8 +97,12 @@ def _intention_points(path_in_cfg: str, object_types) -> tuple[str, str]:
     path = resolve_path(path_in_cfg)
     if path.is_file():
         return str(path), f"{path}"
-    tmp = write_random_intention_points(Path(tempfile.mkdtemp()) / "synthetic_intention_points.pkl",
-                                        object_types=object_types, x_range=(-10, 120), y_range=(-40, 40))
+    tmp = write_random_intention_points(
+        Path(tempfile.mkdtemp()) / "synthetic_intention_points.pkl",
+        object_types=object_types,
+        x_range=(-10, 120),
+        y_range=(-40, 40),
+    )
     return str(tmp), f"synthetic (config's {path} is absent)"
 
 
@@ -113,14 +118,21 @@ def matmul_flops_per_s(device: torch.device, n: int = 2048, repeats: int = 3) ->
         a @ b
         _sync(device)
         best = min(best, time.perf_counter() - t)
-    return 2.0 * n ** 3 / best
+    return 2.0 * n**3 / best
 
 
 class Variant:
     """One model + optimizer + precision setting, with train-step and eval-forward callables."""
 
-    def __init__(self, name: str, model: torch.nn.Module, device: torch.device, amp: str = "off",
-                 net: Optional[torch.nn.Module] = None, key: Optional[str] = None) -> None:
+    def __init__(
+        self,
+        name: str,
+        model: torch.nn.Module,
+        device: torch.device,
+        amp: str = "off",
+        net: Optional[torch.nn.Module] = None,
+        key: Optional[str] = None,
+    ) -> None:
         self.name, self.model, self.device, self.amp = name, model, device, amp
         self.key = key or name
         self.net = model if net is None else net
@@ -193,8 +205,10 @@ def data_side(data_cfg: Any, scenes_per_batch: int, num_scenarios: int, workers:
         t = time.perf_counter()
         write_synthetic_shards(root / "raw" / "training", num_scenarios=num_scenarios, num_shards=1, seed=0)
         preprocess_dataset(root / "raw", root / "processed", splits=["training"], progress=False)
-        lines.append(f"data         synthetic set of {num_scenarios} scenarios written and preprocessed in "
-                     f"{time.perf_counter() - t:.1f} s")
+        lines.append(
+            f"data         synthetic set of {num_scenarios} scenarios written and preprocessed in "
+            f"{time.perf_counter() - t:.1f} s"
+        )
         cfg = copy.deepcopy(data_cfg)
         cfg.DATA_ROOT = str(root / "processed")
         dataset = WaymoDataset(cfg, training=True)
@@ -210,12 +224,20 @@ def data_side(data_cfg: Any, scenes_per_batch: int, num_scenarios: int, workers:
             collate.append(t2 - t1)
             rows.append(len(batch["input_dict"]["center_objects_type"]))
         if getitem:
-            lines.append(f"data         per batch of {scenes_per_batch} scenes ({statistics.mean(rows):.0f} centre agents "
-                         f"on average): __getitem__ {statistics.median(getitem):.3f} s, collate "
-                         f"{statistics.median(collate):.3f} s (median of {len(getitem)} batches, one process)")
+            lines.append(
+                f"data         per batch of {scenes_per_batch} scenes ({statistics.mean(rows):.0f} centre agents "
+                f"on average): __getitem__ {statistics.median(getitem):.3f} s, collate "
+                f"{statistics.median(collate):.3f} s (median of {len(getitem)} batches, one process)"
+            )
         if workers > 0 and n >= 2 * scenes_per_batch:
-            loader = torch.utils.data.DataLoader(dataset, batch_size=scenes_per_batch, shuffle=True, num_workers=workers,
-                                                 collate_fn=collate_batch, persistent_workers=False)
+            loader = torch.utils.data.DataLoader(
+                dataset,
+                batch_size=scenes_per_batch,
+                shuffle=True,
+                num_workers=workers,
+                collate_fn=collate_batch,
+                persistent_workers=False,
+            )
             stamps = []
             for _ in range(2):  # two epochs: the second one runs with warm workers
                 it = iter(loader)
@@ -227,8 +249,10 @@ def data_side(data_cfg: Any, scenes_per_batch: int, num_scenarios: int, workers:
                 if count:
                     stamps.append((time.perf_counter() - t) / count)
             if stamps:
-                lines.append(f"data         DataLoader with {workers} workers: {min(stamps):.3f} s between batches "
-                             f"(an idle consumer; the loader keeps up when this is below the train step)")
+                lines.append(
+                    f"data         DataLoader with {workers} workers: {min(stamps):.3f} s between batches "
+                    f"(an idle consumer; the loader keeps up when this is below the train step)"
+                )
     return lines
 
 
@@ -260,13 +284,25 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=3, help="timed rounds (each variant once per round)")
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
-    ap.add_argument("--variants", default="portable,upstream,bf16",
-                    help=f"comma-separated subset of {','.join(VARIANTS)} (upstream needs MTR_ROOT)")
+    ap.add_argument(
+        "--variants",
+        default="portable,upstream,bf16",
+        help=f"comma-separated subset of {','.join(VARIANTS)} (upstream needs MTR_ROOT)",
+    )
     ap.add_argument("--compile-backend", default="inductor", help="torch.compile backend of the compile variant")
-    ap.add_argument("--tune-allocator", dest="tune_allocator", action="store_true", default=True,
-                    help="acceleration.tune_cpu_allocator() first, as tools/train.py and test.py do on CPU (the default)")
-    ap.add_argument("--no-tune-allocator", dest="tune_allocator", action="store_false",
-                    help="leave glibc's allocator as it is (what a process that imports the package gets)")
+    ap.add_argument(
+        "--tune-allocator",
+        dest="tune_allocator",
+        action="store_true",
+        default=True,
+        help="acceleration.tune_cpu_allocator() first, as tools/train.py and test.py do on CPU (the default)",
+    )
+    ap.add_argument(
+        "--no-tune-allocator",
+        dest="tune_allocator",
+        action="store_false",
+        help="leave glibc's allocator as it is (what a process that imports the package gets)",
+    )
     ap.add_argument("--no-eval", action="store_true", help="skip the eval-forward timing")
     ap.add_argument("--no-data", action="store_true", help="skip the data-side figures")
     ap.add_argument("--data-scenarios", type=int, default=16, help="scenarios of the synthetic set")
@@ -292,8 +328,15 @@ def main() -> None:
     dec.INTENTION_POINTS_FILE, points_note = _intention_points(dec.INTENTION_POINTS_FILE, dec.OBJECT_TYPE)
 
     t0 = time.perf_counter()
-    batch = make_random_batch(num_scenes=args.scenes, centers_per_scene=args.centers, num_objects=args.objects,
-                              num_polylines=args.polylines, num_points=args.points, pad_scenes=False, seed=0)
+    batch = make_random_batch(
+        num_scenes=args.scenes,
+        centers_per_scene=args.centers,
+        num_objects=args.objects,
+        num_polylines=args.polylines,
+        num_points=args.points,
+        pad_scenes=False,
+        seed=0,
+    )
     t_batch = time.perf_counter() - t0
     n_center = len(batch["input_dict"]["center_objects_type"])
     torch.manual_seed(0)
@@ -301,11 +344,19 @@ def main() -> None:
     n_params = sum(p.numel() for p in portable.parameters())
     print(f"config       {args.config}  ({n_params:,} parameters)")
     print(f"intention    {points_note}")
-    print(f"device       {device}" + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else
-                                      f" ({torch.get_num_threads()} threads, {os.cpu_count()} cores visible)")
-          + ("; glibc allocator tuned (tune_cpu_allocator)" if allocator else "; glibc allocator as it is"))
-    print(f"batch        {args.scenes} scenes x {args.centers} centres = {n_center} rows, {args.objects} agents, "
-          f"{args.polylines} polylines x {args.points} points (built in {t_batch:.1f} s)")
+    print(
+        f"device       {device}"
+        + (
+            f" ({torch.cuda.get_device_name(device)})"
+            if device.type == "cuda"
+            else f" ({torch.get_num_threads()} threads, {os.cpu_count()} cores visible)"
+        )
+        + ("; glibc allocator tuned (tune_cpu_allocator)" if allocator else "; glibc allocator as it is")
+    )
+    print(
+        f"batch        {args.scenes} scenes x {args.centers} centres = {n_center} rows, {args.objects} agents, "
+        f"{args.polylines} polylines x {args.points} points (built in {t_batch:.1f} s)"
+    )
     print(f"torch        {torch.__version__}")
 
     with contextlib.ExitStack() as stack:
@@ -379,10 +430,14 @@ def main() -> None:
         peak_flops = matmul_flops_per_s(device)
 
         ref = variants[0]
-        print(f"flops        {step_flops / 1e9:.1f} GFLOP per training step (matrix products, FlopCounterMode); "
-              f"this machine's float32 matmul: {peak_flops / 1e9:.0f} GFLOP/s (2048^3, best of 3)")
-        print(f"{'variant':22s} {'train best':>10s} {'median':>8s} {'eval best':>9s} {'median':>8s} {'peak mem':>9s} "
-              f"{'of matmul':>9s} {'eval diff':>9s} {'loss diff':>9s} {'first steps':>12s}")
+        print(
+            f"flops        {step_flops / 1e9:.1f} GFLOP per training step (matrix products, FlopCounterMode); "
+            f"this machine's float32 matmul: {peak_flops / 1e9:.0f} GFLOP/s (2048^3, best of 3)"
+        )
+        print(
+            f"{'variant':22s} {'train best':>10s} {'median':>8s} {'eval best':>9s} {'median':>8s} {'peak mem':>9s} "
+            f"{'of matmul':>9s} {'eval diff':>9s} {'loss diff':>9s} {'first steps':>12s}"
+        )
         for v in variants:
             tb, tm = min(v.train_times), statistics.median(v.train_times)
             eb = f"{min(v.eval_times):9.3f}" if v.eval_times else f"{'-':>9s}"
@@ -390,13 +445,17 @@ def main() -> None:
             diff = abs(v.first_loss - ref.first_loss) / max(abs(ref.first_loss), 1e-12)
             frac = step_flops / tb / peak_flops
             peak = f"{v.peak / 2**20:7.0f}Mi" if v.peak else f"{'-':>9s}"
-            print(f"{v.name:22s} {tb:9.3f}s {tm:7.3f}s {eb}s {em}s {peak} {frac:8.1%} "
-                  f"{v.eval_diff:9.1e} {diff:9.1e} {' '.join(f'{t:.1f}' for t in v.first_times):>11s}s")
-        print(f"(alternating rounds: {args.steps}; train = forward + loss + backward + clip + AdamW; peak mem = "
-              f"{'max_memory_allocated' if device.type == 'cuda' else 'peak RSS of the process during one step'}; "
-              f"'of matmul' = step FLOPs / best train time / matmul FLOP/s; eval diff = max |pred_trajs - portable's| / "
-              f"max |portable's| on the initial weights; loss diff = relative difference of the first training loss, "
-              f"same seed)")
+            print(
+                f"{v.name:22s} {tb:9.3f}s {tm:7.3f}s {eb}s {em}s {peak} {frac:8.1%} "
+                f"{v.eval_diff:9.1e} {diff:9.1e} {' '.join(f'{t:.1f}' for t in v.first_times):>11s}s"
+            )
+        print(
+            f"(alternating rounds: {args.steps}; train = forward + loss + backward + clip + AdamW; peak mem = "
+            f"{'max_memory_allocated' if device.type == 'cuda' else 'peak RSS of the process during one step'}; "
+            f"'of matmul' = step FLOPs / best train time / matmul FLOP/s; eval diff = max |pred_trajs - portable's| / "
+            f"max |portable's| on the initial weights; loss diff = relative difference of the first training loss, "
+            f"same seed)"
+        )
         print(f"throughput   portable: {n_center / min(ref.train_times):.1f} centre agents / s training")
 
     if not args.no_data:

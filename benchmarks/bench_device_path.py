@@ -33,6 +33,7 @@ Examples::
     python benchmarks/bench_device_path.py --full --objects 16 --polylines 64       # counts (size-independent)
     python benchmarks/bench_device_path.py --full --no-counts --memory-fit 1,2,4   # memory at 10 scenes, fitted
 """
+
 from __future__ import annotations
 
 import argparse
@@ -145,9 +146,9 @@ def _upstream_knn(xyz, query_xyz, batch_idxs, query_batch_offsets, k):
         counts = torch.bincount(batch_idxs.long(), minlength=len(offsets) - 1).tolist()
         start = 0
         for b in range(len(offsets) - 1):
-            rows = order[start:start + counts[b]]
+            rows = order[start : start + counts[b]]
             start += counts[b]
-            cand = query_xyz[offsets[b]:offsets[b + 1]]
+            cand = query_xyz[offsets[b] : offsets[b + 1]]
             if rows.numel() == 0 or cand.shape[0] == 0:
                 continue
             d = ((xyz[rows][:, None, :] - cand[None]) ** 2).sum(-1)
@@ -167,8 +168,11 @@ def upstream_model(cfg: Any, points: str, like: MotionTransformer):
 
         knn_utils = importlib.import_module("mtr.ops.knn.knn_utils")
         attention_v2 = importlib.import_module("mtr.ops.attention.attention_utils_v2")
-        saved = [(knn_utils, "knn_batch_mlogk"), (attention_v2, "attention_weight_computation"),
-                 (attention_v2, "attention_value_computation")]
+        saved = [
+            (knn_utils, "knn_batch_mlogk"),
+            (attention_v2, "attention_weight_computation"),
+            (attention_v2, "attention_value_computation"),
+        ]
         old = [getattr(m, a) for m, a in saved]
         knn_utils.knn_batch_mlogk = _upstream_knn
         attention_v2.attention_weight_computation = _UpstreamWeights.apply
@@ -229,8 +233,15 @@ def memory_fit(model: torch.nn.Module, args: argparse.Namespace, scene_counts) -
     ``args.scenes``."""
     peaks = []
     for scenes in scene_counts:
-        batch = make_random_batch(num_scenes=scenes, centers_per_scene=args.centers, num_objects=args.objects,
-                                  num_polylines=args.polylines, num_points=args.points, pad_scenes=False, seed=0)
+        batch = make_random_batch(
+            num_scenes=scenes,
+            centers_per_scene=args.centers,
+            num_objects=args.objects,
+            num_polylines=args.polylines,
+            num_points=args.points,
+            pad_scenes=False,
+            seed=0,
+        )
         with use_kernels(args.kernels):
             _step(model, batch, "train")
             peaks.append(live_peak(model, batch, "train"))
@@ -242,10 +253,18 @@ def memory_fit(model: torch.nn.Module, args: argparse.Namespace, scene_counts) -
     intercept = my - slope * mx
     residual = max(abs(y - (intercept + slope * x)) / y for x, y in zip(scene_counts, peaks))
     at = intercept + slope * args.scenes
-    print(f"memory fit   {slope / 2**30:.3f} GiB per scene + {intercept / 2**30:.3f} GiB; at {args.scenes} scenes "
-          f"{at / 2**30:.2f} GiB (largest residual of the measured points {residual:.1%})")
-    return {"scenes": list(scene_counts), "peak_bytes": peaks, "slope_bytes_per_scene": slope,
-            "intercept_bytes": intercept, "max_relative_residual": residual, "at_scenes_bytes": at}
+    print(
+        f"memory fit   {slope / 2**30:.3f} GiB per scene + {intercept / 2**30:.3f} GiB; at {args.scenes} scenes "
+        f"{at / 2**30:.2f} GiB (largest residual of the measured points {residual:.1%})"
+    )
+    return {
+        "scenes": list(scene_counts),
+        "peak_bytes": peaks,
+        "slope_bytes_per_scene": slope,
+        "intercept_bytes": intercept,
+        "max_relative_residual": residual,
+        "at_scenes_bytes": at,
+    }
 
 
 def _syncs_text(c: Dict[str, Any]) -> str:
@@ -256,17 +275,25 @@ def _syncs_text(c: Dict[str, Any]) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default=str(REPO / "cfgs/waymo/_base_/mtr_2m.yaml"), help="YAML with a MODEL section")
-    ap.add_argument("--full", action="store_true", help="upstream's full MTR model (65.8M parameters) instead of the 2M")
+    ap.add_argument(
+        "--full", action="store_true", help="upstream's full MTR model (65.8M parameters) instead of the 2M"
+    )
     ap.add_argument("--scenes", type=int, default=10, help="scenes per step (10: upstream's per-GPU batch)")
     ap.add_argument("--centers", type=int, default=8, help="centre agents per scene")
     ap.add_argument("--objects", type=int, default=128)
     ap.add_argument("--polylines", type=int, default=768)
     ap.add_argument("--points", type=int, default=20)
     ap.add_argument("--modes", default="train,eval", help="comma-separated: train (forward + loss + backward), eval")
-    ap.add_argument("--kernels", default="device", help="kernel path of our model (device; cpu or reference to compare)")
+    ap.add_argument(
+        "--kernels", default="device", help="kernel path of our model (device; cpu or reference to compare)"
+    )
     ap.add_argument("--memory", action="store_true", help="also the live-tensor peak (torch.profiler; slow)")
-    ap.add_argument("--memory-fit", default=None, metavar="S1,S2,...",
-                    help="our training step's live-tensor peak at these scene counts, extrapolated to --scenes")
+    ap.add_argument(
+        "--memory-fit",
+        default=None,
+        metavar="S1,S2,...",
+        help="our training step's live-tensor peak at these scene counts, extrapolated to --scenes",
+    )
     ap.add_argument("--no-upstream", action="store_true", help="skip upstream even with MTR_ROOT set")
     ap.add_argument("--no-counts", action="store_true", help="skip the op counts (e.g. only --memory-fit)")
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
@@ -286,19 +313,31 @@ def main() -> None:
             cfg[section].update(values)
     dec = cfg.MOTION_DECODER
     tmp = Path(tempfile.mkdtemp(prefix="bench_device_path_"))
-    points = str(write_random_intention_points(tmp / "intention_points.pkl", object_types=dec.OBJECT_TYPE,
-                                               x_range=(-10, 120), y_range=(-40, 40)))
+    points = str(
+        write_random_intention_points(
+            tmp / "intention_points.pkl", object_types=dec.OBJECT_TYPE, x_range=(-10, 120), y_range=(-40, 40)
+        )
+    )
     dec.INTENTION_POINTS_FILE = points
-    batch = make_random_batch(num_scenes=args.scenes, centers_per_scene=args.centers, num_objects=args.objects,
-                              num_polylines=args.polylines, num_points=args.points, pad_scenes=False, seed=0)
+    batch = make_random_batch(
+        num_scenes=args.scenes,
+        centers_per_scene=args.centers,
+        num_objects=args.objects,
+        num_polylines=args.polylines,
+        num_points=args.points,
+        pad_scenes=False,
+        seed=0,
+    )
     torch.manual_seed(0)
     ours = MotionTransformer(copy.deepcopy(cfg))
     n_params = sum(p.numel() for p in ours.parameters())
     rows = len(batch["input_dict"]["center_objects_type"])
     print(f"config     {'upstream full MTR' if args.full else args.config} ({n_params:,} parameters)")
-    print(f"batch      {args.scenes} scenes x {args.centers} centres = {rows} rows, {args.objects} agents, "
-          f"{args.polylines} polylines x {args.points} points; torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads")
+    print(
+        f"batch      {args.scenes} scenes x {args.centers} centres = {rows} rows, {args.objects} agents, "
+        f"{args.polylines} polylines x {args.points} points; torch {torch.__version__}, "
+        f"{torch.get_num_threads()} threads"
+    )
 
     results: Dict[str, Dict[str, Any]] = {}
 
@@ -310,12 +349,17 @@ def main() -> None:
                     c["live_peak_bytes"] = live_peak(model, batch, mode)
             results[f"{name} {mode}"] = c
             peak = f"{c['live_peak_bytes'] / 2**30:8.2f} GiB" if "live_peak_bytes" in c else f"{'-':>12s}"
-            print(f"{name:18s} {mode:5s} {c['compute']:8d} {c['views']:7d} {c['allocations']:7d} {c['syncs']:6d} "
-                  f"{peak}  {c['seconds']:6.1f} s  syncs: {_syncs_text(c)}", flush=True)
+            print(
+                f"{name:18s} {mode:5s} {c['compute']:8d} {c['views']:7d} {c['allocations']:7d} {c['syncs']:6d} "
+                f"{peak}  {c['seconds']:6.1f} s  syncs: {_syncs_text(c)}",
+                flush=True,
+            )
 
     if not args.no_counts:
-        print(f"{'model':18s} {'step':5s} {'compute':>8s} {'views':>7s} {'allocs':>7s} {'syncs':>6s} {'live peak':>12s}  "
-              f"{'time':>8s}")
+        print(
+            f"{'model':18s} {'step':5s} {'compute':>8s} {'views':>7s} {'allocs':>7s} {'syncs':>6s} {'live peak':>12s}  "
+            f"{'time':>8s}"
+        )
         measure(f"ours ({args.kernels})", ours, lambda: use_kernels(args.kernels))
         if os.environ.get("MTR_ROOT") and not args.no_upstream:
             with upstream_model(cfg, points, ours) as theirs:
@@ -327,7 +371,7 @@ def main() -> None:
         a, b = results.get(f"ours ({args.kernels}) {mode}"), results.get(f"upstream {mode}")
         if a and b:
             ratio = a["compute"] / max(1, b["compute"])
-            line = (f"{mode:5s} ours / upstream: compute ops {ratio:.2f}x, syncs {a['syncs']} vs {b['syncs']}")
+            line = f"{mode:5s} ours / upstream: compute ops {ratio:.2f}x, syncs {a['syncs']} vs {b['syncs']}"
             if mode == "train":
                 ok = ratio <= TARGET_OPS_RATIO and a["syncs"] <= b["syncs"]
                 line += f"  (targets: <= {TARGET_OPS_RATIO}x and <= upstream's: {'met' if ok else 'NOT met'})"
@@ -340,16 +384,21 @@ def main() -> None:
         peak = fit["at_scenes_bytes"] if fit else results.get(f"ours ({args.kernels}) train", {}).get("live_peak_bytes")
         if peak is not None:
             how = f"extrapolated from {fit['scenes']} scenes" if fit else "measured"
-            print(f"full config training step live-tensor peak at {args.scenes} scenes: {peak / 2**30:.2f} GiB ({how}; "
-                  f"target <= {TARGET_FULL_PEAK_GIB:.0f} GiB: {'met' if peak / 2**30 <= TARGET_FULL_PEAK_GIB else 'NOT met'})")
+            print(
+                f"full config training step live-tensor peak at {args.scenes} scenes: {peak / 2**30:.2f} GiB ({how}; "
+                f"target <= {TARGET_FULL_PEAK_GIB:.0f} GiB: {'met' if peak / 2**30 <= TARGET_FULL_PEAK_GIB else 'NOT met'})"
+            )
     for name, c in results.items():
         if "top_compute_ops" not in c:
             continue
-        print(f"top compute ops, {name}: " + ", ".join(f"{k.replace('aten::', '')} {v}" for k, v in
-                                                    list(c["top_compute_ops"].items())[:10]))
+        print(
+            f"top compute ops, {name}: "
+            + ", ".join(f"{k.replace('aten::', '')} {v}" for k, v in list(c["top_compute_ops"].items())[:10])
+        )
     if args.json:
-        Path(args.json).write_text(json.dumps({"args": vars(args), "parameters": n_params, "rows": rows,
-                                               "results": results}, indent=2))
+        Path(args.json).write_text(
+            json.dumps({"args": vars(args), "parameters": n_params, "rows": rows, "results": results}, indent=2)
+        )
         print(f"wrote {args.json}")
 
 

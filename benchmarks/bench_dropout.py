@@ -10,6 +10,7 @@ then the cost of 2**20 64-bit random words from torch's ``random_`` on one gener
 ``acceleration.tune_cpu_allocator()`` (``--no-tune-allocator``: glibc as it is, where fresh pages for every
 output and gradient are part of the cost).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -64,10 +65,16 @@ def main(argv: list[str] | None = None) -> None:
     def torchs() -> None:
         F.dropout(xg, args.p, training=True).backward(grad)
 
-    print(f"({args.rows}, {args.cols}) float32, p = {args.p}, {torch.get_num_threads()} threads, median of "
-          f"{args.repeats}, allocator {'as it is' if args.no_tune_allocator else 'tuned'}")
-    print(f"  draw_drop_mask                   {median_ms(lambda: draw_drop_mask(x.shape, args.p), args.repeats):8.1f} ms")
-    print(f"  masked_scale (apply the mask)    {median_ms(lambda: masked_scale(x, drop, 1 / (1 - args.p), out), args.repeats):8.1f} ms")
+    print(
+        f"({args.rows}, {args.cols}) float32, p = {args.p}, {torch.get_num_threads()} threads, median of "
+        f"{args.repeats}, allocator {'as it is' if args.no_tune_allocator else 'tuned'}"
+    )
+    print(
+        f"  draw_drop_mask                   {median_ms(lambda: draw_drop_mask(x.shape, args.p), args.repeats):8.1f} ms"
+    )
+    print(
+        f"  masked_scale (apply the mask)    {median_ms(lambda: masked_scale(x, drop, 1 / (1 - args.p), out), args.repeats):8.1f} ms"
+    )
     print(f"  dropout forward + backward       {median_ms(ours, args.repeats):8.1f} ms")
     print(f"  F.dropout forward + backward     {median_ms(torchs, args.repeats):8.1f} ms")
     words = torch.empty(1 << 20, dtype=torch.int64)

@@ -8,6 +8,7 @@ iteration waited for its batch, and the engine's overhead over a bare loop (``ze
 backward, clip, ``step``) on the same model and the same pre-collated batches. The first iteration of
 each run (warm-up) is left out. Targets: no data wait with 2 workers; engine overhead under 5 %.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -62,34 +63,61 @@ def main() -> int:
     args = parse_args()
     import torch
 
+    from mtr_kinematic.config import load_config
     from mtr_kinematic.engine.commands.train import train_main
     from mtr_kinematic.engine.data import build_train_loader
     from mtr_kinematic.engine.distributed import DistInfo
-    from mtr_kinematic.config import load_config
     from mtr_kinematic.synthetic.workspace import build_synthetic_workspace, workspace_overrides
 
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:
-        ws = build_synthetic_workspace(Path(tmp) / "ws", num_train=args.scenes, num_val=0, preset=args.preset,
-                                       workers=2, progress=False)
+        ws = build_synthetic_workspace(
+            Path(tmp) / "ws", num_train=args.scenes, num_val=0, preset=args.preset, workers=2, progress=False
+        )
         sets = workspace_overrides(ws)
         rows = []
         for workers in (0, 2):
             log = []
             t0 = time.perf_counter()
             with contextlib.redirect_stderr(io.StringIO()):  # the run's log; the figures are printed below
-                code = train_main(["--cfg_file", args.cfg, "--batch_size", str(args.batch), "--workers", str(workers),
-                                   "--epochs", "1000", "--max_iters", str(args.iters), "--not_eval_with_train",
-                                   "--seed", "0", "--output_root", str(Path(tmp) / f"out{workers}"),
-                                   "--logger_iter_interval", "1000", "--set", *sets],
-                                  hook=lambda s: log.append((s.last_data_time, s.last_step_time,
-                                                             time.perf_counter())))
+                code = train_main(
+                    [
+                        "--cfg_file",
+                        args.cfg,
+                        "--batch_size",
+                        str(args.batch),
+                        "--workers",
+                        str(workers),
+                        "--epochs",
+                        "1000",
+                        "--max_iters",
+                        str(args.iters),
+                        "--not_eval_with_train",
+                        "--seed",
+                        "0",
+                        "--output_root",
+                        str(Path(tmp) / f"out{workers}"),
+                        "--logger_iter_interval",
+                        "1000",
+                        "--set",
+                        *sets,
+                    ],
+                    hook=lambda s: log.append((s.last_data_time, s.last_step_time, time.perf_counter())),
+                )
             if code != 0:
                 raise SystemExit(f"train_main failed with exit code {code}")
             steady = log[1:]
             wall = (steady[-1][2] - log[0][2]) / max(len(steady), 1)
-            rows.append((workers, 1.0 / wall, statistics.mean(d for d, _, _ in steady),
-                         statistics.mean(s for _, s, _ in steady), wall, time.perf_counter() - t0))
+            rows.append(
+                (
+                    workers,
+                    1.0 / wall,
+                    statistics.mean(d for d, _, _ in steady),
+                    statistics.mean(s for _, s, _ in steady),
+                    wall,
+                    time.perf_counter() - t0,
+                )
+            )
 
         cfg = load_config(args.cfg, sets)
         _, loader, sampler = build_train_loader(cfg.DATA_CONFIG, args.batch, DistInfo(), 0, seed=0)
@@ -109,15 +137,21 @@ def main() -> int:
         bare = bare_steps(args.cfg, sets, batches, args.threads)[1:]
         bare_mean = statistics.mean(bare)
 
-    print(f"\nengine benchmark: {args.scenes} scenes, batch {args.batch}, {args.iters} iterations (first left out), "
-          f"{args.threads} torch threads, preset {args.preset or 'default'}")
-    print(f"dataset __getitem__: {1000 * statistics.mean(t_get):.0f} ms per scene; collate of {args.batch}: "
-          f"{1000 * min(t_collate):.0f} ms")
+    print(
+        f"\nengine benchmark: {args.scenes} scenes, batch {args.batch}, {args.iters} iterations (first left out), "
+        f"{args.threads} torch threads, preset {args.preset or 'default'}"
+    )
+    print(
+        f"dataset __getitem__: {1000 * statistics.mean(t_get):.0f} ms per scene; collate of {args.batch}: "
+        f"{1000 * min(t_collate):.0f} ms"
+    )
     print(f"bare model step (forward + backward + clip + AdamW, pre-collated batches): {bare_mean:.3f} s")
     print("| --workers | it/s | data wait per it (s) | engine step (s) | wall per it (s) | overhead vs bare |")
     print("|---:|---:|---:|---:|---:|---:|")
     for workers, ips, wait, step, wall, _ in rows:
-        print(f"| {workers} | {ips:.3f} | {wait:.3f} | {step:.3f} | {wall:.3f} | {100 * (wall / bare_mean - 1):+.1f} % |")
+        print(
+            f"| {workers} | {ips:.3f} | {wait:.3f} | {step:.3f} | {wall:.3f} | {100 * (wall / bare_mean - 1):+.1f} % |"
+        )
     return 0
 
 

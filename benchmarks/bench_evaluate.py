@@ -11,6 +11,7 @@ configuration, each loading the pickle first: ours (``evaluate_predictions``: of
 configuration, the evaluation time (after loading), scenarios per second, the peak RSS and the peak
 above the RSS after loading (what the evaluation itself adds), and checks that the final numbers agree.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -69,9 +70,19 @@ def child(kind: str, result: str, batch_size: int) -> None:
     seconds = time.perf_counter() - start
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     scenes = len({o["scenario_id"] for s in pred_dicts for o in (s if isinstance(s, list) else [s])})
-    print(json.dumps({"kind": kind, "batch_size": batch_size, "seconds": seconds, "scenarios": scenes,
-                      "rss_after_load_mb": loaded, "peak_rss_mb": peak,
-                      "final": {k: metrics[k] for k in ("mAP", "minADE", "minFDE", "MissRate")}}))
+    print(
+        json.dumps(
+            {
+                "kind": kind,
+                "batch_size": batch_size,
+                "seconds": seconds,
+                "scenarios": scenes,
+                "rss_after_load_mb": loaded,
+                "peak_rss_mb": peak,
+                "final": {k: metrics[k] for k in ("mAP", "minADE", "minFDE", "MissRate")},
+            }
+        )
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -101,8 +112,10 @@ def main(argv: list[str] | None = None) -> int:
             pickle.dump(data, f, protocol=pickle.HIGHEST_PROTOCOL)
         n_obj = sum(len(s) for s in data)
         del data
-        print(f"synthetic result: {args.num_scenarios} scenarios, {n_obj} objects, {path.stat().st_size / 2**20:.0f} MiB "
-              f"({time.perf_counter() - t0:.1f} s to make)")
+        print(
+            f"synthetic result: {args.num_scenarios} scenarios, {n_obj} objects, {path.stat().st_size / 2**20:.0f} MiB "
+            f"({time.perf_counter() - t0:.1f} s to make)"
+        )
     runs = [("ours", b) for b in args.batch_sizes]
     if os.environ.get("MTR_ROOT"):
         runs.append(("upstream", 0))
@@ -110,8 +123,12 @@ def main(argv: list[str] | None = None) -> int:
         print("MTR_ROOT not set: upstream's waymo_eval.py is not measured")
     rows = []
     for kind, batch in runs:
-        out = subprocess.run([sys.executable, __file__, "--child", kind, str(path), str(batch)], capture_output=True,
-                             text=True, env={**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2"})
+        out = subprocess.run(
+            [sys.executable, __file__, "--child", kind, str(path), str(batch)],
+            capture_output=True,
+            text=True,
+            env={**os.environ, "TF_CPP_MIN_LOG_LEVEL": "2"},
+        )
         if out.returncode != 0:
             print(out.stderr[-3000:])
             raise SystemExit(f"{kind} (batch {batch}) failed")
@@ -119,8 +136,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\n{'configuration':<22} {'eval s':>8} {'scen/s':>9} {'peak RSS MiB':>13} {'above load':>11}  mAP / minADE")
     for r in rows:
         name = f"{r['kind']}" + (f" batch {r['batch_size']}" if r["kind"] == "ours" else " (one call)")
-        print(f"{name:<22} {r['seconds']:8.1f} {r['scenarios'] / r['seconds']:9.0f} {r['peak_rss_mb']:13.0f} "
-              f"{r['peak_rss_mb'] - r['rss_after_load_mb']:11.0f}  {r['final']['mAP']:.6f} / {r['final']['minADE']:.6f}")
+        print(
+            f"{name:<22} {r['seconds']:8.1f} {r['scenarios'] / r['seconds']:9.0f} {r['peak_rss_mb']:13.0f} "
+            f"{r['peak_rss_mb'] - r['rss_after_load_mb']:11.0f}  {r['final']['mAP']:.6f} / {r['final']['minADE']:.6f}"
+        )
     ref = rows[-1]["final"]
     worst = max(abs(r["final"][k] - ref[k]) for r in rows for k in ref)
     print(f"max |difference| of mAP/minADE/minFDE/MissRate across configurations: {worst:.2e}")

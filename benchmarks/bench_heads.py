@@ -7,6 +7,7 @@ but well-formed batches of realistic size from mtr_kinematic.testing), times for
 optimizer step with the methods interleaved round by round, and prints the median time and the ratio to
 mtr_base. Figures only, no assertions.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -64,8 +65,13 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
-    batch = make_random_batch(num_scenes=args.scenes, centers_per_scene=(args.centers,) * args.scenes,
-                              num_objects=args.objects, num_polylines=args.polylines, seed=0)
+    batch = make_random_batch(
+        num_scenes=args.scenes,
+        centers_per_scene=(args.centers,) * args.scenes,
+        num_objects=args.objects,
+        num_polylines=args.polylines,
+        seed=0,
+    )
     with tempfile.TemporaryDirectory() as tmp:
         ip = write_random_intention_points(Path(tmp) / "cluster_64_center_dict.pkl")
         models = {m: build(m, ip, device) for m in METHODS}
@@ -78,10 +84,12 @@ def main() -> None:
                     times[m].append(t)
         results = {m: statistics.median(v) for m, v in times.items()}
     base = results["base"]
-    print(f"training step, 2M config, {args.scenes} scenes x {args.centers} centres, {args.objects} agents, "
-          f"{args.polylines} polylines, device={device}, threads={torch.get_num_threads()}, median of {args.repeats}")
-    print(f"| method | step time (s) | ratio to mtr_base |")
-    print(f"|---|---|---|")
+    print(
+        f"training step, 2M config, {args.scenes} scenes x {args.centers} centres, {args.objects} agents, "
+        f"{args.polylines} polylines, device={device}, threads={torch.get_num_threads()}, median of {args.repeats}"
+    )
+    print("| method | step time (s) | ratio to mtr_base |")
+    print("|---|---|---|")
     for m, t in results.items():
         print(f"| mtr_{m} | {t:.3f} | {t / base:.3f} |")
 

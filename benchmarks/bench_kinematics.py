@@ -20,6 +20,7 @@ nonlinear Euler model, and the MC x-y correlation beside the analytic rho.
 
     python benchmarks/bench_kinematics.py --mc-gap [--samples 100000]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -92,13 +93,20 @@ def mc_gap(samples: int) -> None:
         "F3": torch.stack([8 + 2 * torch.sin(t / 10), 0.8 * t / T], -1),
         "F4": torch.stack([0.5 * torch.sin(t / 8), 0.05 + 0.0 * t], -1),
     }
-    sigmas = {"F2": [(0.5, 0.5)], "F3": [(0.5, 0.02), (0.5, 0.05), (1.0, 0.1), (1.0, 0.2)],
-              "F4": [(0.5, 0.02), (0.5, 0.05), (1.0, 0.1), (1.0, 0.2)]}
+    sigmas = {
+        "F2": [(0.5, 0.5)],
+        "F3": [(0.5, 0.02), (0.5, 0.05), (1.0, 0.1), (1.0, 0.2)],
+        "F4": [(0.5, 0.02), (0.5, 0.05), (1.0, 0.1), (1.0, 0.2)],
+    }
     g = torch.Generator().manual_seed(0)
     print(f"# analytic vs Monte Carlo ({samples} samples), 8 s horizon, start 10 m/s, L = 4.5 m")
-    print("# F2: a = (0.5 sin(t/7), -0.2); F3: s = 8 + 2 sin(t/10), heading 0 -> 0.8 rad; "
-          "F4: a = 0.5 sin(t/8), steering 0.05 rad\n")
-    print("| formulation | per-step sigma | mode | sigma_x gap @8s | sigma_y gap @8s | max abs gap (all steps) | rho @8s (MC / model) |")
+    print(
+        "# F2: a = (0.5 sin(t/7), -0.2); F3: s = 8 + 2 sin(t/10), heading 0 -> 0.8 rad; "
+        "F4: a = 0.5 sin(t/8), steering 0.05 rad\n"
+    )
+    print(
+        "| formulation | per-step sigma | mode | sigma_x gap @8s | sigma_y gap @8s | max abs gap (all steps) | rho @8s (MC / model) |"
+    )
     print("|---|---|---|---:|---:|---:|---|")
     for f, mean in means.items():
         for sig in sigmas[f]:
@@ -113,8 +121,11 @@ def mc_gap(samples: int) -> None:
                     continue  # identical to paper for F1-F3
                 out = rollout(f, mean[None], std[None], init, dt=dt, variance=mode)
                 gap = out.std[0] / mc_std - 1
-                print(f"| {f} | {sig} | {mode} | {gap[-1, 0]:+.1%} | {gap[-1, 1]:+.1%} | {gap.abs().max():.1%} | "
-                      f"{mc_rho[-1]:+.2f} / {out.rho[0, -1]:+.2f} |", flush=True)
+                print(
+                    f"| {f} | {sig} | {mode} | {gap[-1, 0]:+.1%} | {gap[-1, 1]:+.1%} | {gap.abs().max():.1%} | "
+                    f"{mc_rho[-1]:+.2f} / {out.rho[0, -1]:+.2f} |",
+                    flush=True,
+                )
 
 
 def main() -> None:
@@ -157,10 +168,14 @@ def main() -> None:
 
     t_direct = timed(direct, args.repeats, device)
     threads = torch.get_num_threads()
-    print(f"# kinematic rollouts, fwd+bwd, N*Q = {args.n}*{args.q} = {rows} rows, T = {T}, {args.dtype}, "
-          f"{device}, {threads} threads, best of {args.repeats}")
+    print(
+        f"# kinematic rollouts, fwd+bwd, N*Q = {args.n}*{args.q} = {rows} rows, T = {T}, {args.dtype}, "
+        f"{device}, {threads} threads, best of {args.repeats}"
+    )
     print(f"# direct 7-channel reg head (MLP D={args.d} -> T*7, no kinematics): {t_direct:.1f} ms\n")
-    print("| formulation | mode | vectorised (ms) | per-step loop (ms) | loop / vectorised | head+kin (ms) | head 7ch (ms) | head+kin / head 7ch |")
+    print(
+        "| formulation | mode | vectorised (ms) | per-step loop (ms) | loop / vectorised | head+kin (ms) | head 7ch (ms) | head+kin / head 7ch |"
+    )
     print("|---|---|---:|---:|---:|---:|---:|---:|")
     for formulation in args.formulations.split(","):
         for mode in args.modes.split(","):
@@ -191,8 +206,11 @@ def main() -> None:
             t_head = timed(head_kin, args.repeats, device)
             t_direct = timed(direct, args.repeats, device)
             loop_cols = "- | -" if args.no_loop else f"{t_loop:.1f} | {t_loop / t_vec:.1f}x"
-            print(f"| {formulation} | {mode} | {t_vec:.1f} | {loop_cols} | "
-                  f"{t_head:.1f} | {t_direct:.1f} | {t_head / t_direct:.2f}x |", flush=True)
+            print(
+                f"| {formulation} | {mode} | {t_vec:.1f} | {loop_cols} | "
+                f"{t_head:.1f} | {t_direct:.1f} | {t_head / t_direct:.2f}x |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ process's peak RSS, measured in a fresh subprocess per case. Prints a table and 
     python benchmarks/bench_local_attention.py --samples 8 --repeats 2
     python benchmarks/bench_local_attention.py --device cuda
 """
+
 from __future__ import annotations
 
 import argparse
@@ -63,8 +64,14 @@ def build_case(name: str, samples: int, device: str, seed: int = 0):
     k = torch.randn(nk, heads, hd, generator=g)
     v = torch.randn(nk, heads, vd, generator=g)
     to = dict(device=device)
-    return (q.to(**to).requires_grad_(), k.to(**to).requires_grad_(), v.to(**to).requires_grad_(),
-            index_pair.int().to(**to), qbatch.int().to(**to), counts.int().to(**to))
+    return (
+        q.to(**to).requires_grad_(),
+        k.to(**to).requires_grad_(),
+        v.to(**to).requires_grad_(),
+        index_pair.int().to(**to),
+        qbatch.int().to(**to),
+        counts.int().to(**to),
+    )
 
 
 def step(q, k, v, ip, qb, kc, kernel):
@@ -96,8 +103,14 @@ def measure(name, kernel, samples, device, repeats):
     try:
         step(*tensors, kernel)  # warm-up (also the memory measurement)
     except NotImplementedError:
-        return {"case": name, "kernel": kernel, "ms": float("nan"), "peak_mb": float("nan"),
-                "queries": tensors[0].shape[0], "auto": choose_kernel("auto", tensors[3].shape[1], tensors[5])}
+        return {
+            "case": name,
+            "kernel": kernel,
+            "ms": float("nan"),
+            "peak_mb": float("nan"),
+            "queries": tensors[0].shape[0],
+            "auto": choose_kernel("auto", tensors[3].shape[1], tensors[5]),
+        }
     _sync(device)
     if device.startswith("cuda"):
         peak_mb = (torch.cuda.max_memory_allocated() - base_cuda) / 2**20
@@ -112,8 +125,14 @@ def measure(name, kernel, samples, device, repeats):
         step(*tensors, kernel)
         _sync(device)
         times.append(time.perf_counter() - t0)
-    return {"case": name, "kernel": kernel, "ms": 1000 * min(times), "peak_mb": peak_mb,
-            "queries": tensors[0].shape[0], "auto": choose_kernel("auto", tensors[3].shape[1], tensors[5])}
+    return {
+        "case": name,
+        "kernel": kernel,
+        "ms": 1000 * min(times),
+        "peak_mb": peak_mb,
+        "queries": tensors[0].shape[0],
+        "auto": choose_kernel("auto", tensors[3].shape[1], tensors[5]),
+    }
 
 
 def main():
@@ -134,24 +153,46 @@ def main():
     for name in args.cases:
         for kernel in KERNELS:
             if args.device == "cpu":  # fresh process: peak RSS growth belongs to this case alone
-                cmd = [sys.executable, __file__, "--samples", str(args.samples), "--repeats", str(args.repeats),
-                       "--device", "cpu", "--threads", str(args.threads), "--one", name, kernel]
+                cmd = [
+                    sys.executable,
+                    __file__,
+                    "--samples",
+                    str(args.samples),
+                    "--repeats",
+                    str(args.repeats),
+                    "--device",
+                    "cpu",
+                    "--threads",
+                    str(args.threads),
+                    "--one",
+                    name,
+                    kernel,
+                ]
                 res = subprocess.run(cmd, capture_output=True, text=True, check=True)
                 rows.append(json.loads(res.stdout.strip().splitlines()[-1]))
             else:
                 rows.append(measure(name, kernel, args.samples, args.device, args.repeats))
             r = rows[-1]
-            print(f"{r['case']:>18} {r['kernel']:>7}: {r['ms']:9.1f} ms fwd+bwd, peak +{r['peak_mb']:8.1f} MiB "
-                  f"({r['queries']} queries)", flush=True)
-    print(f"\ndevice={args.device} samples={args.samples} threads={torch.get_num_threads()} "
-          f"torch={torch.__version__}; 'auto' = dense when keys/sample <= {DENSE_RATIO} x list length")
-    print(f"{'case':>18} | {'gather ms':>10} {'MiB':>8} | {'dense ms':>10} {'MiB':>8} | {'masked ms':>10} {'MiB':>8} "
-          f"| faster of gather/dense | auto picks")
+            print(
+                f"{r['case']:>18} {r['kernel']:>7}: {r['ms']:9.1f} ms fwd+bwd, peak +{r['peak_mb']:8.1f} MiB "
+                f"({r['queries']} queries)",
+                flush=True,
+            )
+    print(
+        f"\ndevice={args.device} samples={args.samples} threads={torch.get_num_threads()} "
+        f"torch={torch.__version__}; 'auto' = dense when keys/sample <= {DENSE_RATIO} x list length"
+    )
+    print(
+        f"{'case':>18} | {'gather ms':>10} {'MiB':>8} | {'dense ms':>10} {'MiB':>8} | {'masked ms':>10} {'MiB':>8} "
+        f"| faster of gather/dense | auto picks"
+    )
     for name in args.cases:
         g, d, m = (next(r for r in rows if r["case"] == name and r["kernel"] == kn) for kn in KERNELS)
         faster = "gather" if g["ms"] < d["ms"] else "dense"
-        print(f"{name:>18} | {g['ms']:10.1f} {g['peak_mb']:8.1f} | {d['ms']:10.1f} {d['peak_mb']:8.1f} | "
-              f"{m['ms']:10.1f} {m['peak_mb']:8.1f} | {faster:>6} | {g['auto']}")
+        print(
+            f"{name:>18} | {g['ms']:10.1f} {g['peak_mb']:8.1f} | {d['ms']:10.1f} {d['peak_mb']:8.1f} | "
+            f"{m['ms']:10.1f} {m['peak_mb']:8.1f} | {faster:>6} | {g['auto']}"
+        )
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ Example::
     python benchmarks/bench_preprocess.py --num-scenarios 200 --num-shards 8 --workers 2
     MTR_ROOT=/path/to/MTR python benchmarks/bench_preprocess.py
 """
+
 from __future__ import annotations
 
 import argparse
@@ -74,9 +75,12 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--work-dir", type=Path, default=Path(tempfile.gettempdir()) / "mtr_kinematic_bench_preprocess")
     parser.add_argument("--repeat", type=int, default=1, help="timed runs of our tool (best is reported)")
-    parser.add_argument("--preset", default="simple",
-                        help="synthetic preset (default simple: upstream's data_preprocess.py rejects the driveways of "
-                             "the womd preset, so the comparison needs simple scenes)")
+    parser.add_argument(
+        "--preset",
+        default="simple",
+        help="synthetic preset (default simple: upstream's data_preprocess.py rejects the driveways of "
+        "the womd preset, so the comparison needs simple scenes)",
+    )
     args = parser.parse_args()
 
     from mtr_kinematic.synthetic import write_synthetic_shards
@@ -84,13 +88,23 @@ def main() -> int:
     raw = args.work_dir / f"raw_{args.preset}_n{args.num_scenarios}_s{args.num_shards}_seed{args.seed}" / "training"
     if not raw.is_dir() or len(preprocess.list_sources(raw)) != args.num_shards:
         t0 = time.perf_counter()
-        write_synthetic_shards(raw, num_scenarios=args.num_scenarios, num_shards=args.num_shards, seed=args.seed,
-                               workers=args.workers, preset=args.preset)
-        print(f"generated {args.num_scenarios} synthetic scenarios in {args.num_shards} shards: "
-              f"{time.perf_counter() - t0:.1f} s -> {raw}")
+        write_synthetic_shards(
+            raw,
+            num_scenarios=args.num_scenarios,
+            num_shards=args.num_shards,
+            seed=args.seed,
+            workers=args.workers,
+            preset=args.preset,
+        )
+        print(
+            f"generated {args.num_scenarios} synthetic scenarios in {args.num_shards} shards: "
+            f"{time.perf_counter() - t0:.1f} s -> {raw}"
+        )
     size_mb = sum(p.stat().st_size for p in preprocess.list_sources(raw)) / 1e6
-    print(f"input: {args.num_scenarios} scenarios, {args.num_shards} shards, {size_mb:.1f} MB; workers={args.workers}; "
-          f"{os.cpu_count()} CPUs visible")
+    print(
+        f"input: {args.num_scenarios} scenarios, {args.num_shards} shards, {size_mb:.1f} MB; workers={args.workers}; "
+        f"{os.cpu_count()} CPUs visible"
+    )
 
     ours_out = args.work_dir / "out_ours"
     best = float("inf")
@@ -113,9 +127,18 @@ def main() -> int:
         up_out = args.work_dir / "out_upstream"
         shutil.rmtree(up_out, ignore_errors=True)
         proc = subprocess.run(
-            [sys.executable, "-c", _UPSTREAM, str(Path(mtr_root) / "mtr" / "datasets" / "waymo"), str(raw),
-             str(up_out), str(args.workers)],
-            capture_output=True, text=True, env={**os.environ, "CUDA_VISIBLE_DEVICES": ""},
+            [
+                sys.executable,
+                "-c",
+                _UPSTREAM,
+                str(Path(mtr_root) / "mtr" / "datasets" / "waymo"),
+                str(raw),
+                str(up_out),
+                str(args.workers),
+            ],
+            capture_output=True,
+            text=True,
+            env={**os.environ, "CUDA_VISIBLE_DEVICES": ""},
         )
         if proc.returncode != 0:
             print("upstream preprocessing failed:\n" + proc.stderr[-3000:])
@@ -128,8 +151,10 @@ def main() -> int:
             names = [p.name for p in ours_files]
             same_names = names == sorted(p.name for p in up_out.glob("sample_*.pkl"))
             identical = same_names and all(_same(_load(p), _load(up_out / p.name)) for p in ours_files)
-            print(f"upstream TensorFlow import: {res['import_seconds']:.1f} s (not counted); "
-                  f"identical samples: {identical} ({len(names)} files)")
+            print(
+                f"upstream TensorFlow import: {res['import_seconds']:.1f} s (not counted); "
+                f"identical samples: {identical} ({len(names)} files)"
+            )
     else:
         print("MTR_ROOT not set: upstream's preprocessing not run")
 

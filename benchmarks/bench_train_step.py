@@ -19,6 +19,7 @@ Examples::
     MTR_ROOT=/path/to/built/MTR python benchmarks/bench_train_step.py --device cuda --full
     python benchmarks/bench_train_step.py --device cpu --kernels device --scenes 1 --objects 16 --polylines 32 --steps 2
 """
+
 from __future__ import annotations
 
 import argparse
@@ -78,12 +79,18 @@ def time_steps(model: torch.nn.Module, batch: dict, device: torch.device, steps:
         _sync(device)
         times.append(time.perf_counter() - t)
     peak = torch.cuda.max_memory_allocated(device) if device.type == "cuda" else None
-    return {"best_s": min(times), "median_s": statistics.median(times), "it_per_s": 1.0 / statistics.median(times),
-            "peak_bytes": peak, "finite": all(map(lambda v: v == v and abs(v) != float("inf"), losses))}
+    return {
+        "best_s": min(times),
+        "median_s": statistics.median(times),
+        "it_per_s": 1.0 / statistics.median(times),
+        "peak_bytes": peak,
+        "finite": all(map(lambda v: v == v and abs(v) != float("inf"), losses)),
+    }
 
 
-def upstream_compiled(stack: contextlib.ExitStack, cfg: Any, points: str, like: MotionTransformer,
-                      device: torch.device):
+def upstream_compiled(
+    stack: contextlib.ExitStack, cfg: Any, points: str, like: MotionTransformer, device: torch.device
+):
     """``(model, note)``: upstream's model with its compiled ops and ``like``'s weights (kept importable by
     ``stack``), or ``(None, the reason it is not measured)``."""
     root = os.environ.get("MTR_ROOT")
@@ -98,7 +105,10 @@ def upstream_compiled(stack: contextlib.ExitStack, cfg: Any, points: str, like: 
     try:
         model = up.MotionTransformer(config=copy.deepcopy(cfg))
     except ImportError as err:
-        return None, f"upstream's CUDA extensions are not built in {root} ({err}); run python setup.py build_ext --inplace there"
+        return (
+            None,
+            f"upstream's CUDA extensions are not built in {root} ({err}); run python setup.py build_ext --inplace there",
+        )
     model.load_state_dict(like.state_dict(), strict=True)
     return model.to(device), f"upstream MTR at {root} with its compiled CUDA ops"
 
@@ -108,9 +118,12 @@ def main() -> None:
     ap.add_argument("--config", default=str(REPO / "cfgs/waymo/_base_/mtr_2m.yaml"))
     ap.add_argument("--full", action="store_true", help="upstream's full MTR config (65.8M parameters)")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    ap.add_argument("--kernels", default=None,
-                    help="force our model's kernel path (auto, cpu, device, reference; default: MODEL.KERNELS, or "
-                         "$MTR_KINEMATIC_KERNELS when set)")
+    ap.add_argument(
+        "--kernels",
+        default=None,
+        help="force our model's kernel path (auto, cpu, device, reference; default: MODEL.KERNELS, or "
+        "$MTR_KINEMATIC_KERNELS when set)",
+    )
     ap.add_argument("--scenes", type=int, default=10)
     ap.add_argument("--centers", type=int, default=8)
     ap.add_argument("--objects", type=int, default=128)
@@ -130,18 +143,33 @@ def main() -> None:
         for section, values in FULL_OVERRIDES.items():
             cfg[section].update(values)
     dec = cfg.MOTION_DECODER
-    points = str(write_random_intention_points(Path(tempfile.mkdtemp(prefix="bench_train_step_")) / "ip.pkl",
-                                               object_types=dec.OBJECT_TYPE, x_range=(-10, 120), y_range=(-40, 40)))
+    points = str(
+        write_random_intention_points(
+            Path(tempfile.mkdtemp(prefix="bench_train_step_")) / "ip.pkl",
+            object_types=dec.OBJECT_TYPE,
+            x_range=(-10, 120),
+            y_range=(-40, 40),
+        )
+    )
     dec.INTENTION_POINTS_FILE = points
-    batch = make_random_batch(num_scenes=args.scenes, centers_per_scene=args.centers, num_objects=args.objects,
-                              num_polylines=args.polylines, num_points=args.points, pad_scenes=False, seed=0)
+    batch = make_random_batch(
+        num_scenes=args.scenes,
+        centers_per_scene=args.centers,
+        num_objects=args.objects,
+        num_polylines=args.polylines,
+        num_points=args.points,
+        pad_scenes=False,
+        seed=0,
+    )
     torch.manual_seed(0)
     ours = MotionTransformer(copy.deepcopy(cfg))
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"{torch.get_num_threads()} CPU threads"
     n_params = sum(p.numel() for p in ours.parameters())
     print(f"device  {device} ({name}); torch {torch.__version__}")
-    print(f"config  {'upstream full MTR' if args.full else args.config} ({n_params:,} parameters); batch "
-          f"{args.scenes} scenes x {args.centers} centres, {args.objects} agents, {args.polylines} polylines")
+    print(
+        f"config  {'upstream full MTR' if args.full else args.config} ({n_params:,} parameters); batch "
+        f"{args.scenes} scenes x {args.centers} centres, {args.objects} agents, {args.polylines} polylines"
+    )
     results: Dict[str, Optional[Dict[str, Any]]] = {}
     label = f"ours ({args.kernels or requested_kernels()})"
     with use_kernels(args.kernels) if args.kernels else contextlib.nullcontext():
@@ -157,16 +185,34 @@ def main() -> None:
     print(f"{'model':16s} {'it/s':>8s} {'best s':>8s} {'median s':>9s} {'peak memory':>12s}")
     for key, r in results.items():
         peak = f"{r['peak_bytes'] / 2**30:9.2f} GiB" if r["peak_bytes"] is not None else f"{'-':>12s}"
-        print(f"{key:16s} {r['it_per_s']:8.2f} {r['best_s']:8.3f} {r['median_s']:9.3f} {peak}"
-              + ("" if r["finite"] else "  (non-finite loss!)"))
+        print(
+            f"{key:16s} {r['it_per_s']:8.2f} {r['best_s']:8.3f} {r['median_s']:9.3f} {peak}"
+            + ("" if r["finite"] else "  (non-finite loss!)")
+        )
     if "upstream" in results:
         a, b = results[label], results["upstream"]
-        print(f"ours / upstream: {a['it_per_s'] / b['it_per_s']:.2f}x the iterations per second"
-              + (f", {a['peak_bytes'] / b['peak_bytes']:.2f}x the peak memory" if a["peak_bytes"] and b["peak_bytes"] else ""))
+        print(
+            f"ours / upstream: {a['it_per_s'] / b['it_per_s']:.2f}x the iterations per second"
+            + (
+                f", {a['peak_bytes'] / b['peak_bytes']:.2f}x the peak memory"
+                if a["peak_bytes"] and b["peak_bytes"]
+                else ""
+            )
+        )
     if args.json:
-        Path(args.json).write_text(json.dumps({"device": str(device), "device_name": name, "full": args.full,
-                                               "parameters": n_params, "upstream_note": note, "results": results},
-                                              indent=2))
+        Path(args.json).write_text(
+            json.dumps(
+                {
+                    "device": str(device),
+                    "device_name": name,
+                    "full": args.full,
+                    "parameters": n_params,
+                    "upstream_note": note,
+                    "results": results,
+                },
+                indent=2,
+            )
+        )
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ over Python threads must run on the counting thread (e.g. ``torch.set_num_thread
 
 A benchmark helper (``benchmarks/bench_device_path.py`` imports it from this folder), not part of the package.
 """
+
 from __future__ import annotations
 
 import collections
@@ -35,13 +36,24 @@ __all__ = ["DispatchCounter", "SYNC_OPS"]
 _aten = torch.ops.aten
 
 #: Ops that always make the host wait for the device.
-SYNC_OPS = frozenset({
-    "aten::_local_scalar_dense", "aten::nonzero", "aten::masked_select", "aten::unique_consecutive",
-    "aten::_unique", "aten::_unique2", "aten::unique_dim", "aten::equal", "aten::bincount", "aten::allclose",
-})
+SYNC_OPS = frozenset(
+    {
+        "aten::_local_scalar_dense",
+        "aten::nonzero",
+        "aten::masked_select",
+        "aten::unique_consecutive",
+        "aten::_unique",
+        "aten::_unique2",
+        "aten::unique_dim",
+        "aten::equal",
+        "aten::bincount",
+        "aten::allclose",
+    }
+)
 _EXTRA_VIEWS = frozenset({"aten::_unsafe_view", "aten::alias", "aten::lift_fresh", "aten::detach"})
-_ALLOCATIONS = frozenset({"aten::empty", "aten::empty_like", "aten::empty_strided", "aten::new_empty",
-                          "aten::new_empty_strided"})
+_ALLOCATIONS = frozenset(
+    {"aten::empty", "aten::empty_like", "aten::empty_strided", "aten::new_empty", "aten::new_empty_strided"}
+)
 
 
 def _is_bool_index(x: Any) -> bool:
@@ -145,5 +157,11 @@ class DispatchCounter(TorchDispatchMode):
 
     def summary(self) -> Dict[str, Any]:
         """The totals, the 15 most frequent compute ops and the syncs by reason, as a plain dict."""
-        return {"compute": self.compute, "views": self.views, "allocations": self.allocations, "syncs": self.syncs,
-                "top_compute_ops": dict(self.by_op.most_common(15)), "syncs_by_reason": dict(self.sync_by_reason)}
+        return {
+            "compute": self.compute,
+            "views": self.views,
+            "allocations": self.allocations,
+            "syncs": self.syncs,
+            "top_compute_ops": dict(self.by_op.most_common(15)),
+            "syncs_by_reason": dict(self.sync_by_reason),
+        }

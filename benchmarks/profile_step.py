@@ -12,6 +12,7 @@ Examples::
     python benchmarks/profile_step.py --threads 2 --eval --shapes  # eval forward, by input shape
     python benchmarks/profile_step.py --threads 2 --memory         # + live-tensor peak
 """
+
 from __future__ import annotations
 
 import argparse
@@ -47,10 +48,16 @@ def main() -> None:
     ap.add_argument("--rows", type=int, default=30)
     ap.add_argument("--shapes", action="store_true", help="group ops by input shape")
     ap.add_argument("--memory", action="store_true", help="also the live-tensor peak of one step")
-    ap.add_argument("--tune-allocator", dest="tune_allocator", action="store_true", default=True,
-                    help="acceleration.tune_cpu_allocator() first, as the CPU tools do (the default)")
-    ap.add_argument("--no-tune-allocator", dest="tune_allocator", action="store_false",
-                    help="leave glibc's allocator as it is")
+    ap.add_argument(
+        "--tune-allocator",
+        dest="tune_allocator",
+        action="store_true",
+        default=True,
+        help="acceleration.tune_cpu_allocator() first, as the CPU tools do (the default)",
+    )
+    ap.add_argument(
+        "--no-tune-allocator", dest="tune_allocator", action="store_false", help="leave glibc's allocator as it is"
+    )
     args = ap.parse_args()
     if args.tune_allocator:
         from mtr_kinematic.backbone.acceleration import tune_cpu_allocator
@@ -61,10 +68,14 @@ def main() -> None:
     cfg = copy.deepcopy(load_config(args.config).MODEL)
     dec = cfg.MOTION_DECODER
     tmp = Path(tempfile.mkdtemp(prefix="profile_step_"))
-    dec.INTENTION_POINTS_FILE = str(write_random_intention_points(
-        tmp / "intention_points.pkl", object_types=dec.OBJECT_TYPE, x_range=(-10, 120), y_range=(-40, 40)))
-    batch = make_random_batch(num_scenes=4, centers_per_scene=8, num_objects=128, num_polylines=768, num_points=20,
-                              pad_scenes=False, seed=0)
+    dec.INTENTION_POINTS_FILE = str(
+        write_random_intention_points(
+            tmp / "intention_points.pkl", object_types=dec.OBJECT_TYPE, x_range=(-10, 120), y_range=(-40, 40)
+        )
+    )
+    batch = make_random_batch(
+        num_scenes=4, centers_per_scene=8, num_objects=128, num_polylines=768, num_points=20, pad_scenes=False, seed=0
+    )
     torch.manual_seed(0)
     model = MotionTransformer(cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
@@ -90,23 +101,28 @@ def main() -> None:
         fn()
     events = sorted(prof.key_averages(group_by_input_shape=args.shapes), key=lambda e: -e.self_cpu_time_total)
     total = sum(e.self_cpu_time_total for e in events) / 1e6
-    print(f"{'eval forward' if args.eval else 'training step'}: {total:.3f} s of self CPU time over "
-          f"{torch.get_num_threads()} threads")
-    for e in events[:args.rows]:
+    print(
+        f"{'eval forward' if args.eval else 'training step'}: {total:.3f} s of self CPU time over "
+        f"{torch.get_num_threads()} threads"
+    )
+    for e in events[: args.rows]:
         shapes = f"  {str(e.input_shapes)[:100]}" if args.shapes else ""
         print(f"{e.self_cpu_time_total / 1e3:9.1f} ms {e.count:6d}  {e.key[:48]:48s}{shapes}")
     if args.memory:
         rss = _rss_bytes()
-        with profile(activities=[ProfilerActivity.CPU], profile_memory=True, record_shapes=True,
-                     with_stack=True) as mem:
+        with profile(
+            activities=[ProfilerActivity.CPU], profile_memory=True, record_shapes=True, with_stack=True
+        ) as mem:
             fn()
         path = tmp / "memory.json"
         mem.export_memory_timeline(str(path), device="cpu")
         times, sizes = json.load(open(path))
         live = [sum(s) for s in sizes]
         peak = max(range(len(live)), key=live.__getitem__)
-        print(f"memory: live tensors peak at {live[peak] / 2**30:.2f} GiB ({(times[peak] - times[0]) / 1e6:.1f} s "
-              f"into the profiled step); resident set before the step {rss / 2**30:.2f} GiB")
+        print(
+            f"memory: live tensors peak at {live[peak] / 2**30:.2f} GiB ({(times[peak] - times[0]) / 1e6:.1f} s "
+            f"into the profiled step); resident set before the step {rss / 2**30:.2f} GiB"
+        )
         from torch.profiler._memory_profiler import _CATEGORY_TO_INDEX  # the timeline's columns
 
         names = [getattr(c, "name", "unknown").lower() for c in sorted(_CATEGORY_TO_INDEX, key=_CATEGORY_TO_INDEX.get)]

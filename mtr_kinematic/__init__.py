@@ -16,6 +16,7 @@ into the portable registry and into upstream's decoder registry: at once if upst
 ``mtr.models.motion_decoder`` is already imported, otherwise as soon as it is imported.
 :func:`register` (idempotent) also imports upstream's decoder package itself when it can.
 """
+
 from __future__ import annotations
 
 __version__ = "0.1.0"

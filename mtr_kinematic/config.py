@@ -22,6 +22,7 @@ upstream's ``mtr/config.py`` the rules here are a superset:
 Every loaded section remembers its file and key path, so :func:`require`, :func:`check_choice` and
 :func:`check_type` can name both in their errors.
 """
+
 from __future__ import annotations
 
 import ast
@@ -62,8 +63,10 @@ _ORIGIN_ATTR = "_mtrk_origin"  # (file or None, key path) stored outside the dic
 
 #: Sections whose every key ``--set`` accepts even where a config leaves the key (or the section) out:
 #: dotted path -> ``"module:function"`` returning the section's defaults (imported on first use).
-SECTION_DEFAULTS: dict[str, str] = {"DATA_CONFIG.INPUT_NOISE": "mtr_kinematic.data.noise:default_section",
-                                    "MODEL.MOTION_DECODER.KINEMATICS": "mtr_kinematic.heads.config:default_section"}
+SECTION_DEFAULTS: dict[str, str] = {
+    "DATA_CONFIG.INPUT_NOISE": "mtr_kinematic.data.noise:default_section",
+    "MODEL.MOTION_DECODER.KINEMATICS": "mtr_kinematic.heads.config:default_section",
+}
 
 
 class ConfigError(ValueError):
@@ -349,12 +352,12 @@ def _fill_section_defaults(config: Any, key: str) -> None:
             return
         module, _, function = target.partition(":")
         defaults = getattr(importlib.import_module(module), function)()
-        leaf = key[len(section) + 1:].split(".")[0] if key != section else None
+        leaf = key[len(section) + 1 :].split(".")[0] if key != section else None
         if leaf is not None and leaf not in defaults and leaf in node.get(name, {}):
             return  # a key the defaults do not cover (a sub-section the config has)
         if name not in node:
             node[name] = EasyDict()
-        for k in ([leaf] if leaf in defaults else defaults):  # an unknown key: all, so its error lists them
+        for k in [leaf] if leaf in defaults else defaults:  # an unknown key: all, so its error lists them
             if k not in node[name]:
                 node[name][k] = defaults[k]
 
@@ -362,9 +365,7 @@ def _fill_section_defaults(config: Any, key: str) -> None:
 def _unknown(full_key: str, parent: str, part: str, node: Any) -> None:
     allowed = sorted(str(k) for k in node) if isinstance(node, dict) else []
     where = parent or "<top level>"
-    raise ConfigError(
-        f"--set {full_key}: no key {part!r} under {where}; allowed keys there: {allowed}"
-    )
+    raise ConfigError(f"--set {full_key}: no key {part!r} under {where}; allowed keys there: {allowed}")
 
 
 # ---------------------------------------------------------------------------------------------- validation
@@ -455,7 +456,7 @@ def experiment_group_and_tag(cfg_file: str | os.PathLike) -> tuple[str, str]:
     parts = p.parent.parts
     if "cfgs" in parts:
         idx = len(parts) - 1 - parts[::-1].index("cfgs")
-        group = "/".join(parts[idx + 1:])
+        group = "/".join(parts[idx + 1 :])
     else:
         group = p.parent.name
     return group, p.stem

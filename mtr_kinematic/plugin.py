@@ -25,6 +25,7 @@ op is first called, so this package is normally not imported from inside upstrea
 hook is used instead; if that very package is the one being imported, the next ``register()`` call
 completes the registration.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -58,8 +59,9 @@ def _initializing(module: Optional[ModuleType]) -> bool:
 
 def _upstream_import_in_progress() -> bool:
     """True when some ``mtr`` / ``mtr.*`` module is half-imported (we are inside upstream's imports)."""
-    return any(_initializing(mod) for name, mod in list(sys.modules.items())
-               if name == "mtr" or name.startswith("mtr."))
+    return any(
+        _initializing(mod) for name, mod in list(sys.modules.items()) if name == "mtr" or name.startswith("mtr.")
+    )
 
 
 # ------------------------------------------------------------------------------------------ import hook
@@ -174,7 +176,9 @@ def register_upstream(module: Optional[ModuleType] = None, import_now: bool = Tr
     registry = getattr(mod, "__all__", None)
     base = getattr(mod, "MTRDecoder", None)
     if not isinstance(registry, dict) or base is None:
-        warnings.warn(f"{_UPSTREAM_MODULE} has no __all__ dict / MTRDecoder; not registering", RuntimeWarning)
+        warnings.warn(
+            f"{_UPSTREAM_MODULE} has no __all__ dict / MTRDecoder; not registering", RuntimeWarning, stacklevel=2
+        )
         return None
     cls = make_kinematic_decoder(base)
     existing = registry.get(NAME)

@@ -1,4 +1,5 @@
 """Shared pytest fixtures: paths to ../shared data and the optional upstream MTR checkout."""
+
 from __future__ import annotations
 
 import os
@@ -38,7 +39,9 @@ def mtr_root() -> Path:
         pytest.skip("MTR_ROOT is not set: fetch sshaoshuai/MTR, clone it outside the repo and set MTR_ROOT")
     path = Path(root).expanduser().resolve()
     if not (path / "mtr" / "models" / "motion_decoder" / "mtr_decoder.py").is_file():
-        pytest.skip(f"MTR_ROOT={path} is not an upstream MTR work tree (mtr/models/motion_decoder/mtr_decoder.py missing)")
+        pytest.skip(
+            f"MTR_ROOT={path} is not an upstream MTR work tree (mtr/models/motion_decoder/mtr_decoder.py missing)"
+        )
     return path
 
 
@@ -54,5 +57,5 @@ def pytest_terminal_summary(terminalreporter) -> None:
     terminalreporter.write_sep("-", "faults injected, inputs fuzzed, refusals checked")
     for category, items in sorted(report.items()):
         outcomes = Counter(item for item in items if item.startswith("outcome "))
-        detail = ", ".join(f"{k[len('outcome '):]}: {n}" for k, n in sorted(outcomes.items()))
+        detail = ", ".join(f"{k[len('outcome ') :]}: {n}" for k, n in sorted(outcomes.items()))
         terminalreporter.write_line(f"{category}: {len(items)}" + (f" ({detail})" if detail else ""))

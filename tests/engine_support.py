@@ -1,4 +1,5 @@
 """Helpers for the engine tests: a tiny synthetic workspace, a small model, and launcher invocations."""
+
 from __future__ import annotations
 
 import os
@@ -19,22 +20,39 @@ CFG = "cfgs/waymo/mtr_f3_100pct.yaml"
 
 #: A ~120k-parameter model of the same structure: the engine's behaviour, not the model's, is under test.
 SMALL_MODEL = [
-    "MODEL.CONTEXT_ENCODER.D_MODEL", "32", "MODEL.CONTEXT_ENCODER.NUM_ATTN_LAYERS", "1",
-    "MODEL.CONTEXT_ENCODER.NUM_CHANNEL_IN_MLP_AGENT", "32", "MODEL.CONTEXT_ENCODER.NUM_CHANNEL_IN_MLP_MAP", "16",
-    "MODEL.MOTION_DECODER.D_MODEL", "32", "MODEL.MOTION_DECODER.NUM_DECODER_LAYERS", "1",
-    "MODEL.MOTION_DECODER.MAP_D_MODEL", "16", "MODEL.MOTION_DECODER.NUM_BASE_MAP_POLYLINES", "32",
-    "MODEL.MOTION_DECODER.NUM_WAYPOINT_MAP_POLYLINES", "16", "DATA_CONFIG.NUM_OF_SRC_POLYLINES", "128",
+    "MODEL.CONTEXT_ENCODER.D_MODEL",
+    "32",
+    "MODEL.CONTEXT_ENCODER.NUM_ATTN_LAYERS",
+    "1",
+    "MODEL.CONTEXT_ENCODER.NUM_CHANNEL_IN_MLP_AGENT",
+    "32",
+    "MODEL.CONTEXT_ENCODER.NUM_CHANNEL_IN_MLP_MAP",
+    "16",
+    "MODEL.MOTION_DECODER.D_MODEL",
+    "32",
+    "MODEL.MOTION_DECODER.NUM_DECODER_LAYERS",
+    "1",
+    "MODEL.MOTION_DECODER.MAP_D_MODEL",
+    "16",
+    "MODEL.MOTION_DECODER.NUM_BASE_MAP_POLYLINES",
+    "32",
+    "MODEL.MOTION_DECODER.NUM_WAYPOINT_MAP_POLYLINES",
+    "16",
+    "DATA_CONFIG.NUM_OF_SRC_POLYLINES",
+    "128",
 ]
 
 #: No dropout: a data-parallel step can then be compared with a single-process one.
 NO_DROPOUT = ["MODEL.CONTEXT_ENCODER.DROPOUT_OF_ATTN", "0.0", "MODEL.MOTION_DECODER.DROPOUT_OF_ATTN", "0.0"]
 
 
-def make_workspace(root: Path, num_train: int = 6, num_val: int = 3, num_test: int = 0, seed: int = 1,
-                   centres_per_scene: int = 0) -> SyntheticWorkspace:
+def make_workspace(
+    root: Path, num_train: int = 6, num_val: int = 3, num_test: int = 0, seed: int = 1, centres_per_scene: int = 0
+) -> SyntheticWorkspace:
     """A simple-preset workspace; ``centres_per_scene > 0`` keeps exactly that many tracks to predict per scene."""
-    ws = build_synthetic_workspace(root, num_train=num_train, num_val=num_val, num_test=num_test, seed=seed,
-                                   preset="simple", progress=False)
+    ws = build_synthetic_workspace(
+        root, num_train=num_train, num_val=num_val, num_test=num_test, seed=seed, preset="simple", progress=False
+    )
     if centres_per_scene:
         _limit_tracks_to_predict(ws.data_root, centres_per_scene)
     return ws
@@ -43,7 +61,8 @@ def make_workspace(root: Path, num_train: int = 6, num_val: int = 3, num_test: i
 def _limit_tracks_to_predict(data_root: Path, k: int) -> None:
     for info_file in data_root.glob("*_infos.pkl"):
         split_dir = data_root / info_file.name.replace("_infos.pkl", "").replace("_val", "_validation").replace(
-            "_test", "_testing")
+            "_test", "_testing"
+        )
         infos = pickle.loads(info_file.read_bytes())
         for info in infos:
             ttp = info["tracks_to_predict"]
@@ -59,15 +78,42 @@ def _limit_tracks_to_predict(data_root: Path, k: int) -> None:
 
 def train_args(ws: SyntheticWorkspace, out: Path, tag: str, *extra: str, sets: Sequence[str] = ()) -> List[str]:
     """``tools/train.py`` arguments for the small model on ``ws`` (``--set`` last)."""
-    return ["--cfg_file", CFG, "--workers", "0", "--extra_tag", tag, "--output_root", str(out), *extra,
-            "--set", *workspace_overrides(ws), *SMALL_MODEL, *sets]
+    return [
+        "--cfg_file",
+        CFG,
+        "--workers",
+        "0",
+        "--extra_tag",
+        tag,
+        "--output_root",
+        str(out),
+        *extra,
+        "--set",
+        *workspace_overrides(ws),
+        *SMALL_MODEL,
+        *sets,
+    ]
 
 
-def eval_args(ws: SyntheticWorkspace, out: Path, tag: str, *extra: str, sets: Sequence[str] = (),
-              split: str = "validation") -> List[str]:
+def eval_args(
+    ws: SyntheticWorkspace, out: Path, tag: str, *extra: str, sets: Sequence[str] = (), split: str = "validation"
+) -> List[str]:
     """``tools/test.py`` arguments for the small model on ``ws``."""
-    return ["--cfg_file", CFG, "--workers", "0", "--extra_tag", tag, "--output_root", str(out), *extra,
-            "--set", *workspace_overrides(ws, split), *SMALL_MODEL, *sets]
+    return [
+        "--cfg_file",
+        CFG,
+        "--workers",
+        "0",
+        "--extra_tag",
+        tag,
+        "--output_root",
+        str(out),
+        *extra,
+        "--set",
+        *workspace_overrides(ws, split),
+        *SMALL_MODEL,
+        *sets,
+    ]
 
 
 def process_tree(pid: int) -> List[int]:
@@ -105,7 +151,9 @@ def kill_tree(pid: int, sig: int = signal.SIGKILL) -> None:
     signal_all([*process_tree(pid), pid], sig)
 
 
-def run_tool(args: Sequence[str], timeout: float = 600, env: Dict[str, str] | None = None) -> subprocess.CompletedProcess:
+def run_tool(
+    args: Sequence[str], timeout: float = 600, env: Dict[str, str] | None = None
+) -> subprocess.CompletedProcess:
     """Run a command from the repository root with tqdm quiet (``python``: this interpreter); returns the result.
 
     Past ``timeout`` seconds every process of the command's tree (torchrun's workers included) first dumps its
@@ -115,8 +163,9 @@ def run_tool(args: Sequence[str], timeout: float = 600, env: Dict[str, str] | No
     full_env = dict(os.environ, TQDM_DISABLE="1", OMP_NUM_THREADS="1", PYTHON=sys.executable, PYTHONFAULTHANDLER="1")
     full_env.update(env or {})
     args = [sys.executable if a == "python" else a for a in args]
-    proc = subprocess.Popen(args, cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=full_env)
+    proc = subprocess.Popen(
+        args, cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=full_env
+    )
     try:
         out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -125,8 +174,10 @@ def run_tool(args: Sequence[str], timeout: float = 600, env: Dict[str, str] | No
         time.sleep(3)
         signal_all(tree, signal.SIGKILL)
         out, err = proc.communicate()
-        raise AssertionError(f"{' '.join(args[:4])} ... ran past {timeout:g} s; the stacks of its processes "
-                             f"(SIGABRT) and the end of its stderr:\n{err[-12000:]}") from None
+        raise AssertionError(
+            f"{' '.join(args[:4])} ... ran past {timeout:g} s; the stacks of its processes "
+            f"(SIGABRT) and the end of its stderr:\n{err[-12000:]}"
+        ) from None
     finally:
         if proc.poll() is None:
             kill_tree(proc.pid)

@@ -1,4 +1,5 @@
 """Helpers shared by the evaluation tests (prediction dicts from the real WOMD scenario)."""
+
 from __future__ import annotations
 
 import math
@@ -23,15 +24,21 @@ def real_predictions(womd_scenario_path: Path, tmp_path: Path, with_covs: bool =
     raw.mkdir(parents=True)
     (raw / womd_scenario_path.name).symlink_to(womd_scenario_path)
     preprocess_dataset(tmp_path / "raw", tmp_path / "out", splits=["validation"], workers=1, progress=False)
-    cfg = EasyDict({
-        "DATASET": "WaymoDataset", "DATA_ROOT": str(tmp_path / "out"),
-        "SPLIT_DIR": {"train": "processed_scenarios_validation", "test": "processed_scenarios_validation"},
-        "INFO_FILE": {"train": "processed_scenarios_val_infos.pkl", "test": "processed_scenarios_val_infos.pkl"},
-        "SAMPLE_INTERVAL": {"train": 1, "test": 1},
-        "INFO_FILTER_DICT": {"filter_info_by_object_type": ["TYPE_VEHICLE", "TYPE_PEDESTRIAN", "TYPE_CYCLIST"]},
-        "POINT_SAMPLED_INTERVAL": 1, "NUM_POINTS_EACH_POLYLINE": 20, "VECTOR_BREAK_DIST_THRESH": 1.0,
-        "NUM_OF_SRC_POLYLINES": 768, "CENTER_OFFSET_OF_MAP": [30.0, 0],
-    })
+    cfg = EasyDict(
+        {
+            "DATASET": "WaymoDataset",
+            "DATA_ROOT": str(tmp_path / "out"),
+            "SPLIT_DIR": {"train": "processed_scenarios_validation", "test": "processed_scenarios_validation"},
+            "INFO_FILE": {"train": "processed_scenarios_val_infos.pkl", "test": "processed_scenarios_val_infos.pkl"},
+            "SAMPLE_INTERVAL": {"train": 1, "test": 1},
+            "INFO_FILTER_DICT": {"filter_info_by_object_type": ["TYPE_VEHICLE", "TYPE_PEDESTRIAN", "TYPE_CYCLIST"]},
+            "POINT_SAMPLED_INTERVAL": 1,
+            "NUM_POINTS_EACH_POLYLINE": 20,
+            "VECTOR_BREAK_DIST_THRESH": 1.0,
+            "NUM_OF_SRC_POLYLINES": 768,
+            "CENTER_OFFSET_OF_MAP": [30.0, 0],
+        }
+    )
     ds = WaymoDataset(cfg, training=False)
     batch = collate_batch([ds[0]])
     gt = batch["input_dict"]["center_gt_trajs"]  # (N, 80, 4) agent frame

@@ -1,4 +1,5 @@
 """What the fault and fuzz tests injected, for the summary at the end of a pytest run (tests/conftest.py)."""
+
 from __future__ import annotations
 
 from collections import defaultdict

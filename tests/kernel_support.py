@@ -6,6 +6,7 @@ buffers (BatchNorm statistics) after one training step. :func:`assert_matches` c
 relative to their own largest entry, gradients relative to the largest gradient entry of the step (some gradients
 are 0 in exact arithmetic and hold rounding noise only).
 """
+
 from __future__ import annotations
 
 import copy
@@ -20,8 +21,9 @@ from mtr_kinematic.config import ROOT_DIR, load_config
 from mtr_kinematic.testing import make_random_batch, write_random_intention_points
 
 
-def model_and_batch(tmp_path: Path, method: str = "base", dropout: float = 0.1,
-                    kernels_value: str = "auto") -> Tuple[MotionTransformer, dict]:
+def model_and_batch(
+    tmp_path: Path, method: str = "base", dropout: float = 0.1, kernels_value: str = "auto"
+) -> Tuple[MotionTransformer, dict]:
     """The 2M config's model with the ``method`` decoder (``cfgs/waymo/mtr_{method}_100pct.yaml``), random intention
     points and weights (seed 0), and a small random batch (2 scenes, 3 centre rows, 12 agents, 40 polylines)."""
     cfg = load_config(ROOT_DIR / "cfgs" / "waymo" / f"mtr_{method}_100pct.yaml").MODEL
@@ -33,8 +35,9 @@ def model_and_batch(tmp_path: Path, method: str = "base", dropout: float = 0.1,
     return MotionTransformer(cfg), batch
 
 
-def run_model(model: MotionTransformer, batch: dict, path: str, device: str = "cpu",
-              dtype: torch.dtype = torch.float64) -> Dict[str, Any]:
+def run_model(
+    model: MotionTransformer, batch: dict, path: str, device: str = "cpu", dtype: torch.dtype = torch.float64
+) -> Dict[str, Any]:
     """A copy of ``model`` on ``device`` in ``dtype`` under ``use_kernels(path)``: an eval forward, then one training
     step; results on the CPU (the batch stays on the CPU, as a DataLoader gives it)."""
     model = copy.deepcopy(model).to(device=device, dtype=dtype)
@@ -43,8 +46,10 @@ def run_model(model: MotionTransformer, batch: dict, path: str, device: str = "c
         with torch.no_grad():
             out = model(copy.deepcopy(batch))
         ret = model.motion_decoder.forward_ret_dict
-        result: Dict[str, Any] = {f"eval {k}": out[k].detach().cpu() for k in
-                                  ("pred_trajs", "pred_scores", "obj_feature", "map_feature", "center_objects_feature")}
+        result: Dict[str, Any] = {
+            f"eval {k}": out[k].detach().cpu()
+            for k in ("pred_trajs", "pred_scores", "obj_feature", "map_feature", "center_objects_feature")
+        }
         result["eval pred_dense_trajs"] = ret["pred_dense_trajs"].detach().cpu()
         for layer, (scores, trajs) in enumerate(ret["pred_list"]):
             result[f"eval layer {layer} scores"] = scores.detach().cpu()
@@ -65,8 +70,9 @@ def rel(a: torch.Tensor, b: torch.Tensor) -> float:
     return ((a - b).abs().max() / b.abs().max().clamp_min(1e-300)).item()
 
 
-def assert_matches(got: Dict[str, Any], ref: Dict[str, Any], eval_tol: float, loss_tol: float, grad_tol: float,
-                   buffer_tol: float) -> Dict[str, float]:
+def assert_matches(
+    got: Dict[str, Any], ref: Dict[str, Any], eval_tol: float, loss_tol: float, grad_tol: float, buffer_tol: float
+) -> Dict[str, float]:
     """Assert ``got`` matches ``ref`` at the tolerances; returns the worst error of each kind."""
     worst = {"eval": 0.0, "loss": rel(got["loss"], ref["loss"]), "grad": 0.0, "buffers": 0.0}
     for key in [k for k in ref if k.startswith("eval")]:

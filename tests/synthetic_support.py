@@ -21,6 +21,7 @@ moves by a change's size over the chunk's length, so a change shows once it exce
 0.02 mm on one coordinate of a scene 5.4 km from the origin with 5,867 states, or 7 mm/s on one velocity of a 20 m/s
 scene; any change to the generator's logic moves many values by far more.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -57,8 +58,12 @@ def _walk(msg: Any, path: str, exact: "hashlib._Hash", floats: Dict[str, Dict[st
 def _chunk_stats(values: List[float]) -> Dict[str, Any]:
     v = np.asarray(values, dtype=np.float64)
     parts = np.array_split(v, min(CHUNKS, len(v)))
-    return {"n": len(v), "max_abs": float(np.abs(v).max()),
-            "chunk_mean": [float(p.mean()) for p in parts], "chunk_mean_sq": [float((p * p).mean()) for p in parts]}
+    return {
+        "n": len(v),
+        "max_abs": float(np.abs(v).max()),
+        "chunk_mean": [float(p.mean()) for p in parts],
+        "chunk_mean_sq": [float((p * p).mean()) for p in parts],
+    }
 
 
 def scenario_fingerprint(scenario: Any) -> Dict[str, Any]:
@@ -87,7 +92,7 @@ def fingerprint_differences(got: Dict[str, Any], want: Dict[str, Any]) -> List[s
             continue
         scale = max(w["max_abs"], 1e-300)
         rtol = RTOL[w["dtype"]]
-        for stat, tol in (("max_abs", rtol * scale), ("chunk_mean", rtol * scale), ("chunk_mean_sq", rtol * scale ** 2)):
+        for stat, tol in (("max_abs", rtol * scale), ("chunk_mean", rtol * scale), ("chunk_mean_sq", rtol * scale**2)):
             a, b = np.atleast_1d(g[stat]), np.atleast_1d(w[stat])
             worst = float(np.abs(a - b).max())
             if not worst <= tol:

@@ -1,9 +1,8 @@
 """Opt-in compile / mixed precision / bucket padding (mtr_kinematic.backbone.acceleration) against float32 eager."""
+
 from __future__ import annotations
 
 import copy
-from pathlib import Path
-
 import subprocess
 import sys
 
@@ -138,9 +137,12 @@ def test_amp_training_step_is_close_to_float32(model_cfg, amp):
             loss, tb_dict, grads = _train_step(model, batch, amp=amp, scaler=scaler)
     assert all(torch.isfinite(g).all() for g in grads.values())
     rel = max((grads[k] - grads_ref[k]).abs().max().item() for k in grads_ref) / max(
-        g.abs().max().item() for g in grads_ref.values())
-    print(f"{amp}: loss {loss:.6g} vs float32 {loss_ref:.6g} (rel {abs(loss - loss_ref) / abs(loss_ref):.2e}), "
-          f"gradients rel {rel:.2e}")
+        g.abs().max().item() for g in grads_ref.values()
+    )
+    print(
+        f"{amp}: loss {loss:.6g} vs float32 {loss_ref:.6g} (rel {abs(loss - loss_ref) / abs(loss_ref):.2e}), "
+        f"gradients rel {rel:.2e}"
+    )
     assert torch.isfinite(torch.tensor(loss))
 
 

@@ -1,11 +1,11 @@
 """Pure-PyTorch kNN / local attention / attention layers against brute-force references written here."""
+
 from __future__ import annotations
 
 import math
 
 import pytest
 import torch
-import torch.nn.functional as F
 
 from mtr_kinematic.backbone.layers import (
     MultiheadAttention,
@@ -75,8 +75,9 @@ def ref_local_values(w, v, index_pair, qbatch, key_cnt):
     return out
 
 
-def make_local_problem(key_counts, q_counts, list_len, h=2, d=4, dv=3, seed=0, shuffle_queries=True,
-                       duplicates=False, dtype=torch.float64):
+def make_local_problem(
+    key_counts, q_counts, list_len, h=2, d=4, dv=3, seed=0, shuffle_queries=True, duplicates=False, dtype=torch.float64
+):
     """Random stacked q/k/v and index lists with -1 entries, samples of different sizes."""
     g = torch.Generator().manual_seed(seed)
     key_cnt = torch.tensor(key_counts, dtype=torch.int32)
@@ -161,8 +162,9 @@ def test_knn_validates_inputs():
 @pytest.mark.parametrize("duplicates", [False, True])
 @pytest.mark.parametrize("shuffle", [False, True])
 def test_local_products_match_loop_reference(kernel, duplicates, shuffle):
-    q, k, v, ip, qb, kc = make_local_problem([6, 2, 9], [4, 3, 5], list_len=5, duplicates=duplicates,
-                                             shuffle_queries=shuffle)
+    q, k, v, ip, qb, kc = make_local_problem(
+        [6, 2, 9], [4, 3, 5], list_len=5, duplicates=duplicates, shuffle_queries=shuffle
+    )
     w = local_attention_weights(q, k, ip, qb, kc, kernel=kernel)
     torch.testing.assert_close(w, ref_local_weights(q, k, ip, qb, kc))
     probs = torch.rand(w.shape, dtype=w.dtype)
@@ -177,8 +179,9 @@ def test_local_products_equal_key_counts_fast_path():
     # the map decoder layout: every sample has the same number of keys and of (sorted) queries
     q, k, v, ip, qb, kc = make_local_problem([8, 8, 8], [3, 3, 3], list_len=6, shuffle_queries=False)
     for kernel in KERNELS:
-        torch.testing.assert_close(local_attention_weights(q, k, ip, qb, kc, kernel=kernel),
-                                   ref_local_weights(q, k, ip, qb, kc))
+        torch.testing.assert_close(
+            local_attention_weights(q, k, ip, qb, kc, kernel=kernel), ref_local_weights(q, k, ip, qb, kc)
+        )
 
 
 def test_auto_kernel_choice():
@@ -195,7 +198,7 @@ def dense_masked_reference(query, key, value, index_pair, qbatch, key_cnt, num_h
         q, kk, vv = query, key, value
     else:
         w, b = attn.in_proj_weight, attn.in_proj_bias
-        q, kk, vv = query @ w[:e].T + b[:e], key @ w[e:2 * e].T + b[e:2 * e], value @ w[2 * e:].T + b[2 * e:]
+        q, kk, vv = query @ w[:e].T + b[:e], key @ w[e : 2 * e].T + b[e : 2 * e], value @ w[2 * e :].T + b[2 * e :]
     hd, vd = e // num_heads, vv.shape[1] // num_heads
     offsets = torch.cumsum(key_cnt.long(), 0) - key_cnt.long()
     outs = []
@@ -208,9 +211,9 @@ def dense_masked_reference(query, key, value, index_pair, qbatch, key_cnt, num_h
                 listed[idx] = True
         head_out = []
         for hh in range(num_heads):
-            qi = q[i, hh * hd:(hh + 1) * hd]
-            ki = kk[lo:lo + n, hh * hd:(hh + 1) * hd]
-            vi = vv[lo:lo + n, hh * vd:(hh + 1) * vd]
+            qi = q[i, hh * hd : (hh + 1) * hd]
+            ki = kk[lo : lo + n, hh * hd : (hh + 1) * hd]
+            vi = vv[lo : lo + n, hh * vd : (hh + 1) * vd]
             logits = (ki @ qi) / math.sqrt(hd)
             if listed.any():
                 p = torch.softmax(logits.masked_fill(~listed, float("-inf")), 0)
@@ -240,8 +243,16 @@ def test_local_attention_module_and_gradients_match_dense_masked_reference(kerne
     query = torch.randn(nq, e, dtype=torch.float64, requires_grad=True)
     key = torch.randn(nk, e, dtype=torch.float64, requires_grad=True)
     value = torch.randn(nk, vdim, dtype=torch.float64, requires_grad=True)
-    out, weights = attn(query, key, value, index_pair=ip, query_batch_cnt=None, key_batch_cnt=kc,
-                        index_pair_batch=qb, vdim=vdim if without_weight else None)
+    out, weights = attn(
+        query,
+        key,
+        value,
+        index_pair=ip,
+        query_batch_cnt=None,
+        key_batch_cnt=kc,
+        index_pair_batch=qb,
+        vdim=vdim if without_weight else None,
+    )
     ref = dense_masked_reference(query, key, value, ip, qb, kc, h, attn)
     torch.testing.assert_close(out, ref)
     assert weights.shape == ip.shape and torch.isfinite(weights).all()
@@ -310,21 +321,33 @@ def test_multihead_attention_without_weight_and_vdim():
     ref = torch.zeros(L, N, vdim)
     for n in range(N):
         for hh in range(h):
-            logits = q[:, n, hh * hd:(hh + 1) * hd] @ k[:, n, hh * hd:(hh + 1) * hd].T / math.sqrt(hd)
+            logits = q[:, n, hh * hd : (hh + 1) * hd] @ k[:, n, hh * hd : (hh + 1) * hd].T / math.sqrt(hd)
             p = torch.softmax(logits.masked_fill(kpm[n][None], float("-inf")), -1)
-            ref[:, n, hh * vd:(hh + 1) * vd] = p @ v[:, n, hh * vd:(hh + 1) * vd]
+            ref[:, n, hh * vd : (hh + 1) * vd] = p @ v[:, n, hh * vd : (hh + 1) * vd]
     ref = ref @ attn.out_proj.weight.T + attn.out_proj.bias
     torch.testing.assert_close(out, ref)
 
 
 def test_attention_parameter_layout():
     assert set(MultiheadAttention(6, 2, kdim=4, vdim=4).state_dict()) == {
-        "q_proj_weight", "k_proj_weight", "v_proj_weight", "in_proj_bias", "out_proj.weight", "out_proj.bias"}
+        "q_proj_weight",
+        "k_proj_weight",
+        "v_proj_weight",
+        "in_proj_bias",
+        "out_proj.weight",
+        "out_proj.bias",
+    }
     local = MultiheadAttentionLocal(8, 2)
     assert {k: tuple(v.shape) for k, v in local.state_dict().items()} == {
-        "in_proj_weight": (24, 8), "in_proj_bias": (24,), "out_proj.weight": (8, 8), "out_proj.bias": (8,)}
+        "in_proj_weight": (24, 8),
+        "in_proj_bias": (24,),
+        "out_proj.weight": (8, 8),
+        "out_proj.bias": (8,),
+    }
     assert sorted(MultiheadAttentionLocal(16, 2, without_weight=True, vdim=8).state_dict()) == [
-        "out_proj.bias", "out_proj.weight"]
+        "out_proj.bias",
+        "out_proj.weight",
+    ]
     with pytest.raises(ValueError, match="multiple of num_heads"):
         MultiheadAttention(6, 4)
 
@@ -393,8 +416,9 @@ def test_blocked_gather_kernel_forward_and_gradcheck(monkeypatch, block):
     w = local_attention_weights(q, k, ip, qb, kc, kernel="gather")
     torch.testing.assert_close(w, ref_local_weights(q, k, ip, qb, kc))
     probs = torch.rand(w.shape, dtype=w.dtype)
-    torch.testing.assert_close(local_attention_values(probs, v, ip, qb, kc, kernel="gather"),
-                               ref_local_values(probs, v, ip, qb, kc))
+    torch.testing.assert_close(
+        local_attention_values(probs, v, ip, qb, kc, kernel="gather"), ref_local_values(probs, v, ip, qb, kc)
+    )
     qg, kg, vg, pg = (t.clone().requires_grad_() for t in (q, k, v, probs))
     assert torch.autograd.gradcheck(lambda a, b: local_attention_weights(a, b, ip, qb, kc, kernel="gather"), (qg, kg))
     assert torch.autograd.gradcheck(lambda a, b: local_attention_values(a, b, ip, qb, kc, kernel="gather"), (pg, vg))
@@ -423,7 +447,7 @@ def test_knn_blocking_does_not_change_the_result(monkeypatch, block):
         mask[b, slots] = True
     monkeypatch.setattr(knn_module, "_BLOCK_ELEMS", block)
     idx = knn_dense(pos, mask, k)
-    for b, c in enumerate(counts):
+    for b in range(len(counts)):
         assert idx[b][mask[b]].tolist() == brute_knn(pts[b], k)
         assert (idx[b][~mask[b]] == -1).all()
 
@@ -456,8 +480,8 @@ def test_knn_two_stage_selection_equals_the_full_ranking(monkeypatch, dtype):
     for r in range(dist.shape[0]):  # random floats: the same columns (order within the zeros of row 9 aside)
         assert sorted(cols_got[r][finite[r]].tolist()) == sorted(ref_cols[r][finite[r]].tolist())
     widths.clear()
-    knn_module._smallest_k_two_stage(dist[:, :cols - 1], k)  # not whole groups: the full ranking
-    knn_module._smallest_k_two_stage(dist[:, :8 * (2 * k - 1)], k)  # fewer than 2 k groups: the full ranking
+    knn_module._smallest_k_two_stage(dist[:, : cols - 1], k)  # not whole groups: the full ranking
+    knn_module._smallest_k_two_stage(dist[:, : 8 * (2 * k - 1)], k)  # fewer than 2 k groups: the full ranking
     assert widths == [cols - 1, 8 * (2 * k - 1)]
 
 
@@ -503,7 +527,9 @@ def test_knn_exact_ties_return_one_of_the_tied_tokens():
 # ----------------------------------------------------------------------------- waypoint distances (map collection)
 def _broadcast_min_distance(waypoints, points):
     """Upstream's formulation: one broadcast difference, ``vector_norm`` over xy, min over the waypoints."""
-    return torch.linalg.vector_norm(waypoints[:, :, None, :, :] - points[:, None, :, None, :], dim=-1).min(dim=-1).values
+    return (
+        torch.linalg.vector_norm(waypoints[:, :, None, :, :] - points[:, None, :, None, :], dim=-1).min(dim=-1).values
+    )
 
 
 @pytest.mark.parametrize("shape", [(3, 5, 7, 40), (2, 3, 1, 50), (1, 70, 80, 20)])
@@ -525,7 +551,7 @@ def _assert_exact_top_k_sets(idx, ref, k):
     """Every row of ``idx (N, Q, k)`` holds k distinct points: all those strictly nearer than the k-th exact
     distance of ``ref (N, Q, P)`` and otherwise only points at exactly that distance; samples 1.. have no
     ties, so there it is exactly topk's set."""
-    kth = ref.sort(dim=-1).values[..., k - 1:k]
+    kth = ref.sort(dim=-1).values[..., k - 1 : k]
     for s in range(idx.shape[0]):
         for j in range(idx.shape[1]):
             chosen = set(idx[s, j].tolist())
@@ -710,8 +736,9 @@ def test_masked_dense_attention_matches_listed_softmax_and_its_gradients(duplica
     ``duplicates``) keys listed several times, which weigh as several entries; gradcheck in float64."""
     from mtr_kinematic.backbone.ops.local_attention import masked_dense_attention
 
-    q, k, v, ip, qb, kc = make_local_problem([7, 7, 7], [4, 4, 4], list_len=5, duplicates=duplicates,
-                                             shuffle_queries=False)
+    q, k, v, ip, qb, kc = make_local_problem(
+        [7, 7, 7], [4, 4, 4], list_len=5, duplicates=duplicates, shuffle_queries=False
+    )
     ip[5] = -1  # no key at all
     blocked = torch.zeros(ip.shape, dtype=torch.bool)
     blocked[2, :2] = True
@@ -720,13 +747,16 @@ def test_masked_dense_attention_matches_listed_softmax_and_its_gradients(duplica
     torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
     assert (got[5] == 0).all()
     qg, kg, vg = (t.clone().requires_grad_() for t in (q, k, v))
-    assert torch.autograd.gradcheck(lambda a, b, c: masked_dense_attention(a, b, c, ip, qb, kc, blocked=blocked),
-                                    (qg, kg, vg))
+    assert torch.autograd.gradcheck(
+        lambda a, b, c: masked_dense_attention(a, b, c, ip, qb, kc, blocked=blocked), (qg, kg, vg)
+    )
     g = torch.randn_like(want)
-    grads = torch.autograd.grad((masked_dense_attention(qg, kg, vg, ip, qb, kc, blocked=blocked) * g).sum(),
-                                (qg, kg, vg))
-    grads_ref = torch.autograd.grad((_listed_softmax_reference(qg, kg, vg, ip, qb, kc, blocked) * g).sum(),
-                                    (qg, kg, vg))
+    grads = torch.autograd.grad(
+        (masked_dense_attention(qg, kg, vg, ip, qb, kc, blocked=blocked) * g).sum(), (qg, kg, vg)
+    )
+    grads_ref = torch.autograd.grad(
+        (_listed_softmax_reference(qg, kg, vg, ip, qb, kc, blocked) * g).sum(), (qg, kg, vg)
+    )
     for a, b in zip(grads, grads_ref):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
 
@@ -760,8 +790,8 @@ def test_masked_dense_attention_applies_the_drawn_mask_and_declines_what_it_cann
     want = ref_local_values(torch.where(dropped, 0.0, probs / (1 - p)), v, ip, qb, kc)
     torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
     assert torch.autograd.gradcheck(
-        lambda a, b, c: masked_dense_attention(a, b, c, ip, qb, kc, dropout_p=p, draw_mask=lambda s: drop),
-        (qg, kg, vg))
+        lambda a, b, c: masked_dense_attention(a, b, c, ip, qb, kc, dropout_p=p, draw_mask=lambda s: drop), (qg, kg, vg)
+    )
 
     uneven = make_local_problem([6, 5], [3, 3], list_len=4, shuffle_queries=False)
     assert masked_dense_attention(*uneven) is None

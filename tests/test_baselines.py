@@ -1,5 +1,6 @@
 """The constant-velocity baseline: exact extrapolation, result.pkl schema, the sigma fit, its calibration,
 one mode == six modes padded with zero-score copies in the official metrics, and the dataset's rows."""
+
 from __future__ import annotations
 
 import math
@@ -32,9 +33,14 @@ def sample(tracks: np.ndarray, sid: str = "s0", types=None) -> dict:
     """A build_scene_sample-like dict of the tracks (every track a centre object)."""
     n = len(tracks)
     types = types or ["TYPE_VEHICLE"] * n
-    return {"scenario_id": np.array([sid] * n), "center_objects_world": tracks[:, 10].copy(),
-            "center_objects_id": np.arange(100, 100 + n), "center_objects_type": np.array(types),
-            "center_gt_trajs_src": tracks, "track_index_to_predict": np.arange(n)}
+    return {
+        "scenario_id": np.array([sid] * n),
+        "center_objects_world": tracks[:, 10].copy(),
+        "center_objects_id": np.arange(100, 100 + n),
+        "center_objects_type": np.array(types),
+        "center_gt_trajs_src": tracks,
+        "track_index_to_predict": np.arange(n),
+    }
 
 
 def test_trajectories_are_exact():
@@ -69,11 +75,11 @@ def test_sigma_is_the_ml_estimate_of_known_residuals():
     tracks = straight_tracks(2)
     lateral = np.array([[-math.sin(0.0), math.cos(0.0)], [-math.sin(0.4), math.cos(0.4)]])
     a = np.linspace(0.1, 8.0, 80)
-    tracks[0, 11:, 0:2] += a[:, None] * lateral[0]        # residual |e| = a_t
-    tracks[1, 11:, 0:2] += 2 * a[:, None] * lateral[1]    # residual |e| = 2 a_t
-    tracks[1, 50, 9] = 0.0                                 # an invalid point is left out
+    tracks[0, 11:, 0:2] += a[:, None] * lateral[0]  # residual |e| = a_t
+    tracks[1, 11:, 0:2] += 2 * a[:, None] * lateral[1]  # residual |e| = 2 a_t
+    tracks[1, 50, 9] = 0.0  # an invalid point is left out
     sigma = B.fit_isotropic_sigma([sample(tracks)], min_points=1)
-    expected = np.sqrt((a ** 2 + 4 * a ** 2) / 4)          # sum |e|^2 / (2 n), n = 2
+    expected = np.sqrt((a**2 + 4 * a**2) / 4)  # sum |e|^2 / (2 n), n = 2
     expected[50 - 11] = np.sqrt(a[39] ** 2 / 2)
     np.testing.assert_allclose(sigma["ALL"], expected, rtol=1e-9)
     np.testing.assert_allclose(sigma["TYPE_VEHICLE"], expected, rtol=1e-9)
@@ -97,7 +103,7 @@ def test_covariances_and_their_calibration_monte_carlo():
     cv = B.constant_velocity_trajectories(tracks[:, 10, 0:2], tracks[:, 10, 7:9])
     s = np.linspace(0.2, 6.0, 80)
     tracks[:, 11:, 0:2] = cv + rng.normal(size=(n, 80, 2)) * s[None, :, None]
-    train, val = sample(tracks[: n // 2], "t"), sample(tracks[n // 2:], "v")
+    train, val = sample(tracks[: n // 2], "t"), sample(tracks[n // 2 :], "v")
     sigma = B.fit_isotropic_sigma([train])
     np.testing.assert_allclose(sigma["ALL"], s, rtol=0.25)  # 200 draws per step
     preds = B.constant_velocity_predictions([val], sigma)
@@ -125,8 +131,17 @@ def test_one_mode_equals_six_modes_padded_with_zero_score_copies():
         tracks = np.stack([synthetic_track(rng, t, dropout=0.0) for t in types]).astype(np.float64)
         scenes.append(sample(tracks, f"s{k}", types))
     one = B.constant_velocity_predictions(scenes)
-    six = [[{**o, "pred_trajs": np.repeat(o["pred_trajs"], 6, 0),
-             "pred_scores": np.array([1, 0, 0, 0, 0, 0], np.float32)} for o in s] for s in one]
+    six = [
+        [
+            {
+                **o,
+                "pred_trajs": np.repeat(o["pred_trajs"], 6, 0),
+                "pred_scores": np.array([1, 0, 0, 0, 0, 0], np.float32),
+            }
+            for o in s
+        ]
+        for s in one
+    ]
     r1, _ = evaluate_predictions(one, num_modes_for_eval=1)
     r6, _ = evaluate_predictions(six, num_modes_for_eval=6)
     for key in ("minADE", "minFDE", "MissRate", "mAP"):
@@ -149,8 +164,14 @@ def test_dataset_rows_are_the_models_rows(tmp_path):
     for i, got in enumerate(samples):
         full = ds[i]
         assert "map_polylines" not in got and "map_polylines" in full
-        for key in ("scenario_id", "center_objects_id", "center_objects_type", "center_objects_world",
-                    "center_gt_trajs_src", "track_index_to_predict"):
+        for key in (
+            "scenario_id",
+            "center_objects_id",
+            "center_objects_type",
+            "center_objects_world",
+            "center_gt_trajs_src",
+            "track_index_to_predict",
+        ):
             np.testing.assert_array_equal(got[key], full[key], err_msg=key)
     preds = B.constant_velocity_predictions(samples)
     assert sum(len(s) for s in preds) == sum(len(s["center_objects_id"]) for s in samples)

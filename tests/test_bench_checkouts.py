@@ -1,5 +1,6 @@
 """benchmarks/dev/bench_checkouts.py, compare_checkouts.py and bench_model_ops.py: argument checks, a failing checkout reported with its
 error, the comparison's report, one real run of each (slow)."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -71,11 +72,19 @@ def test_compare_reports_identical_and_different_tensors():
     import torch
 
     mod = _module("compare_checkouts")
-    ref = {"eval/pred_trajs": torch.arange(6.0).view(2, 3), "eval/pred_scores": torch.ones(4), "loss": torch.tensor(2.0),
-           "grad/a": torch.full((3,), 4.0, dtype=torch.float64), "grad/b": torch.zeros(2)}
+    ref = {
+        "eval/pred_trajs": torch.arange(6.0).view(2, 3),
+        "eval/pred_scores": torch.ones(4),
+        "loss": torch.tensor(2.0),
+        "grad/a": torch.full((3,), 4.0, dtype=torch.float64),
+        "grad/b": torch.zeros(2),
+    }
     same = {k: v.clone() for k, v in ref.items()}
-    assert mod.compare(ref, same) == ["  eval  2/2 bit-identical", "  loss  1/1 bit-identical",
-                                      "  grad  2/2 bit-identical"]
+    assert mod.compare(ref, same) == [
+        "  eval  2/2 bit-identical",
+        "  loss  1/1 bit-identical",
+        "  grad  2/2 bit-identical",
+    ]
     other = {k: v.clone() for k, v in ref.items()}
     other["eval/pred_trajs"][1, 2] += 0.05  # 0.05 / max |5| = 1e-2
     other["grad/a"][0] = 4.0 + 4e-6  # 1e-6 relative

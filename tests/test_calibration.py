@@ -1,5 +1,6 @@
 """Calibration metrics: coverage of ground truth sampled from the predicted Gaussians, NLL against a
 direct float64 computation, unavailable cases, and the world-frame pred_covs export."""
+
 from __future__ import annotations
 
 import math
@@ -29,7 +30,11 @@ def make_objects(rng, n, k=3, sample_from=0, cov_scale_for_gt=1.0, invalid_frac=
     """Objects whose ground truth is drawn from mode ``sample_from``'s Gaussian (other modes 200 m away)."""
     objs = []
     for i in range(n):
-        mu = rng.normal(0, 50, (1, 1, 2)) + np.cumsum(rng.normal(0, 1, (1, 80, 2)), 1) + 200.0 * np.arange(k)[:, None, None]
+        mu = (
+            rng.normal(0, 50, (1, 1, 2))
+            + np.cumsum(rng.normal(0, 1, (1, 80, 2)), 1)
+            + 200.0 * np.arange(k)[:, None, None]
+        )
         cov = random_covs(rng, (k, 80))
         chol = np.linalg.cholesky(cov[sample_from] * cov_scale_for_gt)
         gt_xy = mu[sample_from] + np.einsum("tij,tj->ti", chol, rng.normal(size=(80, 2)))
@@ -38,9 +43,17 @@ def make_objects(rng, n, k=3, sample_from=0, cov_scale_for_gt=1.0, invalid_frac=
         track[:, 9] = 1.0
         if invalid_frac:
             track[11:, 9] = rng.random(80) > invalid_frac
-        objs.append({"scenario_id": f"s{i // 4}", "pred_trajs": mu.astype(np.float32), "pred_covs": cov.astype(np.float32),
-                     "pred_scores": rng.dirichlet(np.ones(k)).astype(np.float32), "object_id": i,
-                     "object_type": types[i % len(types)], "gt_trajs": track})
+        objs.append(
+            {
+                "scenario_id": f"s{i // 4}",
+                "pred_trajs": mu.astype(np.float32),
+                "pred_covs": cov.astype(np.float32),
+                "pred_scores": rng.dirichlet(np.ones(k)).astype(np.float32),
+                "object_id": i,
+                "object_type": types[i % len(types)],
+                "gt_trajs": track,
+            }
+        )
     return objs
 
 
@@ -54,7 +67,11 @@ def test_sampled_ground_truth_is_calibrated():
     for h in (3, 5, 8):  # 2000 points each: standard error about 0.011 / 0.0076
         assert out[f"within_1sigma_{h}s"] == pytest.approx(CALIBRATED_WITHIN_1SIGMA, abs=0.045)
         assert out[f"within_2sigma_{h}s"] == pytest.approx(CALIBRATED_WITHIN_2SIGMA, abs=0.03)
-    assert out["VEHICLE/num_objects"] == 1000 and out["PEDESTRIAN/num_objects"] == 1000 and "CYCLIST/num_objects" not in out
+    assert (
+        out["VEHICLE/num_objects"] == 1000
+        and out["PEDESTRIAN/num_objects"] == 1000
+        and "CYCLIST/num_objects" not in out
+    )
     assert out["PEDESTRIAN/within_1sigma_all"] == pytest.approx(CALIBRATED_WITHIN_1SIGMA, abs=0.008)
 
 
@@ -148,11 +165,18 @@ def test_generate_prediction_dicts_exports_covs_on_request():
     world[:, 0:2] = torch.tensor([[10.0, 20.0], [-5.0, 3.0]])
     world[:, 6] = torch.tensor([0.5, -1.0])
     batch = {
-        "batch_size": 1, "batch_sample_count": [n],
-        "input_dict": {"center_objects_world": world, "scenario_id": np.array(["a", "a"]),
-                       "center_objects_id": np.array([4, 9]), "center_objects_type": np.array(["TYPE_VEHICLE"] * 2),
-                       "center_gt_trajs_src": torch.zeros(n, 91, 10), "track_index_to_predict": torch.tensor([0, 1])},
-        "pred_trajs": torch.randn(n, k, 80, 7), "pred_scores": torch.rand(n, k),
+        "batch_size": 1,
+        "batch_sample_count": [n],
+        "input_dict": {
+            "center_objects_world": world,
+            "scenario_id": np.array(["a", "a"]),
+            "center_objects_id": np.array([4, 9]),
+            "center_objects_type": np.array(["TYPE_VEHICLE"] * 2),
+            "center_gt_trajs_src": torch.zeros(n, 91, 10),
+            "track_index_to_predict": torch.tensor([0, 1]),
+        },
+        "pred_trajs": torch.randn(n, k, 80, 7),
+        "pred_scores": torch.rand(n, k),
     }
     plain = generate_prediction_dicts(batch)
     assert "pred_covs" not in plain[0][0]  # upstream's keys unless asked

@@ -3,17 +3,18 @@
 Checked against the plain-gather reference semantics in tests/upstream_support.py (written from the CUDA
 kernels' documented behaviour), on several samples of different sizes, with -1 padding.
 """
+
 from __future__ import annotations
 
 import pytest
 import torch
-
-from mtr_kinematic.compat import upstream_ops
 from upstream_support import (
     reference_attention_value_computation,
     reference_attention_weight_computation,
     reference_knn_batch_mlogk,
 )
+
+from mtr_kinematic.compat import upstream_ops
 
 
 def _stacked(seed: int = 0, counts=(7, 3, 12)):

@@ -1,4 +1,5 @@
 """mtr_kinematic.config: _BASE_CONFIG_ rules, --set semantics, paths, validation, upstream yaml."""
+
 from __future__ import annotations
 
 import logging
@@ -98,7 +99,9 @@ def test_upstream_100pct_yaml_loads_as_upstream_does(mtr_root, monkeypatch, tmp_
 
 
 @pytest.mark.upstream
-def test_upstream_100pct_yaml_builds_the_portable_model(mtr_root, upstream_intention_points_path, monkeypatch, tmp_path):
+def test_upstream_100pct_yaml_builds_the_portable_model(
+    mtr_root, upstream_intention_points_path, monkeypatch, tmp_path
+):
     from mtr_kinematic.backbone import MotionTransformer
 
     monkeypatch.chdir(tmp_path)
@@ -111,9 +114,11 @@ def test_upstream_100pct_yaml_builds_the_portable_model(mtr_root, upstream_inten
 def test_bases_relative_nested_and_leaf_override(tmp_path, monkeypatch):
     _write(tmp_path / "cfgs" / "_base_" / "root.yaml", "A: {x: 1, y: 2}\nB: [1, 2]\nC: keep\n")
     _write(tmp_path / "cfgs" / "_base_" / "mid.yaml", "_BASE_CONFIG_: root.yaml\nA: {y: 20, z: 30}\n")
-    child = _write(tmp_path / "cfgs" / "exp" / "child.yaml",
-                   "_BASE_CONFIG_: ../_base_/mid.yaml\nA: {x: 100}\nB: [9]\n"
-                   "MODEL:\n  _BASE_CONFIG_: ../_base_/model.yaml\n  D: 7\n")
+    child = _write(
+        tmp_path / "cfgs" / "exp" / "child.yaml",
+        "_BASE_CONFIG_: ../_base_/mid.yaml\nA: {x: 100}\nB: [9]\n"
+        "MODEL:\n  _BASE_CONFIG_: ../_base_/model.yaml\n  D: 7\n",
+    )
     _write(tmp_path / "cfgs" / "_base_" / "model.yaml", "D: 1\nE: 2\n")
     monkeypatch.chdir(tmp_path / "cfgs" / "_base_")  # a cwd where the child's relative base does not exist
     cfg = C.load_config(child)
@@ -167,9 +172,21 @@ def cfg(tmp_path):
 
 
 def test_set_scalars_and_types(cfg):
-    C.cfg_from_list(["MODEL.MOTION_DECODER.D_MODEL", "128", "OPTIMIZATION.LR", "1e-3",
-                     "MODEL.CONTEXT_ENCODER.USE_LOCAL_ATTN", "False", "MODEL.MOTION_DECODER.NAME", "MyHead",
-                     "OPTIMIZATION.GRAD_NORM_CLIP", "10"], cfg)
+    C.cfg_from_list(
+        [
+            "MODEL.MOTION_DECODER.D_MODEL",
+            "128",
+            "OPTIMIZATION.LR",
+            "1e-3",
+            "MODEL.CONTEXT_ENCODER.USE_LOCAL_ATTN",
+            "False",
+            "MODEL.MOTION_DECODER.NAME",
+            "MyHead",
+            "OPTIMIZATION.GRAD_NORM_CLIP",
+            "10",
+        ],
+        cfg,
+    )
     assert cfg.MODEL.MOTION_DECODER.D_MODEL == 128 and type(cfg.MODEL.MOTION_DECODER.D_MODEL) is int
     assert cfg.OPTIMIZATION.LR == 1e-3
     assert cfg.MODEL.CONTEXT_ENCODER.USE_LOCAL_ATTN is False
@@ -201,7 +218,10 @@ def test_set_lists_and_sections(cfg):
 
 
 def test_set_errors_name_key_and_allowed(cfg):
-    with pytest.raises(C.ConfigError, match=r"no key 'DECODER' under MODEL; allowed keys there: \['CONTEXT_ENCODER', 'MOTION_DECODER'\]"):
+    with pytest.raises(
+        C.ConfigError,
+        match=r"no key 'DECODER' under MODEL; allowed keys there: \['CONTEXT_ENCODER', 'MOTION_DECODER'\]",
+    ):
         C.cfg_from_list(["MODEL.DECODER.D_MODEL", "1"], cfg)
     with pytest.raises(C.ConfigError, match="odd number"):
         C.cfg_from_list(["MODEL.MOTION_DECODER.D_MODEL"], cfg)
@@ -233,7 +253,9 @@ def test_validation_helpers_name_file_and_key(cfg, tmp_path):
     file, prefix = C.config_origin(dec)
     assert file == (tmp_path / "x.yaml").resolve() and prefix == "MODEL.MOTION_DECODER"
     assert C.require(dec, "D_MODEL", int) == 512
-    with pytest.raises(C.ConfigError, match=rf"{tmp_path.name}/x.yaml: MODEL\.MOTION_DECODER\.NUM_MOTION_MODES is required"):
+    with pytest.raises(
+        C.ConfigError, match=rf"{tmp_path.name}/x.yaml: MODEL\.MOTION_DECODER\.NUM_MOTION_MODES is required"
+    ):
         C.require(dec, "NUM_MOTION_MODES")
     with pytest.raises(C.ConfigError, match=r"MODEL\.MOTION_DECODER\.NAME = 'MTRDecoder': must be int"):
         C.check_type(dec, "NAME", int)

@@ -1,4 +1,5 @@
 """MTREncoder: parameter counts, forward/backward, local vs global paths, validation, upstream parity."""
+
 from __future__ import annotations
 
 import copy
@@ -11,16 +12,26 @@ import pytest
 import torch
 from easydict import EasyDict
 
-from mtr_kinematic.backbone.kernels import use_kernels
 from mtr_kinematic.backbone.context_encoder import ENCODER_CONFIG_KEYS, MTREncoder
+from mtr_kinematic.backbone.kernels import use_kernels
 from mtr_kinematic.testing import make_random_batch
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
 
 FULL = dict(
-    NAME="MTREncoder", NUM_OF_ATTN_NEIGHBORS=16, NUM_INPUT_ATTR_AGENT=29, NUM_INPUT_ATTR_MAP=9,
-    NUM_CHANNEL_IN_MLP_AGENT=256, NUM_CHANNEL_IN_MLP_MAP=64, NUM_LAYER_IN_MLP_AGENT=3, NUM_LAYER_IN_MLP_MAP=5,
-    NUM_LAYER_IN_PRE_MLP_MAP=3, D_MODEL=256, NUM_ATTN_LAYERS=6, NUM_ATTN_HEAD=8, DROPOUT_OF_ATTN=0.1,
+    NAME="MTREncoder",
+    NUM_OF_ATTN_NEIGHBORS=16,
+    NUM_INPUT_ATTR_AGENT=29,
+    NUM_INPUT_ATTR_MAP=9,
+    NUM_CHANNEL_IN_MLP_AGENT=256,
+    NUM_CHANNEL_IN_MLP_MAP=64,
+    NUM_LAYER_IN_MLP_AGENT=3,
+    NUM_LAYER_IN_MLP_MAP=5,
+    NUM_LAYER_IN_PRE_MLP_MAP=3,
+    D_MODEL=256,
+    NUM_ATTN_LAYERS=6,
+    NUM_ATTN_HEAD=8,
+    DROPOUT_OF_ATTN=0.1,
     USE_LOCAL_ATTN=True,
 )
 SMALL_2M = dict(FULL, D_MODEL=128, NUM_ATTN_LAYERS=2, NUM_ATTN_HEAD=2, NUM_CHANNEL_IN_MLP_AGENT=128)
@@ -58,8 +69,9 @@ def test_forward_backward_contract(name):
     d = config["D_MODEL"]
     assert out["obj_feature"].shape == (n, a, d) and out["map_feature"].shape == (n, p, d)
     assert out["center_objects_feature"].shape == (n, d)
-    torch.testing.assert_close(out["center_objects_feature"],
-                               out["obj_feature"][torch.arange(n), inp["track_index_to_predict"]])
+    torch.testing.assert_close(
+        out["center_objects_feature"], out["obj_feature"][torch.arange(n), inp["track_index_to_predict"]]
+    )
     torch.testing.assert_close(out["obj_mask"], inp["obj_trajs_mask"].any(-1))
     torch.testing.assert_close(out["map_mask"], inp["map_polylines_mask"].any(-1))
     assert (out["obj_feature"][~out["obj_mask"]] == 0).all() and (out["map_feature"][~out["map_mask"]] == 0).all()
@@ -126,8 +138,9 @@ def test_local_attention_kernels_agree(kernel):
     other.load_state_dict(ref.state_dict())
     batch = small_batch()
     with torch.no_grad():
-        torch.testing.assert_close(other(copy.deepcopy(batch))["obj_feature"],
-                                   ref(copy.deepcopy(batch))["obj_feature"], rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(
+            other(copy.deepcopy(batch))["obj_feature"], ref(copy.deepcopy(batch))["obj_feature"], rtol=1e-4, atol=1e-5
+        )
 
 
 @pytest.mark.parametrize(
@@ -196,7 +209,7 @@ def test_state_dict_matches_upstream_manifest(name, stem):
         pytest.skip(f"{manifest.name} not present")
     data = json.loads(manifest.read_text())
     prefix = "context_encoder."
-    expected = {k[len(prefix):]: tuple(v) for k, v in data["state_dict"].items() if k.startswith(prefix)}
+    expected = {k[len(prefix) :]: tuple(v) for k, v in data["state_dict"].items() if k.startswith(prefix)}
     enc = MTREncoder(EasyDict(data["model_config"]["CONTEXT_ENCODER"]))
     assert {k: tuple(v.shape) for k, v in enc.state_dict().items()} == expected
     assert sum(p.numel() for p in enc.parameters()) == data["num_parameters"]["context_encoder"]
@@ -209,7 +222,7 @@ def _ref_knn(xyz, query_xyz, batch_idxs, offsets, k):
     out = torch.full((xyz.shape[0], k), -1, dtype=torch.int32)
     for b in range(offsets.numel() - 1):
         rows = (batch_idxs == b).nonzero().flatten()
-        base = query_xyz[int(offsets[b]):int(offsets[b + 1])]
+        base = query_xyz[int(offsets[b]) : int(offsets[b + 1])]
         d = ((xyz[rows][:, None, :] - base[None, :, :]) ** 2).sum(-1)
         order = torch.argsort(d, dim=1)[:, :k]
         out[rows, : order.shape[1]] = order.int()
@@ -277,6 +290,7 @@ def test_state_dict_and_outputs_match_upstream(upstream_encoder_module, name):
 
 def _dense_polyline_reference(enc, polylines, mask):
     """The PointNet encoder as upstream writes it: zero-filled dense layouts, MLPs on ``x[mask]``, concat, max."""
+
     def on_valid(mlp, x, m):
         out = x.new_zeros(*m.shape, [l for l in mlp if isinstance(l, torch.nn.Linear)][-1].out_features)
         out[m] = mlp(x[m])
@@ -390,7 +404,7 @@ def test_fused_point_path_equals_the_module_path(monkeypatch, gamma, chunk_rows,
     polylines, mask = _tied_polylines()
     x1, x2 = polylines.clone().requires_grad_(), polylines.clone().requires_grad_()
     assert pm.fused_path_applies(enc.pre_mlps, enc.mlps, x1.reshape(-1, 6))
-    for step in range(2):  # the second step runs on updated running statistics
+    for _ in range(2):  # the second step runs on updated running statistics
         out = enc(x1, mask)
         with use_kernels("reference"):
             want = ref(x2, mask)
@@ -483,9 +497,12 @@ def test_point_paths_sort_rows_not_grouped_by_polyline():
         torch.testing.assert_close(a.grad[sel].sum(0), grouped[sel].sum(0), rtol=1e-9, atol=1e-12)
     enc.eval()
     with torch.no_grad():
-        torch.testing.assert_close(streamed_point_stages(enc.pre_mlps, enc.mlps, points, point_of, 24),
-                                   streamed_point_stages(enc.pre_mlps, enc.mlps, points[perm], point_of[perm], 24),
-                                   rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(
+            streamed_point_stages(enc.pre_mlps, enc.mlps, points, point_of, 24),
+            streamed_point_stages(enc.pre_mlps, enc.mlps, points[perm], point_of[perm], 24),
+            rtol=1e-12,
+            atol=1e-12,
+        )
 
 
 def test_point_paths_do_not_depend_on_the_thread_count(monkeypatch):
@@ -576,5 +593,9 @@ def test_eval_batchnorm_folding_equals_the_modules():
     pooled, index = torch.randn(4, 2, dtype=torch.float64), torch.randint(0, 4, (30,))
     mlp2 = build_mlps(c_in=8, mlp_channels=[5, 4]).double().eval()
     mlp2[1].running_var.uniform_(0.5, 2)
-    torch.testing.assert_close(run_mlp(mlp2, x.clone(), pooled=pooled, pooled_index=index),
-                               mlp2(torch.cat([x, pooled[index]], dim=1)), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(
+        run_mlp(mlp2, x.clone(), pooled=pooled, pooled_index=index),
+        mlp2(torch.cat([x, pooled[index]], dim=1)),
+        rtol=1e-12,
+        atol=1e-12,
+    )

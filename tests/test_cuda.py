@@ -11,6 +11,7 @@ differs (cuBLAS, atomics in ``index_add_``); in float32 the tolerances are those
 gradients (train-mode BatchNorm over a small batch amplifies rounding of random weights). Plus bf16 / fp16 autocast
 training steps that stay finite and close to float32.
 """
+
 from __future__ import annotations
 
 import copy
@@ -19,7 +20,6 @@ from pathlib import Path
 
 import pytest
 import torch
-
 from kernel_support import assert_matches, model_and_batch, run_model
 
 DEVICE = os.environ.get("MTR_KINEMATIC_TEST_DEVICE", "cuda")

@@ -1,4 +1,5 @@
 """WaymoDataset, collate, subsets, filters, prediction export (tiny hand-built scene pickles in tmp_path)."""
+
 from __future__ import annotations
 
 import logging
@@ -16,16 +17,27 @@ from mtr_kinematic.data.collate import collate_batch
 from mtr_kinematic.data.dataset import AGENT_ATTRIBUTES, MAP_ATTRIBUTES, WaymoDataset
 
 TYPES = ("TYPE_VEHICLE", "TYPE_PEDESTRIAN", "TYPE_CYCLIST")
-SIZES = {"TYPE_VEHICLE": (4.6, 1.9, 1.6), "TYPE_PEDESTRIAN": (0.8, 0.8, 1.8), "TYPE_CYCLIST": (1.9, 0.8, 1.7),
-         "TYPE_OTHER": (1.0, 1.0, 1.0)}
+SIZES = {
+    "TYPE_VEHICLE": (4.6, 1.9, 1.6),
+    "TYPE_PEDESTRIAN": (0.8, 0.8, 1.8),
+    "TYPE_CYCLIST": (1.9, 0.8, 1.7),
+    "TYPE_OTHER": (1.0, 1.0, 1.0),
+}
 
 
 # --------------------------------------------------------------------------------------------------
 # a small scene builder (upstream's pickle schema)
 
 
-def make_scene(seed: int, num_objects: int = 7, num_roads: int = 6, future: bool = True, num_steps: int = 91,
-               center_types: tuple[str, ...] | None = None, empty_map: bool = False) -> dict:
+def make_scene(
+    seed: int,
+    num_objects: int = 7,
+    num_roads: int = 6,
+    future: bool = True,
+    num_steps: int = 91,
+    center_types: tuple[str, ...] | None = None,
+    empty_map: bool = False,
+) -> dict:
     """A random but well-formed scene dict with upstream's pickle schema.
 
     Tracks move with constant turn rate; velocity is not aligned with the heading; track 0 is the SDC; one
@@ -57,11 +69,11 @@ def make_scene(seed: int, num_objects: int = 7, num_roads: int = 6, future: bool
                 trajs[i, s] = 0.0  # WOMD stores invalid states as zeros (valid = 0)
     trajs[num_objects - 2, : cur + 1] = 0.0  # no valid history: dropped by the dataset
     if not future:
-        trajs[:, cur + 1:] = 0.0
+        trajs[:, cur + 1 :] = 0.0
     ttp = [1, 2, 3] if num_objects > 4 else [1]
     # roads: polylines with 0.5 m spacing, straight or curved; features > 1 m apart
     points = []
-    for r in range(num_roads):
+    for _ in range(num_roads):
         n_pts = int(rng.integers(15, 70))
         x0, y0 = rng.uniform(-70, 70, size=2)
         h0, k = rng.uniform(-np.pi, np.pi), rng.uniform(-0.05, 0.05)
@@ -93,19 +105,37 @@ def make_scene(seed: int, num_objects: int = 7, num_roads: int = 6, future: bool
         **info,
         "track_infos": {"object_id": [100 + 7 * i for i in range(num_objects)], "object_type": types, "trajs": trajs},
         "dynamic_map_infos": {"lane_id": [], "state": [], "stop_point": []},
-        "map_infos": {"lane": [], "road_line": [], "road_edge": [], "stop_sign": [], "crosswalk": [],
-                      "speed_bump": [], "all_polylines": all_polylines},
+        "map_infos": {
+            "lane": [],
+            "road_line": [],
+            "road_edge": [],
+            "stop_sign": [],
+            "crosswalk": [],
+            "speed_bump": [],
+            "all_polylines": all_polylines,
+        },
     }
 
 
 def info_of(scene: dict) -> dict:
-    keys = ("scenario_id", "timestamps_seconds", "current_time_index", "sdc_track_index", "objects_of_interest",
-            "tracks_to_predict")
+    keys = (
+        "scenario_id",
+        "timestamps_seconds",
+        "current_time_index",
+        "sdc_track_index",
+        "objects_of_interest",
+        "tracks_to_predict",
+    )
     return {k: (dict(scene[k]) if isinstance(scene[k], dict) else scene[k]) for k in keys}
 
 
-def write_data_root(root: Path, scenes: list[dict], split: str = "processed_scenarios_training",
-                    info_file: str = "processed_scenarios_training_infos.pkl", infos: list[dict] | None = None) -> Path:
+def write_data_root(
+    root: Path,
+    scenes: list[dict],
+    split: str = "processed_scenarios_training",
+    info_file: str = "processed_scenarios_training_infos.pkl",
+    infos: list[dict] | None = None,
+) -> Path:
     (root / split).mkdir(parents=True, exist_ok=True)
     for s in scenes:
         with open(root / split / f"sample_{s['scenario_id']}.pkl", "wb") as f:
@@ -120,7 +150,10 @@ def make_cfg(root: Path, **extra) -> EasyDict:
         "DATASET": "WaymoDataset",
         "DATA_ROOT": str(root),
         "SPLIT_DIR": {"train": "processed_scenarios_training", "test": "processed_scenarios_training"},
-        "INFO_FILE": {"train": "processed_scenarios_training_infos.pkl", "test": "processed_scenarios_training_infos.pkl"},
+        "INFO_FILE": {
+            "train": "processed_scenarios_training_infos.pkl",
+            "test": "processed_scenarios_training_infos.pkl",
+        },
         "SAMPLE_INTERVAL": {"train": 1, "test": 1},
         "INFO_FILTER_DICT": {"filter_info_by_object_type": list(TYPES)},
         "POINT_SAMPLED_INTERVAL": 1,
@@ -165,9 +198,17 @@ def reference_agent_features(scene: dict, center: int, fix_ped: bool = False) ->
         for t in range(cur + 1):
             if raw[j, t, 9] == 0:
                 continue
-            row = [lx[t], ly[t], raw[j, t, 2] - c[2], *raw[j, t, 3:6],
-                   types[j] == "TYPE_VEHICLE", fix_ped and types[j] == "TYPE_PEDESTRIAN", types[j] == "TYPE_CYCLIST",
-                   j == center, j == sdc]
+            row = [
+                lx[t],
+                ly[t],
+                raw[j, t, 2] - c[2],
+                *raw[j, t, 3:6],
+                types[j] == "TYPE_VEHICLE",
+                fix_ped and types[j] == "TYPE_PEDESTRIAN",
+                types[j] == "TYPE_CYCLIST",
+                j == center,
+                j == sdc,
+            ]
             row += [float(t == s) for s in range(cur + 1)] + [scene["timestamps_seconds"][t]]
             row += [np.sin(raw[j, t, 6] - c[6]), np.cos(raw[j, t, 6] - c[6]), lvx[t], lvy[t], ax[t], ay[t]]
             out[jj, t] = row
@@ -194,8 +235,9 @@ def reference_map(scene: dict, center: int, num_src: int, offset=(30.0, 0.0)) ->
     c = scene["track_infos"]["trajs"][center, scene["current_time_index"]].astype(np.float64)
     segs = reference_segments(scene["map_infos"]["all_polylines"])
     if len(segs) > num_src:
-        anchor = c[:2] + np.array([np.cos(c[6]) * offset[0] - np.sin(c[6]) * offset[1],
-                                   np.sin(c[6]) * offset[0] + np.cos(c[6]) * offset[1]])
+        anchor = c[:2] + np.array(
+            [np.cos(c[6]) * offset[0] - np.sin(c[6]) * offset[1], np.sin(c[6]) * offset[0] + np.cos(c[6]) * offset[1]]
+        )
         d = [np.hypot(*(s[:, :2].mean(0) - anchor)) for s in segs]
         segs = [segs[i] for i in np.argsort(d)[:num_src]]
     out = np.zeros((len(segs), 20, 9))
@@ -228,21 +270,33 @@ def test_collated_shapes_and_dtypes(small_root):
     m = max(it["obj_trajs"].shape[1] for it in items)
     assert batch["batch_size"] == 2 and batch["batch_sample_count"] == [3, 3]
     expected = {
-        "obj_trajs": ((n, m, 11, 29), torch.float32), "obj_trajs_mask": ((n, m, 11), torch.bool),
-        "obj_trajs_pos": ((n, m, 11, 3), torch.float32), "obj_trajs_last_pos": ((n, m, 3), torch.float32),
-        "track_index_to_predict": ((n,), torch.int64), "center_objects_world": ((n, 10), torch.float32),
-        "obj_trajs_future_state": ((n, m, 80, 4), torch.float32), "obj_trajs_future_mask": ((n, m, 80), torch.float32),
-        "center_gt_trajs": ((n, 80, 4), torch.float32), "center_gt_trajs_mask": ((n, 80), torch.float32),
-        "center_gt_final_valid_idx": ((n,), torch.float32), "center_gt_trajs_src": ((n, 91, 10), torch.float32),
-        "map_polylines": ((n, 8, 20, 9), torch.float32), "map_polylines_mask": ((n, 8, 20), torch.bool),
+        "obj_trajs": ((n, m, 11, 29), torch.float32),
+        "obj_trajs_mask": ((n, m, 11), torch.bool),
+        "obj_trajs_pos": ((n, m, 11, 3), torch.float32),
+        "obj_trajs_last_pos": ((n, m, 3), torch.float32),
+        "track_index_to_predict": ((n,), torch.int64),
+        "center_objects_world": ((n, 10), torch.float32),
+        "obj_trajs_future_state": ((n, m, 80, 4), torch.float32),
+        "obj_trajs_future_mask": ((n, m, 80), torch.float32),
+        "center_gt_trajs": ((n, 80, 4), torch.float32),
+        "center_gt_trajs_mask": ((n, 80), torch.float32),
+        "center_gt_final_valid_idx": ((n,), torch.float32),
+        "center_gt_trajs_src": ((n, 91, 10), torch.float32),
+        "map_polylines": ((n, 8, 20, 9), torch.float32),
+        "map_polylines_mask": ((n, 8, 20), torch.bool),
         "map_polylines_center": ((n, 8, 3), torch.float32),
     }
     for key, (shape, dtype) in expected.items():
         assert isinstance(d[key], torch.Tensor), key
         assert tuple(d[key].shape) == shape and d[key].dtype == dtype, (key, d[key].shape, d[key].dtype)
     m_obj = sum(it["obj_trajs"].shape[1] for it in items)
-    for key, kind, size in (("scenario_id", "U", n), ("center_objects_type", "U", n), ("center_objects_id", "i", n),
-                            ("obj_types", "U", m_obj), ("obj_ids", "i", m_obj)):
+    for key, kind, size in (
+        ("scenario_id", "U", n),
+        ("center_objects_type", "U", n),
+        ("center_objects_id", "i", n),
+        ("obj_types", "U", m_obj),
+        ("obj_ids", "i", m_obj),
+    ):
         assert isinstance(d[key], np.ndarray) and d[key].dtype.kind == kind and d[key].shape == (size,), key
     # padding: the smaller scene's extra agents are zero with all-False masks
     small = min(range(2), key=lambda i: items[i]["obj_trajs"].shape[1])
@@ -270,13 +324,18 @@ def test_agent_and_map_attributes_match_reference(small_root, num_src):
             np.testing.assert_array_equal(item["obj_trajs"][i, j, 10, 0:3], 0.0)
             assert item["obj_trajs"][i, j, 10, 23] == 0.0 and item["obj_trajs"][i, j, 10, 24] == 1.0
             ref_map = reference_map(scene, c, num_src)
-            assert item["map_polylines"].shape[1] == len(ref_map) == min(num_src, len(reference_segments(scene["map_infos"]["all_polylines"])))
+            assert (
+                item["map_polylines"].shape[1]
+                == len(ref_map)
+                == min(num_src, len(reference_segments(scene["map_infos"]["all_polylines"])))
+            )
             np.testing.assert_allclose(item["map_polylines"][i], ref_map, rtol=1e-5, atol=3e-4)
             mask = np.abs(ref_map).sum(-1) > 0
             np.testing.assert_array_equal(item["map_polylines_mask"][i], mask)
             cnt = np.maximum(mask.sum(-1, keepdims=True), 1)
-            np.testing.assert_allclose(item["map_polylines_center"][i], (ref_map[..., :3] * mask[..., None]).sum(1) / cnt,
-                                       rtol=1e-5, atol=3e-4)
+            np.testing.assert_allclose(
+                item["map_polylines_center"][i], (ref_map[..., :3] * mask[..., None]).sum(1) / cnt, rtol=1e-5, atol=3e-4
+            )
         np.testing.assert_array_equal(item["obj_ids"], np.array(scene["track_infos"]["object_id"])[keep])
         np.testing.assert_array_equal(item["obj_ids"][item["track_index_to_predict"]], item["center_objects_id"])
 
@@ -317,7 +376,9 @@ def test_future_and_ground_truth(small_root):
         np.testing.assert_array_equal(item["center_gt_trajs_src"][i], scene["track_infos"]["trajs"][c])
         np.testing.assert_array_equal(item["center_objects_world"][i], scene["track_infos"]["trajs"][c, 10])
         last = [max(t for t in range(11) if raw[j, t, 9] > 0) for j in keep]
-        np.testing.assert_array_equal(item["obj_trajs_last_pos"][i], item["obj_trajs_pos"][i, np.arange(len(keep)), last])
+        np.testing.assert_array_equal(
+            item["obj_trajs_last_pos"][i], item["obj_trajs_pos"][i, np.arange(len(keep)), last]
+        )
 
 
 def test_subset_sizes_strided_before_filtering(tmp_path):
@@ -336,8 +397,9 @@ def test_subset_sizes_strided_before_filtering(tmp_path):
         assert [i["scenario_id"] for i in ds.infos] == [f"{k:016x}" for k in range(0, 230, interval)]
     assert len(WaymoDataset(make_cfg(root, SAMPLE_INTERVAL={"train": 100, "test": 1}), False)) == 230
     # strided first, then filtered: every 2nd scene is a cyclist scene, so interval 2 + cyclist filter keeps all
-    cfg = make_cfg(root, SAMPLE_INTERVAL={"train": 2, "test": 1},
-                   INFO_FILTER_DICT={"filter_info_by_object_type": ["TYPE_CYCLIST"]})
+    cfg = make_cfg(
+        root, SAMPLE_INTERVAL={"train": 2, "test": 1}, INFO_FILTER_DICT={"filter_info_by_object_type": ["TYPE_CYCLIST"]}
+    )
     assert len(WaymoDataset(cfg, True)) == 115
     cfg.SAMPLE_INTERVAL = {"train": 2, "test": 1}
     cfg.INFO_FILTER_DICT = {"filter_info_by_object_type": ["TYPE_VEHICLE"]}
@@ -345,9 +407,11 @@ def test_subset_sizes_strided_before_filtering(tmp_path):
 
 
 def test_filter_by_object_type(tmp_path):
-    scenes = [make_scene(10, center_types=("TYPE_VEHICLE", "TYPE_CYCLIST", "TYPE_VEHICLE")),
-              make_scene(11, center_types=("TYPE_VEHICLE", "TYPE_VEHICLE", "TYPE_VEHICLE")),
-              make_scene(12, center_types=("TYPE_PEDESTRIAN", "TYPE_CYCLIST", "TYPE_PEDESTRIAN"))]
+    scenes = [
+        make_scene(10, center_types=("TYPE_VEHICLE", "TYPE_CYCLIST", "TYPE_VEHICLE")),
+        make_scene(11, center_types=("TYPE_VEHICLE", "TYPE_VEHICLE", "TYPE_VEHICLE")),
+        make_scene(12, center_types=("TYPE_PEDESTRIAN", "TYPE_CYCLIST", "TYPE_PEDESTRIAN")),
+    ]
     root = write_data_root(tmp_path / "d", scenes)
     src_infos = pickle.load(open(root / "processed_scenarios_training_infos.pkl", "rb"))
     cfg = make_cfg(root, INFO_FILTER_DICT={"filter_info_by_object_type": ["TYPE_CYCLIST"]})
@@ -367,10 +431,14 @@ def test_filter_by_object_type(tmp_path):
 
 def test_test_split_without_futures(tmp_path):
     scenes = [make_scene(20, future=False), make_scene(21, num_steps=11)]
-    root = write_data_root(tmp_path / "d", scenes, split="processed_scenarios_testing",
-                           info_file="processed_scenarios_test_infos.pkl")
-    cfg = make_cfg(root, SPLIT_DIR={"train": "x", "test": "processed_scenarios_testing"},
-                   INFO_FILE={"train": "x", "test": "processed_scenarios_test_infos.pkl"})
+    root = write_data_root(
+        tmp_path / "d", scenes, split="processed_scenarios_testing", info_file="processed_scenarios_test_infos.pkl"
+    )
+    cfg = make_cfg(
+        root,
+        SPLIT_DIR={"train": "x", "test": "processed_scenarios_testing"},
+        INFO_FILE={"train": "x", "test": "processed_scenarios_test_infos.pkl"},
+    )
     ds = WaymoDataset(cfg, training=False)
     batch = collate_batch([ds[0], ds[1]])
     d = batch["input_dict"]
@@ -415,6 +483,7 @@ def test_config_and_path_errors(tmp_path, small_root):
         WaymoDataset(make_cfg(root, CENTER_OFFSET_OF_MAP=[30.0]), True)
     # a relative DATA_ROOT resolves against the repository root
     from mtr_kinematic.data.dataset import resolve_data_path
+
     assert resolve_data_path("data/waymo") == Path(__file__).resolve().parents[1] / "data" / "waymo"
     assert resolve_data_path(str(root)) == root
     # a listed scene whose pickle is missing
@@ -438,15 +507,24 @@ def test_generate_prediction_dicts_round_trip(small_root):
     for si, scene in enumerate(scenes):
         for oi, c in enumerate(scene["tracks_to_predict"]["track_index"]):
             e = out[si][oi]
-            assert set(e) == {"scenario_id", "pred_trajs", "pred_scores", "object_id", "object_type", "gt_trajs",
-                              "track_index_to_predict"}
+            assert set(e) == {
+                "scenario_id",
+                "pred_trajs",
+                "pred_scores",
+                "object_id",
+                "object_type",
+                "gt_trajs",
+                "track_index_to_predict",
+            }
             assert e["scenario_id"] == scene["scenario_id"] and e["object_id"] == scene["track_infos"]["object_id"][c]
             assert e["object_type"] == scene["track_infos"]["object_type"][c]
             assert e["pred_trajs"].shape == (k, 80, 2) and e["pred_trajs"].dtype == np.float32
             assert e["pred_scores"].shape == (k,) and e["gt_trajs"].shape == (91, 10)
             assert e["track_index_to_predict"].shape == () and e["track_index_to_predict"].dtype == np.int64
             valid = scene["track_infos"]["trajs"][c, 11:, 9] > 0
-            np.testing.assert_allclose(e["pred_trajs"][0][valid], scene["track_infos"]["trajs"][c, 11:, 0:2][valid], atol=2e-4)
+            np.testing.assert_allclose(
+                e["pred_trajs"][0][valid], scene["track_infos"]["trajs"][c, 11:, 0:2][valid], atol=2e-4
+            )
     bad = dict(batch, pred_trajs=pred[..., :5])
     with pytest.raises(ValueError, match=r"\(N, K, T, 7\)"):
         ds.generate_prediction_dicts(bad)
@@ -507,7 +585,7 @@ def test_identical_to_upstream(mtr_root, tmp_path, num_src):
     for key, val in bb["input_dict"].items():
         mine = ba["input_dict"][key]
         assert type(mine) is type(val) and mine.dtype == val.dtype, key
-        assert (torch.equal(mine, val) if isinstance(val, torch.Tensor) else np.array_equal(mine, val)), key
+        assert torch.equal(mine, val) if isinstance(val, torch.Tensor) else np.array_equal(mine, val), key
     n = ba["input_dict"]["center_objects_world"].shape[0]
     g = torch.Generator().manual_seed(0)
     for bd in (ba, bb):
@@ -535,8 +613,11 @@ def _preprocess_real(womd_scenario_path: Path, tmp_path: Path) -> Path:
 
 
 def _real_cfg(root: Path):
-    return make_cfg(root, SPLIT_DIR={"train": "processed_scenarios_validation", "test": "processed_scenarios_validation"},
-                    INFO_FILE={"train": "processed_scenarios_val_infos.pkl", "test": "processed_scenarios_val_infos.pkl"})
+    return make_cfg(
+        root,
+        SPLIT_DIR={"train": "processed_scenarios_validation", "test": "processed_scenarios_validation"},
+        INFO_FILE={"train": "processed_scenarios_val_infos.pkl", "test": "processed_scenarios_val_infos.pkl"},
+    )
 
 
 def test_real_scenario_sample(womd_scenario_path, tmp_path):

@@ -2,6 +2,7 @@
 kinematic head) agrees with the evaluation files, each model trains the epochs asked, every listed output exists, a
 demo whose summary is missing (interrupted after training) resumes without training again, and ``--minutes`` cuts
 training short only as an upper bound that the demo reports."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -9,7 +10,6 @@ import json
 from pathlib import Path
 
 import pytest
-
 from engine_support import REPO_ROOT, run_tool
 
 
@@ -28,8 +28,10 @@ def _table_rows(stdout: str) -> list[list[str]]:
 
 def test_table_formatting_and_verdict():
     demo = _demo_module()
-    record = {"metrics": {"minADE": 2.5, "minFDE": 5.0, "MissRate": 0.5, "mAP": 0.1},
-              "calibration": {"available": True, "within_2sigma_all": 0.8647}}
+    record = {
+        "metrics": {"minADE": 2.5, "minFDE": 5.0, "MissRate": 0.5, "mAP": 0.1},
+        "calibration": {"available": True, "within_2sigma_all": 0.8647},
+    }
     row = demo.table_row(record)
     assert row["2-sigma coverage"] == 0.8647
     assert demo.table_row({**record, "calibration": {"available": False}})["2-sigma coverage"] is None
@@ -42,8 +44,21 @@ def test_table_formatting_and_verdict():
 
 
 def test_demo_end_to_end_and_resume(tmp_path):
-    common = ["python", "tools/demo.py", "--quick", "--scenes", "4", "2", "2", "--seed", "7",
-              "--data-root", str(tmp_path / "demo"), "--output_root", str(tmp_path / "out")]
+    common = [
+        "python",
+        "tools/demo.py",
+        "--quick",
+        "--scenes",
+        "4",
+        "2",
+        "2",
+        "--seed",
+        "7",
+        "--data-root",
+        str(tmp_path / "demo"),
+        "--output_root",
+        str(tmp_path / "out"),
+    ]
     args = common + ["--epochs", "2"]
     first = run_tool(args, timeout=900)
     assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
@@ -57,9 +72,11 @@ def test_demo_end_to_end_and_resume(tmp_path):
     for name, path in summary["outputs"].items():
         assert Path(path).exists(), name
     # the table's numbers are those of the evaluation files, each predictor's own
-    files = {"constant velocity": summary["outputs"]["constant velocity: validation metrics (JSON)"],
-             "MTR head": summary["outputs"]["MTR head: validation metrics (JSON)"],
-             "F2 head": summary["outputs"]["F2 head: validation metrics (JSON)"]}
+    files = {
+        "constant velocity": summary["outputs"]["constant velocity: validation metrics (JSON)"],
+        "MTR head": summary["outputs"]["MTR head: validation metrics (JSON)"],
+        "F2 head": summary["outputs"]["F2 head: validation metrics (JSON)"],
+    }
     for row in rows:
         record = json.loads(Path(files[row[0]]).read_text())
         assert row[2] == f"{record['metrics']['minADE']:.3f}" and row[5] == f"{record['metrics']['mAP']:.4f}"
@@ -67,7 +84,10 @@ def test_demo_end_to_end_and_resume(tmp_path):
         if row[0] != "constant velocity":
             assert int(row[1]) == summary["trained"]["mtr" if row[0] == "MTR head" else "f2"]["epochs"] >= 1
     cv = json.loads(Path(files["constant velocity"]).read_text())
-    assert cv["num_modes_for_eval"] == 1 and cv["num_objects"] == json.loads(Path(files["F2 head"]).read_text())["num_objects"]
+    assert (
+        cv["num_modes_for_eval"] == 1
+        and cv["num_objects"] == json.loads(Path(files["F2 head"]).read_text())["num_objects"]
+    )
     assert summary["verdict"] in first.stdout
 
     # interrupted after its trainings (no summary yet): the rerun trains and evaluates nothing again

@@ -8,6 +8,7 @@
   options (hidden ones included);
 - README.md has at most :data:`README_MAX_LINES` lines.
 """
+
 from __future__ import annotations
 
 import json
@@ -83,7 +84,7 @@ def named_commands() -> Dict[str, Dict[str, List[str]]]:
         for line, text in _logical_lines(doc):
             for m in _COMMAND.finditer(text):
                 command = f"-m {m.group(2)}" if m.group(2) else m.group(3)
-                rest = text[m.end():]
+                rest = text[m.end() :]
                 end = _COMMAND_END.search(rest)
                 flags = found.setdefault(command, {})
                 flags.setdefault("", []).append(_where(doc, line))
@@ -111,7 +112,8 @@ def test_every_named_path_exists():
     paths = named_paths()
     missing = {p: where for p, where in sorted(paths.items()) if p not in NOT_OURS and _missing(p)}
     assert missing == {}, "paths named in README.md / docs/*.md that are not in the repository: " + json.dumps(
-        missing, indent=1)
+        missing, indent=1
+    )
 
 
 def test_the_paths_that_are_not_ours_are_still_named_and_not_ours():
@@ -124,18 +126,21 @@ def test_the_paths_that_are_not_ours_are_still_named_and_not_ours():
 def test_the_extractors_find_paths_commands_and_flags(tmp_path, monkeypatch):
     """The control: a made-up doc's path, test id, command, continued line and flags are all found."""
     doc = tmp_path / "README.md"
-    doc.write_text("See `tools/demo.py` and `tests/test_docs.py::test_x`.\n"
-                   "```bash\npython tools/train.py --cfg_file a.yaml \\\n    --epochs 2  # --not_a_flag\n```\n"
-                   "Run `python -m mtr_kinematic.patches --check` then `python tools/test.py --ckpt x`.\n",
-                   encoding="utf-8")
+    doc.write_text(
+        "See `tools/demo.py` and `tests/test_docs.py::test_x`.\n"
+        "```bash\npython tools/train.py --cfg_file a.yaml \\\n    --epochs 2  # --not_a_flag\n```\n"
+        "Run `python -m mtr_kinematic.patches --check` then `python tools/test.py --ckpt x`.\n",
+        encoding="utf-8",
+    )
     (tmp_path / "docs").mkdir()
     monkeypatch.setattr(sys.modules[__name__], "REPO", tmp_path)
-    assert set(named_paths()) == {"tools/demo.py", "tests/test_docs.py::test_x", "tools/train.py",
-                                  "tools/test.py"}
+    assert set(named_paths()) == {"tools/demo.py", "tests/test_docs.py::test_x", "tools/train.py", "tools/test.py"}
     commands = named_commands()
     assert {c: sorted(f for f in flags if f) for c, flags in commands.items()} == {
-        "tools/train.py": ["--cfg_file", "--epochs"], "-m mtr_kinematic.patches": ["--check"],
-        "tools/test.py": ["--ckpt"]}
+        "tools/train.py": ["--cfg_file", "--epochs"],
+        "-m mtr_kinematic.patches": ["--check"],
+        "tools/test.py": ["--ckpt"],
+    }
     monkeypatch.setattr(sys.modules[__name__], "REPO", Path(__file__).resolve().parents[1])
     assert _missing("tests/test_docs.py::test_every_named_path_exists") is False
     assert _missing("tests/test_docs.py::test_not_there") is True
@@ -203,15 +208,22 @@ def scripts_to_probe() -> List[str]:
 @pytest.fixture(scope="module")
 def help_report() -> Dict[str, dict]:
     commands = scripts_to_probe()
-    proc = subprocess.run([sys.executable, "-c", _PROBE, json.dumps(commands)], cwd=REPO, capture_output=True,
-                          text=True, timeout=900, env={**__import__("os").environ, "PYTHONPATH": str(REPO)})
+    proc = subprocess.run(
+        [sys.executable, "-c", _PROBE, json.dumps(commands)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env={**__import__("os").environ, "PYTHONPATH": str(REPO)},
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def test_every_named_command_exists():
-    missing = {c: where[""] for c, where in named_commands().items()
-               if not c.startswith("-m ") and not (REPO / c).is_file()}
+    missing = {
+        c: where[""] for c, where in named_commands().items() if not c.startswith("-m ") and not (REPO / c).is_file()
+    }
     assert missing == {}
 
 

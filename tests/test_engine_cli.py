@@ -1,4 +1,5 @@
 """Launcher flags and messages, result.pkl schema, checkpoint format, schedules and samplers."""
+
 from __future__ import annotations
 
 import pickle
@@ -7,8 +8,8 @@ import time
 import numpy as np
 import pytest
 import torch
-
 from engine_support import CFG, eval_args, load_ckpt, make_workspace, run_dir, train_args
+
 from mtr_kinematic.engine import checkpoint as ck
 from mtr_kinematic.engine.commands.test import build_test_parser
 from mtr_kinematic.engine.commands.test import test_main as eval_main  # not test_*: pytest would collect it
@@ -58,8 +59,15 @@ def test_result_pkl_has_upstreams_schema(trained):
     res = pickle.loads((run_dir(trained, "run") / "eval" / "eval_with_train" / "result.pkl").read_bytes())
     assert isinstance(res, list) and len(res) == 2 and all(isinstance(scene, list) and scene for scene in res)
     obj = res[0][0]
-    assert {"scenario_id", "pred_trajs", "pred_scores", "object_id", "object_type", "gt_trajs",
-            "track_index_to_predict"} <= set(obj)
+    assert {
+        "scenario_id",
+        "pred_trajs",
+        "pred_scores",
+        "object_id",
+        "object_type",
+        "gt_trajs",
+        "track_index_to_predict",
+    } <= set(obj)
     assert obj["pred_trajs"].shape == (6, 80, 2) and obj["pred_trajs"].dtype == np.float32
     assert obj["pred_scores"].shape == (6,) and obj["gt_trajs"].shape == (91, 10)
     assert isinstance(obj["scenario_id"], str) and obj["object_type"].startswith("TYPE_")
@@ -79,8 +87,14 @@ def test_test_py_on_a_checkpoint_and_eval_all(ws, trained):
 
 def test_test_py_on_the_testing_split_without_ground_truth(ws, trained):
     ckpt = run_dir(trained, "run") / "ckpt" / "checkpoint_epoch_1.pth"
-    assert eval_main(eval_args(ws, trained, "run", "--ckpt", str(ckpt), "--batch_size", "2", "--eval_tag", "testing",
-                               split="testing")) == 0
+    assert (
+        eval_main(
+            eval_args(
+                ws, trained, "run", "--ckpt", str(ckpt), "--batch_size", "2", "--eval_tag", "testing", split="testing"
+            )
+        )
+        == 0
+    )
     res = pickle.loads((run_dir(trained, "run") / "eval" / "epoch_1" / "testing" / "result.pkl").read_bytes())
     assert len(res) == 2 and all(o["pred_trajs"].shape == (6, 80, 2) for scene in res for o in scene)
 
@@ -102,41 +116,62 @@ def _fails_with(main, argv, capsys, *fragments, early=True):
 
 def test_missing_data_names_path_and_command(tmp_path, capsys):
     argv = ["--cfg_file", CFG, "--output_root", str(tmp_path), "--set", "DATA_CONFIG.DATA_ROOT", str(tmp_path / "nope")]
-    _fails_with(train_main, argv, capsys, "DATA_CONFIG.DATA_ROOT", str(tmp_path / "nope"),
-                "tools/preprocess_waymo.py")
+    _fails_with(train_main, argv, capsys, "DATA_CONFIG.DATA_ROOT", str(tmp_path / "nope"), "tools/preprocess_waymo.py")
 
 
 def test_missing_intention_points_names_path_and_command(ws, tmp_path, capsys):
     argv = train_args(ws, tmp_path, "x", sets=["MODEL.MOTION_DECODER.INTENTION_POINTS_FILE", str(tmp_path / "ip.pkl")])
-    _fails_with(train_main, argv, capsys, "INTENTION_POINTS_FILE", str(tmp_path / "ip.pkl"),
-                "tools/compute_intention_points.py", "cluster_64_center_dict.pkl")
+    _fails_with(
+        train_main,
+        argv,
+        capsys,
+        "INTENTION_POINTS_FILE",
+        str(tmp_path / "ip.pkl"),
+        "tools/compute_intention_points.py",
+        "cluster_64_center_dict.pkl",
+    )
 
 
 def test_bad_flags_are_one_line(ws, tmp_path, trained, capsys):
     _fails_with(train_main, train_args(ws, tmp_path, "x", "--backend", "tensorflow"), capsys, "--backend", "portable")
     _fails_with(train_main, train_args(ws, tmp_path, "x", "--ckpt", str(tmp_path / "no.pth")), capsys, "no.pth")
     _fails_with(train_main, train_args(ws, tmp_path, "x", "--amp", "fp8"), capsys, "--amp", "bf16")
-    _fails_with(train_main, train_args(ws, tmp_path, "x", "--dist_timeout_min", "0"), capsys, "--dist_timeout_min",
-                "positive")
+    _fails_with(
+        train_main, train_args(ws, tmp_path, "x", "--dist_timeout_min", "0"), capsys, "--dist_timeout_min", "positive"
+    )
     _fails_with(eval_main, eval_args(ws, tmp_path, "x"), capsys, "--ckpt")
     _fails_with(train_main, ["--cfg_file", "cfgs/waymo/nope.yaml"], capsys, "nope.yaml")
-    _fails_with(train_main, train_args(ws, tmp_path, "x", sets=["OPTIMIZATION.NO_SUCH_KEY", "1"]), capsys,
-                "NO_SUCH_KEY")
+    _fails_with(
+        train_main, train_args(ws, tmp_path, "x", sets=["OPTIMIZATION.NO_SUCH_KEY", "1"]), capsys, "NO_SUCH_KEY"
+    )
 
 
 def test_checkpoint_of_another_model_is_refused(ws, trained, tmp_path, capsys):
     ckpt = run_dir(trained, "run") / "ckpt" / "checkpoint_epoch_1.pth"
     bigger = ["MODEL.MOTION_DECODER.D_MODEL", "48"]
-    err = _fails_with(eval_main, eval_args(ws, tmp_path, "x", "--ckpt", str(ckpt), sets=bigger), capsys,
-                      "does not match the model", early=False)
+    err = _fails_with(
+        eval_main,
+        eval_args(ws, tmp_path, "x", "--ckpt", str(ckpt), sets=bigger),
+        capsys,
+        "does not match the model",
+        early=False,
+    )
     assert "another shape" in err
 
 
 def test_flags_keep_upstreams_defaults():
     a = build_train_parser().parse_args(["--cfg_file", "x"])
-    assert (a.workers, a.extra_tag, a.launcher, a.tcp_port, a.ckpt_save_interval, a.max_ckpt_save_num,
-            a.max_waiting_mins, a.logger_iter_interval, a.ckpt_save_time_interval) == (8, "default", "none", 18888, 2,
-                                                                                       5, 0, 50, 300)
+    assert (
+        a.workers,
+        a.extra_tag,
+        a.launcher,
+        a.tcp_port,
+        a.ckpt_save_interval,
+        a.max_ckpt_save_num,
+        a.max_waiting_mins,
+        a.logger_iter_interval,
+        a.ckpt_save_time_interval,
+    ) == (8, "default", "none", 18888, 2, 5, 0, 50, 300)
     t = build_test_parser().parse_args(["--cfg_file", "x", "--set", "A", "1"])
     assert (t.workers, t.max_waiting_mins, t.eval_tag, t.set_cfgs) == (4, 30, "default", ["A", "1"])
 
@@ -156,10 +191,15 @@ def test_checkpoint_round_trip_and_pruning(tmp_path):
     opt.step()
     for epoch in range(1, 5):
         ck.prune_epoch_checkpoints(tmp_path, 3)
-        ck.save_checkpoint(ck.checkpoint_state(model, opt, epoch, epoch * 10, seed=9), ck.epoch_checkpoint_name(tmp_path, epoch))
+        ck.save_checkpoint(
+            ck.checkpoint_state(model, opt, epoch, epoch * 10, seed=9), ck.epoch_checkpoint_name(tmp_path, epoch)
+        )
         time.sleep(0.01)
     assert sorted(p.name for p in tmp_path.glob("checkpoint_epoch_*.pth")) == [
-        "checkpoint_epoch_2.pth", "checkpoint_epoch_3.pth", "checkpoint_epoch_4.pth"]
+        "checkpoint_epoch_2.pth",
+        "checkpoint_epoch_3.pth",
+        "checkpoint_epoch_4.pth",
+    ]
     state = torch.load(tmp_path / "checkpoint_epoch_4.pth", weights_only=True)  # the safe loader suffices
     assert state["version"].startswith("mtr_kinematic+") and state["seed"] == 9
     other = torch.nn.Linear(3, 2)
@@ -176,8 +216,13 @@ def test_best_record_follows_upstream(tmp_path):
     assert not update_best_record(tmp_path, 2, {"mAP": 0.1})
     assert update_best_record(tmp_path, 3, {"mAP": 0.3})
     assert (tmp_path / "best_eval_record.txt").read_text().split("\n")[:6] == [
-        "epoch_1 mAP 0.2", "best_epoch_1 mAP 0.2", "epoch_2 mAP 0.1", "best_epoch_1 mAP 0.2",
-        "epoch_3 mAP 0.3", "best_epoch_3 mAP 0.3"]
+        "epoch_1 mAP 0.2",
+        "best_epoch_1 mAP 0.2",
+        "epoch_2 mAP 0.1",
+        "best_epoch_1 mAP 0.2",
+        "epoch_3 mAP 0.3",
+        "best_epoch_3 mAP 0.3",
+    ]
     with pytest.raises(KeyError, match="mAP"):
         update_best_record(tmp_path, 4, {"minADE": 1.0})
 
@@ -190,15 +235,23 @@ def test_checkpoint_cadence_is_upstreams():
 # ----------------------------------------------------------------------------------------- schedules
 @pytest.mark.parametrize("rule", ["lambdaLR", "linearLR", "cosine"])
 def test_schedule_equals_torchs_scheduler_stepped_with_the_iteration(rule):
-    cfg = {"OPTIMIZER": "AdamW", "LR": 1e-3, "WEIGHT_DECAY": 0.01, "SCHEDULER": rule, "DECAY_STEP_LIST": [2, 3],
-           "LR_DECAY": 0.5, "LR_CLIP": 1e-6}
+    cfg = {
+        "OPTIMIZER": "AdamW",
+        "LR": 1e-3,
+        "WEIGHT_DECAY": 0.01,
+        "SCHEDULER": rule,
+        "DECAY_STEP_LIST": [2, 3],
+        "LR_DECAY": 0.5,
+        "LR_CLIP": 1e-6,
+    }
     e, epochs = 7, 5
     ours = build_scheduler(build_optimizer(torch.nn.Linear(2, 2), cfg), cfg, e, epochs)
     opt = torch.optim.AdamW(torch.nn.Linear(2, 2).parameters(), lr=1e-3)
     if rule == "lambdaLR":
         steps = [d * e for d in cfg["DECAY_STEP_LIST"]]
         ref = torch.optim.lr_scheduler.LambdaLR(
-            opt, lambda it: max(0.5 ** sum(it >= s for s in steps), cfg["LR_CLIP"] / cfg["LR"]))
+            opt, lambda it: max(0.5 ** sum(it >= s for s in steps), cfg["LR_CLIP"] / cfg["LR"])
+        )
     elif rule == "linearLR":
         ref = torch.optim.lr_scheduler.LinearLR(opt, 1.0, cfg["LR_CLIP"] / cfg["LR"], total_iters=e * epochs)
     else:

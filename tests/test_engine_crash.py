@@ -1,4 +1,5 @@
 """Crash safety: SIGKILL while a checkpoint is being written leaves the previous one loadable and the run resumable."""
+
 from __future__ import annotations
 
 import os
@@ -11,8 +12,8 @@ from pathlib import Path
 
 import pytest
 import torch
-
 from engine_support import REPO_ROOT, load_ckpt, make_workspace, run_dir, train_args
+
 from mtr_kinematic.engine.checkpoint import TEMP_PREFIX, list_resume_candidates
 from mtr_kinematic.engine.commands.train import train_main
 
@@ -55,8 +56,13 @@ def _kill_when(proc: subprocess.Popen, folder: Path, condition, timeout: float =
 def test_sigkill_during_write_keeps_previous_checkpoint(tmp_path, point):
     target = tmp_path / "latest_model.pth"
     n = 4_000_000  # 16 MB of float32: a write takes long enough to be caught half-way
-    proc = subprocess.Popen([sys.executable, "-c", WRITER, str(target), str(n)], cwd=REPO_ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", WRITER, str(target), str(n)],
+        cwd=REPO_ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     # let two versions land so that "the previous checkpoint" exists and we know a full file's size
     while True:
         line = proc.stdout.readline()
@@ -77,11 +83,29 @@ def test_sigkill_during_write_keeps_previous_checkpoint(tmp_path, point):
 
 def test_training_killed_while_saving_resumes(tmp_path_factory, tmp_path):
     ws = make_workspace(tmp_path_factory.mktemp("ws_crash"), num_train=6, num_val=2)
-    args = train_args(ws, tmp_path, "k", "--batch_size", "2", "--epochs", "2", "--not_eval_with_train", "--seed", "5",
-                      "--ckpt_save_time_interval", "0")  # latest_model.pth after every iteration
+    args = train_args(
+        ws,
+        tmp_path,
+        "k",
+        "--batch_size",
+        "2",
+        "--epochs",
+        "2",
+        "--not_eval_with_train",
+        "--seed",
+        "5",
+        "--ckpt_save_time_interval",
+        "0",
+    )  # latest_model.pth after every iteration
     env = dict(os.environ, TQDM_DISABLE="1", OMP_NUM_THREADS="1")
-    proc = subprocess.Popen([sys.executable, "tools/train.py", *args], cwd=REPO_ROOT, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "tools/train.py", *args],
+        cwd=REPO_ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     ckpt_dir = run_dir(tmp_path, "k") / "ckpt"
     t0 = time.monotonic()
     while not (ckpt_dir / "latest_model.pth").is_file():  # one complete save first

@@ -1,4 +1,5 @@
 """Two gloo processes on the CPU through tools/dist_train.sh and tools/dist_test.sh."""
+
 from __future__ import annotations
 
 import json
@@ -11,16 +12,23 @@ import pytest
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
-
 from engine_support import NO_DROPOUT, eval_args, load_ckpt, make_workspace, run_dir, run_tool, train_args
+
 from mtr_kinematic.engine.sync_bn import DistributedBatchNorm, convert_sync_batchnorm
 
 #: upstream's loss sums the classification CE over centre objects, so data-parallel averaging weights it 1/W
 #: against one process with the same total batch (as in upstream MTR); with it at 0 the two must agree.
-EQUAL_OBJECTIVE = [*NO_DROPOUT, "MODEL.MOTION_DECODER.LOSS_WEIGHTS.cls", "0.0",
-                   # a tiny LR: Adam moves near-zero-gradient weights by +-LR whatever their rounding, which would
-                   # make the second step's gradients differ by more than rounding; the moments stay comparable
-                   "OPTIMIZATION.LR", "1e-8", "OPTIMIZATION.LR_CLIP", "1e-10"]
+EQUAL_OBJECTIVE = [
+    *NO_DROPOUT,
+    "MODEL.MOTION_DECODER.LOSS_WEIGHTS.cls",
+    "0.0",
+    # a tiny LR: Adam moves near-zero-gradient weights by +-LR whatever their rounding, which would
+    # make the second step's gradients differ by more than rounding; the moments stay comparable
+    "OPTIMIZATION.LR",
+    "1e-8",
+    "OPTIMIZATION.LR_CLIP",
+    "1e-10",
+]
 
 
 #: a collective that waits this long fails its process (and torchrun restarts the group) instead of hanging the test
@@ -39,17 +47,37 @@ def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
 
 def test_two_gloo_processes_train_like_one_process(ws, tmp_path):
     common = ("--epochs", "1", "--not_eval_with_train", "--seed", "7", "--ckpt_save_interval", "1")
-    dist_run = run_tool(["bash", "tools/dist_train.sh", "2",
-                         *train_args(ws, tmp_path, "ddp", "--batch_size", "4", "--sync_check_interval", "1", *common,
-                                     *DIST_TIMEOUT,
-                                     sets=EQUAL_OBJECTIVE)])
+    dist_run = run_tool(
+        [
+            "bash",
+            "tools/dist_train.sh",
+            "2",
+            *train_args(
+                ws,
+                tmp_path,
+                "ddp",
+                "--batch_size",
+                "4",
+                "--sync_check_interval",
+                "1",
+                *common,
+                *DIST_TIMEOUT,
+                sets=EQUAL_OBJECTIVE,
+            ),
+        ]
+    )
     assert dist_run.returncode == 0, dist_run.stderr[-3000:]
     log = dist_run.stderr
     assert "processes: 2 (backend gloo" in log and "total batch 4" in log
     for it in (1, 2):  # 8 scenes / total batch 4
         assert f"parameters identical on all 2 ranks at iteration {it}" in log
-    single = run_tool(["python", "tools/train.py", *train_args(ws, tmp_path, "one", "--batch_size", "4", *common,
-                                                                sets=EQUAL_OBJECTIVE)])
+    single = run_tool(
+        [
+            "python",
+            "tools/train.py",
+            *train_args(ws, tmp_path, "one", "--batch_size", "4", *common, sets=EQUAL_OBJECTIVE),
+        ]
+    )
     assert single.returncode == 0, single.stderr[-3000:]
 
     a = load_ckpt(run_dir(tmp_path, "ddp") / "ckpt" / "checkpoint_epoch_1.pth")
@@ -81,17 +109,44 @@ def test_batch_not_divisible_by_world_size_is_one_clear_line(ws, tmp_path):
 
 
 def test_dist_test_predicts_every_object_once_like_one_process(ws, tmp_path):
-    train = run_tool(["python", "tools/train.py", *train_args(ws, tmp_path, "m", "--batch_size", "4", "--epochs", "1",
-                                                               "--not_eval_with_train", "--seed", "2",
-                                                               "--ckpt_save_interval", "1")])
+    train = run_tool(
+        [
+            "python",
+            "tools/train.py",
+            *train_args(
+                ws,
+                tmp_path,
+                "m",
+                "--batch_size",
+                "4",
+                "--epochs",
+                "1",
+                "--not_eval_with_train",
+                "--seed",
+                "2",
+                "--ckpt_save_interval",
+                "1",
+            ),
+        ]
+    )
     assert train.returncode == 0, train.stderr[-3000:]
     ckpt = run_dir(tmp_path, "m") / "ckpt" / "checkpoint_epoch_1.pth"
-    one = run_tool(["python", "tools/test.py", *eval_args(ws, tmp_path, "m", "--ckpt", str(ckpt), "--batch_size", "2",
-                                                           "--eval_tag", "one")])
+    one = run_tool(
+        [
+            "python",
+            "tools/test.py",
+            *eval_args(ws, tmp_path, "m", "--ckpt", str(ckpt), "--batch_size", "2", "--eval_tag", "one"),
+        ]
+    )
     assert one.returncode == 0, one.stderr[-3000:]
-    two = run_tool(["bash", "tools/dist_test.sh", "2", *eval_args(ws, tmp_path, "m", "--ckpt", str(ckpt),
-                                                                  "--batch_size", "2", "--eval_tag", "two",
-                                                                  *DIST_TIMEOUT)])
+    two = run_tool(
+        [
+            "bash",
+            "tools/dist_test.sh",
+            "2",
+            *eval_args(ws, tmp_path, "m", "--ckpt", str(ckpt), "--batch_size", "2", "--eval_tag", "two", *DIST_TIMEOUT),
+        ]
+    )
     assert two.returncode == 0, two.stderr[-3000:]
     base = run_dir(tmp_path, "m") / "eval" / "epoch_1"
     res_one = pickle.loads((base / "one" / "result.pkl").read_bytes())
@@ -124,11 +179,16 @@ def _bn_worker(rank: int, port: int, x: torch.Tensor, w: torch.Tensor, out: dict
     torch.manual_seed(0)
     bn = convert_sync_batchnorm(torch.nn.Sequential(torch.nn.BatchNorm1d(x.shape[1])), torch.device("cpu"))
     assert isinstance(bn[0], DistributedBatchNorm)
-    part = x[: 5].clone().requires_grad_(True) if rank == 0 else x[5:].clone().requires_grad_(True)
+    part = x[:5].clone().requires_grad_(True) if rank == 0 else x[5:].clone().requires_grad_(True)
     y = bn(part)
     (y * (w[:5] if rank == 0 else w[5:])).sum().backward()
-    out[rank] = (y.detach(), part.grad, bn[0].weight.grad.clone(), bn[0].running_mean.clone(),
-                 bn[0].running_var.clone())
+    out[rank] = (
+        y.detach(),
+        part.grad,
+        bn[0].weight.grad.clone(),
+        bn[0].running_mean.clone(),
+        bn[0].running_var.clone(),
+    )
     dist.destroy_process_group()
 
 

@@ -6,6 +6,7 @@
   asks for SIGUSR1 ahead of the time limit and requeueing; inside the job, SIGUSR1 makes the task save and the
   job requeue itself, and the requeued job finishes like an uninterrupted run.
 """
+
 from __future__ import annotations
 
 import os
@@ -18,14 +19,32 @@ import time
 from pathlib import Path
 
 import pytest
-
-from engine_support import (REPO_ROOT, assert_same_checkpoint, kill_tree, load_ckpt, make_workspace, process_tree,
-                            run_dir, train_args)
+from engine_support import (
+    REPO_ROOT,
+    assert_same_checkpoint,
+    kill_tree,
+    load_ckpt,
+    make_workspace,
+    process_tree,
+    run_dir,
+    train_args,
+)
 from fault_report import record
+
 from mtr_kinematic.engine.preemption import PREEMPTED_EXIT_CODE
 
 SEED = int(os.environ.get("MTRK_FAULT_SEED", random.SystemRandom().randrange(10**6)))
-COMMON = ("--epochs", "2", "--not_eval_with_train", "--seed", "21", "--logger_iter_interval", "1", "--dist_timeout_min", "3")
+COMMON = (
+    "--epochs",
+    "2",
+    "--not_eval_with_train",
+    "--seed",
+    "21",
+    "--logger_iter_interval",
+    "1",
+    "--dist_timeout_min",
+    "3",
+)
 
 
 @pytest.fixture(scope="module")
@@ -52,8 +71,15 @@ def _rank_of(pid: int):
 def _dist_train(args, kill_rank_at=None, timeout=420):
     """Run tools/dist_train.sh 2; with ``kill_rank_at=(rank, k)`` SIGKILL that worker once rank 0 logged iteration
     k. Returns (exit code, stderr, whether a worker was killed)."""
-    proc = subprocess.Popen(["bash", "tools/dist_train.sh", "2", *args], cwd=REPO_ROOT, env=_env(), text=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    proc = subprocess.Popen(
+        ["bash", "tools/dist_train.sh", "2", *args],
+        cwd=REPO_ROOT,
+        env=_env(),
+        text=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+    )
     lines, killed, t0 = [], False, time.monotonic()
     try:
         for line in proc.stderr:
@@ -86,14 +112,21 @@ def test_a_killed_worker_restarts_the_group_which_ends_like_an_uninterrupted_run
     # the newest checkpoint: rank 0 saved iteration k (perhaps k + 1) before the dead peer stopped it
     assert len(resumed) == 1 and any(f"iteration {i}," in resumed[0] for i in (k, k + 1)), (where, resumed)
     for name in ("checkpoint_epoch_2.pth",):
-        assert_same_checkpoint(load_ckpt(run_dir(tmp_path, "ref") / "ckpt" / name),
-                               load_ckpt(run_dir(tmp_path, "kill") / "ckpt" / name))
+        assert_same_checkpoint(
+            load_ckpt(run_dir(tmp_path, "ref") / "ckpt" / name), load_ckpt(run_dir(tmp_path, "kill") / "ckpt" / name)
+        )
     record("faults injected and survived with nothing lost", where)
 
 
 def test_max_restarts_is_validated_and_passed():
-    res = subprocess.run(["bash", "tools/dist_train.sh", "2", "--cfg_file", "x"], cwd=REPO_ROOT, text=True,
-                         capture_output=True, env=dict(_env(), MAX_RESTARTS="many"), timeout=60)
+    res = subprocess.run(
+        ["bash", "tools/dist_train.sh", "2", "--cfg_file", "x"],
+        cwd=REPO_ROOT,
+        text=True,
+        capture_output=True,
+        env=dict(_env(), MAX_RESTARTS="many"),
+        timeout=60,
+    )
     assert res.returncode == 2 and "MAX_RESTARTS=many must be an integer >= 0" in res.stderr
     launcher = (REPO_ROOT / "tools" / "_dist_launch.sh").read_text()
     assert '--max-restarts="$restarts"' in launcher and 'restarts="${MAX_RESTARTS:-3}"' in launcher
@@ -108,8 +141,8 @@ FAKE_SLURM = {
         while [ "${1#--}" != "$1" ]; do shift; done
         export SLURM_PROCID=0 SLURM_NTASKS=1 SLURM_NODELIST=localhost
         exec "$@"'''),
-    "scontrol": textwrap.dedent('''\
-        if [ "$1" = show ]; then echo 127.0.0.1; else echo "$@" >> "$FAKE_SLURM_DIR/scontrol.log"; fi'''),
+    "scontrol": textwrap.dedent("""\
+        if [ "$1" = show ]; then echo 127.0.0.1; else echo "$@" >> "$FAKE_SLURM_DIR/scontrol.log"; fi"""),
 }
 
 
@@ -126,24 +159,51 @@ def fake_slurm(tmp_path):
 
 def test_slurm_scripts_submit_in_upstreams_order_with_signal_and_requeue(fake_slurm, tmp_path):
     env, bin_dir = fake_slurm
-    res = subprocess.run(["bash", "tools/slurm_train.sh", "gpu", "mtr_f3", "16", "--cfg_file", "CFG", "--epochs", "3"],
-                         cwd=REPO_ROOT, env=dict(env, TIME_LIMIT="2-00:00:00", LOG_DIR=str(tmp_path)),
-                         capture_output=True, text=True, timeout=60)
+    res = subprocess.run(
+        ["bash", "tools/slurm_train.sh", "gpu", "mtr_f3", "16", "--cfg_file", "CFG", "--epochs", "3"],
+        cwd=REPO_ROOT,
+        env=dict(env, TIME_LIMIT="2-00:00:00", LOG_DIR=str(tmp_path)),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert res.returncode == 0, res.stderr
     args = (bin_dir / "sbatch.args").read_text().splitlines()
-    for flag in ("--partition=gpu", "--job-name=mtr_f3", "--nodes=2", "--ntasks=16", "--ntasks-per-node=8",
-                 "--gres=gpu:8", "--requeue", "--signal=B:USR1@300", "--time=2-00:00:00", "--open-mode=append",
-                 f"--export=ALL,MTRK_SLURM_IN_JOB=1,MTRK_REPO={REPO_ROOT}"):
+    for flag in (
+        "--partition=gpu",
+        "--job-name=mtr_f3",
+        "--nodes=2",
+        "--ntasks=16",
+        "--ntasks-per-node=8",
+        "--gres=gpu:8",
+        "--requeue",
+        "--signal=B:USR1@300",
+        "--time=2-00:00:00",
+        "--open-mode=append",
+        f"--export=ALL,MTRK_SLURM_IN_JOB=1,MTRK_REPO={REPO_ROOT}",
+    ):
         assert flag in args, (flag, args)
     script_at = args.index(str(REPO_ROOT / "tools" / "_slurm_launch.sh"))
-    assert args[script_at + 1:] == ["train.py", "gpu", "mtr_f3", "16", "--cfg_file", "CFG", "--epochs", "3"]
-    res = subprocess.run(["bash", "tools/slurm_test.sh", "gpu", "eval", "4", "--cfg_file", "CFG", "--ckpt", "C"],
-                         cwd=REPO_ROOT, env=dict(env, LOG_DIR=str(tmp_path)), capture_output=True, text=True, timeout=60)
+    assert args[script_at + 1 :] == ["train.py", "gpu", "mtr_f3", "16", "--cfg_file", "CFG", "--epochs", "3"]
+    res = subprocess.run(
+        ["bash", "tools/slurm_test.sh", "gpu", "eval", "4", "--cfg_file", "CFG", "--ckpt", "C"],
+        cwd=REPO_ROOT,
+        env=dict(env, LOG_DIR=str(tmp_path)),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     args = (bin_dir / "sbatch.args").read_text().splitlines()
     assert res.returncode == 0 and "--ntasks=4" in args and "--requeue" not in args, (res.stderr, args)
     assert not any(a.startswith("--signal") for a in args)
-    bad = subprocess.run(["bash", "tools/slurm_train.sh", "gpu", "mtr_f3"], cwd=REPO_ROOT, env=env, text=True,
-                         capture_output=True, timeout=60)
+    bad = subprocess.run(
+        ["bash", "tools/slurm_train.sh", "gpu", "mtr_f3"],
+        cwd=REPO_ROOT,
+        env=env,
+        text=True,
+        capture_output=True,
+        timeout=60,
+    )
     assert bad.returncode == 2 and "usage: bash tools/slurm_train.sh PARTITION JOB_NAME NUM_GPUS" in bad.stderr
 
 
@@ -155,13 +215,32 @@ def test_slurm_job_near_its_time_limit_saves_requeues_and_resumes(ws, fake_slurm
     job = str(rng.randint(1000, 40000))  # the job id picks the master port: vary it
     env = dict(env, MTRK_SLURM_IN_JOB="1", SLURM_JOB_ID=job)
     k = rng.randint(1, 6)
-    one = subprocess.run(["bash", "tools/slurm_train.sh", "gpu", "mtr", "1",
-                          *train_args(ws, tmp_path, "one", "--batch_size", "2", *COMMON)],
-                         cwd=REPO_ROOT, env=env, text=True, capture_output=True, timeout=300)
+    one = subprocess.run(
+        [
+            "bash",
+            "tools/slurm_train.sh",
+            "gpu",
+            "mtr",
+            "1",
+            *train_args(ws, tmp_path, "one", "--batch_size", "2", *COMMON),
+        ],
+        cwd=REPO_ROOT,
+        env=env,
+        text=True,
+        capture_output=True,
+        timeout=300,
+    )
     assert one.returncode == 0 and not (bin_dir / "scontrol.log").exists(), one.stderr[-2000:]
     args = train_args(ws, tmp_path, "slurm", "--batch_size", "2", *COMMON)
-    proc = subprocess.Popen(["bash", "tools/slurm_train.sh", "gpu", "mtr", "1", *args], cwd=REPO_ROOT, env=env,
-                            text=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    proc = subprocess.Popen(
+        ["bash", "tools/slurm_train.sh", "gpu", "mtr", "1", *args],
+        cwd=REPO_ROOT,
+        env=env,
+        text=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+    )
     lines = []
     try:
         for line in proc.stderr:
@@ -178,11 +257,19 @@ def test_slurm_job_near_its_time_limit_saves_requeues_and_resumes(ws, fake_slurm
     assert rc == PREEMPTED_EXIT_CODE, (where, log[-3000:])
     assert "SIGUSR1: the time limit is near" in log and f"requeueing job {job}" in log, log[-2000:]
     assert (bin_dir / "scontrol.log").read_text().split() == ["requeue", job]
-    requeued = subprocess.run(["bash", "tools/slurm_train.sh", "gpu", "mtr", "1", *args], cwd=REPO_ROOT,
-                              env=dict(env, SLURM_RESTART_COUNT="1"), text=True, capture_output=True, timeout=300)
+    requeued = subprocess.run(
+        ["bash", "tools/slurm_train.sh", "gpu", "mtr", "1", *args],
+        cwd=REPO_ROOT,
+        env=dict(env, SLURM_RESTART_COUNT="1"),
+        text=True,
+        capture_output=True,
+        timeout=300,
+    )
     assert requeued.returncode == 0, requeued.stderr[-3000:]
     assert "restart 1 of this job" in requeued.stderr and "resumed from" in requeued.stderr
     assert (bin_dir / "scontrol.log").read_text().split() == ["requeue", job]  # finished: not requeued again
-    assert_same_checkpoint(load_ckpt(run_dir(tmp_path, "one") / "ckpt" / "checkpoint_epoch_2.pth"),
-                           load_ckpt(run_dir(tmp_path, "slurm") / "ckpt" / "checkpoint_epoch_2.pth"))
+    assert_same_checkpoint(
+        load_ckpt(run_dir(tmp_path, "one") / "ckpt" / "checkpoint_epoch_2.pth"),
+        load_ckpt(run_dir(tmp_path, "slurm") / "ckpt" / "checkpoint_epoch_2.pth"),
+    )
     record("faults injected and survived with nothing lost", where)

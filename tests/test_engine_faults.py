@@ -7,6 +7,7 @@
 
 The iteration to signal is drawn at random (seed in MTRK_FAULT_SEED, else fresh; printed on failure).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -24,14 +25,13 @@ import pytest
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
+from engine_support import REPO_ROOT, assert_same_checkpoint, eval_args, load_ckpt, make_workspace, run_dir, train_args
+from fault_report import record
 
-from engine_support import (REPO_ROOT, assert_same_checkpoint, eval_args, load_ckpt, make_workspace, run_dir,
-                            train_args)
 from mtr_kinematic.engine.commands.test import test_main as eval_main  # not test_*: pytest would collect it
 from mtr_kinematic.engine.commands.train import train_main
 from mtr_kinematic.engine.preemption import PREEMPTED_EXIT_CODE
 from mtr_kinematic.engine.step_guard import NONFINITE_EXIT_CODE
-from fault_report import record
 
 SEED = int(os.environ.get("MTRK_FAULT_SEED", random.SystemRandom().randrange(10**6)))
 ITERS_PER_EPOCH = 4  # 8 scenes, batch 2
@@ -54,6 +54,7 @@ def ws(tmp_path_factory):
 def _record(log):
     def hook(state):
         log.append((state.accumulated_iter, tuple(state.last_scenario_ids), state.last_step_skipped))
+
     return hook
 
 
@@ -71,8 +72,9 @@ def _assert_equals_reference(reference, out: Path, tag: str, where: str) -> None
     ref_out, _ = reference
     for name in ("checkpoint_epoch_1.pth", "checkpoint_epoch_2.pth"):
         try:
-            assert_same_checkpoint(load_ckpt(run_dir(ref_out, "ref") / "ckpt" / name),
-                                   load_ckpt(run_dir(out, tag) / "ckpt" / name))
+            assert_same_checkpoint(
+                load_ckpt(run_dir(ref_out, "ref") / "ckpt" / name), load_ckpt(run_dir(out, tag) / "ckpt" / name)
+            )
         except AssertionError as err:
             raise AssertionError(f"{where} (MTRK_FAULT_SEED={SEED}): {name} differs: {err}") from err
 
@@ -110,8 +112,15 @@ def test_sigterm_to_the_process_group_with_loader_workers(ws, reference, tmp_pat
     args[args.index("--workers") + 1] = "1"
     # the reference ran in this process: the same thread count, so that float sums add up in the same order
     env = dict(os.environ, TQDM_DISABLE="1", OMP_NUM_THREADS=str(torch.get_num_threads()))
-    proc = subprocess.Popen([sys.executable, "tools/train.py", *args], cwd=REPO_ROOT, env=env, text=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "tools/train.py", *args],
+        cwd=REPO_ROOT,
+        env=env,
+        text=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+    )
     seen = []
     try:
         for line in proc.stderr:
@@ -162,8 +171,20 @@ def test_a_nan_batch_leaves_every_weight_and_buffer_untouched(ws, reference, tmp
         log.append((state.accumulated_iter, state.last_step_skipped, dict(state.last_losses)))
         snapshots[state.accumulated_iter] = load_ckpt(ckpt_dir / "latest_model.pth")
 
-    args = train_args(ws, out, "nan", "--batch_size", "2", "--epochs", "1", "--not_eval_with_train", "--seed", "13",
-                      "--ckpt_save_time_interval", "0")
+    args = train_args(
+        ws,
+        out,
+        "nan",
+        "--batch_size",
+        "2",
+        "--epochs",
+        "1",
+        "--not_eval_with_train",
+        "--seed",
+        "13",
+        "--ckpt_save_time_interval",
+        "0",
+    )
     with _poisoned(monkeypatch, bad_ids):
         assert train_main(args, hook=hook) == 0
     where = f"NaN batch at iteration {k} (MTRK_FAULT_SEED={SEED})"
@@ -191,14 +212,25 @@ def test_a_nan_batch_leaves_every_weight_and_buffer_untouched(ws, reference, tmp
 
 def test_too_many_nonfinite_steps_in_a_row_stop_the_run(ws, reference, tmp_path, monkeypatch, capsys):
     every_id = {sid for _, ids, _ in reference[1] for sid in ids}
-    args = train_args(ws, tmp_path, "stop", "--batch_size", "2", "--epochs", "1", "--not_eval_with_train",
-                      sets=["OPTIMIZATION.MAX_NONFINITE_STEPS", "2"])
+    args = train_args(
+        ws,
+        tmp_path,
+        "stop",
+        "--batch_size",
+        "2",
+        "--epochs",
+        "1",
+        "--not_eval_with_train",
+        sets=["OPTIMIZATION.MAX_NONFINITE_STEPS", "2"],
+    )
     with _poisoned(monkeypatch, every_id):
         rc = train_main(args)
     last = capsys.readouterr().err.strip().splitlines()[-1]
     assert rc == NONFINITE_EXIT_CODE, last
-    assert last.startswith("tools/train.py: error: 2 training steps in a row had a non-finite loss") and \
-        "MAX_NONFINITE_STEPS = 2" in last, last
+    assert (
+        last.startswith("tools/train.py: error: 2 training steps in a row had a non-finite loss")
+        and "MAX_NONFINITE_STEPS = 2" in last
+    ), last
     assert not (run_dir(tmp_path, "stop") / "ckpt" / "checkpoint_epoch_1.pth").exists()
 
 
@@ -252,11 +284,22 @@ def _toy_worker(rank: int, port: int, bad_rank: int, bad_iteration: int, out: di
 
     logger.addHandler(Capture())
     state = TrainState(seed=1)
-    train_one_epoch(net, optimizer, batches, EpochSampler(8, 1, rank, 2), IterationSchedule(optimizer, None, 1e-2, 4, 1),
-                    state, TrainSettings(total_epochs=1, progress=False, ckpt_save_time_interval=1e9), info,
-                    Path(os.environ["TOY_DIR"]), 4, logger=logger,
-                    hook=lambda s: params.append(([p.detach().clone() for p in model.parameters()],
-                                                  [b.detach().clone() for b in model.buffers()])))
+    train_one_epoch(
+        net,
+        optimizer,
+        batches,
+        EpochSampler(8, 1, rank, 2),
+        IterationSchedule(optimizer, None, 1e-2, 4, 1),
+        state,
+        TrainSettings(total_epochs=1, progress=False, ckpt_save_time_interval=1e9),
+        info,
+        Path(os.environ["TOY_DIR"]),
+        4,
+        logger=logger,
+        hook=lambda s: params.append(
+            ([p.detach().clone() for p in model.parameters()], [b.detach().clone() for b in model.buffers()])
+        ),
+    )
     out[rank] = (params, state.skipped_steps, records)
     dist.destroy_process_group()
 
@@ -305,7 +348,7 @@ class _FullDisk:
                 def write(self, data):
                     data = bytes(data)
                     if len(data) > left[0]:
-                        f.write(data[:left[0]])
+                        f.write(data[: left[0]])
                         left[0] = 0
                         outer.failures += 1
                         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
@@ -337,8 +380,10 @@ def test_checkpoint_writes_on_a_full_disk_keep_training_and_retry(ws, reference,
     assert seen == [(1, 1), (2, 1), (3, 1), (4, 1), (5, 1), (6, 6), (7, 7), (8, 8)], seen
     assert disk.failures == 4 + 1  # four latest_model.pth and checkpoint_epoch_1.pth
     assert not (ckpt_dir / "checkpoint_epoch_1.pth").exists()
-    assert_same_checkpoint(load_ckpt(run_dir(reference[0], "ref") / "ckpt" / "checkpoint_epoch_2.pth"),
-                           load_ckpt(ckpt_dir / "checkpoint_epoch_2.pth"))  # training itself was not disturbed
+    assert_same_checkpoint(
+        load_ckpt(run_dir(reference[0], "ref") / "ckpt" / "checkpoint_epoch_2.pth"),
+        load_ckpt(ckpt_dir / "checkpoint_epoch_2.pth"),
+    )  # training itself was not disturbed
     text = next(run_dir(tmp_path, "full").glob("log_train_*.txt")).read_text()
     assert text.count("No space left on device") == 5 and "the previous file is intact" in text
     _survived("ENOSPC on 5 checkpoint writes")
@@ -385,8 +430,14 @@ print("workers alive at exit:", len(it._workers), flush=True)
 
 def test_process_exits_with_data_loader_workers_alive():
     """Workers ignore SIGTERM (preemption), so multiprocessing's exit handler could never end them: ours kills them."""
-    res = subprocess.run([sys.executable, "-c", _LIVE_WORKERS_AT_EXIT], cwd=REPO_ROOT, capture_output=True, text=True,
-                         timeout=120, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    res = subprocess.run(
+        [sys.executable, "-c", _LIVE_WORKERS_AT_EXIT],
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=dict(os.environ, OMP_NUM_THREADS="1"),
+    )
     assert res.returncode == 0 and "workers alive at exit: 2" in res.stdout, res.stderr[-2000:]
     assert "Traceback" not in res.stderr and "Exception ignored" not in res.stderr, res.stderr[-2000:]
     record("faults injected and survived with nothing lost", "exit with data-loader workers alive")

@@ -1,9 +1,10 @@
 """Exact resume: a run stopped mid-epoch and resumed equals the uninterrupted run (CPU, bit for bit)."""
+
 from __future__ import annotations
 
 import pytest
-
 from engine_support import assert_same_checkpoint, load_ckpt, make_workspace, run_dir, train_args
+
 from mtr_kinematic.engine.commands.train import train_main
 
 
@@ -15,6 +16,7 @@ def ws(tmp_path_factory):
 def _record(log):
     def hook(state):
         log.append((state.accumulated_iter, tuple(state.last_scenario_ids)))
+
     return hook
 
 
@@ -46,8 +48,24 @@ def test_resume_skips_a_corrupt_newest_checkpoint(ws, tmp_path, caplog):
     (ckpt_dir / "latest_model.pth").write_bytes(b"not a checkpoint")  # newest by mtime, unreadable
     log = []
     # 2 epochs now: resumes from checkpoint_epoch_1 (after a warning about latest_model) and trains epoch 2 only
-    assert train_main(train_args(ws, tmp_path, "c", "--batch_size", "2", "--epochs", "2", "--not_eval_with_train",
-                                 "--ckpt_save_interval", "1"), hook=_record(log)) == 0
+    assert (
+        train_main(
+            train_args(
+                ws,
+                tmp_path,
+                "c",
+                "--batch_size",
+                "2",
+                "--epochs",
+                "2",
+                "--not_eval_with_train",
+                "--ckpt_save_interval",
+                "1",
+            ),
+            hook=_record(log),
+        )
+        == 0
+    )
     assert [it for it, _ in log] == [4, 5, 6]
     after = load_ckpt(ckpt_dir / "checkpoint_epoch_2.pth")
     assert after["seed"] == good["seed"] == 3 and after["it"] == 6

@@ -1,6 +1,7 @@
 """Official Waymo motion metrics: hand-built cases with known answers, input validation before the op,
 batched == single call, the real scenario end to end, and (marked upstream) equality with upstream's
 waymo_eval.py."""
+
 from __future__ import annotations
 
 import copy
@@ -10,11 +11,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from evaluation_support import SCORES, real_predictions
 
 from mtr_kinematic.evaluation import evaluate_predictions, waymo_metrics
 from mtr_kinematic.evaluation import official_metrics as wm
 from mtr_kinematic.testing import synthetic_result
-from evaluation_support import SCORES, real_predictions
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -33,8 +34,15 @@ def straight_track(speed: float = 10.0, heading: float = 0.3, valid: np.ndarray 
 
 
 def obj(track: np.ndarray, trajs: np.ndarray, scores, sid: str = "s0", oid: int = 7, otype: str = "TYPE_VEHICLE"):
-    return {"scenario_id": sid, "pred_trajs": trajs.astype(np.float32), "pred_scores": np.asarray(scores, np.float32),
-            "object_id": oid, "object_type": otype, "gt_trajs": track, "track_index_to_predict": np.array(0)}
+    return {
+        "scenario_id": sid,
+        "pred_trajs": trajs.astype(np.float32),
+        "pred_scores": np.asarray(scores, np.float32),
+        "object_id": oid,
+        "object_type": otype,
+        "gt_trajs": track,
+        "track_index_to_predict": np.array(0),
+    }
 
 
 def lateral(track: np.ndarray) -> np.ndarray:
@@ -104,8 +112,11 @@ def test_invalid_horizon_is_not_counted():
 
 
 def _inputs(n_scenes: int = 2):
-    batch = wm.build_batch([[obj(straight_track(), np.zeros((6, 80, 2)), SCORES, sid=f"s{i}")] for i in range(n_scenes)],
-                           wm.MetricsSetup(), 6)
+    batch = wm.build_batch(
+        [[obj(straight_track(), np.zeros((6, 80, 2)), SCORES, sid=f"s{i}")] for i in range(n_scenes)],
+        wm.MetricsSetup(),
+        6,
+    )
     return dict(batch.inputs)
 
 

@@ -1,5 +1,6 @@
 """The throughput layers of issue 11: segment max-pooling (ties, empty segments), the 1-byte-mask dropout and the
 FFN with its hidden layer recomputed in backward."""
+
 from __future__ import annotations
 
 import math
@@ -356,7 +357,7 @@ def test_recomputed_feed_forward_backward_makes_no_hidden_sized_tensor(p, monkey
 
         def __torch_dispatch__(self, func, types, args=(), kwargs=None):
             out = func(*args, **(kwargs or {}))
-            for t in (out if isinstance(out, (tuple, list)) else (out,)):
+            for t in out if isinstance(out, (tuple, list)) else (out,):
                 if isinstance(t, torch.Tensor):
                     self.largest = max(self.largest, t.numel())
             return out

@@ -1,5 +1,6 @@
 """Figures: the per-scenario prediction PNG (real scenario with its map) and the training curves from
 tensorboardX event files; both are written and are valid, non-blank PNGs."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -8,11 +9,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from evaluation_support import real_predictions
 
 from mtr_kinematic.testing import synthetic_result
 from mtr_kinematic.visualization.curves import plot_training_curves, read_scalars
 from mtr_kinematic.visualization.scenario import plot_result_file, plot_scenario, plot_scenario_panels
-from evaluation_support import real_predictions
 
 REPO = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -50,8 +51,9 @@ def test_scenario_panels_share_one_scenario_and_view(tmp_path):
         obj["pred_trajs"] = obj["pred_trajs"][:1] + 1.0  # another predictor: one mode, no covariance
         obj["pred_scores"] = obj["pred_scores"][:1]
         obj.pop("pred_covs", None)
-    out = plot_scenario_panels([("six modes", a[0]), ("one mode", b[0])], tmp_path / "panels.png", panel_inches=4,
-                               dpi=50)
+    out = plot_scenario_panels(
+        [("six modes", a[0]), ("one mode", b[0])], tmp_path / "panels.png", panel_inches=4, dpi=50
+    )
     img = assert_png(out)
     assert img.shape[:2] == (int((4 + 0.4) * 50), 2 * 4 * 50)
     with pytest.raises(ValueError, match="one scenario"):

@@ -5,6 +5,7 @@ The fork below is written here: it keeps MTR's method names (``build_motion_head
 ``agent_states`` and lays them out as (vx, vy, x, y, length, width, sin, cos), so upstream's channel
 indices (25, 26, 3) do not exist in it.
 """
+
 from __future__ import annotations
 
 import copy
@@ -21,9 +22,13 @@ from mtr_kinematic.heads.config import InitialStateConfig
 from mtr_kinematic.kinematics import InitialState, decode_raw, num_raw_channels
 
 N_FUT, N_MODES, D, C_IN, LAYERS = 12, 4, 32, 16, 2
-VX, VY, LENGTH = 0, 1, 4                       # the fork's layout of agent_states' last dim
-FORK_STATE = {"TRAJS_KEY": "agent_states", "VELOCITY_CHANNELS": [VX, VY], "LENGTH_CHANNEL": LENGTH,
-              "HEADING_CHANNELS": [6, 7]}
+VX, VY, LENGTH = 0, 1, 4  # the fork's layout of agent_states' last dim
+FORK_STATE = {
+    "TRAJS_KEY": "agent_states",
+    "VELOCITY_CHANNELS": [VX, VY],
+    "LENGTH_CHANNEL": LENGTH,
+    "HEADING_CHANNELS": [6, 7],
+}
 
 
 class ForkDecoder(nn.Module):
@@ -39,18 +44,24 @@ class ForkDecoder(nn.Module):
         self.endpoint_mlp = nn.Linear(2, D)  # next layer's input from this layer's endpoints, as MTR does
         self.build_dense_future_prediction_layers(hidden_dim=D, num_future_frames=self.num_future_frames)
         self.motion_reg_heads, self.motion_cls_heads, self.motion_vel_heads = self.build_motion_head(
-            in_channels=D, hidden_size=D, num_decoder_layers=LAYERS)
+            in_channels=D, hidden_size=D, num_decoder_layers=LAYERS
+        )
 
     def build_motion_head(self, in_channels, hidden_size, num_decoder_layers):
-        reg = nn.Sequential(nn.Linear(in_channels, hidden_size), nn.ReLU(),
-                            nn.Linear(hidden_size, self.num_future_frames * 7))
+        reg = nn.Sequential(
+            nn.Linear(in_channels, hidden_size), nn.ReLU(), nn.Linear(hidden_size, self.num_future_frames * 7)
+        )
         cls = nn.Sequential(nn.Linear(in_channels, hidden_size), nn.ReLU(), nn.Linear(hidden_size, 1))
-        return (nn.ModuleList([copy.deepcopy(reg) for _ in range(num_decoder_layers)]),
-                nn.ModuleList([copy.deepcopy(cls) for _ in range(num_decoder_layers)]), None)
+        return (
+            nn.ModuleList([copy.deepcopy(reg) for _ in range(num_decoder_layers)]),
+            nn.ModuleList([copy.deepcopy(cls) for _ in range(num_decoder_layers)]),
+            None,
+        )
 
     def build_dense_future_prediction_layers(self, hidden_dim, num_future_frames):
-        self.dense_future_head = nn.Sequential(nn.Linear(hidden_dim, hidden_dim), nn.ReLU(),
-                                               nn.Linear(hidden_dim, num_future_frames * 7))
+        self.dense_future_head = nn.Sequential(
+            nn.Linear(hidden_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, num_future_frames * 7)
+        )
 
     def forward(self, batch_dict):
         feature = batch_dict["center_feature"]  # (N, C_IN): this fork's name for the encoder output
@@ -75,8 +86,8 @@ class ForkDecoder(nn.Module):
             rows = torch.arange(gt.shape[0])
             mu, log_s, rho = mu[rows, best], log_s[rows, best], rho[rows, best]
             z = (gt - mu) / log_s.exp()
-            quad = (z[..., 0] ** 2 + z[..., 1] ** 2 - 2 * rho * z[..., 0] * z[..., 1]) / (2 * (1 - rho ** 2))
-            nll = log_s.sum(-1) + 0.5 * torch.log1p(-rho ** 2) + quad
+            quad = (z[..., 0] ** 2 + z[..., 1] ** 2 - 2 * rho * z[..., 0] * z[..., 1]) / (2 * (1 - rho**2))
+            nll = log_s.sum(-1) + 0.5 * torch.log1p(-(rho**2)) + quad
             total = total + nll.mean() + F.cross_entropy(scores, best)
         return total
 
@@ -91,12 +102,14 @@ def _config(**initial_state):
 def _batch(seed: int = 0, n: int = 3, n_obj: int = 5, t: int = 6) -> dict:
     g = torch.Generator().manual_seed(seed)
     states = torch.randn(n, n_obj, t, 8, generator=g)
-    states[..., VX] = states[..., VX] * 2 + 8          # m/s
+    states[..., VX] = states[..., VX] * 2 + 8  # m/s
     states[..., LENGTH] = states[..., LENGTH].abs() + 3.5  # m
     track = torch.randint(0, n_obj, (n,), generator=g)
     gt = torch.cumsum(torch.full((n, N_FUT, 2), 0.8) + 0.1 * torch.randn(n, N_FUT, 2, generator=g), dim=1)
-    return {"center_feature": torch.randn(n, C_IN, generator=g),
-            "input_dict": {"agent_states": states, "track_index_to_predict": track, "center_gt_trajs": gt}}
+    return {
+        "center_feature": torch.randn(n, C_IN, generator=g),
+        "input_dict": {"agent_states": states, "track_index_to_predict": track, "center_gt_trajs": gt},
+    }
 
 
 def _expected_init(batch) -> InitialState:
@@ -116,7 +129,9 @@ def _check_against_core(model, batch, init: InitialState) -> None:
             h.remove()
     kin = model.kinematics
     p = num_raw_channels(kin.formulation, kin.variance)
-    repeated = InitialState(**{f: getattr(init, f).repeat_interleave(N_MODES) for f in ("vx0", "vy0", "heading0", "length")})
+    repeated = InitialState(
+        **{f: getattr(init, f).repeat_interleave(N_MODES) for f in ("vx0", "vy0", "heading0", "length")}
+    )
     for raw, (_, trajs) in zip(raws, pred_list):
         expected = decode_raw(kin.formulation, kin.variance, raw.view(-1, N_FUT, p), repeated, dt=kin.dt).to_mtr()
         torch.testing.assert_close(trajs.reshape(-1, N_FUT, 7), expected)
@@ -168,15 +183,21 @@ def test_fork_with_kinematic_heads_trains():
 
 def test_default_channels_on_a_fork_layout_fail_naming_the_key():
     model = make_kinematic_decoder(ForkDecoder)(C_IN, _config(TRAJS_KEY="agent_states"))
-    with pytest.raises(ValueError, match=r"INITIAL_STATE.VELOCITY_CHANNELS=\[25, 26\] is out of range: "
-                                         r"input_dict\['agent_states'\] has 8 channels"):
+    with pytest.raises(
+        ValueError,
+        match=r"INITIAL_STATE.VELOCITY_CHANNELS=\[25, 26\] is out of range: "
+        r"input_dict\['agent_states'\] has 8 channels",
+    ):
         model(_batch())
-    with pytest.raises(KeyError, match=r"no 'obj_trajs' \(set by MODEL.MOTION_DECODER.KINEMATICS.INITIAL_STATE.TRAJS_KEY\)"):
+    with pytest.raises(
+        KeyError, match=r"no 'obj_trajs' \(set by MODEL.MOTION_DECODER.KINEMATICS.INITIAL_STATE.TRAJS_KEY\)"
+    ):
         make_kinematic_decoder(ForkDecoder)(C_IN, _config())(_batch())
 
 
 def test_initial_state_from_a_function(tmp_path, monkeypatch):
-    (tmp_path / "fork_state.py").write_text(textwrap.dedent(f"""
+    (tmp_path / "fork_state.py").write_text(
+        textwrap.dedent(f"""
         import torch
 
         def from_world(input_dict):
@@ -184,37 +205,56 @@ def test_initial_state_from_a_function(tmp_path, monkeypatch):
             cur = states[torch.arange(states.shape[0]), track, -1]
             return {{"vx0": cur[:, {VX}] * 0.5, "vy0": cur[:, {VY}], "heading0": torch.zeros(len(track)),
                      "length": cur[:, {LENGTH}]}}
-    """))
+    """)
+    )
     monkeypatch.syspath_prepend(str(tmp_path))
     torch.manual_seed(0)
     model = make_kinematic_decoder(ForkDecoder)(C_IN, _config(FUNCTION="fork_state:from_world"))
     batch = _batch(seed=2)
     init = _expected_init(batch)
-    _check_against_core(model, batch, InitialState(vx0=init.vx0 * 0.5, vy0=init.vy0, heading0=init.heading0,
-                                                   length=init.length))
+    _check_against_core(
+        model, batch, InitialState(vx0=init.vx0 * 0.5, vy0=init.vy0, heading0=init.heading0, length=init.length)
+    )
 
 
 def test_defaults_are_upstreams_layout():
     spec = parse_kinematics_config({"FORMULATION": "F1"}).initial_state
     assert spec == InitialStateConfig()
     assert (spec.trajs_key, spec.velocity_channels, spec.length_channel, spec.heading_channels, spec.function) == (
-        "obj_trajs", (25, 26), 3, (23, 24), None)
+        "obj_trajs",
+        (25, 26),
+        3,
+        (23, 24),
+        None,
+    )
 
 
-@pytest.mark.parametrize("state, match", [
-    ({"VELOCITY": [0, 1]}, r"INITIAL_STATE: unknown key\(s\) \['VELOCITY'\]; allowed keys: \['TRAJS_KEY'"),
-    ({"VELOCITY_CHANNELS": [0]}, r"INITIAL_STATE.VELOCITY_CHANNELS must be a list of two channel indices"),
-    ({"VELOCITY_CHANNELS": [2, 2]}, r"INITIAL_STATE.VELOCITY_CHANNELS names channel 2 twice"),
-    ({"LENGTH_CHANNEL": -1}, r"INITIAL_STATE.LENGTH_CHANNEL must be a non-negative integer"),
-    ({"HEADING_CHANNELS": [1.5, 2]}, r"INITIAL_STATE.HEADING_CHANNELS must be a non-negative integer"),
-    ({"TRAJS_KEY": 3}, r"INITIAL_STATE.TRAJS_KEY must be an input_dict key"),
-    ({"FUNCTION": "no_such_module_xyz:fn"}, r"INITIAL_STATE.FUNCTION='no_such_module_xyz:fn': cannot import module"),
-    ({"FUNCTION": "os.path:no_such_fn"}, r"INITIAL_STATE.FUNCTION='os.path:no_such_fn': module 'os.path' has no attribute"),
-    ({"FUNCTION": "os:sep"}, r"INITIAL_STATE.FUNCTION='os:sep' is not callable"),
-    ({"FUNCTION": "justaname"}, r"INITIAL_STATE.FUNCTION='justaname' must look like 'package.module:function'"),
-    ({"FUNCTION": "os.path:join", "LENGTH_CHANNEL": 3}, r"FUNCTION replaces the channel reader: drop \['LENGTH_CHANNEL'\]"),
-    ("channels", r"INITIAL_STATE must be a mapping"),
-])
+@pytest.mark.parametrize(
+    "state, match",
+    [
+        ({"VELOCITY": [0, 1]}, r"INITIAL_STATE: unknown key\(s\) \['VELOCITY'\]; allowed keys: \['TRAJS_KEY'"),
+        ({"VELOCITY_CHANNELS": [0]}, r"INITIAL_STATE.VELOCITY_CHANNELS must be a list of two channel indices"),
+        ({"VELOCITY_CHANNELS": [2, 2]}, r"INITIAL_STATE.VELOCITY_CHANNELS names channel 2 twice"),
+        ({"LENGTH_CHANNEL": -1}, r"INITIAL_STATE.LENGTH_CHANNEL must be a non-negative integer"),
+        ({"HEADING_CHANNELS": [1.5, 2]}, r"INITIAL_STATE.HEADING_CHANNELS must be a non-negative integer"),
+        ({"TRAJS_KEY": 3}, r"INITIAL_STATE.TRAJS_KEY must be an input_dict key"),
+        (
+            {"FUNCTION": "no_such_module_xyz:fn"},
+            r"INITIAL_STATE.FUNCTION='no_such_module_xyz:fn': cannot import module",
+        ),
+        (
+            {"FUNCTION": "os.path:no_such_fn"},
+            r"INITIAL_STATE.FUNCTION='os.path:no_such_fn': module 'os.path' has no attribute",
+        ),
+        ({"FUNCTION": "os:sep"}, r"INITIAL_STATE.FUNCTION='os:sep' is not callable"),
+        ({"FUNCTION": "justaname"}, r"INITIAL_STATE.FUNCTION='justaname' must look like 'package.module:function'"),
+        (
+            {"FUNCTION": "os.path:join", "LENGTH_CHANNEL": 3},
+            r"FUNCTION replaces the channel reader: drop \['LENGTH_CHANNEL'\]",
+        ),
+        ("channels", r"INITIAL_STATE must be a mapping"),
+    ],
+)
 def test_initial_state_errors_name_the_key(state, match):
     with pytest.raises(KinematicsConfigError, match=match):
         parse_kinematics_config({"FORMULATION": "F3", "INITIAL_STATE": state})
@@ -222,7 +262,9 @@ def test_initial_state_errors_name_the_key(state, match):
 
 def test_function_reader_refuses_the_dense_head():
     with pytest.raises(KinematicsConfigError, match=r"DENSE_HEAD: true needs the channel reader"):
-        parse_kinematics_config({"FORMULATION": "F3", "DENSE_HEAD": True, "INITIAL_STATE": {"FUNCTION": "os.path:join"}})
+        parse_kinematics_config(
+            {"FORMULATION": "F3", "DENSE_HEAD": True, "INITIAL_STATE": {"FUNCTION": "os.path:join"}}
+        )
 
 
 def test_make_kinematic_decoder_contract():

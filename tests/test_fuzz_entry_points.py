@@ -8,28 +8,27 @@ ones listed), never a traceback, a hang (each call runs under an alarm) or a hal
 suite tries a few dozen inputs per entry point; ``-m slow`` runs the same properties on many more. The counts
 of a run are printed at its end (tests/conftest.py).
 """
+
 from __future__ import annotations
 
 import contextlib
 import copy
 import io
 import json
-import os
 import pickle
 import shutil
 import signal
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
 from easydict import EasyDict
+from engine_support import CFG, REPO_ROOT, make_workspace, train_args
+from fault_report import record
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from engine_support import CFG, REPO_ROOT, make_workspace, train_args
-from fault_report import record
 from mtr_kinematic.config import ConfigError, cfg_from_list, load_config
 
 sys.path.insert(0, str(REPO_ROOT / "tools"))
@@ -39,6 +38,7 @@ import preprocess_waymo as preprocess_tool  # noqa: E402
 
 FAST = settings(deadline=None, suppress_health_check=list(HealthCheck))
 
+
 @pytest.fixture(scope="module")
 def meta(tmp_path_factory):
     """The example META with the parameter count (the tool asks for it or a checkpoint before reading result.pkl)."""
@@ -46,6 +46,7 @@ def meta(tmp_path_factory):
     fields = yaml.safe_load((REPO_ROOT / "cfgs" / "submission_meta_example.yaml").read_text())
     path.write_text(yaml.safe_dump(dict(fields, num_model_parameters="2.1M")))
     return path
+
 
 #: a checkout with data/waymo would let an accepted config start training: point it elsewhere then
 NO_REAL_DATA = ["--set", "DATA_CONFIG.DATA_ROOT", "/nonexistent/mtrk_fuzz"] if (REPO_ROOT / "data").exists() else []
@@ -55,6 +56,7 @@ ALARM_S = 120
 @contextlib.contextmanager
 def no_hang(seconds: int = ALARM_S):
     """Fail (instead of hanging) when the block runs longer than ``seconds``."""
+
     def fire(signum, frame):
         raise TimeoutError(f"no result after {seconds} s: a hang")
 
@@ -90,11 +92,18 @@ def one_error_line(lines, prog: str, *names: str) -> str:
 
 
 # ============================================================================================ strategies
-SCALARS = st.one_of(st.none(), st.booleans(), st.integers(-10**6, 10**6), st.floats(allow_nan=True, allow_infinity=True),
-                    st.text(max_size=12))
-JUNK = st.recursive(SCALARS, lambda inner: st.one_of(st.lists(inner, max_size=3),
-                                                      st.dictionaries(st.text(max_size=6), inner, max_size=3)),
-                    max_leaves=6)
+SCALARS = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-(10**6), 10**6),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=12),
+)
+JUNK = st.recursive(
+    SCALARS,
+    lambda inner: st.one_of(st.lists(inner, max_size=3), st.dictionaries(st.text(max_size=6), inner, max_size=3)),
+    max_leaves=6,
+)
 REAL_CFG_TEXT = (REPO_ROOT / "cfgs" / "waymo" / "_base_" / "mtr_2m.yaml").read_text()
 
 
@@ -108,10 +117,10 @@ def config_texts(draw):
         return yaml.safe_dump(draw(JUNK)).encode()
     raw = REAL_CFG_TEXT.encode()
     if kind == "truncated":
-        return raw[:draw(st.integers(0, len(raw)))]
+        return raw[: draw(st.integers(0, len(raw)))]
     if kind == "edited":
         pos = draw(st.integers(0, len(raw) - 1))
-        return raw[:pos] + draw(st.binary(max_size=4)) + raw[pos + draw(st.integers(0, 4)):]
+        return raw[:pos] + draw(st.binary(max_size=4)) + raw[pos + draw(st.integers(0, 4)) :]
     if kind == "flipped":
         data = bytearray(raw)
         for _ in range(draw(st.integers(1, 3))):
@@ -140,9 +149,20 @@ def _leaf_paths(node, prefix=""):
 
 BASE_CFG = load_config(CFG)
 CFG_PATHS = sorted(p for p in _leaf_paths(BASE_CFG) if "ROOT_DIR" not in p)
-SET_VALUES = st.one_of(st.text(max_size=12), st.integers().map(str), st.floats().map(repr), st.just("true"),
-                       st.just("[1, 2]"), st.just("a,b,c"), st.just("k:v"), st.just("{'a': 1}"), st.just("None"),
-                       st.just("[" * 50), st.just("1e400"), st.just("'quoted'"))
+SET_VALUES = st.one_of(
+    st.text(max_size=12),
+    st.integers().map(str),
+    st.floats().map(repr),
+    st.just("true"),
+    st.just("[1, 2]"),
+    st.just("a,b,c"),
+    st.just("k:v"),
+    st.just("{'a': 1}"),
+    st.just("None"),
+    st.just("[" * 50),
+    st.just("1e400"),
+    st.just("'quoted'"),
+)
 
 
 def _lookup(cfg, key):
@@ -189,32 +209,74 @@ def set_lists(draw):
     return items
 
 
-KIN_KEYS = ["FORMULATION", "VARIANCE", "DT", "WHEELBASE_RULE", "WHEELBASE_VALUE", "STEER_BOUND", "DENSE_HEAD",
-            "INITIAL_STATE"]
-KIN_VALUES = st.one_of(JUNK, st.sampled_from(["F1", "F2", "F3", "F4", "f3", "F5", "paper", "EKF", "uniform",
-                                              "learnable", "length", "scaled", "fixed", "Fixed"]),
-                       st.floats(-2, 5), st.sampled_from([0.1, 1.0, 1e9, float("inf"), float("nan"), -0.1]))
-STATE_VALUES = st.fixed_dictionaries({}, optional={
-    "TRAJS_KEY": st.one_of(st.just("obj_trajs"), JUNK),
-    "VELOCITY_CHANNELS": st.one_of(st.just([25, 26]), st.lists(st.integers(-2, 40), max_size=3), JUNK),
-    "LENGTH_CHANNEL": st.one_of(st.integers(-2, 40), JUNK),
-    "HEADING_CHANNELS": st.one_of(st.just([23, 24]), st.lists(st.integers(-2, 40), max_size=3)),
-    # never an importable module of this environment: the fuzz must not import (and run) arbitrary code
-    "FUNCTION": st.one_of(st.sampled_from(["nope_mtrk_fuzz.mod:fn", "nope_mtrk_fuzz:", ":fn", "", "a.b.c"]), JUNK),
-    "EXTRA": JUNK,
-})
+KIN_KEYS = [
+    "FORMULATION",
+    "VARIANCE",
+    "DT",
+    "WHEELBASE_RULE",
+    "WHEELBASE_VALUE",
+    "STEER_BOUND",
+    "DENSE_HEAD",
+    "INITIAL_STATE",
+]
+KIN_VALUES = st.one_of(
+    JUNK,
+    st.sampled_from(
+        [
+            "F1",
+            "F2",
+            "F3",
+            "F4",
+            "f3",
+            "F5",
+            "paper",
+            "EKF",
+            "uniform",
+            "learnable",
+            "length",
+            "scaled",
+            "fixed",
+            "Fixed",
+        ]
+    ),
+    st.floats(-2, 5),
+    st.sampled_from([0.1, 1.0, 1e9, float("inf"), float("nan"), -0.1]),
+)
+STATE_VALUES = st.fixed_dictionaries(
+    {},
+    optional={
+        "TRAJS_KEY": st.one_of(st.just("obj_trajs"), JUNK),
+        "VELOCITY_CHANNELS": st.one_of(st.just([25, 26]), st.lists(st.integers(-2, 40), max_size=3), JUNK),
+        "LENGTH_CHANNEL": st.one_of(st.integers(-2, 40), JUNK),
+        "HEADING_CHANNELS": st.one_of(st.just([23, 24]), st.lists(st.integers(-2, 40), max_size=3)),
+        # never an importable module of this environment: the fuzz must not import (and run) arbitrary code
+        "FUNCTION": st.one_of(st.sampled_from(["nope_mtrk_fuzz.mod:fn", "nope_mtrk_fuzz:", ":fn", "", "a.b.c"]), JUNK),
+        "EXTRA": JUNK,
+    },
+)
 
 
 #: values today's validation accepts, so that the fuzz also walks the accepted side
 KIN_VALID = {
     "FORMULATION": st.sampled_from(["F1", "F2", "F3", "F4", "f4"]),
     "VARIANCE": st.sampled_from(["paper", "independent", "ekf", "uniform", "learnable", "EKF"]),
-    "DT": st.floats(0.01, 1.0), "WHEELBASE_RULE": st.sampled_from(["length", "scaled", "fixed"]),
-    "WHEELBASE_VALUE": st.floats(0.1, 5.0), "STEER_BOUND": st.one_of(st.none(), st.floats(0.1, 1.5)),
+    "DT": st.floats(0.01, 1.0),
+    "WHEELBASE_RULE": st.sampled_from(["length", "scaled", "fixed"]),
+    "WHEELBASE_VALUE": st.floats(0.1, 5.0),
+    "STEER_BOUND": st.one_of(st.none(), st.floats(0.1, 1.5)),
     "DENSE_HEAD": st.booleans(),
-    "INITIAL_STATE": st.one_of(st.none(), st.fixed_dictionaries({}, optional={
-        "TRAJS_KEY": st.just("obj_trajs"), "VELOCITY_CHANNELS": st.just([25, 26]), "LENGTH_CHANNEL": st.just(3),
-        "HEADING_CHANNELS": st.just([23, 24])})),
+    "INITIAL_STATE": st.one_of(
+        st.none(),
+        st.fixed_dictionaries(
+            {},
+            optional={
+                "TRAJS_KEY": st.just("obj_trajs"),
+                "VELOCITY_CHANNELS": st.just([25, 26]),
+                "LENGTH_CHANNEL": st.just(3),
+                "HEADING_CHANNELS": st.just([23, 24]),
+            },
+        ),
+    ),
 }
 
 
@@ -247,8 +309,9 @@ def _check_config_file(tmp_path_factory, data: bytes, via_cli: bool) -> None:
         from mtr_kinematic.engine.commands.train import train_main
 
         record("inputs fuzzed: tools/train.py --cfg_file", "")
-        rc, _, lines = run_main(train_main, ["--cfg_file", str(path), "--output_root", str(folder / "out"),
-                                             *NO_REAL_DATA])
+        rc, _, lines = run_main(
+            train_main, ["--cfg_file", str(path), "--output_root", str(folder / "out"), *NO_REAL_DATA]
+        )
         assert rc == 2, lines[-5:]
         one_error_line(lines, "tools/train.py", path, "fuzzed.yaml", "DATA_CONFIG", "MODEL", "OPTIMIZATION")
 
@@ -266,16 +329,20 @@ def _check_set(items, tmp_path_factory, via_cli: bool) -> None:
             old, new = BASE_CFG, cfg
             for part in key.split("."):
                 old, new = old[part], new[part]
-            assert type(new) is type(old) or (isinstance(old, (list, tuple)) and isinstance(new, (list, tuple))), \
-                (key, old, new)
+            assert type(new) is type(old) or (isinstance(old, (list, tuple)) and isinstance(new, (list, tuple))), (
+                key,
+                old,
+                new,
+            )
     record("inputs fuzzed: --set overrides", "outcome refused" if cfg is None else "outcome applied")
     if via_cli:
         from mtr_kinematic.engine.commands.train import train_main
 
         record("inputs fuzzed: tools/train.py --set", "")
         out = tmp_path_factory.mktemp("set")
-        rc, _, lines = run_main(train_main, ["--cfg_file", CFG, "--output_root", str(out), "--set", *NO_REAL_DATA[1:],
-                                             *items])
+        rc, _, lines = run_main(
+            train_main, ["--cfg_file", CFG, "--output_root", str(out), "--set", *NO_REAL_DATA[1:], *items]
+        )
         assert rc == 2, lines[-5:]  # a bad override, or (accepted) the missing data/waymo of the repository
         one_error_line(lines, "tools/train.py", "--set", "DATA_CONFIG", "MODEL", "OPTIMIZATION", "INTENTION")
 
@@ -304,8 +371,8 @@ def ws(tmp_path_factory):
 @given(key=st.sampled_from(sorted(BASE_CFG.MODEL.MOTION_DECODER.KINEMATICS)), value=KIN_VALUES)
 def test_kinematics_through_train_py(ws, tmp_path_factory, key, value):
     """A rejected KINEMATICS value given to tools/train.py: exit code 2 and one line naming the key."""
-    from mtr_kinematic.heads import KinematicsConfigError, parse_kinematics_config
     from mtr_kinematic.engine.commands.train import train_main
+    from mtr_kinematic.heads import KinematicsConfigError, parse_kinematics_config
 
     block = dict(BASE_CFG.MODEL.MOTION_DECODER.KINEMATICS, **{key: value})
     try:
@@ -316,8 +383,9 @@ def test_kinematics_through_train_py(ws, tmp_path_factory, key, value):
     record("inputs fuzzed: tools/train.py KINEMATICS", "")
     text = value if isinstance(value, str) else repr(value)
     out = tmp_path_factory.mktemp("kin")
-    rc, _, lines = run_main(train_main, train_args(ws, out, "k", "--epochs", "1",
-                                                   sets=[f"MODEL.MOTION_DECODER.KINEMATICS.{key}", text]))
+    rc, _, lines = run_main(
+        train_main, train_args(ws, out, "k", "--epochs", "1", sets=[f"MODEL.MOTION_DECODER.KINEMATICS.{key}", text])
+    )
     assert rc == 2, lines[-5:]
     one_error_line(lines, "tools/train.py", f"KINEMATICS.{key}", "KINEMATICS")
 
@@ -332,7 +400,7 @@ def _base_result(seed: int):
 def _damaged(draw, data: bytes, kind: str) -> bytes:
     """``data`` cut short (``kind == 'truncated'``), with one bit flipped (``'flipped'``), or as it is."""
     if kind == "truncated":
-        return data[:draw(st.integers(0, len(data) - 1))]
+        return data[: draw(st.integers(0, len(data) - 1))]
     if kind == "flipped":
         buf = bytearray(data)
         buf[draw(st.integers(0, len(buf) - 1))] ^= 1 << draw(st.integers(0, 7))
@@ -360,8 +428,11 @@ def result_files(draw):
         if not result[scene]:
             continue
         obj = result[scene][draw(st.integers(0, len(result[scene]) - 1))]
-        op = draw(st.sampled_from(["drop", "junk", "nonfinite", "shape", "scores", "dup_object", "dup_scene",
-                                   "empty_scene", "dtype"]))
+        op = draw(
+            st.sampled_from(
+                ["drop", "junk", "nonfinite", "shape", "scores", "dup_object", "dup_scene", "empty_scene", "dtype"]
+            )
+        )
         key = draw(st.sampled_from(ALL_KEYS))
         numeric = isinstance(obj.get(key), np.ndarray) and obj[key].dtype.kind in "fiub" and obj[key].ndim > 0
         if op in ("nonfinite", "shape", "dtype") and not numeric:  # an earlier mutation replaced the array
@@ -378,8 +449,9 @@ def result_files(draw):
             arr = obj[key]
             obj[key] = draw(st.sampled_from([arr[..., :1], arr[None], arr.reshape(-1), arr[:0], arr.T]))
         elif op == "scores":
-            obj["pred_scores"] = np.asarray(draw(st.sampled_from([[0.0] * 6, [-1.0] * 6, [1.0] * 5, [1.0] * 7])),
-                                            np.float32)
+            obj["pred_scores"] = np.asarray(
+                draw(st.sampled_from([[0.0] * 6, [-1.0] * 6, [1.0] * 5, [1.0] * 7])), np.float32
+            )
         elif op == "dup_object":
             result[scene].append(copy.deepcopy(obj))
         elif op == "dup_scene":
@@ -404,8 +476,11 @@ def _check_evaluate(tmp_path_factory, data: bytes) -> None:
         assert rc == 2, lines[-5:]
         one_error_line(lines, "tools/evaluate.py", path)
         assert not out.exists(), "a refused input wrote its JSON"
-    assert [p.name for p in folder.iterdir()] in (["result.pkl"], ["result.pkl", "eval_metrics.json"],
-                                                  ["eval_metrics.json", "result.pkl"]), list(folder.iterdir())
+    assert [p.name for p in folder.iterdir()] in (
+        ["result.pkl"],
+        ["result.pkl", "eval_metrics.json"],
+        ["eval_metrics.json", "result.pkl"],
+    ), list(folder.iterdir())
 
 
 def _check_submission(tmp_path_factory, meta, data: bytes) -> None:
@@ -470,8 +545,14 @@ def dataset_env(ws, tmp_path_factory):
     cfg.DATA_ROOT = str(root / "processed")
     dataset = WaymoDataset(cfg, training=True)
     scene_path = dataset.scene_path(0)  # the scene of item 0 after the info filters
-    return {"dataset": dataset, "scene_path": scene_path, "scene": load_file(scene_path), "cfg": cfg,
-            "infos": infos, "infos_path": infos_path}
+    return {
+        "dataset": dataset,
+        "scene_path": scene_path,
+        "scene": load_file(scene_path),
+        "cfg": cfg,
+        "infos": infos,
+        "infos_path": infos_path,
+    }
 
 
 def _mutate_tree(draw, tree):
@@ -590,8 +671,17 @@ def test_training_on_a_corrupt_scene_is_one_line(ws, tmp_path, workers):
     scene = pickle.loads(victim.read_bytes())
     scene["track_infos"]["trajs"] = scene["track_infos"]["trajs"][:, :5]  # fewer steps than the current one
     victim.write_bytes(pickle.dumps(scene))
-    args = train_args(ws, tmp_path, "c", "--batch_size", "2", "--epochs", "1", "--not_eval_with_train",
-                      sets=["DATA_CONFIG.DATA_ROOT", str(data)])
+    args = train_args(
+        ws,
+        tmp_path,
+        "c",
+        "--batch_size",
+        "2",
+        "--epochs",
+        "1",
+        "--not_eval_with_train",
+        sets=["DATA_CONFIG.DATA_ROOT", str(data)],
+    )
     args[args.index("--workers") + 1] = workers
     rc, _, lines = run_main(train_main, args)
     assert rc == 2, lines[-5:]
@@ -625,7 +715,7 @@ def damaged_records(draw, data: bytes):
         elif op == "insert":
             buf[pos:pos] = draw(st.binary(min_size=1, max_size=16))
         else:
-            buf[pos:pos + draw(st.integers(1, 64))] = bytes(min(64, len(buf) - pos))
+            buf[pos : pos + draw(st.integers(1, 64))] = bytes(min(64, len(buf) - pos))
     return bytes(buf)
 
 
@@ -655,9 +745,16 @@ def _check_preprocess(tmp_path_factory, data: bytes) -> None:
 
 # ====================================================================================== the fuzz tests
 #: inputs per entry point: (default suite, ``-m slow``)
-EXAMPLES = {"config files": (60, 1500), "--set": (80, 2000), "KINEMATICS": (300, 5000), "evaluate.py": (40, 800),
-            "make_submission.py": (40, 800), "scene pickles": (80, 3000), "info files": (50, 1500),
-            "TFRecords": (40, 1000)}
+EXAMPLES = {
+    "config files": (60, 1500),
+    "--set": (80, 2000),
+    "KINEMATICS": (300, 5000),
+    "evaluate.py": (40, 800),
+    "make_submission.py": (40, 800),
+    "scene pickles": (80, 3000),
+    "info files": (50, 1500),
+    "TFRecords": (40, 1000),
+}
 
 
 def _entry_point(name: str, request):

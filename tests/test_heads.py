@@ -1,4 +1,5 @@
 """Kinematic decoder heads: config validation, the 14 paper configs and the per-type ones, adapter == core, data flow."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -7,7 +8,6 @@ import pytest
 import torch
 
 from mtr_kinematic.heads.config import KinematicsConfigError, parse_kinematics_config
-from mtr_kinematic.kinematics import FORMULATIONS, VARIANCE_MODES
 
 REPO = Path(__file__).resolve().parents[1]
 CFG_DIR = REPO / "cfgs" / "waymo"
@@ -21,7 +21,13 @@ BASE_PARAMS = 2_211_922  # the MTRDecoder baseline, measured on upstream's own m
 
 def test_config_defaults_and_case():
     cfg = parse_kinematics_config({"FORMULATION": "f4"})
-    assert (cfg.formulation, cfg.variance, cfg.dt, cfg.wheelbase_rule, cfg.dense_head) == ("F4", "paper", 0.1, "length", False)
+    assert (cfg.formulation, cfg.variance, cfg.dt, cfg.wheelbase_rule, cfg.dense_head) == (
+        "F4",
+        "paper",
+        0.1,
+        "length",
+        False,
+    )
 
 
 @pytest.mark.parametrize(
@@ -30,7 +36,10 @@ def test_config_defaults_and_case():
         (None, r"KINEMATICS is missing"),
         ({}, r"FORMULATION is required; allowed values: \['F1', 'F2', 'F3', 'F4'\]"),
         ({"FORMULATION": "F5"}, r"FORMULATION='F5' is not allowed; allowed values: \['F1'"),
-        ({"FORMULATION": "F1", "VARIANCE": "exact"}, r"VARIANCE='exact' is not allowed; allowed values: \['paper', 'independent', 'ekf', 'uniform', 'learnable'\]"),
+        (
+            {"FORMULATION": "F1", "VARIANCE": "exact"},
+            r"VARIANCE='exact' is not allowed; allowed values: \['paper', 'independent', 'ekf', 'uniform', 'learnable'\]",
+        ),
         ({"FORMULATION": "F1", "WHEELBASE_RULE": "axle"}, r"WHEELBASE_RULE='axle'.*\['length', 'scaled', 'fixed'\]"),
         ({"FORMULATION": "F1", "DT": 0}, r"KINEMATICS.DT must be a positive number"),
         ({"FORMULATION": "F1", "STEER_BOUND": 2.0}, r"STEER_BOUND=2.0 exceeds the kinematic core.s MAX_STEER_BOUND"),
@@ -116,7 +125,10 @@ def _kinematic_model(intention_points_file, formulation="F3", variance="paper", 
     return backbone.MotionTransformer(cfg.MODEL)
 
 
-@pytest.mark.parametrize("formulation, variance", [("F1", "paper"), ("F2", "ekf"), ("F3", "paper"), ("F4", "independent"), ("F4", "uniform"), ("F4", "learnable")])
+@pytest.mark.parametrize(
+    "formulation, variance",
+    [("F1", "paper"), ("F2", "ekf"), ("F3", "paper"), ("F4", "independent"), ("F4", "uniform"), ("F4", "learnable")],
+)
 def test_adapter_equals_core_and_feeds_next_layer(formulation, variance, intention_points_file, monkeypatch):
     model = _kinematic_model(intention_points_file, formulation, variance).eval()
     dec = model.motion_decoder
@@ -142,7 +154,9 @@ def test_adapter_equals_core_and_feeds_next_layer(formulation, variance, intenti
     for layer, (_, trajs) in enumerate(pred_list):
         q = trajs.shape[1]
         raw = raw_out[layer].view(n, q, 80, p)
-        init_q = kinematics.InitialState(**{k: getattr(init, k)[:, None].expand(n, q) for k in ("vx0", "vy0", "heading0", "length")})
+        init_q = kinematics.InitialState(
+            **{k: getattr(init, k)[:, None].expand(n, q) for k in ("vx0", "vy0", "heading0", "length")}
+        )
         expected = kinematics.decode_raw(formulation, variance, raw, init_q, dt=0.1).to_mtr()
         torch.testing.assert_close(trajs, expected, rtol=1e-5, atol=1e-5)
     # layer 1 collects map polylines around layer 0's kinematic waypoints

@@ -1,5 +1,6 @@
 """KINEMATICS.RESIDUAL (every formulation starts at constant velocity) and KINEMATICS.PER_TYPE (a rollout per
 centre-object type): the core, the config validation, the adapter against the core, and the model."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -88,8 +89,12 @@ def test_residual_leaves_the_decoded_std_unchanged_and_gradients_finite(formulat
 def test_residual_gradcheck_f3():
     g = torch.Generator().manual_seed(1)
     raw = torch.randn(3, 5, 4, generator=g, dtype=F64, requires_grad=True)
-    init = {"vx0": torch.tensor([6.0, -2.0, 0.5], dtype=F64), "vy0": torch.tensor([1.0, 0.5, -0.3], dtype=F64),
-            "heading0": torch.zeros(3, dtype=F64), "length": torch.full((3,), 4.0, dtype=F64)}
+    init = {
+        "vx0": torch.tensor([6.0, -2.0, 0.5], dtype=F64),
+        "vy0": torch.tensor([1.0, 0.5, -0.3], dtype=F64),
+        "heading0": torch.zeros(3, dtype=F64),
+        "length": torch.full((3,), 4.0, dtype=F64),
+    }
     assert torch.autograd.gradcheck(lambda r: decode_raw("F3", "ekf", r, init, residual=True).to_mtr(), (raw,))
 
 
@@ -97,36 +102,58 @@ def test_residual_gradcheck_f3():
 
 
 def test_residual_and_per_type_parse():
-    cfg = parse_kinematics_config({"FORMULATION": "F4", "RESIDUAL": True,
-                                   "PER_TYPE": {"PEDESTRIAN": {"FORMULATION": "F3", "VARIANCE": "uniform"},
-                                                "TYPE_CYCLIST": {"STEER_BOUND": 0.5, "WHEELBASE_RULE": "fixed",
-                                                                 "WHEELBASE_VALUE": 1.2}}})
+    cfg = parse_kinematics_config(
+        {
+            "FORMULATION": "F4",
+            "RESIDUAL": True,
+            "PER_TYPE": {
+                "PEDESTRIAN": {"FORMULATION": "F3", "VARIANCE": "uniform"},
+                "TYPE_CYCLIST": {"STEER_BOUND": 0.5, "WHEELBASE_RULE": "fixed", "WHEELBASE_VALUE": 1.2},
+            },
+        }
+    )
     veh, ped, cyc = cfg.per_type
     assert (veh.formulation, veh.variance, veh.residual) == ("F4", "paper", True)
     assert (ped.formulation, ped.variance, ped.residual) == ("F3", "uniform", True)
     assert (cyc.formulation, cyc.steer_bound, cyc.wheelbase_rule, cyc.wheelbase_value) == ("F4", 0.5, "fixed", 1.2)
     assert cfg.num_raw == 4 and len(cfg.rollouts) == 3
-    only = parse_kinematics_config({"VARIANCE": "learnable", "PER_TYPE": {t: {"FORMULATION": f} for t, f in
-                                                                          zip(OBJECT_TYPES, ("F4", "F2", "F2"))}})
+    only = parse_kinematics_config(
+        {"VARIANCE": "learnable", "PER_TYPE": {t: {"FORMULATION": f} for t, f in zip(OBJECT_TYPES, ("F4", "F2", "F2"))}}
+    )
     assert only.formulation == "F4" and only.num_raw == 5 and len(only.rollouts) == 2
     assert parse_kinematics_config({"FORMULATION": "F1"}).per_type is None
 
 
-@pytest.mark.parametrize("block, match", [
-    ({"FORMULATION": "F1", "RESIDUAL": "yes"}, r"KINEMATICS.RESIDUAL must be true or false"),
-    ({"PER_TYPE": {"PEDESTRIAN": {"FORMULATION": "F3"}}},
-     r"KINEMATICS.FORMULATION is required: .*PER_TYPE leaves out \['VEHICLE', 'CYCLIST'\]"),
-    ({"FORMULATION": "F1", "PER_TYPE": {"BUS": {}}}, r"PER_TYPE: unknown object type 'BUS'; allowed: \['VEHICLE'"),
-    ({"FORMULATION": "F1", "PER_TYPE": {"VEHICLE": {}, "TYPE_VEHICLE": {}}}, r"object type VEHICLE is given twice"),
-    ({"FORMULATION": "F1", "PER_TYPE": {"PEDESTRIAN": {"FORMULATION": "F5"}}},
-     r"PER_TYPE.PEDESTRIAN.FORMULATION='F5' is not allowed"),
-    ({"FORMULATION": "F1", "PER_TYPE": {"PEDESTRIAN": {"DT": 0.2}}},
-     r"PER_TYPE.PEDESTRIAN: unknown key\(s\) \['DT'\]; allowed keys: \['FORMULATION'"),
-    ({"FORMULATION": "F1", "PER_TYPE": {"CYCLIST": {"STEER_BOUND": 3.0}}}, r"PER_TYPE.CYCLIST.STEER_BOUND=3.0 exceeds"),
-    ({"FORMULATION": "F1", "PER_TYPE": {"CYCLIST": "F2"}}, r"PER_TYPE.CYCLIST must be a mapping"),
-    ({"FORMULATION": "F1", "PER_TYPE": {}}, r"PER_TYPE must be a mapping from object types"),
-    ({"FORMULATION": "F1", "DENSE_HEAD": True, "PER_TYPE": {"CYCLIST": {}}}, r"DENSE_HEAD: true cannot be combined"),
-])
+@pytest.mark.parametrize(
+    "block, match",
+    [
+        ({"FORMULATION": "F1", "RESIDUAL": "yes"}, r"KINEMATICS.RESIDUAL must be true or false"),
+        (
+            {"PER_TYPE": {"PEDESTRIAN": {"FORMULATION": "F3"}}},
+            r"KINEMATICS.FORMULATION is required: .*PER_TYPE leaves out \['VEHICLE', 'CYCLIST'\]",
+        ),
+        ({"FORMULATION": "F1", "PER_TYPE": {"BUS": {}}}, r"PER_TYPE: unknown object type 'BUS'; allowed: \['VEHICLE'"),
+        ({"FORMULATION": "F1", "PER_TYPE": {"VEHICLE": {}, "TYPE_VEHICLE": {}}}, r"object type VEHICLE is given twice"),
+        (
+            {"FORMULATION": "F1", "PER_TYPE": {"PEDESTRIAN": {"FORMULATION": "F5"}}},
+            r"PER_TYPE.PEDESTRIAN.FORMULATION='F5' is not allowed",
+        ),
+        (
+            {"FORMULATION": "F1", "PER_TYPE": {"PEDESTRIAN": {"DT": 0.2}}},
+            r"PER_TYPE.PEDESTRIAN: unknown key\(s\) \['DT'\]; allowed keys: \['FORMULATION'",
+        ),
+        (
+            {"FORMULATION": "F1", "PER_TYPE": {"CYCLIST": {"STEER_BOUND": 3.0}}},
+            r"PER_TYPE.CYCLIST.STEER_BOUND=3.0 exceeds",
+        ),
+        ({"FORMULATION": "F1", "PER_TYPE": {"CYCLIST": "F2"}}, r"PER_TYPE.CYCLIST must be a mapping"),
+        ({"FORMULATION": "F1", "PER_TYPE": {}}, r"PER_TYPE must be a mapping from object types"),
+        (
+            {"FORMULATION": "F1", "DENSE_HEAD": True, "PER_TYPE": {"CYCLIST": {}}},
+            r"DENSE_HEAD: true cannot be combined",
+        ),
+    ],
+)
 def test_config_errors_name_the_key(block, match):
     with pytest.raises(KinematicsConfigError, match=match):
         parse_kinematics_config(block)
@@ -135,16 +162,29 @@ def test_config_errors_name_the_key(block, match):
 def test_kinematics_keys_are_settable_with_set():
     from mtr_kinematic.config import ConfigError, load_config
 
-    cfg = load_config(REPO / "cfgs" / "waymo" / "mtr_f1_100pct.yaml",
-                      ["MODEL.MOTION_DECODER.KINEMATICS.RESIDUAL", "True", "MODEL.MOTION_DECODER.KINEMATICS.DT", "0.2",
-                       "MODEL.MOTION_DECODER.KINEMATICS.STEER_BOUND", "0.5"])
+    cfg = load_config(
+        REPO / "cfgs" / "waymo" / "mtr_f1_100pct.yaml",
+        [
+            "MODEL.MOTION_DECODER.KINEMATICS.RESIDUAL",
+            "True",
+            "MODEL.MOTION_DECODER.KINEMATICS.DT",
+            "0.2",
+            "MODEL.MOTION_DECODER.KINEMATICS.STEER_BOUND",
+            "0.5",
+        ],
+    )
     kin = parse_kinematics_config(cfg.MODEL.MOTION_DECODER.KINEMATICS)
     assert (kin.residual, kin.dt, kin.steer_bound) == (True, 0.2, 0.5)
-    mixed = load_config(REPO / "cfgs" / "waymo" / "mtr_mixed_100pct.yaml",
-                        ["MODEL.MOTION_DECODER.KINEMATICS.PER_TYPE.PEDESTRIAN.FORMULATION", "F3"])
+    mixed = load_config(
+        REPO / "cfgs" / "waymo" / "mtr_mixed_100pct.yaml",
+        ["MODEL.MOTION_DECODER.KINEMATICS.PER_TYPE.PEDESTRIAN.FORMULATION", "F3"],
+    )
     assert parse_kinematics_config(mixed.MODEL.MOTION_DECODER.KINEMATICS).per_type[1].formulation == "F3"
-    with pytest.raises(ConfigError, match=r"no key 'RESIDUL' under MODEL.MOTION_DECODER.KINEMATICS; allowed keys "
-                                          r"there: \['DENSE_HEAD', 'DT', 'FORMULATION', 'RESIDUAL'"):
+    with pytest.raises(
+        ConfigError,
+        match=r"no key 'RESIDUL' under MODEL.MOTION_DECODER.KINEMATICS; allowed keys "
+        r"there: \['DENSE_HEAD', 'DT', 'FORMULATION', 'RESIDUAL'",
+    ):
         load_config(REPO / "cfgs" / "waymo" / "mtr_f1_100pct.yaml", ["MODEL.MOTION_DECODER.KINEMATICS.RESIDUL", "1"])
 
 
@@ -154,9 +194,14 @@ backbone = pytest.importorskip("mtr_kinematic.backbone")
 from mtr_kinematic.config import load_config  # noqa: E402
 from mtr_kinematic.testing import make_random_batch, write_random_intention_points  # noqa: E402
 
-MIXED = {"FORMULATION": "F4", "VARIANCE": "paper",
-         "PER_TYPE": {"PEDESTRIAN": {"FORMULATION": "F3", "RESIDUAL": True, "VARIANCE": "uniform"},
-                      "CYCLIST": {"FORMULATION": "F2", "VARIANCE": "ekf", "WHEELBASE_RULE": "fixed"}}}
+MIXED = {
+    "FORMULATION": "F4",
+    "VARIANCE": "paper",
+    "PER_TYPE": {
+        "PEDESTRIAN": {"FORMULATION": "F3", "RESIDUAL": True, "VARIANCE": "uniform"},
+        "CYCLIST": {"FORMULATION": "F2", "VARIANCE": "ekf", "WHEELBASE_RULE": "fixed"},
+    },
+}
 
 
 @pytest.fixture(scope="module")
@@ -179,8 +224,10 @@ def _batch(seed=0):  # centre types V, P | P | C: every type
 def _raw_and_preds(model, batch):
     dec = model.motion_decoder
     raw = []
-    hooks = [head[-1].register_forward_hook(lambda m, args, out: raw.append(args[0].detach().clone()))
-             for head in dec.motion_reg_heads]
+    hooks = [
+        head[-1].register_forward_hook(lambda m, args, out: raw.append(args[0].detach().clone()))
+        for head in dec.motion_reg_heads
+    ]
     try:
         with torch.no_grad():
             model(batch)
@@ -206,10 +253,12 @@ def test_per_type_rows_use_their_types_rollout(intention_points_file):
         for i, name in enumerate(types):
             spec = kin.per_type[OBJECT_TYPES.index(name)]
             length = torch.tensor(1.0) if spec.wheelbase_rule == "fixed" else cur[i, 3]
-            init = InitialState(vx0=cur[i, 25].expand(q), vy0=cur[i, 26].expand(q), heading0=torch.zeros(q),
-                                length=length.expand(q))
-            expected = decode_raw(spec.formulation, spec.variance, r[i, :, :, :spec.num_raw], init, dt=0.1,
-                                  residual=spec.residual).to_mtr()
+            init = InitialState(
+                vx0=cur[i, 25].expand(q), vy0=cur[i, 26].expand(q), heading0=torch.zeros(q), length=length.expand(q)
+            )
+            expected = decode_raw(
+                spec.formulation, spec.variance, r[i, :, :, : spec.num_raw], init, dt=0.1, residual=spec.residual
+            ).to_mtr()
             torch.testing.assert_close(trajs[i], expected, rtol=1e-5, atol=1e-5)
 
 
@@ -238,8 +287,9 @@ def test_residual_head_with_zero_output_predicts_constant_velocity(intention_poi
     v0 = inp["obj_trajs"][torch.arange(n), inp["track_index_to_predict"], -1][:, 25:27]
     t = 0.1 * torch.arange(1, 81, dtype=torch.float32)[:, None]
     for _, trajs in pred_list:  # every mode of every layer: the current velocity extrapolated
-        torch.testing.assert_close(trajs[..., 0:2], (v0[:, None, None, :] * t).expand_as(trajs[..., 0:2]),
-                                   rtol=1e-5, atol=1e-4)
+        torch.testing.assert_close(
+            trajs[..., 0:2], (v0[:, None, None, :] * t).expand_as(trajs[..., 0:2]), rtol=1e-5, atol=1e-4
+        )
 
 
 def test_per_type_needs_the_centre_types(intention_points_file):
@@ -260,6 +310,7 @@ def test_mixed_residual_trains_evaluates_and_reloads_through_the_tools(tmp_path)
     import json
 
     from engine_support import eval_args, make_workspace, train_args
+
     from mtr_kinematic.engine import checkpoint as ck
     from mtr_kinematic.engine.commands.test import test_main as eval_main
     from mtr_kinematic.engine.commands.train import train_main
@@ -272,8 +323,26 @@ def test_mixed_residual_trains_evaluates_and_reloads_through_the_tools(tmp_path)
         args[args.index("--cfg_file") + 1] = "cfgs/waymo/mtr_mixed_100pct.yaml"
         return args
 
-    assert train_main(mixed(train_args(ws, out, "mixed", "--batch_size", "2", "--epochs", "1", "--seed", "1",
-                                       "--not_eval_with_train", sets=sets))) == 0
+    assert (
+        train_main(
+            mixed(
+                train_args(
+                    ws,
+                    out,
+                    "mixed",
+                    "--batch_size",
+                    "2",
+                    "--epochs",
+                    "1",
+                    "--seed",
+                    "1",
+                    "--not_eval_with_train",
+                    sets=sets,
+                )
+            )
+        )
+        == 0
+    )
     run = out / "waymo" / "mtr_mixed_100pct" / "mixed"
     ckpt = run / "ckpt" / "checkpoint_epoch_1.pth"
     assert eval_main(mixed(eval_args(ws, out, "mixed", "--ckpt", str(ckpt), "--batch_size", "2", sets=sets))) == 0

@@ -1,16 +1,17 @@
 """The kinematic head inside upstream MTR's own MotionTransformer (needs MTR_ROOT; CPU stand-ins for its ops)."""
+
 from __future__ import annotations
 
 from pathlib import Path
 
 import pytest
 import torch
+from upstream_support import STOCK_INTENTION_POINTS, import_upstream_mtr
 
 import mtr_kinematic
 from mtr_kinematic.config import load_config
 from mtr_kinematic.heads.adapter import KinematicAdapter
 from mtr_kinematic.testing import make_random_batch
-from upstream_support import STOCK_INTENTION_POINTS, import_upstream_mtr
 
 CFG_DIR = Path(__file__).resolve().parents[1] / "cfgs" / "waymo"
 
@@ -30,7 +31,7 @@ def test_upstream_builder_trains_and_evaluates_kinematic_head(name, residual, mt
         upstream_decoders = sys.modules["mtr.models.motion_decoder"]
         cls = upstream_decoders.__all__["KinematicMTRDecoder"]
         assert issubclass(cls, upstream_decoders.MTRDecoder)
-        assert getattr(upstream_decoders, "KinematicMTRDecoder") is cls
+        assert upstream_decoders.KinematicMTRDecoder is cls
 
         torch.manual_seed(0)
         model = up.MotionTransformer(cfg.MODEL)  # upstream's own builder reads the registry
@@ -53,7 +54,8 @@ def test_upstream_builder_trains_and_evaluates_kinematic_head(name, residual, mt
 
         model.eval()
         with torch.no_grad():
-            out = model(make_random_batch(num_scenes=3, centers_per_scene=(2, 1, 1), num_objects=10, num_polylines=30,
-                                          seed=4))
+            out = model(
+                make_random_batch(num_scenes=3, centers_per_scene=(2, 1, 1), num_objects=10, num_polylines=30, seed=4)
+            )
         assert out["pred_trajs"].shape == (4, 6, 80, 7)
         assert torch.isfinite(out["pred_trajs"]).all() and torch.isfinite(out["pred_scores"]).all()

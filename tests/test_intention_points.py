@@ -1,4 +1,5 @@
 """Intention points: upstream's file format, k-means, endpoints from data, the compute tool."""
+
 from __future__ import annotations
 
 import pickle
@@ -8,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_dataset import make_cfg, make_scene, write_data_root
 
 from mtr_kinematic.data.dataset import WaymoDataset
 from mtr_kinematic.data.intention_points import (
@@ -20,7 +22,6 @@ from mtr_kinematic.data.intention_points import (
     scene_endpoints,
     validate_intention_points,
 )
-from test_dataset import make_cfg, make_scene, write_data_root
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -60,8 +61,9 @@ def test_format_validation_errors(tmp_path):
     (tmp_path / "bad.pkl").write_bytes(b"not a pickle")
     with pytest.raises(ValueError, match="bad.pkl"):
         load_intention_points(tmp_path / "bad.pkl")
-    out = save_intention_points({t: np.arange(128, dtype=np.float32).reshape(64, 2) for t in INTENTION_TYPES},
-                                tmp_path / "sub" / "p.pkl")
+    out = save_intention_points(
+        {t: np.arange(128, dtype=np.float32).reshape(64, 2) for t in INTENTION_TYPES}, tmp_path / "sub" / "p.pkl"
+    )
     back = load_intention_points(out)
     check_format(back)
     np.testing.assert_array_equal(back["TYPE_CYCLIST"], np.arange(128).reshape(64, 2))
@@ -138,8 +140,19 @@ def test_compute_tool_on_synthetic_womd(tmp_path):
     preprocess.preprocess_dataset(raw, tmp_path / "out", splits=["training"], workers=1, progress=False)
     out = tmp_path / "ip.pkl"
     proc = subprocess.run(
-        [sys.executable, str(REPO / "tools" / "compute_intention_points.py"), str(tmp_path / "out"), "--out", str(out),
-         "--num-points", "16"], cwd=tmp_path, capture_output=True, text=True)
+        [
+            sys.executable,
+            str(REPO / "tools" / "compute_intention_points.py"),
+            str(tmp_path / "out"),
+            "--out",
+            str(out),
+            "--num-points",
+            "16",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "wrote" in proc.stdout
     pts = load_intention_points(out, num_points=16)
@@ -153,15 +166,27 @@ def test_compute_tool_on_synthetic_womd(tmp_path):
     direct = compute_intention_points(ds, num_points=16, seed=0, progress=False)
     for t in INTENTION_TYPES:
         np.testing.assert_allclose(direct[t], pts[t])
-    proc = subprocess.run([sys.executable, str(REPO / "tools" / "compute_intention_points.py"), str(tmp_path / "nope"),
-                           "--out", str(out)], capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(REPO / "tools" / "compute_intention_points.py"),
+            str(tmp_path / "nope"),
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 2 and "preprocess_waymo.py" in proc.stderr
 
 
 def test_max_points_subsample_is_deterministic():
     rng = np.random.default_rng(1)
-    ends = {"TYPE_VEHICLE": rng.normal(size=(500, 2)) * 30, "TYPE_PEDESTRIAN": rng.normal(size=(40, 2)),
-            "TYPE_CYCLIST": rng.normal(size=(300, 2)) * 10}
+    ends = {
+        "TYPE_VEHICLE": rng.normal(size=(500, 2)) * 30,
+        "TYPE_PEDESTRIAN": rng.normal(size=(40, 2)),
+        "TYPE_CYCLIST": rng.normal(size=(300, 2)) * 10,
+    }
     a = compute_intention_points(ends, num_points=8, seed=2, max_points=100)
     b = compute_intention_points(ends, num_points=8, seed=2, max_points=100)
     full = compute_intention_points(ends, num_points=8, seed=2)

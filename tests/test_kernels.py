@@ -12,6 +12,7 @@ arithmetic (the cls heads' last bias under a softmax, the first map-decoder laye
 values are all equal) and hold rounding noise only. Dropout is off in the comparisons (the ``cpu`` kernels draw their
 masks differently: the same distribution, other bits); a training step with dropout on runs on every path.
 """
+
 from __future__ import annotations
 
 import copy
@@ -19,8 +20,8 @@ from pathlib import Path
 
 import pytest
 import torch
-
 from kernel_support import assert_matches, model_and_batch, run_model
+
 from mtr_kinematic.backbone import MotionTransformer, kernels
 from mtr_kinematic.backbone.kernels import ENV_VAR, configured_kernels, kernel_path, requested_kernels, use_kernels
 from mtr_kinematic.config import ROOT_DIR, cfg_from_list, load_config
@@ -67,7 +68,9 @@ def test_precedence_context_over_environment_over_config(monkeypatch):
 
 
 def test_bad_values_name_the_setting(monkeypatch):
-    with pytest.raises(ValueError, match=r"MODEL.KERNELS='gpu' is invalid; allowed values: auto, cpu, device, reference"):
+    with pytest.raises(
+        ValueError, match=r"MODEL.KERNELS='gpu' is invalid; allowed values: auto, cpu, device, reference"
+    ):
         kernels.check_kernels("gpu")
     with pytest.raises(ValueError, match="use_kernels"):
         with use_kernels("fast"):
@@ -95,14 +98,28 @@ def _cpu_only_functions():
     from mtr_kinematic.backbone.ops import knn, local_attention, point_distance
 
     return [
-        (polyline_encoder, "fused_point_path"), (polyline_encoder, "streamed_point_stages"), (polyline_encoder, "run_mlp"),
-        (knn, "_knn_padded"), (local_attention._BlockedGather, "apply"),
-        (local_attention, "_Layout"), (attention, "masked_dense_attention"), (point_distance, "_ranked"),
-        (dropout, "draw_drop_mask"), (attention, "draw_drop_mask"), (feed_forward, "draw_drop_mask"),
-        (feed_forward._RecomputedFeedForward, "apply"), (feed_forward, "_forward_rows"), (masked_rows._PutRows, "apply"),
-        (knn, "spread_blocks"), (local_attention, "spread_blocks"), (point_distance, "spread_blocks"),
-        (point_mlp, "spread_blocks"), (dropout, "spread_blocks"), (dropout, "masked_scale"),
-        (feed_forward, "masked_scale"), (local_attention, "masked_scale"),
+        (polyline_encoder, "fused_point_path"),
+        (polyline_encoder, "streamed_point_stages"),
+        (polyline_encoder, "run_mlp"),
+        (knn, "_knn_padded"),
+        (local_attention._BlockedGather, "apply"),
+        (local_attention, "_Layout"),
+        (attention, "masked_dense_attention"),
+        (point_distance, "_ranked"),
+        (dropout, "draw_drop_mask"),
+        (attention, "draw_drop_mask"),
+        (feed_forward, "draw_drop_mask"),
+        (feed_forward._RecomputedFeedForward, "apply"),
+        (feed_forward, "_forward_rows"),
+        (masked_rows._PutRows, "apply"),
+        (knn, "spread_blocks"),
+        (local_attention, "spread_blocks"),
+        (point_distance, "spread_blocks"),
+        (point_mlp, "spread_blocks"),
+        (dropout, "spread_blocks"),
+        (dropout, "masked_scale"),
+        (feed_forward, "masked_scale"),
+        (local_attention, "masked_scale"),
     ]
 
 
@@ -121,8 +138,10 @@ def test_no_cpu_kernel_runs_on_the_other_paths(path, tmp_path: Path, monkeypatch
     """A training step (dropout on) and an eval forward with every cpu kernel replaced by a failing stand-in."""
     model, batch = model_and_batch(tmp_path)
     for owner, name in _cpu_only_functions():
+
         def refuse(*args, _name=name, **kwargs):
             raise AssertionError(f"cpu kernel {_name} ran under kernels {path!r}")
+
         monkeypatch.setattr(owner, name, refuse)
     with use_kernels(path):
         _train_and_eval(model, batch)
@@ -137,9 +156,10 @@ def test_every_cpu_kernel_runs_on_cpu_tensors_by_default(tmp_path: Path, monkeyp
     for owner, name in _cpu_only_functions():
         real = getattr(owner, name)
 
-        def spy(*args, _real=real, _key=f"{getattr(owner, '__name__', owner)}.{name}", **kwargs):
+        def spy(*args, _real=real, _key=f"{getattr(owner, '__name__', owner)}.{name}", **kwargs):  # noqa: B008
             calls[_key] = calls.get(_key, 0) + 1
             return _real(*args, **kwargs)
+
         monkeypatch.setattr(owner, name, spy)
     threads = torch.get_num_threads()
     torch.set_num_threads(max(2, threads))  # the blocked loops spread over the threads
@@ -156,16 +176,25 @@ def test_config_and_environment_choose_the_path(tmp_path: Path, monkeypatch):
     monkeypatch.delenv(ENV_VAR, raising=False)
     model, batch = model_and_batch(tmp_path, kernels_value="reference")
     with monkeypatch.context() as m:
-        m.setattr(model.context_encoder.map_polyline_encoder.__class__, "_point_stages_plain",
-                  lambda *a, **k: (_ for _ in ()).throw(AssertionError("reference point stages ran")))
+        m.setattr(
+            model.context_encoder.map_polyline_encoder.__class__,
+            "_point_stages_plain",
+            lambda *a, **k: (_ for _ in ()).throw(AssertionError("reference point stages ran")),
+        )
         m.setenv(ENV_VAR, "cpu")  # the environment wins over MODEL.KERNELS: the cpu point stages run
         _train_and_eval(model, batch)
     from mtr_kinematic.backbone.layers import polyline_encoder
 
-    monkeypatch.setattr(polyline_encoder, "fused_point_path",
-                        lambda *a, **k: (_ for _ in ()).throw(AssertionError("cpu point stages ran")))
-    monkeypatch.setattr(polyline_encoder, "streamed_point_stages",
-                        lambda *a, **k: (_ for _ in ()).throw(AssertionError("cpu point stages ran")))
+    monkeypatch.setattr(
+        polyline_encoder,
+        "fused_point_path",
+        lambda *a, **k: (_ for _ in ()).throw(AssertionError("cpu point stages ran")),
+    )
+    monkeypatch.setattr(
+        polyline_encoder,
+        "streamed_point_stages",
+        lambda *a, **k: (_ for _ in ()).throw(AssertionError("cpu point stages ran")),
+    )
     _train_and_eval(model, batch)  # MODEL.KERNELS: reference
 
 
@@ -201,9 +230,13 @@ def test_cpu_kernels_in_many_blocks_equal_reference(tmp_path: Path, monkeypatch)
     from mtr_kinematic.backbone.ops import knn, local_attention, point_distance
 
     model, batch, ref = _reference("base", torch.float64, tmp_path)
-    for owner, name, value in ((knn, "_BLOCK_ELEMS", 512), (local_attention, "_GATHER_BLOCK_ELEMS", 4096),
-                               (point_distance, "_BLOCK_ELEMS", 256), (point_mlp, "CHUNK_ROWS", 64),
-                               (feed_forward, "CHUNK_ROWS", 16)):
+    for owner, name, value in (
+        (knn, "_BLOCK_ELEMS", 512),
+        (local_attention, "_GATHER_BLOCK_ELEMS", 4096),
+        (point_distance, "_BLOCK_ELEMS", 256),
+        (point_mlp, "CHUNK_ROWS", 64),
+        (feed_forward, "CHUNK_ROWS", 16),
+    ):
         monkeypatch.setattr(owner, name, value)
     threads = torch.get_num_threads()
     torch.set_num_threads(2)

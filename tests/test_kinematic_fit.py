@@ -1,4 +1,5 @@
 """Representation error (mtr_kinematic.evaluation.representation, tools/kinematic_fit.py)."""
+
 from __future__ import annotations
 
 import json
@@ -7,8 +8,8 @@ import sys
 import numpy as np
 import pytest
 import torch
-
 from engine_support import REPO_ROOT
+
 from mtr_kinematic.evaluation import representation as rep
 from mtr_kinematic.kinematics import InitialState, rollout
 
@@ -22,8 +23,17 @@ def _tracks():
     k = torch.arange(1, T + 1, dtype=F64)
     acts = torch.zeros(1, T, 2, dtype=F64)
     acts[0, :, 1] = 0.1
-    drive = rollout("F4", acts, None, {"vx0": torch.tensor([8.0], dtype=F64), "vy0": torch.zeros(1, dtype=F64),
-                                       "length": torch.tensor([4.5], dtype=F64)}, variance="uniform").mu[0]
+    drive = rollout(
+        "F4",
+        acts,
+        None,
+        {
+            "vx0": torch.tensor([8.0], dtype=F64),
+            "vy0": torch.zeros(1, dtype=F64),
+            "length": torch.tensor([4.5], dtype=F64),
+        },
+        variance="uniform",
+    ).mu[0]
     side = torch.zeros(T, 2, dtype=F64)
     side[:, 1] = 1.2 * 0.1 * k
     back = torch.stack([-3.0 * 0.1 * k, torch.zeros(T, dtype=F64)], -1)
@@ -31,8 +41,12 @@ def _tracks():
     pos = torch.stack([drive, side, back, late])
     valid = torch.ones(4, T, dtype=torch.bool)
     valid[3, :20] = False
-    init = InitialState(vx0=torch.tensor([8.0, 0.0, -3.0, 8.0], dtype=F64), vy0=torch.zeros(4, dtype=F64),
-                        heading0=torch.zeros(4, dtype=F64), length=torch.tensor([4.5, 1.0, 4.5, 4.5], dtype=F64))
+    init = InitialState(
+        vx0=torch.tensor([8.0, 0.0, -3.0, 8.0], dtype=F64),
+        vy0=torch.zeros(4, dtype=F64),
+        heading0=torch.zeros(4, dtype=F64),
+        length=torch.tensor([4.5, 1.0, 4.5, 4.5], dtype=F64),
+    )
     return pos, valid, init, np.array(["TYPE_VEHICLE", "TYPE_PEDESTRIAN", "TYPE_VEHICLE", "TYPE_CYCLIST"])
 
 
@@ -61,8 +75,12 @@ def test_fit_tracks_errors_and_bound_shares():
 def test_tool_on_hand_built_scenes(tmp_path):
     from test_dataset import make_scene, write_data_root
 
-    root = write_data_root(tmp_path / "d", [make_scene(3), make_scene(4)], split="processed_scenarios_validation",
-                           info_file="processed_scenarios_val_infos.pkl")
+    root = write_data_root(
+        tmp_path / "d",
+        [make_scene(3), make_scene(4)],
+        split="processed_scenarios_validation",
+        info_file="processed_scenarios_val_infos.pkl",
+    )
     sys.path.insert(0, str(REPO_ROOT / "tools"))
     import kinematic_fit
 
@@ -74,9 +92,11 @@ def test_tool_on_hand_built_scenes(tmp_path):
     assert "| ALL |" in (out / "kinematic_fit.md").read_text()
     for name in ("ade_hist.png", "fde8_hist.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert kinematic_fit.main([str(root), "--out", str(out), "--tracks", "all", "--no_free_init",
-                               "--no_plots"]) == 0
-    assert json.loads((out / "kinematic_fit.json").read_text())["summary"]["ALL"]["tracks"] > record["summary"]["ALL"]["tracks"]
+    assert kinematic_fit.main([str(root), "--out", str(out), "--tracks", "all", "--no_free_init", "--no_plots"]) == 0
+    assert (
+        json.loads((out / "kinematic_fit.json").read_text())["summary"]["ALL"]["tracks"]
+        > record["summary"]["ALL"]["tracks"]
+    )
     assert kinematic_fit.main([str(root), "--out", str(out), "--split", "nope"]) == 2
     assert kinematic_fit.main([str(tmp_path / "missing"), "--out", str(out)]) == 2
 

@@ -1,10 +1,12 @@
 """Deterministic limits, closed forms, dt -> 0, and the cumulative-sum algebra against explicit Jacobians."""
+
 from __future__ import annotations
 
 import math
 
 import pytest
 import torch
+from test_kinematics_montecarlo import euler_reference
 
 from mtr_kinematic.kinematics import (
     FORMULATIONS,
@@ -15,7 +17,6 @@ from mtr_kinematic.kinematics import (
     rollout,
 )
 from mtr_kinematic.testing.stepwise import rollout_stepwise
-from test_kinematics_montecarlo import euler_reference
 
 DT = 0.1
 F64 = torch.float64
@@ -172,6 +173,7 @@ def test_ekf_equals_jacobian_propagation_by_autograd(formulation):
             Q = Ju @ torch.diag(su**2) @ Ju.T + torch.outer(Hv, Hv) * su[0] ** 2 * su[1] ** 2
             P[:2, :2] = P[:2, :2] + Q
         else:
+
             def g1(th_s, uu):
                 th, s = th_s[0], th_s[1]
                 return torch.stack([th + s * torch.tan(uu[1]) / L * DT, s + uu[0] * DT])
@@ -190,8 +192,14 @@ def test_ekf_equals_jacobian_propagation_by_autograd(formulation):
             z = torch.cat([z[:2], g1(th_s, u)])
 
             def g2(state):
-                return torch.stack([state[0] + state[3] * torch.cos(state[2]) * DT,
-                                    state[1] + state[3] * torch.sin(state[2]) * DT, state[2], state[3]])
+                return torch.stack(
+                    [
+                        state[0] + state[3] * torch.cos(state[2]) * DT,
+                        state[1] + state[3] * torch.sin(state[2]) * DT,
+                        state[2],
+                        state[3],
+                    ]
+                )
 
             Jp = torch.autograd.functional.jacobian(g2, z)
             P = Jp @ P @ Jp.T

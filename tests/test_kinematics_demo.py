@@ -1,4 +1,5 @@
 """The rollout plot writes a readable PNG, from the function and from tools/plot_rollouts.py in any directory."""
+
 from __future__ import annotations
 
 import subprocess
@@ -30,8 +31,13 @@ def test_run_rollout_demo_writes_png(tmp_path):
 
 def test_tools_plot_rollouts_from_another_directory(tmp_path):
     out = tmp_path / "d.png"
-    proc = subprocess.run([sys.executable, str(REPO_ROOT / "tools" / "plot_rollouts.py"), "--out", str(out)],
-                          cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, str(REPO_ROOT / "tools" / "plot_rollouts.py"), "--out", str(out)],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr
     assert str(out.resolve()) in proc.stdout
     assert out.read_bytes()[:8] == PNG_MAGIC

@@ -1,4 +1,5 @@
 """Inverse kinematics: rollout(inverse(x)) == x where a formulation can represent x; gaps; bounds."""
+
 from __future__ import annotations
 
 import math
@@ -23,10 +24,12 @@ def _representable(formulation: str, B: int, T: int, seed: int):
     """Random per-step quantities inside the decoder's bounds and a random initial state (float64)."""
     g = torch.Generator().manual_seed(seed)
     u = torch.randn(B, T, 2, generator=g, dtype=F64)
-    init = InitialState(vx0=2.0 + 10.0 * torch.rand(B, generator=g, dtype=F64),
-                        vy0=0.5 * torch.randn(B, generator=g, dtype=F64),
-                        heading0=0.5 * torch.randn(B, generator=g, dtype=F64),
-                        length=1.0 + 4.0 * torch.rand(B, generator=g, dtype=F64))
+    init = InitialState(
+        vx0=2.0 + 10.0 * torch.rand(B, generator=g, dtype=F64),
+        vy0=0.5 * torch.randn(B, generator=g, dtype=F64),
+        heading0=0.5 * torch.randn(B, generator=g, dtype=F64),
+        length=1.0 + 4.0 * torch.rand(B, generator=g, dtype=F64),
+    )
     if formulation == "F1":
         actions = 8.0 * u
     elif formulation == "F2":
@@ -50,14 +53,21 @@ def test_round_trip_is_exact_for_representable_trajectories(formulation):
         torch.testing.assert_close(fit.actions, actions, rtol=0, atol=1e-8)
     else:  # the same velocities: speed * (cos, sin) of the absolute heading
         h0 = init.heading0[:, None]
-        v_fit = fit.actions[..., 0:1] * torch.stack([torch.cos(h0 + fit.actions[..., 1]), torch.sin(h0 + fit.actions[..., 1])], -1)
+        v_fit = fit.actions[..., 0:1] * torch.stack(
+            [torch.cos(h0 + fit.actions[..., 1]), torch.sin(h0 + fit.actions[..., 1])], -1
+        )
         v_true = actions[..., 0:1] * torch.stack([torch.cos(h0 + actions[..., 1]), torch.sin(h0 + actions[..., 1])], -1)
         torch.testing.assert_close(v_fit, v_true, rtol=0, atol=1e-9)
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(formulation=st.sampled_from(FORMULATIONS), T=st.integers(1, 40), B=st.integers(1, 4),
-       seed=st.integers(0, 2**31 - 1), scale=st.floats(0.05, 2.0))
+@given(
+    formulation=st.sampled_from(FORMULATIONS),
+    T=st.integers(1, 40),
+    B=st.integers(1, 4),
+    seed=st.integers(0, 2**31 - 1),
+    scale=st.floats(0.05, 2.0),
+)
 def test_round_trip_property(formulation, T, B, seed, scale):
     actions, init = _representable(formulation, B=B, T=T, seed=seed)
     if formulation in ("F1", "F2"):
@@ -77,8 +87,12 @@ def test_any_trajectory_f1_f3_exact_f2_f4_first_step_never_worse_than_coasting(f
     2 and 59 of 3,000 seeds' batches are farther than the origin.)"""
     g = torch.Generator().manual_seed(seed)
     x = torch.cumsum(torch.randn(3, 30, 2, generator=g, dtype=F64), dim=-2)
-    init = InitialState(vx0=torch.randn(3, generator=g, dtype=F64), vy0=torch.randn(3, generator=g, dtype=F64),
-                        heading0=torch.zeros(3, dtype=F64), length=torch.full((3,), 4.0, dtype=F64))
+    init = InitialState(
+        vx0=torch.randn(3, generator=g, dtype=F64),
+        vy0=torch.randn(3, generator=g, dtype=F64),
+        heading0=torch.zeros(3, dtype=F64),
+        length=torch.full((3,), 4.0, dtype=F64),
+    )
     fit = inverse(formulation, x, init, dt=DT)
     assert torch.isfinite(fit.actions).all() and torch.isfinite(fit.mu).all()
     if formulation in ("F1", "F3"):
@@ -93,7 +107,9 @@ def test_batch_axes_and_float32():
     init2 = InitialState(**{k: getattr(init, k).reshape(2, 3) for k in ("vx0", "vy0", "heading0", "length")})
     fit = inverse("F4", x, init2, dt=DT)
     assert fit.actions.shape == (2, 3, 20, 2) and fit.bound.shape == (2, 3, 20, 2) and fit.reverse.shape == (2, 3, 20)
-    fit32 = inverse("F4", x.float(), InitialState(**{k: getattr(init2, k).float() for k in ("vx0", "vy0", "heading0", "length")}))
+    fit32 = inverse(
+        "F4", x.float(), InitialState(**{k: getattr(init2, k).float() for k in ("vx0", "vy0", "heading0", "length")})
+    )
     assert fit32.actions.dtype == torch.float32 and fit32.error.max() < 1e-3
 
 
@@ -141,8 +157,12 @@ def test_gaps_and_late_starts_are_fitted_at_the_valid_steps(formulation):
 def _too_tight_turn(T: int = 80, start: int = 20, steer: float = 1.2, speed: float = 8.0, length: float = 4.0):
     acts = torch.zeros(1, T, 2, dtype=F64)
     acts[:, start:, 1] = steer
-    init = InitialState(vx0=torch.tensor([speed], dtype=F64), vy0=torch.zeros(1, dtype=F64),
-                        heading0=torch.zeros(1, dtype=F64), length=torch.tensor([length], dtype=F64))
+    init = InitialState(
+        vx0=torch.tensor([speed], dtype=F64),
+        vy0=torch.zeros(1, dtype=F64),
+        heading0=torch.zeros(1, dtype=F64),
+        length=torch.tensor([length], dtype=F64),
+    )
     return acts, init
 
 

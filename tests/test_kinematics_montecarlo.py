@@ -9,6 +9,7 @@ Tolerances are stated in Monte Carlo standard errors (SE) with S samples: the sa
 (Gaussian approximations). ``Z`` SEs are allowed; the probability that a correct model fails one of the
 ~T*2 comparisons is well below 1e-3 at Z = 5.
 """
+
 from __future__ import annotations
 
 import math
@@ -90,10 +91,11 @@ t = torch.arange(T, dtype=torch.float64)
 INIT = dict(vx0=8.0, vy0=1.5, heading0=0.1, length=4.5)
 EXACT_CASES = {
     # F1: time-varying velocity, different stds per axis and step
-    "F1": (torch.stack([8 + 2 * torch.sin(t / 6), 1.0 - 0.05 * t], -1),
-           torch.stack([0.3 + 0.2 * torch.cos(t / 5) ** 2, 0.5 + 0.01 * t], -1)),
-    "F2": (torch.stack([0.5 * torch.sin(t / 7), -0.2 + 0.0 * t], -1),
-           torch.stack([0.4 + 0.0 * t, 0.8 - 0.01 * t], -1)),
+    "F1": (
+        torch.stack([8 + 2 * torch.sin(t / 6), 1.0 - 0.05 * t], -1),
+        torch.stack([0.3 + 0.2 * torch.cos(t / 5) ** 2, 0.5 + 0.01 * t], -1),
+    ),
+    "F2": (torch.stack([0.5 * torch.sin(t / 7), -0.2 + 0.0 * t], -1), torch.stack([0.4 + 0.0 * t, 0.8 - 0.01 * t], -1)),
 }
 
 

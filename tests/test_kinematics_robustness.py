@@ -1,4 +1,5 @@
 """Gradients (gradcheck), causality, extreme inputs (hypothesis), raw-output mapping, validation, dtypes."""
+
 from __future__ import annotations
 
 import math
@@ -53,8 +54,13 @@ def _inputs(formulation, B=2, T=4, seed=0, dtype=F64):
 @pytest.mark.parametrize("variance", VARIANCE_MODES)
 def test_gradcheck_rollout(formulation, variance):
     mean, std, (log_std, rho), init = _inputs(formulation)
-    leaves = [mean.requires_grad_(), init["vx0"].requires_grad_(), init["vy0"].requires_grad_(),
-              init["heading0"].requires_grad_(), init["length"].requires_grad_()]
+    leaves = [
+        mean.requires_grad_(),
+        init["vx0"].requires_grad_(),
+        init["vy0"].requires_grad_(),
+        init["heading0"].requires_grad_(),
+        init["length"].requires_grad_(),
+    ]
     if variance in PROPAGATING_MODES:
         leaves.append(std.requires_grad_())
     if variance == "learnable":
@@ -91,7 +97,7 @@ def test_causality(formulation, variance):
     jac = torch.autograd.functional.jacobian(lambda r: decode_raw(formulation, variance, r, init).to_mtr(), raw)
     jac = jac[0, :, :, 0]  # (T_out, 7, T_in, P)
     for t in range(T):
-        assert torch.all(jac[t, :, t + 1:] == 0), (t, jac[t, :, t + 1:].abs().max())
+        assert torch.all(jac[t, :, t + 1 :] == 0), (t, jac[t, :, t + 1 :].abs().max())
         assert jac[t, :, : t + 1].abs().max() > 0
 
 
@@ -116,8 +122,12 @@ def test_fuzz_decode_raw_finite_outputs_and_gradients(formulation, variance, val
     raw = base.expand(2, T, P).clone()
     raw[1] = raw[1].flip(-1) if P > 1 else raw[1]
     raw.requires_grad_()
-    init = dict(vx0=torch.tensor([speed, 0.0], dtype=dtype), vy0=torch.tensor([0.0, speed], dtype=dtype),
-                heading0=torch.tensor([0.0, 1.0], dtype=dtype), length=torch.tensor([length, length], dtype=dtype))
+    init = dict(
+        vx0=torch.tensor([speed, 0.0], dtype=dtype),
+        vy0=torch.tensor([0.0, speed], dtype=dtype),
+        heading0=torch.tensor([0.0, 1.0], dtype=dtype),
+        length=torch.tensor([length, length], dtype=dtype),
+    )
     out = decode_raw(formulation, variance, raw, init).to_mtr()
     assert out.dtype == dtype
     assert torch.isfinite(out).all()
@@ -220,8 +230,14 @@ def test_float32_matches_float64_and_dtype_follows(variance):
         mean, std, learned, init = _inputs(formulation, B=3, T=80, seed=5)
         a = rollout(formulation, mean, std, init, variance=variance, learned=learned).to_mtr()
         f32 = lambda x: x.float()
-        b = rollout(formulation, f32(mean), f32(std), {k: f32(v) for k, v in init.items()}, variance=variance,
-                    learned=tuple(map(f32, learned))).to_mtr()
+        b = rollout(
+            formulation,
+            f32(mean),
+            f32(std),
+            {k: f32(v) for k, v in init.items()},
+            variance=variance,
+            learned=tuple(map(f32, learned)),
+        ).to_mtr()
         assert b.dtype == torch.float32
         torch.testing.assert_close(b.double(), a, rtol=2e-4, atol=2e-4)
 
@@ -231,8 +247,9 @@ def test_batch_shapes_are_free_and_init_broadcasts():
     std = torch.rand(2, 3, 7, 2)
     out = rollout("F4", mean, std, dict(vx0=torch.ones(2, 1), vy0=0.0, length=torch.full((2, 3), 4.0)), variance="ekf")
     assert out.mu.shape == (2, 3, 7, 2) and out.rho.shape == (2, 3, 7) and out.to_mtr().shape == (2, 3, 7, 7)
-    flat = rollout("F4", mean.view(6, 7, 2), std.view(6, 7, 2), dict(vx0=torch.ones(6), vy0=0.0, length=4.0),
-                   variance="ekf")
+    flat = rollout(
+        "F4", mean.view(6, 7, 2), std.view(6, 7, 2), dict(vx0=torch.ones(6), vy0=0.0, length=4.0), variance="ekf"
+    )
     torch.testing.assert_close(flat.to_mtr(), out.to_mtr().view(6, 7, 7))
 
 

@@ -1,4 +1,5 @@
 """masked_rows / take_rows / put_rows against boolean-mask indexing: values and gradients, exactly."""
+
 from __future__ import annotations
 
 import pytest

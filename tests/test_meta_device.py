@@ -14,6 +14,7 @@ host-device copy or synchronisation, or break outright, on a GPU.
   device is ``meta``: a tensor made without ``device=`` lands on ``meta`` and the next op that meets a CPU tensor
   raises; and ``Tensor.numpy`` is made to fail. The whole model, a training step and an eval forward, runs so.
 """
+
 from __future__ import annotations
 
 import copy
@@ -25,7 +26,7 @@ import torch
 from mtr_kinematic.backbone import MotionTransformer
 from mtr_kinematic.backbone.kernels import use_kernels
 from mtr_kinematic.config import ROOT_DIR, load_config
-from mtr_kinematic.kinematics import InitialState, VARIANCE_MODES, decode_raw, num_raw_channels
+from mtr_kinematic.kinematics import VARIANCE_MODES, InitialState, decode_raw, num_raw_channels
 from mtr_kinematic.testing import make_random_batch, write_random_intention_points
 
 META = torch.device("meta")
@@ -64,8 +65,9 @@ def test_kinematic_adapter_on_meta(on_meta):
     from mtr_kinematic.heads.config import parse_kinematics_config
 
     adapter = KinematicAdapter(parse_kinematics_config({"FORMULATION": "F4", "VARIANCE": "ekf"}), 80)
-    adapter.set_initial_state(InitialState(vx0=_meta_randn(3), vy0=_meta_randn(3), heading0=_meta_randn(3),
-                                           length=_meta_randn(3)))
+    adapter.set_initial_state(
+        InitialState(vx0=_meta_randn(3), vy0=_meta_randn(3), heading0=_meta_randn(3), length=_meta_randn(3))
+    )
     raw = _meta_randn(3 * 64, adapter.out_channels, requires_grad=True)
     out = adapter(raw)
     assert out.device == META and out.shape == (3 * 64, 80 * 7)
@@ -81,8 +83,9 @@ def test_encoder_layer_with_local_attention_on_meta(on_meta):
     counts = torch.empty(2, dtype=torch.int32, device=META)
     batch = torch.empty(50, dtype=torch.int32, device=META)
     layer.train()
-    out = layer(tokens, pos=pos, index_pair=index_pair, query_batch_cnt=counts, key_batch_cnt=counts,
-                index_pair_batch=batch)
+    out = layer(
+        tokens, pos=pos, index_pair=index_pair, query_batch_cnt=counts, key_batch_cnt=counts, index_pair_batch=batch
+    )
     assert out.device == META and out.shape == (50, 64)
     _backward(out, tokens)
 
@@ -92,21 +95,37 @@ def test_decoder_layers_on_meta(local, on_meta):
     from mtr_kinematic.backbone.layers import TransformerDecoderLayer
 
     n, q, k, c = 3, 64, 40, 64
-    layer = TransformerDecoderLayer(d_model=c, nhead=2, dim_feedforward=4 * c, dropout=0.1, use_local_attn=local).to(META)
+    layer = TransformerDecoderLayer(d_model=c, nhead=2, dim_feedforward=4 * c, dropout=0.1, use_local_attn=local).to(
+        META
+    )
     layer.train()
     tgt, qpos, qsine = (_meta_randn(q, n, c, requires_grad=True) for _ in range(3))
     if local:
         memory, pos = _meta_randn(n * k, c, requires_grad=True), _meta_randn(n * k, c)
-        out = layer(tgt=tgt, memory=memory, pos=pos, query_pos=qpos, query_sine_embed=qsine, is_first=True,
-                    key_batch_cnt=torch.empty(n, dtype=torch.int32, device=META),
-                    index_pair=torch.empty(n * q, 24, dtype=torch.int32, device=META),
-                    index_pair_batch=torch.empty(n * q, dtype=torch.int32, device=META),
-                    memory_valid_mask=torch.empty(n * k, dtype=torch.bool, device=META))
+        out = layer(
+            tgt=tgt,
+            memory=memory,
+            pos=pos,
+            query_pos=qpos,
+            query_sine_embed=qsine,
+            is_first=True,
+            key_batch_cnt=torch.empty(n, dtype=torch.int32, device=META),
+            index_pair=torch.empty(n * q, 24, dtype=torch.int32, device=META),
+            index_pair_batch=torch.empty(n * q, dtype=torch.int32, device=META),
+            memory_valid_mask=torch.empty(n * k, dtype=torch.bool, device=META),
+        )
         assert out.shape == (n * q, c)
     else:
         memory, pos = _meta_randn(k, n, c, requires_grad=True), _meta_randn(k, n, c)
-        out = layer(tgt=tgt, memory=memory, pos=pos, query_pos=qpos, query_sine_embed=qsine, is_first=True,
-                    memory_key_padding_mask=torch.empty(n, k, dtype=torch.bool, device=META))
+        out = layer(
+            tgt=tgt,
+            memory=memory,
+            pos=pos,
+            query_pos=qpos,
+            query_sine_embed=qsine,
+            is_first=True,
+            memory_key_padding_mask=torch.empty(n, k, dtype=torch.bool, device=META),
+        )
         assert out.shape == (q, n, c)
     assert out.device == META
     _backward(out, tgt, memory)
@@ -155,6 +174,7 @@ def test_knn_and_map_collection_run_on_meta(on_meta):
 def no_numpy(monkeypatch):
     def refuse(*args, **kwargs):
         raise AssertionError("Tensor.numpy() on the device path")
+
     monkeypatch.setattr(torch.Tensor, "numpy", refuse)
 
 

@@ -1,4 +1,5 @@
 """Tests of the portable ``MotionTransformer`` (encoder + decoder) built from the MODEL config section."""
+
 from __future__ import annotations
 
 import copy
@@ -43,10 +44,12 @@ def model_cfg(intention_file: Path, size: str) -> EasyDict:
         cfg.CONTEXT_ENCODER.update(D_MODEL=256, NUM_ATTN_LAYERS=6, NUM_ATTN_HEAD=8, NUM_CHANNEL_IN_MLP_AGENT=256)
         cfg.MOTION_DECODER.update(D_MODEL=512, NUM_DECODER_LAYERS=6, NUM_ATTN_HEAD=8, MAP_D_MODEL=256)
     elif size == "tiny":
-        cfg.CONTEXT_ENCODER.update(D_MODEL=32, NUM_ATTN_LAYERS=1, NUM_CHANNEL_IN_MLP_AGENT=32, NUM_CHANNEL_IN_MLP_MAP=16,
-                                   DROPOUT_OF_ATTN=0.0)
-        cfg.MOTION_DECODER.update(D_MODEL=32, MAP_D_MODEL=16, DROPOUT_OF_ATTN=0.0, NUM_BASE_MAP_POLYLINES=16,
-                                  NUM_WAYPOINT_MAP_POLYLINES=8)
+        cfg.CONTEXT_ENCODER.update(
+            D_MODEL=32, NUM_ATTN_LAYERS=1, NUM_CHANNEL_IN_MLP_AGENT=32, NUM_CHANNEL_IN_MLP_MAP=16, DROPOUT_OF_ATTN=0.0
+        )
+        cfg.MOTION_DECODER.update(
+            D_MODEL=32, MAP_D_MODEL=16, DROPOUT_OF_ATTN=0.0, NUM_BASE_MAP_POLYLINES=16, NUM_WAYPOINT_MAP_POLYLINES=8
+        )
     return cfg
 
 
@@ -154,8 +157,16 @@ def test_checkpoint_round_trip_and_partial_load(intention_file, tmp_path, caplog
     loss.backward()
     opt.step()
     ckpt = tmp_path / "checkpoint_epoch_3.pth"
-    torch.save({"epoch": 3, "it": 120, "model_state": src.state_dict(), "optimizer_state": opt.state_dict(),
-                "version": "mtr_kinematic+test"}, ckpt)
+    torch.save(
+        {
+            "epoch": 3,
+            "it": 120,
+            "model_state": src.state_dict(),
+            "optimizer_state": opt.state_dict(),
+            "version": "mtr_kinematic+test",
+        },
+        ckpt,
+    )
 
     torch.manual_seed(1)
     dst = MotionTransformer(cfg)
@@ -178,8 +189,10 @@ def test_checkpoint_round_trip_and_partial_load(intention_file, tmp_path, caplog
         it, epoch = part.load_params_from_file(ckpt, to_cpu=True)
     assert (it, epoch) == (0.0, -1)
     assert torch.equal(part.state_dict()["motion_decoder.motion_cls_heads.0.6.bias"], before)
-    assert torch.equal(part.state_dict()["context_encoder.agent_polyline_encoder.pre_mlps.0.weight"],
-                       src.state_dict()["context_encoder.agent_polyline_encoder.pre_mlps.0.weight"])
+    assert torch.equal(
+        part.state_dict()["context_encoder.agent_polyline_encoder.pre_mlps.0.weight"],
+        src.state_dict()["context_encoder.agent_polyline_encoder.pre_mlps.0.weight"],
+    )
     assert "not found in model): motion_decoder.extra.weight" in caplog.text
     assert "shape does not match): motion_decoder.motion_cls_heads.0.6.bias" in caplog.text
 

@@ -3,6 +3,7 @@
 The decoder is fed random encoder tokens with the masks/positions of a random well-formed batch
 (``make_random_batch``), so these tests do not depend on the context encoder.
 """
+
 from __future__ import annotations
 
 import copy
@@ -17,8 +18,7 @@ import torch
 from easydict import EasyDict
 from torch import nn
 
-from mtr_kinematic.backbone import DECODERS, MTRDecoder, build_motion_decoder
-from mtr_kinematic.backbone import losses, motion_utils
+from mtr_kinematic.backbone import DECODERS, MTRDecoder, build_motion_decoder, losses, motion_utils
 from mtr_kinematic.testing import make_random_batch, write_random_intention_points
 
 TYPES = ["TYPE_VEHICLE", "TYPE_PEDESTRIAN", "TYPE_CYCLIST"]
@@ -35,10 +35,21 @@ def intention_file(tmp_path: Path) -> Path:
 def decoder_cfg(path: Path, size: str = "2m", **overrides) -> EasyDict:
     """The MOTION_DECODER section: upstream's 100% yaml ('full') or the 2M overrides ('2m')."""
     cfg = EasyDict(
-        NAME="MTRDecoder", OBJECT_TYPE=list(TYPES), CENTER_OFFSET_OF_MAP=[30.0, 0], NUM_FUTURE_FRAMES=80,
-        NUM_MOTION_MODES=6, INTENTION_POINTS_FILE=str(path), D_MODEL=512, NUM_DECODER_LAYERS=6, NUM_ATTN_HEAD=8,
-        MAP_D_MODEL=256, DROPOUT_OF_ATTN=0.1, NUM_BASE_MAP_POLYLINES=256, NUM_WAYPOINT_MAP_POLYLINES=128,
-        LOSS_WEIGHTS={"cls": 1.0, "reg": 1.0, "vel": 0.5}, NMS_DIST_THRESH=2.5,
+        NAME="MTRDecoder",
+        OBJECT_TYPE=list(TYPES),
+        CENTER_OFFSET_OF_MAP=[30.0, 0],
+        NUM_FUTURE_FRAMES=80,
+        NUM_MOTION_MODES=6,
+        INTENTION_POINTS_FILE=str(path),
+        D_MODEL=512,
+        NUM_DECODER_LAYERS=6,
+        NUM_ATTN_HEAD=8,
+        MAP_D_MODEL=256,
+        DROPOUT_OF_ATTN=0.1,
+        NUM_BASE_MAP_POLYLINES=256,
+        NUM_WAYPOINT_MAP_POLYLINES=128,
+        LOSS_WEIGHTS={"cls": 1.0, "reg": 1.0, "vel": 0.5},
+        NMS_DIST_THRESH=2.5,
     )
     if size == "2m":
         cfg.update(D_MODEL=128, NUM_DECODER_LAYERS=2, NUM_ATTN_HEAD=2, MAP_D_MODEL=64)
@@ -48,8 +59,15 @@ def decoder_cfg(path: Path, size: str = "2m", **overrides) -> EasyDict:
 
 def tiny_cfg(path: Path, **overrides) -> EasyDict:
     """A very small decoder for fast behavioural tests."""
-    base = dict(D_MODEL=32, NUM_DECODER_LAYERS=2, NUM_ATTN_HEAD=2, MAP_D_MODEL=16, NUM_BASE_MAP_POLYLINES=12,
-                NUM_WAYPOINT_MAP_POLYLINES=6, DROPOUT_OF_ATTN=0.0)
+    base = dict(
+        D_MODEL=32,
+        NUM_DECODER_LAYERS=2,
+        NUM_ATTN_HEAD=2,
+        MAP_D_MODEL=16,
+        NUM_BASE_MAP_POLYLINES=12,
+        NUM_WAYPOINT_MAP_POLYLINES=6,
+        DROPOUT_OF_ATTN=0.0,
+    )
     base.update(overrides)
     return decoder_cfg(path, "2m", **base)
 
@@ -68,8 +86,12 @@ def encoded_batch(in_channels: int, seed: int = 0, **batch_kwargs) -> dict:
     obj_feature = torch.randn(n, a, in_channels, generator=g) * obj_mask[..., None]
     map_feature = torch.randn(n, p, in_channels, generator=g) * map_mask[..., None]
     batch.update(
-        obj_feature=obj_feature, obj_mask=obj_mask, obj_pos=inp["obj_trajs_last_pos"],
-        map_feature=map_feature, map_mask=map_mask, map_pos=inp["map_polylines_center"],
+        obj_feature=obj_feature,
+        obj_mask=obj_mask,
+        obj_pos=inp["obj_trajs_last_pos"],
+        map_feature=map_feature,
+        map_mask=map_mask,
+        map_pos=inp["map_polylines_center"],
         center_objects_feature=obj_feature[torch.arange(n), inp["track_index_to_predict"]],
     )
     return batch
@@ -91,7 +113,7 @@ def test_state_dict_matches_upstream_manifest(intention_file, size, in_channels)
     if not manifest_path.is_file():
         pytest.skip(f"{manifest_path.name} not written yet (tests/fixtures is H3's)")
     state = json.loads(manifest_path.read_text())["state_dict"]
-    expected = {k[len("motion_decoder."):]: list(v) for k, v in state.items() if k.startswith("motion_decoder.")}
+    expected = {k[len("motion_decoder.") :]: list(v) for k, v in state.items() if k.startswith("motion_decoder.")}
     got = {k: list(v.shape) for k, v in MTRDecoder(in_channels, decoder_cfg(intention_file, size)).state_dict().items()}
     assert got == expected
 
@@ -194,11 +216,18 @@ def test_train_forward_backward_2m_config(intention_file):
     assert all(torch.isfinite(g).all() for g in grads)
     # all parameters get gradients except the first-layer-only position projections of layers >= 1
     no_grad = {n for n, p in dec.named_parameters() if p.grad is None}
-    assert no_grad == {f"{kind}_decoder_layers.1.ca_qpos_proj.{w}" for kind in ("obj", "map") for w in ("weight", "bias")}
+    assert no_grad == {
+        f"{kind}_decoder_layers.1.ca_qpos_proj.{w}" for kind in ("obj", "map") for w in ("weight", "bias")
+    }
 
     expected_tb = {"loss", "loss_dense_prediction"}
     for layer in range(2):
-        expected_tb |= {f"loss_layer{layer}", f"loss_layer{layer}_reg_gmm", f"loss_layer{layer}_reg_vel", f"loss_layer{layer}_cls"}
+        expected_tb |= {
+            f"loss_layer{layer}",
+            f"loss_layer{layer}_reg_gmm",
+            f"loss_layer{layer}_reg_vel",
+            f"loss_layer{layer}_cls",
+        }
     ade = {f"ade_{t}_layer_1" for t in TYPES}
     assert set(tb) == expected_tb | ade
     assert set(disp) == ade | {"loss"}
@@ -234,7 +263,9 @@ def _reference_decoder_loss(dec: MTRDecoder, w_cls: float, w_reg: float, w_vel: 
 
     dense = r["pred_dense_trajs"].double()
     fut, fmask = r["obj_trajs_future_state"].double(), r["obj_trajs_future_mask"].double()
-    per_obj = gauss_nll(dense[..., 0:5], fut[..., 0:2], fmask) + ((dense[..., 5:7] - fut[..., 2:4]).abs().sum(-1) * fmask).sum(-1)
+    per_obj = gauss_nll(dense[..., 0:5], fut[..., 0:2], fmask) + (
+        (dense[..., 5:7] - fut[..., 2:4]).abs().sum(-1) * fmask
+    ).sum(-1)
     has = (fmask.sum(-1) > 0).double()
     dense_loss = ((per_obj * has).sum(-1) / has.sum(-1).clamp_min(1)).mean()
     return decoder_loss + dense_loss
@@ -336,7 +367,9 @@ def test_dynamic_map_collection_matches_brute_force(intention_file, t):
             assert {j for j in row if j >= 0} == want
             assert len([j for j in row if j >= 0]) == len(want)  # no repeats
     # base indices are reused as given
-    again, base2 = dec.apply_dynamic_map_collection(map_pos, map_mask, waypoints, [1e3, 1e3], q, nw, nb, base_map_idxs=base)
+    again, base2 = dec.apply_dynamic_map_collection(
+        map_pos, map_mask, waypoints, [1e3, 1e3], q, nw, nb, base_map_idxs=base
+    )
     assert torch.equal(base2, base) and torch.equal(again, got)
 
 
@@ -384,8 +417,10 @@ def test_nll_matches_multivariate_normal_and_clips():
     assert torch.equal(idx, disp.argmin(-1))
     chosen = pred[torch.arange(b), idx]
     sx, sy, rho = chosen[..., 2].exp(), chosen[..., 3].exp(), chosen[..., 4]
-    cov = torch.stack([torch.stack([sx ** 2, rho * sx * sy], -1), torch.stack([rho * sx * sy, sy ** 2], -1)], -2)
-    ref = ((-torch.distributions.MultivariateNormal(chosen[..., 0:2], cov).log_prob(gt) - math.log(2 * math.pi)) * mask).sum(-1)
+    cov = torch.stack([torch.stack([sx**2, rho * sx * sy], -1), torch.stack([rho * sx * sy, sy**2], -1)], -2)
+    ref = (
+        (-torch.distributions.MultivariateNormal(chosen[..., 0:2], cov).log_prob(gt) - math.log(2 * math.pi)) * mask
+    ).sum(-1)
     assert torch.allclose(loss, ref, rtol=1e-10)
     # out-of-range log sigma and rho are clipped before use
     wild = pred.clone()
@@ -475,13 +510,19 @@ def test_ade_of_each_category_against_loop():
             per_row = []
             for i in rows:
                 cnt = max(1.0, sum(float(mask[i, s]) for s in steps))
-                per_row.append(min(sum(float((pred[i, m, s] - gt[i, s]).norm()) * float(mask[i, s]) for s in steps) / cnt for m in range(3)))
+                per_row.append(
+                    min(
+                        sum(float((pred[i, m, s] - gt[i, s]).norm()) * float(mask[i, s]) for s in steps) / cnt
+                        for m in range(3)
+                    )
+                )
             horizons.append(sum(per_row) / len(per_row))
         assert out[f"p/ade_{t}_x"] == pytest.approx(sum(horizons) / 3, rel=1e-5)
 
 
 def test_subclass_declares_extra_config_keys_along_the_mro(intention_file):
     """A mixin declares only what it adds; the plain decoder rejects the extra block."""
+
     class ExtraMixin:
         CONFIG_KEYS = frozenset({"KINEMATICS"})
         LOSS_WEIGHT_KEYS = frozenset({"kin"})

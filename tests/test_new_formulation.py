@@ -5,6 +5,7 @@ heading (along, across; m/s^2), integrated from the initial velocity. It is line
 position covariance is exact and has a non-zero x-y correlation whenever the heading is not axis-aligned:
 a Monte Carlo check can fail in every entry of the covariance.
 """
+
 from __future__ import annotations
 
 import math
@@ -17,7 +18,7 @@ from torch import Tensor
 from mtr_kinematic import backbone, kinematics
 from mtr_kinematic.config import load_config
 from mtr_kinematic.heads.config import KinematicsConfigError, parse_kinematics_config
-from mtr_kinematic.kinematics import Fit, Formulation, InitialState, MAX_ACCEL
+from mtr_kinematic.kinematics import MAX_ACCEL, Fit, Formulation, InitialState
 from mtr_kinematic.kinematics.state import TensorInit
 from mtr_kinematic.kinematics.steps import MeanPath, Moments, integrate, path_from_velocity, shift_right
 from mtr_kinematic.testing import make_random_batch, write_random_intention_points
@@ -54,8 +55,7 @@ class BodyAcceleration(Formulation):
             out[key] = torch.cumsum(2.0 * dt * shift_right(cov_pv) + dt * dt * var_v, dim=-1)
         return torch.stack([out["xx"], out["yy"]], dim=-1), out["xy"]
 
-    def fit(self, target: Tensor, init: TensorInit, dt: float, *, steer_bound: float,
-            min_heading_speed: float) -> Fit:
+    def fit(self, target: Tensor, init: TensorInit, dt: float, *, steer_bound: float, min_heading_speed: float) -> Fit:
         pos = torch.zeros_like(target[..., 0, :])
         vel = torch.stack([init.vx0, init.vy0], dim=-1)
         c, s = torch.cos(init.heading0), torch.sin(init.heading0)
@@ -80,8 +80,12 @@ def registered():
 
 def _init(n: int, dtype=torch.float64) -> InitialState:
     g = torch.Generator().manual_seed(3)
-    return InitialState(vx0=5 + torch.rand(n, generator=g, dtype=dtype), vy0=torch.randn(n, generator=g, dtype=dtype),
-                        heading0=0.3 + torch.rand(n, generator=g, dtype=dtype), length=torch.full((n,), 4.5, dtype=dtype))
+    return InitialState(
+        vx0=5 + torch.rand(n, generator=g, dtype=dtype),
+        vy0=torch.randn(n, generator=g, dtype=dtype),
+        heading0=0.3 + torch.rand(n, generator=g, dtype=dtype),
+        length=torch.full((n,), 4.5, dtype=dtype),
+    )
 
 
 def test_registry_names_it_and_refuses_duplicates_and_incomplete_ones(registered):
@@ -186,8 +190,12 @@ def test_heads_build_train_and_roll_out_through_it(registered, tmp_path):
     inp = batch["input_dict"]
     n, q = trajs.shape[:2]
     cur = inp["obj_trajs"][torch.arange(n), inp["track_index_to_predict"], -1]
-    init = InitialState(vx0=cur[:, 25, None].expand(n, q), vy0=cur[:, 26, None].expand(n, q),
-                        heading0=torch.zeros(n, q), length=cur[:, 3, None].expand(n, q))
+    init = InitialState(
+        vx0=cur[:, 25, None].expand(n, q),
+        vy0=cur[:, 26, None].expand(n, q),
+        heading0=torch.zeros(n, q),
+        length=cur[:, 3, None].expand(n, q),
+    )
     expected = kinematics.decode_raw("BA", "ekf", raw_out[-1].view(n, q, 80, 4), init, dt=DT).to_mtr()
     torch.testing.assert_close(trajs, expected, rtol=1e-5, atol=1e-5)
     assert math.isfinite(float(trajs[..., 4].abs().max()))
@@ -198,6 +206,8 @@ def test_docs_table_matches_the_four_objects():
     for name in kinematics.FORMULATIONS:
         form = kinematics.get_formulation(name)
         module = type(form).__module__.rsplit(".", 1)[-1]
-        row = (f"| {name} | `{module}.py` | {', '.join(form.quantities)} | {', '.join(form.kinds)} | "
-               f"{', '.join(form.needs) or '-'} | {form.zero_output[0]} | {form.zero_output[1]} |")
+        row = (
+            f"| {name} | `{module}.py` | {', '.join(form.quantities)} | {', '.join(form.kinds)} | "
+            f"{', '.join(form.needs) or '-'} | {form.zero_output[0]} | {form.zero_output[1]} |"
+        )
         assert row in text, f"docs/kinematics.md lacks the row {row!r}"

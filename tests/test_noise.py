@@ -1,9 +1,11 @@
 """Input perturbation (DATA_CONFIG.INPUT_NOISE): determinism, magnitude, what it touches and what it never does."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import torch
+from test_dataset import local_xy, make_cfg, make_scene, write_data_root
 
 from mtr_kinematic.data.collate import collate_batch
 from mtr_kinematic.data.dataset import WaymoDataset
@@ -15,7 +17,6 @@ from mtr_kinematic.data.noise import (
     history_position_noise,
     perturb_history_positions,
 )
-from test_dataset import local_xy, make_cfg, make_scene, write_data_root
 
 NOISE = {"ENABLED": True, "STD": 1.0, "SEED": 0}
 
@@ -51,8 +52,14 @@ def test_every_noise_key_is_settable_with_set(tmp_path):
     """On the shipped configs and on a config whose INPUT_NOISE leaves keys (or the section) out."""
     from mtr_kinematic.config import ConfigError, load_config
 
-    values = {"ENABLED": "True", "STD": "0.5", "SEED": "3", "KEEP_CLEAN_FRAME": "True", "CONSISTENT_VELOCITY": "True",
-              "VELOCITY_WINDOW": "2"}
+    values = {
+        "ENABLED": "True",
+        "STD": "0.5",
+        "SEED": "3",
+        "KEEP_CLEAN_FRAME": "True",
+        "CONSISTENT_VELOCITY": "True",
+        "VELOCITY_WINDOW": "2",
+    }
     sets = [x for k, v in values.items() for x in (f"DATA_CONFIG.INPUT_NOISE.{k}", v)]
     bare = tmp_path / "bare.yaml"
     bare.write_text("DATA_CONFIG:\n    DATA_ROOT: data/waymo\n")
@@ -62,8 +69,11 @@ def test_every_noise_key_is_settable_with_set(tmp_path):
         cfg = load_config(cfg_file, sets)
         parsed = InputNoiseConfig.from_config(cfg.DATA_CONFIG.INPUT_NOISE)
         assert parsed == InputNoiseConfig(True, 0.5, 3, True, True, 2), cfg_file
-    with pytest.raises(ConfigError, match=r"no key 'SIGMA' under DATA_CONFIG.INPUT_NOISE; allowed keys there: "
-                                          r"\['CONSISTENT_VELOCITY', 'ENABLED'"):
+    with pytest.raises(
+        ConfigError,
+        match=r"no key 'SIGMA' under DATA_CONFIG.INPUT_NOISE; allowed keys there: "
+        r"\['CONSISTENT_VELOCITY', 'ENABLED'",
+    ):
         load_config(bare, ["DATA_CONFIG.INPUT_NOISE.SIGMA", "1.0"])
     with pytest.raises(ConfigError, match=r"VELOCITY_WINDOW: value 'x'"):
         load_config(bare, ["DATA_CONFIG.INPUT_NOISE.VELOCITY_WINDOW", "x"])
@@ -190,7 +200,7 @@ def test_dataset_noise_independent_of_workers(root):
     got = [b["input_dict"]["obj_trajs"] for b in loader]
     starts = np.cumsum([0] + [g.shape[0] for g in got])
     for k, g in enumerate(got):
-        assert torch.equal(g, ref[starts[k]:starts[k + 1], : g.shape[1]])
+        assert torch.equal(g, ref[starts[k] : starts[k + 1], : g.shape[1]])
 
 
 @pytest.mark.parametrize("keep_clean_frame", [False, True])
@@ -204,8 +214,15 @@ def test_noise_in_world_frame_and_ground_truth_untouched(root, keep_clean_frame)
     keep = raw[:, :11, 9].sum(-1) != 0
     # the clean world track (evaluation GT) is never perturbed
     np.testing.assert_array_equal(noisy["center_gt_trajs_src"], clean["center_gt_trajs_src"])
-    for key in ("obj_trajs_mask", "obj_trajs_future_mask", "center_gt_trajs_mask", "center_gt_final_valid_idx",
-                "track_index_to_predict", "obj_ids", "center_objects_id"):
+    for key in (
+        "obj_trajs_mask",
+        "obj_trajs_future_mask",
+        "center_gt_trajs_mask",
+        "center_gt_final_valid_idx",
+        "track_index_to_predict",
+        "obj_ids",
+        "center_objects_id",
+    ):
         np.testing.assert_array_equal(noisy[key], clean[key], err_msg=key)
     # channels the noise must not change: z, sizes, flags, time, heading, velocity, acceleration
     np.testing.assert_array_equal(noisy["obj_trajs"][..., 2:], clean["obj_trajs"][..., 2:])
@@ -216,7 +233,9 @@ def test_noise_in_world_frame_and_ground_truth_untouched(root, keep_clean_frame)
             expect_center[:2] += noise[c, 10]
         np.testing.assert_allclose(world[i], expect_center, atol=1e-5)
         # positions in the frame are the noisy world positions, expressed in that frame
-        ex, ey = local_xy(raw[keep, :11, 0] + noise[keep, :, 0], raw[keep, :11, 1] + noise[keep, :, 1], world[i].astype(np.float64))
+        ex, ey = local_xy(
+            raw[keep, :11, 0] + noise[keep, :, 0], raw[keep, :11, 1] + noise[keep, :, 1], world[i].astype(np.float64)
+        )
         valid = noisy["obj_trajs_mask"][i]
         np.testing.assert_allclose(noisy["obj_trajs"][i, ..., 0][valid], ex[valid], atol=3e-4)
         np.testing.assert_allclose(noisy["obj_trajs"][i, ..., 1][valid], ey[valid], atol=3e-4)
@@ -229,8 +248,13 @@ def test_noise_in_world_frame_and_ground_truth_untouched(root, keep_clean_frame)
         np.testing.assert_allclose(wx[m], raw[c, 11:, 0][m], atol=3e-4)
         np.testing.assert_allclose(wy[m], raw[c, 11:, 1][m], atol=3e-4)
     if keep_clean_frame:  # same frame: every future / map tensor is bit-identical
-        for key in ("obj_trajs_future_state", "center_gt_trajs", "map_polylines", "map_polylines_center",
-                    "center_objects_world"):
+        for key in (
+            "obj_trajs_future_state",
+            "center_gt_trajs",
+            "map_polylines",
+            "map_polylines_center",
+            "center_objects_world",
+        ):
             np.testing.assert_array_equal(noisy[key], clean[key], err_msg=key)
     else:  # the centre object still sits at the origin at the current step
         j = noisy["track_index_to_predict"]

@@ -1,6 +1,7 @@
 """The package's structure: the layers import downwards only, no import cycles, no module reaching into another's
 private names, every module importable without TensorFlow, package exports that are the defining modules' objects,
 and no alias left behind where a module moved."""
+
 from __future__ import annotations
 
 import ast
@@ -19,8 +20,10 @@ PACKAGE = REPO / "mtr_kinematic"
 #: Imports from a module of the package back to one of its own ancestor packages that run only inside a function
 #: (so never while the ancestor is being imported). Every other edge of the import graph must keep it acyclic.
 ALLOWED_BACK_EDGES = {
-    ("mtr_kinematic.backbone.model", "mtr_kinematic.backbone"):
-        "MotionTransformer looks up the ENCODERS / DECODERS registries of its package at build time",
+    (
+        "mtr_kinematic.backbone.model",
+        "mtr_kinematic.backbone",
+    ): "MotionTransformer looks up the ENCODERS / DECODERS registries of its package at build time",
 }
 
 
@@ -108,11 +111,19 @@ def test_the_import_graph_is_acyclic():
 #: kinematics <- heads; heads and backbone never import each other (the plugin joins them); data <- synthetic;
 #: evaluation reads result files, never the model; the harness (engine, study) and the fixtures sit on top.
 LAYERS = {
-    "utils": 0, "patches": 0,
-    "config": 1, "kinematics": 1,
-    "heads": 2, "data": 2,
-    "backbone": 3, "evaluation": 3, "synthetic": 3,
-    "plugin": 4, "compat": 4, "visualization": 4, "testing": 4,
+    "utils": 0,
+    "patches": 0,
+    "config": 1,
+    "kinematics": 1,
+    "heads": 2,
+    "data": 2,
+    "backbone": 3,
+    "evaluation": 3,
+    "synthetic": 3,
+    "plugin": 4,
+    "compat": 4,
+    "visualization": 4,
+    "testing": 4,
     "mtr_kinematic": 5,  # the package's __init__: registers the plugin
     "engine": 6,
     "study": 7,
@@ -128,8 +139,12 @@ def test_units_import_only_lower_layers():
     graph = _import_graph()
     units = {_unit(m) for m in graph}
     assert units == set(LAYERS), f"units without a layer: {sorted(units - set(LAYERS))}"
-    upward = sorted(f"{m} -> {t}" for m, targets in graph.items() for t in targets
-                    if _unit(t) != _unit(m) and LAYERS[_unit(t)] >= LAYERS[_unit(m)])
+    upward = sorted(
+        f"{m} -> {t}"
+        for m, targets in graph.items()
+        for t in targets
+        if _unit(t) != _unit(m) and LAYERS[_unit(t)] >= LAYERS[_unit(m)]
+    )
     assert upward == [], "imports of a unit of the same or a higher layer"
 
 
@@ -145,8 +160,11 @@ def test_the_allowed_back_edges_are_still_there():
     modules = _modules()
     for importer, target in ALLOWED_BACK_EDGES:
         path, is_pkg = modules[importer]
-        found = {t for node in ast.walk(ast.parse(path.read_text(encoding="utf-8")))
-                 for t, _ in _imported_names(node, importer, is_pkg, modules)}
+        found = {
+            t
+            for node in ast.walk(ast.parse(path.read_text(encoding="utf-8")))
+            for t, _ in _imported_names(node, importer, is_pkg, modules)
+        }
         assert target in found, (importer, target)
 
 
@@ -169,8 +187,13 @@ def _private_name_uses() -> List[str]:
                 if is_module:
                     module_aliases.add(alias.asname or alias.name)
         for node in ast.walk(tree):
-            if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in module_aliases
-                    and node.attr.startswith("_") and not node.attr.startswith("__")):
+            if (
+                isinstance(node, ast.Attribute)
+                and isinstance(node.value, ast.Name)
+                and node.value.id in module_aliases
+                and node.attr.startswith("_")
+                and not node.attr.startswith("__")
+            ):
                 offences.append(f"{path.relative_to(REPO)}:{node.lineno} uses {node.value.id}.{node.attr}")
     return offences
 
@@ -200,9 +223,12 @@ def test_the_launcher_commands_are_the_top_layer():
     package, and the test command reaches no training code (the train command's module, the training loop)."""
     graph = _import_graph()
     assert {f"{COMMANDS}.train", f"{COMMANDS}.test", f"{COMMANDS}.common", f"{COMMANDS}.runner"} <= set(graph)
-    below = sorted(m for m, targets in graph.items()
-                   if not (m == COMMANDS or m.startswith(COMMANDS + "."))
-                   and any(t == COMMANDS or t.startswith(COMMANDS + ".") for t in targets))
+    below = sorted(
+        m
+        for m, targets in graph.items()
+        if not (m == COMMANDS or m.startswith(COMMANDS + "."))
+        and any(t == COMMANDS or t.startswith(COMMANDS + ".") for t in targets)
+    )
     assert below == [], "modules below the launcher commands that import them"
     reached = _reachable(graph, f"{COMMANDS}.test")
     assert {f"{COMMANDS}.common", f"{COMMANDS}.runner", "mtr_kinematic.engine.eval_loop"} <= reached  # the control
@@ -237,25 +263,28 @@ print(json.dumps({"names": names, "failed": failed, "tensorflow": "tensorflow" i
 
 
 def test_every_module_imports_in_a_fresh_interpreter_without_tensorflow():
-    proc = subprocess.run([sys.executable, "-c", _EVERY_MODULE], cwd=REPO, capture_output=True, text=True,
-                          timeout=600)
+    proc = subprocess.run([sys.executable, "-c", _EVERY_MODULE], cwd=REPO, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     assert sorted(report["names"]) == sorted(_modules()) and report["failed"] == {}
     assert not report["tensorflow"], "a module imports TensorFlow at import time"
 
 
-@pytest.mark.parametrize("code", [
-    "import mtr_kinematic",
-    "import mtr_kinematic.data.tfrecord",
-    "import mtr_kinematic.synthetic",
-    "import mtr_kinematic.testing",
-    "import mtr_kinematic.data as d, mtr_kinematic.data.dataset, mtr_kinematic.data.intention_points; d.DATASETS",
-    "import mtr_kinematic.evaluation as e; e.evaluate_predictions, e.write_submission, e.calibration_metrics; "
-    "import mtr_kinematic.evaluation.tables",
-    "import mtr_kinematic.backbone",
-    "import mtr_kinematic.kinematics",
-], ids=["package", "tfrecord", "synthetic", "testing", "data", "evaluation", "backbone", "kinematics"])
+@pytest.mark.parametrize(
+    "code",
+    [
+        "import mtr_kinematic",
+        "import mtr_kinematic.data.tfrecord",
+        "import mtr_kinematic.synthetic",
+        "import mtr_kinematic.testing",
+        "import mtr_kinematic.data as d, mtr_kinematic.data.dataset, mtr_kinematic.data.intention_points; d.DATASETS",
+        "import mtr_kinematic.evaluation as e; e.evaluate_predictions, e.write_submission, e.calibration_metrics; "
+        "import mtr_kinematic.evaluation.tables",
+        "import mtr_kinematic.backbone",
+        "import mtr_kinematic.kinematics",
+    ],
+    ids=["package", "tfrecord", "synthetic", "testing", "data", "evaluation", "backbone", "kinematics"],
+)
 def test_entry_points_do_not_import_tensorflow(code):
     """What users import without TensorFlow installed (it is needed for the official metrics only); the one place
     this is checked per entry point (the test above checks every module together)."""
@@ -281,9 +310,17 @@ def test_package_exports_are_the_defining_modules_objects(package, name, home):
     assert getattr(importlib.import_module(package), name) is getattr(importlib.import_module(home), name)
 
 
-REMOVED = ["mtr_kinematic.registry", "mtr_kinematic.utils.registry", "mtr_kinematic.data.synthetic_city",
-           "mtr_kinematic.evaluation.synthetic_results", "mtr_kinematic.engine.cli", "mtr_kinematic.data.synthetic",
-           "mtr_kinematic.kinematics.stepwise", "mtr_kinematic.data.workspace", "mtr_kinematic.utils.dispatch_count"]
+REMOVED = [
+    "mtr_kinematic.registry",
+    "mtr_kinematic.utils.registry",
+    "mtr_kinematic.data.synthetic_city",
+    "mtr_kinematic.evaluation.synthetic_results",
+    "mtr_kinematic.engine.cli",
+    "mtr_kinematic.data.synthetic",
+    "mtr_kinematic.kinematics.stepwise",
+    "mtr_kinematic.data.workspace",
+    "mtr_kinematic.utils.dispatch_count",
+]
 
 
 @pytest.mark.parametrize("name", REMOVED)
@@ -306,10 +343,14 @@ def test_both_intention_point_loaders_read_one_file_alike(tmp_path):
     table = load_intention_points(path, num_points=16)
     stacked = decoder_form(path, ["TYPE_CYCLIST", "TYPE_VEHICLE"])
     assert stacked.shape == (2, 16, 2) and stacked.dtype == torch.float32
-    np.testing.assert_array_equal(stacked.numpy(), np.stack([table["TYPE_CYCLIST"], table["TYPE_VEHICLE"]]).astype(
-        np.float32))
-    with pytest.raises(ValueError, match=r"MOTION_DECODER\.INTENTION_POINTS_FILE: .*ip\.pkl: missing key\(s\) "
-                                         r"\['TYPE_BUS'\]"):
+    np.testing.assert_array_equal(
+        stacked.numpy(), np.stack([table["TYPE_CYCLIST"], table["TYPE_VEHICLE"]]).astype(np.float32)
+    )
+    with pytest.raises(
+        ValueError,
+        match=r"MOTION_DECODER\.INTENTION_POINTS_FILE: .*ip\.pkl: missing key\(s\) "
+        r"\['TYPE_BUS'\]",
+    ):
         decoder_form(path, ["TYPE_BUS"])
     with pytest.raises(KeyError, match="TYPE_BUS"):  # the same error, as the data module's callers catch it
         load_intention_points(path, num_points=16, object_types=["TYPE_BUS"])

@@ -7,6 +7,7 @@
   interpreter), its own MotionTransformer built from cfgs/waymo/mtr_f3_1pct.yaml trains and evaluates a
   step, and its own tools/train.py trains an epoch on synthetic data with the F3 head (slow).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -99,7 +100,9 @@ def test_apply_twice_status_and_reverse_byte_for_byte(mtr_root, tmp_path, backen
 
     out = apply_series(root, backend=backend)
     print(out.text())
-    assert out.code == EXIT_OK and out.text().count("\napplied ") + out.text().startswith("applied ") == len(load_series())
+    assert out.code == EXIT_OK and out.text().count("\napplied ") + out.text().startswith("applied ") == len(
+        load_series()
+    )
     after = _snapshot(root)
     assert after != before
     assert set(after) - set(before) == {"tools/scripts/dist_test.sh"}
@@ -170,15 +173,23 @@ def test_failed_rollback_says_what_stays_applied(checkout, monkeypatch):
     from mtr_kinematic.patches import tool
 
     real = choose_backend()
-    monkeypatch.setattr(tool, "choose_backend",
-                        lambda name="auto": _FailingBackend(real, fail_apply={"0004"}, fail_reverse={"0002"}))
+    monkeypatch.setattr(
+        tool, "choose_backend", lambda name="auto": _FailingBackend(real, fail_apply={"0004"}, fail_reverse={"0002"})
+    )
     out = apply_series(checkout)
     assert out.code == tool.EXIT_ROLLBACK_FAILED
     assert "could not undo 0002-device-agnostic-tensors.patch" in out.text() and "fix them by hand" in out.text()
     monkeypatch.undo()
     states = {p.number: classify(p, checkout, real).state for p in load_series()}
-    assert states == {"0001": "pending", "0002": "applied", "0003": "pending", "0004": "pending",
-                      "0005": "pending", "0006": "pending", "0007": "pending"}
+    assert states == {
+        "0001": "pending",
+        "0002": "applied",
+        "0003": "pending",
+        "0004": "pending",
+        "0005": "pending",
+        "0006": "pending",
+        "0007": "pending",
+    }
 
 
 def test_partly_patched_checkout_gets_the_rest(checkout):
@@ -217,8 +228,9 @@ def test_command_line(checkout):
 def _run_python(code: str, root: Path, *args: str, timeout: int = 600) -> dict:
     """Run ``code`` in a fresh interpreter with only the patched checkout added to sys.path; its JSON line."""
     env = dict(os.environ, PYTHONPATH=str(root), TF_CPP_MIN_LOG_LEVEL="2", CUDA_VISIBLE_DEVICES="")
-    proc = subprocess.run([sys.executable, "-c", code, *args], cwd=str(root), env=env, capture_output=True,
-                          text=True, timeout=timeout)
+    proc = subprocess.run(
+        [sys.executable, "-c", code, *args], cwd=str(root), env=env, capture_output=True, text=True, timeout=timeout
+    )
     assert proc.returncode == 0, f"stdout:\n{proc.stdout[-3000:]}\nstderr:\n{proc.stderr[-6000:]}"
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
@@ -251,8 +263,8 @@ def test_patched_upstream_imports_on_cpu_without_compiled_ops(patched):
     assert not list(patched.rglob("*.so")), "the copy must have no built extension"
     got = _run_python(_IMPORT_PROBE, patched)
     assert got["knn_cuda"] and got["attention_cuda"]
-    assert got["plugin_during_import"] == []          # the fallbacks load mtr_kinematic at their first call
-    assert got["extension_modules"] == []             # no stand-in module anywhere
+    assert got["plugin_during_import"] == []  # the fallbacks load mtr_kinematic at their first call
+    assert got["extension_modules"] == []  # no stand-in module anywhere
     assert got["knn_self_first"] and got["knn_dtype"] == "torch.int32"  # the fallback kNN answered
     assert got["decoders_before"] == ["MTRDecoder"]
     assert got["decoders_after"] == ["KinematicMTRDecoder", "MTRDecoder"]
@@ -328,10 +340,12 @@ def test_upstream_train_py_and_dist_test_sh_with_f3_head_on_cpu(patched, tmp_pat
     from mtr_kinematic.synthetic import write_synthetic_shards
 
     data = tmp_path / "womd"
-    write_synthetic_shards(data / "raw" / "training", num_scenarios=4, num_shards=1, seed=11, split="training",
-                           preset="simple")
-    write_synthetic_shards(data / "raw" / "validation", num_scenarios=1, num_shards=1, seed=12, split="validation",
-                           preset="simple")
+    write_synthetic_shards(
+        data / "raw" / "training", num_scenarios=4, num_shards=1, seed=11, split="training", preset="simple"
+    )
+    write_synthetic_shards(
+        data / "raw" / "validation", num_scenarios=1, num_shards=1, seed=12, split="validation", preset="simple"
+    )
     reports = preprocess_dataset(data / "raw", data / "processed", splits=["training", "validation"], progress=False)
     assert [r.errors for r in reports] == [[], []]
 
@@ -346,10 +360,31 @@ def test_upstream_train_py_and_dist_test_sh_with_f3_head_on_cpu(patched, tmp_pat
 
     env = dict(os.environ, CUDA_VISIBLE_DEVICES="", TF_CPP_MIN_LOG_LEVEL="2")
     env.pop("PYTHONPATH", None)
-    proc = subprocess.run([sys.executable, "train.py", "--cfg_file", "cfgs/waymo/mtr_f3_tiny.yaml", "--batch_size", "2",
-                           "--epochs", "1", "--workers", "0", "--ckpt_save_interval", "1", "--max_waiting_mins", "0",
-                           "--extra_tag", "cpu"], cwd=str(patched / "tools"), env=env, capture_output=True, text=True,
-                          timeout=900)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "train.py",
+            "--cfg_file",
+            "cfgs/waymo/mtr_f3_tiny.yaml",
+            "--batch_size",
+            "2",
+            "--epochs",
+            "1",
+            "--workers",
+            "0",
+            "--ckpt_save_interval",
+            "1",
+            "--max_waiting_mins",
+            "0",
+            "--extra_tag",
+            "cpu",
+        ],
+        cwd=str(patched / "tools"),
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     out_dir = patched / "output" / "waymo" / "mtr_f3_tiny" / "cpu"
     logs = sorted(out_dir.glob("log_train_*.txt"))
     log = logs[-1].read_text() if logs else ""
@@ -360,19 +395,44 @@ def test_upstream_train_py_and_dist_test_sh_with_f3_head_on_cpu(patched, tmp_pat
     assert ckpt["epoch"] == 1 and ckpt["it"] == 1  # one iteration: 2 scenes, batch 2
     p = num_raw_channels("F3", "paper")
     prefix = "motion_decoder.motion_reg_heads.0."
-    last = max((k for k in ckpt["model_state"] if k.startswith(prefix) and k.endswith(".weight")
-                and ckpt["model_state"][k].dim() == 2), key=lambda k: int(k[len(prefix):].split(".")[0]))
+    last = max(
+        (
+            k
+            for k in ckpt["model_state"]
+            if k.startswith(prefix) and k.endswith(".weight") and ckpt["model_state"][k].dim() == 2
+        ),
+        key=lambda k: int(k[len(prefix) :].split(".")[0]),
+    )
     assert ckpt["model_state"][last].shape[0] == cfg.MODEL.MOTION_DECODER.NUM_FUTURE_FRAMES * p  # kinematic width
     assert (out_dir / "eval" / "eval_with_train" / "epoch_1" / "result.pkl").is_file()  # its evaluation ran
     assert "mAP" in log
 
     # upstream's evaluation on 2 processes (torchrun, gloo on the CPU) through the new dist_test.sh
     def dist_test(tag: str) -> subprocess.CompletedProcess:
-        return subprocess.run(["bash", "scripts/dist_test.sh", "2", "--cfg_file", "cfgs/waymo/mtr_f3_tiny.yaml",
-                               "--ckpt", str(out_dir / "ckpt" / "checkpoint_epoch_1.pth"), "--batch_size", "2",
-                               "--workers", "0", "--extra_tag", "cpu", "--eval_tag", tag],
-                              cwd=str(patched / "tools"), env=dict(env, PATH=f"{Path(sys.executable).parent}:{env['PATH']}"),
-                              capture_output=True, text=True, timeout=600)
+        return subprocess.run(
+            [
+                "bash",
+                "scripts/dist_test.sh",
+                "2",
+                "--cfg_file",
+                "cfgs/waymo/mtr_f3_tiny.yaml",
+                "--ckpt",
+                str(out_dir / "ckpt" / "checkpoint_epoch_1.pth"),
+                "--batch_size",
+                "2",
+                "--workers",
+                "0",
+                "--extra_tag",
+                "cpu",
+                "--eval_tag",
+                tag,
+            ],
+            cwd=str(patched / "tools"),
+            env=dict(env, PATH=f"{Path(sys.executable).parent}:{env['PATH']}"),
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
 
     dist = dist_test("two_ranks")
     eval_dir = out_dir / "eval" / "epoch_1" / "two_ranks"
@@ -403,8 +463,9 @@ def test_patched_preprocessing_runs_with_protobuf_4(patched, mtr_root, tmp_path)
     pytest.importorskip("waymo_open_dataset", reason="the [waymo] extra (TensorFlow 2.13, protobuf 4) is needed")
     from mtr_kinematic.synthetic import write_synthetic_shards
 
-    shard = write_synthetic_shards(tmp_path / "raw", num_scenarios=2, num_shards=1, seed=3, split="validation",
-                                   preset="simple")[0]  # "womd" has driveways, which upstream rejects
+    shard = write_synthetic_shards(
+        tmp_path / "raw", num_scenarios=2, num_shards=1, seed=3, split="validation", preset="simple"
+    )[0]  # "womd" has driveways, which upstream rejects
     got = _run_python(_PREPROCESS_PROBE, patched, str(patched), str(shard), str(tmp_path / "out_patched"))
     assert got == {"ok": True, "scenes": 2, "files": 2}
     stock_copy = _copy(mtr_root, tmp_path / "stock", with_git=False)  # never run code inside MTR_ROOT itself

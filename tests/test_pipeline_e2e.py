@@ -1,5 +1,6 @@
 """End to end: synthetic Scenario TFRecords -> preprocessing -> intention points -> dataset -> collate ->
 portable model (kinematic head) train step and eval -> result.pkl-style prediction dicts."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -5,6 +5,7 @@ The plugin path is what an MTR checkout or fork uses: ``import mtr_kinematic`` (
 :mod:`mtr_kinematic.config`, :mod:`mtr_kinematic.utils`, the op fallbacks of patch 0001
 (:mod:`mtr_kinematic.compat.upstream_ops`) and the patch tool (:mod:`mtr_kinematic.patches`).
 """
+
 from __future__ import annotations
 
 import ast
@@ -53,8 +54,13 @@ print(json.dumps({"new_top": new_top, "files": [f for f in files if f]}))
 @pytest.fixture(scope="module")
 def probe() -> dict:
     """Import the plugin path in a fresh interpreter; what it added to sys.modules and which files it loaded."""
-    proc = subprocess.run([sys.executable, "-c", _PROBE, json.dumps(PLUGIN_MODULES)], cwd=str(REPO_ROOT),
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-c", _PROBE, json.dumps(PLUGIN_MODULES)],
+        cwd=str(REPO_ROOT),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
@@ -66,8 +72,11 @@ def test_plugin_path_imports_no_optional_dependency(probe: dict) -> None:
 
 def test_plugin_path_imports_only_stdlib_and_declared_dependencies(probe: dict) -> None:
     stdlib = set(sys.stdlib_module_names)
-    foreign = [m for m in probe["new_top"]
-               if m not in stdlib and m not in REQUIRED and m != "mtr_kinematic" and not m.startswith("_")]
+    foreign = [
+        m
+        for m in probe["new_top"]
+        if m not in stdlib and m not in REQUIRED and m != "mtr_kinematic" and not m.startswith("_")
+    ]
     assert not foreign, f"the plugin path imports undeclared packages: {foreign}"
 
 
@@ -83,8 +92,21 @@ def test_plugin_path_needs_at_most_python_3_8(probe: dict) -> None:
     for group, extra in ((lazy, []), (eager, ["--eval-annotations"])):
         if not group:
             continue
-        proc = subprocess.run([sys.executable, "-c", "import sys, vermin; sys.exit(vermin.main())", target, "--no-tips", "--violations", *extra,
-                               *map(str, group)], capture_output=True, text=True, timeout=300)
+        proc = subprocess.run(
+            [
+                sys.executable,
+                "-c",
+                "import sys, vermin; sys.exit(vermin.main())",
+                target,
+                "--no-tips",
+                "--violations",
+                *extra,
+                *map(str, group),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert proc.returncode == 0, f"vermin {target} failed:\n{proc.stdout}\n{proc.stderr}"
 
 
@@ -103,9 +125,14 @@ def _runtime_builtin_generics(path: Path) -> list:
         for ann in (getattr(node, "annotation", None), getattr(node, "returns", None)):
             if ann is not None:
                 skip.update(id(n) for n in ast.walk(ann))
-    return [f"{path}:{n.lineno}" for n in ast.walk(tree)
-            if isinstance(n, ast.Subscript) and id(n) not in skip
-            and isinstance(n.value, ast.Name) and n.value.id in _BUILTIN_GENERICS]
+    return [
+        f"{path}:{n.lineno}"
+        for n in ast.walk(tree)
+        if isinstance(n, ast.Subscript)
+        and id(n) not in skip
+        and isinstance(n.value, ast.Name)
+        and n.value.id in _BUILTIN_GENERICS
+    ]
 
 
 def test_plugin_path_has_no_runtime_builtin_generics(probe: dict) -> None:
@@ -115,8 +142,10 @@ def test_plugin_path_has_no_runtime_builtin_generics(probe: dict) -> None:
 
 def test_runtime_generic_search_finds_them(tmp_path: Path) -> None:
     sample = tmp_path / "sample.py"
-    sample.write_text("from __future__ import annotations\nA = tuple[int, int]\n"
-                      "def f(x: dict[str, int]) -> list[int]:\n    return [x]\n")
+    sample.write_text(
+        "from __future__ import annotations\nA = tuple[int, int]\n"
+        "def f(x: dict[str, int]) -> list[int]:\n    return [x]\n"
+    )
     assert _runtime_builtin_generics(sample) == [f"{sample}:2"]
 
 
@@ -124,9 +153,12 @@ def test_setup_py_declares_the_plugin_dependencies_only() -> None:
     text = (REPO_ROOT / "setup.py").read_text(encoding="utf-8")
     assert 'python_requires=">=3.8"' in text
     start = text.index("install_requires=[")
-    block = text[start:text.index("]", start)]
-    names = {line.strip().strip('",').split(">")[0].split("=")[0].split("<")[0].strip()
-             for line in block.splitlines()[1:] if line.strip().startswith('"')}
+    block = text[start : text.index("]", start)]
+    names = {
+        line.strip().strip('",').split(">")[0].split("=")[0].split("<")[0].strip()
+        for line in block.splitlines()[1:]
+        if line.strip().startswith('"')
+    }
     assert names == {"torch", "numpy", "easydict", "pyyaml"}, names
 
 
@@ -160,12 +192,15 @@ def test_plugin_path_on_an_old_interpreter() -> None:
     """The plugin path on an old Python / torch (e.g. 3.8 with torch 1.10): every head, forward and backward."""
     exe = os.environ.get("MTR_KINEMATIC_OLD_PYTHON")
     if not exe:
-        pytest.skip("MTR_KINEMATIC_OLD_PYTHON is not set: point it at a Python 3.8 interpreter that has torch>=1.10, "
-                    "numpy, easydict and pyyaml (see docs/upstream.md)")
+        pytest.skip(
+            "MTR_KINEMATIC_OLD_PYTHON is not set: point it at a Python 3.8 interpreter that has torch>=1.10, "
+            "numpy, easydict and pyyaml (see docs/upstream.md)"
+        )
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
     cfg = REPO_ROOT / "cfgs" / "waymo" / "mtr_f3_1pct.yaml"
-    proc = subprocess.run([exe, "-c", _OLD_PROBE, str(cfg)], cwd=str(REPO_ROOT), env=env, capture_output=True,
-                          text=True, timeout=600)
+    proc = subprocess.run(
+        [exe, "-c", _OLD_PROBE, str(cfg)], cwd=str(REPO_ROOT), env=env, capture_output=True, text=True, timeout=600
+    )
     assert proc.returncode == 0, proc.stderr[-5000:]
     got = json.loads(proc.stdout.strip().splitlines()[-1])
     print(got)

@@ -5,6 +5,7 @@ each test with explicit loops over the proto), against upstream MTR's preprocess
 (marked ``upstream``), and variants of it exercise the test split, newer map features, corrupt and
 truncated files, and resuming.
 """
+
 from __future__ import annotations
 
 import copy
@@ -29,8 +30,14 @@ map_pb2 = pytest.importorskip("waymo_open_dataset.protos.map_pb2")
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 TOOL = REPO_ROOT / "tools" / "preprocess_waymo.py"
-INFO_KEYS = ["scenario_id", "timestamps_seconds", "current_time_index", "sdc_track_index", "objects_of_interest",
-             "tracks_to_predict"]
+INFO_KEYS = [
+    "scenario_id",
+    "timestamps_seconds",
+    "current_time_index",
+    "sdc_track_index",
+    "objects_of_interest",
+    "tracks_to_predict",
+]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -185,8 +192,18 @@ def test_real_tracks_match_proto(real_output):
     expected = np.zeros((len(scenario.tracks), len(scenario.tracks[0].states), 10), dtype=np.float32)
     for i, track in enumerate(scenario.tracks):
         for j, s in enumerate(track.states):
-            expected[i, j] = [s.center_x, s.center_y, s.center_z, s.length, s.width, s.height, s.heading,
-                              s.velocity_x, s.velocity_y, 1.0 if s.valid else 0.0]
+            expected[i, j] = [
+                s.center_x,
+                s.center_y,
+                s.center_z,
+                s.length,
+                s.width,
+                s.height,
+                s.heading,
+                s.velocity_x,
+                s.velocity_y,
+                1.0 if s.valid else 0.0,
+            ]
     assert tracks["trajs"].shape == (len(scenario.tracks), 91, 10)
     np.testing.assert_array_equal(tracks["trajs"], expected)
 
@@ -214,8 +231,11 @@ def test_real_map_matches_proto(real_output):
                 assert set(entry) == {"id", "polyline_index"}
             else:
                 pts = list(data.polyline)
-                enum = {"lane": map_pb2.LaneCenter.LaneType, "road_line": map_pb2.RoadLine.RoadLineType,
-                        "road_edge": map_pb2.RoadEdge.RoadEdgeType}[kind]
+                enum = {
+                    "lane": map_pb2.LaneCenter.LaneType,
+                    "road_line": map_pb2.RoadLine.RoadLineType,
+                    "road_edge": map_pb2.RoadEdge.RoadEdgeType,
+                }[kind]
                 type_name = enum.Name(data.type)
                 assert entry["type"] == type_name
             start, end = entry["polyline_index"]
@@ -230,11 +250,15 @@ def test_real_map_matches_proto(real_output):
                 assert entry["entry_lanes"] == list(data.entry_lanes)
                 assert entry["exit_lanes"] == list(data.exit_lanes)
                 # upstream's quirk: raw ints on the left, strings on the right
-                assert [b["boundary_type"] for b in entry["left_boundary"]] == [b.boundary_type for b in data.left_boundaries]
+                assert [b["boundary_type"] for b in entry["left_boundary"]] == [
+                    b.boundary_type for b in data.left_boundaries
+                ]
                 assert [b["boundary_type"] for b in entry["right_boundary"]] == [
-                    map_pb2.RoadLine.RoadLineType.Name(b.boundary_type) for b in data.right_boundaries]
+                    map_pb2.RoadLine.RoadLineType.Name(b.boundary_type) for b in data.right_boundaries
+                ]
                 assert [(b["start_index"], b["end_index"], b["feature_id"]) for b in entry["left_boundary"]] == [
-                    (b.lane_start_index, b.lane_end_index, b.boundary_feature_id) for b in data.left_boundaries]
+                    (b.lane_start_index, b.lane_end_index, b.boundary_feature_id) for b in data.left_boundaries
+                ]
     assert set(by_kind) >= {"lane", "road_line", "road_edge"}  # the real scenario has a real map
 
 
@@ -246,10 +270,13 @@ def test_real_dynamic_states_match_proto(real_output):
         n = len(step.lane_states)
         assert dyn["lane_id"][t].shape == (1, n) and dyn["stop_point"][t].shape[:2] == (1, n)
         assert dyn["lane_id"][t].ravel().tolist() == [s.lane for s in step.lane_states]
-        assert dyn["state"][t].ravel().tolist() == [map_pb2.TrafficSignalLaneState.State.Name(s.state)
-                                                    for s in step.lane_states]
-        np.testing.assert_array_equal(dyn["stop_point"][t].reshape(n, 3),
-                                      [[s.stop_point.x, s.stop_point.y, s.stop_point.z] for s in step.lane_states])
+        assert dyn["state"][t].ravel().tolist() == [
+            map_pb2.TrafficSignalLaneState.State.Name(s.state) for s in step.lane_states
+        ]
+        np.testing.assert_array_equal(
+            dyn["stop_point"][t].reshape(n, 3),
+            [[s.stop_point.x, s.stop_point.y, s.stop_point.z] for s in step.lane_states],
+        )
 
 
 def test_real_infos_match_proto(real_output, tmp_path):
@@ -264,8 +291,10 @@ def test_real_infos_match_proto(real_output, tmp_path):
     ttp = info["tracks_to_predict"]
     assert ttp["track_index"] == [p.track_index for p in scenario.tracks_to_predict]
     assert ttp["difficulty"] == [int(p.difficulty) for p in scenario.tracks_to_predict]
-    assert ttp["object_type"] == [scenario_pb2.Track.ObjectType.Name(scenario.tracks[p.track_index].object_type)
-                                  for p in scenario.tracks_to_predict]
+    assert ttp["object_type"] == [
+        scenario_pb2.Track.ObjectType.Name(scenario.tracks[p.track_index].object_type)
+        for p in scenario.tracks_to_predict
+    ]
     assert len(ttp["track_index"]) > 0
     for key in INFO_KEYS:  # the sample carries the same info
         assert sample[key] == info[key]
@@ -297,9 +326,17 @@ def test_identical_to_upstream_preprocessing(mtr_root, womd_scenario_path, tmp_p
     pytest.importorskip("tensorflow")
     up_dir = tmp_path / "upstream"
     proc = subprocess.run(
-        [sys.executable, "-c", _UPSTREAM_SCRIPT, str(mtr_root / "mtr" / "datasets" / "waymo"),
-         str(womd_scenario_path), str(up_dir)],
-        capture_output=True, text=True, timeout=300,
+        [
+            sys.executable,
+            "-c",
+            _UPSTREAM_SCRIPT,
+            str(mtr_root / "mtr" / "datasets" / "waymo"),
+            str(womd_scenario_path),
+            str(up_dir),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     upstream = _load(up_dir / "upstream_infos.pkl")
@@ -382,8 +419,9 @@ def test_corrupt_and_truncated_files(real_scenario, tmp_path):
     # 1) a record whose framing is fine but whose payload is not a Scenario
     write_tfrecord(raw / "a_garbage.tfrecord", [good[0], b"\xff" * 64, good[1]])
     # 2) a file cut in the middle of its third record
-    write_tfrecord(raw / "b_truncated.tfrecord", [_renamed(real_scenario, f"_t{k}").SerializeToString()
-                                                  for k in range(3)])
+    write_tfrecord(
+        raw / "b_truncated.tfrecord", [_renamed(real_scenario, f"_t{k}").SerializeToString() for k in range(3)]
+    )
     path = raw / "b_truncated.tfrecord"
     data = path.read_bytes()
     path.write_bytes(data[: len(data) - 1000])
@@ -399,8 +437,13 @@ def test_corrupt_and_truncated_files(real_scenario, tmp_path):
     write_tfrecord(raw / "d_good.tfrecord", [good[2]])
 
     out = tmp_path / "out"
-    proc = subprocess.run([sys.executable, str(TOOL), str(tmp_path / "raw"), str(out), "--workers", "2",
-                           "--no-progress"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    proc = subprocess.run(
+        [sys.executable, str(TOOL), str(tmp_path / "raw"), str(out), "--workers", "2", "--no-progress"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
     assert proc.returncode == 1, proc.stdout + proc.stderr
     text = proc.stdout + proc.stderr
     assert f"{raw / 'a_garbage.tfrecord'}: record 1" in text and "DecodeError" in text
@@ -410,8 +453,7 @@ def test_corrupt_and_truncated_files(real_scenario, tmp_path):
     infos = _load(out / "processed_scenarios_training_infos.pkl")
     ids = [i["scenario_id"] for i in infos]
     sid = real_scenario.scenario_id
-    assert ids == [f"{sid}_0", f"{sid}_1", f"{sid}_t0", f"{sid}_t1", f"{sid}_f0", f"{sid}_f2",
-                   f"{sid}_2"]
+    assert ids == [f"{sid}_0", f"{sid}_1", f"{sid}_t0", f"{sid}_t1", f"{sid}_f0", f"{sid}_f2", f"{sid}_2"]
     for i in ids:
         _check_schema(_load(out / "processed_scenarios_training" / f"sample_{i}.pkl"))
 
@@ -419,8 +461,10 @@ def test_corrupt_and_truncated_files(real_scenario, tmp_path):
 def test_resume_skips_finished_work(real_scenario, tmp_path):
     raw = tmp_path / "raw"
     for f in range(2):
-        write_tfrecord(raw / "validation" / f"v.tfrecord-0000{f}-of-00002",
-                       [_renamed(real_scenario, f"_{f}{k}").SerializeToString() for k in range(2)])
+        write_tfrecord(
+            raw / "validation" / f"v.tfrecord-0000{f}-of-00002",
+            [_renamed(real_scenario, f"_{f}{k}").SerializeToString() for k in range(2)],
+        )
     out = tmp_path / "out"
     (first,) = pp.preprocess_dataset(raw, out, workers=2, progress=False)
     assert (first.written, first.skipped, first.errors) == (4, 0, [])
@@ -479,8 +523,9 @@ def test_missing_split_folder_is_a_clear_error(tmp_path):
         pp.preprocess_dataset(tmp_path, tmp_path / "out", splits=["validation"])
     with pytest.raises(ValueError, match="unknown split 'train'; allowed: training"):
         pp.split_layout("train")
-    proc = subprocess.run([sys.executable, str(TOOL), str(tmp_path), str(tmp_path / "o")],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, str(TOOL), str(tmp_path), str(tmp_path / "o")], capture_output=True, text=True, timeout=120
+    )
     assert proc.returncode == 2 and "none of training/" in proc.stderr
 
 
@@ -509,8 +554,9 @@ def test_synthetic_shards_preprocess(tmp_path, split):
             assert "future_available" not in info and sample["track_infos"]["trajs"][:, 11:, 9].any()
         assert sample["track_infos"]["object_id"] == [t.id for t in scenario.tracks]
         assert info["tracks_to_predict"]["track_index"] == [p.track_index for p in scenario.tracks_to_predict]
-        n_points = sum(len(_feature_points(f)) for f in scenario.map_features
-                       if f.WhichOneof("feature_data") in pp._MAP_KINDS)
+        n_points = sum(
+            len(_feature_points(f)) for f in scenario.map_features if f.WhichOneof("feature_data") in pp._MAP_KINDS
+        )
         assert len(sample["map_infos"]["all_polylines"]) == n_points
 
 
@@ -542,7 +588,7 @@ def test_atomic_pickle_leaves_nothing_on_failure(tmp_path):
     target = tmp_path / "sample_x.pkl"
     pp._atomic_pickle({"a": np.arange(3)}, target)
     before = target.read_bytes()
-    with pytest.raises(Exception):
+    with pytest.raises((AttributeError, TypeError, pickle.PicklingError)):
         pp._atomic_pickle({"bad": lambda: None}, target)  # lambdas cannot be pickled
     assert target.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["sample_x.pkl"]
     mask = os.umask(0)

@@ -1,5 +1,6 @@
 """tools/reproduce.py --suite smoke end to end; resuming re-runs nothing; a failed run does not stop the others;
 the per-run records rebuild the tables alone and a record of other settings is refused."""
+
 from __future__ import annotations
 
 import json
@@ -9,8 +10,8 @@ import subprocess
 import sys
 
 import pytest
-
 from engine_support import REPO_ROOT
+
 from mtr_kinematic.evaluation.tables import EvalEntry
 from mtr_kinematic.study import (
     ALL_METHODS,
@@ -37,9 +38,25 @@ def smoke(tmp_path_factory):
     """The smoke suite run once with ``--records OUT/records``; its first tables and results are kept as
     ``tables_first.md`` and ``results_first.json`` (later tests write ``tables.md`` and ``results.json`` again)."""
     out = tmp_path_factory.mktemp("smoke")
-    proc = subprocess.run([sys.executable, "tools/reproduce.py", "--suite", "smoke", "--out", str(out), "--jobs", "2",
-                           "--records", str(out / "records")], cwd=REPO_ROOT,
-                          capture_output=True, text=True, timeout=1200, env=dict(os.environ, TQDM_DISABLE="1"))
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "tools/reproduce.py",
+            "--suite",
+            "smoke",
+            "--out",
+            str(out),
+            "--jobs",
+            "2",
+            "--records",
+            str(out / "records"),
+        ],
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=1200,
+        env=dict(os.environ, TQDM_DISABLE="1"),
+    )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     shutil.copy(out / "tables.md", out / "tables_first.md")
     shutil.copy(out / "results.json", out / "results_first.json")
@@ -59,8 +76,11 @@ def test_smoke_suite_writes_tables_curves_and_results(smoke):
     evals = results["runs"]["f3_100pct_s0"]["evals"]
     noise = {cond: json.loads(open(evals[cond]).read())["input_noise"] for cond in READINGS}
     assert all(n["ENABLED"] is True and n["STD"] == 1.0 for n in noise.values())
-    assert [(n["KEEP_CLEAN_FRAME"], n["CONSISTENT_VELOCITY"]) for n in noise.values()] == \
-        [(False, False), (True, False), (False, True)]
+    assert [(n["KEEP_CLEAN_FRAME"], n["CONSISTENT_VELOCITY"]) for n in noise.values()] == [
+        (False, False),
+        (True, False),
+        (False, True),
+    ]
     assert json.loads(open(evals["clean"]).read())["input_noise"] is None
     assert set(results["aggregate"]) == {"base_100pct", "f3_100pct"}
     assert set(results["aggregate"]["f3_100pct"]["best_epoch"]) == set(CONDITIONS)
@@ -90,9 +110,14 @@ def test_resume_reruns_nothing_and_failures_are_reported(smoke):
 
 
 def _entry(name, mAP, ade, nll):
-    return EvalEntry(name, {"metrics": {"mAP": mAP, "minADE": ade},
-                            "per_type": {"VEHICLE": {"mAP": 2 * mAP, "minADE": float("nan")}},
-                            "calibration": {"available": True, "nll_mixture": nll}})
+    return EvalEntry(
+        name,
+        {
+            "metrics": {"mAP": mAP, "minADE": ade},
+            "per_type": {"VEHICLE": {"mAP": 2 * mAP, "minADE": float("nan")}},
+            "calibration": {"available": True, "nll_mixture": nll},
+        },
+    )
 
 
 def test_mean_entry_averages_metrics_per_type_and_calibration():
@@ -123,15 +148,17 @@ def test_cpu_suite_matrix(tmp_path, monkeypatch):
     assert ekf.cfg_file == "cfgs/waymo/mtr_f4_100pct.yaml"
     assert ekf.sets[-2:] == ("MODEL.MOTION_DECODER.KINEMATICS.VARIANCE", "ekf")
     res = [r for r in suite.runs if r.method == "f3_residual"][0]
-    assert res.cfg_file == "cfgs/waymo/mtr_f3_100pct.yaml" and res.sets[-2:] == ("MODEL.MOTION_DECODER.KINEMATICS.RESIDUAL", "True")
+    assert res.cfg_file == "cfgs/waymo/mtr_f3_100pct.yaml" and res.sets[-2:] == (
+        "MODEL.MOTION_DECODER.KINEMATICS.RESIDUAL",
+        "True",
+    )
     mixed = [r for r in suite.runs if r.method == "mixed"]
     assert len(mixed) == len(mini["seeds"]) and mixed[0].cfg_file == "cfgs/waymo/mtr_mixed_100pct.yaml"
     assert {"f1_residual", "f3_residual", "mixed"} <= set(VARIANTS)
     # the schedule ends settled (an LR decay), the same for every run
-    from mtr_kinematic.config import load_config
-
     import torch
 
+    from mtr_kinematic.config import load_config
     from mtr_kinematic.engine.optimization import build_scheduler
 
     cfg = load_config(mixed[0].cfg_file, list(mixed[0].sets[2:]))  # without the synthetic data root
@@ -154,8 +181,9 @@ def test_a_run_folder_trained_with_other_settings_is_refused(tmp_path):
     run_dir = run_folder(tmp_path, run)
     runner._check_spec(run, run_dir)  # a new folder: the spec is recorded
     runner._check_spec(run, run_dir)  # the same settings again: fine
-    other = RunSpec("f3", "100pct", 0, run.cfg_file, ("OPTIMIZATION.LR", "0.003", "OPTIMIZATION.SCHEDULER", "linearLR"),
-                    epochs=8)
+    other = RunSpec(
+        "f3", "100pct", 0, run.cfg_file, ("OPTIMIZATION.LR", "0.003", "OPTIMIZATION.SCHEDULER", "linearLR"), epochs=8
+    )
     lines = []
     results = run_suite(SuiteSpec("cpu", runs=[other]), tmp_path, log=lines.append)
     assert "trained with other settings (sets differ" in results["runs"]["f3_100pct_s0"]["status"]
@@ -176,16 +204,24 @@ def _entries(values):
 
 def test_verdicts_count_seeds_at_the_last_and_the_best_epoch():
     seeds = {m: [0, 1, 2] for m in ("base", "f1", "f3", "f3_residual", "mixed")}
-    clean_last = {"base": _entries([(10, 0.1)] * 3), "f1": _entries([(3, 0.2), (4, 0.2), (5, 0.2)]),
-                  "f3": _entries([(2, 0.3), (12, 0.05), (3, 0.3)]), "f3_residual": _entries([(1, 0.4)] * 3),
-                  "mixed": _entries([(1.5, 0.1), (1.5, 0.1), (1.5, 0.1)])}
+    clean_last = {
+        "base": _entries([(10, 0.1)] * 3),
+        "f1": _entries([(3, 0.2), (4, 0.2), (5, 0.2)]),
+        "f3": _entries([(2, 0.3), (12, 0.05), (3, 0.3)]),
+        "f3_residual": _entries([(1, 0.4)] * 3),
+        "mixed": _entries([(1.5, 0.1), (1.5, 0.1), (1.5, 0.1)]),
+    }
     clean_best = {**clean_last, "f3": _entries([(2, 0.3), (2.5, 0.3), (2.2, 0.3)])}  # f3's bad seed had a good epoch
     # noise, world frame: base +10 %, f1 +20 %, f3 +5 %, f3_residual +15 %
     factors = (("base", 1.1), ("f1", 1.2), ("f3", 1.05), ("f3_residual", 1.15), ("mixed", 1.0))
-    last = {"clean": clean_last, "noisy": {m: _entries([(e.metric("minADE") * f, 0.0) for e in clean_last[m]])
-                                           for m, f in factors}}
-    best = {"clean": clean_best, "noisy": {m: _entries([(e.metric("minADE") * f, 0.0) for e in clean_best[m]])
-                                           for m, f in factors}}
+    last = {
+        "clean": clean_last,
+        "noisy": {m: _entries([(e.metric("minADE") * f, 0.0) for e in clean_last[m]]) for m, f in factors},
+    }
+    best = {
+        "clean": clean_best,
+        "noisy": {m: _entries([(e.metric("minADE") * f, 0.0) for e in clean_best[m]]) for m, f in factors},
+    }
     rows = {(r["claim"], r["reading"], r["metric"]): r for r in verdicts(last, best, seeds)}
     f3 = rows[("f3 better than base", "clean", "minADE")]
     assert (f3["last"], f3["best"], f3["verdict"]) == ([2, 3], [3, 3], "best epoch only")
@@ -196,8 +232,10 @@ def test_verdicts_count_seeds_at_the_last_and_the_best_epoch():
     assert mixed and "f1 (last) / f3 (best)" in mixed[0]["claim"] and mixed[0]["last"] == [3, 3]
     assert rows[("f1 degrades less than base", "world frame", "minADE")]["last"] == [0, 3]
     assert rows[("f3 degrades less than base", "world frame", "minADE")]["verdict"].startswith("holds")
-    assert rows[("f3_residual degrades less than base", "world frame", "minADE")]["verdict"] == \
-        "reversed (no seed, either epoch)"
+    assert (
+        rows[("f3_residual degrades less than base", "world frame", "minADE")]["verdict"]
+        == "reversed (no seed, either epoch)"
+    )
 
 
 def test_best_epoch_reads_the_in_training_curve(tmp_path):
@@ -217,8 +255,10 @@ def test_jobs_flag_is_validated(capsys):
     sys.path.insert(0, str(REPO_ROOT / "tools"))
     import reproduce
 
-    for argv, message in ((["--jobs", "2", "--gpus", "8"], "each run already uses all the GPUs"),
-                          (["--jobs", "0"], "--jobs must be >= 1")):
+    for argv, message in (
+        (["--jobs", "2", "--gpus", "8"], "each run already uses all the GPUs"),
+        (["--jobs", "0"], "--jobs must be >= 1"),
+    ):
         with pytest.raises(SystemExit) as exc:
             reproduce.main(["--suite", "paper", "--out", "/nonexistent/never-made", *argv])
         assert exc.value.code == 2 and message in capsys.readouterr().err
@@ -230,22 +270,32 @@ RUN_NAMES = ("base_100pct_s0", "f3_100pct_s0")
 def test_smoke_suite_writes_a_record_per_run_and_for_constant_velocity(smoke):
     out, stdout = smoke
     records = out / "records"
-    assert sorted(p.name for p in records.iterdir()) == sorted([f"{n}.json" for n in RUN_NAMES]
-                                                               + ["constant_velocity.json"])
+    assert sorted(p.name for p in records.iterdir()) == sorted(
+        [f"{n}.json" for n in RUN_NAMES] + ["constant_velocity.json"]
+    )
     results = json.loads((out / "results_first.json").read_text())
     for name in RUN_NAMES:
         path = records / f"{name}.json"
         assert path.stat().st_size < 50_000  # no weights, no predictions
         record = json.loads(path.read_text())
-        assert (record["schema"], record["kind"], record["suite"], record["name"]) == \
-            ("mtr_kinematic.study_record/1", "run", "smoke", name)
+        assert (record["schema"], record["kind"], record["suite"], record["name"]) == (
+            "mtr_kinematic.study_record/1",
+            "run",
+            "smoke",
+            name,
+        )
         assert record["spec"]["sets"][1] == "<out>/data/processed"  # portable across machines
         settings = record["settings"]
-        assert (settings["epochs"], settings["batch_size"], settings["seed"], settings["scenes"]) == \
-            (1, 2, 0, {"train": 4, "val": 2})
+        assert (settings["epochs"], settings["batch_size"], settings["seed"], settings["scenes"]) == (
+            1,
+            2,
+            0,
+            {"train": 4, "val": 2},
+        )
         assert record["epochs"] == {"last": 1, "best": 1} and "evals_best" not in record  # the best is the last
         assert [e for e, _ in record["curves"]["eval/minADE"]] == [1] and all(
-            tag.startswith("eval/") for tag in record["curves"])
+            tag.startswith("eval/") for tag in record["curves"]
+        )
         assert set(record["evals"]) == set(CONDITIONS)
         evaluated = json.loads(open(results["runs"][name]["evals"]["clean"]).read())
         clean = record["evals"]["clean"]
@@ -281,22 +331,29 @@ def test_a_rerun_rebuilds_the_tables_from_the_records_alone(smoke, tmp_path, mon
     lines = []
     results = run_suite(build_suite("smoke", there), there, log=lines.append, records=out / "records")
     assert sum("recorded (skipped" in line for line in lines) == 3  # the two runs and constant velocity
-    assert not any(word in line for line in lines for word in ("training", "evaluating", "trained (skipped)",
-                                                                "fitting"))
+    assert not any(
+        word in line for line in lines for word in ("training", "evaluating", "trained (skipped)", "fitting")
+    )
     assert not (there / "runs").exists()  # no run folder was made
     assert all(results["runs"][n]["status"] == "ok" and results["runs"][n]["skipped"] == "record" for n in RUN_NAMES)
     assert (there / "tables.md").read_text() == (out / "tables_first.md").read_text()
     assert (there / "curves.png").is_file()
 
 
-@pytest.mark.parametrize("record, field, edit", [
-    ("f3_100pct_s0.json", "spec.seed", lambda r: r["spec"].update(seed=1)),
-    ("base_100pct_s0.json", "spec.cfg_file", lambda r: r["spec"].update(cfg_file="cfgs/waymo/mtr_f1_100pct.yaml")),
-    ("base_100pct_s0.json", "settings.scenes.train", lambda r: r["settings"]["scenes"].update(train=8)),
-    ("f3_100pct_s0.json", "evals.noisy", lambda r: r["evals"].pop("noisy")),
-    ("constant_velocity.json", "settings.data_config.SAMPLE_INTERVAL.train",
-     lambda r: r["settings"]["data_config"]["SAMPLE_INTERVAL"].update(train=10)),
-])
+@pytest.mark.parametrize(
+    "record, field, edit",
+    [
+        ("f3_100pct_s0.json", "spec.seed", lambda r: r["spec"].update(seed=1)),
+        ("base_100pct_s0.json", "spec.cfg_file", lambda r: r["spec"].update(cfg_file="cfgs/waymo/mtr_f1_100pct.yaml")),
+        ("base_100pct_s0.json", "settings.scenes.train", lambda r: r["settings"]["scenes"].update(train=8)),
+        ("f3_100pct_s0.json", "evals.noisy", lambda r: r["evals"].pop("noisy")),
+        (
+            "constant_velocity.json",
+            "settings.data_config.SAMPLE_INTERVAL.train",
+            lambda r: r["settings"]["data_config"]["SAMPLE_INTERVAL"].update(train=10),
+        ),
+    ],
+)
 def test_a_record_of_other_settings_is_refused(smoke, tmp_path, monkeypatch, capsys, record, field, edit):
     out, _ = smoke
     there = _elsewhere(smoke, tmp_path, monkeypatch)
@@ -321,8 +378,9 @@ def test_converged_suite_matrix_and_its_records_folder(tmp_path, monkeypatch):
 
     monkeypatch.setattr(suites, "_synthetic", lambda *a, **k: ["DATA_CONFIG.DATA_ROOT", str(tmp_path)])
     suite = build_suite("converged", tmp_path)
-    assert {(r.method, r.fraction, r.seed) for r in suite.runs} == \
-        {(m, f, s) for m in METHODS for f in ("100pct", "10pct") for s in (0, 1)}
+    assert {(r.method, r.fraction, r.seed) for r in suite.runs} == {
+        (m, f, s) for m in METHODS for f in ("100pct", "10pct") for s in (0, 1)
+    }
     assert len(suite.runs) == 2 * 2 * 7 and {(r.epochs, r.batch_size) for r in suite.runs} == {(12, 4)}
     assert [r.seed for r in suite.runs[:14]] == [0] * 14  # seed by seed
     assert suite.scenes == suites.CONVERGED["scenes"] and suite.jobs == 1

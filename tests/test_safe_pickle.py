@@ -1,5 +1,6 @@
 """Pickles that cannot run code: every loader refuses a crafted file (and runs nothing), every file our tools,
 upstream's and NumPy 2 write still loads, and --trust_pickles lifts the restriction for a trusted file."""
+
 from __future__ import annotations
 
 import collections
@@ -13,14 +14,20 @@ import numpy as np
 import pytest
 import torch
 from easydict import EasyDict
+from engine_support import REPO_ROOT, make_workspace
+from fault_report import record
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from engine_support import REPO_ROOT, make_workspace
-from fault_report import record
 from mtr_kinematic.utils import safe_pickle
-from mtr_kinematic.utils.safe_pickle import (CorruptPickleError, PickleLoadError, UnsafePickleError, load_file,
-                                             load_torch, loads)
+from mtr_kinematic.utils.safe_pickle import (
+    CorruptPickleError,
+    PickleLoadError,
+    UnsafePickleError,
+    load_file,
+    load_torch,
+    loads,
+)
 
 
 # --------------------------------------------------------------------------------------- crafted payloads
@@ -42,7 +49,7 @@ def _payloads(marker: Path) -> dict:
 
     class GetattrChain:  # builtins.getattr(os, 'system') as the callable of a second REDUCE
         def __reduce__(self):
-            return getattr(os, "system"), (cmd,)
+            return os.system, (cmd,)
 
     inner = [{"scenario_id": "x", "pred_trajs": np.zeros((6, 80, 2), np.float32)}]
     return {
@@ -93,8 +100,11 @@ def _loaders(root: Path):
         "evaluation.submission.load_infos": load_infos,
         "backbone.motion_decoder.load_intention_points": lambda p: decoder_points(p, ["TYPE_VEHICLE"]),
         "data.intention_points.load_intention_points": load_intention_points,
-        "data.intention_points.iter_scenes_from_infos": lambda p: list(iter_scenes_from_infos(
-            p.parent, [{"scenario_id": as_named(p, "sample_evil.pkl").stem[len("sample_"):]}], progress=False)),
+        "data.intention_points.iter_scenes_from_infos": lambda p: list(
+            iter_scenes_from_infos(
+                p.parent, [{"scenario_id": as_named(p, "sample_evil.pkl").stem[len("sample_") :]}], progress=False
+            )
+        ),
         "visualization.scenario.load_scene": lambda p: load_scene(p.parent, as_named(p, "sample_evil2.pkl").stem[7:]),
         "data.stats (scene statistics)": lambda p: stats._stats_of_path(p),
         "data.stats.iter_samples": lambda p: list(stats.iter_samples(_split_with(p, root), "training")),
@@ -111,8 +121,6 @@ def _split_with(payload: Path, root: Path, infos: bool = False) -> Path:
     else:
         (out / "processed_scenarios_training" / "sample_evil.pkl").write_bytes(payload.read_bytes())
     return out
-
-
 
 
 def test_every_loader_refuses_crafted_pickles_and_runs_nothing(tmp_path):
@@ -139,12 +147,27 @@ def test_tools_refuse_a_result_pkl_that_would_run_a_command(tmp_path, tool):
     import yaml
 
     meta = tmp_path / "meta.yaml"  # complete, so that the tool goes on to read result.pkl
-    meta.write_text(yaml.safe_dump(dict(yaml.safe_load((REPO_ROOT / "cfgs" / "submission_meta_example.yaml").read_text()),
-                                        num_model_parameters="1M")))
+    meta.write_text(
+        yaml.safe_dump(
+            dict(
+                yaml.safe_load((REPO_ROOT / "cfgs" / "submission_meta_example.yaml").read_text()),
+                num_model_parameters="1M",
+            )
+        )
+    )
     extra = ["--meta", str(meta), "--out", str(tmp_path / "s.tar.gz")]
-    proc = subprocess.run([sys.executable, str(REPO_ROOT / "tools" / tool), str(result),
-                           *(extra if tool == "make_submission.py" else [])],
-                          capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(REPO_ROOT / "tools" / tool),
+            str(result),
+            *(extra if tool == "make_submission.py" else []),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
@@ -156,14 +179,26 @@ def test_tools_refuse_a_result_pkl_that_would_run_a_command(tmp_path, tool):
 
 def test_training_refuses_an_unsafe_intention_point_file(tmp_path_factory, tmp_path, capsys):
     from engine_support import train_args
+
     from mtr_kinematic.engine.commands.train import train_main
 
     ws = make_workspace(tmp_path_factory.mktemp("ws_unsafe"), num_train=2, num_val=1)
     marker = tmp_path / "ran"
     evil = tmp_path / "points.pkl"
     evil.write_bytes(_payloads(marker)["os.system"])
-    rc = train_main(train_args(ws, tmp_path, "u", "--batch_size", "2", "--epochs", "1", "--not_eval_with_train",
-                               sets=["MODEL.MOTION_DECODER.INTENTION_POINTS_FILE", str(evil)]))
+    rc = train_main(
+        train_args(
+            ws,
+            tmp_path,
+            "u",
+            "--batch_size",
+            "2",
+            "--epochs",
+            "1",
+            "--not_eval_with_train",
+            sets=["MODEL.MOTION_DECODER.INTENTION_POINTS_FILE", str(evil)],
+        )
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and str(evil) in err[-1] and "posix.system" in err[-1], err[-3:]
     assert not marker.exists()
@@ -192,8 +227,12 @@ def test_checkpoints_with_code_are_refused_unless_trusted(tmp_path, monkeypatch)
     with pytest.raises(UnsafePickleError):
         count_checkpoint_parameters(evil)
     assert not marker.exists()
-    for what in ("read_checkpoint (zip)", "read_checkpoint (legacy)", "count_checkpoint_parameters",
-                 "read_checkpoint (EasyDict)"):
+    for what in (
+        "read_checkpoint (zip)",
+        "read_checkpoint (legacy)",
+        "count_checkpoint_parameters",
+        "read_checkpoint (EasyDict)",
+    ):
         record("refusals checked (unsafe pickles)", what)
     # a fork's checkpoint with NumPy scalars loads as it is; one with an EasyDict only when trusted
     numpy_ckpt = tmp_path / "numpy.pth"
@@ -236,8 +275,12 @@ def test_every_file_our_tools_write_loads(tmp_path):
     write_pickle_atomic(synthetic_result(3, seed=1), tmp_path / "eval" / "result.pkl")
     files = _every_file_of(tmp_path)
     kinds = {p.parent.name if p.name.startswith("sample_") else p.name for p in files}
-    assert {"result.pkl", "cluster_64_center_dict.pkl", "processed_scenarios_training_infos.pkl",
-            "processed_scenarios_training"} <= kinds, kinds
+    assert {
+        "result.pkl",
+        "cluster_64_center_dict.pkl",
+        "processed_scenarios_training_infos.pkl",
+        "processed_scenarios_training",
+    } <= kinds, kinds
     for path in files:
         assert _same(load_file(path), pickle.loads(path.read_bytes())), path
 
@@ -262,9 +305,19 @@ def test_upstreams_intention_points_load(upstream_intention_points_path):
 
 
 def test_numpy2_and_every_protocol_load():
-    obj = {"trajs": np.zeros((3, 91, 10), np.float32), "ids": [np.int64(4), 5], "type": np.array(["TYPE_VEHICLE"]),
-           "score": np.float64(0.5), "flags": np.array([True, False]), "ordered": collections.OrderedDict(a=(1, 2.0)),
-           "set": {1, 2}, "frozen": frozenset({"x"}), "bytes": b"\x00\xff", "complex": 1 + 2j, "none": None}
+    obj = {
+        "trajs": np.zeros((3, 91, 10), np.float32),
+        "ids": [np.int64(4), 5],
+        "type": np.array(["TYPE_VEHICLE"]),
+        "score": np.float64(0.5),
+        "flags": np.array([True, False]),
+        "ordered": collections.OrderedDict(a=(1, 2.0)),
+        "set": {1, 2},
+        "frozen": frozenset({"x"}),
+        "bytes": b"\x00\xff",
+        "complex": 1 + 2j,
+        "none": None,
+    }
     for protocol in range(pickle.HIGHEST_PROTOCOL + 1):
         assert _same(loads(pickle.dumps(obj, protocol=protocol)), obj), protocol
     # NumPy 2 writes numpy._core.*; protocol 0 spells globals as text lines, so the renaming is exact
@@ -276,10 +329,15 @@ def test_numpy2_and_every_protocol_load():
 def test_numpy2_written_file_loads_in_a_fresh_interpreter(tmp_path):
     """No module of this process helps: a fresh interpreter maps numpy._core onto NumPy 1.x's numpy.core."""
     path = tmp_path / "np2.pkl"
-    path.write_bytes(pickle.dumps({"a": np.arange(6, dtype=np.int16).reshape(2, 3)}, protocol=0)
-                     .replace(b"numpy.core.", b"numpy._core."))
-    code = ("import sys; from mtr_kinematic.utils.safe_pickle import load_file; a = load_file(sys.argv[1])['a']; "
-            "print(a.dtype, a.shape, int(a.sum()))")
+    path.write_bytes(
+        pickle.dumps({"a": np.arange(6, dtype=np.int16).reshape(2, 3)}, protocol=0).replace(
+            b"numpy.core.", b"numpy._core."
+        )
+    )
+    code = (
+        "import sys; from mtr_kinematic.utils.safe_pickle import load_file; a = load_file(sys.argv[1])['a']; "
+        "print(a.dtype, a.shape, int(a.sum()))"
+    )
     out = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=120)
     assert out.stdout.split() == ["int16", "(2,", "3)", "15"], out.stderr
 
@@ -297,14 +355,37 @@ def test_trust_opt_out_loads_other_types(tmp_path, monkeypatch):
 def test_trust_flag_of_evaluate_reaches_the_loader(tmp_path):
     path = tmp_path / "result.pkl"
     path.write_bytes(pickle.dumps(EasyDict(a=1)))  # trusted, then refused for its content, not its type
-    proc = subprocess.run([sys.executable, str(REPO_ROOT / "tools" / "evaluate.py"), str(path), "--trust_pickles"],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, str(REPO_ROOT / "tools" / "evaluate.py"), str(path), "--trust_pickles"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 2 and "expected a list" in proc.stderr and "refused" not in proc.stderr, proc.stderr
 
 
 # ------------------------------------------------------------------------------------- arbitrary bytes
-ALLOWED_TYPES = (type(None), bool, int, float, complex, str, bytes, bytearray, list, tuple, dict, set, frozenset,
-                 slice, range, collections.OrderedDict, np.ndarray, np.generic, np.dtype)
+ALLOWED_TYPES = (
+    type(None),
+    bool,
+    int,
+    float,
+    complex,
+    str,
+    bytes,
+    bytearray,
+    list,
+    tuple,
+    dict,
+    set,
+    frozenset,
+    slice,
+    range,
+    collections.OrderedDict,
+    np.ndarray,
+    np.generic,
+    np.dtype,
+)
 
 
 def _only_allowed(obj, depth=0) -> bool:
@@ -321,8 +402,11 @@ def _only_allowed(obj, depth=0) -> bool:
     return True
 
 
-_SEEDS = [pickle.dumps(x, protocol=p) for p in (0, 2, 4, 5) for x in (
-    {"a": np.arange(4.0)}, [np.int64(3), "x", (1, 2)], np.array([{"k": 1}], dtype=object))]
+_SEEDS = [
+    pickle.dumps(x, protocol=p)
+    for p in (0, 2, 4, 5)
+    for x in ({"a": np.arange(4.0)}, [np.int64(3), "x", (1, 2)], np.array([{"k": 1}], dtype=object))
+]
 
 
 @st.composite
@@ -386,8 +470,13 @@ def test_mutated_pickles_many(data):
 
 def _same(a, b) -> bool:
     if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
-        return (isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape
-                and bool(np.all(a == b)))
+        return (
+            isinstance(a, np.ndarray)
+            and isinstance(b, np.ndarray)
+            and a.dtype == b.dtype
+            and a.shape == b.shape
+            and bool(np.all(a == b))
+        )
     if isinstance(a, dict):
         return isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
     if isinstance(a, (list, tuple)):

@@ -1,5 +1,6 @@
 """Challenge submission writer: round trip through the official proto, the testing split, coverage
 refusals with the missing ids, META validation, parameter counting and the command line."""
+
 from __future__ import annotations
 
 import pickle
@@ -11,11 +12,11 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from evaluation_support import real_predictions
 
 from mtr_kinematic.evaluation import load_meta, write_submission
 from mtr_kinematic.evaluation.submission import META_FIELDS, count_checkpoint_parameters, read_submission
 from mtr_kinematic.testing import synthetic_result
-from evaluation_support import real_predictions
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE_META = REPO / "cfgs" / "submission_meta_example.yaml"
@@ -29,8 +30,17 @@ def meta(**changes):
 
 
 def infos_for(result):
-    return [{"scenario_id": s[0]["scenario_id"], "tracks_to_predict": {"track_index": list(range(len(s))),
-             "difficulty": [1] * len(s), "object_type": [o["object_type"] for o in s]}} for s in result]
+    return [
+        {
+            "scenario_id": s[0]["scenario_id"],
+            "tracks_to_predict": {
+                "track_index": list(range(len(s))),
+                "difficulty": [1] * len(s),
+                "object_type": [o["object_type"] for o in s],
+            },
+        }
+        for s in result
+    ]
 
 
 def test_round_trip_every_field(tmp_path):
@@ -56,8 +66,12 @@ def test_round_trip_every_field(tmp_path):
             assert len(o.trajectories) == 6
             for traj, k in zip(o.trajectories, order):
                 assert traj.confidence == pytest.approx(float(src["pred_scores"][k]), rel=1e-7)
-                np.testing.assert_array_equal(np.array(traj.trajectory.center_x, np.float32), src["pred_trajs"][k, 4::5, 0])
-                np.testing.assert_array_equal(np.array(traj.trajectory.center_y, np.float32), src["pred_trajs"][k, 4::5, 1])
+                np.testing.assert_array_equal(
+                    np.array(traj.trajectory.center_x, np.float32), src["pred_trajs"][k, 4::5, 0]
+                )
+                np.testing.assert_array_equal(
+                    np.array(traj.trajectory.center_y, np.float32), src["pred_trajs"][k, 4::5, 1]
+                )
                 assert len(traj.trajectory.center_x) == 16
 
 
@@ -88,11 +102,17 @@ def test_missing_scenario_and_track_are_refused(tmp_path):
     short = [list(s) for s in result]
     dropped = short[1].pop()
     n = len(result[1])
-    with pytest.raises(ValueError, match=rf"missing tracks_to_predict: \['{dropped['scenario_id']} \({n - 1} of {n}\)'\]"):
+    with pytest.raises(
+        ValueError, match=rf"missing tracks_to_predict: \['{dropped['scenario_id']} \({n - 1} of {n}\)'\]"
+    ):
         write_submission(short, meta(), tmp_path / "b.tar.gz", infos=infos)
     with pytest.raises(ValueError, match="not in the info list"):
-        write_submission(result, meta(), tmp_path / "c.tar.gz", infos=infos[1:] + [{"scenario_id": "zz",
-                         "tracks_to_predict": {"track_index": [0]}}])
+        write_submission(
+            result,
+            meta(),
+            tmp_path / "c.tar.gz",
+            infos=infos[1:] + [{"scenario_id": "zz", "tracks_to_predict": {"track_index": [0]}}],
+        )
     assert not list(tmp_path.iterdir())  # nothing written for a refused submission
 
 
@@ -140,9 +160,23 @@ def test_make_submission_cli_from_another_directory(tmp_path):
     model = torch.nn.Linear(10, 10)
     torch.save({"model_state": model.state_dict()}, tmp_path / "m.pth")
     run = subprocess.run(
-        [sys.executable, str(REPO / "tools" / "make_submission.py"), "result.pkl", "--meta", str(EXAMPLE_META),
-         "--out", "out/sub.tar.gz", "--infos", "infos.pkl", "--ckpt", "m.pth"],
-        cwd=tmp_path, capture_output=True, text=True, check=True,
+        [
+            sys.executable,
+            str(REPO / "tools" / "make_submission.py"),
+            "result.pkl",
+            "--meta",
+            str(EXAMPLE_META),
+            "--out",
+            "out/sub.tar.gz",
+            "--infos",
+            "infos.pkl",
+            "--ckpt",
+            "m.pth",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        check=True,
     )
     assert "wrote out/sub.tar.gz" in run.stdout
     (shard,) = read_submission(tmp_path / "out" / "sub.tar.gz")

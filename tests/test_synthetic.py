@@ -1,4 +1,5 @@
 """Tests for the synthetic WOMD generator (mtr_kinematic.synthetic, tools/make_synthetic_womd.py)."""
+
 from __future__ import annotations
 
 import json
@@ -35,8 +36,23 @@ def scenarios():
 
 def _states(track) -> np.ndarray:
     """(91, 10) = x, y, z, length, width, height, heading, vx, vy, valid."""
-    return np.array([[s.center_x, s.center_y, s.center_z, s.length, s.width, s.height, s.heading,
-                      s.velocity_x, s.velocity_y, float(s.valid)] for s in track.states])
+    return np.array(
+        [
+            [
+                s.center_x,
+                s.center_y,
+                s.center_z,
+                s.length,
+                s.width,
+                s.height,
+                s.heading,
+                s.velocity_x,
+                s.velocity_y,
+                float(s.valid),
+            ]
+            for s in track.states
+        ]
+    )
 
 
 def _polyline(feature) -> np.ndarray:
@@ -110,13 +126,16 @@ def test_fingerprint_tolerates_rounding_and_catches_changes():
     retyped = scenario_pb2.Scenario.FromString(sc.SerializeToString())
     retyped.tracks[0].object_type = 3 if retyped.tracks[0].object_type != 3 else 1
     assert fingerprint_differences(scenario_fingerprint(retyped), want) == [
-        "the non-float fields (ids, types, valid flags, enums, float counts) differ"]
+        "the non-float fields (ids, types, valid flags, enums, float counts) differ"
+    ]
 
 
 def _openblas_architecture(env: dict) -> str | None:
     """The OpenBLAS kernel NumPy runs under ``env`` (threadpoolctl's ``architecture``), or None without OpenBLAS."""
-    code = ("import json, numpy, threadpoolctl; print(json.dumps([i.get('architecture') for i in "
-            "threadpoolctl.threadpool_info() if i.get('internal_api') == 'openblas']))")
+    code = (
+        "import json, numpy, threadpoolctl; print(json.dumps([i.get('architecture') for i in "
+        "threadpoolctl.threadpool_info() if i.get('internal_api') == 'openblas']))"
+    )
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
     archs = json.loads(out)
     return archs[0] if archs else None
@@ -149,9 +168,24 @@ def test_fingerprints_hold_under_another_blas_kernel():
     env = {**os.environ, **_other_kernel(parent)}
     child = _openblas_architecture(env)
     assert child is not None and child.lower() != parent.lower(), (parent, child, env["OPENBLAS_CORETYPE"])
-    result = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(Path(__file__)),
-                             "-k", "test_scenarios_match_their_fingerprints"], env=env, cwd=REPO,
-                            capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            "-q",
+            "-p",
+            "no:cacheprovider",
+            str(Path(__file__)),
+            "-k",
+            "test_scenarios_match_their_fingerprints",
+        ],
+        env=env,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 0, (parent, child, result.stdout[-3000:])
     assert f"{len(_regression_scenarios())} passed" in result.stdout
 
@@ -259,7 +293,7 @@ def test_validity_gaps_occur(scenarios):
             first, last = np.argmax(v), 90 - np.argmax(v[::-1])
             kinds["late"] += first > 0
             kinds["early"] += last < 90
-            kinds["gap"] += not v[first: last + 1].all()
+            kinds["gap"] += not v[first : last + 1].all()
     assert all(c > 0 for c in kinds.values()), kinds
 
 
@@ -313,8 +347,11 @@ def test_map_spacing_matches_real_womd(scenarios, womd_scenario_path):
     real = pb.Scenario.FromString(next(iter_tfrecord(womd_scenario_path))[1])
 
     def median_spacing(sc):
-        steps = [np.linalg.norm(np.diff(_polyline(f)[:, :2], axis=0), axis=1) for f in sc.map_features
-                 if f.WhichOneof("feature_data") == "lane" and len(f.lane.polyline) > 1]
+        steps = [
+            np.linalg.norm(np.diff(_polyline(f)[:, :2], axis=0), axis=1)
+            for f in sc.map_features
+            if f.WhichOneof("feature_data") == "lane" and len(f.lane.polyline) > 1
+        ]
         return float(np.median(np.concatenate(steps)))
 
     real_med = median_spacing(real)
@@ -325,8 +362,15 @@ def test_map_spacing_matches_real_womd(scenarios, womd_scenario_path):
 
 def test_layout_variety():
     """simple preset, across a few scenarios: intersections (connectors), curved roads, lights, stop signs, crosswalks."""
-    seen = {"connector": False, "curved": False, "signal": False, "stop_sign": False, "crosswalk": False,
-            "speed_bump": False, "lane_change_neighbors": False}
+    seen = {
+        "connector": False,
+        "curved": False,
+        "signal": False,
+        "stop_sign": False,
+        "crosswalk": False,
+        "speed_bump": False,
+        "lane_change_neighbors": False,
+    }
     for i in range(16):
         sc = syn.generate_scenario(SEED + 1, i, preset="simple")
         for f in sc.map_features:
@@ -365,7 +409,9 @@ def test_vehicle_kinematics_plausible(scenarios):
             if tr.object_type == CYCLIST:
                 assert speed[v].max() < 10.0
             acc = np.diff(speed) / 0.1
-            assert np.all(acc[both] <= syn.MAX_ACCEL + 1e-3) and np.all(acc[both] >= -syn.MAX_DECEL - 1e-3)  # float32 fields
+            assert np.all(acc[both] <= syn.MAX_ACCEL + 1e-3) and np.all(
+                acc[both] >= -syn.MAX_DECEL - 1e-3
+            )  # float32 fields
             yaw_rate = _wrap(np.diff(st[:, 6])) / 0.1
             assert np.all(np.abs(yaw_rate[both]) < 1.0)
             lat_acc = np.abs(yaw_rate * 0.5 * (speed[1:] + speed[:-1]))
@@ -426,9 +472,25 @@ def test_testing_split_has_no_future():
 def test_tool_runs_from_any_directory(tmp_path):
     out = tmp_path / "out"
     res = subprocess.run(
-        [sys.executable, str(REPO / "tools" / "make_synthetic_womd.py"), str(out), "--num-scenarios", "3",
-         "--num-shards", "2", "--split", "testing", "--workers", "1", "--no-progress"],
-        cwd=tmp_path, capture_output=True, text=True, check=True)
+        [
+            sys.executable,
+            str(REPO / "tools" / "make_synthetic_womd.py"),
+            str(out),
+            "--num-scenarios",
+            "3",
+            "--num-shards",
+            "2",
+            "--split",
+            "testing",
+            "--workers",
+            "1",
+            "--no-progress",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert "wrote 3 testing scenarios" in res.stdout
     names = sorted(p.name for p in out.iterdir())
     assert names == ["testing.tfrecord-00000-of-00002", "testing.tfrecord-00001-of-00002"]
@@ -436,14 +498,32 @@ def test_tool_runs_from_any_directory(tmp_path):
     assert len(recs) == 3
     assert recs[0] == syn.generate_scenario(2, 0, split="testing")  # testing default seed is 2
     simple = subprocess.run(
-        [sys.executable, str(REPO / "tools" / "make_synthetic_womd.py"), str(tmp_path / "simple"), "--num-scenarios",
-         "1", "--preset", "simple", "--seed", "4", "--no-progress"], cwd=tmp_path, capture_output=True, text=True,
-        check=True)
+        [
+            sys.executable,
+            str(REPO / "tools" / "make_synthetic_womd.py"),
+            str(tmp_path / "simple"),
+            "--num-scenarios",
+            "1",
+            "--preset",
+            "simple",
+            "--seed",
+            "4",
+            "--no-progress",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert "preset simple" in simple.stdout
     (rec,) = [r for _, r in iter_tfrecord(tmp_path / "simple" / "training.tfrecord-00000-of-00001")]
     assert scenario_pb2.Scenario.FromString(rec) == syn.generate_scenario(4, 0, preset="simple")
-    bad = subprocess.run([sys.executable, str(REPO / "tools" / "make_synthetic_womd.py"), str(out),
-                          "--num-shards", "0"], cwd=tmp_path, capture_output=True, text=True)
+    bad = subprocess.run(
+        [sys.executable, str(REPO / "tools" / "make_synthetic_womd.py"), str(out), "--num-shards", "0"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+    )
     assert bad.returncode != 0 and "--num-shards must be >= 1" in bad.stderr
 
 
@@ -486,9 +566,14 @@ def test_city_scenes_are_womd_sized(city):
     kinds = set()
     for sc in protos:
         kinds |= {f.WhichOneof("feature_data") for f in sc.map_features}
-        n_junction = sum(1 for f in sc.map_features if f.WhichOneof("feature_data") == "lane"
-                         and len(f.lane.entry_lanes) == 1 and len(f.lane.exit_lanes) == 1
-                         and abs(_heading_change(f)) > np.deg2rad(60))
+        n_junction = sum(
+            1
+            for f in sc.map_features
+            if f.WhichOneof("feature_data") == "lane"
+            and len(f.lane.entry_lanes) == 1
+            and len(f.lane.exit_lanes) == 1
+            and abs(_heading_change(f)) > np.deg2rad(60)
+        )
         assert n_junction >= 2, "turn connectors at the intersections"
     assert {"lane", "road_line", "road_edge", "crosswalk"} <= kinds
     assert kinds & {"stop_sign", "driveway", "speed_bump"}
@@ -518,8 +603,10 @@ def test_city_vehicles_stay_on_the_mapped_network(city):
             assert d.max() < 2.5, f"{sc.scenario_id} track {i}: {d.max():.2f} m from the nearest lane"
             checked += 1
         assert checked >= 5
-        assert trajs[sc.sdc_track_index, :, 9].all() and sample["track_infos"]["object_type"][sc.sdc_track_index] == \
-            "TYPE_VEHICLE"
+        assert (
+            trajs[sc.sdc_track_index, :, 9].all()
+            and sample["track_infos"]["object_type"][sc.sdc_track_index] == "TYPE_VEHICLE"
+        )
 
 
 def test_city_tracks_to_predict_like_womd(city):
@@ -572,23 +659,32 @@ def test_city_traffic_lights_consistent_with_motion(city):
 
 
 def test_city_preprocessing_and_dataset_accept_every_scene(tmp_path):
+    from easydict import EasyDict
+
     from mtr_kinematic.data.dataset import WaymoDataset
     from mtr_kinematic.data.preprocess import preprocess_dataset
-    from easydict import EasyDict
 
     syn.write_synthetic_shards(tmp_path / "raw" / "training", 3, num_shards=1, seed=CITY_SEED + 1)
     (report,) = preprocess_dataset(tmp_path / "raw", tmp_path / "out", splits=["training"], progress=False)
     assert report.errors == [] and report.written == 3
-    cfg = EasyDict({
-        "DATASET": "WaymoDataset", "DATA_ROOT": str(tmp_path / "out"),
-        "SPLIT_DIR": {"train": "processed_scenarios_training", "test": "processed_scenarios_training"},
-        "INFO_FILE": {"train": "processed_scenarios_training_infos.pkl",
-                      "test": "processed_scenarios_training_infos.pkl"},
-        "SAMPLE_INTERVAL": {"train": 1, "test": 1},
-        "INFO_FILTER_DICT": {"filter_info_by_object_type": ["TYPE_VEHICLE", "TYPE_PEDESTRIAN", "TYPE_CYCLIST"]},
-        "POINT_SAMPLED_INTERVAL": 1, "NUM_POINTS_EACH_POLYLINE": 20, "VECTOR_BREAK_DIST_THRESH": 1.0,
-        "NUM_OF_SRC_POLYLINES": 768, "CENTER_OFFSET_OF_MAP": [30.0, 0],
-    })
+    cfg = EasyDict(
+        {
+            "DATASET": "WaymoDataset",
+            "DATA_ROOT": str(tmp_path / "out"),
+            "SPLIT_DIR": {"train": "processed_scenarios_training", "test": "processed_scenarios_training"},
+            "INFO_FILE": {
+                "train": "processed_scenarios_training_infos.pkl",
+                "test": "processed_scenarios_training_infos.pkl",
+            },
+            "SAMPLE_INTERVAL": {"train": 1, "test": 1},
+            "INFO_FILTER_DICT": {"filter_info_by_object_type": ["TYPE_VEHICLE", "TYPE_PEDESTRIAN", "TYPE_CYCLIST"]},
+            "POINT_SAMPLED_INTERVAL": 1,
+            "NUM_POINTS_EACH_POLYLINE": 20,
+            "VECTOR_BREAK_DIST_THRESH": 1.0,
+            "NUM_OF_SRC_POLYLINES": 768,
+            "CENTER_OFFSET_OF_MAP": [30.0, 0],
+        }
+    )
     ds = WaymoDataset(cfg, training=True)
     assert len(ds) == 3
     for k in range(3):

@@ -1,5 +1,6 @@
 """Paper tables from evaluation records: known percentages from hand-built records, name and format
 handling, and the evaluate.py -> make_tables.py flow."""
+
 from __future__ import annotations
 
 import json
@@ -21,18 +22,26 @@ def record(name, avg, per_type=None, calib=None, noise=None):
     per_type = per_type or {t: avg for t in TYPES}
     keys = ("mAP", "minADE", "minFDE", "MissRate")
     return {
-        "schema": "mtr_kinematic.eval/1", "name": name, "input_noise": noise,
+        "schema": "mtr_kinematic.eval/1",
+        "name": name,
+        "input_noise": noise,
         "metrics": dict(zip(keys, avg)),
         "per_type": {t: dict(zip(keys, v)) for t, v in per_type.items()},
         "calibration": {"available": calib is not None, **(calib or {})},
     }
 
 
-BASE = record("MTR", (0.40, 1.00, 2.00, 0.20), {"VEHICLE": (0.50, 1.0, 2.0, 0.10), "PEDESTRIAN": (0.40, 0.5, 1.0, 0.20),
-                                                "CYCLIST": (0.30, 1.5, 3.0, 0.30)})
-F3 = record("F3", (0.44, 0.80, 2.20, 0.15), {"VEHICLE": (0.55, 0.9, 2.0, 0.12), "PEDESTRIAN": (0.36, 0.5, 1.1, 0.20),
-                                             "CYCLIST": (0.33, 1.2, 3.3, 0.24)},
-            calib={"nll_mixture": 3.25, "nll_nearest_mode": 4.5, "within_1sigma_8s": 0.31, "within_2sigma_8s": 0.79})
+BASE = record(
+    "MTR",
+    (0.40, 1.00, 2.00, 0.20),
+    {"VEHICLE": (0.50, 1.0, 2.0, 0.10), "PEDESTRIAN": (0.40, 0.5, 1.0, 0.20), "CYCLIST": (0.30, 1.5, 3.0, 0.30)},
+)
+F3 = record(
+    "F3",
+    (0.44, 0.80, 2.20, 0.15),
+    {"VEHICLE": (0.55, 0.9, 2.0, 0.12), "PEDESTRIAN": (0.36, 0.5, 1.1, 0.20), "CYCLIST": (0.33, 1.2, 3.3, 0.24)},
+    calib={"nll_mixture": 3.25, "nll_nearest_mode": 4.5, "within_1sigma_8s": 0.31, "within_2sigma_8s": 0.79},
+)
 
 
 def entries():
@@ -64,9 +73,14 @@ def test_change_table_known_percentages():
 
 def test_absolute_noise_and_calibration_tables():
     absolute = tables.absolute_table(entries())
-    assert absolute.rows == [["MTR", "0.4000", "1.0000", "2.0000", "0.2000"], ["F3", "0.4400", "0.8000", "2.2000", "0.1500"]]
-    noisy = [EvalEntry("MTR", record("MTR", (0.30, 1.50, 3.00, 0.30), noise=1.0)),
-             EvalEntry("F3", record("F3", (0.396, 0.88, 2.42, 0.18), noise=1.0))]
+    assert absolute.rows == [
+        ["MTR", "0.4000", "1.0000", "2.0000", "0.2000"],
+        ["F3", "0.4400", "0.8000", "2.2000", "0.1500"],
+    ]
+    noisy = [
+        EvalEntry("MTR", record("MTR", (0.30, 1.50, 3.00, 0.30), noise=1.0)),
+        EvalEntry("F3", record("F3", (0.396, 0.88, 2.42, 0.18), noise=1.0)),
+    ]
     t = tables.noise_table(entries(), noisy)
     assert t.rows[0][1:4] == ["0.4000", "0.3000", "-25.0%"] and t.rows[0][4:7] == ["1.0000", "1.5000", "+50.0%"]
     assert t.rows[1][1:4] == ["0.4400", "0.3960", "-10.0%"] and t.rows[1][-1] == "+20.0%"
@@ -129,8 +143,24 @@ def test_evaluate_then_make_tables(tmp_path, capsys):
     (tmp_path / "b").mkdir()
     (tmp_path / "b" / "eval_metrics.json").write_text(json.dumps(bare))
     md, tex = tmp_path / "t.md", tmp_path / "t.tex"
-    assert make_tables.main([str(tmp_path / "a" / "eval_metrics.json"), str(tmp_path / "b"), "--names", "F3", "MTR",
-                             "--baseline", "MTR", "--out-md", str(md), "--out-tex", str(tex)]) == 0
+    assert (
+        make_tables.main(
+            [
+                str(tmp_path / "a" / "eval_metrics.json"),
+                str(tmp_path / "b"),
+                "--names",
+                "F3",
+                "MTR",
+                "--baseline",
+                "MTR",
+                "--out-md",
+                str(md),
+                "--out-tex",
+                str(tex),
+            ]
+        )
+        == 0
+    )
     text = md.read_text()
     assert "+100.0%" in text  # F3's mAP is twice the bare record's
     assert "Calibration of the predicted uncertainty" in text and r"\begin{tabular}" in tex.read_text()

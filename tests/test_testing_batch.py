@@ -1,4 +1,5 @@
 """Invariants of mtr_kinematic.testing.make_random_batch against the dataset contract (docs/dataset.md, "Sample layout")."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -77,7 +78,9 @@ def test_centre_object_at_origin_facing_x(batch):
     cur = d["obj_trajs"][rows, d["track_index_to_predict"], 10]
     assert d["obj_trajs_mask"][rows, d["track_index_to_predict"], 10].all()
     assert torch.equal(cur[:, 0:3].abs(), torch.zeros_like(cur[:, 0:3]))
-    assert torch.equal(cur[:, 23], torch.zeros_like(cur[:, 23])) and torch.equal(cur[:, 24], torch.ones_like(cur[:, 24]))
+    assert torch.equal(cur[:, 23], torch.zeros_like(cur[:, 23])) and torch.equal(
+        cur[:, 24], torch.ones_like(cur[:, 24])
+    )
     # centre flag: exactly the centre object, at every valid step
     flag = d["obj_trajs"][..., 9]
     expect = torch.zeros_like(flag)
@@ -103,13 +106,17 @@ def test_agent_attribute_layout(batch):
     assert torch.equal(d["obj_trajs_pos"], x[..., 0:3])
     # type one-hots against obj_types (concatenated per scene); pedestrian channel stays 0 like upstream
     scene_of_row = _rows_scene(batch)
-    offsets = np.concatenate([[0], np.cumsum([int(m[np.flatnonzero(scene_of_row == s)[0]].any(-1).sum())
-                                             for s in range(batch["batch_size"])])])
+    offsets = np.concatenate(
+        [
+            [0],
+            np.cumsum([int(m[np.flatnonzero(scene_of_row == s)[0]].any(-1).sum()) for s in range(batch["batch_size"])]),
+        ]
+    )
     for i in range(x.shape[0]):
         s = scene_of_row[i]
-        types = d["obj_types"][offsets[s]:offsets[s + 1]]
+        types = d["obj_types"][offsets[s] : offsets[s + 1]]
         valid = m[i, : len(types)]
-        assert not m[i, len(types):].any(), "padded agent rows must be all invalid"
+        assert not m[i, len(types) :].any(), "padded agent rows must be all invalid"
         for ch, name in ((6, "TYPE_VEHICLE"), (8, "TYPE_CYCLIST")):
             expect = torch.from_numpy(types == name).float()[:, None] * valid
             assert torch.equal(x[i, : len(types), :, ch], expect), (i, name)
@@ -133,7 +140,9 @@ def test_last_pos_and_padding(batch):
     assert torch.equal(d["obj_trajs_last_pos"], ref)
     assert (~m.any(-1)).any(), "expected padded agent rows"
     assert (~d["map_polylines_mask"].any(-1)).any(), "expected padded polyline rows"
-    assert ((d["map_polylines_mask"].sum(-1) > 0) & (d["map_polylines_mask"].sum(-1) < 20)).any(), "expected partial polylines"
+    assert ((d["map_polylines_mask"].sum(-1) > 0) & (d["map_polylines_mask"].sum(-1) < 20)).any(), (
+        "expected partial polylines"
+    )
 
 
 def test_future_and_gt_consistency(batch):

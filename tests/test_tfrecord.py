@@ -1,10 +1,9 @@
 """Tests for the pure-Python TFRecord reader/writer (mtr_kinematic.data.tfrecord)."""
+
 from __future__ import annotations
 
 import os
 import pickle
-import struct
-from pathlib import Path
 
 import pytest
 
@@ -93,7 +92,7 @@ def test_truncated_file_names_record(tmp_path, cut_record, where):
     path.write_bytes(data)
     seen = []
     with pytest.raises(TFRecordError) as info:
-        for index, rec in iter_tfrecord(path):
+        for _, rec in iter_tfrecord(path):
             seen.append(rec)
     err = info.value
     assert err.index == cut_record

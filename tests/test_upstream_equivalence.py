@@ -8,6 +8,7 @@
 
 Relative error of a tensor = max |portable - upstream| / max |upstream|. Run with ``-s`` to see them.
 """
+
 from __future__ import annotations
 
 import copy
@@ -17,11 +18,15 @@ from pathlib import Path
 
 import pytest
 import torch
+from upstream_support import (
+    UPSTREAM_100PCT_YAML,
+    count_parameters,
+    import_upstream_mtr,
+    two_m_model_config,
+    without_dropout,
+)
 
 from mtr_kinematic.testing import make_random_batch
-from upstream_support import (
-    UPSTREAM_100PCT_YAML, count_parameters, import_upstream_mtr, two_m_model_config, without_dropout,
-)
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
 RTOL = 1e-4  # eval outputs and the total train loss (the issue's bar)
@@ -59,8 +64,9 @@ def _print(title: str, report: dict) -> None:
 # --------------------------------------------------------------------------- manifest (no upstream)
 @pytest.mark.parametrize("name", ["2m", "full"])
 def test_portable_state_dict_matches_upstream_manifest(name, upstream_intention_points_path):
-    from mtr_kinematic.backbone import MotionTransformer
     from easydict import EasyDict
+
+    from mtr_kinematic.backbone import MotionTransformer
 
     manifest = _manifest(name)
     model_cfg = EasyDict(manifest["model_config"])
@@ -126,8 +132,10 @@ def _condition_heads(model: torch.nn.Module, batch: dict) -> None:
             last.weight[rows] *= 100.0
             last.bias[rows] *= 100.0
         captured: list = []
-        hooks = [_last_linear(h).register_forward_hook(lambda m, inp, out, i=i: captured.append((i, inp[0])))
-                 for i, h in enumerate(decoder.motion_cls_heads)]
+        hooks = [
+            _last_linear(h).register_forward_hook(lambda m, inp, out, i=i: captured.append((i, inp[0])))
+            for i, h in enumerate(decoder.motion_cls_heads)
+        ]
         was_training = model.training
         model.eval()
         model(copy.deepcopy(batch))
@@ -168,8 +176,9 @@ def _compare_eval(theirs, ours, batch, report: dict, rtol: float) -> None:
     _check(report, "eval pred_trajs", out_o["pred_trajs"], out_t["pred_trajs"], rtol)
 
 
-def _compare_train(theirs, ours, batch, report: dict, rtol: float, tb_rtol: float, grad_rtol: float | None,
-                   per_parameter: bool = True) -> None:
+def _compare_train(
+    theirs, ours, batch, report: dict, rtol: float, tb_rtol: float, grad_rtol: float | None, per_parameter: bool = True
+) -> None:
     """One train-mode forward/backward of both: loss, tb_dict, disp_dict, gradients, BN statistics."""
     theirs.train(), ours.train()
     theirs.zero_grad(), ours.zero_grad()
@@ -227,10 +236,21 @@ def _model_cfg(up, mtr_root: Path, points: Path, two_m: bool):
     return model_cfg
 
 
-def _run(mtr_root: Path, points: Path, batch: dict, *, two_m: bool, source: str, title: str,
-         dtype: torch.dtype = torch.float32, rtol: float = RTOL, tb_rtol: float = TB_RTOL,
-         grad_rtol: float | None = GRAD_RTOL, per_parameter_grads: bool = True,
-         expect_params: int | None = None) -> dict:
+def _run(
+    mtr_root: Path,
+    points: Path,
+    batch: dict,
+    *,
+    two_m: bool,
+    source: str,
+    title: str,
+    dtype: torch.dtype = torch.float32,
+    rtol: float = RTOL,
+    tb_rtol: float = TB_RTOL,
+    grad_rtol: float | None = GRAD_RTOL,
+    per_parameter_grads: bool = True,
+    expect_params: int | None = None,
+) -> dict:
     """Build both models, copy ``source``'s weights into the other with strict=True, compare.
 
     Train mode runs on the copied random weights; eval mode after :func:`_condition_heads` (applied to
@@ -270,16 +290,29 @@ def _run(mtr_root: Path, points: Path, batch: dict, *, two_m: bool, source: str,
 @pytest.mark.upstream
 def test_equivalence_2m_upstream_weights_into_portable(mtr_root, upstream_intention_points_path):
     batch = make_random_batch(num_scenes=2, centers_per_scene=(2, 3), num_objects=12, num_polylines=40, seed=11)
-    _run(mtr_root, upstream_intention_points_path, batch, two_m=True, source="upstream",
-         title="2M, upstream weights -> portable, float32", expect_params=2_211_922)
+    _run(
+        mtr_root,
+        upstream_intention_points_path,
+        batch,
+        two_m=True,
+        source="upstream",
+        title="2M, upstream weights -> portable, float32",
+        expect_params=2_211_922,
+    )
 
 
 @pytest.mark.upstream
 def test_equivalence_2m_portable_weights_into_upstream(mtr_root, upstream_intention_points_path):
     # 300 polylines > NUM_BASE_MAP_POLYLINES (256): the base map collection really selects
     batch = make_random_batch(num_scenes=3, centers_per_scene=(1, 3, 2), num_objects=16, num_polylines=300, seed=5)
-    _run(mtr_root, upstream_intention_points_path, batch, two_m=True, source="portable",
-         title="2M, portable weights -> upstream, float32, 300 polylines")
+    _run(
+        mtr_root,
+        upstream_intention_points_path,
+        batch,
+        two_m=True,
+        source="portable",
+        title="2M, portable weights -> upstream, float32, 300 polylines",
+    )
 
 
 @pytest.mark.upstream
@@ -287,8 +320,18 @@ def test_equivalence_2m_float64_is_exact(mtr_root, upstream_intention_points_pat
     """In double precision the two implementations agree to rounding (1e-9), so any float32 difference
     above is rounding, not a different computation."""
     batch = make_random_batch(num_scenes=2, centers_per_scene=(3, 2), num_objects=12, num_polylines=280, seed=21)
-    _run(mtr_root, upstream_intention_points_path, batch, two_m=True, source="upstream",
-         title="2M, float64", dtype=torch.float64, rtol=1e-9, tb_rtol=1e-9, grad_rtol=1e-7)
+    _run(
+        mtr_root,
+        upstream_intention_points_path,
+        batch,
+        two_m=True,
+        source="upstream",
+        title="2M, float64",
+        dtype=torch.float64,
+        rtol=1e-9,
+        tb_rtol=1e-9,
+        grad_rtol=1e-7,
+    )
 
 
 @pytest.mark.upstream
@@ -301,8 +344,16 @@ def test_equivalence_full_config_tiny_batch(mtr_root, upstream_intention_points_
     not asserted here; they are asserted per parameter for the 2M config in float32, and to 1e-7 in
     float64, where the two implementations agree exactly."""
     batch = make_random_batch(num_scenes=1, centers_per_scene=2, num_objects=8, num_polylines=30, seed=2)
-    _run(mtr_root, upstream_intention_points_path, batch, two_m=False, source="upstream",
-         title="full config, tiny batch, float32", expect_params=65_781_334, grad_rtol=None)
+    _run(
+        mtr_root,
+        upstream_intention_points_path,
+        batch,
+        two_m=False,
+        source="upstream",
+        title="full config, tiny batch, float32",
+        expect_params=65_781_334,
+        grad_rtol=None,
+    )
 
 
 @pytest.mark.upstream

@@ -1,4 +1,5 @@
 """Tests for the scene statistics (mtr_kinematic.data.stats, tools/womd_stats.py)."""
+
 from __future__ import annotations
 
 import json
@@ -53,13 +54,26 @@ def _sample(trajs: np.ndarray, types, lane_y: float = 0.0, ttp=(0,)) -> dict:
     polylines = np.concatenate([lane, np.zeros((len(x), 3)), np.full((len(x), 1), 2.0)], axis=1).astype(np.float32)
     return {
         "scenario_id": "hand",
-        "track_infos": {"object_id": list(range(len(trajs))), "object_type": list(types),
-                        "trajs": trajs.astype(np.float32)},
-        "map_infos": {"lane": [{"id": 1, "polyline_index": (0, len(x))}], "road_line": [], "road_edge": [],
-                      "stop_sign": [], "crosswalk": [], "speed_bump": [], "all_polylines": polylines},
+        "track_infos": {
+            "object_id": list(range(len(trajs))),
+            "object_type": list(types),
+            "trajs": trajs.astype(np.float32),
+        },
+        "map_infos": {
+            "lane": [{"id": 1, "polyline_index": (0, len(x))}],
+            "road_line": [],
+            "road_edge": [],
+            "stop_sign": [],
+            "crosswalk": [],
+            "speed_bump": [],
+            "all_polylines": polylines,
+        },
         "dynamic_map_infos": {"lane_id": [np.zeros((1, 0))] * 91},
-        "tracks_to_predict": {"track_index": list(ttp), "difficulty": [1] * len(ttp),
-                              "object_type": [types[i] for i in ttp]},
+        "tracks_to_predict": {
+            "track_index": list(ttp),
+            "difficulty": [1] * len(ttp),
+            "object_type": [types[i] for i in ttp],
+        },
         "objects_of_interest": [],
         "current_time_index": 10,
     }
@@ -140,16 +154,37 @@ def test_bad_root_names_the_folder(tmp_path):
 def test_tool_table_json_histograms_and_compare(real_root, tmp_path):
     out_json = tmp_path / "s.json"
     res = subprocess.run(
-        [sys.executable, str(REPO / "tools" / "womd_stats.py"), str(real_root), "--compare", str(real_root),
-         "--names", "real", "again", "--json", str(out_json), "--hist-dir", str(tmp_path / "h"),
-         "--hist-only", "speed_vehicle", "tracks"],
-        cwd=tmp_path, capture_output=True, text=True)
+        [
+            sys.executable,
+            str(REPO / "tools" / "womd_stats.py"),
+            str(real_root),
+            "--compare",
+            str(real_root),
+            "--names",
+            "real",
+            "again",
+            "--json",
+            str(out_json),
+            "--hist-dir",
+            str(tmp_path / "h"),
+            "--hist-only",
+            "speed_vehicle",
+            "tracks",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+    )
     assert res.returncode == 0, res.stderr
     assert "| statistic | real (1 scenes) | again (1 scenes) |" in res.stdout
     assert "| map_points | 19636 | 19636 |" in res.stdout
     data = json.loads(out_json.read_text())
     assert data["real"]["per_scene"]["tracks"]["median"] == 83 == data["again"]["per_scene"]["tracks"]["max"]
     assert sorted(p.name for p in (tmp_path / "h").iterdir()) == ["speed_vehicle.png", "tracks.png"]
-    bad = subprocess.run([sys.executable, str(REPO / "tools" / "womd_stats.py"), str(tmp_path / "nothing")],
-                         cwd=tmp_path, capture_output=True, text=True)
+    bad = subprocess.run(
+        [sys.executable, str(REPO / "tools" / "womd_stats.py"), str(tmp_path / "nothing")],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+    )
     assert bad.returncode == 2 and "processed_scenarios_training" in bad.stderr

@@ -28,6 +28,7 @@ Kernel semantics reproduced (``mtr/ops/*/src/*_v2.cu``, ``knn_gpu.cu``):
 - attention values ``(Q, H, D)``: ``sum_l w[i, l, h] * v[start(b_i) + idx[i, l], h, :]`` over idx != -1,
   with ``start(b)`` the sum of ``key_batch_cnt`` of the samples before ``b``.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -47,7 +48,10 @@ UPSTREAM_100PCT_YAML = Path("tools") / "cfgs" / "waymo" / "mtr+100_percent_data.
 #: The project's ~2M configuration (``cfgs/waymo/_base_/mtr_2m.yaml``; overrides of upstream's 100% yaml MODEL section).
 TWO_M_OVERRIDES: dict[str, dict[str, Any]] = {
     "CONTEXT_ENCODER": {
-        "D_MODEL": 128, "NUM_ATTN_LAYERS": 2, "NUM_ATTN_HEAD": 2, "USE_LOCAL_ATTN": True,
+        "D_MODEL": 128,
+        "NUM_ATTN_LAYERS": 2,
+        "NUM_ATTN_HEAD": 2,
+        "USE_LOCAL_ATTN": True,
         "NUM_CHANNEL_IN_MLP_AGENT": 128,
     },
     "MOTION_DECODER": {"D_MODEL": 128, "NUM_DECODER_LAYERS": 2, "NUM_ATTN_HEAD": 2, "MAP_D_MODEL": 64},
@@ -62,7 +66,7 @@ def reference_knn_batch_mlogk(xyz, query_xyz, batch_idxs, query_batch_offsets, k
     offsets = [int(o) for o in query_batch_offsets.tolist()]
     for b in range(len(offsets) - 1):
         rows = torch.nonzero(batch_idxs.long() == b).flatten()
-        cand = query_xyz[offsets[b]:offsets[b + 1]]
+        cand = query_xyz[offsets[b] : offsets[b + 1]]
         if rows.numel() == 0 or cand.shape[0] == 0:
             continue
         diff = xyz[rows][:, None, :] - cand[None, :, :]
@@ -80,8 +84,9 @@ def _absolute_keys(key_batch_cnt, index_pair_batch, index_pair):
     return torch.where(valid, absolute, torch.zeros_like(absolute)), valid
 
 
-def reference_attention_weight_computation(query_batch_cnt, key_batch_cnt, index_pair_batch, index_pair,
-                                           query_features, key_features):
+def reference_attention_weight_computation(
+    query_batch_cnt, key_batch_cnt, index_pair_batch, index_pair, query_features, key_features
+):
     """Pure-torch local attention logits: ``(Q, H, D)`` queries, ``(K, H, D)`` keys -> ``(Q, L, H)``."""
     absolute, valid = _absolute_keys(key_batch_cnt, index_pair_batch, index_pair)
     keys = key_features[absolute]  # (Q, L, H, D)
@@ -89,8 +94,9 @@ def reference_attention_weight_computation(query_batch_cnt, key_batch_cnt, index
     return logits * valid[..., None].to(logits.dtype)
 
 
-def reference_attention_value_computation(query_batch_cnt, key_batch_cnt, index_pair_batch, index_pair,
-                                          attn_weight, value_features):
+def reference_attention_value_computation(
+    query_batch_cnt, key_batch_cnt, index_pair_batch, index_pair, attn_weight, value_features
+):
     """Pure-torch local attention output: ``(Q, L, H)`` weights, ``(K, H, D)`` values -> ``(Q, H, D)``."""
     absolute, valid = _absolute_keys(key_batch_cnt, index_pair_batch, index_pair)
     values = value_features[absolute]  # (Q, L, H, D)
@@ -107,8 +113,11 @@ def _stub_extension(name: str) -> types.ModuleType:
             raise AttributeError(attr)
 
         def _refuse(*args, **kwargs):
-            raise RuntimeError(f"{name}.{attr} is a stand-in: the CUDA extension was not built; "
-                               "upstream_support should have replaced the Python wrapper calling it")
+            raise RuntimeError(
+                f"{name}.{attr} is a stand-in: the CUDA extension was not built; "
+                "upstream_support should have replaced the Python wrapper calling it"
+            )
+
         return _refuse
 
     module.__getattr__ = __getattr__  # type: ignore[attr-defined]
@@ -117,8 +126,9 @@ def _stub_extension(name: str) -> types.ModuleType:
 
 # ------------------------------------------------------------------------------- the context
 @contextlib.contextmanager
-def import_upstream_mtr(mtr_root: str | os.PathLike, intention_points_file: str | os.PathLike | None = None,
-                        ops: str = "reference") -> Iterator[types.SimpleNamespace]:
+def import_upstream_mtr(
+    mtr_root: str | os.PathLike, intention_points_file: str | os.PathLike | None = None, ops: str = "reference"
+) -> Iterator[types.SimpleNamespace]:
     """Make upstream MTR importable and runnable on the CPU for the ``with`` block.
 
     Args:
@@ -170,9 +180,11 @@ def import_upstream_mtr(mtr_root: str | os.PathLike, intention_points_file: str 
             torch.nn.Module.cuda = lambda self, *args, **kwargs: self  # type: ignore[method-assign]
             knn_utils = importlib.import_module("mtr.ops.knn.knn_utils")
             attention_v2 = importlib.import_module("mtr.ops.attention.attention_utils_v2")
-            for module, attr, fn in ((knn_utils, "knn_batch_mlogk", knn_fn),
-                                     (attention_v2, "attention_weight_computation", weight_fn),
-                                     (attention_v2, "attention_value_computation", value_fn)):
+            for module, attr, fn in (
+                (knn_utils, "knn_batch_mlogk", knn_fn),
+                (attention_v2, "attention_weight_computation", weight_fn),
+                (attention_v2, "attention_value_computation", value_fn),
+            ):
                 restores.append((module, attr, getattr(module, attr)))
                 setattr(module, attr, fn)
 
@@ -192,8 +204,12 @@ def import_upstream_mtr(mtr_root: str | os.PathLike, intention_points_file: str 
             return config_module.cfg_from_yaml_file(str(path), EasyDict())
 
         yield types.SimpleNamespace(
-            mtr_root=root, MotionTransformer=model_module.MotionTransformer, model_module=model_module,
-            config_module=config_module, cfg_from_yaml_file=config_module.cfg_from_yaml_file, load_cfg=load_cfg,
+            mtr_root=root,
+            MotionTransformer=model_module.MotionTransformer,
+            model_module=model_module,
+            config_module=config_module,
+            cfg_from_yaml_file=config_module.cfg_from_yaml_file,
+            load_cfg=load_cfg,
         )
     finally:
         for obj, attr, old in reversed(restores):
@@ -227,8 +243,9 @@ def two_m_model_config(model_cfg: Mapping) -> Any:
 
 def without_dropout(model_cfg: Mapping) -> Any:
     """The MODEL section with ``DROPOUT_OF_ATTN = 0.0`` in encoder and decoder (for exact comparisons)."""
-    return apply_overrides(model_cfg, {"CONTEXT_ENCODER": {"DROPOUT_OF_ATTN": 0.0},
-                                       "MOTION_DECODER": {"DROPOUT_OF_ATTN": 0.0}})
+    return apply_overrides(
+        model_cfg, {"CONTEXT_ENCODER": {"DROPOUT_OF_ATTN": 0.0}, "MOTION_DECODER": {"DROPOUT_OF_ATTN": 0.0}}
+    )
 
 
 def count_parameters(module: torch.nn.Module) -> int:

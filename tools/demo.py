@@ -25,6 +25,7 @@ machine up to float rounding. The runs land where ``tools/train.py`` puts them:
 interrupted demo resumes (a finished training is not repeated, an unfinished one resumes from its last
 checkpoint); a finished demo starts afresh when run again.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -62,25 +63,59 @@ COLUMNS = ("minADE", "minFDE", "MissRate", "mAP", "2-sigma coverage")
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--quick", action="store_true",
-                   help=f"a smaller set and {EPOCHS_QUICK} epochs per model (under a minute on 2 quiet cores)")
-    p.add_argument("--epochs", type=int, default=None,
-                   help=f"epochs each model trains (default {EPOCHS_FULL}, --quick {EPOCHS_QUICK})")
-    p.add_argument("--minutes", type=float, default=None,
-                   help="an upper bound on both trainings together, half each: the epoch that ends past it is the "
-                        "last, and the demo says so (default: none)")
-    p.add_argument("--head", choices=sorted(HEAD_CFGS), default=DEFAULT_HEAD,
-                   help=f"the kinematic head to train against the MTR head (default {DEFAULT_HEAD})")
-    p.add_argument("--seed", type=int, default=DEFAULT_SEED,
-                   help=f"run seed of both trainings (default {DEFAULT_SEED})")
-    p.add_argument("--scenes", type=int, nargs=3, default=None, metavar=("TRAIN", "VAL", "TEST"),
-                   help="synthetic scenes per split (default 96 48 8, --quick 16 8 4)")
-    p.add_argument("--data-root", type=Path, default=REPO_ROOT / "output" / "demo",
-                   help="where the synthetic data, the demo's state and the summary go (default output/demo)")
-    p.add_argument("--output_root", type=Path, default=None,
-                   help="root of the runs' output tree (default: tools/train.py's, <repo>/output)")
-    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
-                   help="processes for generating and preprocessing the data (default min(2, CPUs))")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help=f"a smaller set and {EPOCHS_QUICK} epochs per model (under a minute on 2 quiet cores)",
+    )
+    p.add_argument(
+        "--epochs",
+        type=int,
+        default=None,
+        help=f"epochs each model trains (default {EPOCHS_FULL}, --quick {EPOCHS_QUICK})",
+    )
+    p.add_argument(
+        "--minutes",
+        type=float,
+        default=None,
+        help="an upper bound on both trainings together, half each: the epoch that ends past it is the "
+        "last, and the demo says so (default: none)",
+    )
+    p.add_argument(
+        "--head",
+        choices=sorted(HEAD_CFGS),
+        default=DEFAULT_HEAD,
+        help=f"the kinematic head to train against the MTR head (default {DEFAULT_HEAD})",
+    )
+    p.add_argument(
+        "--seed", type=int, default=DEFAULT_SEED, help=f"run seed of both trainings (default {DEFAULT_SEED})"
+    )
+    p.add_argument(
+        "--scenes",
+        type=int,
+        nargs=3,
+        default=None,
+        metavar=("TRAIN", "VAL", "TEST"),
+        help="synthetic scenes per split (default 96 48 8, --quick 16 8 4)",
+    )
+    p.add_argument(
+        "--data-root",
+        type=Path,
+        default=REPO_ROOT / "output" / "demo",
+        help="where the synthetic data, the demo's state and the summary go (default output/demo)",
+    )
+    p.add_argument(
+        "--output_root",
+        type=Path,
+        default=None,
+        help="root of the runs' output tree (default: tools/train.py's, <repo>/output)",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=min(2, os.cpu_count() or 1),
+        help="processes for generating and preprocessing the data (default min(2, CPUs))",
+    )
     p.add_argument("--preset", default=None, help="synthetic scene preset (default: the generator's, WOMD-like)")
     return p
 
@@ -105,9 +140,18 @@ def _head_name(head: str) -> str:
     return f"{head.upper()} head"
 
 
-def train_and_evaluate(cfg: str, run_dir: Path, common: List[str], sets: List[str], epochs: int,
-                       minutes: float | None, seed: int, state: Dict[str, Any], key: str,
-                       state_file: Path) -> Tuple[Path, Path]:
+def train_and_evaluate(
+    cfg: str,
+    run_dir: Path,
+    common: List[str],
+    sets: List[str],
+    epochs: int,
+    minutes: float | None,
+    seed: int,
+    state: Dict[str, Any],
+    key: str,
+    state_file: Path,
+) -> Tuple[Path, Path]:
     """Train one model for ``epochs`` epochs (at most ``minutes``, unless the demo's state says it is trained) and
     evaluate its last checkpoint on the validation split with ``tools/test.py``'s code; returns
     ``(checkpoint, eval folder)``."""
@@ -119,25 +163,53 @@ def train_and_evaluate(cfg: str, run_dir: Path, common: List[str], sets: List[st
     if done is None:
         t0 = time.monotonic()
         budget = [] if minutes is None else ["--max_minutes", f"{minutes:g}"]
-        code = train_main(["--cfg_file", cfg, *common, "--seed", str(seed), "--epochs", str(epochs), *budget,
-                           "--not_eval_with_train", "--ckpt_save_interval", "1", "--logger_iter_interval", "10",
-                           "--ckpt_save_time_interval", "60", "--set", *sets])
+        code = train_main(
+            [
+                "--cfg_file",
+                cfg,
+                *common,
+                "--seed",
+                str(seed),
+                "--epochs",
+                str(epochs),
+                *budget,
+                "--not_eval_with_train",
+                "--ckpt_save_interval",
+                "1",
+                "--logger_iter_interval",
+                "10",
+                "--ckpt_save_time_interval",
+                "60",
+                "--set",
+                *sets,
+            ]
+        )
         _check(code, f"training {cfg}")
         ckpt = last_epoch_checkpoint(run_dir / "ckpt")
         if ckpt is None:
             raise SystemExit(f"demo: training wrote no checkpoint_epoch_*.pth into {run_dir / 'ckpt'}")
-        done = {"checkpoint": str(ckpt), "epochs": epoch_of(ckpt), "epochs_asked": epochs, "minutes_bound": minutes,
-                "train_minutes": round((time.monotonic() - t0) / 60, 2)}
+        done = {
+            "checkpoint": str(ckpt),
+            "epochs": epoch_of(ckpt),
+            "epochs_asked": epochs,
+            "minutes_bound": minutes,
+            "train_minutes": round((time.monotonic() - t0) / 60, 2),
+        }
         state["trained"][key] = done
         _write_json(state_file, state)
     if done["epochs"] < epochs:
-        print(f"demo: the time bound ({done.get('minutes_bound')} minutes per model, --minutes) cut {cfg}'s training "
-              f"short: {done['epochs']} of {epochs} epochs", flush=True)
+        print(
+            f"demo: the time bound ({done.get('minutes_bound')} minutes per model, --minutes) cut {cfg}'s training "
+            f"short: {done['epochs']} of {epochs} epochs",
+            flush=True,
+        )
     ckpt = Path(done["checkpoint"])
     val_dir = run_dir / "eval" / f"epoch_{done['epochs']}" / "validation"
     if not (val_dir / "eval_metrics.json").is_file():
-        _check(test_main(["--cfg_file", cfg, *common, "--ckpt", str(ckpt), "--eval_tag", "validation",
-                          "--set", *sets]), f"evaluating {ckpt}")
+        _check(
+            test_main(["--cfg_file", cfg, *common, "--ckpt", str(ckpt), "--eval_tag", "validation", "--set", *sets]),
+            f"evaluating {ckpt}",
+        )
     return ckpt, val_dir
 
 
@@ -145,8 +217,12 @@ def constant_velocity(cfg: str, sets: List[str], out_dir: Path) -> Path:
     """Fit the baseline's sigma on the training split, predict the validation split, evaluate it as the
     models are evaluated (``evaluate_predictions``, ``eval_metrics.json``); returns the folder."""
     from mtr_kinematic.config import load_config
-    from mtr_kinematic.evaluation.baselines import (constant_velocity_predictions, dataset_scene_samples,
-                                                    fit_isotropic_sigma, sigma_to_json)
+    from mtr_kinematic.evaluation.baselines import (
+        constant_velocity_predictions,
+        dataset_scene_samples,
+        fit_isotropic_sigma,
+        sigma_to_json,
+    )
     from mtr_kinematic.evaluation.report import evaluate_predictions, write_eval_json
     from mtr_kinematic.utils.atomic import atomic_open
 
@@ -154,15 +230,26 @@ def constant_velocity(cfg: str, sets: List[str], out_dir: Path) -> Path:
         return out_dir
     data_cfg = load_config(cfg, sets).DATA_CONFIG
     sigma = fit_isotropic_sigma(dataset_scene_samples(data_cfg, training=True))
-    _write_json(out_dir / "sigma.json", {"what": "constant velocity's isotropic sigma (m) per future step 1..80, "
-                                                 "ML fit on the training split's residuals", **sigma_to_json(sigma)})
+    _write_json(
+        out_dir / "sigma.json",
+        {
+            "what": "constant velocity's isotropic sigma (m) per future step 1..80, "
+            "ML fit on the training split's residuals",
+            **sigma_to_json(sigma),
+        },
+    )
     preds = constant_velocity_predictions(dataset_scene_samples(data_cfg, training=False), sigma)
     with atomic_open(out_dir / "result.pkl") as f:
         pickle.dump(preds, f)
     result, text = evaluate_predictions(preds, num_modes_for_eval=1)
     print(text, flush=True)
-    write_eval_json(out_dir / "eval_metrics.json", result, name="constant velocity", result_pkl=out_dir / "result.pkl",
-                    num_modes_for_eval=1)
+    write_eval_json(
+        out_dir / "eval_metrics.json",
+        result,
+        name="constant velocity",
+        result_pkl=out_dir / "result.pkl",
+        num_modes_for_eval=1,
+    )
     return out_dir
 
 
@@ -170,22 +257,31 @@ def table_row(metrics: Mapping[str, Any]) -> Dict[str, Any]:
     """The table's numbers from an ``eval_metrics.json`` record (coverage None without ``pred_covs``)."""
     m, calib = metrics["metrics"], metrics.get("calibration") or {}
     cover = calib.get("within_2sigma_all") if calib.get("available") else None
-    return {"minADE": m["minADE"], "minFDE": m["minFDE"], "MissRate": m["MissRate"], "mAP": m["mAP"],
-            "2-sigma coverage": cover}
+    return {
+        "minADE": m["minADE"],
+        "minFDE": m["minFDE"],
+        "MissRate": m["MissRate"],
+        "mAP": m["mAP"],
+        "2-sigma coverage": cover,
+    }
 
 
 def format_table(rows: Sequence[Tuple[str, Any, Mapping[str, Any]]]) -> str:
     """A Markdown table: ``(name, epochs or None, table_row(...))`` per row."""
+
     def num(key: str, v: Any) -> str:
         if v is None:
             return "-"
         return f"{100 * v:.1f} %" if key == "2-sigma coverage" else (f"{v:.3f}" if key != "mAP" else f"{v:.4f}")
 
-    lines = ["| predictor | epochs | minADE (m) | minFDE (m) | MissRate | mAP | 2-sigma coverage |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| predictor | epochs | minADE (m) | minFDE (m) | MissRate | mAP | 2-sigma coverage |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for name, epochs, row in rows:
-        lines.append(f"| {name} | {'-' if epochs is None else epochs} | "
-                     + " | ".join(num(k, row[k]) for k in COLUMNS) + " |")
+        lines.append(
+            f"| {name} | {'-' if epochs is None else epochs} | " + " | ".join(num(k, row[k]) for k in COLUMNS) + " |"
+        )
     return "\n".join(lines)
 
 
@@ -195,7 +291,7 @@ def verdict(head: str, rows: Mapping[str, Mapping[str, Any]]) -> str:
     others = {n: r["minADE"] for n, r in rows.items() if n != head}
     ahead = all(k < v for v in others.values())
     detail = ", ".join(f"{n} {v:.3f} m" for n, v in others.items())
-    return (f"{head} minADE {k:.3f} m: {'ahead of' if ahead else 'NOT ahead of both'} {detail}")
+    return f"{head} minADE {k:.3f} m: {'ahead of' if ahead else 'NOT ahead of both'} {detail}"
 
 
 def run_demo(args: argparse.Namespace) -> Dict[str, Any]:
@@ -219,8 +315,10 @@ def run_demo(args: argparse.Namespace) -> Dict[str, Any]:
     out_root = (args.output_root or ROOT_DIR / "output").resolve()
     head_cfg = HEAD_CFGS[args.head]
     head = _head_name(args.head)
-    runs = {"mtr": out_root / "waymo" / "demo" / Path(MTR_CFG).stem / tag,
-            "head": out_root / "waymo" / "demo" / Path(head_cfg).stem / tag}
+    runs = {
+        "mtr": out_root / "waymo" / "demo" / Path(MTR_CFG).stem / tag,
+        "head": out_root / "waymo" / "demo" / Path(head_cfg).stem / tag,
+    }
     cv_dir = out_root / "waymo" / "demo" / "constant_velocity" / tag / "eval" / "validation"
     demo_root = args.data_root.resolve()
     data_root = demo_root / size
@@ -241,15 +339,29 @@ def run_demo(args: argparse.Namespace) -> Dict[str, Any]:
         _write_json(state_file, state)
     changed = {k: (state.get(k), v) for k, v in settings.items() if state.get(k) != v}
     if changed:
-        raise SystemExit(f"demo: {state_file} belongs to an unfinished demo with other settings ("
-                         + ", ".join(f"{k} {old} there, {new} now" for k, (old, new) in changed.items())
-                         + "); finish it with its settings or delete that file to start afresh")
+        raise SystemExit(
+            f"demo: {state_file} belongs to an unfinished demo with other settings ("
+            + ", ".join(f"{k} {old} there, {new} now" for k, (old, new) in changed.items())
+            + "); finish it with its settings or delete that file to start afresh"
+        )
     seed = int(state["seed"])
 
-    _step(1, steps, f"synthetic WOMD: {n_train} training, {n_val} validation, {n_test} testing scenes -> "
-                    f"preprocessing -> intention points ({data_root})")
-    ws = build_synthetic_workspace(data_root, num_train=n_train, num_val=n_val, num_test=n_test, seed=0,
-                                   workers=max(1, args.workers), preset=args.preset, progress=True)
+    _step(
+        1,
+        steps,
+        f"synthetic WOMD: {n_train} training, {n_val} validation, {n_test} testing scenes -> "
+        f"preprocessing -> intention points ({data_root})",
+    )
+    ws = build_synthetic_workspace(
+        data_root,
+        num_train=n_train,
+        num_val=n_val,
+        num_test=n_test,
+        seed=0,
+        workers=max(1, args.workers),
+        preset=args.preset,
+        progress=True,
+    )
     sets = workspace_overrides(ws)
     common = ["--extra_tag", tag, "--workers", "1", "--tune_cpu_allocator"]
     if args.output_root is not None:
@@ -257,58 +369,105 @@ def run_demo(args: argparse.Namespace) -> Dict[str, Any]:
 
     half = None if args.minutes is None else args.minutes / 2
     bound = "" if half is None else f", at most {half:g} minutes"
-    _step(2, steps, f"training the MTR head ({MTR_CFG}, seed {seed}) for {n_epochs} epochs{bound}, then evaluating it "
-                    "(tools/train.py's and tools/test.py's code; an interrupted demo resumes here)")
-    mtr_ckpt, mtr_val = train_and_evaluate(MTR_CFG, runs["mtr"], common, sets, n_epochs, half, seed, state, "mtr",
-                                           state_file)
+    _step(
+        2,
+        steps,
+        f"training the MTR head ({MTR_CFG}, seed {seed}) for {n_epochs} epochs{bound}, then evaluating it "
+        "(tools/train.py's and tools/test.py's code; an interrupted demo resumes here)",
+    )
+    mtr_ckpt, mtr_val = train_and_evaluate(
+        MTR_CFG, runs["mtr"], common, sets, n_epochs, half, seed, state, "mtr", state_file
+    )
     _step(3, steps, f"training the {head} ({head_cfg}, seed {seed}) for {n_epochs} epochs{bound}, then evaluating it")
-    head_ckpt, head_val = train_and_evaluate(head_cfg, runs["head"], common, sets, n_epochs, half, seed, state,
-                                             args.head, state_file)
+    head_ckpt, head_val = train_and_evaluate(
+        head_cfg, runs["head"], common, sets, n_epochs, half, seed, state, args.head, state_file
+    )
 
-    _step(4, steps, "constant velocity: sigma fitted on the training split, the validation split predicted and "
-                    "evaluated as the models are (official Waymo metrics, calibration)")
+    _step(
+        4,
+        steps,
+        "constant velocity: sigma fitted on the training split, the validation split predicted and "
+        "evaluated as the models are (official Waymo metrics, calibration)",
+    )
     constant_velocity(MTR_CFG, sets, cv_dir)
 
     _step(5, steps, "the table (validation split; metrics averaged over vehicles, pedestrians, cyclists)")
-    records = {"constant velocity": json.loads((cv_dir / "eval_metrics.json").read_text()),
-               "MTR head": json.loads((mtr_val / "eval_metrics.json").read_text()),
-               head: json.loads((head_val / "eval_metrics.json").read_text())}
-    epochs = {"constant velocity": None, "MTR head": state["trained"]["mtr"]["epochs"],
-              head: state["trained"][args.head]["epochs"]}
+    records = {
+        "constant velocity": json.loads((cv_dir / "eval_metrics.json").read_text()),
+        "MTR head": json.loads((mtr_val / "eval_metrics.json").read_text()),
+        head: json.loads((head_val / "eval_metrics.json").read_text()),
+    }
+    epochs = {
+        "constant velocity": None,
+        "MTR head": state["trained"]["mtr"]["epochs"],
+        head: state["trained"][args.head]["epochs"],
+    }
     rows = {name: table_row(rec) for name, rec in records.items()}
     table = format_table([(name, epochs[name], rows[name]) for name in records])
     counts = records[head].get("object_counts", {})
-    print(f"{records[head].get('num_scenarios')} validation scenes, {records[head].get('num_objects')} objects "
-          f"({', '.join(f'{k[5:].lower()} {v}' for k, v in counts.items() if v)}); 2-sigma coverage: share of "
-          "ground-truth points inside the nearest mode's 2-sigma ellipse (calibrated: 86.5 %)")
-    caption = (f"Validation split after {epochs['MTR head']} (MTR head) and {epochs[head]} ({head}) epochs: early "
-               "training; docs/results.md has the converged suite")
+    print(
+        f"{records[head].get('num_scenarios')} validation scenes, {records[head].get('num_objects')} objects "
+        f"({', '.join(f'{k[5:].lower()} {v}' for k, v in counts.items() if v)}); 2-sigma coverage: share of "
+        "ground-truth points inside the nearest mode's 2-sigma ellipse (calibrated: 86.5 %)"
+    )
+    caption = (
+        f"Validation split after {epochs['MTR head']} (MTR head) and {epochs[head]} ({head}) epochs: early "
+        "training; docs/results.md has the converged suite"
+    )
     print(caption)
     print(table)
     line = verdict(head, rows)
     print(line, flush=True)
     (demo_root / f"table_{size}.md").write_text(caption + "\n\n" + table + "\n\n" + line + "\n")
 
-    _step(6, steps, f"predicting the testing split with the {head} and writing a submission (tools/test.py --submission)")
+    _step(
+        6, steps, f"predicting the testing split with the {head} and writing a submission (tools/test.py --submission)"
+    )
     test_dir = runs["head"] / "eval" / f"epoch_{epochs[head]}" / "testing"
     if not (test_dir / "submission.tar.gz").is_file():
-        _check(test_main(["--cfg_file", head_cfg, *common, "--ckpt", str(head_ckpt), "--eval_tag", "testing",
-                          "--submission", str(META), "--set", *workspace_overrides(ws, "testing")]), "the submission")
+        _check(
+            test_main(
+                [
+                    "--cfg_file",
+                    head_cfg,
+                    *common,
+                    "--ckpt",
+                    str(head_ckpt),
+                    "--eval_tag",
+                    "testing",
+                    "--submission",
+                    str(META),
+                    "--set",
+                    *workspace_overrides(ws, "testing"),
+                ]
+            ),
+            "the submission",
+        )
 
-    _step(7, steps, f"figures: the first {FIGURE_SCENES} validation scenes for the three predictors (1-sigma "
-                    "ellipses), the training curves")
+    _step(
+        7,
+        steps,
+        f"figures: the first {FIGURE_SCENES} validation scenes for the three predictors (1-sigma "
+        "ellipses), the training curves",
+    )
     from mtr_kinematic.visualization.curves import plot_training_curves
     from mtr_kinematic.visualization.scenario import plot_side_by_side
 
     fig_dir = demo_root / f"figures_{size}"
-    results = [("constant velocity (sigma fitted on training)", load_result_file(cv_dir / "result.pkl")),
-               (f"MTR head, {epochs['MTR head']} epochs (early training)", load_result_file(mtr_val / "result.pkl")),
-               (f"{head}, {epochs[head]} epochs (early training)", load_result_file(head_val / "result.pkl"))]
-    scene_pngs = plot_side_by_side(results, fig_dir, ws.data_root / "processed_scenarios_validation",
-                                   num=FIGURE_SCENES)
+    results = [
+        ("constant velocity (sigma fitted on training)", load_result_file(cv_dir / "result.pkl")),
+        (f"MTR head, {epochs['MTR head']} epochs (early training)", load_result_file(mtr_val / "result.pkl")),
+        (f"{head}, {epochs[head]} epochs (early training)", load_result_file(head_val / "result.pkl")),
+    ]
+    scene_pngs = plot_side_by_side(results, fig_dir, ws.data_root / "processed_scenarios_validation", num=FIGURE_SCENES)
     # the training batches' vehicle ADE (metres, both models' losses log it; the losses are not comparable)
-    curve_png = plot_training_curves([runs["mtr"], runs["head"]], fig_dir / "training_curves.png",
-                                     names=["MTR head", head], eval_keys=(), train_key=CURVE_KEY)
+    curve_png = plot_training_curves(
+        [runs["mtr"], runs["head"]],
+        fig_dir / "training_curves.png",
+        names=["MTR head", head],
+        eval_keys=(),
+        train_key=CURVE_KEY,
+    )
 
     _step(8, steps, "summary")
     outputs: List[tuple] = [
@@ -333,16 +492,22 @@ def run_demo(args: argparse.Namespace) -> Dict[str, Any]:
         ("training curves", curve_png),
     ]
     summary = {
-        "seed": seed, "head": args.head, "scenes": {"train": n_train, "val": n_val, "test": n_test},
-        "epochs": n_epochs, "minutes_bound": args.minutes, "minutes": round((time.monotonic() - t_start) / 60, 1),
+        "seed": seed,
+        "head": args.head,
+        "scenes": {"train": n_train, "val": n_val, "test": n_test},
+        "epochs": n_epochs,
+        "minutes_bound": args.minutes,
+        "minutes": round((time.monotonic() - t_start) / 60, 1),
         "trained": state["trained"],
         "validation": {name: {"epochs": epochs[name], **rows[name]} for name in records},
         "verdict": line,
         "outputs": {name: str(path) for name, path in outputs},
     }
     width = max(len(name) for name, _ in outputs)
-    print(f"\ndemo finished in {summary['minutes']} min (seed {seed}): MTR head {epochs['MTR head']} epoch(s), "
-          f"{head} {epochs[head]} epoch(s) of {n_train} synthetic scenes")
+    print(
+        f"\ndemo finished in {summary['minutes']} min (seed {seed}): MTR head {epochs['MTR head']} epoch(s), "
+        f"{head} {epochs[head]} epoch(s) of {n_train} synthetic scenes"
+    )
     for name, path in outputs:
         print(f"  {name:<{width}}  {path}")
     _write_json(summary_file, summary)

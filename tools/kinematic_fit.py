@@ -16,6 +16,7 @@ paper's configs) and from the best free initial state; see :mod:`mtr_kinematic.e
 Writes ``DIR/kinematic_fit.md`` (the table, also printed), ``DIR/kinematic_fit.json`` (every summary
 number) and ``DIR/ade_hist.png`` / ``DIR/fde8_hist.png``. Runs from any working directory.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,12 +36,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("data_root", type=Path, help="preprocessed root (holds processed_scenarios_<split>/ and the infos)")
     p.add_argument("--split", default="validation", help="training, validation (default) or another preprocessed split")
     p.add_argument("--out", type=Path, required=True, help="folder for kinematic_fit.md / .json and the histograms")
-    p.add_argument("--cfg_file", default=DEFAULT_CFG,
-                   help=f"config whose MODEL.MOTION_DECODER.KINEMATICS gives INITIAL_STATE, the wheelbase rule and the "
-                        f"steering bound (default {DEFAULT_CFG}; any kinematic config of cfgs/waymo has the same)")
-    p.add_argument("--tracks", choices=("predict", "all"), default="predict",
-                   help="predict: the scenes' tracks to predict (default); all: every vehicle, pedestrian and cyclist "
-                        "valid now with a valid future step")
+    p.add_argument(
+        "--cfg_file",
+        default=DEFAULT_CFG,
+        help=f"config whose MODEL.MOTION_DECODER.KINEMATICS gives INITIAL_STATE, the wheelbase rule and the "
+        f"steering bound (default {DEFAULT_CFG}; any kinematic config of cfgs/waymo has the same)",
+    )
+    p.add_argument(
+        "--tracks",
+        choices=("predict", "all"),
+        default="predict",
+        help="predict: the scenes' tracks to predict (default); all: every vehicle, pedestrian and cyclist "
+        "valid now with a valid future step",
+    )
     p.add_argument("--max_scenes", type=int, default=None, help="only the first N scenes of the split")
     p.add_argument("--batch_size", type=int, default=32, help="scenes per batch (default 32)")
     p.add_argument("--workers", type=int, default=0, help="data loader workers (default 0)")
@@ -71,8 +79,10 @@ def _dataset(args):
     dataset = WaymoDataset(data_cfg, training=False)
     kin = cfg.MODEL.MOTION_DECODER.get("KINEMATICS")
     if kin is None:
-        raise ValueError(f"--cfg_file {args.cfg_file} has no MODEL.MOTION_DECODER.KINEMATICS block; give a kinematic "
-                         "config (e.g. cfgs/waymo/mtr_f4_100pct.yaml)")
+        raise ValueError(
+            f"--cfg_file {args.cfg_file} has no MODEL.MOTION_DECODER.KINEMATICS block; give a kinematic "
+            "config (e.g. cfgs/waymo/mtr_f4_100pct.yaml)"
+        )
     from mtr_kinematic.heads.config import parse_kinematics_config
 
     return dataset, parse_kinematics_config(kin)
@@ -99,8 +109,11 @@ class _AllTracks:
         trajs = np.asarray(tracks["trajs"])
         cur = int(scene["current_time_index"])
         types = np.asarray(tracks["object_type"])
-        keep = (np.isin(types, ["TYPE_VEHICLE", "TYPE_PEDESTRIAN", "TYPE_CYCLIST"]) & (trajs[:, cur, 9] > 0)
-                & (trajs[:, cur + 1:, 9] > 0).any(axis=1))
+        keep = (
+            np.isin(types, ["TYPE_VEHICLE", "TYPE_PEDESTRIAN", "TYPE_CYCLIST"])
+            & (trajs[:, cur, 9] > 0)
+            & (trajs[:, cur + 1 :, 9] > 0).any(axis=1)
+        )
         centers = np.flatnonzero(keep)
         if centers.size == 0:
             centers = np.asarray(scene["tracks_to_predict"]["track_index"])
@@ -134,8 +147,9 @@ def main(argv=None) -> int:
         print(f"error: no scene with a track to predict in {args.data_root} ({args.split})", file=sys.stderr)
         return 2
     source = _AllTracks(dataset) if args.tracks == "all" else dataset
-    loader = torch.utils.data.DataLoader(source, batch_size=args.batch_size, shuffle=False, num_workers=args.workers,
-                                         collate_fn=source.collate_batch)
+    loader = torch.utils.data.DataLoader(
+        source, batch_size=args.batch_size, shuffle=False, num_workers=args.workers, collate_fn=source.collate_batch
+    )
     steer = (kin.per_type[0] if kin.per_type else kin.default_rollout).steer_bound
     parts, types = [], []
     for batch in tqdm(loader, desc="fitting", unit="batch"):
@@ -143,25 +157,43 @@ def main(argv=None) -> int:
         rows = center_type_rows(inp, torch.device("cpu")) if kin.per_type else None
         init = center_initial_state(inp, kin, torch.device("cpu"), torch.float64, rows)
         gt = torch.as_tensor(inp["center_gt_trajs"]).double()
-        parts.append(rep.fit_tracks(gt[..., 0:2], torch.as_tensor(inp["center_gt_trajs_mask"]) > 0, init, dt=kin.dt,
-                                    steer_bound=steer, free_init=not args.no_free_init))
+        parts.append(
+            rep.fit_tracks(
+                gt[..., 0:2],
+                torch.as_tensor(inp["center_gt_trajs_mask"]) > 0,
+                init,
+                dt=kin.dt,
+                steer_bound=steer,
+                free_init=not args.no_free_init,
+            )
+        )
         types.append(np.asarray(inp["center_objects_type"]))
     fits, types = rep.merge(parts), np.concatenate(types)
     summary = rep.summarize(fits, types)
     which = "tracks to predict" if args.tracks == "predict" else "tracks (every valid vehicle, pedestrian, cyclist)"
-    title = args.title or (f"Representation error of the best fit, {args.data_root.resolve().name} ({args.split}, "
-                           f"{len(dataset)} scenes, {len(types)} {which})")
+    title = args.title or (
+        f"Representation error of the best fit, {args.data_root.resolve().name} ({args.split}, "
+        f"{len(dataset)} scenes, {len(types)} {which})"
+    )
     table = rep.markdown_table(summary, title)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "kinematic_fit.md").write_text(table)
-    record = {"data_root": str(args.data_root.resolve()), "split": args.split, "scenes": len(dataset),
-              "tracks": args.tracks,
-              "cfg_file": args.cfg_file, "dt": kin.dt, "steer_bound": steer, "summary": summary}
+    record = {
+        "data_root": str(args.data_root.resolve()),
+        "split": args.split,
+        "scenes": len(dataset),
+        "tracks": args.tracks,
+        "cfg_file": args.cfg_file,
+        "dt": kin.dt,
+        "steer_bound": steer,
+        "summary": summary,
+    }
     (args.out / "kinematic_fit.json").write_text(json.dumps(record, indent=1))
     hists = [] if args.no_plots else rep.save_histograms(fits, types, args.out)
     print(table)
-    print(f"wrote {args.out / 'kinematic_fit.md'}, {args.out / 'kinematic_fit.json'}"
-          + "".join(f", {h}" for h in hists))
+    print(
+        f"wrote {args.out / 'kinematic_fit.md'}, {args.out / 'kinematic_fit.json'}" + "".join(f", {h}" for h in hists)
+    )
     return 0
 
 

@@ -9,6 +9,7 @@ refuse a submission that misses scenarios or tracks to predict, listing them. A 
 unsafe input file ends with exit code 2 and one line on stderr naming it; the pickles are read with the
 restricted unpickler (--trust_pickles to lift it for trusted files).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -56,16 +57,18 @@ def _submit(args: argparse.Namespace) -> int:
             num_params = count
         print(f"{args.ckpt}: {count} parameters ({format_num_parameters(count)})")
     elif "num_model_parameters" not in meta:
-        raise InputFileError(f"{args.meta}: field 'num_model_parameters' is missing; set it there or give --ckpt "
-                             "to count it")
+        raise InputFileError(
+            f"{args.meta}: field 'num_model_parameters' is missing; set it there or give --ckpt to count it"
+        )
     infos = None
     if args.infos is not None:
         with about(args.infos):
             infos = load_infos(args.infos)
     with about(args.result_pkl):
         pred_dicts = load_result_file(args.result_pkl)
-        out = write_submission(pred_dicts, meta, args.out, infos=infos, num_model_parameters=num_params,
-                               shard_size=args.shard_size)
+        out = write_submission(
+            pred_dicts, meta, args.out, infos=infos, num_model_parameters=num_params, shard_size=args.shard_size
+        )
     print(f"wrote {out}")
     return 0
 

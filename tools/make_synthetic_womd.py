@@ -9,6 +9,7 @@ Example::
 writes ``training.tfrecord-00000-of-00004`` ... into OUT_DIR. Runs from any working directory.
 The same arguments give byte-identical files, whatever ``--workers`` is.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,16 +29,32 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("out_dir", type=Path, help="output folder for the shards (created)")
     p.add_argument("--num-scenarios", type=int, default=100, help="total scenarios (default 100)")
     p.add_argument("--num-shards", type=int, default=1, help="number of TFRecord files (default 1)")
-    p.add_argument("--seed", type=int, default=None,
-                   help="dataset seed (default: 0 training, 1 validation, 2 testing, so splits differ)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="dataset seed (default: 0 training, 1 validation, 2 testing, so splits differ)",
+    )
     p.add_argument("--workers", type=int, default=1, help="generator processes (default 1)")
-    p.add_argument("--split", choices=SPLITS, default="training",
-                   help="shard name prefix; 'testing' keeps only the 11 history steps valid (default training)")
-    p.add_argument("--preset", choices=PRESETS, default="womd",
-                   help="womd: WOMD-like city scenes (default); simple: one road or intersection, few agents, "
-                        "bicycle-model vehicles, no noise (small and fast, for tests)")
-    p.add_argument("--realism", choices=tuple(REALISM_LEVELS), default="womd",
-                   help="motion/observation noise level of the womd preset: clean, womd (default) or noisy")
+    p.add_argument(
+        "--split",
+        choices=SPLITS,
+        default="training",
+        help="shard name prefix; 'testing' keeps only the 11 history steps valid (default training)",
+    )
+    p.add_argument(
+        "--preset",
+        choices=PRESETS,
+        default="womd",
+        help="womd: WOMD-like city scenes (default); simple: one road or intersection, few agents, "
+        "bicycle-model vehicles, no noise (small and fast, for tests)",
+    )
+    p.add_argument(
+        "--realism",
+        choices=tuple(REALISM_LEVELS),
+        default="womd",
+        help="motion/observation noise level of the womd preset: clean, womd (default) or noisy",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     for name in ("num_scenarios", "num_shards", "workers"):
@@ -54,15 +71,25 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> int:
     args = parse_args(argv)
     t0 = time.perf_counter()
-    paths = write_synthetic_shards(args.out_dir, args.num_scenarios, args.num_shards, seed=args.seed,
-                                   workers=args.workers, split=args.split, progress=not args.no_progress,
-                                   preset=args.preset, realism=args.realism)
+    paths = write_synthetic_shards(
+        args.out_dir,
+        args.num_scenarios,
+        args.num_shards,
+        seed=args.seed,
+        workers=args.workers,
+        split=args.split,
+        progress=not args.no_progress,
+        preset=args.preset,
+        realism=args.realism,
+    )
     elapsed = time.perf_counter() - t0
     size = sum(p.stat().st_size for p in paths)
     rate = args.num_scenarios / elapsed if elapsed > 0 else float("inf")
-    print(f"wrote {args.num_scenarios} {args.split} scenarios (seed {args.seed}, preset {args.preset}) into {len(paths)} shard(s) "
-          f"under {args.out_dir.resolve()}: {size / 1e6:.1f} MB in {elapsed:.1f} s "
-          f"({rate:.1f} scenarios/s, {args.workers} worker(s))")
+    print(
+        f"wrote {args.num_scenarios} {args.split} scenarios (seed {args.seed}, preset {args.preset}) into {len(paths)} shard(s) "
+        f"under {args.out_dir.resolve()}: {size / 1e6:.1f} MB in {elapsed:.1f} s "
+        f"({rate:.1f} scenarios/s, {args.workers} worker(s))"
+    )
     for p in paths:
         print(f"  {p.name}  {p.stat().st_size / 1e6:.1f} MB")
     return 0

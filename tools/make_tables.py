@@ -9,6 +9,7 @@ other method per class (avg, vehicle, pedestrian, cyclist); with --noisy (one pe
 positional argument, same order), the noise-degradation table; the calibration table when any run has
 calibration. Prints the Markdown; --out-md / --out-tex write the files.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -23,10 +24,17 @@ if str(REPO_ROOT) not in sys.path:  # run from a checkout without an install
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description="Paper tables from evaluation JSONs")
     p.add_argument("runs", nargs="+", type=Path, help="eval_metrics.json files or run folders")
-    p.add_argument("--names", nargs="+", default=None, help="method names, one per run (default: from the JSON or path)")
+    p.add_argument(
+        "--names", nargs="+", default=None, help="method names, one per run (default: from the JSON or path)"
+    )
     p.add_argument("--baseline", default=None, help="method name to compare against (percentage-change table)")
-    p.add_argument("--noisy", nargs="+", type=Path, default=None,
-                   help="perturbed-input evaluations, one per run in the same order (noise-degradation table)")
+    p.add_argument(
+        "--noisy",
+        nargs="+",
+        type=Path,
+        default=None,
+        help="perturbed-input evaluations, one per run in the same order (noise-degradation table)",
+    )
     p.add_argument("--out-md", type=Path, default=None, help="Markdown file to write")
     p.add_argument("--out-tex", type=Path, default=None, help="LaTeX file to write")
     return p

@@ -6,6 +6,7 @@
 Reads every tensorboard event file under each RUN_DIR (``tensorboard/``, ``eval/**/tensorboard_val/``).
 Eval scalars are logged per epoch; --iters_per_epoch puts them on the loss's iteration axis.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,8 +33,14 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from mtr_kinematic.visualization.curves import plot_training_curves
 
-    out = plot_training_curves(args.runs, args.out, names=args.names, eval_keys=args.eval_keys,
-                               train_key=args.train_key, iters_per_epoch=args.iters_per_epoch)
+    out = plot_training_curves(
+        args.runs,
+        args.out,
+        names=args.names,
+        eval_keys=args.eval_keys,
+        train_key=args.train_key,
+        iters_per_epoch=args.iters_per_epoch,
+    )
     print(f"wrote {out}")
     return 0
 

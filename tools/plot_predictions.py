@@ -6,6 +6,7 @@ predicted modes with 1-sigma ellipses every second (ellipses need pred_covs in t
 SCENE_PKL_DIR is the split's processed folder (``processed_scenarios_<split>/sample_<id>.pkl``); a
 scenario without a pickle there is drawn without the map. Writes ``DIR/<scenario_id>.png``.
 """
+
 from __future__ import annotations
 
 import argparse

@@ -4,6 +4,7 @@
 
 Default output: ``output/rollouts/rollout_demo.png`` under the repository root (from any working directory).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -20,8 +21,12 @@ DEFAULT_OUT = REPO_ROOT / "output" / "rollouts" / "rollout_demo.png"
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description="Rollout demo: F1-F4 mean trajectories with uncertainty ellipses.")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"PNG to write (default: {DEFAULT_OUT})")
-    p.add_argument("--variance", default="ekf", choices=["paper", "independent", "ekf"],
-                   help="variance mode of the filled ellipses (default: ekf)")
+    p.add_argument(
+        "--variance",
+        default="ekf",
+        choices=["paper", "independent", "ekf"],
+        help="variance mode of the filled ellipses (default: ekf)",
+    )
     return p
 
 

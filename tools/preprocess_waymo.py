@@ -14,6 +14,7 @@ skipped. Exit status: 0 when everything was processed, 1 when any record or file
 still written and listed), 2 for bad arguments or missing folders. Never imports TensorFlow; runs from
 any working directory.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -91,8 +92,10 @@ def main(argv: Optional[List[str]] = None) -> int:
         f"{errors} error(s); output in {Path(args.out_root).resolve()}"
     )
     if errors:
-        print(f"FAILED: {errors} record(s)/file(s) could not be processed (listed above); rerun to retry them",
-              file=sys.stderr)
+        print(
+            f"FAILED: {errors} record(s)/file(s) could not be processed (listed above); rerun to retry them",
+            file=sys.stderr,
+        )
         return 1
     return 0
 

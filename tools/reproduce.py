@@ -26,6 +26,7 @@ OUT/scenes/<id>.png, from the finished runs' folders under OUT:
 
     python tools/reproduce.py --suite converged --out output/study_converged --scenes 8cd55fb21ab3a8e4
 """
+
 from __future__ import annotations
 
 import argparse
@@ -44,19 +45,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--suite", required=True, choices=SUITES)
     p.add_argument("--out", type=Path, required=True, help="folder for the runs, logs, tables and results.json")
     p.add_argument("--gpus", type=int, default=0, help="processes per run through tools/dist_train.sh (0/1: one)")
-    p.add_argument("--methods", nargs="+", default=None, choices=ALL_METHODS,
-                   help="default: the suite's (paper: the 7 methods; cpu: those and, at 100pct, f2_ekf f3_ekf f4_ekf "
-                        "f1_residual f3_residual mixed; smoke: base f3)")
+    p.add_argument(
+        "--methods",
+        nargs="+",
+        default=None,
+        choices=ALL_METHODS,
+        help="default: the suite's (paper: the 7 methods; cpu: those and, at 100pct, f2_ekf f3_ekf f4_ekf "
+        "f1_residual f3_residual mixed; smoke: base f3)",
+    )
     p.add_argument("--seeds", nargs="+", type=int, default=None, help="default: the suite's")
-    p.add_argument("--jobs", type=int, default=None,
-                   help="runs at a time, the CPU cores split between them (default: cpu suite 2, others 1)")
-    p.add_argument("--records", type=Path, default=None, metavar="DIR",
-                   help="folder of the per-run records (and constant_velocity.json): runs recorded there are skipped "
-                        "and the tables are built from the records (default: --suite converged "
-                        "docs/results/converged/, the other suites none)")
-    p.add_argument("--scenes", nargs="+", default=None, metavar="ID",
-                   help="draw these validation scenes from the finished runs (constant velocity and --methods, "
-                        "default base f2) into OUT/scenes/ and exit; trains nothing")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=None,
+        help="runs at a time, the CPU cores split between them (default: cpu suite 2, others 1)",
+    )
+    p.add_argument(
+        "--records",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="folder of the per-run records (and constant_velocity.json): runs recorded there are skipped "
+        "and the tables are built from the records (default: --suite converged "
+        "docs/results/converged/, the other suites none)",
+    )
+    p.add_argument(
+        "--scenes",
+        nargs="+",
+        default=None,
+        metavar="ID",
+        help="draw these validation scenes from the finished runs (constant velocity and --methods, "
+        "default base f2) into OUT/scenes/ and exit; trains nothing",
+    )
     return p
 
 

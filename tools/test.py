@@ -7,6 +7,7 @@
 
 Writes result.pkl and eval_metrics.json under output/<group>/<tag>/<extra_tag>/eval/; see ``--help``.
 """
+
 from __future__ import annotations
 
 import sys

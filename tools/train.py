@@ -6,6 +6,7 @@
 
 Outputs go to output/<group>/<tag>/<extra_tag>/ under the repository root; see ``--help`` and the README.
 """
+
 from __future__ import annotations
 
 import sys

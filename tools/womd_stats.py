@@ -14,6 +14,7 @@ scenes, pooled rows (speeds, accelerations, yaw rates, curvatures, jitter, lane 
 moving tracks) as ``median [p5, p95] p99``. ``--compare`` adds a second root as a second column.
 Runs from any working directory.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -34,12 +35,18 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--compare-split", default=None, help="split of --compare (default: --split)")
     p.add_argument("--json", type=Path, default=None, help="write the summaries to this JSON file")
     p.add_argument("--hist-dir", type=Path, default=None, help="write one histogram PNG per statistic here")
-    p.add_argument("--hist-only", nargs="+", default=None, metavar="NAME",
-                   help="with --hist-dir: plot only these statistics (names as in the table)")
+    p.add_argument(
+        "--hist-only",
+        nargs="+",
+        default=None,
+        metavar="NAME",
+        help="with --hist-dir: plot only these statistics (names as in the table)",
+    )
     p.add_argument("--max-scenes", type=int, default=None, help="read only the first N scenes of each root")
     p.add_argument("--workers", type=int, default=1, help="processes reading the pickles (default 1)")
-    p.add_argument("--names", nargs=2, default=None, metavar=("NAME", "OTHER"),
-                   help="column names (default: the folder names)")
+    p.add_argument(
+        "--names", nargs=2, default=None, metavar=("NAME", "OTHER"), help="column names (default: the folder names)"
+    )
     args = p.parse_args(argv)
     if args.workers < 1:
         p.error(f"--workers must be >= 1, got {args.workers}")

@@ -17,6 +17,7 @@ can be measured against new ones. ``--tune-allocator``: each child calls
 ``acceleration.tune_cpu_allocator()`` before its warm-up (as ``tools/train.py`` and ``test.py`` do on CPU), which takes the page faults
 of fresh large blocks, and much of the run-to-run spread, out of the comparison.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -51,7 +52,9 @@ torch.manual_seed(0)
 model = MotionTransformer(cfg)
 """
 
-_CHILD = CHILD_SETUP + r"""
+_CHILD = (
+    CHILD_SETUP
+    + r"""
 steps, threads = int(sys.argv[2]), int(sys.argv[3])
 torch.set_num_threads(threads)
 if sys.argv[4] == "1":
@@ -82,14 +85,20 @@ for name, fn in (("train", train), ("eval", evaluate)):
 out["maxrss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 print("RESULT " + json.dumps(out))
 """
+)
 
 
 def require_checkouts(roots: list[Path], tool: str) -> None:
     """Refuse a folder that is not a checkout of this repository, saying how to make one."""
     for root in roots:
-        if not (root / "mtr_kinematic" / "__init__.py").is_file() or not (root / "cfgs/waymo/_base_/mtr_2m.yaml").is_file():
-            raise SystemExit(f"{tool}: {root} is not a checkout of this repository (no mtr_kinematic/ "
-                             "or cfgs/waymo/_base_/mtr_2m.yaml); make one with `git worktree add PATH COMMIT`")
+        if (
+            not (root / "mtr_kinematic" / "__init__.py").is_file()
+            or not (root / "cfgs/waymo/_base_/mtr_2m.yaml").is_file()
+        ):
+            raise SystemExit(
+                f"{tool}: {root} is not a checkout of this repository (no mtr_kinematic/ "
+                "or cfgs/waymo/_base_/mtr_2m.yaml); make one with `git worktree add PATH COMMIT`"
+            )
 
 
 def run_child(tool: str, child: str, root: Path, *args) -> dict:
@@ -99,11 +108,18 @@ def run_child(tool: str, child: str, root: Path, *args) -> dict:
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     if proc.returncode or not lines:
         raise SystemExit(f"{tool}: the run on {root} failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
-    return json.loads(lines[-1][len("RESULT "):])
+    return json.loads(lines[-1][len("RESULT ") :])
 
 
-def parse_checkout_args(tool: str, description: str, argv: list[str] | None, count_flag: str, count_help: str,
-                        count_default: int, allocator_flag: bool = False) -> argparse.Namespace:
+def parse_checkout_args(
+    tool: str,
+    description: str,
+    argv: list[str] | None,
+    count_flag: str,
+    count_help: str,
+    count_default: int,
+    allocator_flag: bool = False,
+) -> argparse.Namespace:
     """The command line both checkout benchmarks share: checkout roots, ``--rounds``, ``--threads`` and one count
     (``count_flag``), all counts at least 1 and every root a checkout (else a SystemExit naming ``tool``); with
     ``allocator_flag`` also ``--tune-allocator``."""
@@ -113,8 +129,11 @@ def parse_checkout_args(tool: str, description: str, argv: list[str] | None, cou
     ap.add_argument(count_flag, type=int, default=count_default, help=count_help)
     ap.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     if allocator_flag:
-        ap.add_argument("--tune-allocator", action="store_true",
-                        help="each child calls acceleration.tune_cpu_allocator() before its warm-up, as the CPU tools do")
+        ap.add_argument(
+            "--tune-allocator",
+            action="store_true",
+            help="each child calls acceleration.tune_cpu_allocator() before its warm-up, as the CPU tools do",
+        )
     args = ap.parse_args(argv)
     require_checkouts(args.checkouts, tool)
     count = getattr(args, count_flag.lstrip("-"))
@@ -141,22 +160,36 @@ def run_checkout(root: Path, steps: int, threads: int, tune_allocator: bool = Fa
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = parse_checkout_args("bench_checkouts", __doc__, argv, "--steps",
-                               "timed steps per run after one warm-up (default 3)", 3, allocator_flag=True)
-    print(f"{args.rounds} rounds x {len(args.checkouts)} checkouts, {args.steps} timed steps each, "
-          f"{args.threads} threads" + (", allocator tuned" if args.tune_allocator else ""), flush=True)
-    results = alternate(args.checkouts, args.rounds,
-                        lambda root: run_checkout(root, args.steps, args.threads, args.tune_allocator),
-                        lambda res: f"train {res['train']:7.3f} s  eval {res['eval']:7.3f} s  "
-                                    f"peak RSS {res['maxrss_mib']:6.0f} MiB")
+    args = parse_checkout_args(
+        "bench_checkouts",
+        __doc__,
+        argv,
+        "--steps",
+        "timed steps per run after one warm-up (default 3)",
+        3,
+        allocator_flag=True,
+    )
+    print(
+        f"{args.rounds} rounds x {len(args.checkouts)} checkouts, {args.steps} timed steps each, "
+        f"{args.threads} threads" + (", allocator tuned" if args.tune_allocator else ""),
+        flush=True,
+    )
+    results = alternate(
+        args.checkouts,
+        args.rounds,
+        lambda root: run_checkout(root, args.steps, args.threads, args.tune_allocator),
+        lambda res: f"train {res['train']:7.3f} s  eval {res['eval']:7.3f} s  peak RSS {res['maxrss_mib']:6.0f} MiB",
+    )
     print(f"\n{'checkout':40s} {'train (s)':>10s} {'eval (s)':>10s} {'peak RSS (MiB)':>15s}   vs first")
     first = None
     for root, runs in results.items():
         means = [statistics.fmean(run[k] for run in runs) for k in ("train", "eval", "maxrss_mib")]
         first = first or means
         ratio = "  ".join(f"{f / m:.2f}x" for f, m in zip(first[:2], means[:2]))
-        print(f"{str(root):40s} {means[0]:10.3f} {means[1]:10.3f} {means[2]:15.0f}   {ratio}  "
-              f"RSS {means[2] / first[2] - 1:+.0%}")
+        print(
+            f"{str(root):40s} {means[0]:10.3f} {means[1]:10.3f} {means[2]:15.0f}   {ratio}  "
+            f"RSS {means[2] / first[2] - 1:+.0%}"
+        )
     print("(mean of the rounds' medians; 'vs first' = the first checkout's time over this one's: >1 is faster)")
 
 

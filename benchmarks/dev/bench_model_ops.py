@@ -21,6 +21,7 @@ backward with a random output gradient (``fwd+bwd``, the training step's share).
 rounds and its ratio to the first checkout. Interfaces used exist in every checkout since the portable backbone
 (the names above), so old commits can be measured against new ones; an op a checkout does not call is left out.
 """
+
 from __future__ import annotations
 
 import statistics
@@ -33,7 +34,9 @@ from bench_checkouts import CHILD_SETUP, alternate, parse_checkout_args, run_chi
 #: Ops timed with a backward pass too.
 BACKWARD_OPS = ("attn_weights", "attn_values")
 
-_CHILD = CHILD_SETUP + r"""
+_CHILD = (
+    CHILD_SETUP
+    + r"""
 repeats, threads = int(sys.argv[2]), int(sys.argv[3])
 torch.set_num_threads(threads)
 import importlib
@@ -100,10 +103,13 @@ def median_time(fn):
 out = {}
 for name, entries in calls.items():
     out[name] = {"calls": len(entries), "fwd": median_time(lambda: run_forward(entries))}
-    if name in (""" + ", ".join(repr(n) for n in BACKWARD_OPS) + r"""):
+    if name in ("""
+    + ", ".join(repr(n) for n in BACKWARD_OPS)
+    + r"""):
         out[name]["fwd+bwd"] = median_time(with_grad(entries))
 print("RESULT " + json.dumps(out))
 """
+)
 
 
 def run_checkout(root: Path, repeats: int, threads: int) -> dict:
@@ -121,12 +127,20 @@ def _columns(res: dict) -> list[tuple[str, str]]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = parse_checkout_args("bench_model_ops", __doc__, argv, "--repeats",
-                               "timed replays of each op per run (default 5)", 5)
-    print(f"{args.rounds} rounds x {len(args.checkouts)} checkouts, {args.repeats} replays each, "
-          f"{args.threads} threads; ms for all of an op's calls in one forward", flush=True)
-    results = alternate(args.checkouts, args.rounds, lambda root: run_checkout(root, args.repeats, args.threads),
-                        lambda res: "  ".join(f"{op} {kind} {res[op][kind] * 1e3:6.1f}" for op, kind in _columns(res)))
+    args = parse_checkout_args(
+        "bench_model_ops", __doc__, argv, "--repeats", "timed replays of each op per run (default 5)", 5
+    )
+    print(
+        f"{args.rounds} rounds x {len(args.checkouts)} checkouts, {args.repeats} replays each, "
+        f"{args.threads} threads; ms for all of an op's calls in one forward",
+        flush=True,
+    )
+    results = alternate(
+        args.checkouts,
+        args.rounds,
+        lambda root: run_checkout(root, args.repeats, args.threads),
+        lambda res: "  ".join(f"{op} {kind} {res[op][kind] * 1e3:6.1f}" for op, kind in _columns(res)),
+    )
     print()
     first = None
     for root, runs in results.items():

@@ -14,6 +14,7 @@ Dropout masks come from the global generator, so a change in how they are drawn 
 gradients (and not in eval); ``--no-dropout`` sets every dropout probability of the model to 0 for the training
 pass, so that such a change does not hide whether the rest of the computation is the same.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,7 +28,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_checkouts import CHILD_SETUP, require_checkouts  # noqa: E402
 
-_CHILD = CHILD_SETUP + r"""
+_CHILD = (
+    CHILD_SETUP
+    + r"""
 threads, out_path, no_dropout = int(sys.argv[2]), sys.argv[3], sys.argv[4] == "1"
 torch.set_num_threads(threads)
 if no_dropout:  # nn.Dropout modules and the attention modules' float probabilities
@@ -51,14 +54,20 @@ for name, p in model.named_parameters():
 torch.save(tensors, out_path)
 print("SAVED")
 """
+)
 
 
 def run_checkout(root: Path, threads: int, out_path: Path, no_dropout: bool = False) -> dict[str, torch.Tensor]:
     """One child process on ``root``; the tensors it computed."""
-    proc = subprocess.run([sys.executable, "-c", _CHILD, str(root), str(threads), str(out_path), str(int(no_dropout))],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-c", _CHILD, str(root), str(threads), str(out_path), str(int(no_dropout))],
+        capture_output=True,
+        text=True,
+    )
     if proc.returncode or "SAVED" not in proc.stdout:
-        raise SystemExit(f"compare_checkouts: the run on {root} failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
+        raise SystemExit(
+            f"compare_checkouts: the run on {root} failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}"
+        )
     return torch.load(out_path)
 
 
@@ -94,8 +103,12 @@ def compare(ref: dict[str, torch.Tensor], other: dict[str, torch.Tensor]) -> lis
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("checkouts", nargs="+", type=Path, help="roots of checkouts of this repository (worktrees); "
-                    "the first is the reference")
+    ap.add_argument(
+        "checkouts",
+        nargs="+",
+        type=Path,
+        help="roots of checkouts of this repository (worktrees); the first is the reference",
+    )
     ap.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     ap.add_argument("--no-dropout", action="store_true", help="every dropout probability 0 in the training pass")
     args = ap.parse_args(argv)
@@ -105,10 +118,14 @@ def main(argv: list[str] | None = None) -> None:
     if args.threads < 1:
         raise SystemExit("compare_checkouts: --threads must be at least 1")
     with tempfile.TemporaryDirectory(prefix="compare_checkouts_") as tmp:
-        results = [run_checkout(root, args.threads, Path(tmp) / f"{i}.pt", args.no_dropout)
-                   for i, root in enumerate(args.checkouts)]
-    print(f"reference: {args.checkouts[0]} ({len(results[0])} tensors: eval outputs, loss, parameter gradients; "
-          f"{args.threads} threads{'; training without dropout' if args.no_dropout else ''})")
+        results = [
+            run_checkout(root, args.threads, Path(tmp) / f"{i}.pt", args.no_dropout)
+            for i, root in enumerate(args.checkouts)
+        ]
+    print(
+        f"reference: {args.checkouts[0]} ({len(results[0])} tensors: eval outputs, loss, parameter gradients; "
+        f"{args.threads} threads{'; training without dropout' if args.no_dropout else ''})"
+    )
     for root, res in zip(args.checkouts[1:], results[1:]):
         print(f"{root}:")
         for line in compare(results[0], res):

@@ -9,6 +9,7 @@ dicts; they reject a second class under a taken name):
 A plugin registers with ``DECODERS.register(MyDecoder)`` before :class:`MotionTransformer` is built and
 sets ``MODEL.MOTION_DECODER.NAME: MyDecoder``.
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -21,8 +22,15 @@ from .context_encoder import MTREncoder
 from .motion_decoder import MTRDecoder
 
 __all__ = [
-    "ENCODERS", "DECODERS", "encoder_registry", "decoder_registry",
-    "build_context_encoder", "build_motion_decoder", "MotionTransformer", "MTREncoder", "MTRDecoder",
+    "ENCODERS",
+    "DECODERS",
+    "encoder_registry",
+    "decoder_registry",
+    "build_context_encoder",
+    "build_motion_decoder",
+    "MotionTransformer",
+    "MTREncoder",
+    "MTRDecoder",
 ]
 
 ENCODERS = Registry("context encoder")

@@ -16,6 +16,7 @@ is what the tests compare against. :func:`tune_cpu_allocator` is called on CPU b
 Numerics (``tests/test_acceleration.py``): compiling changes float summation order only; ``bf16`` / ``fp16``
 autocast run the matrix products in 16-bit floats (figures: ``benchmarks/bench_backbone.py``, docs/performance.md).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -151,11 +152,19 @@ def _pad_hook(agent_bucket: int, polyline_bucket: int):
         if args and isinstance(args[0], dict) and "input_dict" in args[0]:
             return (pad_batch_to_buckets(args[0], agent_bucket, polyline_bucket),) + tuple(args[1:]), kwargs
         return None
+
     return hook
 
 
-def compile_model(model: nn.Module, enabled: bool = True, *, pad_to_buckets: bool = True, agent_bucket: int = 32,
-                  polyline_bucket: int = 64, **compile_kwargs: Any) -> nn.Module:
+def compile_model(
+    model: nn.Module,
+    enabled: bool = True,
+    *,
+    pad_to_buckets: bool = True,
+    agent_bucket: int = 32,
+    polyline_bucket: int = 64,
+    **compile_kwargs: Any,
+) -> nn.Module:
     """``torch.compile`` a model (or return it unchanged when ``enabled`` is False).
 
     The data-dependent parts (kNN, map collection, the blocked local-attention products, the compaction
@@ -179,7 +188,8 @@ def compile_model(model: nn.Module, enabled: bool = True, *, pad_to_buckets: boo
         return model
     if pad_to_buckets and not getattr(model, "_mtr_bucket_hook", None):
         model._mtr_bucket_hook = model.register_forward_pre_hook(
-            _pad_hook(agent_bucket, polyline_bucket), with_kwargs=True)
+            _pad_hook(agent_bucket, polyline_bucket), with_kwargs=True
+        )
     compile_kwargs.setdefault("dynamic", True)
     return torch.compile(model, **compile_kwargs)
 

@@ -11,6 +11,7 @@ path that MTR's configs use:
   sample, with the same xy sine embedding as the local path and zeros for invalid tokens;
 * config values are validated with errors naming the key.
 """
+
 from __future__ import annotations
 
 from typing import Any, Mapping
@@ -29,9 +30,16 @@ __all__ = ["MTREncoder", "ENCODER_CONFIG_KEYS", "validate_encoder_config"]
 
 _SECTION = "MODEL.CONTEXT_ENCODER"
 _POSITIVE_INT_KEYS = (
-    "NUM_INPUT_ATTR_AGENT", "NUM_INPUT_ATTR_MAP", "NUM_CHANNEL_IN_MLP_AGENT", "NUM_CHANNEL_IN_MLP_MAP",
-    "NUM_LAYER_IN_MLP_AGENT", "NUM_LAYER_IN_MLP_MAP", "NUM_LAYER_IN_PRE_MLP_MAP", "D_MODEL",
-    "NUM_ATTN_LAYERS", "NUM_ATTN_HEAD",
+    "NUM_INPUT_ATTR_AGENT",
+    "NUM_INPUT_ATTR_MAP",
+    "NUM_CHANNEL_IN_MLP_AGENT",
+    "NUM_CHANNEL_IN_MLP_MAP",
+    "NUM_LAYER_IN_MLP_AGENT",
+    "NUM_LAYER_IN_MLP_MAP",
+    "NUM_LAYER_IN_PRE_MLP_MAP",
+    "D_MODEL",
+    "NUM_ATTN_LAYERS",
+    "NUM_ATTN_HEAD",
 )
 #: Optional keys and their defaults (upstream's ``.get`` defaults; ``LOCAL_ATTN_KERNEL`` is ours).
 _OPTIONAL_DEFAULTS: dict[str, Any] = {
@@ -42,8 +50,15 @@ _OPTIONAL_DEFAULTS: dict[str, Any] = {
 }
 #: Every key ``MTREncoder`` understands.
 ENCODER_CONFIG_KEYS = ("NAME",) + _POSITIVE_INT_KEYS + tuple(_OPTIONAL_DEFAULTS)
-_INPUT_KEYS = ("obj_trajs", "obj_trajs_mask", "map_polylines", "map_polylines_mask", "obj_trajs_last_pos",
-               "map_polylines_center", "track_index_to_predict")
+_INPUT_KEYS = (
+    "obj_trajs",
+    "obj_trajs_mask",
+    "map_polylines",
+    "map_polylines_mask",
+    "obj_trajs_last_pos",
+    "map_polylines_center",
+    "track_index_to_predict",
+)
 
 
 def _is_int(v: Any) -> bool:
@@ -77,14 +92,19 @@ def validate_encoder_config(config: Mapping[str, Any]) -> dict[str, Any]:
     if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0.0 <= float(p) < 1.0:
         raise ValueError(f"{_SECTION}.DROPOUT_OF_ATTN must be a number in [0, 1), got {p!r}")
     if cfg["D_MODEL"] % cfg["NUM_ATTN_HEAD"] != 0:
-        raise ValueError(f"{_SECTION}: D_MODEL={cfg['D_MODEL']} must be a multiple of "
-                         f"NUM_ATTN_HEAD={cfg['NUM_ATTN_HEAD']}")
+        raise ValueError(
+            f"{_SECTION}: D_MODEL={cfg['D_MODEL']} must be a multiple of NUM_ATTN_HEAD={cfg['NUM_ATTN_HEAD']}"
+        )
     if cfg["NUM_LAYER_IN_MLP_AGENT"] < 2:
-        raise ValueError(f"{_SECTION}.NUM_LAYER_IN_MLP_AGENT must be >= 2 (one layer before and at least one "
-                         f"after the pooling), got {cfg['NUM_LAYER_IN_MLP_AGENT']}")
+        raise ValueError(
+            f"{_SECTION}.NUM_LAYER_IN_MLP_AGENT must be >= 2 (one layer before and at least one "
+            f"after the pooling), got {cfg['NUM_LAYER_IN_MLP_AGENT']}"
+        )
     if cfg["NUM_LAYER_IN_PRE_MLP_MAP"] >= cfg["NUM_LAYER_IN_MLP_MAP"]:
-        raise ValueError(f"{_SECTION}: NUM_LAYER_IN_PRE_MLP_MAP={cfg['NUM_LAYER_IN_PRE_MLP_MAP']} must be smaller "
-                         f"than NUM_LAYER_IN_MLP_MAP={cfg['NUM_LAYER_IN_MLP_MAP']}")
+        raise ValueError(
+            f"{_SECTION}: NUM_LAYER_IN_PRE_MLP_MAP={cfg['NUM_LAYER_IN_PRE_MLP_MAP']} must be smaller "
+            f"than NUM_LAYER_IN_MLP_MAP={cfg['NUM_LAYER_IN_MLP_MAP']}"
+        )
     if cfg["USE_LOCAL_ATTN"]:
         k = cfg["NUM_OF_ATTN_NEIGHBORS"]
         if k is None:
@@ -92,13 +112,16 @@ def validate_encoder_config(config: Mapping[str, Any]) -> dict[str, Any]:
         if not _is_int(k) or k <= 0:
             raise ValueError(f"{_SECTION}.NUM_OF_ATTN_NEIGHBORS must be a positive integer, got {k!r}")
     if cfg["LOCAL_ATTN_KERNEL"] not in ("auto", "gather", "dense"):
-        raise ValueError(f"{_SECTION}.LOCAL_ATTN_KERNEL must be 'auto', 'gather' or 'dense', "
-                         f"got {cfg['LOCAL_ATTN_KERNEL']!r}")
+        raise ValueError(
+            f"{_SECTION}.LOCAL_ATTN_KERNEL must be 'auto', 'gather' or 'dense', got {cfg['LOCAL_ATTN_KERNEL']!r}"
+        )
     return cfg
 
 
-_EMPTY_ROWS = ("have no valid agent or map token (obj_trajs_mask and map_polylines_mask are all False); every "
-               "centre-object row needs one")
+_EMPTY_ROWS = (
+    "have no valid agent or map token (obj_trajs_mask and map_polylines_mask are all False); every "
+    "centre-object row needs one"
+)
 
 
 def _check_rows_have_tokens(token_mask: torch.Tensor) -> None:
@@ -145,9 +168,14 @@ class MTREncoder(nn.Module):
         )
         self.use_local_attn = cfg["USE_LOCAL_ATTN"]
         self.self_attn_layers = nn.ModuleList(
-            TransformerEncoderLayer(d_model=d_model, nhead=cfg["NUM_ATTN_HEAD"], dim_feedforward=4 * d_model,
-                                    dropout=float(cfg["DROPOUT_OF_ATTN"]), normalize_before=False,
-                                    use_local_attn=self.use_local_attn)
+            TransformerEncoderLayer(
+                d_model=d_model,
+                nhead=cfg["NUM_ATTN_HEAD"],
+                dim_feedforward=4 * d_model,
+                dropout=float(cfg["DROPOUT_OF_ATTN"]),
+                normalize_before=False,
+                use_local_attn=self.use_local_attn,
+            )
             for _ in range(cfg["NUM_ATTN_LAYERS"])
         )
         if self.use_local_attn:
@@ -156,8 +184,9 @@ class MTREncoder(nn.Module):
         self.num_out_channels = d_model
 
     # ------------------------------------------------------------------ token transformer
-    def apply_local_attn(self, x: torch.Tensor, x_mask: torch.Tensor, x_pos: torch.Tensor,
-                         num_of_neighbors: int) -> torch.Tensor:
+    def apply_local_attn(
+        self, x: torch.Tensor, x_mask: torch.Tensor, x_pos: torch.Tensor, num_of_neighbors: int
+    ) -> torch.Tensor:
         """Local self-attention of every valid token over its ``num_of_neighbors`` nearest valid tokens.
 
         Args:
@@ -178,8 +207,14 @@ class MTREncoder(nn.Module):
         counts = x_mask.sum(dim=1).int()
         pos_embedding = gen_sineembed_for_position(take_rows(x_pos, rows, 2)[:, 0:2], hidden_dim=d_model)
         for layer in self.self_attn_layers:
-            tokens = layer(src=tokens, pos=pos_embedding, index_pair=neighbours, query_batch_cnt=counts,
-                           key_batch_cnt=counts, index_pair_batch=token_batch)
+            tokens = layer(
+                src=tokens,
+                pos=pos_embedding,
+                index_pair=neighbours,
+                query_batch_cnt=counts,
+                key_batch_cnt=counts,
+                index_pair_batch=token_batch,
+            )
         return put_rows(tokens, rows, (batch_size, num_tokens))  # tokens' dtype (bf16/fp16 under autocast)
 
     def apply_global_attn(self, x: torch.Tensor, x_mask: torch.Tensor, x_pos: torch.Tensor) -> torch.Tensor:
@@ -220,8 +255,11 @@ class MTREncoder(nn.Module):
         self._check(t, "map_polylines", 4, last=cfg["NUM_INPUT_ATTR_MAP"], what="NUM_INPUT_ATTR_MAP")
         p, pts = t["map_polylines"].shape[1:3]
         expected = {
-            "obj_trajs_mask": (n, a, steps), "map_polylines_mask": (n, p, pts), "obj_trajs_last_pos": (n, a, 3),
-            "map_polylines_center": (n, p, 3), "track_index_to_predict": (n,),
+            "obj_trajs_mask": (n, a, steps),
+            "map_polylines_mask": (n, p, pts),
+            "obj_trajs_last_pos": (n, a, 3),
+            "map_polylines_center": (n, p, 3),
+            "track_index_to_predict": (n,),
         }
         for k, shape in expected.items():
             if tuple(t[k].shape) != shape:
@@ -237,8 +275,10 @@ class MTREncoder(nn.Module):
     def _check(t, key, ndim, last, what):
         v = t[key]
         if v.dim() != ndim or v.shape[-1] != last:
-            raise ValueError(f"MTREncoder: input_dict['{key}'] must be {ndim}-D with last dim {last} "
-                             f"(CONTEXT_ENCODER.{what}), got shape {tuple(v.shape)}")
+            raise ValueError(
+                f"MTREncoder: input_dict['{key}'] must be {ndim}-D with last dim {last} "
+                f"(CONTEXT_ENCODER.{what}), got shape {tuple(v.shape)}"
+            )
 
     # ------------------------------------------------------------------ forward
     def forward(self, batch_dict: dict) -> dict:
@@ -271,8 +311,9 @@ class MTREncoder(nn.Module):
         token_pos = torch.cat([t["obj_trajs_last_pos"], t["map_polylines_center"]], dim=1)
         _check_rows_have_tokens(token_mask)
         if self.use_local_attn:
-            token_feat = self.apply_local_attn(token_feat, token_mask, token_pos,
-                                               num_of_neighbors=self._cfg["NUM_OF_ATTN_NEIGHBORS"])
+            token_feat = self.apply_local_attn(
+                token_feat, token_mask, token_pos, num_of_neighbors=self._cfg["NUM_OF_ATTN_NEIGHBORS"]
+            )
         else:
             token_feat = self.apply_global_attn(token_feat, token_mask, token_pos)
 

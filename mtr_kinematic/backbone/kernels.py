@@ -23,6 +23,7 @@ Ops call :func:`kernel_path` with a tensor (or device) they work on and get ``'r
 ``'device'``. The choice is made in the forward pass; backward passes follow what the forward chose. The setting is
 process-wide inside a ``with`` block (not per thread).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -31,8 +32,18 @@ from typing import Iterator, List, Optional, Union
 
 import torch
 
-__all__ = ["DEVICE_BLOCK_SHARE", "ENV_VAR", "KERNELS", "check_kernels", "configured_kernels", "device_block_bytes",
-           "kernel_path", "requested_kernels", "sample_blocks", "use_kernels"]
+__all__ = [
+    "DEVICE_BLOCK_SHARE",
+    "ENV_VAR",
+    "KERNELS",
+    "check_kernels",
+    "configured_kernels",
+    "device_block_bytes",
+    "kernel_path",
+    "requested_kernels",
+    "sample_blocks",
+    "use_kernels",
+]
 
 #: The accepted values of ``MODEL.KERNELS`` / :func:`use_kernels` / :data:`ENV_VAR`.
 KERNELS = ("auto", "cpu", "device", "reference")
@@ -47,8 +58,10 @@ _configured: List[str] = []
 def check_kernels(value: object, where: str = "MODEL.KERNELS") -> str:
     """Return ``value`` if it is one of :data:`KERNELS`, else raise ``ValueError`` naming ``where``."""
     if not isinstance(value, str) or value not in KERNELS:
-        raise ValueError(f"{where}={value!r} is invalid; allowed values: {', '.join(KERNELS)} "
-                         "(auto: cpu kernels for CPU tensors, device kernels elsewhere)")
+        raise ValueError(
+            f"{where}={value!r} is invalid; allowed values: {', '.join(KERNELS)} "
+            "(auto: cpu kernels for CPU tensors, device kernels elsewhere)"
+        )
     return value
 
 
@@ -99,8 +112,10 @@ def kernel_path(where: Union[torch.Tensor, torch.device, str]) -> str:
     if requested == "auto":
         return "cpu" if device.type == "cpu" else "device"
     if requested == "cpu" and device.type != "cpu":
-        raise ValueError(f"kernels 'cpu' run CPU tensors only, got a tensor on {device}; use auto, device or "
-                         f"reference (MODEL.KERNELS, {ENV_VAR} or use_kernels)")
+        raise ValueError(
+            f"kernels 'cpu' run CPU tensors only, got a tensor on {device}; use auto, device or "
+            f"reference (MODEL.KERNELS, {ENV_VAR} or use_kernels)"
+        )
     return requested
 
 

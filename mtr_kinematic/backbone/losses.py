@@ -8,6 +8,7 @@ Channel layout of a Gaussian trajectory (``pred_trajs[..., c]``), agent frame of
 ``0, 1`` mean x, y (m); ``2, 3`` raw log sigma x, y; ``4`` raw correlation rho.
 The isotropic variant (``use_square_gmm``) has 3 channels: x, y, one raw log sigma.
 """
+
 from __future__ import annotations
 
 from typing import Optional, Sequence, Tuple

@@ -5,6 +5,7 @@ with ``pred_scores (N, K)`` and ``pred_trajs (N, K, F, 7)``. The module tree is
 ``context_encoder.*`` / ``motion_decoder.*`` as upstream, so upstream ``model_state`` dicts load with
 ``strict=True``. Checkpoint helpers keep upstream's behaviour and return ``(it, epoch)``.
 """
+
 from __future__ import annotations
 
 import logging
@@ -22,7 +23,9 @@ __all__ = ["MotionTransformer", "load_checkpoint"]
 _LOG = logging.getLogger(__name__)
 
 
-def load_checkpoint(filename: Union[str, os.PathLike], map_location: Any = None, weights_only: bool = True) -> Dict[str, Any]:
+def load_checkpoint(
+    filename: Union[str, os.PathLike], map_location: Any = None, weights_only: bool = True
+) -> Dict[str, Any]:
     """``torch.load`` a checkpoint dict with an explicit ``weights_only`` and clear errors.
 
     MTR's checkpoints (tensors, ints, strings, optimizer dicts) load with ``weights_only=True``, the
@@ -45,7 +48,9 @@ def load_checkpoint(filename: Union[str, os.PathLike], map_location: Any = None,
         ) from err
     if not isinstance(checkpoint, Mapping) or "model_state" not in checkpoint:
         keys = sorted(checkpoint) if isinstance(checkpoint, Mapping) else type(checkpoint).__name__
-        raise KeyError(f"checkpoint {filename} has no 'model_state' entry (found {keys}); expected MTR's checkpoint dict")
+        raise KeyError(
+            f"checkpoint {filename} has no 'model_state' entry (found {keys}); expected MTR's checkpoint dict"
+        )
     return dict(checkpoint)
 
 
@@ -91,13 +96,19 @@ class MotionTransformer(nn.Module):
         """The decoder's loss of the last training forward."""
         return self.motion_decoder.get_loss()
 
-    def _open(self, filename: Union[str, os.PathLike], to_cpu: bool, weights_only: bool,
-              logger: logging.Logger) -> Dict[str, Any]:
+    def _open(
+        self, filename: Union[str, os.PathLike], to_cpu: bool, weights_only: bool, logger: logging.Logger
+    ) -> Dict[str, Any]:
         """Read a checkpoint onto the CPU (``to_cpu``) or this model's device, logging where and which version."""
         location = torch.device("cpu") if to_cpu else next(self.parameters()).device
         checkpoint = load_checkpoint(filename, map_location=location, weights_only=weights_only)
-        logger.info("reading checkpoint %s (%d model entries) onto %s%s", filename, len(checkpoint["model_state"]),
-                    location, "" if checkpoint.get("version") is None else f", written by {checkpoint['version']}")
+        logger.info(
+            "reading checkpoint %s (%d model entries) onto %s%s",
+            filename,
+            len(checkpoint["model_state"]),
+            location,
+            "" if checkpoint.get("version") is None else f", written by {checkpoint['version']}",
+        )
         return checkpoint
 
     @staticmethod
@@ -113,14 +124,22 @@ class MotionTransformer(nn.Module):
         for name in unknown:
             logger.info("skipped (not found in model): %s %s", name, tuple(disk_state[name].shape))
         for name in reshaped:
-            logger.info("skipped (shape does not match): %s, checkpoint %s vs model %s", name,
-                        tuple(disk_state[name].shape), tuple(own_shapes[name]))
+            logger.info(
+                "skipped (shape does not match): %s, checkpoint %s vs model %s",
+                name,
+                tuple(disk_state[name].shape),
+                tuple(own_shapes[name]),
+            )
         dropped = set(unknown) | set(reshaped)
         return {name: value for name, value in disk_state.items() if name not in dropped}
 
     def load_params_with_optimizer(
-        self, filename: Union[str, os.PathLike], to_cpu: bool = False, optimizer: Optional[torch.optim.Optimizer] = None,
-        logger: Optional[logging.Logger] = None, weights_only: bool = True,
+        self,
+        filename: Union[str, os.PathLike],
+        to_cpu: bool = False,
+        optimizer: Optional[torch.optim.Optimizer] = None,
+        logger: Optional[logging.Logger] = None,
+        weights_only: bool = True,
     ) -> Tuple[float, int]:
         """Resume: load ``model_state`` strictly (and ``optimizer_state`` when an optimizer is given).
 
@@ -137,12 +156,18 @@ class MotionTransformer(nn.Module):
         self.load_state_dict(checkpoint["model_state"], strict=True)
         if optimizer is not None:
             optimizer.load_state_dict(checkpoint["optimizer_state"])
-        logger.info("restored all %d model entries%s", len(checkpoint["model_state"]),
-                    " and the optimizer state" if optimizer is not None else "")
+        logger.info(
+            "restored all %d model entries%s",
+            len(checkpoint["model_state"]),
+            " and the optimizer state" if optimizer is not None else "",
+        )
         return self._progress(checkpoint)
 
     def load_params_from_file(
-        self, filename: Union[str, os.PathLike], logger: Optional[logging.Logger] = None, to_cpu: bool = False,
+        self,
+        filename: Union[str, os.PathLike],
+        logger: Optional[logging.Logger] = None,
+        to_cpu: bool = False,
         weights_only: bool = True,
     ) -> Tuple[float, int]:
         """Load the entries of ``model_state`` whose key and shape match this model; log the rest.
@@ -154,6 +179,11 @@ class MotionTransformer(nn.Module):
         checkpoint = self._open(filename, to_cpu, weights_only, logger)
         usable = self._compatible_entries(checkpoint["model_state"], logger)
         missing = self.load_state_dict(usable, strict=False).missing_keys  # nothing unexpected after the filter
-        logger.info("loaded %d of the model's %d entries; %d left at their initial values: %s",
-                    len(usable), len(usable) + len(missing), len(missing), missing)
+        logger.info(
+            "loaded %d of the model's %d entries; %d left at their initial values: %s",
+            len(usable),
+            len(usable) + len(missing),
+            len(missing),
+            missing,
+        )
         return self._progress(checkpoint)

@@ -20,6 +20,7 @@ upstream's so ``model_state`` loads with ``strict=True`` both ways; the method n
 so a subclass written against upstream's ``MTRDecoder`` works here too. Intention points are a
 non-persistent buffer (moved by ``.to()``, absent from the ``state_dict`` like upstream).
 """
+
 from __future__ import annotations
 
 import copy
@@ -46,8 +47,13 @@ __all__ = ["MTRDecoder", "load_intention_points"]
 #: Coordinates of invalid map polylines during map collection (pushes them out of every top-k).
 _FAR_AWAY = 10000000.0
 #: ``input_dict`` ground truth a training forward stashes in ``forward_ret_dict`` for :meth:`MTRDecoder.get_loss`.
-_GT_KEYS = ("center_gt_trajs", "center_gt_trajs_mask", "center_gt_final_valid_idx", "obj_trajs_future_state",
-            "obj_trajs_future_mask")
+_GT_KEYS = (
+    "center_gt_trajs",
+    "center_gt_trajs_mask",
+    "center_gt_final_valid_idx",
+    "obj_trajs_future_state",
+    "obj_trajs_future_mask",
+)
 
 
 def sorted_union(indices: Tensor, num_points: int) -> Tensor:
@@ -108,8 +114,9 @@ def load_intention_points(path: Path, object_types: Sequence[str]) -> Tensor:
         FileNotFoundError / ValueError naming ``MOTION_DECODER.INTENTION_POINTS_FILE`` on a missing
         file, a missing type or inconsistent shapes.
     """
-    table = _load_intention_table(path, num_points=None, object_types=object_types,
-                                  key="MOTION_DECODER.INTENTION_POINTS_FILE")
+    table = _load_intention_table(
+        path, num_points=None, object_types=object_types, key="MOTION_DECODER.INTENTION_POINTS_FILE"
+    )
     return torch.stack([torch.as_tensor(table[t], dtype=torch.float32) for t in object_types], dim=0)
 
 
@@ -117,13 +124,16 @@ def load_intention_points(path: Path, object_types: Sequence[str]) -> Tensor:
 # config validation
 # ------------------------------------------------------------------------------------------------
 
+
 def _fail(key: str, value: Any, allowed: str) -> None:
     raise ValueError(f"MOTION_DECODER.{key}={value!r} is invalid; allowed values: {allowed}")
 
 
 def _require(config: Mapping, key: str) -> Any:
     if key not in config:
-        raise KeyError(f"MOTION_DECODER.{key} is required but missing from the config (see docs/backbone.md for the keys)")
+        raise KeyError(
+            f"MOTION_DECODER.{key} is required but missing from the config (see docs/backbone.md for the keys)"
+        )
     return config[key]
 
 
@@ -153,12 +163,26 @@ class MTRDecoder(nn.Module):
     is rejected (so a ``KINEMATICS`` block under ``NAME: MTRDecoder`` is an error, not silently ignored).
     """
 
-    CONFIG_KEYS: frozenset = frozenset({
-        "NAME", "OBJECT_TYPE", "NUM_FUTURE_FRAMES", "NUM_MOTION_MODES", "USE_PLACE_HOLDER", "D_MODEL",
-        "NUM_DECODER_LAYERS", "NUM_ATTN_HEAD", "DROPOUT_OF_ATTN", "MAP_D_MODEL", "INTENTION_POINTS_FILE",
-        "CENTER_OFFSET_OF_MAP", "NUM_WAYPOINT_MAP_POLYLINES", "NUM_BASE_MAP_POLYLINES", "LOSS_WEIGHTS",
-        "NMS_DIST_THRESH",
-    })
+    CONFIG_KEYS: frozenset = frozenset(
+        {
+            "NAME",
+            "OBJECT_TYPE",
+            "NUM_FUTURE_FRAMES",
+            "NUM_MOTION_MODES",
+            "USE_PLACE_HOLDER",
+            "D_MODEL",
+            "NUM_DECODER_LAYERS",
+            "NUM_ATTN_HEAD",
+            "DROPOUT_OF_ATTN",
+            "MAP_D_MODEL",
+            "INTENTION_POINTS_FILE",
+            "CENTER_OFFSET_OF_MAP",
+            "NUM_WAYPOINT_MAP_POLYLINES",
+            "NUM_BASE_MAP_POLYLINES",
+            "LOSS_WEIGHTS",
+            "NMS_DIST_THRESH",
+        }
+    )
     LOSS_WEIGHT_KEYS: frozenset = frozenset({"cls", "reg", "vel"})
 
     def __init__(self, in_channels: int, config: Any) -> None:
@@ -179,12 +203,20 @@ class MTRDecoder(nn.Module):
             nn.Linear(in_channels, self.d_model), nn.ReLU(), nn.Linear(self.d_model, self.d_model)
         )
         self.in_proj_obj, self.obj_decoder_layers = self.build_transformer_decoder(
-            in_channels=in_channels, d_model=self.d_model, nhead=nhead, dropout=dropout,
-            num_decoder_layers=self.num_decoder_layers, use_local_attn=False,
+            in_channels=in_channels,
+            d_model=self.d_model,
+            nhead=nhead,
+            dropout=dropout,
+            num_decoder_layers=self.num_decoder_layers,
+            use_local_attn=False,
         )
         self.in_proj_map, self.map_decoder_layers = self.build_transformer_decoder(
-            in_channels=in_channels, d_model=map_d_model, nhead=nhead, dropout=dropout,
-            num_decoder_layers=self.num_decoder_layers, use_local_attn=True,
+            in_channels=in_channels,
+            d_model=map_d_model,
+            nhead=nhead,
+            dropout=dropout,
+            num_decoder_layers=self.num_decoder_layers,
+            use_local_attn=True,
         )
         if map_d_model != self.d_model:
             self.map_query_content_mlps = nn.ModuleList(
@@ -204,14 +236,22 @@ class MTRDecoder(nn.Module):
         self.register_buffer("intention_points_table", points, persistent=False)
         num_query = int(points.shape[1])
         if self.num_motion_modes > num_query:
-            _fail("NUM_MOTION_MODES", self.num_motion_modes, f"an integer <= {num_query}, the number of intention points per type")
+            _fail(
+                "NUM_MOTION_MODES",
+                self.num_motion_modes,
+                f"an integer <= {num_query}, the number of intention points per type",
+            )
         if self.num_motion_modes != num_query:
             thresh = _require(config, "NMS_DIST_THRESH")
             if isinstance(thresh, bool) or not isinstance(thresh, numbers.Real) or thresh <= 0:
                 _fail("NMS_DIST_THRESH", thresh, "a positive number (metres)")
 
-        fusion = build_mlps(c_in=self.d_model * 2 + map_d_model, mlp_channels=[self.d_model, self.d_model], ret_before_act=True)
-        self.query_feature_fusion_layers = nn.ModuleList([copy.deepcopy(fusion) for _ in range(self.num_decoder_layers)])
+        fusion = build_mlps(
+            c_in=self.d_model * 2 + map_d_model, mlp_channels=[self.d_model, self.d_model], ret_before_act=True
+        )
+        self.query_feature_fusion_layers = nn.ModuleList(
+            [copy.deepcopy(fusion) for _ in range(self.num_decoder_layers)]
+        )
 
         self.motion_reg_heads, self.motion_cls_heads, self.motion_vel_heads = self.build_motion_head(
             in_channels=self.d_model, hidden_size=self.d_model, num_decoder_layers=self.num_decoder_layers
@@ -243,15 +283,28 @@ class MTRDecoder(nn.Module):
                 f"{sorted(allowed)} (a decoder subclass that reads more keys declares them in a CONFIG_KEYS class attribute)"
             )
         types = _require(config, "OBJECT_TYPE")
-        if isinstance(types, str) or not isinstance(types, Sequence) or not types or not all(isinstance(t, str) for t in types):
-            _fail("OBJECT_TYPE", types, "a non-empty list of type names, e.g. ['TYPE_VEHICLE', 'TYPE_PEDESTRIAN', 'TYPE_CYCLIST']")
+        if (
+            isinstance(types, str)
+            or not isinstance(types, Sequence)
+            or not types
+            or not all(isinstance(t, str) for t in types)
+        ):
+            _fail(
+                "OBJECT_TYPE",
+                types,
+                "a non-empty list of type names, e.g. ['TYPE_VEHICLE', 'TYPE_PEDESTRIAN', 'TYPE_CYCLIST']",
+            )
         if len(set(types)) != len(types):
             _fail("OBJECT_TYPE", types, "a list without repeated names")
         _positive_int(config, "NUM_FUTURE_FRAMES")
         _positive_int(config, "NUM_MOTION_MODES")
         place_holder = config.get("USE_PLACE_HOLDER", False)
         if place_holder not in (False, True) or place_holder:
-            _fail("USE_PLACE_HOLDER", place_holder, "False (learned place-holder queries are not implemented, as upstream)")
+            _fail(
+                "USE_PLACE_HOLDER",
+                place_holder,
+                "False (learned place-holder queries are not implemented, as upstream)",
+            )
         d_model = _positive_int(config, "D_MODEL")
         _positive_int(config, "NUM_DECODER_LAYERS")
         nhead = _positive_int(config, "NUM_ATTN_HEAD")
@@ -264,8 +317,11 @@ class MTRDecoder(nn.Module):
             _fail("DROPOUT_OF_ATTN", dropout, "a number in [0, 1)")
         _require(config, "INTENTION_POINTS_FILE")
         offset = _require(config, "CENTER_OFFSET_OF_MAP")
-        if isinstance(offset, str) or not isinstance(offset, Sequence) or len(offset) != 2 or not all(
-            isinstance(v, numbers.Real) and not isinstance(v, bool) for v in offset
+        if (
+            isinstance(offset, str)
+            or not isinstance(offset, Sequence)
+            or len(offset) != 2
+            or not all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in offset)
         ):
             _fail("CENTER_OFFSET_OF_MAP", offset, "[x, y] in metres, agent frame (upstream [30.0, 0])")
         _positive_int(config, "NUM_WAYPOINT_MAP_POLYLINES")
@@ -276,7 +332,9 @@ class MTRDecoder(nn.Module):
         allowed_weights = cls.declared_keys("LOSS_WEIGHT_KEYS")
         bad = sorted(set(weights) - allowed_weights)
         if bad:
-            raise KeyError(f"MOTION_DECODER.LOSS_WEIGHTS has unknown key(s) {bad}; allowed keys: {sorted(allowed_weights)}")
+            raise KeyError(
+                f"MOTION_DECODER.LOSS_WEIGHTS has unknown key(s) {bad}; allowed keys: {sorted(allowed_weights)}"
+            )
         for name, w in weights.items():
             if isinstance(w, bool) or not isinstance(w, numbers.Real) or w < 0:
                 _fail(f"LOSS_WEIGHTS.{name}", w, "a non-negative number")
@@ -298,14 +356,26 @@ class MTRDecoder(nn.Module):
         )
 
     def build_transformer_decoder(
-        self, in_channels: int, d_model: int, nhead: int, dropout: float = 0.1, num_decoder_layers: int = 1,
+        self,
+        in_channels: int,
+        d_model: int,
+        nhead: int,
+        dropout: float = 0.1,
+        num_decoder_layers: int = 1,
         use_local_attn: bool = False,
     ) -> Tuple[nn.Sequential, nn.ModuleList]:
         """Input projection ``in_channels -> d_model`` and ``num_decoder_layers`` independent decoder layers."""
         in_proj = nn.Sequential(nn.Linear(in_channels, d_model), nn.ReLU(), nn.Linear(d_model, d_model))
         layer = TransformerDecoderLayer(
-            d_model=d_model, nhead=nhead, dim_feedforward=d_model * 4, dropout=dropout, activation="relu",
-            normalize_before=False, keep_query_pos=False, rm_self_attn_decoder=False, use_local_attn=use_local_attn,
+            d_model=d_model,
+            nhead=nhead,
+            dim_feedforward=d_model * 4,
+            dropout=dropout,
+            activation="relu",
+            normalize_before=False,
+            keep_query_pos=False,
+            rm_self_attn_decoder=False,
+            use_local_attn=use_local_attn,
         )
         return in_proj, nn.ModuleList([copy.deepcopy(layer) for _ in range(num_decoder_layers)])
 
@@ -327,7 +397,9 @@ class MTRDecoder(nn.Module):
         self, in_channels: int, hidden_size: int, num_decoder_layers: int
     ) -> Tuple[nn.ModuleList, nn.ModuleList, None]:
         """Per-layer regression heads (``(R, in) -> (R, F * 7)``) and classification heads (``-> (R, 1)``)."""
-        reg = build_mlps(c_in=in_channels, mlp_channels=[hidden_size, hidden_size, self.num_future_frames * 7], ret_before_act=True)
+        reg = build_mlps(
+            c_in=in_channels, mlp_channels=[hidden_size, hidden_size, self.num_future_frames * 7], ret_before_act=True
+        )
         cls = build_mlps(c_in=in_channels, mlp_channels=[hidden_size, hidden_size, 1], ret_before_act=True)
         reg_heads = nn.ModuleList([copy.deepcopy(reg) for _ in range(num_decoder_layers)])
         cls_heads = nn.ModuleList([copy.deepcopy(cls) for _ in range(num_decoder_layers)])
@@ -345,13 +417,17 @@ class MTRDecoder(nn.Module):
         types, inverse = np.unique(np.asarray(center_objects_type).astype(str), return_inverse=True)
         unknown = [t for t in types if t not in self._intention_type_index]
         if unknown:
-            raise KeyError(f"center object type {unknown[0]!r} has no intention points; MOTION_DECODER.OBJECT_TYPE "
-                           f"allows {self.object_type}")
+            raise KeyError(
+                f"center object type {unknown[0]!r} has no intention points; MOTION_DECODER.OBJECT_TYPE "
+                f"allows {self.object_type}"
+            )
         rows = np.asarray([self._intention_type_index[t] for t in types], dtype=np.int64)[inverse.reshape(-1)]
         return torch.as_tensor(rows, dtype=torch.long, device=self.intention_points_table.device)
 
     # -------------------------------------------------------------------------------- forward parts
-    def apply_dense_future_prediction(self, obj_feature: Tensor, obj_mask: Tensor, obj_pos: Tensor) -> Tuple[Tensor, Tensor]:
+    def apply_dense_future_prediction(
+        self, obj_feature: Tensor, obj_mask: Tensor, obj_pos: Tensor
+    ) -> Tuple[Tensor, Tensor]:
         """Predict every valid agent's future and fuse its encoding into the agent token.
 
         Args:
@@ -391,10 +467,19 @@ class MTRDecoder(nn.Module):
         return query, points
 
     def apply_cross_attention(
-        self, kv_feature: Tensor, kv_mask: Tensor, kv_pos: Tensor, query_content: Tensor, query_embed: Tensor,
-        attention_layer: nn.Module, dynamic_query_center: Optional[Tensor] = None, layer_idx: int = 0,
-        use_local_attn: bool = False, query_index_pair: Optional[Tensor] = None,
-        query_content_pre_mlp: Optional[nn.Module] = None, query_embed_pre_mlp: Optional[nn.Module] = None,
+        self,
+        kv_feature: Tensor,
+        kv_mask: Tensor,
+        kv_pos: Tensor,
+        query_content: Tensor,
+        query_embed: Tensor,
+        attention_layer: nn.Module,
+        dynamic_query_center: Optional[Tensor] = None,
+        layer_idx: int = 0,
+        use_local_attn: bool = False,
+        query_index_pair: Optional[Tensor] = None,
+        query_content_pre_mlp: Optional[nn.Module] = None,
+        query_embed_pre_mlp: Optional[nn.Module] = None,
     ) -> Tensor:
         """Cross-attention of the queries to agent or map tokens.
 
@@ -419,9 +504,13 @@ class MTRDecoder(nn.Module):
 
         if not use_local_attn:
             return attention_layer(
-                tgt=query_content, query_pos=query_embed, query_sine_embed=query_sine,
-                memory=kv_feature.transpose(0, 1), memory_key_padding_mask=~kv_mask,
-                pos=kv_pos_embed.transpose(0, 1), is_first=(layer_idx == 0),
+                tgt=query_content,
+                query_pos=query_embed,
+                query_sine_embed=query_sine,
+                memory=kv_feature.transpose(0, 1),
+                memory_key_padding_mask=~kv_mask,
+                pos=kv_pos_embed.transpose(0, 1),
+                is_first=(layer_idx == 0),
             )
 
         num_kv = kv_feature.shape[1]
@@ -430,16 +519,28 @@ class MTRDecoder(nn.Module):
         index_pair = query_index_pair.reshape(num_center * num_query, -1)
         index_pair_batch = torch.arange(num_center, dtype=torch.int32, device=device).repeat_interleave(num_query)
         attended = attention_layer(
-            tgt=query_content, query_pos=query_embed, query_sine_embed=query_sine,
-            memory=kv_feature.reshape(num_center * num_kv, -1), memory_valid_mask=kv_mask.reshape(-1),
-            pos=kv_pos_embed.reshape(num_center * num_kv, -1), is_first=(layer_idx == 0),
-            key_batch_cnt=key_batch_cnt, index_pair=index_pair, index_pair_batch=index_pair_batch,
+            tgt=query_content,
+            query_pos=query_embed,
+            query_sine_embed=query_sine,
+            memory=kv_feature.reshape(num_center * num_kv, -1),
+            memory_valid_mask=kv_mask.reshape(-1),
+            pos=kv_pos_embed.reshape(num_center * num_kv, -1),
+            is_first=(layer_idx == 0),
+            key_batch_cnt=key_batch_cnt,
+            index_pair=index_pair,
+            index_pair_batch=index_pair_batch,
         )
         return attended.view(num_center, num_query, width).transpose(0, 1)
 
     def apply_dynamic_map_collection(
-        self, map_pos: Tensor, map_mask: Tensor, pred_waypoints: Tensor, base_region_offset: Sequence[float],
-        num_query: int, num_waypoint_polylines: int = 128, num_base_polylines: int = 256,
+        self,
+        map_pos: Tensor,
+        map_mask: Tensor,
+        pred_waypoints: Tensor,
+        base_region_offset: Sequence[float],
+        num_query: int,
+        num_waypoint_polylines: int = 128,
+        num_base_polylines: int = 256,
         base_map_idxs: Optional[Tensor] = None,
     ) -> Tuple[Tensor, Tensor]:
         """Indices of the map polylines each query attends to.
@@ -478,8 +579,9 @@ class MTRDecoder(nn.Module):
             collected = sorted_union(torch.cat([base_map_idxs, dynamic], dim=-1), num_poly)
         return collected.int(), base_map_idxs
 
-    def _fuse_queries(self, layer_idx: int, center_feature: Tensor, obj_query_feature: Tensor,
-                      map_query_feature: Tensor) -> Tensor:
+    def _fuse_queries(
+        self, layer_idx: int, center_feature: Tensor, obj_query_feature: Tensor, map_query_feature: Tensor
+    ) -> Tensor:
         """``(Q, N, D)``, ``(Q, N, D)``, ``(Q, N, C_map)`` -> next query content ``(Q, N, D)``."""
         num_query, num_center, _ = center_feature.shape
         stacked = torch.cat([center_feature, obj_query_feature, map_query_feature], dim=-1).flatten(0, 1)
@@ -499,15 +601,24 @@ class MTRDecoder(nn.Module):
         rows = query_content.transpose(0, 1).reshape(num_center * num_query, -1)
         reg_channels = 7 if self.motion_vel_heads is None else 5
         pred_scores = self.motion_cls_heads[layer_idx](rows).view(num_center, num_query)
-        pred_trajs = self.motion_reg_heads[layer_idx](rows).view(num_center, num_query, self.num_future_frames, reg_channels)
+        pred_trajs = self.motion_reg_heads[layer_idx](rows).view(
+            num_center, num_query, self.num_future_frames, reg_channels
+        )
         if self.motion_vel_heads is not None:
             vel = self.motion_vel_heads[layer_idx](rows).view(num_center, num_query, self.num_future_frames, 2)
             pred_trajs = torch.cat([pred_trajs, vel], dim=-1)
         return pred_scores, pred_trajs
 
     def apply_transformer_decoder(
-        self, center_objects_feature: Tensor, center_objects_type: Sequence[str], obj_feature: Tensor, obj_mask: Tensor,
-        obj_pos: Tensor, map_feature: Tensor, map_mask: Tensor, map_pos: Tensor,
+        self,
+        center_objects_feature: Tensor,
+        center_objects_type: Sequence[str],
+        obj_feature: Tensor,
+        obj_mask: Tensor,
+        obj_pos: Tensor,
+        map_feature: Tensor,
+        map_mask: Tensor,
+        map_pos: Tensor,
     ) -> List[List[Tensor]]:
         """Run the decoder layers.
 
@@ -535,21 +646,38 @@ class MTRDecoder(nn.Module):
         base_map_idxs = None  # (N, Q, num_base), fixed after the first layer
         pred_list: List[List[Tensor]] = []
         for layer_idx in range(self.num_decoder_layers):
-            queries = {"query_content": query_content, "query_embed": intention_query,
-                       "dynamic_query_center": anchors, "layer_idx": layer_idx}
+            queries = {
+                "query_content": query_content,
+                "query_embed": intention_query,
+                "dynamic_query_center": anchors,
+                "layer_idx": layer_idx,
+            }
             obj_query_feature = self.apply_cross_attention(
-                kv_feature=obj_feature, kv_mask=obj_mask, kv_pos=obj_pos,
-                attention_layer=self.obj_decoder_layers[layer_idx], **queries,
+                kv_feature=obj_feature,
+                kv_mask=obj_mask,
+                kv_pos=obj_pos,
+                attention_layer=self.obj_decoder_layers[layer_idx],
+                **queries,
             )
             map_idxs, base_map_idxs = self.apply_dynamic_map_collection(
-                map_pos=map_pos, map_mask=map_mask, pred_waypoints=waypoints, base_map_idxs=base_map_idxs,
+                map_pos=map_pos,
+                map_mask=map_mask,
+                pred_waypoints=waypoints,
+                base_map_idxs=base_map_idxs,
                 **map_collection,
             )
             map_query_feature = self.apply_cross_attention(
-                kv_feature=map_feature, kv_mask=map_mask, kv_pos=map_pos,
-                attention_layer=self.map_decoder_layers[layer_idx], use_local_attn=True, query_index_pair=map_idxs,
-                query_content_pre_mlp=None if self.map_query_content_mlps is None else self.map_query_content_mlps[layer_idx],
-                query_embed_pre_mlp=self.map_query_embed_mlps, **queries,
+                kv_feature=map_feature,
+                kv_mask=map_mask,
+                kv_pos=map_pos,
+                attention_layer=self.map_decoder_layers[layer_idx],
+                use_local_attn=True,
+                query_index_pair=map_idxs,
+                query_content_pre_mlp=None
+                if self.map_query_content_mlps is None
+                else self.map_query_content_mlps[layer_idx],
+                query_embed_pre_mlp=self.map_query_embed_mlps,
+                **queries,
             )
             query_content = self._fuse_queries(layer_idx, center_feature, obj_query_feature, map_query_feature)
             pred_scores, pred_trajs = self._predict_modes(layer_idx, query_content)
@@ -594,14 +722,23 @@ class MTRDecoder(nn.Module):
         goals = gt[rows, final_idx, 0:2]
         positive = torch.linalg.vector_norm(goals[:, None, :] - intention_points, dim=-1).argmin(dim=-1)
 
-        w_cls, w_reg, w_vel = self._loss_weight("cls", 1.0), self._loss_weight("reg", 1.0), self._loss_weight("vel", 0.2)
+        w_cls, w_reg, w_vel = (
+            self._loss_weight("cls", 1.0),
+            self._loss_weight("reg", 1.0),
+            self._loss_weight("vel", 0.2),
+        )
         total = 0.0
         for layer_idx, (pred_scores, pred_trajs) in enumerate(pred_list):
             if pred_trajs.shape[-1] != 7:
                 raise ValueError(f"pred_trajs of layer {layer_idx} must have 7 channels, got {tuple(pred_trajs.shape)}")
             nll, positive = losses.nll_loss_gmm_direct(
-                pred_scores=pred_scores, pred_trajs=pred_trajs[..., 0:5], gt_trajs=gt[..., 0:2], gt_valid_mask=gt_mask,
-                pre_nearest_mode_idxs=positive, timestamp_loss_weight=None, use_square_gmm=False,
+                pred_scores=pred_scores,
+                pred_trajs=pred_trajs[..., 0:5],
+                gt_trajs=gt[..., 0:2],
+                gt_valid_mask=gt_mask,
+                pre_nearest_mode_idxs=positive,
+                timestamp_loss_weight=None,
+                use_square_gmm=False,
             )
             vel = losses.masked_l1_velocity_loss(pred_trajs[rows, positive, :, 5:7], gt[..., 2:4], gt_mask)
             ce = F.cross_entropy(pred_scores, positive, reduction="none")
@@ -614,16 +751,23 @@ class MTRDecoder(nn.Module):
             log.add(f"{tag}_cls", ce.mean(), w_cls)
             if layer_idx + 1 == len(pred_list):
                 ade = motion_utils.ade_terms_of_each_category(
-                    pred_trajs=pred_trajs[..., 0:2], gt_trajs=gt[..., 0:2], gt_trajs_mask=gt_mask,
-                    object_types=self.forward_ret_dict["center_objects_type"], valid_type_list=self.object_type,
-                    post_tag=f"_layer_{layer_idx}", pre_tag=tb_pre_tag,
+                    pred_trajs=pred_trajs[..., 0:2],
+                    gt_trajs=gt[..., 0:2],
+                    gt_trajs_mask=gt_mask,
+                    object_types=self.forward_ret_dict["center_objects_type"],
+                    valid_type_list=self.object_type,
+                    post_tag=f"_layer_{layer_idx}",
+                    pre_tag=tb_pre_tag,
                 )
                 log.add_ade(ade)
                 disp_keys.extend(ade)
         return total / self.num_decoder_layers
 
     def get_dense_future_prediction_loss(
-        self, tb_pre_tag: str = "", tb_dict: Optional[Dict[str, float]] = None, disp_dict: Optional[Dict[str, float]] = None
+        self,
+        tb_pre_tag: str = "",
+        tb_dict: Optional[Dict[str, float]] = None,
+        disp_dict: Optional[Dict[str, float]] = None,
     ) -> Tuple[Tensor, Dict[str, float], Dict[str, float]]:
         """One-mode GMM NLL + velocity L1 of every agent's dense prediction.
 
@@ -643,13 +787,17 @@ class MTRDecoder(nn.Module):
         future = self._gt("obj_trajs_future_state", pred)
         future_mask = self._gt("obj_trajs_future_mask", pred)
         if pred.shape[-1] != 7 or future.shape[-1] != 4:
-            raise ValueError(f"dense loss expects pred (N, A, F, 7) and future state (N, A, F, 4); got {tuple(pred.shape)}, {tuple(future.shape)}")
+            raise ValueError(
+                f"dense loss expects pred (N, A, F, 7) and future state (N, A, F, 4); got {tuple(pred.shape)}, {tuple(future.shape)}"
+            )
         num_center, num_obj, num_steps, _ = pred.shape
         vel = losses.masked_l1_velocity_loss(pred[..., 5:7], future[..., 2:4], future_mask)  # (N, A)
         flat = num_center * num_obj
         nll, _ = losses.nll_loss_gmm_direct(
-            pred_scores=pred.new_zeros(flat, 1), pred_trajs=pred[..., 0:5].reshape(flat, 1, num_steps, 5),
-            gt_trajs=future[..., 0:2].reshape(flat, num_steps, 2), gt_valid_mask=future_mask.reshape(flat, num_steps),
+            pred_scores=pred.new_zeros(flat, 1),
+            pred_trajs=pred[..., 0:5].reshape(flat, 1, num_steps, 5),
+            gt_trajs=future[..., 0:2].reshape(flat, num_steps, 2),
+            gt_valid_mask=future_mask.reshape(flat, num_steps),
             pre_nearest_mode_idxs=torch.zeros(flat, dtype=torch.long, device=pred.device),
         )
         per_obj = vel + nll.view(num_center, num_obj)
@@ -670,8 +818,10 @@ class MTRDecoder(nn.Module):
         if "center_gt_trajs" not in self.forward_ret_dict or "pred_list" not in self.forward_ret_dict:
             raise RuntimeError("MTRDecoder.get_loss() needs a forward() in training mode first (model.train())")
         cls = type(self)
-        if (cls.get_decoder_loss is not MTRDecoder.get_decoder_loss
-                or cls.get_dense_future_prediction_loss is not MTRDecoder.get_dense_future_prediction_loss):
+        if (
+            cls.get_decoder_loss is not MTRDecoder.get_decoder_loss
+            or cls.get_dense_future_prediction_loss is not MTRDecoder.get_dense_future_prediction_loss
+        ):
             loss_decoder, tb_dict, disp_dict = self.get_decoder_loss(tb_pre_tag=tb_pre_tag)
             loss_dense, tb_dict, disp_dict = self.get_dense_future_prediction_loss(
                 tb_pre_tag=tb_pre_tag, tb_dict=tb_dict, disp_dict=disp_dict
@@ -688,7 +838,9 @@ class MTRDecoder(nn.Module):
         return total, tb_dict, disp_dict
 
     # -------------------------------------------------------------------------------- inference
-    def generate_final_prediction(self, pred_list: List[List[Tensor]], batch_dict: Dict[str, Any]) -> Tuple[Tensor, Tensor]:
+    def generate_final_prediction(
+        self, pred_list: List[List[Tensor]], batch_dict: Dict[str, Any]
+    ) -> Tuple[Tensor, Tensor]:
         """Last layer -> ``(pred_scores (N, K) softmax probabilities, pred_trajs (N, K, F, 7))``.
 
         With K < Q modes are chosen by :func:`motion_utils.batch_nms` (not renormalised, not sorted).
@@ -698,7 +850,9 @@ class MTRDecoder(nn.Module):
         if self.num_motion_modes == pred_trajs.shape[1]:
             return pred_scores, pred_trajs
         trajs, scores, _ = motion_utils.batch_nms(
-            pred_trajs=pred_trajs, pred_scores=pred_scores, dist_thresh=self.model_cfg.NMS_DIST_THRESH,
+            pred_trajs=pred_trajs,
+            pred_scores=pred_scores,
+            dist_thresh=self.model_cfg.NMS_DIST_THRESH,
             num_ret_modes=self.num_motion_modes,
         )
         return scores, trajs
@@ -722,9 +876,14 @@ class MTRDecoder(nn.Module):
 
         obj_feature, _ = self.apply_dense_future_prediction(obj_feature=obj_feature, obj_mask=obj_mask, obj_pos=obj_pos)
         pred_list = self.apply_transformer_decoder(
-            center_objects_feature=center_objects_feature, center_objects_type=input_dict["center_objects_type"],
-            obj_feature=obj_feature, obj_mask=obj_mask, obj_pos=obj_pos,
-            map_feature=map_feature, map_mask=map_mask, map_pos=map_pos,
+            center_objects_feature=center_objects_feature,
+            center_objects_type=input_dict["center_objects_type"],
+            obj_feature=obj_feature,
+            obj_mask=obj_mask,
+            obj_pos=obj_pos,
+            map_feature=map_feature,
+            map_mask=map_mask,
+            map_pos=map_pos,
         )
         self.forward_ret_dict["pred_list"] = pred_list
 

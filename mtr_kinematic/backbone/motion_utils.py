@@ -3,6 +3,7 @@
 All functions are pure and device-agnostic. Trajectories are in the agent frame of each row's
 centre object (metres); the goal of a mode is its position at the last future step.
 """
+
 from __future__ import annotations
 
 from typing import Dict, Optional, Sequence, Tuple
@@ -40,7 +41,9 @@ def batch_nms(
             "must agree on (B, M)"
         )
     if not 1 <= num_ret_modes <= num_modes:
-        raise ValueError(f"batch_nms: num_ret_modes must be in [1, {num_modes}] (the number of modes), got {num_ret_modes}")
+        raise ValueError(
+            f"batch_nms: num_ret_modes must be in [1, {num_modes}] (the number of modes), got {num_ret_modes}"
+        )
 
     order = pred_scores.argsort(dim=-1, descending=True)  # (B, M)
     scores_sorted = torch.gather(pred_scores, 1, order)
@@ -130,8 +133,9 @@ def get_ade_of_each_category(
         object_types: ``(B,)`` type strings (numpy array or sequence).
         valid_type_list: the types to report.
     """
-    terms = ade_terms_of_each_category(pred_trajs, gt_trajs, gt_trajs_mask, object_types, valid_type_list,
-                                       post_tag=post_tag, pre_tag=pre_tag)
+    terms = ade_terms_of_each_category(
+        pred_trajs, gt_trajs, gt_trajs_mask, object_types, valid_type_list, post_tag=post_tag, pre_tag=pre_tag
+    )
     return {key: -0.0 if t is None else sum(t.tolist()) / t.numel() for key, t in terms.items()}
 
 
@@ -199,7 +203,7 @@ class ScalarLog:
             if tensor is None:
                 out[key] = const
                 continue
-            values = flat[pos:pos + tensor.numel()]
+            values = flat[pos : pos + tensor.numel()]
             pos += tensor.numel()
             out[key] = values[0] * scale if kind == "value" else sum(values) / len(values)
         return out

@@ -16,6 +16,7 @@ Layout (upstream's): the points / queries / keys of all samples of a batch are s
   ``index_pair_batch[i]`` (``-1`` = none), ``key_batch_cnt (B,)`` keys per sample;
   weights ``(Q, L, H)`` = <q_i, k_j> (0 at -1 entries), values ``(Q, H, D)`` = sum_j w_ij v_j.
 """
+
 from __future__ import annotations
 
 import torch
@@ -38,8 +39,9 @@ def _check_2d(name: str, x: torch.Tensor, width: int | None = None) -> None:
         raise ValueError(f"{name} must be {want}, got shape {tuple(x.shape)}")
 
 
-def knn_batch_mlogk(xyz: torch.Tensor, query_xyz: torch.Tensor, batch_idxs: torch.Tensor,
-                    query_batch_offsets: torch.Tensor, k: int) -> torch.Tensor:
+def knn_batch_mlogk(
+    xyz: torch.Tensor, query_xyz: torch.Tensor, batch_idxs: torch.Tensor, query_batch_offsets: torch.Tensor, k: int
+) -> torch.Tensor:
     """``knn_utils.knn_batch_mlogk``: the ``k`` nearest candidates (3-D distance) of every point.
 
     Args:
@@ -59,8 +61,9 @@ def knn_batch_mlogk(xyz: torch.Tensor, query_xyz: torch.Tensor, batch_idxs: torc
     return _ops().knn_batch_mlogk(xyz, query_xyz, batch_idxs, query_batch_offsets, int(k)).to(torch.int32).contiguous()
 
 
-def knn_batch(xyz: torch.Tensor, query_xyz: torch.Tensor, batch_idxs: torch.Tensor,
-              query_batch_offsets: torch.Tensor, k: int) -> torch.Tensor:
+def knn_batch(
+    xyz: torch.Tensor, query_xyz: torch.Tensor, batch_idxs: torch.Tensor, query_batch_offsets: torch.Tensor, k: int
+) -> torch.Tensor:
     """``knn_utils.knn_batch`` (unused by MTR's models): as :func:`knn_batch_mlogk` without the k limit,
     but, like upstream, ``k`` must not exceed the number of candidates ``m``."""
     _check_2d("xyz", xyz, 3)
@@ -70,27 +73,39 @@ def knn_batch(xyz: torch.Tensor, query_xyz: torch.Tensor, batch_idxs: torch.Tens
     return _ops().knn_batch_mlogk(xyz, query_xyz, batch_idxs, query_batch_offsets, int(k)).to(torch.int32).contiguous()
 
 
-def attention_weight_computation(query_batch_cnt: torch.Tensor, key_batch_cnt: torch.Tensor,
-                                 index_pair_batch: torch.Tensor, index_pair: torch.Tensor,
-                                 query_features: torch.Tensor, key_features: torch.Tensor) -> torch.Tensor:
+def attention_weight_computation(
+    query_batch_cnt: torch.Tensor,
+    key_batch_cnt: torch.Tensor,
+    index_pair_batch: torch.Tensor,
+    index_pair: torch.Tensor,
+    query_features: torch.Tensor,
+    key_features: torch.Tensor,
+) -> torch.Tensor:
     """``attention_utils_v2.attention_weight_computation``: ``(Q, H, D)`` queries and ``(K, H, D)`` keys
     -> ``(Q, L, H)`` dot products over ``index_pair``; ``query_batch_cnt (B,)`` is accepted and unused."""
     _check_2d("index_pair", index_pair)
     if query_features.shape[0] != index_pair.shape[0]:
         raise ValueError(f"query_features has {query_features.shape[0]} rows, index_pair {index_pair.shape[0]}")
-    out = _ops().attention_weight_computation(query_batch_cnt, key_batch_cnt, index_pair_batch, index_pair,
-                                              query_features, key_features)
+    out = _ops().attention_weight_computation(
+        query_batch_cnt, key_batch_cnt, index_pair_batch, index_pair, query_features, key_features
+    )
     return out.contiguous()  # like the kernel's fresh buffer: upstream calls .view() on it
 
 
-def attention_value_computation(query_batch_cnt: torch.Tensor, key_batch_cnt: torch.Tensor,
-                                index_pair_batch: torch.Tensor, index_pair: torch.Tensor,
-                                attn_weight: torch.Tensor, value_features: torch.Tensor) -> torch.Tensor:
+def attention_value_computation(
+    query_batch_cnt: torch.Tensor,
+    key_batch_cnt: torch.Tensor,
+    index_pair_batch: torch.Tensor,
+    index_pair: torch.Tensor,
+    attn_weight: torch.Tensor,
+    value_features: torch.Tensor,
+) -> torch.Tensor:
     """``attention_utils_v2.attention_value_computation``: ``(Q, L, H)`` weights and ``(K, H, D)`` values
     -> ``(Q, H, D)`` weighted sums over ``index_pair``; ``query_batch_cnt (B,)`` is accepted and unused."""
     _check_2d("index_pair", index_pair)
     if attn_weight.shape[:2] != index_pair.shape:
         raise ValueError(f"attn_weight {tuple(attn_weight.shape)} does not match index_pair {tuple(index_pair.shape)}")
-    out = _ops().attention_value_computation(query_batch_cnt, key_batch_cnt, index_pair_batch, index_pair,
-                                             attn_weight, value_features)
+    out = _ops().attention_value_computation(
+        query_batch_cnt, key_batch_cnt, index_pair_batch, index_pair, attn_weight, value_features
+    )
     return out.contiguous()  # like the kernel's fresh buffer: upstream calls .view() on it

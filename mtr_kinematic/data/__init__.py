@@ -14,6 +14,7 @@ Public names:
 * :func:`build_dataset`, :func:`build_dataloader` (upstream MTR's semantics);
 * ``collate_batch``, ``load_intention_points``, ``compute_intention_points``.
 """
+
 from __future__ import annotations
 
 import importlib

@@ -12,6 +12,7 @@ Key groups (the same as upstream MTR's ``collate_batch``):
   (note that ``obj_types`` and ``obj_ids`` are per scene, ``(sum_s M_s,)``, not per row);
 * every other key: ``torch.cat`` of ``torch.from_numpy`` along dim 0.
 """
+
 from __future__ import annotations
 
 from typing import Any, Mapping, Sequence
@@ -67,7 +68,7 @@ def pad_cat_dim1(tensors: Sequence[torch.Tensor]) -> torch.Tensor:
     out = tensors[0].new_zeros((rows, width) + trailing)
     start = 0
     for t in tensors:
-        out[start:start + t.shape[0], : t.shape[1]] = t
+        out[start : start + t.shape[0], : t.shape[1]] = t
         start += t.shape[0]
     return out
 

@@ -23,6 +23,7 @@ Upstream quirks kept on purpose (so samples are identical to upstream's) and the
 Everything in this module is CPU numpy/torch; the heavy lifting is in pure functions
 (:func:`build_scene_sample` and the functions it calls) so that tools can reuse it without a dataset.
 """
+
 from __future__ import annotations
 
 import logging
@@ -40,12 +41,25 @@ from mtr_kinematic.data.noise import InputNoiseConfig, perturb_history_positions
 from mtr_kinematic.utils.safe_pickle import load_file
 
 AGENT_ATTRIBUTES: tuple[str, ...] = (
-    "x", "y", "z", "length", "width", "height",
-    "is_vehicle", "is_pedestrian", "is_cyclist", "is_center", "is_sdc",
+    "x",
+    "y",
+    "z",
+    "length",
+    "width",
+    "height",
+    "is_vehicle",
+    "is_pedestrian",
+    "is_cyclist",
+    "is_center",
+    "is_sdc",
     *(f"time_onehot_{t}" for t in range(11)),
     "timestamp",
-    "sin_heading", "cos_heading",
-    "vx", "vy", "ax", "ay",
+    "sin_heading",
+    "cos_heading",
+    "vx",
+    "vy",
+    "ax",
+    "ay",
 )
 """The 29 channels of ``obj_trajs`` (agent frame; ``is_pedestrian`` is 0 by default, see module doc)."""
 
@@ -194,8 +208,8 @@ def _world_to_agent_(
     heading = centers[:, 6]
     x[..., 0:3] -= centers[:, None, None, 0:3]
     for c in (0, vector_channel):
-        pair = x[..., c:c + 2]
-        x[..., c:c + 2] = rotate_xy(pair.reshape(n, -1, 2), -heading).view(pair.shape)
+        pair = x[..., c : c + 2]
+        x[..., c : c + 2] = rotate_xy(pair.reshape(n, -1, 2), -heading).view(pair.shape)
     if heading_channel is not None:
         x[..., heading_channel] -= heading[:, None, None]
     return x
@@ -252,7 +266,7 @@ def build_agent_features(
     col = AGENT_ATTRIBUTES.index
     feats = torch.zeros((n, num_obj, num_t, len(AGENT_ATTRIBUTES)))
 
-    feats[..., col("x"):col("height") + 1] = local[..., 0:6]
+    feats[..., col("x") : col("height") + 1] = local[..., 0:6]
     # upstream tests the misspelt 'TYPE_PEDESTRAIN', so its pedestrian flag never fires
     type_flags = {
         "is_vehicle": "TYPE_VEHICLE",
@@ -265,7 +279,7 @@ def build_agent_features(
     feats[:, sdc_index, :, col("is_sdc")] = 1
 
     first_onehot = col("time_onehot_0")
-    feats[..., first_onehot:first_onehot + num_t] = torch.eye(num_t)
+    feats[..., first_onehot : first_onehot + num_t] = torch.eye(num_t)
     feats[..., col("timestamp")] = torch.from_numpy(np.asarray(timestamps, dtype=np.float32))
 
     rel_heading = local[..., 6].numpy()
@@ -273,8 +287,8 @@ def build_agent_features(
     feats[..., col("cos_heading")] = torch.from_numpy(np.cos(rel_heading))
 
     vel = local[..., 7:9]
-    feats[..., col("vx"):col("vy") + 1] = vel
-    acc = feats[..., col("ax"):col("ay") + 1]
+    feats[..., col("vx") : col("vy") + 1] = vel
+    acc = feats[..., col("ax") : col("ay") + 1]
     acc[:, :, 1:] = (vel[:, :, 1:] - vel[:, :, :-1]) / DT  # backward difference
     acc[:, :, 0] = acc[:, :, 1]  # step 0 has no predecessor: reuse the first difference
 
@@ -467,12 +481,15 @@ def build_scene_sample(
     if centers_idx.size == 0:
         raise ValueError(f"scenario {scene_id}: no track to predict")
     if centers_idx.min() < 0 or centers_idx.max() >= len(trajs_clean):
-        raise IndexError(f"scenario {scene_id}: track_index_to_predict {centers_idx.tolist()} outside the {len(trajs_clean)} tracks")
+        raise IndexError(
+            f"scenario {scene_id}: track_index_to_predict {centers_idx.tolist()} outside the {len(trajs_clean)} tracks"
+        )
 
     noise = cfg.noise
     if noise.enabled and noise.std > 0:
-        trajs = perturb_history_positions(trajs_clean, cur, noise.std, noise.seed, str(scene_id),
-                                          noise.consistent_velocity, noise.velocity_window, DT)
+        trajs = perturb_history_positions(
+            trajs_clean, cur, noise.std, noise.seed, str(scene_id), noise.consistent_velocity, noise.velocity_window, DT
+        )
     else:
         trajs = trajs_clean
     frame_src = trajs_clean if noise.keep_clean_frame else trajs
@@ -481,7 +498,7 @@ def build_scene_sample(
     if bad:
         raise ValueError(f"scenario {scene_id}: tracks to predict {bad} are not valid at the current step {cur}")
     centers = frame_src[centers_idx, cur].copy()  # (N, 10)
-    past, future = trajs[:, : cur + 1], trajs[:, cur + 1:]
+    past, future = trajs[:, : cur + 1], trajs[:, cur + 1 :]
 
     feats, past_mask = build_agent_features(
         centers, past, obj_types, centers_idx, sdc_index, timestamps, cfg.fix_pedestrian_flag
@@ -519,7 +536,9 @@ def build_scene_sample(
     if not cfg.without_hdmap:
         points = np.asarray(scene["map_infos"]["all_polylines"], dtype=np.float32)
         if len(points) == 0:
-            (logger or logging.getLogger(__name__)).warning("empty HD map in scenario %s: using 2 dummy points", scene_id)
+            (logger or logging.getLogger(__name__)).warning(
+                "empty HD map in scenario %s: using 2 dummy points", scene_id
+            )
             points = np.zeros((2, 7), dtype=np.float32)
         polys, mask, center = build_map_features(centers, points, cfg)
         sample["map_polylines"] = polys
@@ -547,7 +566,11 @@ def filter_infos_by_object_type(infos: Sequence[dict], valid_object_types: Seque
         if not any(keep):
             continue
         new_ttp = {
-            k: ([x for x, m in zip(v, keep) if m] if isinstance(v, (list, tuple, np.ndarray)) and len(v) == len(types) else v)
+            k: (
+                [x for x, m in zip(v, keep) if m]
+                if isinstance(v, (list, tuple, np.ndarray)) and len(v) == len(types)
+                else v
+            )
             for k, v in ttp.items()
         }
         out.append({**info, "tracks_to_predict": new_ttp})
@@ -648,15 +671,17 @@ def generate_prediction_dicts(
     for count in counts:
         scene = []
         for i in range(start, start + count):
-            scene.append({
-                "scenario_id": inp["scenario_id"][i],
-                "pred_trajs": xy[i].detach().cpu().numpy(),
-                "pred_scores": scores[i].detach().cpu().numpy(),
-                "object_id": inp["center_objects_id"][i],
-                "object_type": inp["center_objects_type"][i],
-                "gt_trajs": inp["center_gt_trajs_src"][i].cpu().numpy(),
-                "track_index_to_predict": inp["track_index_to_predict"][i].cpu().numpy(),
-            })
+            scene.append(
+                {
+                    "scenario_id": inp["scenario_id"][i],
+                    "pred_trajs": xy[i].detach().cpu().numpy(),
+                    "pred_scores": scores[i].detach().cpu().numpy(),
+                    "object_id": inp["center_objects_id"][i],
+                    "object_type": inp["center_objects_type"][i],
+                    "gt_trajs": inp["center_gt_trajs_src"][i].cpu().numpy(),
+                    "track_index_to_predict": inp["track_index_to_predict"][i].cpu().numpy(),
+                }
+            )
             if covs is not None:
                 scene[-1]["pred_covs"] = covs[i]
         out.append(scene)
@@ -722,7 +747,9 @@ class WaymoDataset(torch_data.Dataset):
         src = load_file(info_path)
         check_infos(src, str(info_path))
         infos = src[:: self.sample_interval]
-        self.logger.info("%d of %d scenes kept by SAMPLE_INTERVAL.%s = %d", len(infos), len(src), self.mode, self.sample_interval)
+        self.logger.info(
+            "%d of %d scenes kept by SAMPLE_INTERVAL.%s = %d", len(infos), len(src), self.mode, self.sample_interval
+        )
         for name, arg in self.info_filters.items():
             infos = getattr(self, name)(infos, arg)
         return infos
@@ -730,7 +757,9 @@ class WaymoDataset(torch_data.Dataset):
     def filter_info_by_object_type(self, infos: Sequence[dict], valid_object_types: Sequence[str]) -> list[dict]:
         """``INFO_FILTER_DICT.filter_info_by_object_type``: see :func:`filter_infos_by_object_type`."""
         out = filter_infos_by_object_type(infos, valid_object_types)
-        self.logger.info("filter_info_by_object_type %s: %d of %d scenes kept", list(valid_object_types), len(out), len(infos))
+        self.logger.info(
+            "filter_info_by_object_type %s: %d of %d scenes kept", list(valid_object_types), len(out), len(infos)
+        )
         return out
 
     def merge_all_iters_to_one_epoch(self, merge: bool = True, epochs: int | None = None) -> None:

@@ -15,6 +15,7 @@ Scene keys (``A`` tracks, ``T`` steps, ``P`` map points)::
     tracks_to_predict: {track_index: ints in [0, A)}
     map_infos: {all_polylines: (P, 7) finite numbers}    (not read with WITHOUT_HDMAP)
 """
+
 from __future__ import annotations
 
 from numbers import Integral
@@ -74,9 +75,20 @@ def _sequence(value: Any, source: str, key: str, length: int | None = None) -> S
 
 def check_scene(scene: Any, source: str, without_hdmap: bool = False) -> None:
     """Raise :class:`DataFileError` unless ``scene`` (the content of ``source``) is a scene the dataset can read."""
-    _mapping(scene, source, "the scene", ["scenario_id", "timestamps_seconds", "current_time_index",
-                                          "sdc_track_index", "tracks_to_predict", "track_infos"]
-             + ([] if without_hdmap else ["map_infos"]))
+    _mapping(
+        scene,
+        source,
+        "the scene",
+        [
+            "scenario_id",
+            "timestamps_seconds",
+            "current_time_index",
+            "sdc_track_index",
+            "tracks_to_predict",
+            "track_infos",
+        ]
+        + ([] if without_hdmap else ["map_infos"]),
+    )
     if not isinstance(scene["scenario_id"], (str, np.str_)) or not str(scene["scenario_id"]):
         raise _fail(source, "scenario_id", f"must be a non-empty string, got {scene['scenario_id']!r}")
     tracks = _mapping(scene["track_infos"], source, "track_infos", ["object_id", "object_type", "trajs"])
@@ -86,11 +98,13 @@ def check_scene(scene: Any, source: str, without_hdmap: bool = False) -> None:
         raise _fail(source, "track_infos.trajs", f"must be (A >= 1, T, 10), got {trajs.shape}")
     cur = _int(scene["current_time_index"], source, "current_time_index", 0, num_steps)
     _int(scene["sdc_track_index"], source, "sdc_track_index", 0, num_tracks)
-    stamps = _numeric_array(_sequence(scene["timestamps_seconds"], source, "timestamps_seconds"), source,
-                            "timestamps_seconds", 1)
+    stamps = _numeric_array(
+        _sequence(scene["timestamps_seconds"], source, "timestamps_seconds"), source, "timestamps_seconds", 1
+    )
     if len(stamps) < cur + 1:
-        raise _fail(source, "timestamps_seconds", f"has {len(stamps)} entries, fewer than current_time_index + 1 = "
-                                                  f"{cur + 1}")
+        raise _fail(
+            source, "timestamps_seconds", f"has {len(stamps)} entries, fewer than current_time_index + 1 = {cur + 1}"
+        )
     ids = _sequence(tracks["object_id"], source, "track_infos.object_id", num_tracks)
     if not all(isinstance(i, (Integral, np.integer)) and not isinstance(i, bool) for i in ids):
         raise _fail(source, "track_infos.object_id", "must hold ints")
@@ -113,7 +127,9 @@ def check_infos(infos: Any, source: str) -> None:
     name part: no ``/``) and ``tracks_to_predict`` lists of equal length, ``track_index`` ints >= 0 and
     ``object_type`` strings (the keys the dataset and its filters read)."""
     if not isinstance(infos, list):
-        raise DataFileError(f"{source}: an info file must hold a list of per-scenario dicts, got {type(infos).__name__}")
+        raise DataFileError(
+            f"{source}: an info file must hold a list of per-scenario dicts, got {type(infos).__name__}"
+        )
     for i, info in enumerate(infos):
         where = f"entry {i}"
         _mapping(info, source, where, ["scenario_id", "tracks_to_predict"])
@@ -124,10 +140,13 @@ def check_infos(infos: Any, source: str) -> None:
         index = _sequence(ttp["track_index"], source, f"{where}.tracks_to_predict.track_index")
         for key, values in ttp.items():
             if len(_sequence(values, source, f"{where}.tracks_to_predict.{key}")) != len(index):
-                raise _fail(source, f"{where}.tracks_to_predict.{key}", f"has {len(values)} entries, track_index "
-                                                                       f"{len(index)}")
+                raise _fail(
+                    source, f"{where}.tracks_to_predict.{key}", f"has {len(values)} entries, track_index {len(index)}"
+                )
         for j, value in enumerate(index):
             if isinstance(value, (bool, np.bool_)) or not isinstance(value, (Integral, np.integer)) or value < 0:
-                raise _fail(source, f"{where}.tracks_to_predict.track_index[{j}]", f"must be an int >= 0, got {value!r}")
+                raise _fail(
+                    source, f"{where}.tracks_to_predict.track_index[{j}]", f"must be an int >= 0, got {value!r}"
+                )
         if not all(isinstance(t, (str, np.str_)) for t in ttp["object_type"]):
             raise _fail(source, f"{where}.tracks_to_predict.object_type", "must hold strings (TYPE_VEHICLE, ...)")

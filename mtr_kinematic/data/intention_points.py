@@ -17,6 +17,7 @@ Types with few endpoints:
 * no endpoint at all: the type gets the k-means centres of the endpoints of all types pooled, with a
   warning (the decoder needs all three keys).
 """
+
 from __future__ import annotations
 
 import logging
@@ -56,7 +57,9 @@ class IntentionPointsTypeError(IntentionPointsError, TypeError):
 
 
 def validate_intention_points(
-    points: Any, source: str = "intention points", num_points: int | None = NUM_INTENTION_POINTS,
+    points: Any,
+    source: str = "intention points",
+    num_points: int | None = NUM_INTENTION_POINTS,
     object_types: Sequence[str] = INTENTION_TYPES,
 ) -> dict[str, np.ndarray]:
     """Check upstream's format and return ``{type: float64 (K, 2)}`` (copies) for every type in ``object_types``.
@@ -81,14 +84,16 @@ def validate_intention_points(
     missing = [t for t in object_types if t not in points]
     if missing:
         raise MissingIntentionTypeError(
-            f"{source}: missing key(s) {missing}; required keys: {list(object_types)}, found {sorted(map(str, points))}")
+            f"{source}: missing key(s) {missing}; required keys: {list(object_types)}, found {sorted(map(str, points))}"
+        )
     out: dict[str, np.ndarray] = {}
     sizes = set()
     for t in object_types:
         arr = np.asarray(points[t])
         if arr.ndim != 2 or arr.shape[1] != 2 or arr.shape[0] < 1:
             raise IntentionPointsError(
-                f"{source}: {t} must be an array of shape ({num_points or 'K'}, 2), got {arr.shape}")
+                f"{source}: {t} must be an array of shape ({num_points or 'K'}, 2), got {arr.shape}"
+            )
         if num_points is not None and arr.shape[0] != num_points:
             raise IntentionPointsError(f"{source}: {t} has {arr.shape[0]} points, expected {num_points}")
         if not np.issubdtype(arr.dtype, np.number):
@@ -104,8 +109,10 @@ def validate_intention_points(
 
 
 def load_intention_points(
-    path: str | os.PathLike, num_points: int | None = NUM_INTENTION_POINTS,
-    object_types: Sequence[str] = INTENTION_TYPES, key: str | None = None,
+    path: str | os.PathLike,
+    num_points: int | None = NUM_INTENTION_POINTS,
+    object_types: Sequence[str] = INTENTION_TYPES,
+    key: str | None = None,
 ) -> dict[str, np.ndarray]:
     """Load and validate an intention-points pickle (upstream's or ours); the project's one loader of them.
 
@@ -170,17 +177,17 @@ def _sq_dist_to_nearest(x: np.ndarray, centres: np.ndarray, chunk: int = 32768) 
     """``(P, D)``, ``(K, D)`` -> nearest centre index ``(P,)`` int64 and squared distance ``(P,)``."""
     idx = np.empty(len(x), dtype=np.int64)
     d2 = np.empty(len(x), dtype=np.float64)
-    c2 = (centres ** 2).sum(-1)
+    c2 = (centres**2).sum(-1)
     ct = np.ascontiguousarray(-2.0 * centres.T)  # (D, K)
     for s in range(0, len(x), chunk):
-        block = x[s:s + chunk]
+        block = x[s : s + chunk]
         # |x - c|^2 - |x|^2 = |c|^2 - 2 x.c (the |x|^2 term does not change the argmin)
         d = np.broadcast_to(c2, (len(block), len(c2))).copy()
         for j in range(x.shape[1]):
-            d += block[:, j:j + 1] * ct[j]
+            d += block[:, j : j + 1] * ct[j]
         i = d.argmin(1)
-        idx[s:s + chunk] = i
-        d2[s:s + chunk] = ((block - centres[i]) ** 2).sum(-1)
+        idx[s : s + chunk] = i
+        d2[s : s + chunk] = ((block - centres[i]) ** 2).sum(-1)
     return idx, d2
 
 
@@ -251,7 +258,9 @@ def kmeans(
     return centres, labels, float(d2.sum())
 
 
-def cluster_endpoints(endpoints: np.ndarray, num_points: int = NUM_INTENTION_POINTS, seed: int = 0, name: str = "") -> np.ndarray:
+def cluster_endpoints(
+    endpoints: np.ndarray, num_points: int = NUM_INTENTION_POINTS, seed: int = 0, name: str = ""
+) -> np.ndarray:
     """``num_points`` intention points ``(num_points, 2)`` float64 from ``(P, 2)`` endpoints.
 
     With fewer distinct endpoints than ``num_points``, the distinct endpoints are used and repeated
@@ -264,7 +273,9 @@ def cluster_endpoints(endpoints: np.ndarray, num_points: int = NUM_INTENTION_POI
     if len(distinct) < num_points:
         _log.warning(
             "intention points %s: only %d distinct endpoints for %d points; repeating them to fill the rows",
-            name, len(distinct), num_points,
+            name,
+            len(distinct),
+            num_points,
         )
         return distinct[np.arange(num_points) % len(distinct)].copy()
     centres, _, _ = kmeans(pts, num_points, seed=seed)
@@ -294,7 +305,7 @@ def scene_endpoints(scene: Mapping[str, Any]) -> list[tuple[str, np.ndarray]]:
         track = trajs[int(idx)]
         if not track[cur, 9] > 0:
             continue
-        fut_valid = np.flatnonzero(track[cur + 1:, 9] > 0)
+        fut_valid = np.flatnonzero(track[cur + 1 :, 9] > 0)
         if len(fut_valid) == 0:
             continue
         end = track[cur + 1 + fut_valid[-1], 0:2] - track[cur, 0:2]
@@ -326,7 +337,10 @@ def iter_scenes_from_infos(data_path: str | os.PathLike, infos: Sequence[Mapping
 
 
 def compute_intention_points(
-    source: Any, num_points: int = NUM_INTENTION_POINTS, seed: int = 0, progress: bool = True,
+    source: Any,
+    num_points: int = NUM_INTENTION_POINTS,
+    seed: int = 0,
+    progress: bool = True,
     max_points: int | None = None,
 ) -> dict[str, np.ndarray]:
     """Intention points by k-means over ground-truth endpoints, per type.
@@ -346,7 +360,9 @@ def compute_intention_points(
         ``{'TYPE_VEHICLE' | 'TYPE_PEDESTRIAN' | 'TYPE_CYCLIST': float64 (num_points, 2)}``.
     """
     if isinstance(source, Mapping):
-        endpoints = {t: np.asarray(source.get(t, np.zeros((0, 2))), dtype=np.float64).reshape(-1, 2) for t in INTENTION_TYPES}
+        endpoints = {
+            t: np.asarray(source.get(t, np.zeros((0, 2))), dtype=np.float64).reshape(-1, 2) for t in INTENTION_TYPES
+        }
     elif hasattr(source, "infos") and hasattr(source, "data_path"):
         endpoints = endpoints_by_type(iter_scenes_from_infos(source.data_path, source.infos, progress))
     else:
@@ -359,7 +375,9 @@ def compute_intention_points(
         }
     present = [t for t in INTENTION_TYPES if len(endpoints[t])]
     if not present:
-        raise ValueError("compute_intention_points: no ground-truth endpoint found (no track to predict with a valid future)")
+        raise ValueError(
+            "compute_intention_points: no ground-truth endpoint found (no track to predict with a valid future)"
+        )
     out: dict[str, np.ndarray] = {}
     pooled = None
     for i, t in enumerate(INTENTION_TYPES):
@@ -367,7 +385,9 @@ def compute_intention_points(
             out[t] = cluster_endpoints(endpoints[t], num_points, seed=seed + i, name=t)
         else:
             if pooled is None:
-                pooled = cluster_endpoints(np.concatenate([endpoints[p] for p in present]), num_points, seed=seed, name="pooled")
+                pooled = cluster_endpoints(
+                    np.concatenate([endpoints[p] for p in present]), num_points, seed=seed, name="pooled"
+                )
             _log.warning("intention points: no endpoint of type %s; using the centres of all types pooled", t)
             out[t] = pooled.copy()
     return out

@@ -31,6 +31,7 @@ Semantics (what changes and what does not):
 * Deterministic per scenario: the noise of a scenario depends only on ``SEED`` and its
   ``scenario_id`` (not on the worker, the batch or the sample order), see :func:`scenario_seed_sequence`.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -69,8 +70,14 @@ class InputNoiseConfig:
 
     def section(self) -> dict:
         """The ``DATA_CONFIG.INPUT_NOISE`` mapping of these settings (every key)."""
-        return {"ENABLED": self.enabled, "STD": self.std, "SEED": self.seed, "KEEP_CLEAN_FRAME": self.keep_clean_frame,
-                "CONSISTENT_VELOCITY": self.consistent_velocity, "VELOCITY_WINDOW": self.velocity_window}
+        return {
+            "ENABLED": self.enabled,
+            "STD": self.std,
+            "SEED": self.seed,
+            "KEEP_CLEAN_FRAME": self.keep_clean_frame,
+            "CONSISTENT_VELOCITY": self.consistent_velocity,
+            "VELOCITY_WINDOW": self.velocity_window,
+        }
 
     @classmethod
     def from_config(cls, section: Mapping[str, Any] | None) -> "InputNoiseConfig":
@@ -102,8 +109,14 @@ class InputNoiseConfig:
         window = section.get("VELOCITY_WINDOW", 1)
         if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 1:
             raise ValueError(f"DATA_CONFIG.INPUT_NOISE.VELOCITY_WINDOW must be an int >= 1 (steps), got {window!r}")
-        return cls(enabled=bool(enabled), std=float(std), seed=int(seed), keep_clean_frame=bool(flags["KEEP_CLEAN_FRAME"]),
-                   consistent_velocity=bool(flags["CONSISTENT_VELOCITY"]), velocity_window=int(window))
+        return cls(
+            enabled=bool(enabled),
+            std=float(std),
+            seed=int(seed),
+            keep_clean_frame=bool(flags["KEEP_CLEAN_FRAME"]),
+            consistent_velocity=bool(flags["CONSISTENT_VELOCITY"]),
+            velocity_window=int(window),
+        )
 
 
 def default_section() -> dict:
@@ -122,9 +135,7 @@ def scenario_seed_sequence(seed: int, scenario_id: str) -> np.random.SeedSequenc
     return np.random.SeedSequence([int(seed), *words])
 
 
-def history_position_noise(
-    num_objects: int, num_steps: int, std: float, seed: int, scenario_id: str
-) -> np.ndarray:
+def history_position_noise(num_objects: int, num_steps: int, std: float, seed: int, scenario_id: str) -> np.ndarray:
     """The noise of one scenario: ``(num_objects, num_steps, 2)`` float64, ``N(0, std^2)``, metres.
 
     Entry ``[i, t]`` belongs to track ``i`` (the scene pickle's track order) at history step ``t``.
@@ -156,8 +167,14 @@ def finite_difference_noise(noise: np.ndarray, valid: np.ndarray, window: int = 
 
 
 def perturb_history_positions(
-    trajs: np.ndarray, current_time_index: int, std: float, seed: int, scenario_id: str,
-    consistent_velocity: bool = False, velocity_window: int = 1, dt: float = DT,
+    trajs: np.ndarray,
+    current_time_index: int,
+    std: float,
+    seed: int,
+    scenario_id: str,
+    consistent_velocity: bool = False,
+    velocity_window: int = 1,
+    dt: float = DT,
 ) -> np.ndarray:
     """Return a copy of ``trajs`` with noisy history ``x, y`` at valid steps (and, with
     ``consistent_velocity``, velocities consistent with them).
@@ -192,6 +209,8 @@ def perturb_history_positions(
     hist[valid] = noisy[valid]
     if consistent_velocity:
         vel = out[:, :num_hist, 7:9]
-        noisy_vel = (vel.astype(np.float64) + finite_difference_noise(noise, valid, velocity_window, dt)).astype(trajs.dtype)
+        noisy_vel = (vel.astype(np.float64) + finite_difference_noise(noise, valid, velocity_window, dt)).astype(
+            trajs.dtype
+        )
         vel[valid] = noisy_vel[valid]
     return out

@@ -50,6 +50,7 @@ Differences from upstream, all where upstream raises instead:
   all-zero, invalid states to ``(N, 91, 10)``; ``timestamps_seconds`` and ``dynamic_map_infos`` keep what
   the proto holds.
 """
+
 from __future__ import annotations
 
 import glob
@@ -67,7 +68,6 @@ from typing import Any, Dict, Iterable, Iterator, List, Mapping, Optional, Seque
 import numpy as np
 
 from mtr_kinematic.data.tfrecord import TFRecordError, iter_tfrecord_checked
-from mtr_kinematic.utils.safe_pickle import load_file
 from mtr_kinematic.data.waymo_types import (
     LANE_TYPE,
     OBJECT_TYPE,
@@ -77,6 +77,7 @@ from mtr_kinematic.data.waymo_types import (
     SIGNAL_STATE,
     enum_name,
 )
+from mtr_kinematic.utils.safe_pickle import load_file
 
 __all__ = [
     "NUM_STEPS",
@@ -740,4 +741,3 @@ def load_infos(out_root: PathLike, split: str) -> List[Dict[str, Any]]:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no infos file; run tools/preprocess_waymo.py RAW_ROOT {out_root}")
     return load_file(path)
-

@@ -22,6 +22,7 @@ A track is **moving** when the xy bounding box of its valid positions has a diag
 :data:`MOVING_EXTENT_M` metres, **static** otherwise (parked cars, standing pedestrians). Tracks with no
 valid state count as static.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -52,15 +53,17 @@ MOVING_EXTENT_M = 2.0
 DT = 0.1
 TRACK_TYPES: Tuple[str, ...] = ("TYPE_VEHICLE", "TYPE_PEDESTRIAN", "TYPE_CYCLIST", "TYPE_OTHER")
 MAP_KINDS: Tuple[str, ...] = ("lane", "road_line", "road_edge", "stop_sign", "crosswalk", "speed_bump")
-_SHORT = {"TYPE_VEHICLE": "vehicle", "TYPE_PEDESTRIAN": "pedestrian", "TYPE_CYCLIST": "cyclist",
-          "TYPE_OTHER": "other"}
+_SHORT = {"TYPE_VEHICLE": "vehicle", "TYPE_PEDESTRIAN": "pedestrian", "TYPE_CYCLIST": "cyclist", "TYPE_OTHER": "other"}
 _POOLED_TYPES = ("TYPE_VEHICLE", "TYPE_PEDESTRIAN", "TYPE_CYCLIST")
 _MAX_POOLED_PER_SCENE = 1500  # values kept per pooled statistic and scene (evenly strided)
 _LANE_DIST_STRIDE = 5  # lane distances at every 5th step
-_SPLIT_DIRS = {"training": "processed_scenarios_training", "validation": "processed_scenarios_validation",
-               "testing": "processed_scenarios_testing",
-               "validation_interactive": "processed_scenarios_validation_interactive",
-               "testing_interactive": "processed_scenarios_testing_interactive"}
+_SPLIT_DIRS = {
+    "training": "processed_scenarios_training",
+    "validation": "processed_scenarios_validation",
+    "testing": "processed_scenarios_testing",
+    "validation_interactive": "processed_scenarios_validation_interactive",
+    "testing_interactive": "processed_scenarios_testing_interactive",
+}
 
 PathLike = Union[str, Path]
 
@@ -96,11 +99,11 @@ def _nearest_distance(queries: np.ndarray, points: np.ndarray, chunk: int = 256)
     pts32 = (pts - origin).astype(np.float32)
     q32 = (queries - origin).astype(np.float32)
     out = np.empty(len(queries))
-    p_sq = (pts32 ** 2).sum(axis=1)
+    p_sq = (pts32**2).sum(axis=1)
     for i in range(0, len(queries), chunk):
-        q = q32[i: i + chunk]
-        d2 = (q ** 2).sum(axis=1)[:, None] + p_sq[None, :] - 2.0 * q @ pts32.T
-        out[i: i + chunk] = np.sqrt(np.maximum(d2.min(axis=1), 0.0))
+        q = q32[i : i + chunk]
+        d2 = (q**2).sum(axis=1)[:, None] + p_sq[None, :] - 2.0 * q @ pts32.T
+        out[i : i + chunk] = np.sqrt(np.maximum(d2.min(axis=1), 0.0))
     return out
 
 
@@ -131,8 +134,9 @@ def scene_stats(sample: Mapping[str, Any]) -> SceneStats:
     trajs = np.asarray(tracks["trajs"], dtype=np.float64)
     types = list(tracks["object_type"])
     if trajs.ndim != 3 or trajs.shape[-1] != 10 or len(types) != len(trajs):
-        raise ValueError(f"track_infos: trajs must be (N, T, 10) with N object types, got {trajs.shape} and "
-                         f"{len(types)} types")
+        raise ValueError(
+            f"track_infos: trajs must be (N, T, 10) with N object types, got {trajs.shape} and {len(types)} types"
+        )
     st = SceneStats(str(sample.get("scenario_id", "")))
     sc, pooled = st.scalars, st.pooled
     n = len(trajs)
@@ -187,7 +191,7 @@ def scene_stats(sample: Mapping[str, Any]) -> SceneStats:
         sc[f"map_{k}"] = len(map_infos.get(k, []))
     sc["map_points"] = int(len(polylines))
     sc["polylines_20"] = _split_segments(polylines)
-    lane_pts = [polylines[e["polyline_index"][0]: e["polyline_index"][1], 0:2] for e in map_infos.get("lane", [])]
+    lane_pts = [polylines[e["polyline_index"][0] : e["polyline_index"][1], 0:2] for e in map_infos.get("lane", [])]
     lane_xy = np.concatenate(lane_pts, axis=0) if lane_pts else np.zeros((0, 2))
     if len(polylines):
         ext = polylines[:, 0:2].max(axis=0) - polylines[:, 0:2].min(axis=0)
@@ -229,9 +233,14 @@ def scene_stats(sample: Mapping[str, Any]) -> SceneStats:
             jit_m.append(second)
             if t != "TYPE_PEDESTRIAN":
                 ld_m.append(tr[sampled, 0:2])
-        for key, parts in ((f"speed_{name}", speed_l), (f"accel_{name}", acc_l), (f"yaw_rate_{name}", yaw_l),
-                           (f"curvature_{name}", curv_l), (f"jitter_moving_{name}", jit_m),
-                           (f"jitter_static_{name}", jit_s)):
+        for key, parts in (
+            (f"speed_{name}", speed_l),
+            (f"accel_{name}", acc_l),
+            (f"yaw_rate_{name}", yaw_l),
+            (f"curvature_{name}", curv_l),
+            (f"jitter_moving_{name}", jit_m),
+            (f"jitter_static_{name}", jit_s),
+        ):
             pooled[key] = _thin(np.concatenate(parts) if parts else np.zeros(0))
         if t != "TYPE_PEDESTRIAN":
             for key, parts in ((f"lane_dist_moving_{name}", ld_m), (f"lane_dist_static_{name}", ld_s)):
@@ -251,8 +260,10 @@ def _sample_dir(root: Path, split: str) -> Path:
     folder = root / _SPLIT_DIRS[split]
     if not folder.is_dir():
         present = sorted(p.name for p in root.glob("processed_scenarios_*") if p.is_dir()) if root.is_dir() else []
-        raise FileNotFoundError(f"{folder} does not exist (a preprocessed root holds processed_scenarios_<split>/; "
-                                f"found: {present or 'nothing'}); preprocess with tools/preprocess_waymo.py")
+        raise FileNotFoundError(
+            f"{folder} does not exist (a preprocessed root holds processed_scenarios_<split>/; "
+            f"found: {present or 'nothing'}); preprocess with tools/preprocess_waymo.py"
+        )
     return folder
 
 
@@ -278,8 +289,9 @@ def iter_samples(root: PathLike, split: str = "training", max_scenes: Optional[i
         yield load_file(path)
 
 
-def collect_stats(root: PathLike, split: str = "training", max_scenes: Optional[int] = None,
-                  workers: int = 1) -> List[SceneStats]:
+def collect_stats(
+    root: PathLike, split: str = "training", max_scenes: Optional[int] = None, workers: int = 1
+) -> List[SceneStats]:
     """:func:`scene_stats` of every sample of ``split`` under ``root`` (``workers`` processes)."""
     paths = sample_paths(root, split, max_scenes)
     if workers <= 1 or len(paths) < 2:
@@ -308,15 +320,27 @@ def summarize(stats: Sequence[SceneStats]) -> Dict[str, Any]:
     for name in stats[0].scalars:
         vals = np.array([s.scalars[name] for s in stats], dtype=np.float64)
         p5, med, p95 = np.percentile(vals, [5, 50, 95])
-        per_scene[name] = {"mean": float(vals.mean()), "min": float(vals.min()), "p5": float(p5),
-                           "median": float(med), "p95": float(p95), "max": float(vals.max())}
+        per_scene[name] = {
+            "mean": float(vals.mean()),
+            "min": float(vals.min()),
+            "p5": float(p5),
+            "median": float(med),
+            "p95": float(p95),
+            "max": float(vals.max()),
+        }
     pooled: Dict[str, Any] = {}
     for name in stats[0].pooled:
         vals = np.concatenate([s.pooled[name] for s in stats])
         if len(vals):
             p5, med, p95, p99 = np.percentile(vals, [5, 50, 95, 99])
-            pooled[name] = {"n": int(len(vals)), "p5": float(p5), "median": float(med), "p95": float(p95),
-                            "p99": float(p99), "mean": float(vals.mean())}
+            pooled[name] = {
+                "n": int(len(vals)),
+                "p5": float(p5),
+                "median": float(med),
+                "p95": float(p95),
+                "p99": float(p99),
+                "mean": float(vals.mean()),
+            }
         else:
             pooled[name] = {"n": 0, **{k: float("nan") for k in ("p5", "median", "p95", "p99", "mean")}}
     return {"scenes": len(stats), "per_scene": per_scene, "pooled": pooled}
@@ -369,8 +393,9 @@ def format_table(summaries: Sequence[Mapping[str, Any]], names: Sequence[str]) -
     return "\n".join(lines)
 
 
-def save_histograms(sets: Sequence[Sequence[SceneStats]], names: Sequence[str], out_dir: PathLike,
-                    only: Optional[Sequence[str]] = None) -> List[Path]:
+def save_histograms(
+    sets: Sequence[Sequence[SceneStats]], names: Sequence[str], out_dir: PathLike, only: Optional[Sequence[str]] = None
+) -> List[Path]:
     """One PNG per statistic (``<name>.png`` in ``out_dir``) with the sets' normalised histograms overlaid.
 
     ``only``: the statistic names to plot (default: all); an unknown name raises ``ValueError``.

@@ -20,6 +20,7 @@ Public API
 - :func:`count_tfrecord` -- number of records (framing checked, payload CRC optionally skipped).
 - :class:`TFRecordError` -- raised for truncated or corrupt input; names the file and record index.
 """
+
 from __future__ import annotations
 
 import os
@@ -30,7 +31,14 @@ from typing import BinaryIO, Iterable, Iterator, Tuple, Union
 
 import google_crc32c
 
-__all__ = ["TFRecordError", "masked_crc32c", "write_tfrecord", "iter_tfrecord", "iter_tfrecord_checked", "count_tfrecord"]
+__all__ = [
+    "TFRecordError",
+    "masked_crc32c",
+    "write_tfrecord",
+    "iter_tfrecord",
+    "iter_tfrecord_checked",
+    "count_tfrecord",
+]
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -142,8 +150,12 @@ def _iter_frames(path: Path, check_data: bool) -> Iterator[Tuple[int, bytes, boo
             if not header:
                 return  # clean end of file at a record boundary
             if index == 0 and header[:2] == _GZIP_MAGIC:
-                raise TFRecordError(path, 0, "file is GZIP-compressed; only uncompressed TFRecords are supported "
-                                             "(decompress it with `gunzip` first)")
+                raise TFRecordError(
+                    path,
+                    0,
+                    "file is GZIP-compressed; only uncompressed TFRecords are supported "
+                    "(decompress it with `gunzip` first)",
+                )
             if len(header) < _HEADER.size:
                 raise TFRecordError(path, index, f"short read: {len(header)} of {_HEADER.size} header bytes")
             length, length_crc = _HEADER.unpack(header)
@@ -153,9 +165,7 @@ def _iter_frames(path: Path, check_data: bool) -> Iterator[Tuple[int, bytes, boo
                 raise TFRecordError(path, index, f"implausible record length {length}")
             body = _read_exact(fh, length + _FOOTER.size)
             if len(body) < length + _FOOTER.size:
-                raise TFRecordError(
-                    path, index, f"short read: {len(body)} of {length + _FOOTER.size} data+crc bytes"
-                )
+                raise TFRecordError(path, index, f"short read: {len(body)} of {length + _FOOTER.size} data+crc bytes")
             data = body[:length]
             ok = not check_data or masked_crc32c(data) == _FOOTER.unpack(body[length:])[0]
             yield index, data, ok

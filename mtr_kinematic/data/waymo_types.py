@@ -30,6 +30,7 @@ TYPE_SPEED_BUMP             19    speed bump polygon
 
 Ids 0, 4, 5 and 14 are unused. Driveways (WOMD >= v1.2) have no id: the preprocessing drops them.
 """
+
 from __future__ import annotations
 
 from types import MappingProxyType

@@ -6,6 +6,7 @@
 ``KinematicMTRDecoder`` into upstream's decoder registry. Upstream needs its compiled ops (or the patch
 series in ``patches/``) and, without the device patch, a GPU.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -36,11 +37,15 @@ def _import_upstream_model() -> Any:
     try:
         module = importlib.import_module("mtr.models.model")
     except Exception as err:  # noqa: BLE001 - any import failure gets the same advice
-        hint = ("set MTR_ROOT to an MTR checkout" if not root else
-                "build its ops (cd $MTR_ROOT && python setup.py develop) or apply our patches "
-                "(python -m mtr_kinematic.patches apply $MTR_ROOT)")
-        raise BackendError(f"--backend upstream: cannot import upstream MTR's mtr.models.model "
-                           f"({type(err).__name__}: {err}); {hint}") from err
+        hint = (
+            "set MTR_ROOT to an MTR checkout"
+            if not root
+            else "build its ops (cd $MTR_ROOT && python setup.py develop) or apply our patches "
+            "(python -m mtr_kinematic.patches apply $MTR_ROOT)"
+        )
+        raise BackendError(
+            f"--backend upstream: cannot import upstream MTR's mtr.models.model ({type(err).__name__}: {err}); {hint}"
+        ) from err
     import mtr_kinematic
 
     mtr_kinematic.register()

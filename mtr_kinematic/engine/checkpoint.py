@@ -12,6 +12,7 @@ Writes are atomic: the dict is saved into a temporary file in the same folder, f
 ``fsync``-ed, then renamed over the target (and the folder entry ``fsync``-ed), so a process killed at
 any point leaves either the previous file or the new one, never a torn one.
 """
+
 from __future__ import annotations
 
 import glob
@@ -29,9 +30,22 @@ from mtr_kinematic.utils.atomic import atomic_open
 from mtr_kinematic.utils.safe_pickle import TRUST_ENV, CorruptPickleError, load_torch, trust_requested
 
 __all__ = [
-    "VERSION", "TEMP_PREFIX", "unwrap", "checkpoint_state", "save_checkpoint", "read_checkpoint",
-    "load_model_state", "load_params_with_optimizer", "load_params_from_file", "prune_epoch_checkpoints",
-    "list_resume_candidates", "epoch_checkpoint_name", "epoch_of", "last_epoch_checkpoint", "epoch_id_from_path", "CheckpointMismatch",
+    "VERSION",
+    "TEMP_PREFIX",
+    "unwrap",
+    "checkpoint_state",
+    "save_checkpoint",
+    "read_checkpoint",
+    "load_model_state",
+    "load_params_with_optimizer",
+    "load_params_from_file",
+    "prune_epoch_checkpoints",
+    "list_resume_candidates",
+    "epoch_checkpoint_name",
+    "epoch_of",
+    "last_epoch_checkpoint",
+    "epoch_id_from_path",
+    "CheckpointMismatch",
 ]
 
 PathLike = Union[str, os.PathLike]
@@ -54,15 +68,20 @@ def unwrap(model: nn.Module) -> nn.Module:
     while True:
         if isinstance(model, nn.parallel.DistributedDataParallel):
             model = model.module
-        elif hasattr(model, "_orig_mod") and isinstance(getattr(model, "_orig_mod"), nn.Module):
+        elif hasattr(model, "_orig_mod") and isinstance(model._orig_mod, nn.Module):
             model = model._orig_mod
         else:
             return model
 
 
-def checkpoint_state(model: Optional[nn.Module] = None, optimizer: Optional[torch.optim.Optimizer] = None,
-                     epoch: Optional[int] = None, it: Optional[int] = None,
-                     seed: Optional[int] = None, extra: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
+def checkpoint_state(
+    model: Optional[nn.Module] = None,
+    optimizer: Optional[torch.optim.Optimizer] = None,
+    epoch: Optional[int] = None,
+    it: Optional[int] = None,
+    seed: Optional[int] = None,
+    extra: Optional[Mapping[str, Any]] = None,
+) -> Dict[str, Any]:
     """Upstream's checkpoint dict (model state on the CPU) plus our ``seed`` and the ``extra`` keys (the
     training loop's counters: ``skipped_steps``, ``nonfinite_streak``, ``grad_scaler_state``)."""
     model_state = None
@@ -152,6 +171,7 @@ def load_model_state(model: nn.Module, model_state: Mapping[str, torch.Tensor], 
     unexpected = [k for k in model_state if k not in own]
     reshaped = [k for k in own if k in model_state and tuple(own[k].shape) != tuple(model_state[k].shape)]
     if missing or unexpected or reshaped:
+
         def few(names: List[str]) -> str:
             return ", ".join(names[:4]) + (f" (+{len(names) - 4} more)" if len(names) > 4 else "")
 
@@ -163,15 +183,20 @@ def load_model_state(model: nn.Module, model_state: Mapping[str, torch.Tensor], 
         if reshaped:
             parts.append(f"{len(reshaped)} with another shape ({few(reshaped)})")
         raise CheckpointMismatch(
-            f"checkpoint {source} does not match the model built from the config: " + "; ".join(parts)
+            f"checkpoint {source} does not match the model built from the config: "
+            + "; ".join(parts)
             + ". Use the config it was trained with, or --pretrained_model to load the matching entries only."
         )
     target.load_state_dict(model_state, strict=True)
 
 
-def load_params_with_optimizer(model: nn.Module, filename: PathLike, optimizer: Optional[torch.optim.Optimizer] = None,
-                               logger: Optional[logging.Logger] = None,
-                               extra_out: Optional[Dict[str, Any]] = None) -> Tuple[int, int, Optional[int]]:
+def load_params_with_optimizer(
+    model: nn.Module,
+    filename: PathLike,
+    optimizer: Optional[torch.optim.Optimizer] = None,
+    logger: Optional[logging.Logger] = None,
+    extra_out: Optional[Dict[str, Any]] = None,
+) -> Tuple[int, int, Optional[int]]:
     """Resume: the model strictly, the optimizer state when given; ``extra_out`` (a dict) receives the
     checkpoint's other keys (everything but ``model_state`` and ``optimizer_state``).
 
@@ -183,8 +208,10 @@ def load_params_with_optimizer(model: nn.Module, filename: PathLike, optimizer: 
     load_model_state(model, ckpt["model_state"], str(filename))
     if optimizer is not None:
         if ckpt.get("optimizer_state") is None:
-            raise KeyError(f"checkpoint {filename} has no optimizer state (a best_model.pth?); resume from a "
-                           "checkpoint_epoch_N.pth or latest_model.pth, or use --pretrained_model")
+            raise KeyError(
+                f"checkpoint {filename} has no optimizer state (a best_model.pth?); resume from a "
+                "checkpoint_epoch_N.pth or latest_model.pth, or use --pretrained_model"
+            )
         optimizer.load_state_dict(ckpt["optimizer_state"])  # casts the state onto the parameters' device
     it = int(ckpt.get("it") or 0)
     epoch = int(ckpt["epoch"]) if ckpt.get("epoch") is not None else -1
@@ -194,8 +221,9 @@ def load_params_with_optimizer(model: nn.Module, filename: PathLike, optimizer: 
     return it, epoch, ckpt.get("seed")
 
 
-def load_params_from_file(model: nn.Module, filename: PathLike,
-                          logger: Optional[logging.Logger] = None) -> Tuple[int, int]:
+def load_params_from_file(
+    model: nn.Module, filename: PathLike, logger: Optional[logging.Logger] = None
+) -> Tuple[int, int]:
     """Weights only, the entries whose name and shape match (upstream's ``--pretrained_model``); logs the rest.
 
     Returns:
@@ -210,8 +238,13 @@ def load_params_from_file(model: nn.Module, filename: PathLike,
     for name in skipped:
         logger.info("not loaded (name or shape does not match the model): %s", name)
     result = target.load_state_dict(usable, strict=False)
-    logger.info("loaded %d of %d model entries from %s; %d left at their initial values", len(usable), len(own),
-                filename, len(result.missing_keys))
+    logger.info(
+        "loaded %d of %d model entries from %s; %d left at their initial values",
+        len(usable),
+        len(own),
+        filename,
+        len(result.missing_keys),
+    )
     it = int(ckpt.get("it") or 0)
     epoch = int(ckpt["epoch"]) if ckpt.get("epoch") is not None else -1
     return it, epoch
@@ -242,7 +275,7 @@ def prune_epoch_checkpoints(ckpt_dir: PathLike, max_num: int) -> List[Path]:
     files = sorted(glob.glob(str(Path(ckpt_dir) / "checkpoint_epoch_*.pth")), key=os.path.getmtime)
     removed = []
     excess = len(files) - max(int(max_num), 1) + 1
-    for name in files[:max(excess, 0)]:
+    for name in files[: max(excess, 0)]:
         os.remove(name)
         removed.append(Path(name))
     return removed

@@ -10,6 +10,7 @@ and can start part-way into an epoch (``start_batch``). So a resumed run, even f
 gathering every rank's predictions and sorting them by dataset index yields each scene once,
 whatever ``W`` is.
 """
+
 from __future__ import annotations
 
 import logging
@@ -21,8 +22,7 @@ from torch.utils.data import DataLoader, Sampler
 from mtr_kinematic.engine.distributed import DistInfo
 from mtr_kinematic.engine.preemption import ignore_in_worker
 
-__all__ = ["EpochSampler", "ShardSampler", "IndexedDataset", "build_train_loader", "build_eval_loader",
-           "mix_seed"]
+__all__ = ["EpochSampler", "ShardSampler", "IndexedDataset", "build_train_loader", "build_eval_loader", "mix_seed"]
 
 
 def mix_seed(*parts: int) -> int:
@@ -45,8 +45,9 @@ class EpochSampler(Sampler[int]):
         shuffle: permute (True) or keep the dataset order.
     """
 
-    def __init__(self, num_items: int, batch_size: int, rank: int = 0, world_size: int = 1, seed: int = 0,
-                 shuffle: bool = True) -> None:
+    def __init__(
+        self, num_items: int, batch_size: int, rank: int = 0, world_size: int = 1, seed: int = 0, shuffle: bool = True
+    ) -> None:
         self.num_items, self.batch_size = int(num_items), int(batch_size)
         self.rank, self.world_size, self.seed, self.shuffle = int(rank), int(world_size), int(seed), shuffle
         self.epoch = 0
@@ -69,10 +70,10 @@ class EpochSampler(Sampler[int]):
         total = self._per_rank() * self.world_size
         while len(order) < total:  # pad by repeating the beginning, as DistributedSampler does
             order += order[: total - len(order)]
-        return order[self.rank:total:self.world_size]
+        return order[self.rank : total : self.world_size]
 
     def __iter__(self) -> Iterator[int]:
-        return iter(self.order()[self.start_batch * self.batch_size:])
+        return iter(self.order()[self.start_batch * self.batch_size :])
 
     def __len__(self) -> int:
         return max(self._per_rank() - self.start_batch * self.batch_size, 0)
@@ -163,34 +164,56 @@ def _register_reaper() -> None:
         _REAPER_REGISTERED = True
 
 
-def _loader(dataset: Any, batch_size: int, sampler: Sampler, workers: int, seed: int, drop_last: bool,
-            worker_init_fn: Any = None) -> DataLoader:
+def _loader(
+    dataset: Any,
+    batch_size: int,
+    sampler: Sampler,
+    workers: int,
+    seed: int,
+    drop_last: bool,
+    worker_init_fn: Any = None,
+) -> DataLoader:
     if workers > 0:
         _register_reaper()
     g = torch.Generator().manual_seed(mix_seed(seed, 0x5EED))
     return DataLoader(
-        dataset, batch_size=batch_size, sampler=sampler, num_workers=workers, collate_fn=dataset.collate_batch,
-        pin_memory=torch.cuda.is_available(), drop_last=drop_last, generator=g,
-        worker_init_fn=_WorkerInit(worker_init_fn), persistent_workers=False,
+        dataset,
+        batch_size=batch_size,
+        sampler=sampler,
+        num_workers=workers,
+        collate_fn=dataset.collate_batch,
+        pin_memory=torch.cuda.is_available(),
+        drop_last=drop_last,
+        generator=g,
+        worker_init_fn=_WorkerInit(worker_init_fn),
+        persistent_workers=False,
     )
 
 
-def build_train_loader(data_cfg: Mapping[str, Any], batch_size: int, info: DistInfo, workers: int, seed: int,
-                       logger: Optional[logging.Logger] = None, add_worker_init_fn: bool = False
-                       ) -> Tuple[Any, DataLoader, EpochSampler]:
+def build_train_loader(
+    data_cfg: Mapping[str, Any],
+    batch_size: int,
+    info: DistInfo,
+    workers: int,
+    seed: int,
+    logger: Optional[logging.Logger] = None,
+    add_worker_init_fn: bool = False,
+) -> Tuple[Any, DataLoader, EpochSampler]:
     """``(dataset, loader, sampler)`` for training; call ``sampler.set_epoch(epoch, start_batch)`` per epoch."""
     from mtr_kinematic.data import build_dataset, seed_numpy_in_worker
 
     dataset = build_dataset(data_cfg, training=True, logger=logger)
     sampler = EpochSampler(len(dataset), batch_size, info.rank, info.world_size, seed=seed, shuffle=True)
     drop_last = bool(data_cfg.get("DATALOADER_DROP_LAST", False))
-    loader = _loader(dataset, batch_size, sampler, workers, seed, drop_last,
-                     seed_numpy_in_worker if add_worker_init_fn else None)
+    loader = _loader(
+        dataset, batch_size, sampler, workers, seed, drop_last, seed_numpy_in_worker if add_worker_init_fn else None
+    )
     return dataset, loader, sampler
 
 
-def build_eval_loader(data_cfg: Mapping[str, Any], batch_size: int, info: DistInfo, workers: int,
-                      logger: Optional[logging.Logger] = None) -> Tuple[Any, DataLoader]:
+def build_eval_loader(
+    data_cfg: Mapping[str, Any], batch_size: int, info: DistInfo, workers: int, logger: Optional[logging.Logger] = None
+) -> Tuple[Any, DataLoader]:
     """``(dataset, loader)`` for evaluation; batches carry ``'dataset_index'`` (see :class:`IndexedDataset`)."""
     from mtr_kinematic.data import build_dataset
 

@@ -13,6 +13,7 @@ for all attempts, so a restarted group could read the dead group's connection ke
 NCCL's unique id) and wait for peers that are gone; :func:`init_distributed` therefore prefixes the
 store with the attempt (``TORCHELASTIC_RESTART_COUNT``).
 """
+
 from __future__ import annotations
 
 import datetime
@@ -26,8 +27,17 @@ from typing import Any, List, Optional, Tuple
 import torch
 import torch.distributed as dist
 
-__all__ = ["DistInfo", "LAUNCHERS", "LaunchError", "init_distributed", "barrier", "gather_to_main",
-           "broadcast_object", "any_rank", "shutdown"]
+__all__ = [
+    "DistInfo",
+    "LAUNCHERS",
+    "LaunchError",
+    "init_distributed",
+    "barrier",
+    "gather_to_main",
+    "broadcast_object",
+    "any_rank",
+    "shutdown",
+]
 
 LAUNCHERS = ("none", "pytorch", "slurm")
 
@@ -117,13 +127,23 @@ def _attempt_store(timeout: datetime.timedelta) -> Optional[Any]:
     if os.environ.get("TORCHELASTIC_USE_AGENT_STORE") != str(True):
         return None
     attempt = os.environ.get("TORCHELASTIC_RESTART_COUNT", "0")
-    base = dist.TCPStore(os.environ["MASTER_ADDR"], int(os.environ["MASTER_PORT"]), int(os.environ["WORLD_SIZE"]),
-                         is_master=False, timeout=timeout)
+    base = dist.TCPStore(
+        os.environ["MASTER_ADDR"],
+        int(os.environ["MASTER_PORT"]),
+        int(os.environ["WORLD_SIZE"]),
+        is_master=False,
+        timeout=timeout,
+    )
     return dist.PrefixStore(f"mtr_kinematic/attempt_{attempt}", base)
 
 
-def init_distributed(launcher: str = "none", tcp_port: int = 18888, local_rank: Optional[int] = None,
-                     device: Optional[str] = None, timeout_min: float = 30.0) -> DistInfo:
+def init_distributed(
+    launcher: str = "none",
+    tcp_port: int = 18888,
+    local_rank: Optional[int] = None,
+    device: Optional[str] = None,
+    timeout_min: float = 30.0,
+) -> DistInfo:
     """Initialise the process group for ``launcher`` and return this process's :class:`DistInfo`.
 
     Args:
@@ -163,8 +183,9 @@ def init_distributed(launcher: str = "none", tcp_port: int = 18888, local_rank: 
         except TypeError:  # torch without device_id
             kwargs.pop("device_id", None)
             dist.init_process_group(**kwargs)
-    return DistInfo(rank=dist.get_rank(), world_size=dist.get_world_size(), local_rank=lrank, device=dev,
-                    backend=backend)
+    return DistInfo(
+        rank=dist.get_rank(), world_size=dist.get_world_size(), local_rank=lrank, device=dev, backend=backend
+    )
 
 
 def barrier(info: DistInfo) -> None:

@@ -8,6 +8,7 @@ returns (the others with ``{}``), unlike upstream's multi-GPU evaluation. A writ
 disk) leaves the previous file intact, is logged and recorded in :attr:`EvalResult.write_error`; the
 metrics are still computed from memory.
 """
+
 from __future__ import annotations
 
 import inspect
@@ -26,8 +27,16 @@ from mtr_kinematic.engine.checkpoint import load_params_from_file, unwrap
 from mtr_kinematic.engine.distributed import DistInfo, barrier, gather_to_main
 from mtr_kinematic.utils.atomic import atomic_open
 
-__all__ = ["EvalResult", "predict_split", "merge_shards", "write_pickle_atomic", "eval_one_epoch",
-           "default_evaluator", "repeat_eval_ckpt", "format_headline"]
+__all__ = [
+    "EvalResult",
+    "predict_split",
+    "merge_shards",
+    "write_pickle_atomic",
+    "eval_one_epoch",
+    "default_evaluator",
+    "repeat_eval_ckpt",
+    "format_headline",
+]
 
 Evaluator = Callable[[List[List[dict]]], Tuple[Dict[str, Any], str]]
 
@@ -40,8 +49,14 @@ class EvalResult(dict):
     write_error: Optional[str] = None
 
 
-def predict_split(model: nn.Module, loader: Any, dataset: Any, info: DistInfo, progress: bool = True,
-                  autocast: Callable[[], Any] = None) -> List[Tuple[int, List[dict]]]:
+def predict_split(
+    model: nn.Module,
+    loader: Any,
+    dataset: Any,
+    info: DistInfo,
+    progress: bool = True,
+    autocast: Callable[[], Any] = None,
+) -> List[Tuple[int, List[dict]]]:
     """``[(dataset index, scene prediction list), ...]`` of this rank's shard, in loader order."""
     import contextlib
 
@@ -70,8 +85,9 @@ def predict_split(model: nn.Module, loader: Any, dataset: Any, info: DistInfo, p
                     result["pred_scores"] = result["pred_scores"].float()
                 scenes = dataset.generate_prediction_dicts(result, **export_kwargs)
                 if len(scenes) != len(indices):
-                    raise RuntimeError(f"generate_prediction_dicts returned {len(scenes)} scenes for a batch of "
-                                       f"{len(indices)}")
+                    raise RuntimeError(
+                        f"generate_prediction_dicts returned {len(scenes)} scenes for a batch of {len(indices)}"
+                    )
                 out.extend(zip(indices, scenes))
                 if bar is not None:
                     bar.update(1)
@@ -96,8 +112,10 @@ def merge_shards(shards: List[List[Tuple[int, List[dict]]]], num_scenes: int) ->
             by_index[index] = scene
     missing = [i for i in range(num_scenes) if i not in by_index]
     if twice or missing or len(by_index) != num_scenes:
-        raise RuntimeError(f"distributed evaluation lost its count: {len(missing)} scenes missing "
-                           f"({missing[:5]}...), {len(twice)} predicted twice ({twice[:5]}...)")
+        raise RuntimeError(
+            f"distributed evaluation lost its count: {len(missing)} scenes missing "
+            f"({missing[:5]}...), {len(twice)} predicted twice ({twice[:5]}...)"
+        )
     return [by_index[i] for i in range(num_scenes)]
 
 
@@ -128,10 +146,19 @@ def format_headline(metrics: Dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def eval_one_epoch(model: nn.Module, loader: Any, dataset: Any, info: DistInfo, result_dir: Path, epoch_id: Any,
-                   logger: Optional[logging.Logger] = None, evaluator: Optional[Evaluator] = None,
-                   progress: bool = True, autocast: Callable[[], Any] = None,
-                   record_meta: Optional[Dict[str, Any]] = None) -> EvalResult:
+def eval_one_epoch(
+    model: nn.Module,
+    loader: Any,
+    dataset: Any,
+    info: DistInfo,
+    result_dir: Path,
+    epoch_id: Any,
+    logger: Optional[logging.Logger] = None,
+    evaluator: Optional[Evaluator] = None,
+    progress: bool = True,
+    autocast: Callable[[], Any] = None,
+    record_meta: Optional[Dict[str, Any]] = None,
+) -> EvalResult:
     """Predict the split, write ``result_dir/result.pkl`` and ``eval_metrics.json``; return the metrics.
 
     ``eval_metrics.json`` is :func:`mtr_kinematic.evaluation.write_eval_json`'s record (what
@@ -150,8 +177,13 @@ def eval_one_epoch(model: nn.Module, loader: Any, dataset: Any, info: DistInfo, 
         assert shards is not None
         pred_dicts = merge_shards(shards, len(dataset))
         n_obj = sum(len(s) for s in pred_dicts)
-        logger.info("predicted %d scenes, %d objects (%.4f s per scene, %d process(es))", len(pred_dicts), n_obj,
-                    (time.monotonic() - start) / max(len(pred_dicts), 1), info.world_size)
+        logger.info(
+            "predicted %d scenes, %d objects (%.4f s per scene, %d process(es))",
+            len(pred_dicts),
+            n_obj,
+            (time.monotonic() - start) / max(len(pred_dicts), 1),
+            info.world_size,
+        )
         target = Path(result_dir) / "result.pkl"
         try:
             result.result_path = write_pickle_atomic(pred_dicts, target)
@@ -167,8 +199,12 @@ def eval_one_epoch(model: nn.Module, loader: Any, dataset: Any, info: DistInfo, 
 
             if result.result_path is not None:  # never a record that points at another epoch's result.pkl
                 try:
-                    write_eval_json(Path(result_dir) / "eval_metrics.json", metrics, result_pkl=result.result_path,
-                                    **(record_meta or {}))
+                    write_eval_json(
+                        Path(result_dir) / "eval_metrics.json",
+                        metrics,
+                        result_pkl=result.result_path,
+                        **(record_meta or {}),
+                    )
                 except OSError as err:
                     result.write_error = f"could not write {Path(result_dir) / 'eval_metrics.json'} ({err})"
                     logger.error("%s", result.write_error)
@@ -203,11 +239,23 @@ def _next_unevaluated(ckpt_dir: Path, record: Path, start_epoch: int) -> Tuple[O
     return None, None
 
 
-def repeat_eval_ckpt(model: nn.Module, loader: Any, dataset: Any, info: DistInfo, eval_dir: Path, ckpt_dir: Path,
-                     start_epoch: int = 0, max_waiting_mins: float = 30.0, logger: Optional[logging.Logger] = None,
-                     evaluator: Optional[Evaluator] = None, progress: bool = True, poll_seconds: float = 30.0,
-                     wait_for_new: bool = True, autocast: Callable[[], Any] = None,
-                     record_meta: Optional[Dict[str, Any]] = None) -> Dict[str, Dict[str, Any]]:
+def repeat_eval_ckpt(
+    model: nn.Module,
+    loader: Any,
+    dataset: Any,
+    info: DistInfo,
+    eval_dir: Path,
+    ckpt_dir: Path,
+    start_epoch: int = 0,
+    max_waiting_mins: float = 30.0,
+    logger: Optional[logging.Logger] = None,
+    evaluator: Optional[Evaluator] = None,
+    progress: bool = True,
+    poll_seconds: float = 30.0,
+    wait_for_new: bool = True,
+    autocast: Callable[[], Any] = None,
+    record_meta: Optional[Dict[str, Any]] = None,
+) -> Dict[str, Dict[str, Any]]:
     """Upstream's ``--eval_all``: evaluate every ``checkpoint_epoch_N.pth`` (N >= ``start_epoch``) not yet in
     ``eval_list_val.txt``, into ``eval_dir/epoch_N/``; poll for new ones until ``max_waiting_mins`` pass
     without one (``wait_for_new=False``: stop as soon as none is left, as the end of training does).
@@ -238,16 +286,30 @@ def repeat_eval_ckpt(model: nn.Module, loader: Any, dataset: Any, info: DistInfo
                 if not wait_for_new or waited >= max_waiting_mins * 60:
                     break
                 if info.is_main:
-                    print(f"waiting {poll_seconds:.0f} s for a new checkpoint in {ckpt_dir} "
-                          f"({waited / 60:.1f} / {max_waiting_mins} min)", flush=True)
+                    print(
+                        f"waiting {poll_seconds:.0f} s for a new checkpoint in {ckpt_dir} "
+                        f"({waited / 60:.1f} / {max_waiting_mins} min)",
+                        flush=True,
+                    )
                 time.sleep(poll_seconds)
                 waited += poll_seconds
                 continue
             waited = 0.0
             it, epoch = load_params_from_file(model, path, logger=logger)
             logger.info("*************** LOAD MODEL (epoch=%s, iter=%s) for EVALUATION *****************", epoch, it)
-            metrics = eval_one_epoch(model, loader, dataset, info, eval_dir / f"epoch_{epoch_id}", epoch_id, logger,
-                                     evaluator, progress, autocast, record_meta)
+            metrics = eval_one_epoch(
+                model,
+                loader,
+                dataset,
+                info,
+                eval_dir / f"epoch_{epoch_id}",
+                epoch_id,
+                logger,
+                evaluator,
+                progress,
+                autocast,
+                record_meta,
+            )
             if info.is_main:
                 results[epoch_id] = dict(metrics)
                 for key, val in metrics.items():

@@ -1,4 +1,5 @@
 """Run logger: rank 0 logs INFO to the console and the run's log file, other ranks only errors."""
+
 from __future__ import annotations
 
 import logging

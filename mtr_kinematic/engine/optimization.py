@@ -13,6 +13,7 @@ Rules (``OPTIMIZATION.SCHEDULER``; ``E`` = iterations per epoch):
 * ``cosine``: warm restarts every ``2 * E`` iterations from ``LR`` down to ``max(0.01 LR, 1e-6)``.
 * anything else (or absent): upstream's fallback, ``LR * 0.3 ** floor(epoch / 5)``, applied per epoch.
 """
+
 from __future__ import annotations
 
 import math
@@ -63,12 +64,22 @@ class IterationSchedule:
         lr_clip: ``LR_CLIP``.
     """
 
-    def __init__(self, optimizer: torch.optim.Optimizer, rule: str | None, base_lr: float, iters_per_epoch: int,
-                 total_epochs: int, decay_epochs: Sequence[float] = (5, 10, 15, 20), lr_decay: float = 0.1,
-                 lr_clip: float = 1e-7) -> None:
+    def __init__(
+        self,
+        optimizer: torch.optim.Optimizer,
+        rule: str | None,
+        base_lr: float,
+        iters_per_epoch: int,
+        total_epochs: int,
+        decay_epochs: Sequence[float] = (5, 10, 15, 20),
+        lr_decay: float = 0.1,
+        lr_clip: float = 1e-7,
+    ) -> None:
         if iters_per_epoch < 1:
-            raise ValueError(f"the training loader yields no batch (iterations per epoch = {iters_per_epoch}); "
-                             "use a smaller --batch_size or more training scenes")
+            raise ValueError(
+                f"the training loader yields no batch (iterations per epoch = {iters_per_epoch}); "
+                "use a smaller --batch_size or more training scenes"
+            )
         self.optimizer = optimizer
         self.rule = rule
         self.base_lr = float(base_lr)
@@ -107,8 +118,9 @@ class IterationSchedule:
         return lr
 
 
-def build_scheduler(optimizer: torch.optim.Optimizer, opt_cfg: Mapping[str, Any], iters_per_epoch: int,
-                    total_epochs: int) -> IterationSchedule:
+def build_scheduler(
+    optimizer: torch.optim.Optimizer, opt_cfg: Mapping[str, Any], iters_per_epoch: int, total_epochs: int
+) -> IterationSchedule:
     """The :class:`IterationSchedule` of ``OPTIMIZATION`` (``SCHEDULER``, ``LR``, ``DECAY_STEP_LIST``, ...).
 
     Raises:
@@ -119,7 +131,11 @@ def build_scheduler(optimizer: torch.optim.Optimizer, opt_cfg: Mapping[str, Any]
         raise ValueError(f"OPTIMIZATION.SCHEDULER must be one of {', '.join(SCHEDULERS)} (or absent); got {rule!r}")
     base = float(opt_cfg["LR"])
     return IterationSchedule(
-        optimizer, rule, base, iters_per_epoch, total_epochs,
+        optimizer,
+        rule,
+        base,
+        iters_per_epoch,
+        total_epochs,
         decay_epochs=_get(opt_cfg, "DECAY_STEP_LIST", [5, 10, 15, 20]),
         lr_decay=float(_get(opt_cfg, "LR_DECAY", 0.1)),
         lr_clip=float(_get(opt_cfg, "LR_CLIP", 1e-7 * base)),

@@ -14,6 +14,7 @@ not kill them under the main process's feet.
 A restarted or requeued process is told apart by :func:`restart_count` (torchrun's
 ``TORCHELASTIC_RESTART_COUNT``, Slurm's ``SLURM_RESTART_COUNT``).
 """
+
 from __future__ import annotations
 
 import logging
@@ -41,8 +42,9 @@ class PreemptionWatch:
     Outside the main thread (where Python cannot install handlers) it does nothing and says so.
     """
 
-    def __init__(self, signals: Tuple[signal.Signals, ...] = PREEMPTION_SIGNALS,
-                 logger: Optional[logging.Logger] = None) -> None:
+    def __init__(
+        self, signals: Tuple[signal.Signals, ...] = PREEMPTION_SIGNALS, logger: Optional[logging.Logger] = None
+    ) -> None:
         self.signals = tuple(signals)
         self.logger = logger or _LOG
         self.received: Optional[signal.Signals] = None

@@ -3,6 +3,7 @@
 Each failure is one :class:`PreflightError` whose message names the config key, the path it expected
 and the command that produces it.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -11,8 +12,10 @@ from typing import Any, List, Mapping
 __all__ = ["PreflightError", "expected_data_paths", "check_inputs"]
 
 PREPROCESS_CMD = "python tools/preprocess_waymo.py RAW_WOMD_ROOT {root}"
-INTENTION_CMD = ("python tools/compute_intention_points.py {root} --out {path} (or copy upstream MTR's "
-                 "data/waymo/cluster_64_center_dict.pkl there)")
+INTENTION_CMD = (
+    "python tools/compute_intention_points.py {root} --out {path} (or copy upstream MTR's "
+    "data/waymo/cluster_64_center_dict.pkl there)"
+)
 
 
 class PreflightError(FileNotFoundError):
@@ -31,8 +34,9 @@ def expected_data_paths(data_cfg: Mapping[str, Any], mode: str) -> List[tuple]:
     from mtr_kinematic.config import resolve_path
 
     if "DATA_ROOT" not in data_cfg:
-        raise PreflightError("DATA_CONFIG.DATA_ROOT is missing from the config (the folder written by "
-                             "tools/preprocess_waymo.py)")
+        raise PreflightError(
+            "DATA_CONFIG.DATA_ROOT is missing from the config (the folder written by tools/preprocess_waymo.py)"
+        )
     root = resolve_path(data_cfg["DATA_ROOT"])
     out = [("DATA_CONFIG.DATA_ROOT", root)]
     for key in ("SPLIT_DIR", "INFO_FILE"):

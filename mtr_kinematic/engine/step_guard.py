@@ -10,6 +10,7 @@ row end the run with :class:`NonFiniteStepsError` (exit code :data:`NONFINITE_EX
 With ``--amp fp16`` the GradScaler owns non-finite *gradients* (it skips the step and lowers its
 scale, as torch's AMP does); a non-finite *loss* is skipped and counted here.
 """
+
 from __future__ import annotations
 
 from typing import Any, List, Mapping
@@ -17,8 +18,13 @@ from typing import Any, List, Mapping
 import torch
 from torch import nn
 
-__all__ = ["NONFINITE_EXIT_CODE", "DEFAULT_MAX_NONFINITE_STEPS", "NonFiniteStepsError", "BufferSnapshot",
-           "max_nonfinite_steps"]
+__all__ = [
+    "NONFINITE_EXIT_CODE",
+    "DEFAULT_MAX_NONFINITE_STEPS",
+    "NonFiniteStepsError",
+    "BufferSnapshot",
+    "max_nonfinite_steps",
+]
 
 #: Exit code of a run stopped by ``MAX_NONFINITE_STEPS`` non-finite steps in a row.
 NONFINITE_EXIT_CODE = 3
@@ -41,8 +47,10 @@ def max_nonfinite_steps(opt_cfg: Mapping[str, Any]) -> int:
     if value is None:
         return DEFAULT_MAX_NONFINITE_STEPS
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"OPTIMIZATION.MAX_NONFINITE_STEPS must be an int >= 1 (skipped non-finite steps in a row "
-                         f"before the run stops); got {value!r}")
+        raise ValueError(
+            f"OPTIMIZATION.MAX_NONFINITE_STEPS must be an int >= 1 (skipped non-finite steps in a row "
+            f"before the run stops); got {value!r}"
+        )
     return value
 
 

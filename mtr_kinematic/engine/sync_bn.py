@@ -8,6 +8,7 @@ which makes a data-parallel step equal to the single-process step on the concate
 :func:`convert_sync_batchnorm` uses torch's CUDA kernel on GPUs and :class:`DistributedBatchNorm`
 elsewhere. Parameter and buffer names stay those of ``nn.BatchNorm1d`` (checkpoints do not change).
 """
+
 from __future__ import annotations
 
 import torch
@@ -63,10 +64,16 @@ class DistributedBatchNorm(_BatchNorm):
 
 
 def _convert_to_distributed(module: nn.Module) -> nn.Module:
-    if isinstance(module, _BatchNorm) and not isinstance(module, DistributedBatchNorm) and module.weight is not None \
-            and not isinstance(module, nn.BatchNorm2d) and not isinstance(module, nn.BatchNorm3d):
-        new = DistributedBatchNorm(module.num_features, module.eps, module.momentum, module.affine,
-                                   module.track_running_stats)
+    if (
+        isinstance(module, _BatchNorm)
+        and not isinstance(module, DistributedBatchNorm)
+        and module.weight is not None
+        and not isinstance(module, nn.BatchNorm2d)
+        and not isinstance(module, nn.BatchNorm3d)
+    ):
+        new = DistributedBatchNorm(
+            module.num_features, module.eps, module.momentum, module.affine, module.track_running_stats
+        )
         with torch.no_grad():
             new.weight.copy_(module.weight)
             new.bias.copy_(module.bias)

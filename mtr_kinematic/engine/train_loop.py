@@ -33,6 +33,7 @@ Checkpoints (rank 0): ``checkpoint_epoch_N.pth`` after epoch N when ``N % ckpt_s
 0-based epoch, so it resumes mid-epoch); ``best_model.pth`` (no optimizer) after an evaluation that
 improves ``mAP``, recorded in ``best_eval_record.txt``.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -47,15 +48,29 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from mtr_kinematic.engine.checkpoint import (checkpoint_state, epoch_checkpoint_name, prune_epoch_checkpoints,
-                                             save_checkpoint)
+from mtr_kinematic.engine.checkpoint import (
+    checkpoint_state,
+    epoch_checkpoint_name,
+    prune_epoch_checkpoints,
+    save_checkpoint,
+)
 from mtr_kinematic.engine.data import EpochSampler, mix_seed
 from mtr_kinematic.engine.distributed import DistInfo, any_rank, barrier, broadcast_object, gather_to_main
 from mtr_kinematic.engine.optimization import IterationSchedule
 from mtr_kinematic.engine.step_guard import DEFAULT_MAX_NONFINITE_STEPS, BufferSnapshot, NonFiniteStepsError
 
-__all__ = ["TrainState", "TrainSettings", "iterations_per_epoch", "should_save_epoch", "train_one_epoch",
-           "train_model", "update_best_record", "check_ranks_in_sync", "StopTraining", "resume_counters"]
+__all__ = [
+    "TrainState",
+    "TrainSettings",
+    "iterations_per_epoch",
+    "should_save_epoch",
+    "train_one_epoch",
+    "train_model",
+    "update_best_record",
+    "check_ranks_in_sync",
+    "StopTraining",
+    "resume_counters",
+]
 
 
 class StopTraining(Exception):
@@ -118,17 +133,32 @@ def resume_counters(state: TrainState, ckpt: Dict[str, Any], grad_scaler: Any = 
         grad_scaler.load_state_dict(ckpt["grad_scaler_state"])
 
 
-def _try_save(model: nn.Module, optimizer: Optional[torch.optim.Optimizer], epoch: int, state: TrainState,
-              grad_scaler: Any, path: Path, logger: logging.Logger) -> Optional[Path]:
+def _try_save(
+    model: nn.Module,
+    optimizer: Optional[torch.optim.Optimizer],
+    epoch: int,
+    state: TrainState,
+    grad_scaler: Any,
+    path: Path,
+    logger: logging.Logger,
+) -> Optional[Path]:
     """Write a checkpoint; on ``OSError`` (a full disk, ...) log it, leave the previous file as it was,
     mark a retry (:attr:`TrainState.save_pending`) and return None."""
     try:
-        out = save_checkpoint(checkpoint_state(model, optimizer, epoch, state.accumulated_iter, state.seed,
-                                               _counters(state, grad_scaler)), path)
+        out = save_checkpoint(
+            checkpoint_state(
+                model, optimizer, epoch, state.accumulated_iter, state.seed, _counters(state, grad_scaler)
+            ),
+            path,
+        )
     except OSError as err:
         state.save_pending = True
-        logger.error("could not write %s (%s); the previous file is intact, training goes on and "
-                     "latest_model.pth is retried at the next iteration", path, err)
+        logger.error(
+            "could not write %s (%s); the previous file is intact, training goes on and "
+            "latest_model.pth is retried at the next iteration",
+            path,
+            err,
+        )
         return None
     state.save_pending = False
     return out
@@ -178,12 +208,24 @@ class _Step:
     stop: bool  # some rank received a preemption request: end after this iteration
 
 
-def train_one_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, loader: Any, sampler: EpochSampler,
-                    schedule: IterationSchedule, state: TrainState, settings: TrainSettings, info: DistInfo,
-                    ckpt_dir: Path, iters_per_epoch: int, tb_log: Any = None, logger: Optional[logging.Logger] = None,
-                    autocast: Callable[[], Any] = contextlib.nullcontext, grad_scaler: Any = None,
-                    hook: Optional[Callable[[TrainState], None]] = None,
-                    preempt: Optional[Callable[[], bool]] = None) -> bool:
+def train_one_epoch(
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    loader: Any,
+    sampler: EpochSampler,
+    schedule: IterationSchedule,
+    state: TrainState,
+    settings: TrainSettings,
+    info: DistInfo,
+    ckpt_dir: Path,
+    iters_per_epoch: int,
+    tb_log: Any = None,
+    logger: Optional[logging.Logger] = None,
+    autocast: Callable[[], Any] = contextlib.nullcontext,
+    grad_scaler: Any = None,
+    hook: Optional[Callable[[TrainState], None]] = None,
+    preempt: Optional[Callable[[], bool]] = None,
+) -> bool:
     """Train the rest of epoch ``state.epoch``; return False when ``max_iterations``, a hook or a preemption
     request (``preempt()`` true on any rank; sets ``state.preempted``) stopped it before the epoch's end.
 
@@ -192,8 +234,13 @@ def train_one_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, loader: 
     """
     logger = logger or logging.getLogger(__name__)
     start_batch = _start_epoch(loader, sampler, state, iters_per_epoch)
-    bar = _progress_bar(iters_per_epoch, start_batch, f"train epoch {state.epoch + 1}/{settings.total_epochs}",
-                        settings.progress and info.is_main, leave=False)
+    bar = _progress_bar(
+        iters_per_epoch,
+        start_batch,
+        f"train epoch {state.epoch + 1}/{settings.total_epochs}",
+        settings.progress and info.is_main,
+        leave=False,
+    )
     buffers = BufferSnapshot(model)
     progress = _EpochProgress(start_batch, iters_per_epoch, bar)
     t_fetch = time.monotonic()
@@ -202,16 +249,30 @@ def train_one_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, loader: 
             t_batch = time.monotonic()
             state.last_data_time = t_batch - t_fetch
             progress.data_time += state.last_data_time
-            step = _train_step(model, optimizer, batch, schedule, state, settings, info, buffers, autocast,
-                               grad_scaler, preempt, tb_log, logger)
+            step = _train_step(
+                model,
+                optimizer,
+                batch,
+                schedule,
+                state,
+                settings,
+                info,
+                buffers,
+                autocast,
+                grad_scaler,
+                preempt,
+                tb_log,
+                logger,
+            )
             if settings.sync_check_interval and state.accumulated_iter % settings.sync_check_interval == 0:
                 check_ranks_in_sync(model, info, state.accumulated_iter, logger)
             if info.is_main:
                 _report_step(step, batch, cur_it, progress, state, settings, tb_log, logger)
                 due = time.monotonic() - progress.last_save >= settings.ckpt_save_time_interval
                 if (due or state.save_pending) and not (step.stop and cur_it + 1 < iters_per_epoch):
-                    path = _try_save(model, optimizer, state.epoch, state, grad_scaler, ckpt_dir / "latest_model",
-                                     logger)
+                    path = _try_save(
+                        model, optimizer, state.epoch, state, grad_scaler, ckpt_dir / "latest_model", logger
+                    )
                     if path is not None:
                         logger.info("saved %s (iteration %d)", path, state.accumulated_iter)
                         progress.last_save = time.monotonic()
@@ -246,10 +307,21 @@ def _start_epoch(loader: Any, sampler: EpochSampler, state: TrainState, iters_pe
     return start_batch
 
 
-def _train_step(model: nn.Module, optimizer: torch.optim.Optimizer, batch: Dict[str, Any],
-                schedule: IterationSchedule, state: TrainState, settings: TrainSettings, info: DistInfo,
-                buffers: BufferSnapshot, autocast: Callable[[], Any], grad_scaler: Any,
-                preempt: Optional[Callable[[], bool]], tb_log: Any, logger: logging.Logger) -> _Step:
+def _train_step(
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    batch: Dict[str, Any],
+    schedule: IterationSchedule,
+    state: TrainState,
+    settings: TrainSettings,
+    info: DistInfo,
+    buffers: BufferSnapshot,
+    autocast: Callable[[], Any],
+    grad_scaler: Any,
+    preempt: Optional[Callable[[], bool]],
+    tb_log: Any,
+    logger: logging.Logger,
+) -> _Step:
     """One iteration in upstream's order (LR, ``zero_grad``, forward, backward, clip, step), the step skipped on
     every rank when some rank's loss or gradient norm is non-finite; advances ``state``'s counters.
 
@@ -275,8 +347,20 @@ def _train_step(model: nn.Module, optimizer: torch.optim.Optimizer, batch: Dict[
     bad, stop = any_rank(info, local_bad, bool(preempt is not None and preempt()))
     scenario_ids = [str(x) for x in batch["input_dict"]["scenario_id"]]
     if bad:
-        _skip_step(state, settings, info, buffers, optimizer, grad_scaler, bool(local_bad), scenario_ids,
-                   float(loss.detach()), float(total_norm), tb_log, logger)
+        _skip_step(
+            state,
+            settings,
+            info,
+            buffers,
+            optimizer,
+            grad_scaler,
+            bool(local_bad),
+            scenario_ids,
+            float(loss.detach()),
+            float(total_norm),
+            tb_log,
+            logger,
+        )
     elif grad_scaler is not None:
         grad_scaler.step(optimizer)
         grad_scaler.update()
@@ -291,8 +375,16 @@ def _train_step(model: nn.Module, optimizer: torch.optim.Optimizer, batch: Dict[
     return _Step(lr, loss, total_norm, tb_dict, disp_dict, stop)
 
 
-def _report_step(step: _Step, batch: Dict[str, Any], cur_it: int, progress: _EpochProgress, state: TrainState,
-                 settings: TrainSettings, tb_log: Any, logger: logging.Logger) -> None:
+def _report_step(
+    step: _Step,
+    batch: Dict[str, Any],
+    cur_it: int,
+    progress: _EpochProgress,
+    state: TrainState,
+    settings: TrainSettings,
+    tb_log: Any,
+    logger: logging.Logger,
+) -> None:
     """The main process's record of iteration ``cur_it``: TensorBoard scalars, the progress bar and, every
     ``logger_iter_interval`` iterations and at the epoch's first and last, upstream's log line."""
     if tb_log is not None:
@@ -304,22 +396,47 @@ def _report_step(step: _Step, batch: Dict[str, Any], cur_it: int, progress: _Epo
         progress.bar.set_postfix(loss=f"{step.loss.item():.3f}", lr=f"{step.lr:.2e}", refresh=False)
         progress.bar.update(1)
     done = cur_it - progress.start_batch + 1
-    if (state.accumulated_iter % settings.logger_iter_interval == 0 or cur_it == progress.start_batch
-            or cur_it + 1 == progress.iters_per_epoch):
+    if (
+        state.accumulated_iter % settings.logger_iter_interval == 0
+        or cur_it == progress.start_batch
+        or cur_it + 1 == progress.iters_per_epoch
+    ):
         spent = time.monotonic() - progress.started
         per_iter = spent / done
         left_all = per_iter * ((settings.total_epochs - state.epoch) * progress.iters_per_epoch - cur_it - 1)
         losses = ", ".join(f"{k}={v:.3f}" for k, v in step.disp_dict.items() if k != "lr")
         logger.info(
             "epoch: %d/%d, acc_iter=%d, cur_iter=%d/%d, batch_size=%s, iter_cost=%.2fs, data=%.2fs/it, "
-            "eta(all)=%s, %s, lr=%g, skipped_steps=%d", state.epoch, settings.total_epochs,
-            state.accumulated_iter, cur_it, progress.iters_per_epoch, batch.get("batch_size"), per_iter,
-            progress.data_time / done, _format_seconds(left_all), losses, step.lr, state.skipped_steps)
+            "eta(all)=%s, %s, lr=%g, skipped_steps=%d",
+            state.epoch,
+            settings.total_epochs,
+            state.accumulated_iter,
+            cur_it,
+            progress.iters_per_epoch,
+            batch.get("batch_size"),
+            per_iter,
+            progress.data_time / done,
+            _format_seconds(left_all),
+            losses,
+            step.lr,
+            state.skipped_steps,
+        )
 
 
-def _skip_step(state: TrainState, settings: TrainSettings, info: DistInfo, buffers: BufferSnapshot,
-               optimizer: torch.optim.Optimizer, grad_scaler: Any, local_bad: bool, scenario_ids: List[str],
-               loss: float, total_norm: float, tb_log: Any, logger: logging.Logger) -> None:
+def _skip_step(
+    state: TrainState,
+    settings: TrainSettings,
+    info: DistInfo,
+    buffers: BufferSnapshot,
+    optimizer: torch.optim.Optimizer,
+    grad_scaler: Any,
+    local_bad: bool,
+    scenario_ids: List[str],
+    loss: float,
+    total_norm: float,
+    tb_log: Any,
+    logger: logging.Logger,
+) -> None:
     """A step some rank found non-finite: no update, buffers back, counted, logged with the scenarios of the
     ranks that found it; :class:`NonFiniteStepsError` when the streak reaches its limit."""
     buffers.restore()
@@ -330,11 +447,19 @@ def _skip_step(state: TrainState, settings: TrainSettings, info: DistInfo, buffe
     state.nonfinite_streak += 1
     reports = gather_to_main((info.rank, local_bad, loss, total_norm, scenario_ids), info)
     if info.is_main:
-        where = "; ".join(f"rank {r}: loss={lo}, grad_norm={gn}, scenarios {ids}"
-                          for r, flagged, lo, gn, ids in reports or [] if flagged)
-        logger.warning("iteration %d: non-finite loss or gradient norm (%s); step skipped on every rank "
-                       "(%d in a row, %d in the run)", state.accumulated_iter + 1, where or "another rank",
-                       state.nonfinite_streak, state.skipped_steps)
+        where = "; ".join(
+            f"rank {r}: loss={lo}, grad_norm={gn}, scenarios {ids}"
+            for r, flagged, lo, gn, ids in reports or []
+            if flagged
+        )
+        logger.warning(
+            "iteration %d: non-finite loss or gradient norm (%s); step skipped on every rank "
+            "(%d in a row, %d in the run)",
+            state.accumulated_iter + 1,
+            where or "another rank",
+            state.nonfinite_streak,
+            state.skipped_steps,
+        )
         if tb_log is not None:
             tb_log.add_scalar("train/skipped_steps", state.skipped_steps, state.accumulated_iter + 1)
             tb_log.add_scalar("train/nonfinite_streak", state.nonfinite_streak, state.accumulated_iter + 1)
@@ -344,7 +469,8 @@ def _skip_step(state: TrainState, settings: TrainSettings, info: DistInfo, buffe
             f"{state.accumulated_iter - state.nonfinite_streak + 2}-{state.accumulated_iter + 1}, scenarios of the "
             f"last: {scenario_ids}); stopped (OPTIMIZATION.MAX_NONFINITE_STEPS = {settings.max_nonfinite_steps}). "
             "The checkpoints hold the weights before them: resume with a lower OPTIMIZATION.LR or check those "
-            "scenarios")
+            "scenarios"
+        )
 
 
 def check_ranks_in_sync(model: nn.Module, info: DistInfo, iteration: int, logger: logging.Logger) -> None:
@@ -413,13 +539,26 @@ def _evaluated_epochs(eval_dir: Optional[Path]) -> List[str]:
     return [ln.split(" ")[0] for ln in record.read_text().splitlines() if ln.startswith("epoch_")]
 
 
-def train_model(model: nn.Module, optimizer: torch.optim.Optimizer, loader: Any, sampler: EpochSampler,
-                schedule: IterationSchedule, state: TrainState, settings: TrainSettings, info: DistInfo,
-                ckpt_dir: Path, iters_per_epoch: int, tb_log: Any = None, logger: Optional[logging.Logger] = None,
-                evaluate: Optional[Callable[[int], Dict[str, Any]]] = None, eval_dir: Optional[Path] = None,
-                autocast: Callable[[], Any] = contextlib.nullcontext, grad_scaler: Any = None,
-                hook: Optional[Callable[[TrainState], None]] = None,
-                preempt: Optional[Callable[[], bool]] = None) -> TrainState:
+def train_model(
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    loader: Any,
+    sampler: EpochSampler,
+    schedule: IterationSchedule,
+    state: TrainState,
+    settings: TrainSettings,
+    info: DistInfo,
+    ckpt_dir: Path,
+    iters_per_epoch: int,
+    tb_log: Any = None,
+    logger: Optional[logging.Logger] = None,
+    evaluate: Optional[Callable[[int], Dict[str, Any]]] = None,
+    eval_dir: Optional[Path] = None,
+    autocast: Callable[[], Any] = contextlib.nullcontext,
+    grad_scaler: Any = None,
+    hook: Optional[Callable[[TrainState], None]] = None,
+    preempt: Optional[Callable[[], bool]] = None,
+) -> TrainState:
     """Train from ``state`` to ``settings.total_epochs`` epochs (or ``max_iterations``, or a preemption).
 
     ``evaluate(trained_epoch)`` runs after every saved epoch (every rank calls it; rank 0 gets the
@@ -430,20 +569,38 @@ def train_model(model: nn.Module, optimizer: torch.optim.Optimizer, loader: Any,
     logger = logger or logging.getLogger(__name__)
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     started = time.monotonic()
-    epochs_bar = _progress_bar(settings.total_epochs, state.epoch, "epochs", settings.progress and info.is_main,
-                               leave=True)
+    epochs_bar = _progress_bar(
+        settings.total_epochs, state.epoch, "epochs", settings.progress and info.is_main, leave=True
+    )
 
     def evaluate_epoch(trained_epoch: int) -> None:
-        _record_evaluation(evaluate(trained_epoch), trained_epoch, model, state, info, ckpt_dir, eval_dir, tb_log,
-                           logger)
+        _record_evaluation(
+            evaluate(trained_epoch), trained_epoch, model, state, info, ckpt_dir, eval_dir, tb_log, logger
+        )
 
     if evaluate is not None and _saved_but_not_evaluated(state, settings, info, ckpt_dir, iters_per_epoch, eval_dir):
         logger.info("epoch %d was saved but not evaluated before the run stopped: evaluating it now", state.epoch)
         evaluate_epoch(state.epoch)
     try:
         while state.epoch < settings.total_epochs:
-            finished = train_one_epoch(model, optimizer, loader, sampler, schedule, state, settings, info, ckpt_dir,
-                                       iters_per_epoch, tb_log, logger, autocast, grad_scaler, hook, preempt)
+            finished = train_one_epoch(
+                model,
+                optimizer,
+                loader,
+                sampler,
+                schedule,
+                state,
+                settings,
+                info,
+                ckpt_dir,
+                iters_per_epoch,
+                tb_log,
+                logger,
+                autocast,
+                grad_scaler,
+                hook,
+                preempt,
+            )
             if not finished:
                 _stop_with_latest(model, optimizer, state.epoch, state, grad_scaler, ckpt_dir, info, logger)
                 break
@@ -451,19 +608,26 @@ def train_model(model: nn.Module, optimizer: torch.optim.Optimizer, loader: Any,
             state.epoch = trained_epoch
             if epochs_bar is not None:
                 epochs_bar.update(1)
-            if (settings.time_budget_s is not None and trained_epoch < settings.total_epochs
-                    and time.monotonic() - started >= settings.time_budget_s):
-                logger.info("time budget of %.0f s reached: epoch %d is the last one", settings.time_budget_s,
-                            trained_epoch)
+            if (
+                settings.time_budget_s is not None
+                and trained_epoch < settings.total_epochs
+                and time.monotonic() - started >= settings.time_budget_s
+            ):
+                logger.info(
+                    "time budget of %.0f s reached: epoch %d is the last one", settings.time_budget_s, trained_epoch
+                )
                 settings.total_epochs = trained_epoch
-            saved = _save_epoch_checkpoint(model, optimizer, trained_epoch, state, settings, grad_scaler, ckpt_dir,
-                                           info, logger)
+            saved = _save_epoch_checkpoint(
+                model, optimizer, trained_epoch, state, settings, grad_scaler, ckpt_dir, info, logger
+            )
             if state.preempted:  # at an epoch's end: the epoch checkpoint (or latest_model.pth), no evaluation
-                _stop_with_latest(model, optimizer, trained_epoch - 1, state, grad_scaler, ckpt_dir, info, logger,
-                                  write=saved is None)
+                _stop_with_latest(
+                    model, optimizer, trained_epoch - 1, state, grad_scaler, ckpt_dir, info, logger, write=saved is None
+                )
                 break
-            if evaluate is not None and should_save_epoch(trained_epoch, settings.total_epochs,
-                                                          settings.ckpt_save_interval):
+            if evaluate is not None and should_save_epoch(
+                trained_epoch, settings.total_epochs, settings.ckpt_save_interval
+            ):
                 evaluate_epoch(trained_epoch)
     finally:
         if epochs_bar is not None:
@@ -471,25 +635,40 @@ def train_model(model: nn.Module, optimizer: torch.optim.Optimizer, loader: Any,
     return state
 
 
-def _saved_but_not_evaluated(state: TrainState, settings: TrainSettings, info: DistInfo, ckpt_dir: Path,
-                             iters_per_epoch: int, eval_dir: Optional[Path]) -> bool:
+def _saved_but_not_evaluated(
+    state: TrainState,
+    settings: TrainSettings,
+    info: DistInfo,
+    ckpt_dir: Path,
+    iters_per_epoch: int,
+    eval_dir: Optional[Path],
+) -> bool:
     """The run resumes right after saved epoch ``state.epoch`` whose evaluation never happened (stopped in between).
 
     Every rank calls it: the last test broadcasts rank 0's record of the evaluated epochs, and the tests before it
     give the same answer on every rank, so all ranks reach that broadcast or none does.
     """
     resumed_at = state.epoch
-    return (0 < resumed_at < settings.total_epochs + 1
-            and state.accumulated_iter == resumed_at * iters_per_epoch
-            and should_save_epoch(resumed_at, settings.total_epochs, settings.ckpt_save_interval)
-            and epoch_checkpoint_name(ckpt_dir, resumed_at).is_file()
-            and f"epoch_{resumed_at}" not in broadcast_object(_evaluated_epochs(eval_dir) if info.is_main else [],
-                                                               info))
+    return (
+        0 < resumed_at < settings.total_epochs + 1
+        and state.accumulated_iter == resumed_at * iters_per_epoch
+        and should_save_epoch(resumed_at, settings.total_epochs, settings.ckpt_save_interval)
+        and epoch_checkpoint_name(ckpt_dir, resumed_at).is_file()
+        and f"epoch_{resumed_at}" not in broadcast_object(_evaluated_epochs(eval_dir) if info.is_main else [], info)
+    )
 
 
-def _record_evaluation(metrics: Dict[str, Any], trained_epoch: int, model: nn.Module, state: TrainState,
-                       info: DistInfo, ckpt_dir: Path, eval_dir: Optional[Path], tb_log: Any,
-                       logger: logging.Logger) -> None:
+def _record_evaluation(
+    metrics: Dict[str, Any],
+    trained_epoch: int,
+    model: nn.Module,
+    state: TrainState,
+    info: DistInfo,
+    ckpt_dir: Path,
+    eval_dir: Optional[Path],
+    tb_log: Any,
+    logger: logging.Logger,
+) -> None:
     """On the main process: the metrics of the evaluation after ``trained_epoch`` epochs to TensorBoard, the
     record in ``best_eval_record.txt`` and, on a new best ``mAP``, ``best_model.pth``."""
     if info.is_main and metrics:
@@ -503,24 +682,41 @@ def _record_evaluation(metrics: Dict[str, Any], trained_epoch: int, model: nn.Mo
                 logger.info("saved %s (mAP %s)", path, metrics.get("mAP"))
 
 
-def _save_epoch_checkpoint(model: nn.Module, optimizer: torch.optim.Optimizer, trained_epoch: int,
-                           state: TrainState, settings: TrainSettings, grad_scaler: Any, ckpt_dir: Path,
-                           info: DistInfo, logger: logging.Logger) -> Optional[Path]:
+def _save_epoch_checkpoint(
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    trained_epoch: int,
+    state: TrainState,
+    settings: TrainSettings,
+    grad_scaler: Any,
+    ckpt_dir: Path,
+    info: DistInfo,
+    logger: logging.Logger,
+) -> Optional[Path]:
     """``checkpoint_epoch_N.pth`` after a saved epoch (upstream's rule; the oldest beyond ``max_ckpt_save_num``
     pruned), written by the main process; its path, or None (not a saved epoch, another rank, a failed write)."""
     if not (should_save_epoch(trained_epoch, settings.total_epochs, settings.ckpt_save_interval) and info.is_main):
         return None
     prune_epoch_checkpoints(ckpt_dir, settings.max_ckpt_save_num)
-    saved = _try_save(model, optimizer, trained_epoch, state, grad_scaler,
-                      epoch_checkpoint_name(ckpt_dir, trained_epoch), logger)
+    saved = _try_save(
+        model, optimizer, trained_epoch, state, grad_scaler, epoch_checkpoint_name(ckpt_dir, trained_epoch), logger
+    )
     if saved is not None:
         logger.info("saved %s", saved)
     return saved
 
 
-def _stop_with_latest(model: nn.Module, optimizer: torch.optim.Optimizer, epoch: int, state: TrainState,
-                      grad_scaler: Any, ckpt_dir: Path, info: DistInfo, logger: logging.Logger,
-                      write: bool = True) -> None:
+def _stop_with_latest(
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    epoch: int,
+    state: TrainState,
+    grad_scaler: Any,
+    ckpt_dir: Path,
+    info: DistInfo,
+    logger: logging.Logger,
+    write: bool = True,
+) -> None:
     """End the run early (a stop or a preemption): the main process writes ``latest_model.pth`` (at ``epoch``;
     unless ``write`` is false) and no rank returns before it has."""
     if info.is_main and write:

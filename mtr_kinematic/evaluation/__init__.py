@@ -8,6 +8,7 @@ the submission writer is first called. Public names (resolved lazily):
 * :func:`evaluate_predictions` (``report.py``): both, merged, plus the text block tools print;
 * :func:`write_submission`, :func:`load_meta` (``submission.py``): ``MotionChallengeSubmission`` tar.gz.
 """
+
 from __future__ import annotations
 
 import importlib

@@ -24,6 +24,7 @@ from a ``DATA_CONFIG``; :func:`evaluate_constant_velocity` fits, predicts and ev
 imports TensorFlow at import time (only :func:`evaluate_constant_velocity`, through the official metrics); only
 the two functions that read a dataset import torch.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -33,9 +34,17 @@ import numpy as np
 
 from mtr_kinematic.evaluation.predictions import CURRENT_STEP
 
-__all__ = ["NUM_FUTURE", "DT", "constant_velocity_trajectories", "constant_velocity_predictions",
-           "fit_isotropic_sigma", "dataset_scene_samples", "sigma_to_json", "sigma_from_json",
-           "evaluate_constant_velocity"]
+__all__ = [
+    "NUM_FUTURE",
+    "DT",
+    "constant_velocity_trajectories",
+    "constant_velocity_predictions",
+    "fit_isotropic_sigma",
+    "dataset_scene_samples",
+    "sigma_to_json",
+    "sigma_from_json",
+    "evaluate_constant_velocity",
+]
 
 NUM_FUTURE = 80
 """Future steps of a prediction (8 s at 10 Hz)."""
@@ -43,8 +52,9 @@ DT = 0.1
 """Seconds between two track steps."""
 
 
-def constant_velocity_trajectories(xy: np.ndarray, velocity: np.ndarray, num_future: int = NUM_FUTURE,
-                                   dt: float = DT) -> np.ndarray:
+def constant_velocity_trajectories(
+    xy: np.ndarray, velocity: np.ndarray, num_future: int = NUM_FUTURE, dt: float = DT
+) -> np.ndarray:
     """Constant-velocity extrapolation.
 
     Args:
@@ -68,8 +78,9 @@ def _sample_rows(sample: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     world = np.asarray(sample["center_objects_world"])
     gt = np.asarray(sample["center_gt_trajs_src"])
     if world.ndim != 2 or world.shape[1] != 10:
-        raise ValueError(f"scenario {sample.get('scenario_id', ['?'])[0]}: center_objects_world must be (N, 10), "
-                         f"got {world.shape}")
+        raise ValueError(
+            f"scenario {sample.get('scenario_id', ['?'])[0]}: center_objects_world must be (N, 10), got {world.shape}"
+        )
     if gt.ndim != 3 or gt.shape[0] != world.shape[0] or gt.shape[2] != 10:
         raise ValueError(f"center_gt_trajs_src must be ({world.shape[0]}, 91, 10), got {gt.shape}")
     return constant_velocity_trajectories(world[:, 0:2], world[:, 7:9]), gt
@@ -79,16 +90,19 @@ def _check_sigma(sigma: Mapping[str, np.ndarray], object_type: str) -> np.ndarra
     """``sigma[object_type]`` (else ``sigma['ALL']``), checked: ``(80,)``, finite, > 0."""
     key = object_type if object_type in sigma else "ALL"
     if key not in sigma:
-        raise KeyError(f"sigma has no entry for object type {object_type!r} and no 'ALL' (it has {sorted(sigma)}); "
-                       "fit it with fit_isotropic_sigma on a split that has this type")
+        raise KeyError(
+            f"sigma has no entry for object type {object_type!r} and no 'ALL' (it has {sorted(sigma)}); "
+            "fit it with fit_isotropic_sigma on a split that has this type"
+        )
     s = np.asarray(sigma[key], np.float64)
     if s.shape != (NUM_FUTURE,) or not (np.isfinite(s).all() and (s > 0).all()):
         raise ValueError(f"sigma[{key!r}] must be ({NUM_FUTURE},) finite and > 0 (metres), got shape {s.shape}")
     return s
 
 
-def constant_velocity_predictions(samples: Iterable[Mapping[str, Any]],
-                                  sigma: Mapping[str, np.ndarray] | None = None) -> list[list[dict]]:
+def constant_velocity_predictions(
+    samples: Iterable[Mapping[str, Any]], sigma: Mapping[str, np.ndarray] | None = None
+) -> list[list[dict]]:
     """Constant-velocity prediction dicts in ``result.pkl``'s schema.
 
     Args:
@@ -139,7 +153,7 @@ def fit_isotropic_sigma(samples: Iterable[Mapping[str, Any]], min_points: int = 
     counts: dict[str, np.ndarray] = {}
     for sample in samples:
         cv, gt = _sample_rows(sample)
-        future = gt[:, CURRENT_STEP + 1: CURRENT_STEP + 1 + NUM_FUTURE]
+        future = gt[:, CURRENT_STEP + 1 : CURRENT_STEP + 1 + NUM_FUTURE]
         valid = future[..., 9] > 0  # (N, T)
         err2 = np.where(valid, ((future[..., 0:2] - cv) ** 2).sum(-1), 0.0)
         for i, obj_type in enumerate(np.asarray(sample["center_objects_type"]).astype(str)):
@@ -147,8 +161,10 @@ def fit_isotropic_sigma(samples: Iterable[Mapping[str, Any]], min_points: int = 
                 sq[key] = sq.get(key, np.zeros(NUM_FUTURE)) + err2[i]
                 counts[key] = counts.get(key, np.zeros(NUM_FUTURE)) + valid[i]
     if "ALL" not in counts or (counts["ALL"] == 0).any():
-        raise ValueError("fit_isotropic_sigma needs at least one valid ground-truth point at every future step; "
-                         "give it the samples of a split with futures (training or validation, not testing)")
+        raise ValueError(
+            "fit_isotropic_sigma needs at least one valid ground-truth point at every future step; "
+            "give it the samples of a split with futures (training or validation, not testing)"
+        )
     pooled = np.sqrt(sq["ALL"] / (2.0 * counts["ALL"]))
     out = {"ALL": pooled}
     for key in sorted(k for k in sq if k != "ALL"):
@@ -193,8 +209,9 @@ def dataset_scene_samples(data_cfg: Mapping[str, Any], training: bool) -> Iterat
         yield build_scene_sample(ds.load_scene(i), cfg, centers)
 
 
-def evaluate_constant_velocity(train_cfg: Mapping[str, Any], eval_cfgs: Mapping[str, Mapping[str, Any]],
-                               name: str = "constant velocity") -> tuple[dict[str, np.ndarray], dict[str, dict]]:
+def evaluate_constant_velocity(
+    train_cfg: Mapping[str, Any], eval_cfgs: Mapping[str, Mapping[str, Any]], name: str = "constant velocity"
+) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
     """Constant velocity fitted and evaluated as a model is, under several evaluation settings.
 
     Args:

@@ -18,6 +18,7 @@ The same keys prefixed by ``VEHICLE/``, ``PEDESTRIAN/``, ``CYCLIST/`` give the p
 with no object are left out). Everything is computed in float64, in chunks of objects (bounded memory).
 Result files without ``pred_covs`` (upstream MTR's) give ``{'available': False, 'reason': ...}``.
 """
+
 from __future__ import annotations
 
 import math
@@ -88,7 +89,7 @@ def _accumulate(objs: Sequence[Mapping[str, Any]], groups: dict[str, _Sums]) -> 
     mu = np.stack([np.asarray(o["pred_trajs"], np.float64)[:, :80] for o in objs])  # (O, K, 80, 2)
     cov = np.stack([np.asarray(o["pred_covs"], np.float64)[:, :80] for o in objs])  # (O, K, 80, 2, 2)
     scores = np.stack([np.asarray(o["pred_scores"], np.float64) for o in objs])  # (O, K)
-    tracks = np.stack([np.asarray(o["gt_trajs"], np.float64)[CURRENT_STEP + 1:CURRENT_STEP + 81] for o in objs])
+    tracks = np.stack([np.asarray(o["gt_trajs"], np.float64)[CURRENT_STEP + 1 : CURRENT_STEP + 81] for o in objs])
     gt, valid = tracks[..., 0:2], tracks[..., 9] > 0  # (O, 80, 2), (O, 80)
     total = scores.sum(axis=1, keepdims=True)
     w = np.where(total > 0, scores / np.where(total > 0, total, 1.0), 1.0 / scores.shape[1])
@@ -136,8 +137,11 @@ def calibration_metrics(pred_dicts: Sequence[Any], chunk: int = CHUNK) -> dict[s
     flat = flatten_predictions(pred_dicts)
     with_covs = [o for o in flat if o.get("pred_covs") is not None]
     if not with_covs:
-        return {"available": False, "reason": "the prediction dicts carry no pred_covs (upstream MTR's result files "
-                "have none; ours have them when generate_prediction_dicts(..., with_covs=True))"}
+        return {
+            "available": False,
+            "reason": "the prediction dicts carry no pred_covs (upstream MTR's result files "
+            "have none; ours have them when generate_prediction_dicts(..., with_covs=True))",
+        }
     for o in with_covs:
         check_object_arrays(o)
     groups: dict[str, _Sums] = {"all": _Sums()}
@@ -146,7 +150,7 @@ def calibration_metrics(pred_dicts: Sequence[Any], chunk: int = CHUNK) -> dict[s
         by_k.setdefault(np.asarray(o["pred_trajs"]).shape[0], []).append(o)
     for objs in by_k.values():
         for start in range(0, len(objs), chunk):
-            _accumulate(objs[start:start + chunk], groups)
+            _accumulate(objs[start : start + chunk], groups)
     if groups["all"].points == 0:
         return {"available": False, "reason": "no valid future ground truth (testing split?)"}
     out: dict[str, Any] = {"available": True, **groups["all"].to_dict()}

@@ -27,6 +27,7 @@ scale with the batch, not with the split). Batches are combined exactly:
 TensorFlow is imported only when the op is first called (``TF_CPP_MIN_LOG_LEVEL=2`` unless set, GPUs
 hidden from TensorFlow: the op runs on the CPU and grabs no GPU memory).
 """
+
 from __future__ import annotations
 
 import math
@@ -190,12 +191,13 @@ def validate_op_inputs(inputs: Mapping[str, np.ndarray], setup: MetricsSetup) ->
             raise ValueError(f"motion metrics input {name!r} must be {dtype}, got {arr.dtype}")
         if arr.ndim != rank:
             raise ValueError(f"motion metrics input {name!r} must have rank {rank}, got shape {arr.shape}")
-    pred, score = inputs["prediction_trajectory"], inputs["prediction_score"]
+    pred = inputs["prediction_trajectory"]
     gt, valid = inputs["ground_truth_trajectory"], inputs["ground_truth_is_valid"]
-    idx, mask, otype = (inputs[k] for k in ("prediction_ground_truth_indices", "prediction_ground_truth_indices_mask",
-                                            "object_type"))
+    idx, mask, otype = (
+        inputs[k] for k in ("prediction_ground_truth_indices", "prediction_ground_truth_indices_mask", "object_type")
+    )
     b, g, k, one, s, two = pred.shape
-    a, t = gt.shape[1], gt.shape[2]
+    a = gt.shape[1]
     expect = {
         "prediction_trajectory": (b, g, k, 1, setup.num_pred_steps, 2),
         "prediction_score": (b, g, k),
@@ -305,8 +307,8 @@ def build_batch(scenes: Sequence[Sequence[Mapping[str, Any]]], setup: MetricsSet
     problems = {
         "has non-finite pred_trajs": mask[..., 0] & ~np.isfinite(pred).all(axis=(2, 3, 4, 5)),
         "has non-finite gt_trajs": mask[..., 0] & ~np.isfinite(gt).all(axis=(2, 3)),
-        "has no valid ground-truth state (the metrics op cannot evaluate an object without a track)":
-            mask[..., 0] & ~valid.any(axis=-1),
+        "has no valid ground-truth state (the metrics op cannot evaluate an object without a track)": mask[..., 0]
+        & ~valid.any(axis=-1),
     }
     for what, bad in problems.items():
         if bad.any():
@@ -345,7 +347,7 @@ def classify_trajectories(gt: np.ndarray, valid: np.ndarray) -> np.ndarray:
         pi/6 rad of heading change and 2.5 m of lateral offset, u-turn when the end lies behind the start.
     """
     o, t = valid.shape
-    later = valid[:, CURRENT_STEP + 1:]
+    later = valid[:, CURRENT_STEP + 1 :]
     has_end = later.any(axis=1) & valid[:, CURRENT_STEP]
     last = t - 1 - np.argmax(later[:, ::-1], axis=1)
     start = gt[:, CURRENT_STEP].astype(np.float64)
@@ -357,12 +359,15 @@ def classify_trajectories(gt: np.ndarray, valid: np.ndarray) -> np.ndarray:
     c, s = np.cos(start[:, 4]), np.sin(start[:, 4])
     lon = dxw * c + dyw * s
     lat = -dxw * s + dyw * c
-    speed = np.maximum(np.hypot(start[:, 5], start[:, 6]).astype(np.float32),
-                       np.hypot(end[:, 5], end[:, 6]).astype(np.float32))
+    speed = np.maximum(
+        np.hypot(start[:, 5], start[:, 6]).astype(np.float32), np.hypot(end[:, 5], end[:, 6]).astype(np.float32)
+    )
     dx, dy = lon.astype(np.float32), lat.astype(np.float32)
     straight = np.abs(hdiff) < np.float32(math.pi / 6.0)
     out = np.where(dy < 0, RIGHT_TURN, np.where(dx < 0, LEFT_U_TURN, LEFT_TURN))  # right u-turns: RIGHT_TURN
-    out = np.where(straight, np.where(np.abs(lat) < 2.5, STRAIGHT, np.where(dy < 0, STRAIGHT_RIGHT, STRAIGHT_LEFT)), out)
+    out = np.where(
+        straight, np.where(np.abs(lat) < 2.5, STRAIGHT, np.where(dy < 0, STRAIGHT_RIGHT, STRAIGHT_LEFT)), out
+    )
     out = np.where((speed < np.float32(2.0)) & (displacement < 3.0), STATIONARY, out)
     return np.where(has_end, out, -1).astype(np.int64)
 
@@ -388,7 +393,9 @@ def is_match(batch: Batch, step: int, lateral: float, longitudinal: float) -> np
     lon = d[..., 0] * c - d[..., 1] * s
     lat = d[..., 0] * s + d[..., 1] * c
     scale = speed_scale(batch.gt)[:, None]
-    return (np.abs(lat / scale) <= float(np.float32(lateral))) & (np.abs(lon / scale) <= float(np.float32(longitudinal)))
+    return (np.abs(lat / scale) <= float(np.float32(lateral))) & (
+        np.abs(lon / scale) <= float(np.float32(longitudinal))
+    )
 
 
 def average_precision(conf: np.ndarray, tp: np.ndarray, num_trajectories: int) -> float:
@@ -406,7 +413,7 @@ def average_precision(conf: np.ndarray, tp: np.ndarray, num_trajectories: int) -
     rev_p = precision[::-1]
     best_right = np.maximum.accumulate(rev_p)
     keep = np.concatenate(([True], rev_p[1:] > best_right[:-1]))
-    pos = (conf.size - 1 - np.nonzero(keep)[0])  # record indices, right to left
+    pos = conf.size - 1 - np.nonzero(keep)[0]  # record indices, right to left
     p, r = precision[pos], recall[pos]
     area = np.sum((p[:-1] * (r[:-1] - r[1:])).astype(np.float64)) if pos.size > 1 else 0.0
     return float(area + float(r[-1] * p[-1]))
@@ -427,8 +434,11 @@ class _TypeStepStats:
         if not self.conf:
             return 0.0
         conf, tp, bucket = (np.concatenate(x) for x in (self.conf, self.tp, self.bucket))
-        aps = [average_precision(conf[bucket == b], tp[bucket == b], int(self.num_trajectories[b]))
-               for b in range(NUM_BUCKETS) if (bucket == b).any()]
+        aps = [
+            average_precision(conf[bucket == b], tp[bucket == b], int(self.num_trajectories[b]))
+            for b in range(NUM_BUCKETS)
+            if (bucket == b).any()
+        ]
         return float(np.mean(aps)) if aps else 0.0
 
 
@@ -512,7 +522,7 @@ def compute_waymo_metrics(
     single_op_values = None
     num_batches = 0
     for start in range(0, len(scenes), step_batch):
-        batch = build_batch(scenes[start:start + step_batch], setup, num_modes)
+        batch = build_batch(scenes[start : start + step_batch], setup, num_modes)
         values = call_motion_metrics_op(batch.inputs, setup)
         bstats = batch_statistics(batch, setup)
         num_batches += 1
@@ -587,7 +597,9 @@ def format_result(values: np.ndarray, names: Sequence[str]) -> tuple[dict[str, f
     result.update(final)
     rows = [["Waymo", "mAP", "minADE", "minFDE", "MissRate", "\n"]]
     for name in EVAL_TYPES:
-        rows.append([name] + ["%.4f," % per_type[f"{m} - {name}"] for m in ("mAP", "minADE", "minFDE", "MissRate")] + ["\n"])
+        rows.append(
+            [name] + ["%.4f," % per_type[f"{m} - {name}"] for m in ("mAP", "minADE", "minFDE", "MissRate")] + ["\n"]
+        )
     rows.append(["Avg"] + ["%.4f," % final[m] for m in ("mAP", "minADE", "minFDE", "MissRate")] + ["\n"])
     table = " ".join(cell.rjust(12) for row in rows for cell in row)
     return result, table

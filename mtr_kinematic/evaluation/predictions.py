@@ -12,6 +12,7 @@ A result file is a list over scenes of lists of per-object dicts (or a flat list
 
 Nothing here imports TensorFlow.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -53,13 +54,15 @@ def _check_identity(obj: Mapping[str, Any], where: str) -> None:
     if not isinstance(sid, (str, np.str_)) or not str(sid):
         raise ValueError(f"{where}: scenario_id must be a non-empty string, got {sid!r:.80}")
     as_array = np.asarray(oid) if isinstance(oid, np.ndarray) else None
-    if isinstance(oid, bool) or not (isinstance(oid, (int, np.integer))
-                                     or (as_array is not None and as_array.ndim == 0
-                                         and np.issubdtype(as_array.dtype, np.integer))):
+    if isinstance(oid, bool) or not (
+        isinstance(oid, (int, np.integer))
+        or (as_array is not None and as_array.ndim == 0 and np.issubdtype(as_array.dtype, np.integer))
+    ):
         raise ValueError(f"{where} (scenario {sid}): object_id must be an integer track id, got {oid!r:.80}")
     if not isinstance(otype, (str, np.str_)):
-        raise ValueError(f"{where} (scenario {sid}): object_type must be a string such as 'TYPE_VEHICLE', "
-                         f"got {otype!r:.80}")
+        raise ValueError(
+            f"{where} (scenario {sid}): object_type must be a string such as 'TYPE_VEHICLE', got {otype!r:.80}"
+        )
 
 
 def check_unique_objects(flat: Sequence[Mapping[str, Any]]) -> None:
@@ -72,8 +75,10 @@ def check_unique_objects(flat: Sequence[Mapping[str, Any]]) -> None:
     twice = [(k, n) for k, n in seen.items() if n > 1]
     if twice:
         (sid, oid), n = twice[0]
-        raise ValueError(f"scenario {sid} object {oid} is predicted {n} times ({len(twice)} object(s) more than "
-                         "once); every object must appear once")
+        raise ValueError(
+            f"scenario {sid} object {oid} is predicted {n} times ({len(twice)} object(s) more than "
+            "once); every object must appear once"
+        )
 
 
 def flatten_predictions(pred_dicts: Sequence[Any]) -> list[Mapping[str, Any]]:
@@ -154,7 +159,7 @@ def has_future_ground_truth(flat: Sequence[Mapping[str, Any]]) -> bool:
     """Whether any object has a valid ground-truth state after the current step (False on the testing split)."""
     for obj in flat:
         gt = np.asarray(obj["gt_trajs"])
-        if (gt[CURRENT_STEP + 1:, -1] > 0).any():
+        if (gt[CURRENT_STEP + 1 :, -1] > 0).any():
             return True
     return False
 

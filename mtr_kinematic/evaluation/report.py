@@ -23,6 +23,7 @@ evaluation call. :func:`write_eval_json` writes ``eval_metrics.json`` (schema :d
 
 Numbers that are undefined (no ground truth, no calibration) are ``null`` in the JSON (NaN in Python).
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -34,14 +35,18 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from mtr_kinematic.evaluation.calibration import calibration_metrics
-from mtr_kinematic.evaluation.predictions import (check_unique_objects, flatten_predictions, group_by_scenario,
-                                                   has_future_ground_truth)
 from mtr_kinematic.evaluation.official_metrics import (
     DEFAULT_BATCH_SIZE,
     EVAL_TYPES,
     METRIC_NAMES,
     MetricsSetup,
     compute_waymo_metrics,
+)
+from mtr_kinematic.evaluation.predictions import (
+    check_unique_objects,
+    flatten_predictions,
+    group_by_scenario,
+    has_future_ground_truth,
 )
 
 EVAL_SCHEMA = "mtr_kinematic.eval/1"
@@ -73,10 +78,15 @@ def evaluate_predictions(
     flat = flatten_predictions(pred_dicts)
     check_unique_objects(flat)
     if not has_future_ground_truth(flat):
-        result = {"has_ground_truth": 0.0, **{k: math.nan for k in HEADLINE},
-                  "num_scenarios": float(len(group_by_scenario(flat))), "num_objects": float(len(flat))}
-        text = "\n".join(["no future ground truth in the predictions (testing split?): no metrics"]
-                         + [f"{k}: nan" for k in HEADLINE])
+        result = {
+            "has_ground_truth": 0.0,
+            **{k: math.nan for k in HEADLINE},
+            "num_scenarios": float(len(group_by_scenario(flat))),
+            "num_objects": float(len(flat)),
+        }
+        text = "\n".join(
+            ["no future ground truth in the predictions (testing split?): no metrics"] + [f"{k}: nan" for k in HEADLINE]
+        )
         return result, text
     report = compute_waymo_metrics(flat, num_modes_for_eval, eval_second, batch_size)
     result = dict(report.result_dict)
@@ -91,10 +101,14 @@ def evaluate_predictions(
                 result[f"calib/{key}"] = float(value)
         lines.append(
             "calibration (nearest mode; calibrated: 0.393 / 0.865): "
-            + ", ".join(f"within 1/2 sigma @{h}s {calib[f'within_1sigma_{h}s']:.3f} / {calib[f'within_2sigma_{h}s']:.3f}"
-                        for h in (3, 5, 8))
+            + ", ".join(
+                f"within 1/2 sigma @{h}s {calib[f'within_1sigma_{h}s']:.3f} / {calib[f'within_2sigma_{h}s']:.3f}"
+                for h in (3, 5, 8)
+            )
         )
-        lines.append(f"calibration NLL per point: mixture {calib['nll_mixture']:.4f}, nearest mode {calib['nll_nearest_mode']:.4f}")
+        lines.append(
+            f"calibration NLL per point: mixture {calib['nll_mixture']:.4f}, nearest mode {calib['nll_nearest_mode']:.4f}"
+        )
     else:
         lines.append(f"calibration: unavailable ({calib['reason']})")
     return result, "\n".join(lines)
@@ -112,11 +126,11 @@ def summarize(result: Mapping[str, float]) -> dict[str, Any]:
             out["per_type"].setdefault(name, {})[metric] = result[f"{metric} - {name}"]
         for key, value in result.items():
             if key.startswith(f"{metric} - TYPE_"):
-                out["per_breakdown"].setdefault(key[len(metric) + 3:].strip(), {})[metric] = value
+                out["per_breakdown"].setdefault(key[len(metric) + 3 :].strip(), {})[metric] = value
     out["metrics"] = {k: result[k] for k in HEADLINE}
     out["metrics"]["OverlapRate"] = sum(out["per_type"][t]["OverlapRate"] for t in EVAL_TYPES) / len(EVAL_TYPES)
     out["object_counts"] = {k: int(v) for k, v in result.items() if k.startswith("TYPE_") and "\t" not in k}
-    calib = {k[len("calib/"):]: v for k, v in result.items() if k.startswith("calib/")}
+    calib = {k[len("calib/") :]: v for k, v in result.items() if k.startswith("calib/")}
     out["calibration"] = {**calib, "available": bool(calib.get("available", 0.0))}
     return out
 

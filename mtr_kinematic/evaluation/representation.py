@@ -21,6 +21,7 @@ Free initial states (F2 and F4; F1 does not use one and F3 only for its forward 
 
 The best candidate is the one with the smallest ADE, per track.
 """
+
 from __future__ import annotations
 
 import math
@@ -69,8 +70,10 @@ def _track_metrics(form: Formulation, result: Any, valid: Tensor, moving: Tensor
     v = valid.to(result.error.dtype)
     n_valid = v.sum(-1)
     err = torch.where(valid, result.error, torch.zeros_like(result.error))
-    out = {"ade": torch.where(n_valid > 0, err.sum(-1) / n_valid.clamp(min=1), torch.full_like(n_valid, math.nan)),
-           "valid_steps": n_valid}
+    out = {
+        "ade": torch.where(n_valid > 0, err.sum(-1) / n_valid.clamp(min=1), torch.full_like(n_valid, math.nan)),
+        "valid_steps": n_valid,
+    }
     T = valid.shape[-1]
     for h in HORIZONS_S:
         k = int(round(h / dt)) - 1
@@ -103,12 +106,19 @@ def _free_inits(form: Formulation, init: InitialState, target: Tensor, dt: float
     speeds = torch.stack([s0] + [s1 * f for f in _F4_SPEED_FACTORS], dim=1)  # (N, 4)
     h = headings[:, :, None].expand(-1, -1, speeds.shape[1]).flatten(1)
     s = speeds[:, None, :].expand(-1, headings.shape[1], -1).flatten(1)
-    return InitialState(vx0=s * torch.cos(h), vy0=s * torch.sin(h), heading0=h,
-                        length=init.length[:, None].expand_as(h))
+    return InitialState(
+        vx0=s * torch.cos(h), vy0=s * torch.sin(h), heading0=h, length=init.length[:, None].expand_as(h)
+    )
 
 
-def fit_tracks(positions: Tensor, valid: Tensor, init: InitialState, dt: float = 0.1,
-               steer_bound: Optional[float] = None, free_init: bool = True) -> Dict[str, Dict[str, np.ndarray]]:
+def fit_tracks(
+    positions: Tensor,
+    valid: Tensor,
+    init: InitialState,
+    dt: float = 0.1,
+    steer_bound: Optional[float] = None,
+    free_init: bool = True,
+) -> Dict[str, Dict[str, np.ndarray]]:
     """Fit every formulation to every track.
 
     Args:
@@ -125,8 +135,9 @@ def fit_tracks(positions: Tensor, valid: Tensor, init: InitialState, dt: float =
     """
     kwargs = {} if steer_bound is None else {"steer_bound": steer_bound}
     valid = valid.to(torch.bool)
-    step_speed = torch.linalg.vector_norm(
-        torch.diff(positions, dim=-2, prepend=torch.zeros_like(positions[:, :1])), dim=-1) / dt
+    step_speed = (
+        torch.linalg.vector_norm(torch.diff(positions, dim=-2, prepend=torch.zeros_like(positions[:, :1])), dim=-1) / dt
+    )
     moving = step_speed > REVERSE_MIN_SPEED
     out: Dict[str, Dict[str, np.ndarray]] = {}
     for formulation in FORMULATIONS:
@@ -141,13 +152,20 @@ def fit_tracks(positions: Tensor, valid: Tensor, init: InitialState, dt: float =
             continue
         cands = _free_inits(form, init, result.target, dt)
         C = cands.vx0.shape[1]
-        many = inverse(form, positions[:, None].expand(-1, C, -1, -1), cands, dt=dt,
-                       valid=valid[:, None].expand(-1, C, -1), **kwargs)
+        many = inverse(
+            form,
+            positions[:, None].expand(-1, C, -1, -1),
+            cands,
+            dt=dt,
+            valid=valid[:, None].expand(-1, C, -1),
+            **kwargs,
+        )
         m = _track_metrics(form, many, valid[:, None].expand(-1, C, -1), moving[:, None].expand(-1, C, -1), dt)
         ade = torch.nan_to_num(m["ade"], nan=math.inf)
         best = ade.argmin(dim=1, keepdim=True)  # (N, 1)
-        out[f"{formulation}/free"] = {k: torch.gather(v, 1, best).squeeze(1).detach().cpu().double().numpy()
-                                      for k, v in m.items()}
+        out[f"{formulation}/free"] = {
+            k: torch.gather(v, 1, best).squeeze(1).detach().cpu().double().numpy() for k, v in m.items()
+        }
     return out
 
 
@@ -162,8 +180,13 @@ def _stats(values: np.ndarray) -> Dict[str, Optional[float]]:
     vals = values[np.isfinite(values)]
     if vals.size == 0:
         return {"mean": None, "median": None, "p95": None, "max": None, "n": 0}
-    return {"mean": float(vals.mean()), "median": float(np.median(vals)), "p95": float(np.percentile(vals, 95)),
-            "max": float(vals.max()), "n": int(vals.size)}
+    return {
+        "mean": float(vals.mean()),
+        "median": float(np.median(vals)),
+        "p95": float(np.percentile(vals, 95)),
+        "max": float(vals.max()),
+        "n": int(vals.size),
+    }
 
 
 def _share(num: np.ndarray, den: np.ndarray) -> Optional[float]:
@@ -189,8 +212,12 @@ def summarize(fits: Mapping[str, Mapping[str, np.ndarray]], types: np.ndarray) -
             for h in HORIZONS_S:
                 if f"fde{h}" in m:
                     row[f"fde{h}"] = _stats(m[f"fde{h}"])
-            for what, den in (("steer", "valid_steps"), ("accel", "valid_steps"), ("reverse", "moving_steps"),
-                              ("steer_moving", "moving_steps")):
+            for what, den in (
+                ("steer", "valid_steps"),
+                ("accel", "valid_steps"),
+                ("reverse", "moving_steps"),
+                ("steer_moving", "moving_steps"),
+            ):
                 row[f"{what}_share"] = _share(m[f"{what}_steps"], m[den])
                 row[f"{what}_tracks"] = None if sel.sum() == 0 else float((m[f"{what}_steps"] > 0).mean())
             entry[key] = row
@@ -229,8 +256,10 @@ def _binds(form: Formulation, row: Mapping[str, Any]) -> str:
 
 def markdown_table(summary: Mapping[str, Any], title: str) -> str:
     """The summary as one Markdown table (rows: type x formulation)."""
-    head = ("| type | tracks | formulation | ADE | FDE@3s | FDE@5s | FDE@8s | ADE p95 | ADE max | bound binds (share of "
-            "steps) | ADE, best free init | FDE@8s, best free init |")
+    head = (
+        "| type | tracks | formulation | ADE | FDE@3s | FDE@5s | FDE@8s | ADE p95 | ADE max | bound binds (share of "
+        "steps) | ADE, best free init | FDE@8s, best free init |"
+    )
     lines = [f"**{title}**", "", head, "|" + "---|" * 12]
     for group in ("ALL",) + TYPES:
         entry = summary.get(group)
@@ -242,20 +271,25 @@ def markdown_table(summary: Mapping[str, Any], title: str) -> str:
             form = get_formulation(formulation)
             free_ade = "= measured" if not _has_free_init(form) else (_m(free, "ade") if free else "-")
             free_fde = "= measured" if not _has_free_init(form) else (_m(free, "fde8") if free else "-")
-            lines.append(f"| {group} | {entry['tracks']} | {formulation} | {_m(row, 'ade')} | {_m(row, 'fde3')} | "
-                         f"{_m(row, 'fde5')} | {_m(row, 'fde8')} | {_m(row, 'ade', 'p95')} | {_m(row, 'ade', 'max')} | "
-                         f"{_binds(form, row)} "
-                         f"| {free_ade} | {free_fde} |")
+            lines.append(
+                f"| {group} | {entry['tracks']} | {formulation} | {_m(row, 'ade')} | {_m(row, 'fde3')} | "
+                f"{_m(row, 'fde5')} | {_m(row, 'fde8')} | {_m(row, 'ade', 'p95')} | {_m(row, 'ade', 'max')} | "
+                f"{_binds(form, row)} "
+                f"| {free_ade} | {free_fde} |"
+            )
     lines.append("")
-    lines.append("Metres, agent frame, mean over tracks (ADE p95: the 95th percentile over tracks); FDE@h s over the "
-                 "tracks valid at that step. Bound shares over the valid steps: F2 the acceleration bound, F3 the "
-                 "steps with a negative fitted speed (among those moving faster than 0.5 m/s), F4 the steering bound "
-                 "(all steps, and among the moving ones) and the acceleration bound.")
+    lines.append(
+        "Metres, agent frame, mean over tracks (ADE p95: the 95th percentile over tracks); FDE@h s over the "
+        "tracks valid at that step. Bound shares over the valid steps: F2 the acceleration bound, F3 the "
+        "steps with a negative fitted speed (among those moving faster than 0.5 m/s), F4 the steering bound "
+        "(all steps, and among the moving ones) and the acceleration bound."
+    )
     return "\n".join(lines) + "\n"
 
 
-def save_histograms(fits: Mapping[str, Mapping[str, np.ndarray]], types: np.ndarray, out_dir: Any,
-                    floor: float = 1e-4) -> List[Any]:
+def save_histograms(
+    fits: Mapping[str, Mapping[str, np.ndarray]], types: np.ndarray, out_dir: Any, floor: float = 1e-4
+) -> List[Any]:
     """``ade_hist.png`` and ``fde8_hist.png``: a panel per object type, a histogram per formulation
     (measured initial state; log x axis, errors below ``floor`` metres counted at ``floor``)."""
     from pathlib import Path
@@ -285,7 +319,9 @@ def save_histograms(fits: Mapping[str, Mapping[str, np.ndarray]], types: np.ndar
                 vals = values[sel]
                 vals = np.clip(vals[np.isfinite(vals)], floor, None)
                 if vals.size:
-                    ax.hist(vals, bins=bins, histtype="step", lw=1.4, color=f"C{i}", label=f"{formulation} (n={vals.size})")
+                    ax.hist(
+                        vals, bins=bins, histtype="step", lw=1.4, color=f"C{i}", label=f"{formulation} (n={vals.size})"
+                    )
             ax.set_xscale("log")
             ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))  # no mathtext, no minor ticks: fast
             ax.xaxis.set_minor_locator(LogLocator(subs=[]))

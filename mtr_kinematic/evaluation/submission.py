@@ -10,6 +10,7 @@ The submission's metadata (every field the server requires) comes from a META YA
 serialized to ``<unique_method_name>.binproto-<i>-of-<n>`` (characters other than ``A-Za-z0-9._-``
 replaced by ``_``) inside the tar.gz.
 """
+
 from __future__ import annotations
 
 import io
@@ -87,7 +88,9 @@ def load_meta(path: str | Path | Mapping[str, Any]) -> dict[str, Any]:
         meta[name] = value
     meta.setdefault("public_model_names", [])
     if meta["uses_public_model_pretraining"] and not meta["public_model_names"]:
-        raise ValueError(f"{where}: field 'public_model_names' must list the models when uses_public_model_pretraining is true")
+        raise ValueError(
+            f"{where}: field 'public_model_names' must list the models when uses_public_model_pretraining is true"
+        )
     return meta
 
 
@@ -141,9 +144,15 @@ def check_coverage(scenes: Mapping[str, set[int]], infos: Sequence[Mapping[str, 
     missing = [s for s in required if s not in scenes]
     short = [f"{s} ({len(scenes[s])} of {n})" for s, n in required.items() if s in scenes and len(scenes[s]) < n]
     unknown = [s for s in scenes if s not in required]
-    problems = [f"{len(ids)} scenario(s) {what}: {ids[:20]}{' ...' if len(ids) > 20 else ''}"
-                for what, ids in (("without predictions", missing), ("missing tracks_to_predict", short),
-                                  ("not in the info list", unknown)) if ids]
+    problems = [
+        f"{len(ids)} scenario(s) {what}: {ids[:20]}{' ...' if len(ids) > 20 else ''}"
+        for what, ids in (
+            ("without predictions", missing),
+            ("missing tracks_to_predict", short),
+            ("not in the info list", unknown),
+        )
+        if ids
+    ]
     if problems:
         raise ValueError("submission refused: " + "; ".join(problems))
 
@@ -166,7 +175,9 @@ def scenario_prediction(objects: Sequence[Mapping[str, Any]]) -> Any:
             raise ValueError(f"{where}: pred_trajs must be (K, 80, 2) numbers, got {trajs.shape} {trajs.dtype}")
         scores = np.asarray(obj["pred_scores"])
         if scores.shape != (trajs.shape[0],) or not np.issubdtype(scores.dtype, np.number):
-            raise ValueError(f"{where}: pred_scores must be ({trajs.shape[0]},) numbers, got {scores.shape} {scores.dtype}")
+            raise ValueError(
+                f"{where}: pred_scores must be ({trajs.shape[0]},) numbers, got {scores.shape} {scores.dtype}"
+            )
         for key, values in (("pred_trajs", trajs), ("pred_scores", scores)):
             if not np.isfinite(values).all():
                 raise ValueError(f"{where}: {key} has NaN or inf values; the server rejects them")
@@ -207,8 +218,11 @@ def write_submission(
 
     meta = load_meta(meta)
     if num_model_parameters is not None:
-        meta["num_model_parameters"] = (format_num_parameters(num_model_parameters)
-                                        if isinstance(num_model_parameters, int) else str(num_model_parameters))
+        meta["num_model_parameters"] = (
+            format_num_parameters(num_model_parameters)
+            if isinstance(num_model_parameters, int)
+            else str(num_model_parameters)
+        )
     if not meta.get("num_model_parameters"):
         raise ValueError("META field 'num_model_parameters' is missing: set it in the META file or give the checkpoint")
     if shard_size < 1:
@@ -238,7 +252,7 @@ def write_submission(
                     public_model_names=meta["public_model_names"],
                     num_model_parameters=meta["num_model_parameters"],
                 )
-                for scene in scenes[i * shard_size:(i + 1) * shard_size]:
+                for scene in scenes[i * shard_size : (i + 1) * shard_size]:
                     sub.scenario_predictions.append(scenario_prediction(scene))
                 data = sub.SerializeToString()
                 stem = re.sub(r"[^A-Za-z0-9._-]+", "_", meta["unique_method_name"])

@@ -10,6 +10,7 @@
 
 Each returns a :class:`Table` with ``to_markdown()`` and ``to_latex()``. Missing values print as "-".
 """
+
 from __future__ import annotations
 
 import json
@@ -19,8 +20,12 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 METRICS: tuple[str, ...] = ("mAP", "minADE", "minFDE", "MissRate")
-CLASSES: tuple[tuple[str, str | None], ...] = (("Avg", None), ("Vehicle", "VEHICLE"), ("Pedestrian", "PEDESTRIAN"),
-                                               ("Cyclist", "CYCLIST"))
+CLASSES: tuple[tuple[str, str | None], ...] = (
+    ("Avg", None),
+    ("Vehicle", "VEHICLE"),
+    ("Pedestrian", "PEDESTRIAN"),
+    ("Cyclist", "CYCLIST"),
+)
 """(column label, ``per_type`` key; None for the average over types)."""
 CALIBRATION_COLUMNS: tuple[tuple[str, str], ...] = (
     ("NLL mix", "nll_mixture"),
@@ -84,7 +89,9 @@ def load_entry(path: str | Path, name: str | None = None) -> EvalEntry:
     with path.open() as f:
         record = json.load(f)
     if not isinstance(record, dict) or not isinstance(record.get("metrics"), dict):
-        raise ValueError(f"{path}: not an evaluation record (no 'metrics'; schema in mtr_kinematic/evaluation/report.py)")
+        raise ValueError(
+            f"{path}: not an evaluation record (no 'metrics'; schema in mtr_kinematic/evaluation/report.py)"
+        )
     if "schema" not in record:  # a bare {"metrics": <evaluate_predictions result dict>, ...} record
         from mtr_kinematic.evaluation.report import build_eval_record
 
@@ -108,7 +115,7 @@ class Table:
         if self.groups:  # markdown has no multi-row header: prefix each column with its group
             labels, start = [cols[0]], 1
             for g, span in self.groups:
-                labels += [f"{g} {c}" for c in cols[start:start + span]]
+                labels += [f"{g} {c}" for c in cols[start : start + span]]
                 start += span
             cols = labels
         lines = [f"**{self.caption}**", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
@@ -117,14 +124,27 @@ class Table:
 
     def to_latex(self) -> str:
         def esc(s: str) -> str:
-            return (s.replace("\\", r"\textbackslash{}").replace("_", r"\_").replace("%", r"\%").replace("&", r"\&")
-                    .replace("#", r"\#").replace("σ", r"$\sigma$"))
+            return (
+                s.replace("\\", r"\textbackslash{}")
+                .replace("_", r"\_")
+                .replace("%", r"\%")
+                .replace("&", r"\&")
+                .replace("#", r"\#")
+                .replace("σ", r"$\sigma$")
+            )
 
         spec = "l" + "r" * (len(self.columns) - 1)
-        out = [r"\begin{table}[t]", r"\centering", f"\\caption{{{esc(self.caption)}}}", f"\\begin{{tabular}}{{{spec}}}",
-               r"\toprule"]
+        out = [
+            r"\begin{table}[t]",
+            r"\centering",
+            f"\\caption{{{esc(self.caption)}}}",
+            f"\\begin{{tabular}}{{{spec}}}",
+            r"\toprule",
+        ]
         if self.groups:
-            out.append(" & ".join([""] + [f"\\multicolumn{{{span}}}{{c}}{{{esc(g)}}}" for g, span in self.groups]) + r" \\")
+            out.append(
+                " & ".join([""] + [f"\\multicolumn{{{span}}}{{c}}{{{esc(g)}}}" for g, span in self.groups]) + r" \\"
+            )
         out.append(" & ".join(esc(c) for c in self.columns) + r" \\")
         out.append(r"\midrule")
         out += [" & ".join(esc(c) for c in r) + r" \\" for r in self.rows]
@@ -163,10 +183,15 @@ def change_table(entries: Sequence[EvalEntry], baseline: str) -> Table:
     for e in entries:
         if e is b:
             continue
-        rows.append([e.name] + [_pct(percent_change(e.metric(m, cls), b.metric(m, cls))) for _, cls in CLASSES for m in METRICS])
-    return Table(f"Change against {baseline} (%; mAP higher is better, the others lower)",
-                 ["Method"] + [m for _ in CLASSES for m in METRICS], rows,
-                 groups=[(label, len(METRICS)) for label, _ in CLASSES])
+        rows.append(
+            [e.name] + [_pct(percent_change(e.metric(m, cls), b.metric(m, cls))) for _, cls in CLASSES for m in METRICS]
+        )
+    return Table(
+        f"Change against {baseline} (%; mAP higher is better, the others lower)",
+        ["Method"] + [m for _ in CLASSES for m in METRICS],
+        rows,
+        groups=[(label, len(METRICS)) for label, _ in CLASSES],
+    )
 
 
 def noise_table(clean: Sequence[EvalEntry], noisy: Sequence[EvalEntry]) -> Table:
@@ -181,12 +206,19 @@ def noise_table(clean: Sequence[EvalEntry], noisy: Sequence[EvalEntry]) -> Table
         rows.append(row)
     noise = {str(n.record.get("input_noise")) for n in noisy} - {"None"}
     suffix = f" (INPUT_NOISE {', '.join(sorted(noise))})" if noise else ""
-    return Table(f"Degradation under perturbed inputs{suffix}", ["Method"] + ["clean", "noisy", "Δ"] * len(METRICS), rows,
-                 groups=[(m, 3) for m in METRICS])
+    return Table(
+        f"Degradation under perturbed inputs{suffix}",
+        ["Method"] + ["clean", "noisy", "Δ"] * len(METRICS),
+        rows,
+        groups=[(m, 3) for m in METRICS],
+    )
 
 
 def calibration_table(entries: Sequence[EvalEntry]) -> Table:
     """NLL and sigma-ellipse coverage of the nearest mode (calibrated Gaussian: 0.393 / 0.865)."""
     rows = [[e.name] + [_fmt(e.calibration(key), 3) for _, key in CALIBRATION_COLUMNS] for e in entries]
-    return Table("Calibration of the predicted uncertainty (calibrated: 1σ 0.393, 2σ 0.865)",
-                 ["Method"] + [label for label, _ in CALIBRATION_COLUMNS], rows)
+    return Table(
+        "Calibration of the predicted uncertainty (calibrated: 1σ 0.393, 2σ 0.865)",
+        ["Method"] + [label for label, _ in CALIBRATION_COLUMNS],
+        rows,
+    )

@@ -11,6 +11,7 @@
 This package imports no backbone: the concrete classes are made in :mod:`mtr_kinematic.plugin`
 (``mtr_kinematic.plugin.KinematicMTRDecoder`` for the portable backend).
 """
+
 from .adapter import KinematicAdapter
 from .config import (
     WHEELBASE_RULES,

@@ -5,6 +5,7 @@ parameters, so the MLP's state_dict keys stay those of MTR's ``build_mlps`` head
 decoder loop only consumes the flattened 7-channel output, it works inside upstream's ``MTRDecoder``,
 the portable one, and forks of either, without copying their forward code.
 """
+
 from __future__ import annotations
 
 import torch
@@ -55,14 +56,24 @@ class KinematicAdapter(nn.Module):
 
     def extra_repr(self) -> str:
         c = self.cfg
-        kinds = "/".join(f"{r.formulation}-{r.variance}{'-residual' if r.residual else ''}" for r in c.per_type) \
-            if c.per_type else f"formulation={c.formulation}, variance={c.variance}, residual={c.residual}"
+        kinds = (
+            "/".join(f"{r.formulation}-{r.variance}{'-residual' if r.residual else ''}" for r in c.per_type)
+            if c.per_type
+            else f"formulation={c.formulation}, variance={c.variance}, residual={c.residual}"
+        )
         return f"{kinds}, dt={c.dt}, F={self.num_future_frames}, P={self.num_raw}"
 
     def _decode(self, spec: TypeRollout, raw: torch.Tensor, init: InitialState) -> torch.Tensor:
         kwargs = {} if spec.steer_bound is None else {"steer_bound": spec.steer_bound}
-        result = decode_raw(spec.formulation, spec.variance, raw[..., : spec.num_raw], init, dt=self.cfg.dt,
-                            residual=spec.residual, **kwargs)
+        result = decode_raw(
+            spec.formulation,
+            spec.variance,
+            raw[..., : spec.num_raw],
+            init,
+            dt=self.cfg.dt,
+            residual=spec.residual,
+            **kwargs,
+        )
         return result.to_mtr()
 
     def forward(self, raw: torch.Tensor) -> torch.Tensor:
@@ -74,16 +85,22 @@ class KinematicAdapter(nn.Module):
             )
         init, types, per_type = self._init, self._types, self.cfg.per_type
         if per_type is not None and types is None:
-            raise RuntimeError("KinematicAdapter with KINEMATICS.PER_TYPE needs the centre objects' types: "
-                               "set_initial_state(init, types)")
+            raise RuntimeError(
+                "KinematicAdapter with KINEMATICS.PER_TYPE needs the centre objects' types: "
+                "set_initial_state(init, types)"
+            )
         rows = raw.shape[0]
         n = torch.as_tensor(init.vx0).shape[0]
         if n == 0 or rows % n != 0:
             raise ValueError(f"KinematicAdapter: {rows} rows are not a multiple of {n} initial states")
         repeat = rows // n
         if repeat != 1:
-            init = InitialState(**{f: torch.as_tensor(getattr(init, f)).repeat_interleave(repeat, dim=0)
-                                   for f in ("vx0", "vy0", "heading0", "length")})
+            init = InitialState(
+                **{
+                    f: torch.as_tensor(getattr(init, f)).repeat_interleave(repeat, dim=0)
+                    for f in ("vx0", "vy0", "heading0", "length")
+                }
+            )
             if types is not None:
                 types = types.repeat_interleave(repeat, dim=0)
         raw = raw.view(rows, self.num_future_frames, self.num_raw)
@@ -93,8 +110,9 @@ class KinematicAdapter(nn.Module):
             out = self._decode_per_type(raw, init, types, per_type)
         return out.reshape(rows, self.num_future_frames * 7)
 
-    def _decode_per_type(self, raw: torch.Tensor, init: InitialState, types: torch.Tensor,
-                         per_type: tuple[TypeRollout, ...]) -> torch.Tensor:
+    def _decode_per_type(
+        self, raw: torch.Tensor, init: InitialState, types: torch.Tensor, per_type: tuple[TypeRollout, ...]
+    ) -> torch.Tensor:
         """Each distinct rollout on every row ``(R, F, P)``; each row keeps its type's ``(R, F, 7)``."""
         rollouts = self.cfg.rollouts
         out = self._decode(rollouts[0], raw, init)

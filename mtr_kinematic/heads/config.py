@@ -34,6 +34,7 @@ YAML block (every key optional except ``FORMULATION``; defaults shown)::
 A fork whose agent features are laid out differently sets the channels (or a function) here; see
 docs/upstream.md.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -43,8 +44,18 @@ from typing import Any, Callable, Mapping, Optional, Tuple
 from mtr_kinematic.kinematics import MAX_STEER_BOUND, VARIANCE_MODES, formulation_names, num_raw_channels
 
 WHEELBASE_RULES = ("length", "scaled", "fixed")
-_KEYS = ("FORMULATION", "VARIANCE", "DT", "WHEELBASE_RULE", "WHEELBASE_VALUE", "STEER_BOUND", "DENSE_HEAD",
-         "INITIAL_STATE", "RESIDUAL", "PER_TYPE")
+_KEYS = (
+    "FORMULATION",
+    "VARIANCE",
+    "DT",
+    "WHEELBASE_RULE",
+    "WHEELBASE_VALUE",
+    "STEER_BOUND",
+    "DENSE_HEAD",
+    "INITIAL_STATE",
+    "RESIDUAL",
+    "PER_TYPE",
+)
 #: The keys a ``PER_TYPE`` entry may set (each defaults to the block's own value).
 TYPE_KEYS = ("FORMULATION", "VARIANCE", "RESIDUAL", "STEER_BOUND", "WHEELBASE_RULE", "WHEELBASE_VALUE")
 #: The centre-object types of ``PER_TYPE``, in the order of :attr:`KinematicsConfig.per_type`
@@ -114,8 +125,9 @@ class KinematicsConfig:
     @property
     def default_rollout(self) -> TypeRollout:
         """The block's own rollout settings (every row's without ``PER_TYPE``)."""
-        return TypeRollout(self.formulation, self.variance, self.residual, self.steer_bound, self.wheelbase_rule,
-                           self.wheelbase_value)
+        return TypeRollout(
+            self.formulation, self.variance, self.residual, self.steer_bound, self.wheelbase_rule, self.wheelbase_value
+        )
 
     @property
     def rollouts(self) -> Tuple[TypeRollout, ...]:
@@ -133,8 +145,15 @@ def default_section() -> dict[str, Any]:
     """The scalar ``KINEMATICS`` keys at their defaults (what ``--set`` accepts on a config without them);
     ``FORMULATION`` (required), ``INITIAL_STATE`` and ``PER_TYPE`` (sections) are not among them."""
     d = KinematicsConfig()
-    return {"VARIANCE": d.variance, "DT": d.dt, "WHEELBASE_RULE": d.wheelbase_rule, "WHEELBASE_VALUE": d.wheelbase_value,
-            "STEER_BOUND": d.steer_bound, "DENSE_HEAD": d.dense_head, "RESIDUAL": d.residual}
+    return {
+        "VARIANCE": d.variance,
+        "DT": d.dt,
+        "WHEELBASE_RULE": d.wheelbase_rule,
+        "WHEELBASE_VALUE": d.wheelbase_value,
+        "STEER_BOUND": d.steer_bound,
+        "DENSE_HEAD": d.dense_head,
+        "RESIDUAL": d.residual,
+    }
 
 
 def _choice(block: Mapping[str, Any], key: str, allowed: tuple[str, ...], default: str | None, where: str) -> str:
@@ -211,17 +230,21 @@ def parse_initial_state_config(block: Mapping[str, Any] | None, where: str) -> I
     if path is not None:
         channel_keys = sorted(k for k in ("VELOCITY_CHANNELS", "LENGTH_CHANNEL", "HEADING_CHANNELS") if k in block)
         if channel_keys:
-            raise KinematicsConfigError(f"{where}.FUNCTION replaces the channel reader: drop {channel_keys} "
-                                        "or FUNCTION")
-        return InitialStateConfig(trajs_key=trajs_key, function_path=path,
-                                  function=load_function(path, f"{where}.FUNCTION"))
+            raise KinematicsConfigError(
+                f"{where}.FUNCTION replaces the channel reader: drop {channel_keys} or FUNCTION"
+            )
+        return InitialStateConfig(
+            trajs_key=trajs_key, function_path=path, function=load_function(path, f"{where}.FUNCTION")
+        )
     return InitialStateConfig(
         trajs_key=trajs_key,
-        velocity_channels=_channel_pair(block.get("VELOCITY_CHANNELS", list(default.velocity_channels)),
-                                        f"{where}.VELOCITY_CHANNELS"),
+        velocity_channels=_channel_pair(
+            block.get("VELOCITY_CHANNELS", list(default.velocity_channels)), f"{where}.VELOCITY_CHANNELS"
+        ),
         length_channel=_channel(block.get("LENGTH_CHANNEL", default.length_channel), f"{where}.LENGTH_CHANNEL"),
-        heading_channels=_channel_pair(block.get("HEADING_CHANNELS", list(default.heading_channels)),
-                                       f"{where}.HEADING_CHANNELS"),
+        heading_channels=_channel_pair(
+            block.get("HEADING_CHANNELS", list(default.heading_channels)), f"{where}.HEADING_CHANNELS"
+        ),
     )
 
 
@@ -274,8 +297,10 @@ def canonical_type(name: Any) -> str | None:
 def _parse_per_type(block: Any, top: Mapping[str, Any], where: str) -> Tuple[TypeRollout, Tuple[TypeRollout, ...]]:
     """``(the block's own rollout, one rollout per type of OBJECT_TYPES)``."""
     if not isinstance(block, Mapping) or not block:
-        raise KinematicsConfigError(f"{where} must be a mapping from object types {list(OBJECT_TYPES)} to rollout "
-                                    f"settings (keys {list(TYPE_KEYS)}), got {block!r}")
+        raise KinematicsConfigError(
+            f"{where} must be a mapping from object types {list(OBJECT_TYPES)} to rollout "
+            f"settings (keys {list(TYPE_KEYS)}), got {block!r}"
+        )
     entries: dict[str, Mapping[str, Any]] = {}
     for key, entry in block.items():
         name = canonical_type(key)
@@ -292,8 +317,10 @@ def _parse_per_type(block: Any, top: Mapping[str, Any], where: str) -> Tuple[Typ
     parent = where.rsplit(".", 1)[0]
     missing = [t for t in OBJECT_TYPES if t not in entries]
     if missing and "FORMULATION" not in top:
-        raise KinematicsConfigError(f"{parent}.FORMULATION is required: {where} leaves out {missing}, which take the "
-                                    f"block's own settings; allowed values: {list(formulation_names())}")
+        raise KinematicsConfigError(
+            f"{parent}.FORMULATION is required: {where} leaves out {missing}, which take the "
+            f"block's own settings; allowed values: {list(formulation_names())}"
+        )
     if "FORMULATION" in top or missing:
         default = _rollout(top, None, parent)
     else:  # every type sets its own formulation: the block's other keys are still the defaults
@@ -305,8 +332,10 @@ def _parse_per_type(block: Any, top: Mapping[str, Any], where: str) -> Tuple[Typ
             out.append(default)
             continue
         if "FORMULATION" not in entry and "FORMULATION" not in top:
-            raise KinematicsConfigError(f"{where}.{name}.FORMULATION is required (the block sets no FORMULATION); "
-                                        f"allowed values: {list(formulation_names())}")
+            raise KinematicsConfigError(
+                f"{where}.{name}.FORMULATION is required (the block sets no FORMULATION); "
+                f"allowed values: {list(formulation_names())}"
+            )
         out.append(_rollout(entry, default, f"{where}.{name}"))
     return default, tuple(out)
 
@@ -337,12 +366,16 @@ def parse_kinematics_config(block: Mapping[str, Any] | None, where: str = CONFIG
     dense = _flag(block, "DENSE_HEAD", False, where)
     initial_state = parse_initial_state_config(block.get("INITIAL_STATE"), f"{where}.INITIAL_STATE")
     if dense and initial_state.function is not None:
-        raise KinematicsConfigError(f"{where}.DENSE_HEAD: true needs the channel reader, but "
-                                    f"{where}.INITIAL_STATE.FUNCTION is set (it gives the centre agents only)")
+        raise KinematicsConfigError(
+            f"{where}.DENSE_HEAD: true needs the channel reader, but "
+            f"{where}.INITIAL_STATE.FUNCTION is set (it gives the centre agents only)"
+        )
     if dense and per_type is not None:
-        raise KinematicsConfigError(f"{where}.DENSE_HEAD: true cannot be combined with {where}.PER_TYPE: the dense "
-                                    "head rolls out every object, and the decoder knows the types of the centre "
-                                    "objects only; drop one of them")
+        raise KinematicsConfigError(
+            f"{where}.DENSE_HEAD: true cannot be combined with {where}.PER_TYPE: the dense "
+            "head rolls out every object, and the decoder knows the types of the centre "
+            "objects only; drop one of them"
+        )
     return KinematicsConfig(
         formulation=top.formulation,
         variance=top.variance,

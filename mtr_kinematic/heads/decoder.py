@@ -13,6 +13,7 @@ into (the portable one, upstream's, or a fork's that keeps upstream's method nam
   the base decoder unchanged, so the decoder loop, the next layer's dynamic query centre (the
   kinematic 8 s endpoint), map collection, losses and NMS stay the base class's.
 """
+
 from __future__ import annotations
 
 import copy
@@ -55,8 +56,9 @@ class KinematicDecoderMixin:
         """The validated ``MODEL.MOTION_DECODER.KINEMATICS`` block (parsed on first use, at build time)."""
         return parse_kinematics_config(self.model_cfg.get("KINEMATICS"))
 
-    def build_motion_head(self, in_channels: int, hidden_size: int,
-                          num_decoder_layers: int) -> Tuple[nn.ModuleList, nn.ModuleList, Any]:
+    def build_motion_head(
+        self, in_channels: int, hidden_size: int, num_decoder_layers: int
+    ) -> Tuple[nn.ModuleList, nn.ModuleList, Any]:
         """The base's heads with each reg head rebuilt to F * P raw outputs and the adapter appended."""
         reg_heads, cls_heads, vel_heads = super().build_motion_head(  # type: ignore[misc]  # the base decoder's
             in_channels=in_channels, hidden_size=hidden_size, num_decoder_layers=num_decoder_layers
@@ -71,7 +73,8 @@ class KinematicDecoderMixin:
     def build_dense_future_prediction_layers(self, hidden_dim: int, num_future_frames: int) -> None:
         """The base's dense head; with ``DENSE_HEAD`` its MLP rebuilt to raw kinematic outputs + adapter."""
         super().build_dense_future_prediction_layers(  # type: ignore[misc]  # the base decoder's
-            hidden_dim=hidden_dim, num_future_frames=num_future_frames)
+            hidden_dim=hidden_dim, num_future_frames=num_future_frames
+        )
         if self.kinematics.dense_head:
             adapter = KinematicAdapter(self.kinematics, num_future_frames)
             self.dense_future_head = _kinematic_mlp(self.dense_future_head, adapter)
@@ -141,14 +144,19 @@ def make_kinematic_decoder(base: type, name: str = "KinematicMTRDecoder") -> typ
         return base
     missing = [m for m in REQUIRED_METHODS if not callable(getattr(base, m, None))]
     if missing:
-        raise TypeError(f"{base.__module__}.{base.__qualname__} lacks {missing}: make_kinematic_decoder needs a "
-                        f"decoder with MTR's method names {list(REQUIRED_METHODS)}")
+        raise TypeError(
+            f"{base.__module__}.{base.__qualname__} lacks {missing}: make_kinematic_decoder needs a "
+            f"decoder with MTR's method names {list(REQUIRED_METHODS)}"
+        )
     key = (base, name)
     if key not in _MADE:
         _MADE[key] = type(
             name,
             (KinematicDecoderMixin, base),
-            {"__doc__": f"{base.__module__}.{base.__qualname__} with kinematic reg heads (see mtr_kinematic.heads).",
-             "__module__": __name__, "__qualname__": name},
+            {
+                "__doc__": f"{base.__module__}.{base.__qualname__} with kinematic reg heads (see mtr_kinematic.heads).",
+                "__module__": __name__,
+                "__qualname__": name,
+            },
         )
     return _MADE[key]

@@ -6,6 +6,7 @@ are upstream MTR's 29 attributes: 3 = box length (m), 23/24 = sin/cos of the hea
 centre's heading, 25/26 = (vx, vy) in the centre's frame (m/s). The current step is the last past step
 (index -1). ``INITIAL_STATE.FUNCTION`` replaces the channel reader for the centre agents.
 """
+
 from __future__ import annotations
 
 from typing import Any, Mapping
@@ -49,8 +50,10 @@ def center_type_rows(input_dict: Mapping[str, Any], device: torch.device) -> tor
         ValueError: a centre object of a type ``KINEMATICS.PER_TYPE`` has no rollout for (named).
     """
     if "center_objects_type" not in input_dict:
-        raise KeyError(f"{CONFIG_PATH}.PER_TYPE needs input_dict['center_objects_type'] (the centre objects' types); "
-                       f"its keys: {sorted(input_dict)}")
+        raise KeyError(
+            f"{CONFIG_PATH}.PER_TYPE needs input_dict['center_objects_type'] (the centre objects' types); "
+            f"its keys: {sorted(input_dict)}"
+        )
     names, inverse = np.unique(np.asarray(input_dict["center_objects_type"]).astype(str), return_inverse=True)
     index = []
     for name in names:  # once per distinct type, not per row
@@ -71,8 +74,9 @@ def _as_tensor(x: Any, device: torch.device, dtype: torch.dtype) -> torch.Tensor
 def _agent_features(input_dict: Mapping[str, Any], spec: InitialStateConfig, heading: bool) -> torch.Tensor:
     """``input_dict[TRAJS_KEY]`` as a tensor (N, N_obj, T, C), the channels it will read checked."""
     if spec.trajs_key not in input_dict:
-        raise KeyError(f"input_dict has no {spec.trajs_key!r} (set by {_WHERE}.TRAJS_KEY); "
-                       f"its keys: {sorted(input_dict)}")
+        raise KeyError(
+            f"input_dict has no {spec.trajs_key!r} (set by {_WHERE}.TRAJS_KEY); its keys: {sorted(input_dict)}"
+        )
     trajs: torch.Tensor = input_dict[spec.trajs_key]
     if isinstance(trajs, np.ndarray):
         trajs = torch.from_numpy(trajs)
@@ -84,33 +88,47 @@ def _agent_features(input_dict: Mapping[str, Any], spec: InitialStateConfig, hea
         checks.append(("HEADING_CHANNELS", spec.heading_channels))
     for key, used in checks:
         if max(used) >= channels:
-            raise ValueError(f"{_WHERE}.{key}={list(used) if len(used) > 1 else used[0]} is out of range: "
-                             f"input_dict[{spec.trajs_key!r}] has {channels} channels; set {_WHERE}.{key} "
-                             "to your layout's channels")
+            raise ValueError(
+                f"{_WHERE}.{key}={list(used) if len(used) > 1 else used[0]} is out of range: "
+                f"input_dict[{spec.trajs_key!r}] has {channels} channels; set {_WHERE}.{key} "
+                "to your layout's channels"
+            )
     return trajs
 
 
-def _from_function(input_dict: Mapping[str, Any], cfg: KinematicsConfig, device: torch.device,
-                   dtype: torch.dtype, types: torch.Tensor | None = None) -> InitialState:
+def _from_function(
+    input_dict: Mapping[str, Any],
+    cfg: KinematicsConfig,
+    device: torch.device,
+    dtype: torch.dtype,
+    types: torch.Tensor | None = None,
+) -> InitialState:
     spec = cfg.initial_state
     assert spec.function is not None, "called only when INITIAL_STATE.FUNCTION is set"
     out = spec.function(input_dict)
     fields = {f: getattr(out, f) for f in _FIELDS} if isinstance(out, InitialState) else out
     if not isinstance(fields, Mapping) or any(f not in fields for f in _FIELDS):
-        raise TypeError(f"{_WHERE}.FUNCTION={spec.function_path!r} must return an InitialState or a mapping "
-                        f"with {list(_FIELDS)}, got {type(out).__name__}")
+        raise TypeError(
+            f"{_WHERE}.FUNCTION={spec.function_path!r} must return an InitialState or a mapping "
+            f"with {list(_FIELDS)}, got {type(out).__name__}"
+        )
     values = {f: _as_tensor(fields[f], device, dtype) for f in _FIELDS}
     n = values["vx0"].shape
     bad = [f for f in _FIELDS if values[f].shape != n or values[f].dim() != 1]
     if bad:
-        raise ValueError(f"{_WHERE}.FUNCTION={spec.function_path!r}: {bad} must be 1-D of the same length "
-                         f"(one value per centre agent), got {[tuple(values[f].shape) for f in _FIELDS]}")
+        raise ValueError(
+            f"{_WHERE}.FUNCTION={spec.function_path!r}: {bad} must be 1-D of the same length "
+            f"(one value per centre agent), got {[tuple(values[f].shape) for f in _FIELDS]}"
+        )
     values["length"] = _wheelbase(values["length"], cfg, types)
     return InitialState(**values)
 
 
 def center_initial_state(
-    input_dict: Mapping[str, Any], cfg: KinematicsConfig, device: torch.device, dtype: torch.dtype = torch.float32,
+    input_dict: Mapping[str, Any],
+    cfg: KinematicsConfig,
+    device: torch.device,
+    dtype: torch.dtype = torch.float32,
     types: torch.Tensor | None = None,
 ) -> InitialState:
     """State of each row's centre object at the current step, fields of shape (N,).
@@ -153,9 +171,9 @@ def dense_initial_state(
     mask = _as_tensor(input_dict["obj_trajs_mask"], device, torch.bool)  # (N, N_obj, T)
     steps = torch.arange(mask.shape[-1], device=device)
     last = torch.where(mask, steps, torch.full_like(steps, -1)).amax(dim=-1).clamp(min=0)  # (N, N_obj)
-    state = torch.gather(
-        obj_trajs, 2, last[..., None, None].expand(-1, -1, 1, obj_trajs.shape[-1])
-    ).squeeze(2)[obj_mask]  # (M, C)
+    state = torch.gather(obj_trajs, 2, last[..., None, None].expand(-1, -1, 1, obj_trajs.shape[-1])).squeeze(2)[
+        obj_mask
+    ]  # (M, C)
     vx, vy = spec.velocity_channels
     sin, cos = spec.heading_channels
     return InitialState(

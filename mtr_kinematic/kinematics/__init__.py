@@ -37,6 +37,7 @@ velocity). :func:`inverse` fits the per-step quantities of a formulation to a tr
 ``learnable`` takes the directly predicted log sigma and rho: ``rollout(..., variance="learnable",
 learned=(log_std (..., T, 2), rho (..., T)))``; :func:`decode_raw` clamps them to MTR's loss ranges.
 """
+
 from __future__ import annotations
 
 from . import f1_velocity, f2_acceleration, f3_speed_heading, f4_bicycle  # noqa: F401  (register the four)

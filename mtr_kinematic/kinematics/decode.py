@@ -34,6 +34,7 @@ heading relative to the current *motion* heading ``psi0`` (:func:`~.state.motion
 F2 is unchanged (it already starts from ``v0``). The bounds apply to the sum; the standard deviations are
 decoded as without it.
 """
+
 from __future__ import annotations
 
 from typing import Optional
@@ -140,6 +141,5 @@ def decode_raw(
     base = None
     if residual:
         base, tinit = form.residual_reference(tinit)
-    mean, std, learned = decode_actions(form, variance, raw, steer_bound=steer_bound, std_floor=std_floor,
-                                        base=base)
+    mean, std, learned = decode_actions(form, variance, raw, steer_bound=steer_bound, std_floor=std_floor, base=base)
     return rollout_resolved(form, mean, std, tinit, dt, variance, learned)

@@ -5,6 +5,7 @@ Mean: ``p_k = p_{k-1} + v_k dt`` from ``p_{-1} = 0``. Variance (every propagatin
 in closed form, exact up to ``MAX_SPEED``. It reads nothing of the initial state, so a zero output stands
 still; with ``RESIDUAL`` the velocities are predicted relative to ``v0`` and a zero output is constant velocity.
 """
+
 from __future__ import annotations
 
 import torch
@@ -37,8 +38,7 @@ class VelocityFormulation(Formulation):
         """Exact for every mode: the quadrature sum of ``std * dt`` ``(..., T, 2)``; rho = 0."""
         return torch.cumsum(std * std, dim=-2) * (dt * dt), None
 
-    def fit(self, target: Tensor, init: TensorInit, dt: float, *, steer_bound: float,
-            min_heading_speed: float) -> Fit:
+    def fit(self, target: Tensor, init: TensorInit, dt: float, *, steer_bound: float, min_heading_speed: float) -> Fit:
         """Finite differences, clamped to ``+-MAX_SPEED`` (``bound`` where the clamp changed them)."""
         vel = step_velocities(target, dt)
         actions = torch.clamp(vel, -MAX_SPEED, MAX_SPEED)

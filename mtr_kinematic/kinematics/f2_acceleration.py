@@ -8,6 +8,7 @@ steps (vectorised over everything else), each step's acceleration the one that r
 from the fit's own state, clamped to ``+-MAX_ACCEL`` per component. A zero output is constant velocity
 ``v0`` with and without ``RESIDUAL`` (its reference is ``v0`` already).
 """
+
 from __future__ import annotations
 
 import torch
@@ -42,8 +43,7 @@ class AccelerationFormulation(Formulation):
         cov_pv = torch.cumsum(var_v, dim=-2) * dt  # Cov(p_k, v_k) = Cov(p_{k-1}, v_{k-1}) + dt Var(v_k)
         return torch.cumsum(2.0 * dt * shift_right(cov_pv, dim=-2) + dt2 * var_v, dim=-2), None
 
-    def fit(self, target: Tensor, init: TensorInit, dt: float, *, steer_bound: float,
-            min_heading_speed: float) -> Fit:
+    def fit(self, target: Tensor, init: TensorInit, dt: float, *, steer_bound: float, min_heading_speed: float) -> Fit:
         """Greedy per-step fit (a loop over ``T``, vectorised over every other axis)."""
         pos = torch.zeros_like(target[..., 0, :])
         vel = torch.stack([init.vx0, init.vy0], dim=-1)
@@ -55,8 +55,9 @@ class AccelerationFormulation(Formulation):
             pos = pos + vel * dt
             actions.append(accel)
             hits.append(accel != want)
-        return Fit(torch.stack(actions, dim=-2), torch.stack(hits, dim=-2),
-                   torch.zeros_like(target[..., 0], dtype=torch.bool))
+        return Fit(
+            torch.stack(actions, dim=-2), torch.stack(hits, dim=-2), torch.zeros_like(target[..., 0], dtype=torch.bool)
+        )
 
 
 F2 = register_formulation(AccelerationFormulation())

@@ -11,6 +11,7 @@ gets a negative speed; closed form (forward fill + cumulative sum), exact up to 
 output stands still facing ``heading0``; with ``RESIDUAL`` the speed is relative to the current signed
 speed and the heading to the current motion heading, so a zero output is constant velocity.
 """
+
 from __future__ import annotations
 
 import math
@@ -58,12 +59,12 @@ class SpeedHeadingFormulation(Formulation):
     def position_moments(self, variance: str, std: Tensor, path: MeanPath, init: TensorInit, dt: float) -> Moments:
         """``std`` ``(..., T, 2)`` (m/s, rad); see the module docstring for the modes."""
         s_speed, s_heading = std[..., 0], std[..., 1]
-        xx, yy, xy = speed_heading_increments(path["speed"], s_speed * s_speed, s_heading * s_heading,
-                                              path["cos"], path["sin"], dt)
+        xx, yy, xy = speed_heading_increments(
+            path["speed"], s_speed * s_speed, s_heading * s_heading, path["cos"], path["sin"], dt
+        )
         return accumulate_increments(xx, yy, xy if variance == "ekf" else None)
 
-    def fit(self, target: Tensor, init: TensorInit, dt: float, *, steer_bound: float,
-            min_heading_speed: float) -> Fit:
+    def fit(self, target: Tensor, init: TensorInit, dt: float, *, steer_bound: float, min_heading_speed: float) -> Fit:
         """Closed-form polar fit with a continuous forward / reverse reference (module docstring)."""
         vel = step_velocities(target, dt)
         vx, vy = vel.unbind(-1)
@@ -78,8 +79,9 @@ class SpeedHeadingFormulation(Formulation):
         fast_turn = torch.where(fast, wrap(phi - ref_before, math.pi), torch.zeros_like(phi))
         ref_heading = shift_right(torch.cumsum(fast_turn, dim=-1))  # before step k, relative to heading0
         # every step: its own motion direction (or the opposite), the one closer to the reference
-        rel = ref_heading + torch.where(moving, wrap(phi - init.heading0.unsqueeze(-1) - ref_heading, math.pi),
-                                        torch.zeros_like(phi))
+        rel = ref_heading + torch.where(
+            moving, wrap(phi - init.heading0.unsqueeze(-1) - ref_heading, math.pi), torch.zeros_like(phi)
+        )
         outside = rel.abs() > HEADING_BOUND
         rel = torch.where(outside, wrap(rel, 2.0 * math.pi), rel)  # whole turns: the same velocity
         heading = init.heading0.unsqueeze(-1) + rel

@@ -19,6 +19,7 @@ acceleration clamped. A zero output drives straight on at ``|v0|`` along ``headi
 where ``v0`` points along the heading); with ``RESIDUAL`` it integrates from the motion heading and a zero
 output is constant velocity.
 """
+
 from __future__ import annotations
 
 import math
@@ -67,8 +68,9 @@ class BicycleFormulation(Formulation):
         speed_prev = shift_right(speed, init.speed0)
         tan_d = torch.tan(steer)
         heading = init.heading0.unsqueeze(-1) + _csum(speed_prev * tan_d / init.length.unsqueeze(-1)) * dt
-        return path_from_speed_heading(speed, heading, dt, speed_prev=speed_prev, tan_delta=tan_d,
-                                       sec2_delta=1.0 + tan_d * tan_d)
+        return path_from_speed_heading(
+            speed, heading, dt, speed_prev=speed_prev, tan_delta=tan_d, sec2_delta=1.0 + tan_d * tan_d
+        )
 
     def position_moments(self, variance: str, std: Tensor, path: MeanPath, init: TensorInit, dt: float) -> Moments:
         """``std`` ``(..., T, 2)`` (m/s^2, rad); see the module docstring for the modes."""
@@ -90,8 +92,7 @@ class BicycleFormulation(Formulation):
         xx, yy, _ = speed_heading_increments(path["speed"], var_speed, var_heading, path["cos"], path["sin"], dt)
         return accumulate_increments(xx, yy, None)
 
-    def fit(self, target: Tensor, init: TensorInit, dt: float, *, steer_bound: float,
-            min_heading_speed: float) -> Fit:
+    def fit(self, target: Tensor, init: TensorInit, dt: float, *, steer_bound: float, min_heading_speed: float) -> Fit:
         """Greedy per-step fit (a loop over ``T``, vectorised over every other axis; module docstring)."""
         tan_max = math.tan(steer_bound)
         tol = 1e3 * torch.finfo(target.dtype).eps  # m^2 relative slack of the forward / reverse tie-break
@@ -110,11 +111,7 @@ class BicycleFormulation(Formulation):
             b = _candidate(far, v_des, pos, s, th, gain, tan_max, dt)
             scale = 1.0 + (v_des * v_des).sum(-1) * dt * dt
             use_b = b[5] < a[5] - tol * scale  # the other branch only when it is clearly better
-
-            def pick(x: Tensor, y: Tensor) -> Tensor:
-                return torch.where(use_b.unsqueeze(-1) if x.dim() > use_b.dim() else use_b, y, x)
-
-            accel, steer, s, th, pos, _, a_hit, d_hit = (pick(x, y) for x, y in zip(a, b))
+            accel, steer, s, th, pos, _, a_hit, d_hit = (_pick(use_b, x, y) for x, y in zip(a, b))
             actions.append(torch.stack([accel, steer], dim=-1))
             hits.append(torch.stack([a_hit, d_hit], dim=-1))
         acts = torch.stack(actions, dim=-2)
@@ -122,8 +119,14 @@ class BicycleFormulation(Formulation):
         return Fit(acts, torch.stack(hits, dim=-2), speed < 0)
 
 
-def _candidate(turn: Tensor, v_des: Tensor, pos: Tensor, s: Tensor, th: Tensor, gain: Tensor, tan_max: float,
-               dt: float) -> tuple[Tensor, ...]:
+def _pick(use_b: Tensor, x: Tensor, y: Tensor) -> Tensor:
+    """``y`` where ``use_b`` ``(...)`` is True, else ``x`` (``x``, ``y`` of shape ``(...)`` or ``(..., 2)``)."""
+    return torch.where(use_b.unsqueeze(-1) if x.dim() > use_b.dim() else use_b, y, x)
+
+
+def _candidate(
+    turn: Tensor, v_des: Tensor, pos: Tensor, s: Tensor, th: Tensor, gain: Tensor, tan_max: float, dt: float
+) -> tuple[Tensor, ...]:
     """One F4 step towards ``v_des`` with the heading change ``turn`` wanted: the bounded acceleration and
     steering, the new speed, heading and position, its squared distance to the target, and the two
     bound flags."""

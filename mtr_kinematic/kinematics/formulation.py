@@ -17,6 +17,7 @@ Shapes and frames used throughout: per-step quantities ``(..., T, 2)`` (the last
 ``(..., T, 2)`` in the agent frame (m, m/s), initial-state fields ``(...)``; step ``k`` is at
 ``(k + 1) * dt`` after now.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -115,8 +116,9 @@ class Formulation:
         k1, k2 = self.kinds
         if k1 == k2:  # one op on both channels
             return _bound_mean(k1, raw, steer_bound)
-        return torch.stack([_bound_mean(k1, raw[..., 0], steer_bound), _bound_mean(k2, raw[..., 1], steer_bound)],
-                           dim=-1)
+        return torch.stack(
+            [_bound_mean(k1, raw[..., 0], steer_bound), _bound_mean(k2, raw[..., 1], steer_bound)], dim=-1
+        )
 
     def decode_std(self, raw: Tensor, std_floor: float) -> Tensor:
         """Raw stds ``(..., T, 2)`` -> ``min(softplus(raw) + std_floor, ceiling)`` per quantity's kind."""
@@ -124,8 +126,9 @@ class Formulation:
         std = F.softplus(raw) + std_floor
         if ceilings[0] == ceilings[1]:
             return torch.clamp(std, max=ceilings[0])
-        return torch.stack([torch.clamp(std[..., 0], max=ceilings[0]), torch.clamp(std[..., 1], max=ceilings[1])],
-                           dim=-1)
+        return torch.stack(
+            [torch.clamp(std[..., 0], max=ceilings[0]), torch.clamp(std[..., 1], max=ceilings[1])], dim=-1
+        )
 
     def residual_reference(self, init: TensorInit) -> tuple[Optional[Tensor], TensorInit]:
         """For ``RESIDUAL``: ``(base, init)``, the ``(...,  2)`` reference added to the raw means (None: none)
@@ -147,8 +150,7 @@ class Formulation:
         :attr:`variances`), linearised at ``path`` (this formulation's :meth:`mean_path`)."""
         raise NotImplementedError
 
-    def fit(self, target: Tensor, init: TensorInit, dt: float, *, steer_bound: float,
-            min_heading_speed: float) -> Fit:
+    def fit(self, target: Tensor, init: TensorInit, dt: float, *, steer_bound: float, min_heading_speed: float) -> Fit:
         """The per-step quantities whose mean rollout from ``init`` reproduces ``target`` ``(..., T, 2)``
         (a complete trajectory, agent frame, m), within the decoder's bounds (``steer_bound`` for a
         ``steer`` quantity). ``min_heading_speed``: m/s below which a step does not decide forward
@@ -167,15 +169,18 @@ def _validate(formulation: Formulation) -> None:
     cls = type(formulation).__name__
     name = getattr(formulation, "name", None)
     if not isinstance(name, str) or not name or name != name.upper():
-        raise ValueError(f"{cls}.name must be a non-empty upper-case string (the KINEMATICS.FORMULATION value), "
-                         f"got {name!r}")
+        raise ValueError(
+            f"{cls}.name must be a non-empty upper-case string (the KINEMATICS.FORMULATION value), got {name!r}"
+        )
     for attr, allowed in (("kinds", KINDS), ("needs", INITIAL_QUANTITIES), ("variances", PROPAGATING_MODES)):
         values = getattr(formulation, attr, None)
         if not isinstance(values, tuple) or any(v not in allowed for v in values):
             raise ValueError(f"{cls}.{attr} must be a tuple of {list(allowed)}, got {values!r}")
     if len(formulation.kinds) != 2 or len(getattr(formulation, "quantities", ())) != 2:
-        raise ValueError(f"{cls}: a formulation has two per-step quantities; set quantities and kinds to two "
-                         f"entries each, got {getattr(formulation, 'quantities', None)!r} and {formulation.kinds!r}")
+        raise ValueError(
+            f"{cls}: a formulation has two per-step quantities; set quantities and kinds to two "
+            f"entries each, got {getattr(formulation, 'quantities', None)!r} and {formulation.kinds!r}"
+        )
     for method in ("mean_path", "position_moments", "fit"):
         if getattr(type(formulation), method) is getattr(Formulation, method):
             raise ValueError(f"{cls} must implement Formulation.{method}")
@@ -214,15 +219,19 @@ def get_formulation(formulation: "str | Formulation") -> Formulation:
         return formulation
     found: Optional[Formulation] = _REGISTRY.get(formulation) if isinstance(formulation, str) else None
     if found is None:
-        described = ", ".join(f"{f.name} {' + '.join(q.split(' [')[0] for q in f.quantities)}"
-                              for f in _REGISTRY.values())
-        raise ValueError(f"unknown kinematic formulation {formulation!r}; allowed: {', '.join(_REGISTRY)} "
-                         f"({described})")
+        described = ", ".join(
+            f"{f.name} {' + '.join(q.split(' [')[0] for q in f.quantities)}" for f in _REGISTRY.values()
+        )
+        raise ValueError(
+            f"unknown kinematic formulation {formulation!r}; allowed: {', '.join(_REGISTRY)} ({described})"
+        )
     return found
 
 
 def check_variance_for(formulation: Formulation, variance: str) -> None:
     """Raise ``ValueError`` when ``variance`` is a propagating mode ``formulation`` does not implement."""
     if variance in PROPAGATING_MODES and variance not in formulation.variances:
-        raise ValueError(f"formulation {formulation.name} does not implement variance={variance!r}; it has "
-                         f"{list(formulation.variances)} (and the DKM modes uniform, learnable)")
+        raise ValueError(
+            f"formulation {formulation.name} does not implement variance={variance!r}; it has "
+            f"{list(formulation.variances)} (and the DKM modes uniform, learnable)"
+        )

@@ -35,6 +35,7 @@ Only valid steps are meant to be scored; :attr:`InverseResult.target` holds the 
 
 Device- and dtype-agnostic, differentiable where the bounds do not bind; no Python loop over agents.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -100,10 +101,16 @@ def fill_invalid(positions: Tensor, valid: Optional[Tensor], v0: Tensor, dt: flo
     # after the last valid step: constant velocity of the interval that ends there
     last = prev[..., -1]  # (...), -1 when no step is valid
     before = forward_fill_index(valid & (step_indices(valid) < last.unsqueeze(-1)))[..., -1]  # the valid step before it
-    p_last = torch.where((last >= 0).unsqueeze(-1), gather_steps(x, last.clamp(min=0).unsqueeze(-1)).squeeze(-2),
-                         torch.zeros_like(x[..., 0, :]))
-    p_before = torch.where((before >= 0).unsqueeze(-1),
-                           gather_steps(x, before.clamp(min=0).unsqueeze(-1)).squeeze(-2), torch.zeros_like(p_last))
+    p_last = torch.where(
+        (last >= 0).unsqueeze(-1),
+        gather_steps(x, last.clamp(min=0).unsqueeze(-1)).squeeze(-2),
+        torch.zeros_like(x[..., 0, :]),
+    )
+    p_before = torch.where(
+        (before >= 0).unsqueeze(-1),
+        gather_steps(x, before.clamp(min=0).unsqueeze(-1)).squeeze(-2),
+        torch.zeros_like(p_last),
+    )
     gap = (last - before).to(positions.dtype).clamp(min=1.0).unsqueeze(-1)
     v_last = torch.where((last >= 0).unsqueeze(-1), (p_last - p_before) / (gap * dt), v0.to(positions))
     ahead = (steps - last.to(positions.dtype).unsqueeze(-1)).unsqueeze(-1)  # steps after the last valid one
@@ -157,8 +164,10 @@ def inverse(
     if not (0.0 < steer_bound <= MAX_STEER_BOUND):
         raise ValueError(f"steer_bound must be in (0, {MAX_STEER_BOUND}] rad, got {steer_bound!r}")
     if valid is not None and tuple(valid.shape) != tuple(positions.shape[:-1]):
-        raise ValueError(f"valid must have shape {tuple(positions.shape[:-1])} (positions without the last axis), "
-                         f"got {tuple(valid.shape)}")
+        raise ValueError(
+            f"valid must have shape {tuple(positions.shape[:-1])} (positions without the last axis), "
+            f"got {tuple(valid.shape)}"
+        )
     tinit = resolve_init(init, positions.shape[:-2], positions, min_length=min_length)
     target = fill_invalid(positions, valid, torch.stack([tinit.vx0, tinit.vy0], dim=-1), dt)
     fit = form.fit(target, tinit, dt, steer_bound=steer_bound, min_heading_speed=min_heading_speed)

@@ -7,6 +7,7 @@ README, the heads' config validation and the tests refer to the same numbers.
 Units: metres (m), seconds (s), radians (rad). "Linear" quantities are velocities (m/s), speeds (m/s)
 and accelerations (m/s^2); "angular" ones are headings and steering angles (rad).
 """
+
 from __future__ import annotations
 
 import math
@@ -79,7 +80,5 @@ LEARNED_RHO_LIMIT: float = 0.5
 def check_variance(variance: str) -> str:
     """Return ``variance`` if it is one of :data:`VARIANCE_MODES`, else raise ``ValueError`` naming them."""
     if variance not in VARIANCE_MODES:
-        raise ValueError(
-            f"unknown variance mode {variance!r}; allowed: {', '.join(VARIANCE_MODES)}"
-        )
+        raise ValueError(f"unknown variance mode {variance!r}; allowed: {', '.join(VARIANCE_MODES)}")
     return variance

@@ -3,6 +3,7 @@
 The formulation (:func:`~.formulation.get_formulation`) supplies the mean path and, for the propagating
 modes, the position moments; the DKM modes ``uniform`` and ``learnable`` are the same for every formulation.
 """
+
 from __future__ import annotations
 
 import math
@@ -87,7 +88,9 @@ def rollout_resolved(
     mu, vel = path.pos, path.vel
     if variance in PROPAGATING_MODES:
         if std is None:
-            raise ValueError(f"variance={variance!r} propagates the per-step std: pass std of shape {tuple(mean.shape)}")
+            raise ValueError(
+                f"variance={variance!r} propagates the per-step std: pass std of shape {tuple(mean.shape)}"
+            )
         _check_pair("std", std, formulation)
         if std.shape != mean.shape:
             raise ValueError(f"std must have the shape of mean {tuple(mean.shape)}, got {tuple(std.shape)}")

@@ -4,6 +4,7 @@ Frame: MTR's agent-centric frame of the row's centre agent (origin at its curren
 current heading). Every rollout starts at position (0, 0) with zero position variance; the initial
 velocity, heading and length are known exactly (zero variance).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
@@ -100,8 +101,10 @@ def motion_heading(vx: Tensor, vy: Tensor, heading: Tensor) -> Tensor:
     across = -vx * s + vy * c
     moving = (vx * vx + vy * vy) > 0
     flip = torch.where(along < 0, -torch.ones_like(along), torch.ones_like(along))
-    rel = torch.atan2(torch.where(moving, flip * across, torch.zeros_like(across)),
-                      torch.where(moving, flip * along, torch.ones_like(along)))
+    rel = torch.atan2(
+        torch.where(moving, flip * across, torch.zeros_like(across)),
+        torch.where(moving, flip * along, torch.ones_like(along)),
+    )
     return heading + rel
 
 

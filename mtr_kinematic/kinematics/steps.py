@@ -5,6 +5,7 @@ Conventions: the time axis of a per-step quantity ``(..., T)`` is the last one, 
 after now. Agent frame, m, m/s, rad. Every function is vectorised over time with cumulative sums or
 scans (``cumsum``, ``cummax``, ``cummin``): no Python loop over steps, agents or modes.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -127,4 +128,3 @@ def safe_atan2(y: Tensor, x: Tensor) -> Tensor:
     """``atan2(y, x)``, 0 (with a zero gradient) at the origin."""
     moving = (x * x + y * y) > 0
     return torch.atan2(torch.where(moving, y, torch.zeros_like(y)), torch.where(moving, x, torch.ones_like(x)))
-

@@ -15,6 +15,7 @@ Command line (``python -m mtr_kinematic.patches --help``)::
 The patch modules use only the standard library and never import upstream code (``import
 mtr_kinematic`` itself, which runs first, needs torch, as everywhere in the plugin path).
 """
+
 from .series import BASE_COMMIT, PatchFile, load_series, series_dir
 from .tool import (
     EXIT_BAD_CHECKOUT,

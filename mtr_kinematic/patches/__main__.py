@@ -1,13 +1,14 @@
 """``python -m mtr_kinematic.patches {apply,reverse,status,list} ...``: see :mod:`mtr_kinematic.patches`."""
+
 from __future__ import annotations
 
 import argparse
 import sys
 from typing import List, Optional
 
+from mtr_kinematic.patches import tool
 from mtr_kinematic.patches.backends import BACKENDS
 from mtr_kinematic.patches.series import BASE_COMMIT, load_series, series_dir
-from mtr_kinematic.patches import tool
 
 EPILOG = f"""exit codes:
   {tool.EXIT_OK}  done (applied / already patched / reversed / not patched; status: every patch applied)
@@ -23,19 +24,31 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m mtr_kinematic.patches",
         description=f"Apply mtr_kinematic's patch series (against sshaoshuai/MTR {BASE_COMMIT[:7]}) to an MTR "
-                    "checkout, all or nothing.",
-        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+        "checkout, all or nothing.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     sub = parser.add_subparsers(dest="command")
-    for name, text in (("apply", "apply the series (all, or --only); nothing if any patch conflicts"),
-                       ("reverse", "reverse the applied patches, last first"),
-                       ("status", "show which patches are applied, pending or in conflict")):
-        cmd = sub.add_parser(name, help=text, description=text, epilog=EPILOG,
-                             formatter_class=argparse.RawDescriptionHelpFormatter)
+    for name, text in (
+        ("apply", "apply the series (all, or --only); nothing if any patch conflicts"),
+        ("reverse", "reverse the applied patches, last first"),
+        ("status", "show which patches are applied, pending or in conflict"),
+    ):
+        cmd = sub.add_parser(
+            name, help=text, description=text, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
+        )
         cmd.add_argument("path", metavar="PATH", help="the MTR checkout (its root: holds mtr/ and tools/)")
-        cmd.add_argument("--only", default=None,
-                         help="comma-separated patch numbers or names, e.g. 0001,0002 (default: the whole series)")
-        cmd.add_argument("--backend", choices=BACKENDS, default="auto",
-                         help="program that applies the patches: git apply (auto when git is installed) or GNU patch")
+        cmd.add_argument(
+            "--only",
+            default=None,
+            help="comma-separated patch numbers or names, e.g. 0001,0002 (default: the whole series)",
+        )
+        cmd.add_argument(
+            "--backend",
+            choices=BACKENDS,
+            default="auto",
+            help="program that applies the patches: git apply (auto when git is installed) or GNU patch",
+        )
         if name != "status":
             cmd.add_argument("--dry-run", action="store_true", help="check only, change nothing")
     sub.add_parser("list", help="list the series and the folder it is read from")

@@ -6,6 +6,7 @@ treats a folder that is not itself a repository as plain files (instead of resol
 some enclosing repository). GNU ``patch`` is the fallback when git is missing, run with ``--fuzz=0``
 so it is as strict as git. Working-tree files only: the git index is never touched.
 """
+
 from __future__ import annotations
 
 import os
@@ -34,9 +35,14 @@ class Backend:
 
     def run(self, patch: Path, root: Path, reverse: bool = False, check: bool = False) -> Tuple[bool, str]:
         """Run it; return (succeeded, the program's messages)."""
-        proc = subprocess.run(self.command(Path(patch).resolve(), root, reverse, check), cwd=str(root),
-                              env=self.env(root), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                              universal_newlines=True)
+        proc = subprocess.run(
+            self.command(Path(patch).resolve(), root, reverse, check),
+            cwd=str(root),
+            env=self.env(root),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            universal_newlines=True,
+        )
         return proc.returncode == 0, proc.stdout.strip()
 
 
@@ -69,8 +75,18 @@ class GnuPatch(Backend):
         self.patch = patch
 
     def command(self, patch, root, reverse, check):
-        cmd = [self.patch, "-p1", "--batch", "--forward", "--fuzz=0", "--silent", "--no-backup-if-mismatch",
-               "--reject-file=-", "-i", str(patch)]
+        cmd = [
+            self.patch,
+            "-p1",
+            "--batch",
+            "--forward",
+            "--fuzz=0",
+            "--silent",
+            "--no-backup-if-mismatch",
+            "--reject-file=-",
+            "-i",
+            str(patch),
+        ]
         if reverse:
             cmd.append("--reverse")
         if check:

@@ -9,6 +9,7 @@ reverses on its own: the series is checked patch by patch against the checkout a
 :func:`parse_patch` reads the headers and hunks (no third-party parser) so that messages can name the
 file and the hunk that does not match; :func:`hunk_mismatches` finds those hunks in a checkout.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -33,11 +34,11 @@ class Hunk:
     """One ``@@`` hunk: ``old`` / ``new`` are its lines (context included) before / after the change."""
 
     file: str
-    number: int          # 1-based, within its file
-    count: int           # hunks of that file in this patch
+    number: int  # 1-based, within its file
+    count: int  # hunks of that file in this patch
     old_start: int
     new_start: int
-    header: str          # the text after the second @@ (git puts the enclosing function there)
+    header: str  # the text after the second @@ (git puts the enclosing function there)
     old: Tuple[str, ...]
     new: Tuple[str, ...]
 
@@ -53,9 +54,9 @@ class PatchFile:
 
     name: str
     path: Path
-    summary: str                 # the first line of its description
-    files: Tuple[str, ...]       # paths it touches, relative to the checkout root
-    created: Tuple[str, ...]     # files it adds
+    summary: str  # the first line of its description
+    files: Tuple[str, ...]  # paths it touches, relative to the checkout root
+    created: Tuple[str, ...]  # files it adds
     hunks: Tuple[Hunk, ...]
 
     @property
@@ -79,7 +80,7 @@ def parse_patch(path: Path) -> PatchFile:
         if line.startswith("diff --git ") or line.startswith("--- "):
             break
         description.append(line)
-    summary = next((d[len("Subject:"):].strip() for d in description if d.startswith("Subject:")), path.stem)
+    summary = next((d[len("Subject:") :].strip() for d in description if d.startswith("Subject:")), path.stem)
     files: List[str] = []
     created: List[str] = []
     raw_hunks: List[Tuple[str, int, int, str, List[str], List[str]]] = []
@@ -150,7 +151,7 @@ def _contains(haystack: List[str], needle: Tuple[str, ...]) -> bool:
     n = len(needle)
     first = needle[0]
     for start in range(len(haystack) - n + 1):
-        if haystack[start] == first and tuple(haystack[start:start + n]) == needle:
+        if haystack[start] == first and tuple(haystack[start : start + n]) == needle:
             return True
     return False
 

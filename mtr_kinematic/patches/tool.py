@@ -13,6 +13,7 @@ order; if one fails half-way (the checkout changed under it), the ones it applie
 overlapping lines, checking each one against the current checkout is exact (see
 :mod:`mtr_kinematic.patches.series`).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -24,16 +25,15 @@ from typing import Iterable, List, Optional, Sequence
 from mtr_kinematic.patches.backends import Backend, choose_backend
 from mtr_kinematic.patches.series import BASE_COMMIT, PatchFile, hunk_mismatches, load_series
 
-EXIT_OK = 0             # done (applied, already patched, reversed, nothing to reverse; status: all applied)
-EXIT_NOT_APPLIED = 1    # status only: some selected patch is not applied (but applies cleanly)
-EXIT_BAD_CHECKOUT = 2   # PATH is not an MTR checkout, predates the base commit, bad arguments, no git/patch
-EXIT_CONFLICT = 3       # some patch neither applies nor is applied; nothing was changed
-EXIT_ROLLED_BACK = 4    # a patch failed while applying; the ones applied in this run were reversed
+EXIT_OK = 0  # done (applied, already patched, reversed, nothing to reverse; status: all applied)
+EXIT_NOT_APPLIED = 1  # status only: some selected patch is not applied (but applies cleanly)
+EXIT_BAD_CHECKOUT = 2  # PATH is not an MTR checkout, predates the base commit, bad arguments, no git/patch
+EXIT_CONFLICT = 3  # some patch neither applies nor is applied; nothing was changed
+EXIT_ROLLED_BACK = 4  # a patch failed while applying; the ones applied in this run were reversed
 EXIT_ROLLBACK_FAILED = 5  # ... and reversing them failed too: the checkout is partly patched (listed)
 
 #: files whose presence marks an MTR checkout (upstream layout)
-MARKERS = ("mtr/models/motion_decoder/mtr_decoder.py", "mtr/models/context_encoder/mtr_encoder.py",
-           "tools/train.py")
+MARKERS = ("mtr/models/motion_decoder/mtr_decoder.py", "mtr/models/context_encoder/mtr_encoder.py", "tools/train.py")
 
 
 class CheckoutError(ValueError):
@@ -43,7 +43,7 @@ class CheckoutError(ValueError):
 @dataclasses.dataclass
 class PatchState:
     patch: PatchFile
-    state: str            # applied | pending | conflict
+    state: str  # applied | pending | conflict
     detail: List[str] = dataclasses.field(default_factory=list)  # the blocking files / hunks (conflict)
 
 
@@ -60,8 +60,9 @@ class Outcome:
 def _git(args: Sequence[str], root: Path) -> subprocess.CompletedProcess:
     git = shutil.which("git")
     assert git is not None
-    return subprocess.run([git, "-C", str(root), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                          universal_newlines=True)
+    return subprocess.run(
+        [git, "-C", str(root), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, universal_newlines=True
+    )
 
 
 def check_checkout(root: Path) -> List[str]:
@@ -83,13 +84,17 @@ def check_checkout(root: Path) -> List[str]:
     if top.returncode != 0 or Path(top.stdout.strip()).resolve() != root.resolve():
         return [f"{root}: not the top of a git work tree; checking its files against each patch"]
     if _git(["cat-file", "-e", f"{BASE_COMMIT}^{{commit}}"], root).returncode != 0:
-        return [f"{root}: commit {short} is not in this repository (a fork or a shallow clone); "
-                "checking its files against each patch"]
+        return [
+            f"{root}: commit {short} is not in this repository (a fork or a shallow clone); "
+            "checking its files against each patch"
+        ]
     if _git(["merge-base", "--is-ancestor", BASE_COMMIT, "HEAD"], root).returncode == 0:
         return [f"{root}: HEAD contains the base commit {short}"]
     if _git(["merge-base", "--is-ancestor", "HEAD", BASE_COMMIT], root).returncode == 0:
-        raise CheckoutError(f"{root}: HEAD predates the base commit {short}; update the checkout "
-                            f"(git pull, or git checkout {short}) and run again")
+        raise CheckoutError(
+            f"{root}: HEAD predates the base commit {short}; update the checkout "
+            f"(git pull, or git checkout {short}) and run again"
+        )
     return [f"{root}: HEAD has diverged from {short} (a fork); checking its files against each patch"]
 
 
@@ -124,8 +129,10 @@ def _conflict_lines(states: List[PatchState], action: str) -> List[str]:
         if s.state == "conflict":
             lines.append(f"  {s.patch.name}.patch does not apply and is not applied:")
             lines.extend(f"    {d}" for d in s.detail)
-    lines.append("  (resolve these files, e.g. git checkout -- FILE or merge by hand, then run again; "
-                 "--only NNNN applies a subset)")
+    lines.append(
+        "  (resolve these files, e.g. git checkout -- FILE or merge by hand, then run again; "
+        "--only NNNN applies a subset)"
+    )
     return lines
 
 
@@ -155,8 +162,10 @@ def status(root, backend: str = "auto", only=None, patches_dir=None) -> Outcome:
         return Outcome(EXIT_CONFLICT, lines + ["some patches conflict with this checkout (see above)"])
     if all(s.state == "applied" for s in states):
         return Outcome(EXIT_OK, lines + ["patched: every patch is applied"])
-    return Outcome(EXIT_NOT_APPLIED, lines + ["not (fully) patched: `python -m mtr_kinematic.patches apply "
-                                              f"{root}` applies the rest"])
+    return Outcome(
+        EXIT_NOT_APPLIED,
+        lines + [f"not (fully) patched: `python -m mtr_kinematic.patches apply {root}` applies the rest"],
+    )
 
 
 def _run_all(be: Backend, root: Path, patches: List[PatchFile], reverse: bool, verb: str) -> Outcome:
@@ -168,16 +177,23 @@ def _run_all(be: Backend, root: Path, patches: List[PatchFile], reverse: bool, v
             done.append(p)
             lines.append(f"{verb} {p.name}.patch")
             continue
-        lines.append(f"error: {p.name}.patch failed while {'reversing' if reverse else 'applying'} "
-                     f"(the checkout changed since the check?): {msg}")
+        lines.append(
+            f"error: {p.name}.patch failed while {'reversing' if reverse else 'applying'} "
+            f"(the checkout changed since the check?): {msg}"
+        )
         undo_failed = []
         for q in reversed(done):
             ok_undo, msg_undo = be.run(q.path, root, reverse=not reverse, check=False)
             if not ok_undo:
                 undo_failed.append(f"{q.name}.patch ({msg_undo})")
         if undo_failed:
-            lines.append("error: could not undo " + ", ".join(undo_failed) + "; these stay "
-                         + ("applied" if not reverse else "reversed") + ": fix them by hand")
+            lines.append(
+                "error: could not undo "
+                + ", ".join(undo_failed)
+                + "; these stay "
+                + ("applied" if not reverse else "reversed")
+                + ": fix them by hand"
+            )
             return Outcome(EXIT_ROLLBACK_FAILED, lines)
         lines.append(f"rolled back the {len(done)} patch(es) of this run: the checkout is as before")
         return Outcome(EXIT_ROLLED_BACK, lines)
@@ -191,15 +207,19 @@ def _change(root, reverse: bool, backend: str, only, dry_run: bool, patches_dir)
         return found
     root, notes, be, states = found
     if any(s.state == "conflict" for s in states):
-        return Outcome(EXIT_CONFLICT, notes + _conflict_lines(states, "reverse the series" if reverse else
-                                                             "apply the series"))
+        return Outcome(
+            EXIT_CONFLICT, notes + _conflict_lines(states, "reverse the series" if reverse else "apply the series")
+        )
     todo_state, verb = ("applied", "reverse") if reverse else ("pending", "apply")
     todo = [s.patch for s in states if s.state == todo_state]
     if reverse:
         todo.reverse()  # last first
     if not todo:
-        done = (f"not patched: none of the {len(states)} patches is applied in {root}" if reverse else
-                f"already patched: all {len(states)} patches are applied in {root}")
+        done = (
+            f"not patched: none of the {len(states)} patches is applied in {root}"
+            if reverse
+            else f"already patched: all {len(states)} patches are applied in {root}"
+        )
         return Outcome(EXIT_OK, notes + [done])
     if not reverse and len(todo) < len(states):
         notes.append("already applied: " + ", ".join(s.patch.name for s in states if s.state == "applied"))

@@ -19,6 +19,7 @@ Modules (each imports only the ones above it in this list):
 
 This package re-exports what ``tools/reproduce.py`` and the tests use; everything else is imported from its module.
 """
+
 from __future__ import annotations
 
 from .figures import scene_figures
@@ -38,6 +39,23 @@ from .suites import (
 )
 from .tables import mean_entry, verdicts
 
-__all__ = ["ALL_METHODS", "CONDITIONS", "CONSTANT_VELOCITY", "METHODS", "READINGS", "SUITES", "VARIANTS",
-           "WINDOWED_READING", "RecordError", "RunSpec", "SuiteSpec", "best_epoch", "build_suite", "mean_entry",
-           "records_folder", "run_suite", "scene_figures", "verdicts"]
+__all__ = [
+    "ALL_METHODS",
+    "CONDITIONS",
+    "CONSTANT_VELOCITY",
+    "METHODS",
+    "READINGS",
+    "SUITES",
+    "VARIANTS",
+    "WINDOWED_READING",
+    "RecordError",
+    "RunSpec",
+    "SuiteSpec",
+    "best_epoch",
+    "build_suite",
+    "mean_entry",
+    "records_folder",
+    "run_suite",
+    "scene_figures",
+    "verdicts",
+]

@@ -10,6 +10,7 @@ evaluation's metrics, per type, calibration and object counts; no weights, no pr
 again, even where its run folder is absent (the records hold the suite folder's path as ``<out>``); a record written
 for other settings is refused (:class:`RecordError`, from :func:`load_record`).
 """
+
 from __future__ import annotations
 
 import json
@@ -21,9 +22,23 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 from .suites import REPO_ROOT, RunSpec, SuiteSpec
 
-__all__ = ["RECORD_SCHEMA", "CONSTANT_VELOCITY", "CONSTANT_VELOCITY_RECORD", "OUT_PLACEHOLDER", "EVAL_RECORD_KEYS",
-           "DEFAULT_RECORDS", "RecordError", "records_folder", "run_record", "constant_velocity_record",
-           "constant_velocity_source", "write_record", "load_record", "load_run_record", "load_constant_velocity"]
+__all__ = [
+    "RECORD_SCHEMA",
+    "CONSTANT_VELOCITY",
+    "CONSTANT_VELOCITY_RECORD",
+    "OUT_PLACEHOLDER",
+    "EVAL_RECORD_KEYS",
+    "DEFAULT_RECORDS",
+    "RecordError",
+    "records_folder",
+    "run_record",
+    "constant_velocity_record",
+    "constant_velocity_source",
+    "write_record",
+    "load_record",
+    "load_run_record",
+    "load_constant_velocity",
+]
 
 RECORD_SCHEMA = "mtr_kinematic.study_record/1"
 """``schema`` of the records :func:`run_record` and :func:`constant_velocity_record` write."""
@@ -32,8 +47,19 @@ CONSTANT_VELOCITY = "constant velocity"
 CONSTANT_VELOCITY_RECORD = "constant_velocity.json"
 OUT_PLACEHOLDER = "<out>"
 """How a record writes the suite folder (``--out``) in the paths of its settings."""
-EVAL_RECORD_KEYS = ("name", "eval_second", "num_modes_for_eval", "has_ground_truth", "input_noise", "num_scenarios",
-                    "num_objects", "metrics", "per_type", "object_counts", "calibration")
+EVAL_RECORD_KEYS = (
+    "name",
+    "eval_second",
+    "num_modes_for_eval",
+    "has_ground_truth",
+    "input_noise",
+    "num_scenarios",
+    "num_objects",
+    "metrics",
+    "per_type",
+    "object_counts",
+    "calibration",
+)
 """What a record keeps of each ``eval_metrics.json`` (:mod:`mtr_kinematic.evaluation.report`): everything the tables
 read; not the flat ``result_dict``, the per-horizon breakdown or the path of the predictions."""
 
@@ -75,10 +101,18 @@ def _run_settings(suite: SuiteSpec, run: RunSpec, out: Path) -> Dict[str, Any]:
     from mtr_kinematic.config import load_config
 
     optim = load_config(run.cfg_file, list(run.sets)).OPTIMIZATION
-    return _portable({"cfg_file": run.cfg_file, "sets": run.sets, "seed": run.seed,
-                      "epochs": optim.NUM_EPOCHS if run.epochs is None else run.epochs,
-                      "batch_size": optim.BATCH_SIZE_PER_GPU if run.batch_size is None else run.batch_size,
-                      "max_iters": run.max_iters, "scenes": suite.scenes}, out)
+    return _portable(
+        {
+            "cfg_file": run.cfg_file,
+            "sets": run.sets,
+            "seed": run.seed,
+            "epochs": optim.NUM_EPOCHS if run.epochs is None else run.epochs,
+            "batch_size": optim.BATCH_SIZE_PER_GPU if run.batch_size is None else run.batch_size,
+            "max_iters": run.max_iters,
+            "scenes": suite.scenes,
+        },
+        out,
+    )
 
 
 def _eval_content(path: Path) -> Dict[str, Any]:
@@ -95,8 +129,11 @@ def _eval_scalars(run_dir: Path) -> Dict[str, List[List[float]]]:
     board = Path(run_dir) / "tensorboard"
     if not board.is_dir():
         return {}
-    return {tag: [[int(e), float(f"{v:.7g}")] for e, v in points] for tag, points in read_scalars(board).items()
-            if tag.startswith("eval/")}
+    return {
+        tag: [[int(e), float(f"{v:.7g}")] for e, v in points]
+        for tag, points in read_scalars(board).items()
+        if tag.startswith("eval/")
+    }
 
 
 def run_record(suite: SuiteSpec, run: RunSpec, out: Path, entry: Mapping[str, Any]) -> Dict[str, Any]:
@@ -115,8 +152,13 @@ def run_record(suite: SuiteSpec, run: RunSpec, out: Path, entry: Mapping[str, An
     An eval record is the :data:`EVAL_RECORD_KEYS` of that evaluation's ``eval_metrics.json``.
     """
     record: Dict[str, Any] = {
-        "schema": RECORD_SCHEMA, "kind": "run", "suite": suite.name, "name": run.name,
-        "spec": _portable(asdict(run), out), "settings": _run_settings(suite, run, out), "epochs": entry["epochs"],
+        "schema": RECORD_SCHEMA,
+        "kind": "run",
+        "suite": suite.name,
+        "name": run.name,
+        "spec": _portable(asdict(run), out),
+        "settings": _run_settings(suite, run, out),
+        "epochs": entry["epochs"],
         "curves": _eval_scalars(Path(entry["run_dir"])),
         "evals": {c: _eval_content(p) for c, p in entry["evals"].items()},
     }
@@ -141,9 +183,15 @@ def _constant_velocity_settings(suite: SuiteSpec, out: Path) -> Dict[str, Any]:
     from mtr_kinematic.config import load_config
 
     run = constant_velocity_source(suite)
-    return _portable({"data_config": load_config(run.cfg_file, list(run.sets)).DATA_CONFIG, "scenes": suite.scenes,
-                      "sigma": "isotropic, per type and future step, ML fit on the training split (clean inputs)",
-                      "num_modes_for_eval": 1}, out)
+    return _portable(
+        {
+            "data_config": load_config(run.cfg_file, list(run.sets)).DATA_CONFIG,
+            "scenes": suite.scenes,
+            "sigma": "isotropic, per type and future step, ML fit on the training split (clean inputs)",
+            "num_modes_for_eval": 1,
+        },
+        out,
+    )
 
 
 def constant_velocity_record(suite: SuiteSpec, out: Path, log=print) -> Dict[str, Any]:
@@ -166,11 +214,19 @@ def constant_velocity_record(suite: SuiteSpec, out: Path, log=print) -> Dict[str
     sigma, evals = evaluate_constant_velocity(
         load_config(run.cfg_file, list(run.sets)).DATA_CONFIG,
         {c: load_config(run.cfg_file, [*run.sets, *extra]).DATA_CONFIG for c, extra in suite.conditions.items()},
-        CONSTANT_VELOCITY)
-    record = {"schema": RECORD_SCHEMA, "kind": "constant_velocity", "suite": suite.name, "name": CONSTANT_VELOCITY,
-              "settings": _constant_velocity_settings(suite, out), "sigma": sigma_to_json(sigma),
-              "evals": {c: {k: rec.get(k) for k in EVAL_RECORD_KEYS} for c, rec in evals.items()},
-              "seconds": round(time.monotonic() - t0, 1), "created": _now()}
+        CONSTANT_VELOCITY,
+    )
+    record = {
+        "schema": RECORD_SCHEMA,
+        "kind": "constant_velocity",
+        "suite": suite.name,
+        "name": CONSTANT_VELOCITY,
+        "settings": _constant_velocity_settings(suite, out),
+        "sigma": sigma_to_json(sigma),
+        "evals": {c: {k: rec.get(k) for k in EVAL_RECORD_KEYS} for c, rec in evals.items()},
+        "seconds": round(time.monotonic() - t0, 1),
+        "created": _now(),
+    }
     return json.loads(json.dumps(record))
 
 
@@ -197,8 +253,11 @@ _ABSENT = "(absent)"
 def _differences(theirs: Any, mine: Any, where: str = "") -> List[str]:
     """The fields (dotted paths) in which a record's ``theirs`` differs from ``mine``, each with both values."""
     if isinstance(theirs, dict) and isinstance(mine, dict):
-        return [d for k in sorted(set(theirs) | set(mine), key=str)
-                for d in _differences(theirs.get(k, _ABSENT), mine.get(k, _ABSENT), f"{where}{k}.")]
+        return [
+            d
+            for k in sorted(set(theirs) | set(mine), key=str)
+            for d in _differences(theirs.get(k, _ABSENT), mine.get(k, _ABSENT), f"{where}{k}.")
+        ]
     if theirs == mine:
         return []
 
@@ -226,26 +285,38 @@ def load_record(path: Path, expected: Mapping[str, Any], conditions: Sequence[st
     for key in ("evals", "evals_best"):
         if key in record or key == "evals":
             evals = record.get(key) if isinstance(record.get(key), dict) else {}
-            wrong += [f"{key}.{c} (absent in the record, evaluated in this suite)" for c in conditions
-                      if c not in evals]
+            wrong += [
+                f"{key}.{c} (absent in the record, evaluated in this suite)" for c in conditions if c not in evals
+            ]
     if wrong:
-        raise RecordError(f"{path} was written for other settings than this suite's: {'; '.join(wrong)}. Delete it "
-                          "to run it again with this suite's settings, or give the suite the settings it was written "
-                          "with (another --records folder keeps both)")
+        raise RecordError(
+            f"{path} was written for other settings than this suite's: {'; '.join(wrong)}. Delete it "
+            "to run it again with this suite's settings, or give the suite the settings it was written "
+            "with (another --records folder keeps both)"
+        )
     return record
 
 
 def load_run_record(suite: SuiteSpec, run: RunSpec, out: Path, path: Path) -> Dict[str, Any]:
     """The record of ``run`` at ``path``, checked against this suite's spec and settings of the run
     (:class:`RecordError` otherwise)."""
-    expected = {"schema": RECORD_SCHEMA, "kind": "run", "name": run.name, "spec": _portable(asdict(run), out),
-                "settings": _run_settings(suite, run, out)}
+    expected = {
+        "schema": RECORD_SCHEMA,
+        "kind": "run",
+        "name": run.name,
+        "spec": _portable(asdict(run), out),
+        "settings": _run_settings(suite, run, out),
+    }
     return load_record(path, expected, list(suite.conditions))
 
 
 def load_constant_velocity(suite: SuiteSpec, out: Path, path: Path) -> Dict[str, Any]:
     """Constant velocity's record at ``path``, checked against this suite's data settings (:class:`RecordError`
     otherwise)."""
-    expected = {"schema": RECORD_SCHEMA, "kind": "constant_velocity", "name": CONSTANT_VELOCITY,
-                "settings": _constant_velocity_settings(suite, out)}
+    expected = {
+        "schema": RECORD_SCHEMA,
+        "kind": "constant_velocity",
+        "name": CONSTANT_VELOCITY,
+        "settings": _constant_velocity_settings(suite, out),
+    }
     return load_record(path, expected, list(suite.conditions))

@@ -6,6 +6,7 @@ references, the degradation under each reading of the noise, calibration, minADE
 (:mod:`~mtr_kinematic.study.tables`), then every run's own rows; constant velocity, where recorded, is a row of the
 tables of absolute numbers, readings and calibration.
 """
+
 from __future__ import annotations
 
 import json
@@ -47,8 +48,9 @@ class _Fraction:
     mean_clean: List[Any]  # per method, the seed mean of the last epoch on clean inputs (mean_entry)
 
 
-def _group(fraction: str, done: Mapping[str, Mapping[str, Any]], records: Mapping[str, Mapping],
-           conditions: Sequence[str]) -> _Fraction:
+def _group(
+    fraction: str, done: Mapping[str, Mapping[str, Any]], records: Mapping[str, Mapping], conditions: Sequence[str]
+) -> _Fraction:
     """The runs of ``done`` (run name -> status entry) at ``fraction``, with their evaluations from ``records``."""
     from mtr_kinematic.evaluation.tables import EvalEntry
 
@@ -59,15 +61,27 @@ def _group(fraction: str, done: Mapping[str, Mapping[str, Any]], records: Mappin
     conds = [c for c in conditions if all(c in records[k]["evals"] for k in names)]
 
     def entries(runs: List[str], cond: str, epoch: str) -> List[Any]:
-        return [EvalEntry(k, records[k].get("evals_best", records[k]["evals"])[cond] if epoch == "best"
-                          else records[k]["evals"][cond]) for k in runs]
+        return [
+            EvalEntry(
+                k,
+                records[k].get("evals_best", records[k]["evals"])[cond]
+                if epoch == "best"
+                else records[k]["evals"][cond],
+            )
+            for k in runs
+        ]
 
     last = {c: {m: entries(ks, c, "last") for m, ks in by.items()} for c in conds}
     best = {c: {m: entries(ks, c, "best") for m, ks in by.items()} for c in conds}
-    return _Fraction(by=by, seeds={m: [done[k]["spec"]["seed"] for k in ks] for m, ks in by.items()}, conds=conds,
-                     last=last, best=best,
-                     best_epochs={m: [done[k].get("epochs", {}).get("best") for k in ks] for m, ks in by.items()},
-                     mean_clean=[mean_entry(last["clean"][m], m) for m in methods])
+    return _Fraction(
+        by=by,
+        seeds={m: [done[k]["spec"]["seed"] for k in ks] for m, ks in by.items()},
+        conds=conds,
+        last=last,
+        best=best,
+        best_epochs={m: [done[k].get("epochs", {}).get("best") for k in ks] for m, ks in by.items()},
+        mean_clean=[mean_entry(last["clean"][m], m) for m in methods],
+    )
 
 
 def _with_cv(groups: _Groups, cv: Mapping[str, Any], cond: str) -> _Groups:
@@ -87,8 +101,11 @@ def _spread_tables(f: _Fraction, cv: Mapping[str, Any]) -> List[str]:
     md.append(spread_best.to_markdown())
     noisy = f.last.get("noisy")
     if noisy is not None:
-        md.append(spread_table(noisy, "noisy (world frame)",
-                               {CONSTANT_VELOCITY: cv["noisy"]} if "noisy" in cv else None).to_markdown())
+        md.append(
+            spread_table(
+                noisy, "noisy (world frame)", {CONSTANT_VELOCITY: cv["noisy"]} if "noisy" in cv else None
+            ).to_markdown()
+        )
     return md
 
 
@@ -107,8 +124,11 @@ def _change_tables(f: _Fraction, cv: Mapping[str, Any]) -> List[str]:
         md.append(seed_means.to_markdown())
     if "clean" in cv:
         against = eval_tables.change_table([*f.mean_clean, cv["clean"]], CONSTANT_VELOCITY)
-        against.caption = ("Seed means against constant velocity on the same validation split: "
-                           + against.caption[0].lower() + against.caption[1:])
+        against.caption = (
+            "Seed means against constant velocity on the same validation split: "
+            + against.caption[0].lower()
+            + against.caption[1:]
+        )
         md.append(against.to_markdown())
     variants = {m: REFERENCES[m] for m in methods if m in REFERENCES and REFERENCES[m] in methods}
     single = best_single(clean)
@@ -131,8 +151,11 @@ def _readings_tables(f: _Fraction, cv: Mapping[str, Any]) -> List[str]:
     md = [readings_metres_table(clean, shown).to_markdown()]
     for cls in (None, "VEHICLE"):
         md.append(readings_table(clean, shown, cls).to_markdown())
-    md.append(readings_table(_with_cv(f.best["clean"], cv, "clean"), {c: _with_cv(f.best[c], cv, c) for c in readings},
-                             None, "best").to_markdown())
+    md.append(
+        readings_table(
+            _with_cv(f.best["clean"], cv, "clean"), {c: _with_cv(f.best[c], cv, c) for c in readings}, None, "best"
+        ).to_markdown()
+    )
     return md
 
 
@@ -165,10 +188,12 @@ def _aggregates(fraction: str, f: _Fraction, done: Mapping[str, Mapping[str, Any
             "seeds": f.seeds[m],
             "epochs": [done[k].get("epochs") for k in f.by[m]],
             **{c: {x: mean_spread([e.metric(x) for e in f.last[c][m]]) for x in eval_tables.METRICS} for c in f.conds},
-            "best_epoch": {c: {x: mean_spread([e.metric(x) for e in f.best[c][m]]) for x in eval_tables.METRICS}
-                           for c in f.conds},
-            "per_type_clean": {cls: {x: e_clean.metric(x, cls) for x in eval_tables.METRICS}
-                               for _, cls in eval_tables.CLASSES if cls},
+            "best_epoch": {
+                c: {x: mean_spread([e.metric(x) for e in f.best[c][m]]) for x in eval_tables.METRICS} for c in f.conds
+            },
+            "per_type_clean": {
+                cls: {x: e_clean.metric(x, cls) for x in eval_tables.METRICS} for _, cls in eval_tables.CLASSES if cls
+            },
             "calibration_clean": {key: e_clean.calibration(key) for _, key in eval_tables.CALIBRATION_COLUMNS},
         }
         if noisy is not None:
@@ -182,14 +207,26 @@ def _constant_velocity_results(constant_velocity: Mapping[str, Any], cv: Mapping
     """``results.json``'s ``constant_velocity``: its status, record, metrics per condition and clean calibration."""
     from mtr_kinematic.evaluation import tables as eval_tables
 
-    return {"status": constant_velocity.get("status"), "record": constant_velocity.get("record"),
-            **{c: {x: e.metric(x) for x in eval_tables.METRICS} for c, e in cv.items()},
-            **({"calibration_clean": {key: cv["clean"].calibration(key) for _, key in eval_tables.CALIBRATION_COLUMNS}}
-               if "clean" in cv else {})}
+    return {
+        "status": constant_velocity.get("status"),
+        "record": constant_velocity.get("record"),
+        **{c: {x: e.metric(x) for x in eval_tables.METRICS} for c, e in cv.items()},
+        **(
+            {"calibration_clean": {key: cv["clean"].calibration(key) for _, key in eval_tables.CALIBRATION_COLUMNS}}
+            if "clean" in cv
+            else {}
+        ),
+    }
 
 
-def write_reports(suite: SuiteSpec, out: Path, status: Dict[str, Dict[str, Any]], records: Mapping[str, Mapping],
-                  log=print, constant_velocity: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
+def write_reports(
+    suite: SuiteSpec,
+    out: Path,
+    status: Dict[str, Dict[str, Any]],
+    records: Mapping[str, Mapping],
+    log=print,
+    constant_velocity: Optional[Mapping[str, Any]] = None,
+) -> Dict[str, Any]:
     """``tables.md`` (per fraction: seed means and spreads at the last and at the best epoch, change against
     base, the variants against their references, the noise degradation under each reading, calibration,
     minADE by epoch, the verdicts with how many seeds agree; then every run), ``curves.png`` and
@@ -210,9 +247,14 @@ def write_reports(suite: SuiteSpec, out: Path, status: Dict[str, Dict[str, Any]]
         raise ValueError(f"write_reports: no record of the finished run(s) {missing}")
     cv_record = (constant_velocity or {}).get("content")
     cv = {c: EvalEntry(CONSTANT_VELOCITY, rec) for c, rec in cv_record["evals"].items()} if cv_record else {}
-    results: Dict[str, Any] = {"suite": suite.name, "runs": status, "aggregate": {}, "curves_by_epoch": {},
-                               "verdicts": {}, "readings": {c: READING_LABELS.get(c, c) for c in suite.conditions
-                                                            if c != "clean"}}
+    results: Dict[str, Any] = {
+        "suite": suite.name,
+        "runs": status,
+        "aggregate": {},
+        "curves_by_epoch": {},
+        "verdicts": {},
+        "readings": {c: READING_LABELS.get(c, c) for c in suite.conditions if c != "clean"},
+    }
     if constant_velocity is not None:
         results["constant_velocity"] = _constant_velocity_results(constant_velocity, cv)
     md: List[str] = [f"# Suite {suite.name}: {len(done)} of {len(status)} runs finished\n"]
@@ -220,15 +262,24 @@ def write_reports(suite: SuiteSpec, out: Path, status: Dict[str, Dict[str, Any]]
     panels: Dict[str, Dict[str, Any]] = {}  # fraction -> method -> eval key -> curve over the seeds
     for fraction in sorted({v["spec"]["fraction"] for v in done.values()}):
         f = _group(fraction, done, records, list(suite.conditions))
-        md += [f"## {fraction}\n", *_spread_tables(f, cv), *_change_tables(f, cv), *_readings_tables(f, cv),
-               *_calibration_tables([*f.mean_clean, *([cv["clean"]] if "clean" in cv else [])])]
-        panels[fraction] = {m: mean_scalar_curves([records[k]["curves"] for k in ks], DEFAULT_EVAL_KEYS)
-                            for m, ks in f.by.items()}
+        md += [
+            f"## {fraction}\n",
+            *_spread_tables(f, cv),
+            *_change_tables(f, cv),
+            *_readings_tables(f, cv),
+            *_calibration_tables([*f.mean_clean, *([cv["clean"]] if "clean" in cv else [])]),
+        ]
+        panels[fraction] = {
+            m: mean_scalar_curves([records[k]["curves"] for k in ks], DEFAULT_EVAL_KEYS) for m, ks in f.by.items()
+        }
         curve_md, results["curves_by_epoch"][fraction] = curve_table(panels[fraction])
         md.append(curve_md.to_markdown())
         rows = results["verdicts"][fraction] = verdicts(f.last, f.best, f.seeds)
-        md += [verdict_table(rows, noise).to_markdown() for noise in (False, True)
-               if any((r["reading"] != "clean") == noise for r in rows)]
+        md += [
+            verdict_table(rows, noise).to_markdown()
+            for noise in (False, True)
+            if any((r["reading"] != "clean") == noise for r in rows)
+        ]
         per_run += _per_run_tables(fraction, f, cv)
         results["aggregate"].update(_aggregates(fraction, f, done))
     (out / "tables.md").write_text("\n".join(md + per_run))
@@ -239,7 +290,9 @@ def write_reports(suite: SuiteSpec, out: Path, status: Dict[str, Dict[str, Any]]
     failed = [k for k, v in status.items() if v["status"] != "ok"]
     if constant_velocity is not None and constant_velocity.get("status") != "ok":
         failed.append(CONSTANT_VELOCITY)
-    log(f"\nsuite {suite.name}: {len(done)} of {len(status)} runs finished"
-        + (f"; failed: {', '.join(failed)}" if failed else ""))
+    log(
+        f"\nsuite {suite.name}: {len(done)} of {len(status)} runs finished"
+        + (f"; failed: {', '.join(failed)}" if failed else "")
+    )
     log(f"tables: {out / 'tables.md'}\nresults: {out / 'results.json'}" + (f"\ncurves: {curves}" if curves else ""))
     return results

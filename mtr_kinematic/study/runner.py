@@ -13,6 +13,7 @@ under ``OUT/runs/`` (:func:`~mtr_kinematic.study.suites.run_folder`); each is la
 With a records folder, a run (and constant velocity) that has a record there is skipped, and every other writes
 its record when it finishes (:mod:`~mtr_kinematic.study.records`).
 """
+
 from __future__ import annotations
 
 import json
@@ -85,8 +86,18 @@ def best_epoch(run_dir: Path, key: str = "eval/minADE") -> Optional[int]:
     return min(points)[1] if points else None
 
 
-def _evaluate(run: RunSpec, ckpt: Path, run_dir: Path, common: List[str], gpus: int, logfile: Path,
-              threads: Optional[int], log, label: str, conditions: Dict[str, tuple]) -> Dict[str, str]:
+def _evaluate(
+    run: RunSpec,
+    ckpt: Path,
+    run_dir: Path,
+    common: List[str],
+    gpus: int,
+    logfile: Path,
+    threads: Optional[int],
+    log,
+    label: str,
+    conditions: Dict[str, tuple],
+) -> Dict[str, str]:
     """Evaluate ``ckpt`` under every condition of ``conditions`` (skipping finished ones)."""
     evals = {}
     for cond, extra in conditions.items():
@@ -98,8 +109,9 @@ def _evaluate(run: RunSpec, ckpt: Path, run_dir: Path, common: List[str], gpus: 
                 args += ["--batch_size", str(run.batch_size)]
             code = _launch("test", [*args, "--set", *run.sets, *extra], gpus, logfile, threads)
             if code != 0:
-                raise RuntimeError(f"evaluation ({cond}, epoch {epoch_of(ckpt)}) exited with code {code}; "
-                                   f"see {logfile}")
+                raise RuntimeError(
+                    f"evaluation ({cond}, epoch {epoch_of(ckpt)}) exited with code {code}; see {logfile}"
+                )
         evals[cond] = str(eval_dir / "eval_metrics.json")
     return evals
 
@@ -117,18 +129,23 @@ def _check_spec(run: RunSpec, run_dir: Path) -> None:
         theirs = json.loads(path.read_text())
         if theirs != mine:
             diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
-            raise RuntimeError(f"{run_dir} was trained with other settings ({', '.join(diff)} differ, see {path}); "
-                               "give the suite a new --out, or delete that folder to retrain it")
+            raise RuntimeError(
+                f"{run_dir} was trained with other settings ({', '.join(diff)} differ, see {path}); "
+                "give the suite a new --out, or delete that folder to retrain it"
+            )
         return
     if last_epoch_checkpoint(run_dir / "ckpt") is not None:
-        raise RuntimeError(f"{run_dir} holds checkpoints but no {SPEC_FILE} (trained by an older definition of the "
-                           "suite); give the suite a new --out, or delete that folder to retrain it")
+        raise RuntimeError(
+            f"{run_dir} holds checkpoints but no {SPEC_FILE} (trained by an older definition of the "
+            "suite); give the suite a new --out, or delete that folder to retrain it"
+        )
     run_dir.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(mine, indent=1))
 
 
-def _run_one(run: RunSpec, out: Path, gpus: int, threads: Optional[int], log,
-             conditions: Optional[Dict[str, tuple]] = None) -> Dict[str, Any]:
+def _run_one(
+    run: RunSpec, out: Path, gpus: int, threads: Optional[int], log, conditions: Optional[Dict[str, tuple]] = None
+) -> Dict[str, Any]:
     """Train (unless finished) and evaluate one run under every condition, at the last and at the best epoch;
     failures are recorded, not raised."""
     run_dir = run_folder(out, run)
@@ -145,8 +162,14 @@ def _run_one(run: RunSpec, out: Path, gpus: int, threads: Optional[int], log,
             log(f"{run.name}: training (log: {logfile})")
             args = [*common, "--seed", str(run.seed), "--workers", str(run.workers)]  # eval with train: the curves
             if run.epochs is not None:  # the short schedules: evaluate (and keep) every epoch
-                args += ["--ckpt_save_interval", "1", "--epochs", str(run.epochs),
-                         "--max_ckpt_save_num", str(run.epochs)]
+                args += [
+                    "--ckpt_save_interval",
+                    "1",
+                    "--epochs",
+                    str(run.epochs),
+                    "--max_ckpt_save_num",
+                    str(run.epochs),
+                ]
             if run.batch_size is not None:
                 args += ["--batch_size", str(run.batch_size)]
             if run.max_iters is not None:
@@ -163,8 +186,9 @@ def _run_one(run: RunSpec, out: Path, gpus: int, threads: Optional[int], log,
             log(f"{run.name}: the best epoch {best} has no checkpoint left; its verdicts use the last epoch")
             entry["epochs"]["best"] = last
         elif best is not None and best != last:
-            entry["evals_best"] = _evaluate(run, best_ckpt, run_dir, common, gpus, logfile, threads, log, "best",
-                                            conditions)
+            entry["evals_best"] = _evaluate(
+                run, best_ckpt, run_dir, common, gpus, logfile, threads, log, "best", conditions
+            )
         if "evals_best" not in entry:
             entry["evals_best"] = dict(entry["evals"])
     except Exception as err:  # noqa: BLE001 - one failed run must not stop the others
@@ -176,8 +200,15 @@ def _run_one(run: RunSpec, out: Path, gpus: int, threads: Optional[int], log,
 
 def _status_from_record(run: RunSpec, out: Path, path: Path, record: Mapping[str, Any]) -> Dict[str, Any]:
     """The status entry of a run skipped for its record (no evaluation paths: the record holds them)."""
-    return {"spec": asdict(run), "run_dir": str(run_folder(out, run)), "status": "ok", "epochs": record["epochs"],
-            "record": str(path), "skipped": "record", "seconds": 0.0}
+    return {
+        "spec": asdict(run),
+        "run_dir": str(run_folder(out, run)),
+        "status": "ok",
+        "epochs": record["epochs"],
+        "record": str(path),
+        "skipped": "record",
+        "seconds": 0.0,
+    }
 
 
 def _recorded_runs(suite: SuiteSpec, out: Path, folder: Path) -> _Recorded:
@@ -213,8 +244,9 @@ def _record_constant_velocity(suite: SuiteSpec, out: Path, folder: Path, log) ->
     return cv
 
 
-def _record_run(suite: SuiteSpec, run: RunSpec, out: Path, folder: Optional[Path], entry: Dict[str, Any],
-                log) -> Optional[Dict[str, Any]]:
+def _record_run(
+    suite: SuiteSpec, run: RunSpec, out: Path, folder: Optional[Path], entry: Dict[str, Any], log
+) -> Optional[Dict[str, Any]]:
     """The record of a run that finished (``entry``: :func:`_run_one`'s, status ok), written into ``folder`` (None:
     kept in memory only); where it cannot be made or written, the run is marked failed in ``entry``."""
     record = None
@@ -229,8 +261,9 @@ def _record_run(suite: SuiteSpec, run: RunSpec, out: Path, folder: Optional[Path
     return record
 
 
-def _statuses(suite: SuiteSpec, out: Path, recorded: _Recorded, done: _Done) -> Tuple[Dict[str, Dict[str, Any]],
-                                                                                  Dict[str, Dict[str, Any]]]:
+def _statuses(
+    suite: SuiteSpec, out: Path, recorded: _Recorded, done: _Done
+) -> Tuple[Dict[str, Dict[str, Any]], Dict[str, Dict[str, Any]]]:
     """``(run name -> status entry, run name -> record)`` in the suite's order, from the runs skipped for their
     record (``recorded``) and the runs run now (``done``)."""
     status: Dict[str, Dict[str, Any]] = {}
@@ -246,8 +279,9 @@ def _statuses(suite: SuiteSpec, out: Path, recorded: _Recorded, done: _Done) -> 
     return status, run_records
 
 
-def run_suite(suite: SuiteSpec, out: Path, log=print, jobs: Optional[int] = None,
-              records: Optional[Path] = None) -> Dict[str, Any]:
+def run_suite(
+    suite: SuiteSpec, out: Path, log=print, jobs: Optional[int] = None, records: Optional[Path] = None
+) -> Dict[str, Any]:
     """Train and evaluate every run of ``suite`` that is not finished; write tables, curves and results.json.
 
     ``jobs`` runs go at a time (default ``suite.jobs``); with more than one, each gets

@@ -15,15 +15,32 @@ Suites (:data:`SUITES`):
 Every run is evaluated clean and under each reading of the input noise in :data:`CONDITIONS`; a run's folder is
 :func:`run_folder` (the engine's layout under ``OUT/runs/``).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
-__all__ = ["REPO_ROOT", "RunSpec", "SuiteSpec", "SUITES", "METHODS", "VARIANTS", "REFERENCES", "SINGLE_FORMULATIONS",
-           "ALL_METHODS", "READINGS", "CONDITIONS", "CPU_MINIATURE", "CONVERGED", "WINDOWED_READING", "READING_LABELS",
-           "build_suite", "run_folder"]
+__all__ = [
+    "REPO_ROOT",
+    "RunSpec",
+    "SuiteSpec",
+    "SUITES",
+    "METHODS",
+    "VARIANTS",
+    "REFERENCES",
+    "SINGLE_FORMULATIONS",
+    "ALL_METHODS",
+    "READINGS",
+    "CONDITIONS",
+    "CPU_MINIATURE",
+    "CONVERGED",
+    "WINDOWED_READING",
+    "READING_LABELS",
+    "build_suite",
+    "run_folder",
+]
 
 #: The repository root (this file is ``mtr_kinematic/study/suites.py``): the configs' paths are relative to it and
 #: the runs are launched from it.
@@ -42,8 +59,14 @@ VARIANTS: Dict[str, tuple] = {
 }
 #: What each variant is compared with, paired by seed (``mixed``: the single formulation F1-F4 with the
 #: lowest seed-mean minADE, chosen per fraction and per epoch kind).
-REFERENCES: Dict[str, str] = {"f2_ekf": "f2", "f3_ekf": "f3", "f4_ekf": "f4", "f1_residual": "f1",
-                              "f3_residual": "f3", "mixed": "best single formulation"}
+REFERENCES: Dict[str, str] = {
+    "f2_ekf": "f2",
+    "f3_ekf": "f3",
+    "f4_ekf": "f4",
+    "f1_residual": "f1",
+    "f3_residual": "f3",
+    "mixed": "best single formulation",
+}
 SINGLE_FORMULATIONS = ("f1", "f2", "f3", "f4")
 ALL_METHODS = METHODS + tuple(VARIANTS)
 NOISE = ["DATA_CONFIG.INPUT_NOISE.ENABLED", "True", "DATA_CONFIG.INPUT_NOISE.STD", "1.0"]
@@ -55,18 +78,35 @@ NOISE = ["DATA_CONFIG.INPUT_NOISE.ENABLED", "True", "DATA_CONFIG.INPUT_NOISE.STD
 READINGS: Dict[str, tuple] = {
     "noisy": ("world frame", tuple(NOISE)),
     "noisy_clean_frame": ("clean frame", tuple(NOISE) + ("DATA_CONFIG.INPUT_NOISE.KEEP_CLEAN_FRAME", "True")),
-    "noisy_consistent_velocity": ("consistent velocity",
-                                  tuple(NOISE) + ("DATA_CONFIG.INPUT_NOISE.CONSISTENT_VELOCITY", "True")),
+    "noisy_consistent_velocity": (
+        "consistent velocity",
+        tuple(NOISE) + ("DATA_CONFIG.INPUT_NOISE.CONSISTENT_VELOCITY", "True"),
+    ),
 }
 CONDITIONS: Dict[str, tuple] = {"clean": (), **{k: v[1] for k, v in READINGS.items()}}
 
 #: The CPU miniature's model and schedule (the same for every method, so only the head differs).
 CPU_MINIATURE = {
-    "model": ["MODEL.CONTEXT_ENCODER.D_MODEL", "64", "MODEL.CONTEXT_ENCODER.NUM_ATTN_LAYERS", "1",
-              "MODEL.CONTEXT_ENCODER.NUM_CHANNEL_IN_MLP_AGENT", "64", "MODEL.MOTION_DECODER.D_MODEL", "64",
-              "MODEL.MOTION_DECODER.NUM_DECODER_LAYERS", "1", "MODEL.MOTION_DECODER.MAP_D_MODEL", "32",
-              "DATA_CONFIG.NUM_OF_SRC_POLYLINES", "256", "MODEL.MOTION_DECODER.NUM_BASE_MAP_POLYLINES", "64",
-              "MODEL.MOTION_DECODER.NUM_WAYPOINT_MAP_POLYLINES", "32"],
+    "model": [
+        "MODEL.CONTEXT_ENCODER.D_MODEL",
+        "64",
+        "MODEL.CONTEXT_ENCODER.NUM_ATTN_LAYERS",
+        "1",
+        "MODEL.CONTEXT_ENCODER.NUM_CHANNEL_IN_MLP_AGENT",
+        "64",
+        "MODEL.MOTION_DECODER.D_MODEL",
+        "64",
+        "MODEL.MOTION_DECODER.NUM_DECODER_LAYERS",
+        "1",
+        "MODEL.MOTION_DECODER.MAP_D_MODEL",
+        "32",
+        "DATA_CONFIG.NUM_OF_SRC_POLYLINES",
+        "256",
+        "MODEL.MOTION_DECODER.NUM_BASE_MAP_POLYLINES",
+        "64",
+        "MODEL.MOTION_DECODER.NUM_WAYPOINT_MAP_POLYLINES",
+        "32",
+    ],
     # the configs' 1e-4 barely moves a model this small in a few hundred iterations (minADE stays ~11 m); at a
     # constant 3e-3 the last epoch is luck (F3, seed 0: last 3.03 m, best 2.33 m at epoch 7); decayed linearly
     # to 1e-6 over the run, the last epoch is the best one (F3 2.28 m, base 8.28 m; measured against two step
@@ -75,8 +115,11 @@ CPU_MINIATURE = {
     "scenes": {"train": 96, "val": 48},
     "fractions": {"100pct": 1, "10pct": 10},
     "variant_fractions": ("100pct",),
-    "epochs": 8, "batch": 4, "seeds": (0, 1, 2),
-    "jobs": 2, "workers": 1,
+    "epochs": 8,
+    "batch": 4,
+    "seeds": (0, 1, 2),
+    "jobs": 2,
+    "workers": 1,
 }
 
 #: The converged miniature (``--suite converged``): the same model and LR schedule as :data:`CPU_MINIATURE` on ten
@@ -90,16 +133,23 @@ CONVERGED = {
     "scenes": {"train": 960, "val": 192},
     "fractions": {"100pct": 1, "10pct": 10},
     "variant_fractions": ("100pct",),
-    "epochs": 12, "batch": 4, "seeds": (0, 1),
-    "jobs": 1, "workers": 1,
+    "epochs": 12,
+    "batch": 4,
+    "seeds": (0, 1),
+    "jobs": 1,
+    "workers": 1,
 }
 #: The converged suite's extra reading: velocities consistent with the noisy positions over the whole history
 #: (``VELOCITY_WINDOW`` 10 steps, 1 s: sigma sqrt(2) m/s per axis at STD 1 m, a tracker-like smoothing) instead of
 #: one step (sigma 14 m/s).
-WINDOWED_READING = ("noisy_consistent_velocity_w10",
-                    ("consistent velocity over 1 s",
-                     tuple(NOISE) + ("DATA_CONFIG.INPUT_NOISE.CONSISTENT_VELOCITY", "True",
-                                     "DATA_CONFIG.INPUT_NOISE.VELOCITY_WINDOW", "10")))
+WINDOWED_READING = (
+    "noisy_consistent_velocity_w10",
+    (
+        "consistent velocity over 1 s",
+        tuple(NOISE)
+        + ("DATA_CONFIG.INPUT_NOISE.CONSISTENT_VELOCITY", "True", "DATA_CONFIG.INPUT_NOISE.VELOCITY_WINDOW", "10"),
+    ),
+)
 #: eval tag -> the label the tables give it, for every reading of the noise (:data:`READINGS` and
 #: :data:`WINDOWED_READING`)
 READING_LABELS: Dict[str, str] = {**{k: v[0] for k, v in READINGS.items()}, WINDOWED_READING[0]: WINDOWED_READING[1][0]}
@@ -145,8 +195,9 @@ class SuiteSpec:
 def _synthetic(out: Path, train: int, val: int, preset: Optional[str]) -> List[str]:
     from mtr_kinematic.synthetic.workspace import build_synthetic_workspace, workspace_overrides
 
-    ws = build_synthetic_workspace(out / "data", num_train=train, num_val=val, seed=0, workers=2, preset=preset,
-                                   progress=True)
+    ws = build_synthetic_workspace(
+        out / "data", num_train=train, num_val=val, seed=0, workers=2, preset=preset, progress=True
+    )
     return workspace_overrides(ws)
 
 
@@ -156,8 +207,9 @@ def _method_config(method: str, fraction: str) -> tuple:
     return f"cfgs/waymo/mtr_{base}_{fraction}.yaml", tuple(extra)
 
 
-def build_suite(name: str, out: Path, gpus: int = 0, methods: Optional[Sequence[str]] = None,
-                seeds: Optional[Sequence[int]] = None) -> SuiteSpec:
+def build_suite(
+    name: str, out: Path, gpus: int = 0, methods: Optional[Sequence[str]] = None, seeds: Optional[Sequence[int]] = None
+) -> SuiteSpec:
     """The runs of suite ``name`` (one of :data:`SUITES`); builds the synthetic data it needs.
 
     ``methods`` defaults to the suite's own (paper, converged: :data:`METHODS`; cpu: those and :data:`VARIANTS`;
@@ -184,8 +236,11 @@ def build_suite(name: str, out: Path, gpus: int = 0, methods: Optional[Sequence[
         for seed in seeds or (0,):
             for method in methods or ("base", "f3"):
                 cfg, extra = _method_config(method, "100pct")
-                suite.runs.append(RunSpec(method, "100pct", seed, cfg, tuple(data + small) + extra, epochs=1,
-                                          batch_size=2, max_iters=None))
+                suite.runs.append(
+                    RunSpec(
+                        method, "100pct", seed, cfg, tuple(data + small) + extra, epochs=1, batch_size=2, max_iters=None
+                    )
+                )
         return suite
     mini = CONVERGED if name == "converged" else CPU_MINIATURE
     if name == "converged":
@@ -200,8 +255,18 @@ def build_suite(name: str, out: Path, gpus: int = 0, methods: Optional[Sequence[
                     continue
                 cfg, extra = _method_config(method, "100pct")  # the fraction is the sampling interval
                 sets = tuple(data + small + ["DATA_CONFIG.SAMPLE_INTERVAL.train", str(interval)]) + extra
-                suite.runs.append(RunSpec(method, fraction, seed, cfg, sets, epochs=mini["epochs"],
-                                          batch_size=mini["batch"], workers=mini["workers"]))
+                suite.runs.append(
+                    RunSpec(
+                        method,
+                        fraction,
+                        seed,
+                        cfg,
+                        sets,
+                        epochs=mini["epochs"],
+                        batch_size=mini["batch"],
+                        workers=mini["workers"],
+                    )
+                )
     return suite
 
 
@@ -211,4 +276,3 @@ SUITES = ("paper", "cpu", "converged", "smoke")
 def run_folder(out: Path, run: RunSpec) -> Path:
     """The folder of ``run`` in the suite folder ``out`` (the engine's layout: ``runs/waymo/<config>/<run name>``)."""
     return out / "runs" / "waymo" / run.tag / run.name
-

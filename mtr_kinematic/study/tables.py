@@ -5,6 +5,7 @@ Each table is a :class:`~mtr_kinematic.evaluation.tables.Table` built from
 :class:`~mtr_kinematic.evaluation.tables.EvalEntry` lists (one per seed); :mod:`~mtr_kinematic.study.reports` puts
 them into ``tables.md``.
 """
+
 from __future__ import annotations
 
 import math
@@ -13,8 +14,18 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 from .suites import READING_LABELS, REFERENCES, SINGLE_FORMULATIONS
 
-__all__ = ["mean_spread", "mean_entry", "spread_table", "paired_change_table", "readings_table",
-           "readings_metres_table", "best_single", "verdicts", "verdict_table", "curve_table"]
+__all__ = [
+    "mean_spread",
+    "mean_entry",
+    "spread_table",
+    "paired_change_table",
+    "readings_table",
+    "readings_metres_table",
+    "best_single",
+    "verdicts",
+    "verdict_table",
+    "curve_table",
+]
 
 
 def mean_spread(values: List[float]) -> Dict[str, Optional[float]]:
@@ -70,12 +81,20 @@ def spread_table(groups: Dict[str, List[Any]], cond: str, fixed: Optional[Mappin
         rows.append(row)
     for name, entry in (fixed or {}).items():
         rows.append([name, "-"] + ["-" if entry.metric(m) is None else f"{entry.metric(m):.4f}" for m in METRICS])
-    return Table(f"Mean ± standard deviation over seeds ({cond} inputs; average over the three types)",
-                 ["Method", "seeds", *METRICS], rows)
+    return Table(
+        f"Mean ± standard deviation over seeds ({cond} inputs; average over the three types)",
+        ["Method", "seeds", *METRICS],
+        rows,
+    )
 
 
-def paired_change_table(groups: Dict[str, List[Any]], seeds: Dict[str, List[int]], baseline: str = "base",
-                         cls: Optional[str] = None, pairs: Optional[Dict[str, str]] = None) -> Any:
+def paired_change_table(
+    groups: Dict[str, List[Any]],
+    seeds: Dict[str, List[int]],
+    baseline: str = "base",
+    cls: Optional[str] = None,
+    pairs: Optional[Dict[str, str]] = None,
+) -> Any:
     """Per seed, each method against ``baseline`` (or, with ``pairs``, ``method -> its baseline``) of the same
     seed (same data order): the change in %, mean ± std over seeds and in how many seeds the method was better."""
     from mtr_kinematic.evaluation.tables import METRICS, Table, percent_change
@@ -88,24 +107,33 @@ def paired_change_table(groups: Dict[str, List[Any]], seeds: Dict[str, List[int]
         base = dict(zip(seeds[ref], groups[ref]))
         row = [method if ref == baseline else f"{method} vs {ref}"]
         for m in METRICS:
-            changes = [percent_change(e.metric(m, cls), base[s].metric(m, cls))
-                       for s, e in zip(seeds[method], groups[method]) if s in base]
+            changes = [
+                percent_change(e.metric(m, cls), base[s].metric(m, cls))
+                for s, e in zip(seeds[method], groups[method])
+                if s in base
+            ]
             changes = [c for c in changes if c is not None]
             st = mean_spread(changes)
             better = sum((c > 0) == (m == "mAP") and c != 0 for c in changes)
-            row.append("-" if st["mean"] is None
-                       else f"{st['mean']:+.1f}% ± {st['std']:.1f} ({better}/{st['n']} better)")
+            row.append(
+                "-" if st["mean"] is None else f"{st['mean']:+.1f}% ± {st['std']:.1f} ({better}/{st['n']} better)"
+            )
         rows.append(row)
     who = "its own" if len(set(pairs.values())) > 1 else baseline
-    return Table(f"{cls.capitalize() if cls else 'Average over types'}: change against {who} paired by seed "
-                 "(%, mean ± std over seeds; mAP higher is better, the others lower)", ["Method", *METRICS], rows)
+    return Table(
+        f"{cls.capitalize() if cls else 'Average over types'}: change against {who} paired by seed "
+        "(%, mean ± std over seeds; mAP higher is better, the others lower)",
+        ["Method", *METRICS],
+        rows,
+    )
 
 
 _COUNTS = {1: "one", 2: "two", 3: "three", 4: "four", 5: "five", 6: "six"}
 
 
-def readings_table(clean: Dict[str, List[Any]], noisy: Dict[str, Dict[str, List[Any]]], cls: Optional[str] = None,
-                    epoch: str = "last") -> Any:
+def readings_table(
+    clean: Dict[str, List[Any]], noisy: Dict[str, Dict[str, List[Any]]], cls: Optional[str] = None, epoch: str = "last"
+) -> Any:
     """Per run, ``100 * (noisy - clean) / clean`` under each reading of ``noisy`` (``reading -> method ->
     [EvalEntry]``) side by side; mean ± std over the seeds."""
     from mtr_kinematic.evaluation.tables import METRICS, Table, percent_change
@@ -120,10 +148,14 @@ def readings_table(clean: Dict[str, List[Any]], noisy: Dict[str, Dict[str, List[
                 row.append("-" if st["mean"] is None else f"{st['mean']:+.1f}% ± {st['std']:.1f}")
         rows.append(row)
     labels = [READING_LABELS.get(c, c) for c in noisy]
-    return Table(f"{cls.capitalize() if cls else 'Average over types'}: degradation under input noise per run at the "
-                 f"{epoch} epoch, {_COUNTS.get(len(labels), len(labels))} readings side by side ({', '.join(labels)}; "
-                 "noisy vs clean, %, mean ± std over seeds)", ["Method"] + [lab for _ in METRICS for lab in labels],
-                 rows, groups=[(m, len(labels)) for m in METRICS])
+    return Table(
+        f"{cls.capitalize() if cls else 'Average over types'}: degradation under input noise per run at the "
+        f"{epoch} epoch, {_COUNTS.get(len(labels), len(labels))} readings side by side ({', '.join(labels)}; "
+        "noisy vs clean, %, mean ± std over seeds)",
+        ["Method"] + [lab for _ in METRICS for lab in labels],
+        rows,
+        groups=[(m, len(labels)) for m in METRICS],
+    )
 
 
 def readings_metres_table(clean: Dict[str, List[Any]], noisy: Dict[str, Dict[str, List[Any]]]) -> Any:
@@ -135,8 +167,11 @@ def readings_metres_table(clean: Dict[str, List[Any]], noisy: Dict[str, Dict[str
         return "-" if st["mean"] is None else f"{st['mean']:.3f}"
 
     rows = [[m, mean(clean[m])] + [mean(noisy[c].get(m, [])) for c in noisy] for m in clean]
-    return Table("minADE (m, seed means; average over types) clean and under each reading of the noise",
-                 ["Method", "clean"] + [READING_LABELS.get(c, c) for c in noisy], rows)
+    return Table(
+        "minADE (m, seed means; average over types) clean and under each reading of the noise",
+        ["Method", "clean"] + [READING_LABELS.get(c, c) for c in noisy],
+        rows,
+    )
 
 
 def _better(metric: str, value: Optional[float], ref: Optional[float]) -> Optional[bool]:
@@ -145,12 +180,16 @@ def _better(metric: str, value: Optional[float], ref: Optional[float]) -> Option
     return value > ref if metric == "mAP" else value < ref
 
 
-def _agreement(method: List[Any], ref: List[Any], seeds_m: List[int], seeds_r: List[int], metric: str,
-               cls: Optional[str] = None) -> tuple:
+def _agreement(
+    method: List[Any], ref: List[Any], seeds_m: List[int], seeds_r: List[int], metric: str, cls: Optional[str] = None
+) -> tuple:
     """(seeds where ``method`` beats ``ref`` in ``metric``, paired seeds)."""
     base = dict(zip(seeds_r, ref))
-    outcomes = [_better(metric, e.metric(metric, cls), base[s].metric(metric, cls)) for s, e in zip(seeds_m, method)
-                if s in base]
+    outcomes = [
+        _better(metric, e.metric(metric, cls), base[s].metric(metric, cls))
+        for s, e in zip(seeds_m, method)
+        if s in base
+    ]
     outcomes = [o for o in outcomes if o is not None]
     return sum(outcomes), len(outcomes)
 
@@ -187,14 +226,16 @@ def _verdict(last: tuple, best: tuple) -> str:
 
 def best_single(groups: Dict[str, List[Any]]) -> Optional[str]:
     """The single formulation (F1-F4) of ``groups`` with the lowest seed-mean minADE (None: none measured)."""
-    means = {m: mean_spread([e.metric("minADE") for e in groups[m]])["mean"] for m in SINGLE_FORMULATIONS
-             if m in groups}
+    means = {
+        m: mean_spread([e.metric("minADE") for e in groups[m]])["mean"] for m in SINGLE_FORMULATIONS if m in groups
+    }
     means = {m: v for m, v in means.items() if v is not None}
     return min(means, key=means.get) if means else None
 
 
-def verdicts(last: Dict[str, Dict[str, List[Any]]], best: Dict[str, Dict[str, List[Any]]],
-             seeds: Dict[str, List[int]]) -> List[Dict[str, Any]]:
+def verdicts(
+    last: Dict[str, Dict[str, List[Any]]], best: Dict[str, Dict[str, List[Any]]], seeds: Dict[str, List[int]]
+) -> List[Dict[str, Any]]:
     """The claims a suite tests, each with how many seeds agree at the last and at the best epoch.
 
     ``last`` / ``best``: ``condition -> method -> [EvalEntry per seed]`` (``clean`` and readings of the noise),
@@ -208,8 +249,16 @@ def verdicts(last: Dict[str, Dict[str, List[Any]]], best: Dict[str, Dict[str, Li
     methods = list(last["clean"])
 
     def add(claim, reading, metric, a, b):
-        rows.append({"claim": claim, "reading": reading, "metric": metric, "last": list(a), "best": list(b),
-                     "verdict": _verdict(a, b)})
+        rows.append(
+            {
+                "claim": claim,
+                "reading": reading,
+                "metric": metric,
+                "last": list(a),
+                "best": list(b),
+                "verdict": _verdict(a, b),
+            }
+        )
 
     pairs = [(m, "base") for m in methods if m != "base" and "base" in methods]
     for m, ref in REFERENCES.items():
@@ -237,10 +286,12 @@ def verdicts(last: Dict[str, Dict[str, List[Any]]], best: Dict[str, Dict[str, Li
             for m in methods:
                 if m == "base" or m not in last[cond]:
                     continue
-                a = _noise_agreement(last["clean"][m], last[cond][m], last["clean"]["base"], last[cond]["base"],
-                                     seeds[m], seeds["base"])
-                b = _noise_agreement(best["clean"][m], best[cond][m], best["clean"]["base"], best[cond]["base"],
-                                     seeds[m], seeds["base"])
+                a = _noise_agreement(
+                    last["clean"][m], last[cond][m], last["clean"]["base"], last[cond]["base"], seeds[m], seeds["base"]
+                )
+                b = _noise_agreement(
+                    best["clean"][m], best[cond][m], best["clean"]["base"], best[cond]["base"], seeds[m], seeds["base"]
+                )
                 add(f"{m} degrades less than base", label, "minADE", a, b)
     return rows
 
@@ -250,13 +301,28 @@ def verdict_table(rows: List[Dict[str, Any]], noise: bool) -> Any:
     from mtr_kinematic.evaluation.tables import Table
 
     sel = [r for r in rows if (r["reading"] != "clean") == noise]
-    body = [[r["claim"], r["reading"], r["metric"], f"{r['last'][0]}/{r['last'][1]}", f"{r['best'][0]}/{r['best'][1]}",
-             r["verdict"]] for r in sel]
-    what = "robustness to input noise (minADE degradation against base's, per reading)" if noise else \
-        "accuracy (clean inputs)"
-    return Table(f"Verdicts, {what}: seeds in which the claim holds, at the last epoch and at each run's best epoch "
-                 "(lowest in-training minADE)", ["Claim", "reading", "metric", "last epoch", "best epoch", "verdict"],
-                 body)
+    body = [
+        [
+            r["claim"],
+            r["reading"],
+            r["metric"],
+            f"{r['last'][0]}/{r['last'][1]}",
+            f"{r['best'][0]}/{r['best'][1]}",
+            r["verdict"],
+        ]
+        for r in sel
+    ]
+    what = (
+        "robustness to input noise (minADE degradation against base's, per reading)"
+        if noise
+        else "accuracy (clean inputs)"
+    )
+    return Table(
+        f"Verdicts, {what}: seeds in which the claim holds, at the last epoch and at each run's best epoch "
+        "(lowest in-training minADE)",
+        ["Claim", "reading", "metric", "last epoch", "best epoch", "verdict"],
+        body,
+    )
 
 
 def curve_table(curves: Dict[str, Dict[str, Any]], key: str = "eval/minADE") -> tuple:
@@ -265,9 +331,19 @@ def curve_table(curves: Dict[str, Dict[str, Any]], key: str = "eval/minADE") -> 
 
     per_method = {m: c.get(key, []) for m, c in curves.items()}
     epochs = sorted({p[0] for c in per_method.values() for p in c})
-    rows = [[m] + [next((f"{p[1]:.2f}" for p in c if p[0] == ep), "-") for ep in epochs]
-            + [f"{statistics.mean(p[1] for p in c):.2f}" if c else "-"] for m, c in per_method.items()]
-    table = Table(f"{key} during training, mean over seeds, by epoch (last column: mean over the epochs, lower is "
-                  "faster convergence)", ["Method"] + [f"ep {e}" for e in epochs] + ["mean"], rows)
-    return table, {m: [{"epoch": p[0], "mean": p[1], "min": p[2], "max": p[3], "n": p[4]} for p in c]
-                   for m, c in per_method.items()}
+    rows = [
+        [m]
+        + [next((f"{p[1]:.2f}" for p in c if p[0] == ep), "-") for ep in epochs]
+        + [f"{statistics.mean(p[1] for p in c):.2f}" if c else "-"]
+        for m, c in per_method.items()
+    ]
+    table = Table(
+        f"{key} during training, mean over seeds, by epoch (last column: mean over the epochs, lower is "
+        "faster convergence)",
+        ["Method"] + [f"ep {e}" for e in epochs] + ["mean"],
+        rows,
+    )
+    return table, {
+        m: [{"epoch": p[0], "mean": p[1], "min": p[2], "max": p[3], "n": p[4]} for p in c]
+        for m, c in per_method.items()
+    }

@@ -45,13 +45,28 @@ The data flows one way: this package uses :mod:`mtr_kinematic.data`'s writers an
 (:mod:`.shards` the TFRecord writer, :mod:`.workspace` the preprocessing and intention points), and
 :mod:`mtr_kinematic.data` never imports it.
 """
+
 from __future__ import annotations
 
 from .city import MAX_TRACKS, MIN_TRACKS, SCENE_RANGES, generate_city_scenario
 from .city_network import City, build_city
-from .constants import (CURRENT_TIME_INDEX, CYCLIST, DT, LATERAL_ACCEL, MAX_ACCEL, MAX_DECEL, MAX_STEER,
-                        MAX_STEER_RATE, MAX_TRACKS_TO_PREDICT, NUM_STEPS, PEDESTRIAN, POINT_SPACING, PRESETS, SPLITS,
-                        VEHICLE)
+from .constants import (
+    CURRENT_TIME_INDEX,
+    CYCLIST,
+    DT,
+    LATERAL_ACCEL,
+    MAX_ACCEL,
+    MAX_DECEL,
+    MAX_STEER,
+    MAX_STEER_RATE,
+    MAX_TRACKS_TO_PREDICT,
+    NUM_STEPS,
+    PEDESTRIAN,
+    POINT_SPACING,
+    PRESETS,
+    SPLITS,
+    VEHICLE,
+)
 from .generator import generate_scenario
 from .proto_writer import scenario_id_for
 from .realism import REALISM_LEVELS, MotionRealism

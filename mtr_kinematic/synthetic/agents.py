@@ -1,5 +1,5 @@
-"""Agents of a synthetic scene before they are written (local frame) and their box sizes per type.
-"""
+"""Agents of a synthetic scene before they are written (local frame) and their box sizes per type."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -27,8 +27,11 @@ def vehicle_dims(rng: np.random.Generator) -> Tuple[float, float, float]:
     1.7."""
     if rng.random() < 0.08:  # truck / bus
         return float(rng.uniform(7.5, 13.0)), float(rng.uniform(2.4, 2.9)), float(rng.uniform(2.9, 3.8))
-    return (float(np.clip(rng.normal(4.8, 0.35), 3.9, 6.0)), float(np.clip(rng.normal(2.05, 0.1), 1.8, 2.35)),
-            float(np.clip(rng.normal(1.7, 0.15), 1.4, 2.3)))
+    return (
+        float(np.clip(rng.normal(4.8, 0.35), 3.9, 6.0)),
+        float(np.clip(rng.normal(2.05, 0.1), 1.8, 2.35)),
+        float(np.clip(rng.normal(1.7, 0.15), 1.4, 2.3)),
+    )
 
 
 def cyclist_dims(rng: np.random.Generator) -> Tuple[float, float, float]:

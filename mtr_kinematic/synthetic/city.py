@@ -29,6 +29,7 @@ Agents:
 - observation noise per track (position jitter, heading noise, velocity noise) and validity gaps
   (dropouts, short fragments) (:mod:`.observation`).
 """
+
 from __future__ import annotations
 
 import math
@@ -71,8 +72,9 @@ SCENE_RANGES: Dict[str, Tuple[float, float]] = {
 m/s, jitter and lane distances in m) with its per-scene median. Every one of 1,000 scenes (seed 0) does."""
 
 
-def generate_city_scenario(seed: int, index: int, split: str, rng: np.random.Generator,
-                           realism: MotionRealism) -> scenario_pb2.Scenario:
+def generate_city_scenario(
+    seed: int, index: int, split: str, rng: np.random.Generator, realism: MotionRealism
+) -> scenario_pb2.Scenario:
     """One WOMD-like city scene (see the module docstring); ``rng`` is the scenario's stream."""
     city = build_city(rng)
     signals = signal_states(city)
@@ -92,8 +94,9 @@ def generate_city_scenario(seed: int, index: int, split: str, rng: np.random.Gen
     return write_scenario(scene, seed, index, split, rng)
 
 
-def _populate(city: City, signals, rng: np.random.Generator,
-              realism: MotionRealism) -> Tuple[List[Agent], List[np.ndarray], int]:
+def _populate(
+    city: City, signals, rng: np.random.Generator, realism: MotionRealism
+) -> Tuple[List[Agent], List[np.ndarray], int]:
     """The scene's agents (true motion, local frame) and each one's (91,) on-map validity.
 
     Track budget: log-normal around 110 in [MIN_TRACKS, MAX_TRACKS]; 0-4 cyclists; 70-95 % of the rest vehicles,
@@ -138,17 +141,19 @@ def _choose_sdc(agents: Sequence[Agent], valid: np.ndarray, n_moving: int) -> in
     return max(vehicles, key=lambda i: int(valid[i].sum()))
 
 
-def _choose_tracks_to_predict(agents: Sequence[Agent], valid: np.ndarray, sdc_agent: int,
-                              rng: np.random.Generator) -> List[int]:
+def _choose_tracks_to_predict(
+    agents: Sequence[Agent], valid: np.ndarray, sdc_agent: int, rng: np.random.Generator
+) -> List[int]:
     """Agent indices of 1-8 tracks to predict: valid at step 10 with >= 5 valid past steps and >= 60 % of the future
     valid; moving ones of mixed types first (up to 2 pedestrians, 1 cyclist, vehicles turning or changing lanes
     before the others, as WOMD's selection favours them), then other eligible ones (the SDC if none qualifies)."""
     n, cur = len(agents), CURRENT_TIME_INDEX
-    fut = valid[:, cur + 1:].mean(axis=1)
-    eligible = [i for i in range(n) if valid[i, cur] and fut[i] >= 0.6 and valid[i, :cur + 1].sum() >= 5]
+    fut = valid[:, cur + 1 :].mean(axis=1)
+    eligible = [i for i in range(n) if valid[i, cur] and fut[i] >= 0.6 and valid[i, : cur + 1].sum() >= 5]
     moving_el = [i for i in eligible if agents[i].moving]
-    pool = {k: [i for i in rng.permutation(moving_el) if agents[int(i)].kind == k]
-            for k in (VEHICLE, PEDESTRIAN, CYCLIST)}
+    pool = {
+        k: [i for i in rng.permutation(moving_el) if agents[int(i)].kind == k] for k in (VEHICLE, PEDESTRIAN, CYCLIST)
+    }
     pool[VEHICLE].sort(key=lambda i: agents[int(i)].route_info not in ("left", "right", "lane_change"))
     n_ttp = int(rng.choice(np.arange(1, 9), p=np.array([1, 2, 3, 3, 3, 3, 3, 4]) / 22.0))
     chosen: List[int] = []
@@ -158,4 +163,4 @@ def _choose_tracks_to_predict(agents: Sequence[Agent], valid: np.ndarray, sdc_ag
     if len(chosen) < n_ttp:
         rest = [i for i in eligible if i not in chosen]
         chosen += [int(i) for i in rng.permutation(rest)[: n_ttp - len(chosen)]] if rest else []
-    return chosen[: MAX_TRACKS_TO_PREDICT] or [sdc_agent]
+    return chosen[:MAX_TRACKS_TO_PREDICT] or [sdc_agent]

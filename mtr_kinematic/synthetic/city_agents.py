@@ -1,5 +1,5 @@
-"""Pedestrians and parked vehicles of the ``"womd"`` preset (local frame, metres, rad, m/s).
-"""
+"""Pedestrians and parked vehicles of the ``"womd"`` preset (local frame, metres, rad, m/s)."""
+
 from __future__ import annotations
 
 import math
@@ -73,7 +73,7 @@ def pedestrians(city: City, rng: np.random.Generator, n: int, realism: MotionRea
             sp[:wait] = 0.0
             if rng.random() < 0.15:
                 t0 = int(rng.integers(0, 80))
-                sp[t0: t0 + int(rng.integers(10, 40))] = 0.0
+                sp[t0 : t0 + int(rng.integers(10, 40))] = 0.0
         pos = np.minimum(pos0 + np.concatenate([[0.0], np.cumsum(sp[:-1] * DT)]), s_arr[-1] - 0.01)
         x = np.interp(pos, s_arr, path[:, 0])
         y = np.interp(pos, s_arr, path[:, 1])
@@ -93,8 +93,7 @@ def pedestrians(city: City, rng: np.random.Generator, n: int, realism: MotionRea
         else:
             body = np.where(np.hypot(vx, vy) > 0.2, np.arctan2(vy, vx), tang)
         traj = np.stack([x, y, body, vx, vy], axis=1)
-        out.append(Agent(PEDESTRIAN, pedestrian_dims(rng), traj, moving=not standing and speed > 0,
-                         route_info=info))
+        out.append(Agent(PEDESTRIAN, pedestrian_dims(rng), traj, moving=not standing and speed > 0, route_info=info))
     return out
 
 

@@ -2,6 +2,7 @@
 arms, lanes cut into pieces, connector lanes, signals, stop signs, crosswalks, kerbs and parking
 (:func:`build_city`; local frame, metres).
 """
+
 from __future__ import annotations
 
 import math
@@ -139,24 +140,34 @@ def _add_road(mb: MapBuilder, road: CityRoad, rng: np.random.Generator, sidewalk
         fwd_lines.append((mb.add_edge(offset(road.ref, -med), _RE.TYPE_ROAD_EDGE_MEDIAN), _RL.TYPE_UNKNOWN))
         bwd_lines.append((mb.add_edge(offset(road.ref, med)[::-1], _RE.TYPE_ROAD_EDGE_MEDIAN), _RL.TYPE_UNKNOWN))
     else:
-        kind = _RL.TYPE_SOLID_DOUBLE_YELLOW if (road.n_fwd + road.n_bwd > 2 or rng.random() < 0.5) \
+        kind = (
+            _RL.TYPE_SOLID_DOUBLE_YELLOW
+            if (road.n_fwd + road.n_bwd > 2 or rng.random() < 0.5)
             else _RL.TYPE_SOLID_SINGLE_YELLOW
+        )
         cid = mb.add_line(road.ref, kind)
         fwd_lines.append((cid, kind))
         bwd_lines.append((cid, kind))
     for k in range(1, road.n_fwd):
-        fwd_lines.append((mb.add_line(offset(road.ref, -(med + k * w)), _RL.TYPE_BROKEN_SINGLE_WHITE),
-                          _RL.TYPE_BROKEN_SINGLE_WHITE))
+        fwd_lines.append(
+            (mb.add_line(offset(road.ref, -(med + k * w)), _RL.TYPE_BROKEN_SINGLE_WHITE), _RL.TYPE_BROKEN_SINGLE_WHITE)
+        )
     for k in range(1, road.n_bwd):
-        bwd_lines.append((mb.add_line(offset(road.ref, med + k * w)[::-1], _RL.TYPE_BROKEN_SINGLE_WHITE),
-                          _RL.TYPE_BROKEN_SINGLE_WHITE))
+        bwd_lines.append(
+            (
+                mb.add_line(offset(road.ref, med + k * w)[::-1], _RL.TYPE_BROKEN_SINGLE_WHITE),
+                _RL.TYPE_BROKEN_SINGLE_WHITE,
+            )
+        )
     outer: Dict[bool, Tuple[int, int]] = {}
     for forward, n in ((True, road.n_fwd), (False, road.n_bwd)):
         sign = -1.0 if forward else 1.0
         if st.strip > 0:  # solid white line at the lane edge, kerb beyond the parking strip
             line = offset(road.ref, sign * (med + n * w))
-            outer[forward] = (mb.add_line(line if forward else line[::-1], _RL.TYPE_SOLID_SINGLE_WHITE),
-                              _RL.TYPE_SOLID_SINGLE_WHITE)
+            outer[forward] = (
+                mb.add_line(line if forward else line[::-1], _RL.TYPE_SOLID_SINGLE_WHITE),
+                _RL.TYPE_SOLID_SINGLE_WHITE,
+            )
         kerb = offset(road.ref, sign * road.half_width(forward))
         eid = mb.add_edge(kerb if forward else kerb[::-1], _RE.TYPE_ROAD_EDGE_BOUNDARY)
         if forward:
@@ -175,7 +186,7 @@ def _add_road(mb: MapBuilder, road: CityRoad, rng: np.random.Generator, sidewalk
             path = road.lane_path(forward, k)
             chain: List[Lane] = []
             for a, b in pieces:
-                lane = Lane(mb.new_id(), path[a: b + 1].copy(), st.limit_mph)
+                lane = Lane(mb.new_id(), path[a : b + 1].copy(), st.limit_mph)
                 mb.lanes[lane.id] = lane
                 last = b - a
                 lane.left_boundaries.append((0, last, lines[k][0], lines[k][1]))
@@ -250,10 +261,25 @@ def build_city(rng: np.random.Generator) -> City:
         if rl.stop[0] == 1:
             rl.stop = (1, col_of_conn[rl.exits[0][0]])
 
-    turn_of = {cid: float(wrap_angle(math.atan2(*(c[-1] - c[-2])[::-1]) - math.atan2(*(c[1] - c[0])[::-1])))
-               for cid, c in control.connectors.items()}
-    city = City(mb, roads, road_lanes, control.connectors, turn_of, control.signal_lanes, control.signal_timing,
-                control.signal_node_of_lane, entries, [], sidewalks, [], skeleton.nodes)
+    turn_of = {
+        cid: float(wrap_angle(math.atan2(*(c[-1] - c[-2])[::-1]) - math.atan2(*(c[1] - c[0])[::-1])))
+        for cid, c in control.connectors.items()
+    }
+    city = City(
+        mb,
+        roads,
+        road_lanes,
+        control.connectors,
+        turn_of,
+        control.signal_lanes,
+        control.signal_timing,
+        control.signal_node_of_lane,
+        entries,
+        [],
+        sidewalks,
+        [],
+        skeleton.nodes,
+    )
     _add_parking(city, rng)
     for road in roads:
         if road.end_node >= 0 and rng.random() < 0.2:
@@ -328,8 +354,9 @@ def _straight(p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
     return p0 + t * (p1 - p0)
 
 
-def _lay_roads(mb: MapBuilder, sk: _Skeleton,
-               rng: np.random.Generator) -> Tuple[List[CityRoad], List[np.ndarray], List[List[_Arm]]]:
+def _lay_roads(
+    mb: MapBuilder, sk: _Skeleton, rng: np.random.Generator
+) -> Tuple[List[CityRoad], List[np.ndarray], List[List[_Arm]]]:
     """A straight road from mouth to mouth per edge and one of 45-85 m per stub, with their map features.
 
     Returns the roads (edges first, then stubs), the sidewalks and, per node, its arms.
@@ -338,7 +365,7 @@ def _lay_roads(mb: MapBuilder, sk: _Skeleton,
     roads: List[CityRoad] = []
     sidewalks: List[np.ndarray] = []
     node_arms: List[List[_Arm]] = [[] for _ in nodes]
-    for a, b, street, canon in sk.edges:
+    for a, b, street, _canon in sk.edges:
         u = nodes[b] - nodes[a]
         u /= np.linalg.norm(u)
         ref = _straight(nodes[a] + u * mouth[a], nodes[b] - u * mouth[b])
@@ -377,9 +404,16 @@ def _routing_lanes(roads: Sequence[CityRoad]) -> Tuple[List[RoadLane], Dict[Tupl
     return road_lanes, index_of, entries
 
 
-def _build_intersection(mb: MapBuilder, rng: np.random.Generator, roads: Sequence[CityRoad],
-                        road_lanes: List[RoadLane], index_of: Dict[Tuple[int, bool, int], int],
-                        arm_list: Sequence[_Arm], control: _Control, coordinated: bool) -> None:
+def _build_intersection(
+    mb: MapBuilder,
+    rng: np.random.Generator,
+    roads: Sequence[CityRoad],
+    road_lanes: List[RoadLane],
+    index_of: Dict[Tuple[int, bool, int], int],
+    arm_list: Sequence[_Arm],
+    control: _Control,
+    coordinated: bool,
+) -> None:
     """One node: its control (signal 60 %, stop 25 %, none 15 %; a T-junction is never uncontrolled), connector lanes
     from every arriving lane to the other arms, stop signs, crosswalks at the mouths and corner kerbs.
 
@@ -402,14 +436,15 @@ def _build_intersection(mb: MapBuilder, rng: np.random.Generator, roads: Sequenc
         ra = roads[r_a]
         in_fwd = not starts_a  # lanes arriving at this node
         n_in = ra.n_fwd if in_fwd else ra.n_bwd
-        approach = _connect_arm(mb, roads, road_lanes, index_of, arm_list, (r_a, starts_a, ang_a), kind, sig_node,
-                                control)
+        approach = _connect_arm(
+            mb, roads, road_lanes, index_of, arm_list, (r_a, starts_a, ang_a), kind, sig_node, control
+        )
         minor = all_way or (ra.n_fwd + ra.n_bwd) < widest
         if kind == "stop" and not minor:  # two-way stop: the wider street has priority
             for i in range(n_in):
                 road_lanes[index_of[r_a, in_fwd, i]].stop = (0, -1)
         if kind == "stop" and approach and minor:
-            kerb = (ra.right_kerb[-1] if in_fwd else ra.left_kerb[0])
+            kerb = ra.right_kerb[-1] if in_fwd else ra.left_kerb[0]
             mb.stop_signs.append((mb.new_id(), sorted(set(approach)), kerb.copy()))
         # Crosswalk at this mouth.
         if rng.random() < (0.7 if kind == "signal" else 0.35):
@@ -420,9 +455,17 @@ def _build_intersection(mb: MapBuilder, rng: np.random.Generator, roads: Sequenc
     _corner_kerbs(mb, roads, arm_list)
 
 
-def _connect_arm(mb: MapBuilder, roads: Sequence[CityRoad], road_lanes: List[RoadLane],
-                 index_of: Dict[Tuple[int, bool, int], int], arm_list: Sequence[_Arm], arm: _Arm, kind: str,
-                 sig_node: int, control: _Control) -> List[int]:
+def _connect_arm(
+    mb: MapBuilder,
+    roads: Sequence[CityRoad],
+    road_lanes: List[RoadLane],
+    index_of: Dict[Tuple[int, bool, int], int],
+    arm_list: Sequence[_Arm],
+    arm: _Arm,
+    kind: str,
+    sig_node: int,
+    control: _Control,
+) -> List[int]:
     """Connector lanes from the lanes of ``arm`` arriving at the node to the other arms: every lane straight on, the
     leftmost turns left, the rightmost right. Marks the arriving routing lanes' control (``kind``) and, at a signal,
     adds one signal column per connector. Returns the ids of the arriving lane pieces (one per connector)."""
@@ -513,10 +556,15 @@ def _add_parking(city: City, rng: np.random.Generator) -> None:
         u /= np.linalg.norm(u)
         nrm = np.array([-u[1], u[0]]) * (-1.0 if forward else 1.0)  # points away from the road
         base = road.ref[0] + u * s0
-        corners = [base + nrm * setback, base + u * length + nrm * setback,
-                   base + u * length + nrm * (setback + depth), base + nrm * (setback + depth)]
-        grid = np.array([c0 + t * (c1 - c0) for c0, c1 in zip(corners, corners[1:] + corners[:1])
-                         for t in np.linspace(0, 1, 12)])
+        corners = [
+            base + nrm * setback,
+            base + u * length + nrm * setback,
+            base + u * length + nrm * (setback + depth),
+            base + nrm * (setback + depth),
+        ]
+        grid = np.array(
+            [c0 + t * (c1 - c0) for c0, c1 in zip(corners, corners[1:] + corners[:1]) for t in np.linspace(0, 1, 12)]
+        )
         d = np.min(np.linalg.norm(grid[:, None, :] - lane_pts[None, ::4, :], axis=2), axis=1)
         centre = base + u * (length / 2) + nrm * (setback + depth / 2)
         radius = 0.5 * math.hypot(length, depth)
@@ -526,11 +574,14 @@ def _add_parking(city: City, rng: np.random.Generator) -> None:
         # Outline with a 7 m gap for the driveway in the middle of the road-side edge.
         gap_c = base + u * (length / 2) + nrm * setback
         outline = [gap_c + u * 3.5, corners[1], corners[2], corners[3], corners[0], gap_c - u * 3.5]
-        mb.add_edge(np.concatenate([resample(np.stack([p, q])) for p, q in zip(outline, outline[1:])]),
-                    _RE.TYPE_ROAD_EDGE_BOUNDARY)
+        mb.add_edge(
+            np.concatenate([resample(np.stack([p, q])) for p, q in zip(outline, outline[1:])]),
+            _RE.TYPE_ROAD_EDGE_BOUNDARY,
+        )
         kerb_c = base + u * (length / 2) + nrm * road.half_width(forward)
-        mb.driveways.append((mb.new_id(), np.stack([kerb_c - u * 3.5, gap_c - u * 3.5, gap_c + u * 3.5,
-                                                    kerb_c + u * 3.5])))
+        mb.driveways.append(
+            (mb.new_id(), np.stack([kerb_c - u * 3.5, gap_c - u * 3.5, gap_c + u * 3.5, kerb_c + u * 3.5]))
+        )
         # Stall rows: along the inner and outer edge of the lot, aisle in between.
         heading_in = math.atan2(nrm[1], nrm[0])
         n_stalls = int((length - 2.0) // 2.7)
@@ -548,8 +599,12 @@ def _add_parking(city: City, rng: np.random.Generator) -> None:
         city.lot_paths.append(resample(np.stack(aisle)))
         if rng.random() < 0.3:
             mid = base + u * (length * 0.3) + nrm * (setback + depth / 2)
-            mb.speed_bumps.append((mb.new_id(), np.stack([mid - nrm * 3.0, mid - nrm * 3.0 + u * 1.2,
-                                                          mid + nrm * 3.0 + u * 1.2, mid + nrm * 3.0])))
+            mb.speed_bumps.append(
+                (
+                    mb.new_id(),
+                    np.stack([mid - nrm * 3.0, mid - nrm * 3.0 + u * 1.2, mid + nrm * 3.0 + u * 1.2, mid + nrm * 3.0]),
+                )
+            )
     # Kerb-side parking strips.
     for road in city.roads:
         if road.street.strip <= 0:

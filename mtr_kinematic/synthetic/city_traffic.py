@@ -1,6 +1,7 @@
 """Vehicles and cyclists of the ``"womd"`` preset: random routes over the city's lane graph and a
 path-following IDM simulation (car following, signals, stop signs, curve speeds, lateral wander).
 """
+
 from __future__ import annotations
 
 import math
@@ -13,8 +14,17 @@ from waymo_open_dataset.protos import map_pb2
 from .agents import cyclist_dims, vehicle_dims
 from .city_network import City
 from .constants import CYCLIST, DT, LATERAL_ACCEL, MAX_ACCEL, MAX_DECEL, NUM_STEPS, VEHICLE
-from .geometry import (PathTable, arclength, extend_back, extend_forward, offset, resample, smoothstep, stack_paths,
-                       wrap_angle)
+from .geometry import (
+    PathTable,
+    arclength,
+    extend_back,
+    extend_forward,
+    offset,
+    resample,
+    smoothstep,
+    stack_paths,
+    wrap_angle,
+)
 from .realism import MotionRealism
 from .signals import two_phase_states
 
@@ -37,8 +47,15 @@ class CityPlan:
     info: str
 
 
-def _route(city: City, rng: np.random.Generator, start: int, need: float, lane_change_prob: float,
-           kind: int, straight_weight: float = 8.0) -> Tuple[List[np.ndarray], List[Tuple[float, int, int]], str, bool]:
+def _route(
+    city: City,
+    rng: np.random.Generator,
+    start: int,
+    need: float,
+    lane_change_prob: float,
+    kind: int,
+    straight_weight: float = 8.0,
+) -> Tuple[List[np.ndarray], List[Tuple[float, int, int]], str, bool]:
     """Random walk over the lane graph from road lane ``start`` until ``need`` metres are mapped.
 
     Returns the path parts, the stop lines (arc length from the route start), a label and whether the
@@ -56,8 +73,13 @@ def _route(city: City, rng: np.random.Generator, start: int, need: float, lane_c
         n_same = road.n_fwd if rl.forward else road.n_bwd
         if kind == VEHICLE and n_same > 1 and rng.random() < lane_change_prob and len(pts) > 80:
             k1 = rl.k + (1 if rl.k == 0 else -1 if rl.k == n_same - 1 else int(rng.choice([-1, 1])))
-            other = city.road_lanes[[i for i, x in enumerate(city.road_lanes)
-                                     if x.road == rl.road and x.forward == rl.forward and x.k == k1][0]]
+            other = city.road_lanes[
+                [
+                    i
+                    for i, x in enumerate(city.road_lanes)
+                    if x.road == rl.road and x.forward == rl.forward and x.k == k1
+                ][0]
+            ]
             s = arclength(pts)
             span = float(min(rng.uniform(25.0, 45.0), 0.6 * s[-1]))
             start_s = float(rng.uniform(0.1, 0.9) * max(s[-1] - span - 10.0, 0.0))
@@ -95,8 +117,15 @@ def _route(city: City, rng: np.random.Generator, start: int, need: float, lane_c
             return parts, stops, info, True
 
 
-def plan_moving(city: City, rng: np.random.Generator, n: int, kind: int, realism: MotionRealism,
-                starts: List[np.ndarray], sdc: bool = False) -> List[CityPlan]:
+def plan_moving(
+    city: City,
+    rng: np.random.Generator,
+    n: int,
+    kind: int,
+    realism: MotionRealism,
+    starts: List[np.ndarray],
+    sdc: bool = False,
+) -> List[CityPlan]:
     """Up to ``n`` vehicles or cyclists (``kind``) on random routes, each starting >= half its length + 5.5 m from
     every earlier start in ``starts`` (appended to).
 
@@ -150,8 +179,9 @@ def signal_states(city: City) -> Optional[np.ndarray]:
     """(91, L) TrafficSignalLaneState values of every signal lane (two-phase cycle per node)."""
     if not city.signal_lanes:
         return None
-    return two_phase_states([city.signal_timing[node] for node in city.signal_node_of_lane],
-                            [group for _, group, _ in city.signal_lanes])
+    return two_phase_states(
+        [city.signal_timing[node] for node in city.signal_node_of_lane], [group for _, group, _ in city.signal_lanes]
+    )
 
 
 def _path_table(plans: List[CityPlan]) -> PathTable:
@@ -167,7 +197,7 @@ def _path_table(plans: List[CityPlan]) -> PathTable:
     kappa = np.maximum.reduce([kappa, np.roll(kappa, 2, axis=1), np.roll(kappa, -2, axis=1)])
     s_path = spacing[:, None] * np.arange(p_max)[None, :]
     v_curve = np.sqrt(LATERAL_ACCEL / np.maximum(kappa, 1e-4))
-    c2 = v_curve ** 2 + 4.0 * s_path
+    c2 = v_curve**2 + 4.0 * s_path
     v_allow = np.sqrt(np.maximum(np.minimum.accumulate(c2[:, ::-1], axis=1)[:, ::-1] - 4.0 * s_path, 0.0))
     return PathTable(paths, plen, s_path, hdg, spacing, v_allow)
 
@@ -213,8 +243,9 @@ def _drivers(plans: List[CityPlan], rng: np.random.Generator, realism: MotionRea
     return _Drivers(length, a_max, b_comf, headway, v_des, wave_k, wave_phase, wave_amp)
 
 
-def simulate_traffic(plans: List[CityPlan], signals: Optional[np.ndarray], rng: np.random.Generator,
-                     realism: MotionRealism) -> Tuple[np.ndarray, np.ndarray]:
+def simulate_traffic(
+    plans: List[CityPlan], signals: Optional[np.ndarray], rng: np.random.Generator, realism: MotionRealism
+) -> Tuple[np.ndarray, np.ndarray]:
     """Path-following IDM traffic of all plans together, 91 steps of ``DT``.
 
     Each step: the leader of every agent (:func:`_leaders`), the next uncleared stop line as a standing obstacle when
@@ -247,7 +278,7 @@ def simulate_traffic(plans: List[CityPlan], signals: Optional[np.ndarray], rng: 
         v0 = np.maximum(np.minimum(dr.v_des[:, t], pt.v_allow[rows, i0]), 0.5)
         if t == 0:  # start consistent with the scene: able to follow, and to stop comfortably behind slow leaders
             room = np.maximum(0.0, gap - jam)
-            v_safe = np.sqrt(np.where(np.isfinite(gap), v_lead ** 2 + 2.0 * b_comf * room, np.inf))
+            v_safe = np.sqrt(np.where(np.isfinite(gap), v_lead**2 + 2.0 * b_comf * room, np.inf))
             v = np.minimum.reduce([v, pt.v_allow[rows, i0], room / headway, v_safe])
         s_star = jam + np.maximum(0.0, v * headway + v * (v - v_lead) / (2.0 * np.sqrt(a_max * b_comf)))
         acc = a_max * (1.0 - (v / v0) ** 4 - np.where(np.isfinite(gap), (s_star / gap) ** 2, 0.0))
@@ -259,8 +290,9 @@ def simulate_traffic(plans: List[CityPlan], signals: Optional[np.ndarray], rng: 
     return _states_on_paths(pt, dr, s_out), s_out
 
 
-def _leaders(pt: PathTable, fi: np.ndarray, i0: np.ndarray, v: np.ndarray,
-             length: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+def _leaders(
+    pt: PathTable, fi: np.ndarray, i0: np.ndarray, v: np.ndarray, length: np.ndarray
+) -> Tuple[np.ndarray, np.ndarray]:
     """Bumper gap (N,) m to each agent's leader and the leader's speed (N,) (inf and 0 without one).
 
     A leader is an agent ahead within 60 m whose position lies within 1.7 m of my path at its distance along it and
@@ -308,8 +340,16 @@ class _StopLines:
         self.waited = np.zeros(n)
         self.amber_seen = np.zeros(n, dtype=bool)  # saw the amber of its next light (and decided to stop)
 
-    def obstacles(self, t: int, s: np.ndarray, v: np.ndarray, length: np.ndarray, signals: Optional[np.ndarray],
-                  gap: np.ndarray, v_lead: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    def obstacles(
+        self,
+        t: int,
+        s: np.ndarray,
+        v: np.ndarray,
+        length: np.ndarray,
+        signals: Optional[np.ndarray],
+        gap: np.ndarray,
+        v_lead: np.ndarray,
+    ) -> Tuple[np.ndarray, np.ndarray]:
         """``(gap, v_lead)`` with the next uncleared stop line as a standing obstacle 1 m past it where it blocks.
 
         A red light blocks; at the first sight of amber an agent too close to stop at 3.5 m/s^2 goes through (from
@@ -331,11 +371,11 @@ class _StopLines:
             green = (ctrl == 1) & (state == _SIG.LANE_STATE_GO)
             red = (ctrl == 1) & ~green
             first_amber = (ctrl == 1) & (state == _SIG.LANE_STATE_CAUTION) & ~self.amber_seen
-            commit = first_amber & (to_line < v ** 2 / (2.0 * 3.5)) & (t > 0)
+            commit = first_amber & (to_line < v**2 / (2.0 * 3.5)) & (t > 0)
             stop_c[rows[commit], ptr[commit]] = 0  # go through
             self.amber_seen = np.where(green, False, self.amber_seen | first_amber)
             blocking |= red & ~commit
-        at_sign = (ctrl == 2)
+        at_sign = ctrl == 2
         self.waited += np.where(at_sign & (v < 0.4) & (to_line < 4.0), DT, 0.0)
         done = at_sign & (self.waited > float(1.2))
         stop_c[rows[done], ptr[done]] = 0

@@ -1,10 +1,10 @@
 """Constants of the synthetic scenarios: WOMD's time axis, the splits and presets, the proto enum values
 of the object types, and the bounds the simulated vehicle controllers keep.
 """
+
 from __future__ import annotations
 
 from waymo_open_dataset.protos import map_pb2, scenario_pb2
-
 
 NUM_STEPS = 91
 CURRENT_TIME_INDEX = 10

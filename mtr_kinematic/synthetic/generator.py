@@ -1,5 +1,5 @@
-""":func:`generate_scenario`: one synthetic WOMD scenario by seed, index, split and preset.
-"""
+""":func:`generate_scenario`: one synthetic WOMD scenario by seed, index, split and preset."""
+
 from __future__ import annotations
 
 from typing import Any
@@ -38,8 +38,9 @@ def check_realism(preset: str, realism: Any) -> MotionRealism:
     return realism
 
 
-def generate_scenario(seed: int, index: int, split: str = "training", preset: str = "womd",
-                      realism: Any = None) -> scenario_pb2.Scenario:
+def generate_scenario(
+    seed: int, index: int, split: str = "training", preset: str = "womd", realism: Any = None
+) -> scenario_pb2.Scenario:
     """One synthetic WOMD scenario.
 
     Args:

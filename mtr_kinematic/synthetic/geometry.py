@@ -1,6 +1,7 @@
 """Polyline geometry of the synthetic scenes: all in a layout's local frame, metres and rad; polylines are
 ``(P, 2)`` float arrays.
 """
+
 from __future__ import annotations
 
 import math
@@ -46,8 +47,9 @@ def offset(pts: np.ndarray, dist: Union[float, np.ndarray]) -> np.ndarray:
     return pts + normal * np.asarray(dist, dtype=float).reshape(-1, 1)
 
 
-def integrate_reference(start: np.ndarray, heading: float, segments: Sequence[Tuple[float, float]],
-                        step: float = 0.25) -> np.ndarray:
+def integrate_reference(
+    start: np.ndarray, heading: float, segments: Sequence[Tuple[float, float]], step: float = 0.25
+) -> np.ndarray:
     """Reference line from ``start`` with ``heading``; segments of (length m, curvature 1/m)."""
     pts = [np.asarray(start, dtype=float)]
     x, y, h = float(start[0]), float(start[1]), float(heading)
@@ -121,7 +123,7 @@ def stack_paths(paths: Sequence[np.ndarray]) -> Tuple[np.ndarray, np.ndarray]:
     out = np.zeros((len(paths), p_max, 2))
     for i, p in enumerate(paths):
         out[i, : len(p)] = p
-        out[i, len(p):] = p[-1]
+        out[i, len(p) :] = p[-1]
     return out, np.array([len(p) for p in paths], dtype=np.int64)
 
 

@@ -1,6 +1,7 @@
 """The map model shared by both presets: lanes (:class:`Lane`), two-way roads (:class:`Road`) and the
 :class:`MapBuilder` that collects map features with WOMD-style ids (local frame, metres).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -107,8 +108,13 @@ class MapBuilder:
         self.edges.append((fid, kind, resample(pts)))
         return fid
 
-    def add_road(self, road: Road, speed_limit_mph: float, lane_type: int = LANE_SURFACE,
-                 divider_type: int = _RL.TYPE_SOLID_DOUBLE_YELLOW) -> None:
+    def add_road(
+        self,
+        road: Road,
+        speed_limit_mph: float,
+        lane_type: int = LANE_SURFACE,
+        divider_type: int = _RL.TYPE_SOLID_DOUBLE_YELLOW,
+    ) -> None:
         """Adds the road's lanes, lane lines, centre line / median and edges."""
         w, med = road.width, road.median
         fwd_lines: List[int] = []  # line left of fwd lane k (k=0: centre line / median edge)

@@ -1,6 +1,7 @@
 """Observation noise and validity gaps of the ``"womd"`` preset, applied in place to a scene's agents and
 ``(n, 91)`` validity.
 """
+
 from __future__ import annotations
 
 import math
@@ -37,7 +38,7 @@ def add_observation_noise(agents: List[Agent], rng: np.random.Generator, realism
         if ped and realism.outlier_rate > 0 and realism.pedestrian_model == "social":
             for t0 in np.flatnonzero(rng.random(NUM_STEPS) < 0.25 * realism.outlier_rate):
                 jump = float(rng.uniform(0.6, np.pi)) * float(rng.choice([-1.0, 1.0]))
-                a.traj[t0: t0 + int(rng.integers(1, 4)), 2] += jump  # the body heading estimate jumps
+                a.traj[t0 : t0 + int(rng.integers(1, 4)), 2] += jump  # the body heading estimate jumps
 
 
 def add_occlusion_gaps(rng: np.random.Generator, valid: np.ndarray, protected: np.ndarray) -> None:
@@ -50,15 +51,15 @@ def add_occlusion_gaps(rng: np.random.Generator, valid: np.ndarray, protected: n
         if r < 0.22:  # a short fragment
             t0 = int(rng.integers(0, NUM_STEPS - 3))
             keep = np.zeros(NUM_STEPS, dtype=bool)
-            keep[t0: t0 + int(rng.integers(3, 45))] = True
+            keep[t0 : t0 + int(rng.integers(3, 45))] = True
             valid[i] &= keep
         elif r < 0.3:
             valid[i, : int(rng.integers(1, 60))] = False
         elif r < 0.38:
-            valid[i, int(rng.integers(20, 90)):] = False
+            valid[i, int(rng.integers(20, 90)) :] = False
         if rng.random() < 0.55:
             for _ in range(int(rng.integers(1, 4))):
                 t0 = int(rng.integers(1, NUM_STEPS - 1))
-                valid[i, t0: t0 + int(rng.geometric(0.2))] = False
+                valid[i, t0 : t0 + int(rng.geometric(0.2))] = False
         if not valid[i].any() and before.any():  # keep at least one observed step of a track that was there
             valid[i, int(np.flatnonzero(before)[0])] = True

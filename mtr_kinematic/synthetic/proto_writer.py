@@ -5,6 +5,7 @@
 Track states and map points are written as wire bytes built with numpy (:func:`_states_wire`,
 :func:`_points_wire`), which give the same messages as the field setters, several times faster.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -33,21 +34,33 @@ def _tag(field: Any, wire_type: int) -> int:
 
 
 _OS = scenario_pb2.ObjectState.DESCRIPTOR.fields_by_name
-_STATE_FIELDS = (("center_x", "<f8", 1), ("center_y", "<f8", 1), ("center_z", "<f8", 1), ("length", "<f4", 5),
-                 ("width", "<f4", 5), ("height", "<f4", 5), ("heading", "<f4", 5), ("velocity_x", "<f4", 5),
-                 ("velocity_y", "<f4", 5))
-_STATE_DTYPE = np.dtype([("tag", "u1"), ("size", "u1")]
-                        + [x for name, fmt, _ in _STATE_FIELDS for x in ((f"t_{name}", "u1"), (name, fmt))]
-                        + [("t_valid", "u1"), ("valid", "u1")])
+_STATE_FIELDS = (
+    ("center_x", "<f8", 1),
+    ("center_y", "<f8", 1),
+    ("center_z", "<f8", 1),
+    ("length", "<f4", 5),
+    ("width", "<f4", 5),
+    ("height", "<f4", 5),
+    ("heading", "<f4", 5),
+    ("velocity_x", "<f4", 5),
+    ("velocity_y", "<f4", 5),
+)
+_STATE_DTYPE = np.dtype(
+    [("tag", "u1"), ("size", "u1")]
+    + [x for name, fmt, _ in _STATE_FIELDS for x in ((f"t_{name}", "u1"), (name, fmt))]
+    + [("t_valid", "u1"), ("valid", "u1")]
+)
 _STATES_TAG = _tag(scenario_pb2.Track.DESCRIPTOR.fields_by_name["states"], 2)
 _INVALID_STATE = bytes([_STATES_TAG, 2, _tag(_OS["valid"], 0), 0])  # ObjectState(valid=False)
 _MP = map_pb2.MapPoint.DESCRIPTOR.fields_by_name
-_POINT_DTYPE = np.dtype([("tag", "u1"), ("size", "u1"), ("tx", "u1"), ("x", "<f8"), ("ty", "u1"), ("y", "<f8"),
-                         ("tz", "u1"), ("z", "<f8")])
+_POINT_DTYPE = np.dtype(
+    [("tag", "u1"), ("size", "u1"), ("tx", "u1"), ("x", "<f8"), ("ty", "u1"), ("y", "<f8"), ("tz", "u1"), ("z", "<f8")]
+)
 
 
-def _states_wire(w: np.ndarray, z: np.ndarray, dims: np.ndarray, h: np.ndarray, vx: np.ndarray, vy: np.ndarray,
-                 observed: np.ndarray) -> bytes:
+def _states_wire(
+    w: np.ndarray, z: np.ndarray, dims: np.ndarray, h: np.ndarray, vx: np.ndarray, vy: np.ndarray, observed: np.ndarray
+) -> bytes:
     """Wire bytes of ``Track.states`` (91 ``ObjectState``), the same message the field setters would build.
 
     Args: w (T, 2) world xy, z (T,), dims (T, 3), h / vx / vy (T,), observed (T,) bool (False: an all-default
@@ -64,7 +77,7 @@ def _states_wire(w: np.ndarray, z: np.ndarray, dims: np.ndarray, h: np.ndarray, 
     rec["valid"] = 1
     raw = rec.tobytes()
     size = _STATE_DTYPE.itemsize
-    return b"".join(raw[t * size: (t + 1) * size] if ok else _INVALID_STATE for t, ok in enumerate(observed.tolist()))
+    return b"".join(raw[t * size : (t + 1) * size] if ok else _INVALID_STATE for t, ok in enumerate(observed.tolist()))
 
 
 def _points_wire(msg: Any, field_name: str, w: np.ndarray, z: np.ndarray) -> bytes:
@@ -117,8 +130,9 @@ class _WorldFrame:
         """World xy (..., 2) of local points p (..., 2)."""
         p = np.asarray(p, dtype=float)
         c, s_, origin = self.cos, self.sin, self.origin
-        return np.stack([c * p[..., 0] - s_ * p[..., 1] + origin[0], s_ * p[..., 0] + c * p[..., 1] + origin[1]],
-                        axis=-1)
+        return np.stack(
+            [c * p[..., 0] - s_ * p[..., 1] + origin[0], s_ * p[..., 0] + c * p[..., 1] + origin[1]], axis=-1
+        )
 
     def rotate(self, vx: np.ndarray, vy: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         """World components of local vectors (vx, vy)."""
@@ -160,8 +174,9 @@ def write_scenario(scene: Scene, seed: int, index: int, split: str, rng: np.rand
     return sc
 
 
-def _write_tracks(sc: scenario_pb2.Scenario, scene: Scene, frame: _WorldFrame, rng: np.random.Generator,
-                  last_step: int) -> Tuple[np.ndarray, np.ndarray]:
+def _write_tracks(
+    sc: scenario_pb2.Scenario, scene: Scene, frame: _WorldFrame, rng: np.random.Generator, last_step: int
+) -> Tuple[np.ndarray, np.ndarray]:
     """Add one track per agent in ``scene.order``; returns the track ids (n,) by slot and the slot (n,) of each agent.
 
     Box sizes get a 0.4 % jitter per step (not the SDC's); states after ``last_step`` are invalid.
@@ -188,8 +203,13 @@ def _write_tracks(sc: scenario_pb2.Scenario, scene: Scene, frame: _WorldFrame, r
     return track_ids, track_index_of_agent
 
 
-def _write_labels(sc: scenario_pb2.Scenario, scene: Scene, rng: np.random.Generator, track_ids: np.ndarray,
-                  track_index_of_agent: np.ndarray) -> None:
+def _write_labels(
+    sc: scenario_pb2.Scenario,
+    scene: Scene,
+    rng: np.random.Generator,
+    track_ids: np.ndarray,
+    track_index_of_agent: np.ndarray,
+) -> None:
     """``sdc_track_index``, ``tracks_to_predict`` (turning tracks LEVEL_2 at 60 %) and ``objects_of_interest`` (a pair
     of the tracks to predict in half of the scenes that have two or more)."""
     sc.sdc_track_index = int(track_index_of_agent[scene.sdc_agent])
@@ -198,8 +218,11 @@ def _write_labels(sc: scenario_pb2.Scenario, scene: Scene, rng: np.random.Genera
         req = sc.tracks_to_predict.add()
         req.track_index = int(track_index_of_agent[a_i])
         turning = scene.agents[a_i].route_info in ("left", "right", "lane_change", "crossing")
-        req.difficulty = scenario_pb2.RequiredPrediction.LEVEL_2 if (turning and rng.random() < 0.6) else \
-            scenario_pb2.RequiredPrediction.LEVEL_1
+        req.difficulty = (
+            scenario_pb2.RequiredPrediction.LEVEL_2
+            if (turning and rng.random() < 0.6)
+            else scenario_pb2.RequiredPrediction.LEVEL_1
+        )
     if len(chosen) >= 2 and rng.random() < 0.5:
         pair = rng.choice(len(chosen), size=2, replace=False)
         sc.objects_of_interest.extend(sorted(int(track_ids[track_index_of_agent[chosen[k]]]) for k in pair))
@@ -249,8 +272,9 @@ def _write_lane(msg: map_pb2.LaneCenter, lane: Lane, frame: _WorldFrame) -> None
     msg.exit_lanes.extend(lane.exit)
     for store, nbs in ((msg.left_neighbors, lane.left_neighbors), (msg.right_neighbors, lane.right_neighbors)):
         for nid, s0, s1, n0, n1 in nbs:
-            store.add(feature_id=nid, self_start_index=s0, self_end_index=s1, neighbor_start_index=n0,
-                      neighbor_end_index=n1)
+            store.add(
+                feature_id=nid, self_start_index=s0, self_end_index=s1, neighbor_start_index=n0, neighbor_end_index=n1
+            )
     for store, bnds in ((msg.left_boundaries, lane.left_boundaries), (msg.right_boundaries, lane.right_boundaries)):
         for s0, s1, bid, btype in bnds:
             store.add(lane_start_index=s0, lane_end_index=s1, boundary_feature_id=bid, boundary_type=btype)

@@ -1,5 +1,5 @@
-"""The motion and observation knobs of the ``"womd"`` preset (:class:`MotionRealism`) and its named levels.
-"""
+"""The motion and observation knobs of the ``"womd"`` preset (:class:`MotionRealism`) and its named levels."""
+
 from __future__ import annotations
 
 import math
@@ -44,16 +44,25 @@ class MotionRealism:
 
     def __post_init__(self) -> None:
         """Reject negative, non-finite or (for the shares and probabilities) > 1 values and unknown models."""
-        for name in ("position_jitter_m", "heading_noise_rad", "velocity_noise_mps", "static_noise_share",
-                     "speed_variability", "lateral_wander_m", "lane_change_prob", "outlier_rate"):
+        for name in (
+            "position_jitter_m",
+            "heading_noise_rad",
+            "velocity_noise_mps",
+            "static_noise_share",
+            "speed_variability",
+            "lateral_wander_m",
+            "lane_change_prob",
+            "outlier_rate",
+        ):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and value >= 0 and math.isfinite(value)):
                 raise ValueError(f"MotionRealism.{name} must be a finite number >= 0, got {value!r}")
         if self.lane_change_prob > 1 or self.static_noise_share > 1 or self.outlier_rate > 1:
             raise ValueError("MotionRealism.lane_change_prob, static_noise_share and outlier_rate must be <= 1")
         if self.pedestrian_model not in ("social", "kinematic"):
-            raise ValueError(f"MotionRealism.pedestrian_model must be 'social' or 'kinematic', "
-                             f"got {self.pedestrian_model!r}")
+            raise ValueError(
+                f"MotionRealism.pedestrian_model must be 'social' or 'kinematic', got {self.pedestrian_model!r}"
+            )
 
     @classmethod
     def clean(cls) -> "MotionRealism":
@@ -62,11 +71,14 @@ class MotionRealism:
 
     def scaled(self, factor: float) -> "MotionRealism":
         """Every noise / variability knob times ``factor`` (lane changes and pedestrian model kept)."""
-        return replace(self, position_jitter_m=self.position_jitter_m * factor,
-                       heading_noise_rad=self.heading_noise_rad * factor,
-                       velocity_noise_mps=self.velocity_noise_mps * factor,
-                       speed_variability=self.speed_variability * factor,
-                       lateral_wander_m=self.lateral_wander_m * factor)
+        return replace(
+            self,
+            position_jitter_m=self.position_jitter_m * factor,
+            heading_noise_rad=self.heading_noise_rad * factor,
+            velocity_noise_mps=self.velocity_noise_mps * factor,
+            speed_variability=self.speed_variability * factor,
+            lateral_wander_m=self.lateral_wander_m * factor,
+        )
 
 
 REALISM_LEVELS: Dict[str, MotionRealism] = {

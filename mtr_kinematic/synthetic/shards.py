@@ -1,5 +1,5 @@
-"""TFRecord shards of synthetic scenarios, named like WOMD's, byte-identical for any worker count.
-"""
+"""TFRecord shards of synthetic scenarios, named like WOMD's, byte-identical for any worker count."""
+
 from __future__ import annotations
 
 import multiprocessing as mp
@@ -37,9 +37,17 @@ def _serialize(args: Tuple[int, int, str, str, Any]) -> bytes:
     return generate_scenario(seed, index, split, preset, realism).SerializeToString(deterministic=True)
 
 
-def write_synthetic_shards(out_dir: Union[str, "os.PathLike[str]"], num_scenarios: int, num_shards: int = 1,
-                           seed: int = 0, workers: int = 1, split: str = "training",
-                           progress: bool = False, preset: str = "womd", realism: Any = None) -> List[Path]:
+def write_synthetic_shards(
+    out_dir: Union[str, "os.PathLike[str]"],
+    num_scenarios: int,
+    num_shards: int = 1,
+    seed: int = 0,
+    workers: int = 1,
+    split: str = "training",
+    progress: bool = False,
+    preset: str = "womd",
+    realism: Any = None,
+) -> List[Path]:
     """Generate ``num_scenarios`` scenarios into ``num_shards`` TFRecord shards under ``out_dir``.
 
     Scenario ``i`` is ``generate_scenario(seed, i, split)``; shard ``k`` holds a contiguous block of

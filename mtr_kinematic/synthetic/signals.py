@@ -1,5 +1,5 @@
-"""Traffic-light states of the synthetic scenes: two-phase cycles as ``TrafficSignalLaneState`` values.
-"""
+"""Traffic-light states of the synthetic scenes: two-phase cycles as ``TrafficSignalLaneState`` values."""
+
 from __future__ import annotations
 
 from typing import Sequence, Tuple

@@ -7,6 +7,7 @@ stand at the kerb, cyclists ride at the right side of the outer lane, pedestrian
 cross at crosswalks or stand. Unprotected tracks get validity gaps (late appearance, early disappearance,
 short dropouts).
 """
+
 from __future__ import annotations
 
 from typing import Dict, List, Sequence
@@ -49,8 +50,9 @@ def generate_simple_scenario(seed: int, index: int, split: str, rng: np.random.G
 
 def _signal_states(layout: Layout) -> np.ndarray:
     """Signal state per (step, signal lane) as TrafficSignalLaneState enum values, (91, L) int."""
-    return two_phase_states([layout.signal_timing] * len(layout.signal_lanes),
-                            [group for _, group, _ in layout.signal_lanes])
+    return two_phase_states(
+        [layout.signal_timing] * len(layout.signal_lanes), [group for _, group, _ in layout.signal_lanes]
+    )
 
 
 def _choose_sdc(agents: Sequence[Agent]) -> int:
@@ -61,12 +63,13 @@ def _choose_sdc(agents: Sequence[Agent]) -> int:
     return cand_sdc[0]
 
 
-def _choose_tracks_to_predict(agents: Sequence[Agent], valid: np.ndarray, sdc_agent: int,
-                              rng: np.random.Generator) -> List[int]:
+def _choose_tracks_to_predict(
+    agents: Sequence[Agent], valid: np.ndarray, sdc_agent: int, rng: np.random.Generator
+) -> List[int]:
     """Agent indices of 1-8 tracks to predict: valid at step 10 with >= 5 valid past steps and >= half of the future
     valid; up to 2 pedestrians and 2 cyclists, then vehicles, moving ones first (the SDC if none qualifies)."""
     n = len(agents)
-    fut_frac = valid[:, CURRENT_TIME_INDEX + 1:].mean(axis=1)
+    fut_frac = valid[:, CURRENT_TIME_INDEX + 1 :].mean(axis=1)
     eligible = [i for i in range(n) if valid[i, CURRENT_TIME_INDEX] and fut_frac[i] >= 0.5 and valid[i, :11].sum() >= 5]
     by_type: Dict[int, List[int]] = {VEHICLE: [], PEDESTRIAN: [], CYCLIST: []}
     for i in rng.permutation(eligible):

@@ -1,6 +1,7 @@
 """Layouts of the ``"simple"`` preset: one intersection (3 or 4 arms) or one straight or curved road, with
 the routes vehicles can drive (local frame, metres).
 """
+
 from __future__ import annotations
 
 import math
@@ -85,8 +86,9 @@ def build_intersection(rng: np.random.Generator) -> Layout:
         n_out, n_in = arm_counts[i]
         length = float(rng.uniform(55.0, 95.0))
         kappa = float(rng.choice([0.0, 0.0, rng.uniform(-1 / 120, 1 / 120)]))
-        ref = integrate_reference(r0 * np.array([math.cos(angles[i]), math.sin(angles[i])]), angles[i],
-                                  [(12.0, 0.0), (length - 12.0, kappa)])
+        ref = integrate_reference(
+            r0 * np.array([math.cos(angles[i]), math.sin(angles[i])]), angles[i], [(12.0, 0.0), (length - 12.0, kappa)]
+        )
         road = Road(resample(ref), width, n_out, n_in, 0.0)
         mb.add_road(road, limit)
         roads.append(road)
@@ -122,8 +124,9 @@ def _corner_kerbs(mb: MapBuilder, roads: List[Road], angles: np.ndarray) -> None
                 mb.add_edge(np.stack([roads[a_i].left_edge[0], roads[b_i].right_edge[0]]), _RE.TYPE_ROAD_EDGE_BOUNDARY)
 
 
-def _connect(mb: MapBuilder, roads: List[Road], angles: np.ndarray, control: str,
-             limit: float) -> Tuple[List[Route], List[Tuple[int, int, np.ndarray]]]:
+def _connect(
+    mb: MapBuilder, roads: List[Road], angles: np.ndarray, control: str, limit: float
+) -> Tuple[List[Route], List[Tuple[int, int, np.ndarray]]]:
     """Connector lanes from every arm's incoming lanes to the other arms (straight: lane to lane; left: the innermost;
     right: the outermost), a route through each and a stop sign per arm when ``control`` is ``"stop"``.
 
@@ -194,8 +197,12 @@ def build_road(rng: np.random.Generator) -> Layout:
     road = Road(ref, width, n_fwd, n_bwd, median)
     freeway = n_fwd + n_bwd >= 5 and median > 0
     limit = _mph(rng, (55.0, 65.0)) if freeway else _mph(rng)
-    mb.add_road(road, limit, LANE_FREEWAY if freeway else LANE_SURFACE,
-                _RL.TYPE_SOLID_DOUBLE_YELLOW if rng.random() < 0.7 else _RL.TYPE_BROKEN_SINGLE_YELLOW)
+    mb.add_road(
+        road,
+        limit,
+        LANE_FREEWAY if freeway else LANE_SURFACE,
+        _RL.TYPE_SOLID_DOUBLE_YELLOW if rng.random() < 0.7 else _RL.TYPE_BROKEN_SINGLE_YELLOW,
+    )
     if not freeway and rng.random() < 0.35:
         mb.add_crosswalk(road, float(rng.uniform(0.3, 0.7)) * total, float(rng.uniform(3.0, 4.5)))
     if not freeway and rng.random() < 0.2:

@@ -1,6 +1,7 @@
 """Agents of the ``"simple"`` preset: bicycle-model vehicles and cyclists on the layout's routes, parked
 vehicles, pedestrians, and validity gaps (local frame, metres, rad, m/s).
 """
+
 from __future__ import annotations
 
 import math
@@ -11,8 +12,18 @@ import numpy as np
 from waymo_open_dataset.protos import map_pb2
 
 from .agents import Agent, cyclist_dims, pedestrian_dims, vehicle_dims
-from .constants import (CYCLIST, DT, LATERAL_ACCEL, MAX_ACCEL, MAX_DECEL, MAX_STEER, MAX_STEER_RATE, NUM_STEPS,
-                        PEDESTRIAN, VEHICLE)
+from .constants import (
+    CYCLIST,
+    DT,
+    LATERAL_ACCEL,
+    MAX_ACCEL,
+    MAX_DECEL,
+    MAX_STEER,
+    MAX_STEER_RATE,
+    NUM_STEPS,
+    PEDESTRIAN,
+    VEHICLE,
+)
 from .geometry import PathTable, arclength, extend_forward, offset, resample, stack_paths, wrap_angle
 from .simple_layouts import Layout
 
@@ -135,8 +146,9 @@ def simulate_bicycles(plans: List[BicyclePlan], signals: Optional[np.ndarray], r
 _LOOK = np.arange(1, 121, 3)  # path points (~60 m, every 1.5 m) searched for leaders
 
 
-def _leaders(pt: PathTable, idx: np.ndarray, x: np.ndarray, y: np.ndarray, psi: np.ndarray, v: np.ndarray,
-             length: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+def _leaders(
+    pt: PathTable, idx: np.ndarray, x: np.ndarray, y: np.ndarray, psi: np.ndarray, v: np.ndarray, length: np.ndarray
+) -> Tuple[np.ndarray, np.ndarray]:
     """Bumper gap (N,) m to each agent's leader along its path and the leader's speed (N,) (inf and 0 without one).
 
     A leader is another agent within 1.8 m of a point of my path ahead (the ~60 m after path index ``idx``, every
@@ -163,9 +175,18 @@ def _leaders(pt: PathTable, idx: np.ndarray, x: np.ndarray, y: np.ndarray, psi: 
     return gap, v_lead
 
 
-def _stop_line_obstacles(t: int, to_line: np.ndarray, v: np.ndarray, control: List[str], sig_col: np.ndarray,
-                         signals: Optional[np.ndarray], cleared: np.ndarray, waited: np.ndarray, gap: np.ndarray,
-                         v_lead: np.ndarray) -> None:
+def _stop_line_obstacles(
+    t: int,
+    to_line: np.ndarray,
+    v: np.ndarray,
+    control: List[str],
+    sig_col: np.ndarray,
+    signals: Optional[np.ndarray],
+    cleared: np.ndarray,
+    waited: np.ndarray,
+    gap: np.ndarray,
+    v_lead: np.ndarray,
+) -> None:
     """In place: the stop line (``to_line`` (N,) m ahead of the front) as a standing obstacle 1 m past it in ``gap`` /
     ``v_lead`` while it blocks; updates ``cleared`` and ``waited`` (N,).
 
@@ -205,8 +226,9 @@ def _desired_speed(rng: np.random.Generator, base: float) -> np.ndarray:
     return v
 
 
-def plan_vehicles(layout: Layout, rng: np.random.Generator, n_moving: int, n_cyclists: int,
-                  signal_col: Dict[int, int]) -> List[BicyclePlan]:
+def plan_vehicles(
+    layout: Layout, rng: np.random.Generator, n_moving: int, n_cyclists: int, signal_col: Dict[int, int]
+) -> List[BicyclePlan]:
     """Up to ``n_moving`` vehicles and ``n_cyclists`` cyclists on random routes of ``layout`` (12 tries per agent).
 
     Vehicles change lanes on 40 % of the multi-lane road routes; cyclists ride 0.9 m inside the right edge of their
@@ -238,8 +260,13 @@ def plan_vehicles(layout: Layout, rng: np.random.Generator, n_moving: int, n_cyc
                 k = route.lane_k
                 k1 = k + (1 if k == 0 else -1 if k == n_lanes - 1 else int(rng.choice([-1, 1])))
                 total_len = arclength(path)[-1]
-                path = road.change_path(route.forward, route.lane_k, k1, float(rng.uniform(0.15, 0.55)) * total_len,
-                                        float(rng.uniform(25.0, 50.0)))
+                path = road.change_path(
+                    route.forward,
+                    route.lane_k,
+                    k1,
+                    float(rng.uniform(0.15, 0.55)) * total_len,
+                    float(rng.uniform(25.0, 50.0)),
+                )
                 info = "lane_change"
         if kind == CYCLIST:
             if route.road is None and route.turn == "left":
@@ -262,8 +289,22 @@ def plan_vehicles(layout: Layout, rng: np.random.Generator, n_moving: int, n_cyc
         starts.append(p0)
         v_init = base * float(rng.uniform(0.3, 1.05)) if rng.random() < 0.85 else 0.0
         wheelbase = 0.6 * dims[0] if kind == VEHICLE else 1.05
-        plans.append(BicyclePlan(path, s0, v_init, _desired_speed(rng, base), wheelbase, dims[0], route.stop_s,
-                                 route.control, signal_col.get(route.signal_lane, -1), kind, dims, info))
+        plans.append(
+            BicyclePlan(
+                path,
+                s0,
+                v_init,
+                _desired_speed(rng, base),
+                wheelbase,
+                dims[0],
+                route.stop_s,
+                route.control,
+                signal_col.get(route.signal_lane, -1),
+                kind,
+                dims,
+                info,
+            )
+        )
     return plans
 
 
@@ -347,8 +388,8 @@ def validity_mask(rng: np.random.Generator, n: int, protected: np.ndarray) -> np
         if r < 0.2:
             valid[i, : int(rng.integers(1, 60))] = False
         elif r < 0.35:
-            valid[i, int(rng.integers(15, 90)):] = False
+            valid[i, int(rng.integers(15, 90)) :] = False
         elif r < 0.5:
             t0 = int(rng.integers(1, 85))
-            valid[i, t0: t0 + int(rng.integers(1, 8))] = False
+            valid[i, t0 : t0 + int(rng.integers(1, 8))] = False
     return valid

@@ -6,6 +6,7 @@ info files, upstream's names) plus ``DATA_ROOT/cluster_64_center_dict.pkl`` comp
 training split. Finished steps are skipped on a re-run (the preprocessing is resumable and the
 generator deterministic).
 """
+
 from __future__ import annotations
 
 import inspect
@@ -45,9 +46,17 @@ def _generator_kwargs(preset: Optional[str]) -> Dict[str, Any]:
     return {"preset": preset}
 
 
-def build_synthetic_workspace(root: Union[str, Path], num_train: int = 64, num_val: int = 16, num_test: int = 0,
-                              seed: int = 0, workers: int = 1, preset: Optional[str] = None,
-                              progress: bool = True, num_intention_points: int = 64) -> SyntheticWorkspace:
+def build_synthetic_workspace(
+    root: Union[str, Path],
+    num_train: int = 64,
+    num_val: int = 16,
+    num_test: int = 0,
+    seed: int = 0,
+    workers: int = 1,
+    preset: Optional[str] = None,
+    progress: bool = True,
+    num_intention_points: int = 64,
+) -> SyntheticWorkspace:
     """Generate, preprocess and cluster a synthetic WOMD set under ``root``.
 
     Args:
@@ -79,8 +88,16 @@ def build_synthetic_workspace(root: Union[str, Path], num_train: int = 64, num_v
         if marker.is_file():
             continue
         shards = max(1, min(4, n // 32))
-        write_synthetic_shards(folder, num_scenarios=n, num_shards=shards, seed=seed * 10 + i, workers=workers,
-                               split=split, progress=progress, **kwargs)
+        write_synthetic_shards(
+            folder,
+            num_scenarios=n,
+            num_shards=shards,
+            seed=seed * 10 + i,
+            workers=workers,
+            split=split,
+            progress=progress,
+            **kwargs,
+        )
         marker.touch()
     reports = preprocess_dataset(raw, processed, splits=todo, workers=workers, progress=progress)
     errors = [e for r in reports for e in r.errors]
@@ -94,18 +111,27 @@ def build_synthetic_workspace(root: Union[str, Path], num_train: int = 64, num_v
         cfg = load_config("cfgs/waymo/mtr_base_100pct.yaml")
         cfg.DATA_CONFIG.DATA_ROOT = str(processed)
         train = build_dataset(cfg.DATA_CONFIG, training=True)
-        save_intention_points(compute_intention_points(train, num_points=num_intention_points, seed=seed,
-                                                       progress=progress), ip)
+        save_intention_points(
+            compute_intention_points(train, num_points=num_intention_points, seed=seed, progress=progress), ip
+        )
     return SyntheticWorkspace(raw, processed, ip, {s: counts[s] for s in todo})
 
 
 def workspace_overrides(ws: SyntheticWorkspace, test_split: str = "validation") -> List[str]:
     """``--set`` arguments that point a stock config at the workspace (``test_split``: validation or testing)."""
-    out = ["DATA_CONFIG.DATA_ROOT", str(ws.data_root),
-           "MODEL.MOTION_DECODER.INTENTION_POINTS_FILE", str(ws.intention_points)]
+    out = [
+        "DATA_CONFIG.DATA_ROOT",
+        str(ws.data_root),
+        "MODEL.MOTION_DECODER.INTENTION_POINTS_FILE",
+        str(ws.intention_points),
+    ]
     if test_split == "testing":
-        out += ["DATA_CONFIG.SPLIT_DIR.test", "processed_scenarios_testing",
-                "DATA_CONFIG.INFO_FILE.test", "processed_scenarios_test_infos.pkl"]
+        out += [
+            "DATA_CONFIG.SPLIT_DIR.test",
+            "processed_scenarios_testing",
+            "DATA_CONFIG.INFO_FILE.test",
+            "processed_scenarios_test_infos.pkl",
+        ]
     elif test_split != "validation":
         raise ValueError(f"test_split must be validation or testing; got {test_split!r}")
     return out

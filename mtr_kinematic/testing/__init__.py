@@ -8,6 +8,7 @@
 
 Nothing here imports TensorFlow.
 """
+
 from __future__ import annotations
 
 from .batches import MAP_TYPE_IDS, WOMD_PREDICTED_TYPES, make_random_batch, num_agent_attributes

@@ -15,6 +15,7 @@ sampled along random curves), then derives every field from that world the way t
 
 Everything is deterministic in ``seed`` and lives on the CPU; nothing here imports TensorFlow.
 """
+
 from __future__ import annotations
 
 from typing import Any, Sequence
@@ -151,15 +152,15 @@ def _invalidate_steps(rng: np.random.Generator, tracks: np.ndarray, center_idx: 
         if a in centers:
             if a == int(center_idx[0]) and num_steps - num_past >= 8:
                 future = num_steps - num_past
-                valid[num_past + future // 3: num_past + future // 3 + 2] = False
-                valid[num_steps - max(2, future // 5):] = False
+                valid[num_past + future // 3 : num_past + future // 3 + 2] = False
+                valid[num_steps - max(2, future // 5) :] = False
             valid[rng.random(num_steps) < 0.03] = False
             valid[current] = True
         else:
             valid[rng.random(num_steps) < 0.08] = False
             mode = rng.integers(0, 4)
             if mode == 1:  # leaves the scene during the past
-                valid[int(rng.integers(1, num_past)):] = False
+                valid[int(rng.integers(1, num_past)) :] = False
             elif mode == 2:  # enters the scene during the past
                 valid[: int(rng.integers(1, num_past))] = False
             if not valid[:num_past].any():
@@ -179,7 +180,11 @@ def _last_true(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _agent_frame_scene(
-    tracks: np.ndarray, types: np.ndarray, center_idx: np.ndarray, sdc_idx: int, num_past: int,
+    tracks: np.ndarray,
+    types: np.ndarray,
+    center_idx: np.ndarray,
+    sdc_idx: int,
+    num_past: int,
     timestamps: np.ndarray,
 ) -> dict[str, np.ndarray]:
     """Agent-centric agent fields of one scene (shapes as the dataset's ``create_scene_level_data``)."""
@@ -209,11 +214,11 @@ def _agent_frame_scene(
     attrs[..., 12 + num_past] = np.sin(past[..., 6])
     attrs[..., 13 + num_past] = np.cos(past[..., 6])
     vel = past[..., 7:9]
-    attrs[..., 14 + num_past: 16 + num_past] = vel
+    attrs[..., 14 + num_past : 16 + num_past] = vel
     acc = np.zeros_like(vel)
     acc[:, :, 1:] = (vel[:, :, 1:] - vel[:, :, :-1]) / _DT
     acc[:, :, 0] = acc[:, :, 1] if num_past > 1 else 0.0
-    attrs[..., 16 + num_past: 18 + num_past] = acc
+    attrs[..., 16 + num_past : 18 + num_past] = acc
     attrs[~past_valid] = 0.0
 
     last_t, has_past = _last_true(past_valid)  # (C, A)

@@ -6,6 +6,7 @@ speeds and box sizes, some steps invalid, some tracks ending early). Predictions
 ground truth plus an offset that grows with the horizon (the first mode's smaller) and a random walk;
 scores from a Dirichlet draw; optional ``pred_covs`` (world frame, m^2).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -44,7 +45,7 @@ def synthetic_track(
     track[:, 6], track[:, 7], track[:, 8] = heading, vx, vy
     valid = rng.random(num_steps) > dropout
     if rng.random() < 0.1:  # leaves the scene early
-        valid[rng.integers(CURRENT_STEP + 1, num_steps):] = False
+        valid[rng.integers(CURRENT_STEP + 1, num_steps) :] = False
     valid[CURRENT_STEP] = True
     track[:, 9] = valid
     track[~valid, :9] = 0.0
@@ -60,7 +61,7 @@ def synthetic_predictions(
 ) -> dict[str, np.ndarray]:
     """``pred_trajs (K, 80, 2)``, ``pred_scores (K,)`` and (optionally) ``pred_covs (K, 80, 2, 2)`` for
     one ground-truth ``track`` (its invalid future steps hold the last valid position)."""
-    fut = track[CURRENT_STEP + 1:]
+    fut = track[CURRENT_STEP + 1 :]
     ok = fut[:, 9] > 0
     cur = track[CURRENT_STEP]
     # invalid future steps hold the last valid position (the current one before any)
@@ -111,14 +112,16 @@ def synthetic_result(
             track = synthetic_track(rng, otype, origin=origin)
             pred = synthetic_predictions(rng, track, num_modes, with_covs=with_covs)
             if not with_future:
-                track[CURRENT_STEP + 1:] = 0.0
-            scene.append({
-                "scenario_id": f"{seed:04x}{s:012x}",
-                **pred,
-                "object_id": int(1000 + j),
-                "object_type": otype,
-                "gt_trajs": track,
-                "track_index_to_predict": np.array(j, dtype=np.int64),
-            })
+                track[CURRENT_STEP + 1 :] = 0.0
+            scene.append(
+                {
+                    "scenario_id": f"{seed:04x}{s:012x}",
+                    **pred,
+                    "object_id": int(1000 + j),
+                    "object_type": otype,
+                    "gt_trajs": track,
+                    "track_index_to_predict": np.array(j, dtype=np.int64),
+                }
+            )
         result.append(scene)
     return result

@@ -5,6 +5,7 @@ The test oracle of :func:`mtr_kinematic.kinematics.rollout` and the baseline of
 multiplies explicit Jacobian matrices, ``P <- F P F^T + G Sigma_u G^T``; the others add the paper's printed
 terms one step at a time). Slow by design; same signature, conventions and result as ``rollout`` for F1-F4.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -41,8 +42,9 @@ class _Rows:
     sig_s: Tensor  # F4 speed std (paper) and speed / heading variances
     var_s: Tensor
     var_th: Tensor
-    out: dict[str, list[Tensor]] = field(default_factory=lambda: {k: [] for k in ("x", "y", "vx", "vy", "pxx", "pyy",
-                                                                                    "pxy")})
+    out: dict[str, list[Tensor]] = field(
+        default_factory=lambda: {k: [] for k in ("x", "y", "vx", "vy", "pxx", "pyy", "pxy")}
+    )
 
     def eye(self) -> Tensor:
         return torch.eye(4, dtype=self.x.dtype, device=self.x.device).expand(*self.x.shape, 4, 4).clone()
@@ -139,7 +141,10 @@ def _f4(r: _Rows, m: tuple[Tensor, Tensor], sd: Optional[tuple[Tensor, Tensor]])
 
 #: One Euler step (mean and, with stds, variance) of each of the paper's formulations.
 STEPS: dict[str, Callable[[_Rows, tuple[Tensor, Tensor], Optional[tuple[Tensor, Tensor]]], None]] = {
-    "F1": _f1, "F2": _f2, "F3": _f3, "F4": _f4,
+    "F1": _f1,
+    "F2": _f2,
+    "F3": _f3,
+    "F4": _f4,
 }
 
 
@@ -161,10 +166,27 @@ def rollout_stepwise(
     ini = resolve_init(init, mean.shape[:-2], mean, min_length=min_length)
     zero = torch.zeros_like(ini.vx0)
     propagate = variance in ("paper", "independent", "ekf")
-    rows = _Rows(x=zero, y=zero, vx=ini.vx0, vy=ini.vy0, s=ini.speed0, th=ini.heading0, length=ini.length,
-                 heading0=ini.heading0, variance=variance, dt=dt,
-                 P=torch.zeros(*zero.shape, 4, 4, dtype=mean.dtype, device=mean.device),
-                 pxx=zero, pyy=zero, pxy=zero, var_vx=zero, var_vy=zero, sig_s=zero, var_s=zero, var_th=zero)
+    rows = _Rows(
+        x=zero,
+        y=zero,
+        vx=ini.vx0,
+        vy=ini.vy0,
+        s=ini.speed0,
+        th=ini.heading0,
+        length=ini.length,
+        heading0=ini.heading0,
+        variance=variance,
+        dt=dt,
+        P=torch.zeros(*zero.shape, 4, 4, dtype=mean.dtype, device=mean.device),
+        pxx=zero,
+        pyy=zero,
+        pxy=zero,
+        var_vx=zero,
+        var_vy=zero,
+        sig_s=zero,
+        var_s=zero,
+        var_th=zero,
+    )
     step = STEPS[formulation]
     for k in range(mean.shape[-2]):
         sd = (std[..., k, 0], std[..., k, 1]) if propagate and std is not None else None

@@ -3,6 +3,7 @@
 A process killed at any point leaves either the old file or the new one, never a torn one; an
 unfinished write leaves at most a temporary file whose name starts with the given prefix.
 """
+
 from __future__ import annotations
 
 import contextlib

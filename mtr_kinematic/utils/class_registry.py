@@ -4,6 +4,7 @@ Upstream MTR keeps its registries as module-level ``__all__`` dicts; :class:`Reg
 subclass so it can stand in for one, but it rejects a second, different class under a name that is
 already taken, and its lookup error lists the names that are registered.
 """
+
 from __future__ import annotations
 
 from typing import Any, Callable, TypeVar
@@ -30,7 +31,7 @@ class Registry(dict):
         Registering the very same object twice is a no-op (idempotent imports); a different object
         under a taken name raises ``KeyError``.
         """
-        key = name or getattr(obj, "__name__")
+        key = name or obj.__name__
         if key in self and self[key] is not obj:
             raise KeyError(
                 f"{self.kind} registry: the name {key!r} is already registered to "
@@ -53,7 +54,5 @@ class Registry(dict):
     def get_checked(self, name: str, field: str = "NAME") -> Any:
         """Return the entry for ``name`` or raise a ``KeyError`` that lists the allowed names."""
         if name not in self:
-            raise KeyError(
-                f"unknown {self.kind} {field}={name!r}; allowed values: {sorted(self)}"
-            )
+            raise KeyError(f"unknown {self.kind} {field}={name!r}; allowed values: {sorted(self)}")
         return self[name]

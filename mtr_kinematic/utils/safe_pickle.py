@@ -17,6 +17,7 @@ Opt-out for a file the user trusts that holds other types: ``trusted=True``, the
 :data:`TRUST_ENV` (``MTR_KINEMATIC_TRUST_PICKLES=1``), or the tools' ``--trust_pickles`` flag, which
 sets it (so data-loader workers inherit it). Imports only the standard library and NumPy.
 """
+
 from __future__ import annotations
 
 import _compat_pickle
@@ -27,8 +28,21 @@ import pickle
 from pathlib import Path
 from typing import Any, BinaryIO, FrozenSet, Optional, Tuple, Union
 
-__all__ = ["ALLOWED_GLOBALS", "TRUST_ENV", "PickleLoadError", "UnsafePickleError", "CorruptPickleError",
-           "RestrictedUnpickler", "trust_requested", "add_trust_argument", "set_trust", "load", "loads", "load_file", "load_torch"]
+__all__ = [
+    "ALLOWED_GLOBALS",
+    "TRUST_ENV",
+    "PickleLoadError",
+    "UnsafePickleError",
+    "CorruptPickleError",
+    "RestrictedUnpickler",
+    "trust_requested",
+    "add_trust_argument",
+    "set_trust",
+    "load",
+    "loads",
+    "load_file",
+    "load_torch",
+]
 
 #: Environment variable that turns the restriction off for every load of the process and its children.
 TRUST_ENV = "MTR_KINEMATIC_TRUST_PICKLES"
@@ -80,9 +94,13 @@ def trust_requested() -> bool:
 
 def add_trust_argument(parser: Any) -> None:
     """The tools' ``--trust_pickles`` flag (an ``argparse`` parser); the tool calls :func:`set_trust` with it."""
-    parser.add_argument("--trust_pickles", action="store_true", default=False,
-                        help="load pickles and checkpoints that hold other types than containers, numbers, strings "
-                             "and NumPy arrays (such files can run code: only for files you trust)")
+    parser.add_argument(
+        "--trust_pickles",
+        action="store_true",
+        default=False,
+        help="load pickles and checkpoints that hold other types than containers, numbers, strings "
+        "and NumPy arrays (such files can run code: only for files you trust)",
+    )
 
 
 def set_trust(enabled: bool) -> None:
@@ -97,7 +115,7 @@ def _numpy_module(module: str) -> Any:
     """Import ``module``, mapping between ``numpy.core`` and ``numpy._core`` where only one exists."""
     for core in _NUMPY_CORE:
         if module == core or module.startswith(core + "."):
-            rest = module[len(core):]
+            rest = module[len(core) :]
             other = _NUMPY_CORE[1] if core == _NUMPY_CORE[0] else _NUMPY_CORE[0]
             import numpy
 
@@ -124,10 +142,12 @@ class _NdarrayClass:
 
 def _guarded(module: str, name: str, fn: Any, source: str) -> Any:
     """``fn``, or a wrapper that admits only the arguments its legitimate writers pass (see the module docstring)."""
+
     def refuse(call: str) -> None:
         raise UnsafePickleError(source, f"{module}.{name}({call})")
 
     if name == "_reconstruct":  # NumPy's __reduce__: _reconstruct(ndarray, (0,), b'b'); the data comes with BUILD
+
         def reconstruct(subtype: Any, shape: Any, dtype: Any) -> Any:
             if not isinstance(shape, tuple) or any(not isinstance(n, int) or n != 0 for n in shape):
                 refuse(f"shape={shape!r:.40}")
@@ -136,20 +156,25 @@ def _guarded(module: str, name: str, fn: Any, source: str) -> Any:
             import numpy
 
             return fn(numpy.ndarray, shape, dtype)
+
         return reconstruct
     if name == "ndarray":
         return _NdarrayClass(source)
     if name == "bytearray":  # pickle: bytearray(bytes) (protocols <= 4) or bytearray() for an empty one
+
         def make_bytearray(*args: Any) -> Any:
             if args and not isinstance(args[0], (bytes, bytearray, str)):
                 refuse(type(args[0]).__name__)
             return fn(*args)
+
         return make_bytearray
     if name == "encode":  # protocols <= 2 spell bytes as _codecs.encode(text, 'latin1')
+
         def encode(obj: Any, encoding: str = "utf-8", errors: str = "strict") -> Any:
             if encoding not in ("latin1", "latin-1", "utf-8", "utf8"):
                 refuse(repr(encoding)[:40])
             return fn(obj, encoding, errors)
+
         return encode
     return fn
 
@@ -185,7 +210,8 @@ def _unpickle(file: BinaryIO, source: str, trusted: Optional[bool]) -> Any:
     except Exception as err:  # noqa: BLE001 - whatever the bytes make pickle raise: one message naming the file
         raise CorruptPickleError(
             f"{source}: not a readable pickle ({type(err).__name__}: {str(err)[:200]}); is the file truncated "
-            "or not a pickle?") from err
+            "or not a pickle?"
+        ) from err
 
 
 def load(file: BinaryIO, source: Optional[str] = None, trusted: Optional[bool] = None) -> Any:
@@ -224,8 +250,7 @@ def _torch_numpy_globals() -> list:
     import numpy as np
 
     core = _numpy_module("numpy.core.multiarray")
-    return [core._reconstruct, core.scalar, np.ndarray, np.dtype,
-            *{type(np.dtype(c)) for c in _NUMPY_DTYPE_CODES}]
+    return [core._reconstruct, core.scalar, np.ndarray, np.dtype, *{type(np.dtype(c)) for c in _NUMPY_DTYPE_CODES}]
 
 
 def _refused_torch_globals(path: Path, err: Exception) -> list:
@@ -243,8 +268,7 @@ def _refused_torch_globals(path: Path, err: Exception) -> list:
     return [n for n in names if n not in allowed]
 
 
-def load_torch(path: Union[str, "os.PathLike[str]"], map_location: Any = "cpu",
-               trusted: Optional[bool] = None) -> Any:
+def load_torch(path: Union[str, "os.PathLike[str]"], map_location: Any = "cpu", trusted: Optional[bool] = None) -> Any:
     """``torch.load`` of a checkpoint with ``weights_only=True`` plus NumPy arrays and scalars (forks pickle
     those); with ``trusted`` (or :data:`TRUST_ENV`), plain ``weights_only=False``.
 
@@ -269,8 +293,10 @@ def load_torch(path: Union[str, "os.PathLike[str]"], map_location: Any = "cpu",
         refused = [] if trusted else _refused_torch_globals(p, err)
         if refused:
             raise UnsafePickleError(str(p), refused[0], "tensors, " + _ALLOWED_TEXT) from None
-        raise CorruptPickleError(f"{p}: not a readable torch file ({type(err).__name__}: {_torch_reason(err)}); "
-                                 "is it truncated or not a checkpoint?") from err
+        raise CorruptPickleError(
+            f"{p}: not a readable torch file ({type(err).__name__}: {_torch_reason(err)}); "
+            "is it truncated or not a checkpoint?"
+        ) from err
 
 
 def _torch_reason(err: Exception) -> str:

@@ -4,6 +4,7 @@ A tool handed a malformed file ends with exit code :data:`USER_ERROR_EXIT_CODE` 
 ``<prog>: error: <file>: <what is wrong>``, never a traceback; an unexpected failure (a bug) still
 prints its traceback (exit code 1). ``with about(path): ...`` names the file an input error came from.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -12,8 +13,7 @@ import pickle
 import sys
 from typing import Callable, Iterator, Optional, Tuple, Type
 
-__all__ = ["USER_ERROR_EXIT_CODE", "INPUT_ERRORS", "InputFileError", "one_line_error", "about",
-           "run_reporting_errors"]
+__all__ = ["USER_ERROR_EXIT_CODE", "INPUT_ERRORS", "InputFileError", "one_line_error", "about", "run_reporting_errors"]
 
 #: Exit code of an error the user can fix.
 USER_ERROR_EXIT_CODE = 2
@@ -24,8 +24,15 @@ class InputFileError(ValueError):
 
 
 #: What malformed input raises (a refused or torn pickle is an ``UnpicklingError`` and a ``ValueError``).
-INPUT_ERRORS: Tuple[Type[BaseException], ...] = (ValueError, KeyError, TypeError, IndexError, OverflowError,
-                                                 OSError, pickle.UnpicklingError)
+INPUT_ERRORS: Tuple[Type[BaseException], ...] = (
+    ValueError,
+    KeyError,
+    TypeError,
+    IndexError,
+    OverflowError,
+    OSError,
+    pickle.UnpicklingError,
+)
 
 
 def one_line_error(err: BaseException, source: Optional["os.PathLike[str]"] = None) -> str:

@@ -6,6 +6,7 @@ the after-training evaluations), read with tensorboard's ``EventAccumulator``. W
 tag at the same step, the newest file wins. Eval scalars are logged per epoch: give ``iters_per_epoch``
 to put them on the iteration axis of the loss.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -90,8 +91,9 @@ def mean_curves(run_dirs: Sequence[str | Path], keys: Sequence[str]) -> dict[str
     return mean_scalar_curves([read_scalars(r) for r in run_dirs], keys)
 
 
-def mean_scalar_curves(runs: Sequence[Mapping[str, Sequence[Sequence[float]]]],
-                       keys: Sequence[str]) -> dict[str, Curve]:
+def mean_scalar_curves(
+    runs: Sequence[Mapping[str, Sequence[Sequence[float]]]], keys: Sequence[str]
+) -> dict[str, Curve]:
     """``key -> Curve`` of each scalar in ``keys`` over several runs given as :func:`read_scalars`' dicts
     (``tag -> [(step, value), ...]``; e.g. the per-epoch scalars a study record keeps)."""
     per_step: dict[str, dict[int, list[float]]] = {k: {} for k in keys}
@@ -99,8 +101,10 @@ def mean_scalar_curves(runs: Sequence[Mapping[str, Sequence[Sequence[float]]]],
         for k in keys:
             for step, value in scalars.get(k, []):
                 per_step[k].setdefault(int(step), []).append(float(value))
-    return {k: [(s, sum(v) / len(v), min(v), max(v), len(v)) for s, v in sorted(steps.items())]
-            for k, steps in per_step.items()}
+    return {
+        k: [(s, sum(v) / len(v), min(v), max(v), len(v)) for s, v in sorted(steps.items())]
+        for k, steps in per_step.items()
+    }
 
 
 def mean_curve(run_dirs: Sequence[str | Path], key: str) -> Curve:
@@ -124,9 +128,13 @@ def line_looks(labels: Iterable[str]) -> Dict[str, Tuple[str, str]]:
     colours, and no two labels share both colour and style.
     """
     families = sorted({_family(g) for g in labels})
-    return {g: (f"C{families.index(_family(g)) % 10}",
-                "--" if g.endswith("_ekf") else ":" if g.endswith("_residual") else "-." if g == "mixed" else "-")
-            for g in labels}
+    return {
+        g: (
+            f"C{families.index(_family(g)) % 10}",
+            "--" if g.endswith("_ekf") else ":" if g.endswith("_residual") else "-." if g == "mixed" else "-",
+        )
+        for g in labels
+    }
 
 
 def plot_mean_curves(

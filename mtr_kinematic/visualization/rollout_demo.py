@@ -9,6 +9,7 @@ trajectory and differ only in how the uncertainty of their own per-step quantiti
 Uses matplotlib's object-oriented Agg canvas (no pyplot, no global backend switch); matplotlib is
 imported only when the demo runs.
 """
+
 from __future__ import annotations
 
 import math
@@ -109,8 +110,15 @@ def run_rollout_demo(out_path: Union[str, Path], variance: str = "ekf", every: i
         ax.set_xlabel("x [m] (agent frame)")
         ax.set_ylabel("y [m]")
         sx, sy = res.std[0, -1].tolist()
-        ax.text(0.02, 0.97, f"8 s: sigma_x {sx:.2f} m, sigma_y {sy:.2f} m, rho {res.rho[0, -1].item():+.2f}",
-                transform=ax.transAxes, va="top", fontsize=8, bbox=dict(fc="white", alpha=0.8, lw=0))
+        ax.text(
+            0.02,
+            0.97,
+            f"8 s: sigma_x {sx:.2f} m, sigma_y {sy:.2f} m, rho {res.rho[0, -1].item():+.2f}",
+            transform=ax.transAxes,
+            va="top",
+            fontsize=8,
+            bbox=dict(fc="white", alpha=0.8, lw=0),
+        )
     handles = [
         Line2D([], [], color="gray", lw=2, label="mean trajectory"),
         Patch(facecolor="gray", alpha=0.45, label=f"1-sigma ({variance})"),

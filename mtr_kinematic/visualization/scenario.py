@@ -6,6 +6,7 @@ and, optionally, the scenario pickle written by the preprocessing (``map_infos``
 (P, 7)`` and per-feature ``polyline_index``; ``track_infos['trajs'] (N, 91, 10)``). World frame, metres.
 matplotlib is imported inside the functions (object-oriented Agg canvas, no pyplot).
 """
+
 from __future__ import annotations
 
 import math
@@ -58,8 +59,9 @@ def _draw_map(ax: Any, scene: Mapping[str, Any]) -> None:
                 ax.plot(points[start, 0], points[start, 1], ".", color=style["color"], ms=2, zorder=1)
 
 
-def _draw_scenario(ax: Any, objects: Sequence[Mapping[str, Any]], scene: Mapping[str, Any] | None, num_modes: int,
-                   every: int) -> tuple[list[np.ndarray], bool]:
+def _draw_scenario(
+    ax: Any, objects: Sequence[Mapping[str, Any]], scene: Mapping[str, Any] | None, num_modes: int, every: int
+) -> tuple[list[np.ndarray], bool]:
     """Draw one scenario's map, histories, ground truth and top modes into ``ax``.
 
     Returns the points the view must contain (world xy, m) and whether any 1-sigma ellipse was drawn.
@@ -78,7 +80,7 @@ def _draw_scenario(ax: Any, objects: Sequence[Mapping[str, Any]], scene: Mapping
     has_covs = False
     for obj in objects:
         gt = np.asarray(obj["gt_trajs"])
-        hist, fut = gt[: CURRENT_STEP + 1], gt[CURRENT_STEP + 1:]
+        hist, fut = gt[: CURRENT_STEP + 1], gt[CURRENT_STEP + 1 :]
         ok_h, ok_f = hist[:, 9] > 0, fut[:, 9] > 0
         ax.plot(hist[ok_h, 0], hist[ok_h, 1], color="k", lw=1.6, zorder=4)
         if ok_f.any():
@@ -100,8 +102,18 @@ def _draw_scenario(ax: Any, objects: Sequence[Mapping[str, Any]], scene: Mapping
                 ax.plot(pred[k, t, 0], pred[k, t, 1], "o", color=col, ms=2.5, zorder=8)
                 if covs is not None:
                     has_covs = True
-                    ax.add_patch(ellipse_patch(np.asarray(covs)[k, t], pred[k, t], 1.0, facecolor=col, alpha=0.18,
-                                               edgecolor=col, lw=0.7, zorder=6))
+                    ax.add_patch(
+                        ellipse_patch(
+                            np.asarray(covs)[k, t],
+                            pred[k, t],
+                            1.0,
+                            facecolor=col,
+                            alpha=0.18,
+                            edgecolor=col,
+                            lw=0.7,
+                            zorder=6,
+                        )
+                    )
         extent.append(cur[None, 0:2])
     return extent, has_covs
 
@@ -163,8 +175,9 @@ def plot_scenario(
     extent, has_covs = _draw_scenario(ax, objects, scene, num_modes, every)
     _set_view(ax, np.concatenate(extent, 0), margin)
     ax.legend(handles=_legend_handles(num_modes, has_covs, every), loc="upper left", fontsize=7, framealpha=0.85)
-    ax.set_title(f"scenario {objects[0]['scenario_id']}: {len(objects)} predicted agent(s), top {num_modes} modes",
-                 fontsize=10)
+    ax.set_title(
+        f"scenario {objects[0]['scenario_id']}: {len(objects)} predicted agent(s), top {num_modes} modes", fontsize=10
+    )
     fig.tight_layout()
     fig.savefig(out)
     return out
@@ -261,8 +274,9 @@ def plot_side_by_side(
     """
     if not results:
         raise ValueError("plot_side_by_side needs at least one (title, pred_dicts) result")
-    by_id = [{str(objs[0]["scenario_id"]): objs for objs in group_by_scenario(flatten_predictions(r))}
-             for _, r in results]
+    by_id = [
+        {str(objs[0]["scenario_id"]): objs for objs in group_by_scenario(flatten_predictions(r))} for _, r in results
+    ]
     wanted = [str(i) for i in ids] if ids else list(by_id[0])[:num]
     out = []
     for sid in wanted:

@@ -1,4 +1,5 @@
 """Building blocks of the portable MTR backbone (same module names and parameters as upstream)."""
+
 from .attention import MultiheadAttention, MultiheadAttentionLocal
 from .decoder_layer import TransformerDecoderLayer
 from .encoder_layer import TransformerEncoderLayer

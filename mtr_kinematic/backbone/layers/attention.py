@@ -11,6 +11,7 @@ Parameter names and shapes (``in_proj_weight``, ``in_proj_bias``, ``q/k/v_proj_w
 ``bias_v``, ``out_proj.weight``, ``out_proj.bias``) are the checkpoint format and match upstream.
 With ``without_weight=True`` only ``out_proj`` exists: queries/keys/values are used as given.
 """
+
 from __future__ import annotations
 
 import math
@@ -22,10 +23,17 @@ import torch.nn.functional as F
 from torch.nn.init import constant_, xavier_normal_, xavier_uniform_
 
 from .. import kernels
+from ..ops.local_attention import (
+    LocalAttentionKernel,
+    choose_kernel,
+    dense_layout_attention,
+    gathered_attention,
+    local_attention_values,
+    local_attention_weights,
+    masked_dense_attention,
+)
 from .dropout import draw_drop_mask
 from .dropout import dropout as _dropout
-from ..ops.local_attention import (LocalAttentionKernel, choose_kernel, dense_layout_attention, gathered_attention,
-                                   local_attention_values, local_attention_weights, masked_dense_attention)
 
 __all__ = ["MultiheadAttention", "MultiheadAttentionLocal"]
 
@@ -63,8 +71,21 @@ class MultiheadAttention(nn.Module):
         without_weight: no input projections (only ``out_proj``); q/k/v are used as given.
     """
 
-    def __init__(self, embed_dim, num_heads, dropout=0., bias=True, add_bias_kv=False, add_zero_attn=False,
-                 kdim=None, vdim=None, batch_first=False, device=None, dtype=None, without_weight=False) -> None:
+    def __init__(
+        self,
+        embed_dim,
+        num_heads,
+        dropout=0.0,
+        bias=True,
+        add_bias_kv=False,
+        add_zero_attn=False,
+        kdim=None,
+        vdim=None,
+        batch_first=False,
+        device=None,
+        dtype=None,
+        without_weight=False,
+    ) -> None:
         super().__init__()
         factory = {"device": device, "dtype": dtype}
         self.embed_dim = int(embed_dim)
@@ -103,8 +124,15 @@ class MultiheadAttention(nn.Module):
             self.register_parameter("bias_v", None)
 
         if self.without_weight:
-            for name in ("in_proj_weight", "q_proj_weight", "k_proj_weight", "v_proj_weight",
-                         "in_proj_bias", "bias_k", "bias_v"):
+            for name in (
+                "in_proj_weight",
+                "q_proj_weight",
+                "k_proj_weight",
+                "v_proj_weight",
+                "in_proj_bias",
+                "bias_k",
+                "bias_v",
+            ):
                 self.register_parameter(name, None)
             if self.out_proj.bias is not None:
                 constant_(self.out_proj.bias, 0.0)
@@ -136,8 +164,15 @@ class MultiheadAttention(nn.Module):
             return query, key, value
         return F.linear(query, w_q, b_q), F.linear(key, w_k, b_k), F.linear(value, w_v, b_v)
 
-    def forward(self, query: Tensor, key: Tensor, value: Tensor, key_padding_mask: Optional[Tensor] = None,
-                need_weights: bool = True, attn_mask: Optional[Tensor] = None) -> tuple[Tensor, Optional[Tensor]]:
+    def forward(
+        self,
+        query: Tensor,
+        key: Tensor,
+        value: Tensor,
+        key_padding_mask: Optional[Tensor] = None,
+        need_weights: bool = True,
+        attn_mask: Optional[Tensor] = None,
+    ) -> tuple[Tensor, Optional[Tensor]]:
         """Attend ``query`` to ``key``/``value``.
 
         Args:
@@ -158,8 +193,9 @@ class MultiheadAttention(nn.Module):
         if query.shape[-1] != self.embed_dim:
             raise ValueError(f"MultiheadAttention: query width {query.shape[-1]} != embed_dim {self.embed_dim}")
         if key.shape[:2] != value.shape[:2]:
-            raise ValueError(f"MultiheadAttention: key {tuple(key.shape)} and value {tuple(value.shape)} "
-                             "must share (S, N)")
+            raise ValueError(
+                f"MultiheadAttention: key {tuple(key.shape)} and value {tuple(value.shape)} must share (S, N)"
+            )
         h, dq, dv = self.num_heads, self.head_dim, self.vdim // self.num_heads
 
         q, k, v = self._project(query, key, value)
@@ -172,8 +208,9 @@ class MultiheadAttention(nn.Module):
                 mask = mask.unsqueeze(0)
             elif mask.dim() == 3:
                 if mask.shape != (bsz * h, tgt_len, key.shape[0]):
-                    raise RuntimeError(f"3-D attn_mask must be {(bsz * h, tgt_len, key.shape[0])}, "
-                                       f"got {tuple(mask.shape)}")
+                    raise RuntimeError(
+                        f"3-D attn_mask must be {(bsz * h, tgt_len, key.shape[0])}, got {tuple(mask.shape)}"
+                    )
             else:
                 raise RuntimeError(f"attn_mask must be 2-D or 3-D, got {mask.dim()}-D")
         kpm = key_padding_mask
@@ -236,8 +273,16 @@ class MultiheadAttentionLocal(nn.Module):
             list length and the keys per sample). Not part of the checkpoint.
     """
 
-    def __init__(self, embed_dim, num_heads, dropout=0.0, without_weight=False, version='v2', vdim=None,
-                 kernel: LocalAttentionKernel = "auto"):
+    def __init__(
+        self,
+        embed_dim,
+        num_heads,
+        dropout=0.0,
+        without_weight=False,
+        version="v2",
+        vdim=None,
+        kernel: LocalAttentionKernel = "auto",
+    ):
         super().__init__()
         if version not in ("v1", "v2"):
             raise ValueError(f"MultiheadAttentionLocal: version must be 'v1' or 'v2', got {version!r}")
@@ -321,8 +366,9 @@ class MultiheadAttentionLocal(nn.Module):
             raise ValueError(f"MultiheadAttentionLocal: query width {embed_dim} != embed_dim {self.embed_dim}")
         if vdim is None:
             if key.shape != value.shape:
-                raise ValueError(f"MultiheadAttentionLocal: key {tuple(key.shape)} and value {tuple(value.shape)} "
-                                 "differ; pass vdim=")
+                raise ValueError(
+                    f"MultiheadAttentionLocal: key {tuple(key.shape)} and value {tuple(value.shape)} differ; pass vdim="
+                )
             vdim = embed_dim
         if vdim % self.num_heads != 0:
             raise ValueError(f"MultiheadAttentionLocal: vdim={vdim} must be a multiple of num_heads={self.num_heads}")
@@ -351,31 +397,65 @@ class MultiheadAttentionLocal(nn.Module):
 
         if path != "cpu":
             p = self.dropout if self.training else 0.0
-            if (path == "device" and dense_layout is not None and not need_weights
-                    and relative_atten_weights is None):
-                out, probs = dense_layout_attention(q, k, v, index_pair, dense_layout[0], dense_layout[1],
-                                                    blocked=attn_mask, dropout_p=p, training=self.training), None
+            if path == "device" and dense_layout is not None and not need_weights and relative_atten_weights is None:
+                out, probs = (
+                    dense_layout_attention(
+                        q,
+                        k,
+                        v,
+                        index_pair,
+                        dense_layout[0],
+                        dense_layout[1],
+                        blocked=attn_mask,
+                        dropout_p=p,
+                        training=self.training,
+                    ),
+                    None,
+                )
             else:
-                out, probs = gathered_attention(q, k, v, index_pair, index_pair_batch, key_batch_cnt, blocked=attn_mask,
-                                                relative_weights=relative_atten_weights, dropout_p=p,
-                                                training=self.training, gather_by_index=path == "device",
-                                                recompute=path == "device")
+                out, probs = gathered_attention(
+                    q,
+                    k,
+                    v,
+                    index_pair,
+                    index_pair_batch,
+                    key_batch_cnt,
+                    blocked=attn_mask,
+                    relative_weights=relative_atten_weights,
+                    dropout_p=p,
+                    training=self.training,
+                    gather_by_index=path == "device",
+                    recompute=path == "device",
+                )
             out = F.linear(out.reshape(total_q, vdim), self.out_proj.weight, self.out_proj.bias)
             return out, (probs.sum(dim=-1) / h if need_weights else None)
 
-        if (not need_weights and relative_atten_weights is None
-                and choose_kernel(self.kernel, index_pair.shape[1], key_batch_cnt) == "dense"):
+        if (
+            not need_weights
+            and relative_atten_weights is None
+            and choose_kernel(self.kernel, index_pair.shape[1], key_batch_cnt) == "dense"
+        ):
             p = self.dropout if self.training else 0.0
-            out = masked_dense_attention(q, k, v, index_pair, index_pair_batch, key_batch_cnt, blocked=attn_mask,
-                                         dropout_p=p, draw_mask=lambda shape: draw_drop_mask(shape, p, q.device))
+            out = masked_dense_attention(
+                q,
+                k,
+                v,
+                index_pair,
+                index_pair_batch,
+                key_batch_cnt,
+                blocked=attn_mask,
+                dropout_p=p,
+                draw_mask=lambda shape: draw_drop_mask(shape, p, q.device),
+            )
             if out is not None:
                 return F.linear(out.reshape(total_q, vdim), self.out_proj.weight, self.out_proj.bias), None
 
         blocked = index_pair < 0
         if attn_mask is not None:
             blocked = blocked | attn_mask.bool()
-        logits = local_attention_weights(q, k, index_pair, index_pair_batch, key_batch_cnt, kernel=self.kernel,
-                                         zero_invalid=False)
+        logits = local_attention_weights(
+            q, k, index_pair, index_pair_batch, key_batch_cnt, kernel=self.kernel, zero_invalid=False
+        )
         if relative_atten_weights is not None:
             logits = logits + relative_atten_weights
         # blocked entries -inf through one broadcast add (a bool masked_fill over (Q, L, H) is a scalar loop, in

@@ -10,6 +10,7 @@ the first layer) | projected sine embedding of the query's anchor point]`` and t
 Parameter names are fixed by the checkpoint format (``sa_*``, ``ca_*``, ``self_attn``, ``cross_attn``,
 ``linear1/2``, ``norm1/2/3``).
 """
+
 from __future__ import annotations
 
 from typing import Callable, Optional
@@ -68,9 +69,13 @@ class TransformerDecoderLayer(nn.Module):
         if d_model % nhead != 0:
             raise ValueError(f"TransformerDecoderLayer: d_model={d_model} must be divisible by nhead={nhead}")
         if activation not in _ACTIVATIONS:
-            raise ValueError(f"TransformerDecoderLayer: activation={activation!r}; allowed values: {sorted(_ACTIVATIONS)}")
+            raise ValueError(
+                f"TransformerDecoderLayer: activation={activation!r}; allowed values: {sorted(_ACTIVATIONS)}"
+            )
         if normalize_before:
-            raise ValueError("TransformerDecoderLayer: normalize_before=True (pre-norm) is not implemented; MTR uses post-norm (False)")
+            raise ValueError(
+                "TransformerDecoderLayer: normalize_before=True (pre-norm) is not implemented; MTR uses post-norm (False)"
+            )
 
         def linear() -> nn.Linear:
             return nn.Linear(d_model, d_model)
@@ -192,14 +197,26 @@ class TransformerDecoderLayer(nn.Module):
 
         if self.use_local_attn:
             if index_pair is None or key_batch_cnt is None or index_pair_batch is None:
-                raise ValueError("TransformerDecoderLayer(use_local_attn=True) needs key_batch_cnt, index_pair and index_pair_batch")
+                raise ValueError(
+                    "TransformerDecoderLayer(use_local_attn=True) needs key_batch_cnt, index_pair and index_pair_batch"
+                )
             if index_pair.shape[0] != q.shape[0]:
-                raise ValueError(f"TransformerDecoderLayer: index_pair has {index_pair.shape[0]} rows for {q.shape[0]} queries")
+                raise ValueError(
+                    f"TransformerDecoderLayer: index_pair has {index_pair.shape[0]} rows for {q.shape[0]} queries"
+                )
             query_batch_cnt = torch.full_like(key_batch_cnt, num_queries)
             attended = self.cross_attn(
-                query=q, key=k, value=v, index_pair=index_pair, query_batch_cnt=query_batch_cnt,
-                key_batch_cnt=key_batch_cnt, index_pair_batch=index_pair_batch, attn_mask=None, vdim=width,
-                need_weights=False, dense_layout=(num_queries, memory.shape[0] // max(1, batch_size)),
+                query=q,
+                key=k,
+                value=v,
+                index_pair=index_pair,
+                query_batch_cnt=query_batch_cnt,
+                key_batch_cnt=key_batch_cnt,
+                index_pair_batch=index_pair_batch,
+                attn_mask=None,
+                vdim=width,
+                need_weights=False,
+                dense_layout=(num_queries, memory.shape[0] // max(1, batch_size)),
             )[0]
         else:
             attended = self.cross_attn(

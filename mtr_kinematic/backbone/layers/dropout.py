@@ -9,6 +9,7 @@ same seed (a different draw, the same distribution); runs stay reproducible unde
 depend on the thread count. Where the kernel path (:mod:`..kernels`) is not ``cpu``, for ``p`` of 0 or 1 and
 outside training it is ``F.dropout``. Speed and memory: ``benchmarks/bench_dropout.py``.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -63,7 +64,7 @@ def draw_drop_mask(shape: torch.Size | tuple[int, ...], p: float, device: torch.
             stream = np.random.PCG64(seeds[k])
             for lo in range(k * PART_ELEMS, min(n, (k + 1) * PART_ELEMS), _DRAW_ELEMS):
                 hi = min(n, (k + 1) * PART_ELEMS, lo + _DRAW_ELEMS)
-                halves = stream.random_raw((hi - lo + 1) // 2).view(np.int32)[:hi - lo]  # two per 64-bit word
+                halves = stream.random_raw((hi - lo + 1) // 2).view(np.int32)[: hi - lo]  # two per 64-bit word
                 np.less(np.bitwise_and(halves, (1 << _BITS) - 1, out=halves), threshold, out=drop_np[lo:hi])
 
     spread_blocks(run, range(parts))
@@ -101,7 +102,11 @@ class _MaskedScale(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad):
         (drop,) = ctx.saved_tensors
-        return masked_scale(grad, drop, ctx.scale, torch.empty_like(grad, memory_format=torch.contiguous_format)), None, None
+        return (
+            masked_scale(grad, drop, ctx.scale, torch.empty_like(grad, memory_format=torch.contiguous_format)),
+            None,
+            None,
+        )
 
 
 class _ReluDropout(torch.autograd.Function):

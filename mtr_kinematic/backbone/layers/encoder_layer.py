@@ -4,6 +4,7 @@
 (``MultiheadAttentionLocal``; inputs ``(T, d)``). ``use_local_attn=False``: dense attention over a
 sequence-first batch (``MultiheadAttention``; inputs ``(S, B, d)`` with a key padding mask).
 """
+
 from __future__ import annotations
 
 from typing import Callable, Optional
@@ -42,8 +43,16 @@ class TransformerEncoderLayer(nn.Module):
         use_local_attn: local (index-list) attention instead of dense attention.
     """
 
-    def __init__(self, d_model, nhead, dim_feedforward=2048, dropout=0.1, activation="relu",
-                 normalize_before=False, use_local_attn=False):
+    def __init__(
+        self,
+        d_model,
+        nhead,
+        dim_feedforward=2048,
+        dropout=0.1,
+        activation="relu",
+        normalize_before=False,
+        use_local_attn=False,
+    ):
         super().__init__()
         self.use_local_attn = bool(use_local_attn)
         if self.use_local_attn:
@@ -64,28 +73,53 @@ class TransformerEncoderLayer(nn.Module):
     def with_pos_embed(tensor: torch.Tensor, pos: Optional[torch.Tensor]) -> torch.Tensor:
         return tensor if pos is None else tensor + pos
 
-    def _attend(self, qk: torch.Tensor, value: torch.Tensor, src_mask, src_key_padding_mask,
-                index_pair, query_batch_cnt, key_batch_cnt, index_pair_batch) -> torch.Tensor:
+    def _attend(
+        self,
+        qk: torch.Tensor,
+        value: torch.Tensor,
+        src_mask,
+        src_key_padding_mask,
+        index_pair,
+        query_batch_cnt,
+        key_batch_cnt,
+        index_pair_batch,
+    ) -> torch.Tensor:
         if self.use_local_attn:
             if index_pair is None or key_batch_cnt is None or index_pair_batch is None:
-                raise ValueError("TransformerEncoderLayer(use_local_attn=True) needs index_pair, key_batch_cnt "
-                                 "and index_pair_batch")
-            return self.self_attn(qk, qk, value, index_pair=index_pair, query_batch_cnt=query_batch_cnt,
-                                  key_batch_cnt=key_batch_cnt, index_pair_batch=index_pair_batch,
-                                  attn_mask=src_mask, need_weights=False)[0]
-        return self.self_attn(qk, qk, value, attn_mask=src_mask, key_padding_mask=src_key_padding_mask,
-                              need_weights=False)[0]
+                raise ValueError(
+                    "TransformerEncoderLayer(use_local_attn=True) needs index_pair, key_batch_cnt and index_pair_batch"
+                )
+            return self.self_attn(
+                qk,
+                qk,
+                value,
+                index_pair=index_pair,
+                query_batch_cnt=query_batch_cnt,
+                key_batch_cnt=key_batch_cnt,
+                index_pair_batch=index_pair_batch,
+                attn_mask=src_mask,
+                need_weights=False,
+            )[0]
+        return self.self_attn(
+            qk, qk, value, attn_mask=src_mask, key_padding_mask=src_key_padding_mask, need_weights=False
+        )[0]
 
     def _feed_forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.activation is F.relu:  # the hidden layer recomputed in backward instead of kept (feed_forward.py)
             return feed_forward(x, self.linear1, self.linear2, self.dropout.p, self.dropout.training)
         return self.linear2(self.dropout(self.activation(self.linear1(x))))
 
-    def forward(self, src: torch.Tensor, src_mask: Optional[torch.Tensor] = None,
-                src_key_padding_mask: Optional[torch.Tensor] = None, pos: Optional[torch.Tensor] = None,
-                index_pair: Optional[torch.Tensor] = None, query_batch_cnt: Optional[torch.Tensor] = None,
-                key_batch_cnt: Optional[torch.Tensor] = None,
-                index_pair_batch: Optional[torch.Tensor] = None) -> torch.Tensor:
+    def forward(
+        self,
+        src: torch.Tensor,
+        src_mask: Optional[torch.Tensor] = None,
+        src_key_padding_mask: Optional[torch.Tensor] = None,
+        pos: Optional[torch.Tensor] = None,
+        index_pair: Optional[torch.Tensor] = None,
+        query_batch_cnt: Optional[torch.Tensor] = None,
+        key_batch_cnt: Optional[torch.Tensor] = None,
+        index_pair_batch: Optional[torch.Tensor] = None,
+    ) -> torch.Tensor:
         """One encoder layer.
 
         Args:

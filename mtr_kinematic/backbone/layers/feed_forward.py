@@ -8,6 +8,7 @@ those of the plain path (tested against it), for one ``(M, d) x (d, 4 d)`` produ
 and backward run :data:`CHUNK_ROWS` rows at a time through reused hidden buffers instead of fresh ``(M, 4 d)``
 tensors. The ``reference`` and ``device`` kernels run the plain expression with autograd.
 """
+
 from __future__ import annotations
 
 from typing import Optional
@@ -26,9 +27,16 @@ __all__ = ["CHUNK_ROWS", "feed_forward", "recompute_applies"]
 def recompute_applies(x: torch.Tensor, p: float, training: bool) -> bool:
     """Whether :func:`feed_forward` recomputes: the ``cpu`` kernels, training with autograd on a CPU float32/float64
     ``(M, d)`` input, ``0 <= p < 1``, no autocast, not compiling (elsewhere the plain path)."""
-    return (training and torch.is_grad_enabled() and x.device.type == "cpu" and x.dim() == 2
-            and x.dtype in (torch.float32, torch.float64) and 0.0 <= p < 1.0
-            and not torch.is_autocast_enabled("cpu") and not compiling())
+    return (
+        training
+        and torch.is_grad_enabled()
+        and x.device.type == "cpu"
+        and x.dim() == 2
+        and x.dtype in (torch.float32, torch.float64)
+        and 0.0 <= p < 1.0
+        and not torch.is_autocast_enabled("cpu")
+        and not compiling()
+    )
 
 
 #: Rows per chunk where the FFN runs a chunk of rows at a time (the hidden chunk, 1024 x 4 d floats, is reused and
@@ -37,13 +45,27 @@ CHUNK_ROWS = 1024
 
 
 def _chunked_applies(x: torch.Tensor, linear1: nn.Linear, linear2: nn.Linear) -> bool:
-    return (x.device.type == "cpu" and x.dim() == 2 and x.dtype in (torch.float32, torch.float64)
-            and linear1.bias is not None and linear2.bias is not None and x.dtype == linear1.weight.dtype
-            and not torch.is_autocast_enabled("cpu") and not compiling())
+    return (
+        x.device.type == "cpu"
+        and x.dim() == 2
+        and x.dtype in (torch.float32, torch.float64)
+        and linear1.bias is not None
+        and linear2.bias is not None
+        and x.dtype == linear1.weight.dtype
+        and not torch.is_autocast_enabled("cpu")
+        and not compiling()
+    )
 
 
-def _forward_rows(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch.Tensor, b2: torch.Tensor,
-                  drop: Optional[torch.Tensor], scale: float) -> torch.Tensor:
+def _forward_rows(
+    x: torch.Tensor,
+    w1: torch.Tensor,
+    b1: torch.Tensor,
+    w2: torch.Tensor,
+    b2: torch.Tensor,
+    drop: Optional[torch.Tensor],
+    scale: float,
+) -> torch.Tensor:
     """``(M, d)`` -> ``(M, d)``: the FFN a chunk of :data:`CHUNK_ROWS` rows at a time through one reused hidden
     buffer. The same ops on every row; the products' rounding may differ from one whole-tensor product where
     the BLAS picks another kernel for the chunk's row count (a short last chunk)."""
@@ -52,7 +74,7 @@ def _forward_rows(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch
     w2_t = w2.t()
     for r0 in range(0, x.shape[0], CHUNK_ROWS):
         r1 = min(x.shape[0], r0 + CHUNK_ROWS)
-        h = _hidden(x[r0:r1], w1, b1, None if drop is None else drop[r0:r1], scale, out=hidden[:r1 - r0])
+        h = _hidden(x[r0:r1], w1, b1, None if drop is None else drop[r0:r1], scale, out=hidden[: r1 - r0])
         torch.addmm(b2, h, w2_t, out=out[r0:r1])
     return out
 
@@ -77,17 +99,25 @@ def feed_forward(x: torch.Tensor, linear1: nn.Linear, linear2: nn.Linear, p: flo
         return linear2(relu_dropout_(linear1(x), p, training))
     if not recompute_applies(x, p, training) or linear1.bias is None or linear2.bias is None:
         needs_grad = torch.is_grad_enabled() and any(
-            t is not None and t.requires_grad for t in (x, linear1.weight, linear1.bias, linear2.weight, linear2.bias))
+            t is not None and t.requires_grad for t in (x, linear1.weight, linear1.bias, linear2.weight, linear2.bias)
+        )
         if not needs_grad and (not training or p == 0.0) and _chunked_applies(x, linear1, linear2):  # inference
             return _forward_rows(x, linear1.weight, linear1.bias, linear2.weight, linear2.bias, None, 1.0)
         return linear2(relu_dropout_(linear1(x), p, training))
     drop = draw_drop_mask((x.shape[0], linear1.out_features), p, x.device) if p > 0.0 else None  # p = 0: no draw
-    return _RecomputedFeedForward.apply(x, linear1.weight, linear1.bias, linear2.weight, linear2.bias, drop,
-                                        1.0 / (1.0 - p))
+    return _RecomputedFeedForward.apply(
+        x, linear1.weight, linear1.bias, linear2.weight, linear2.bias, drop, 1.0 / (1.0 - p)
+    )
 
 
-def _hidden(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, drop: Optional[torch.Tensor],
-            scale: float, out: Optional[torch.Tensor] = None) -> torch.Tensor:
+def _hidden(
+    x: torch.Tensor,
+    w1: torch.Tensor,
+    b1: torch.Tensor,
+    drop: Optional[torch.Tensor],
+    scale: float,
+    out: Optional[torch.Tensor] = None,
+) -> torch.Tensor:
     """``where(drop, 0, relu(x w1^T + b1) * scale)`` (``relu(x w1^T + b1)`` without ``drop``), in the
     product's own storage (``out`` when given; as ``relu_dropout_``)."""
     h = torch.addmm(b1, x, w1.t(), out=out).clamp_min_(0.0)
@@ -112,8 +142,16 @@ class _RecomputedFeedForward(torch.autograd.Function):
         return _backward_rows(x.contiguous(), w1, b1, w2, drop, ctx.scale, grad, ctx.needs_input_grad[0])
 
 
-def _backward_rows(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torch.Tensor, drop: Optional[torch.Tensor],
-                   scale: float, grad: torch.Tensor, want_x: bool):
+def _backward_rows(
+    x: torch.Tensor,
+    w1: torch.Tensor,
+    b1: torch.Tensor,
+    w2: torch.Tensor,
+    drop: Optional[torch.Tensor],
+    scale: float,
+    grad: torch.Tensor,
+    want_x: bool,
+):
     """The FFN's backward :data:`CHUNK_ROWS` rows at a time: per chunk the hidden layer is recomputed (the forward's
     ops on the forward's operands) into one reused buffer and its gradient formed in another, so no ``(M, 4 d)``
     tensor exists; the weight gradients add up chunk by chunk (``addmm`` into the sum), the same sums in another
@@ -126,9 +164,9 @@ def _backward_rows(x: torch.Tensor, w1: torch.Tensor, b1: torch.Tensor, w2: torc
     for r0 in range(0, rows, chunk):
         r1 = min(rows, r0 + chunk)
         xc, gc = x[r0:r1], grad[r0:r1]
-        h = _hidden(xc, w1, b1, None if drop is None else drop[r0:r1], scale, out=hidden[:r1 - r0])
+        h = _hidden(xc, w1, b1, None if drop is None else drop[r0:r1], scale, out=hidden[: r1 - r0])
         torch.addmm(grad_w2, gc.t(), h, out=grad_w2)  # addmm_'s kernel; torch's FLOP counter sees addmm
-        gh = torch.mm(gc, w2, out=grad_hidden[:r1 - r0])
+        gh = torch.mm(gc, w2, out=grad_hidden[: r1 - r0])
         # an entry passes gradient iff it is positive (ReLU active and not dropped), as in relu_dropout_
         torch.ops.aten.threshold_backward.grad_input(gh, h, 0.0, grad_input=gh)
         if drop is not None:

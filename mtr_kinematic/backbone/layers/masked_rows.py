@@ -7,6 +7,7 @@ and an ``index_select`` of whole rows. One :func:`masked_rows` call serves sever
 same mask. :func:`put_rows` keeps only the rows for backward on the ``cpu`` kernels (an ``index_copy_`` node of its
 own) and is autograd's ``index_copy`` elsewhere.
 """
+
 from __future__ import annotations
 
 import torch
@@ -37,7 +38,9 @@ def put_rows(values: torch.Tensor, rows: torch.Tensor, lead_shape: torch.Size | 
     for s in lead_shape:
         total *= int(s)
     if kernels.kernel_path(values) != "cpu":  # autograd's index_copy (its backward an index_select)
-        return values.new_zeros(total, *values.shape[1:]).index_copy(0, rows, values).view(*lead_shape, *values.shape[1:])
+        return (
+            values.new_zeros(total, *values.shape[1:]).index_copy(0, rows, values).view(*lead_shape, *values.shape[1:])
+        )
     return _PutRows.apply(values, rows, total).view(*lead_shape, *values.shape[1:])
 
 

@@ -5,6 +5,7 @@ The ``nn.Sequential`` indices produced here are part of the checkpoint format: a
 ``[Linear(bias=True), ReLU]`` (two slots); with ``ret_before_act`` the last layer is a single
 ``Linear(bias=True)`` slot.
 """
+
 from __future__ import annotations
 
 from typing import Sequence

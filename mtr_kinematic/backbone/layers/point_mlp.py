@@ -30,6 +30,7 @@ weight gradients) are reduced in chunk order, so results do not depend on the th
 (ties: the first row). The training path applies where it is exact to do so (:func:`fused_path_applies`):
 training with autograd, no autocast, not under ``torch.compile``, blocks of exactly that form.
 """
+
 from __future__ import annotations
 
 from typing import Optional, Sequence
@@ -41,7 +42,14 @@ from ..ops._compat import compiling, stable_argsort
 from ..ops._threads import spread_blocks
 from ..ops.segment_max import segment_max_backward  # no graph inside forward
 
-__all__ = ["CHUNK_ROWS", "folded_linear_bn", "fused_path_applies", "fused_point_path", "streamed_eval_applies", "streamed_point_stages"]
+__all__ = [
+    "CHUNK_ROWS",
+    "folded_linear_bn",
+    "fused_path_applies",
+    "fused_point_path",
+    "streamed_eval_applies",
+    "streamed_point_stages",
+]
 
 #: Rows per chunk, rounded to whole polylines (4096 x 64 float32 = 1 MiB).
 CHUNK_ROWS = 4096
@@ -53,9 +61,14 @@ def _blocks(mlp: nn.Sequential) -> list[tuple[nn.Linear, nn.BatchNorm1d]] | None
         return None
     blocks = []
     for i in range(0, len(layers), 3):
-        lin, bn, act = layers[i:i + 3]
-        if not (isinstance(lin, nn.Linear) and isinstance(bn, nn.BatchNorm1d) and bn.affine
-                and bn.track_running_stats and isinstance(act, nn.ReLU)):
+        lin, bn, act = layers[i : i + 3]
+        if not (
+            isinstance(lin, nn.Linear)
+            and isinstance(bn, nn.BatchNorm1d)
+            and bn.affine
+            and bn.track_running_stats
+            and isinstance(act, nn.ReLU)
+        ):
             return None
         blocks.append((lin, bn))
     return blocks
@@ -148,8 +161,14 @@ def _affine_relu(y: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor, out:
     return torch.addcmul(shift, y, scale, out=out).clamp_min_(0.0)
 
 
-def _linear_rows(x: torch.Tensor, weight_t: torch.Tensor, out: torch.Tensor, pool: Optional[torch.Tensor] = None,
-                 local: Optional[torch.Tensor] = None, scratch: Optional[torch.Tensor] = None) -> torch.Tensor:
+def _linear_rows(
+    x: torch.Tensor,
+    weight_t: torch.Tensor,
+    out: torch.Tensor,
+    pool: Optional[torch.Tensor] = None,
+    local: Optional[torch.Tensor] = None,
+    scratch: Optional[torch.Tensor] = None,
+) -> torch.Tensor:
     """A block's Linear output for one chunk, written into ``out (n, H)``: ``x @ W^T``, or for the block after the
     first pooling ``[x | pool[local]] @ W^T`` with the pooled half as one ``(g, H)`` product per polyline, spread
     to the rows through ``scratch`` (an ``(n, H)`` tensor the caller reuses chunk after chunk: a fresh one per
@@ -181,8 +200,9 @@ def _folded(lin: nn.Linear, bn: nn.BatchNorm1d) -> tuple[torch.Tensor, torch.Ten
     return weight.t(), bias
 
 
-def streamed_point_stages(pre_mlps: nn.Sequential, mlps: nn.Sequential, points: torch.Tensor,
-                          point_of: torch.Tensor, num_polylines: int) -> torch.Tensor:
+def streamed_point_stages(
+    pre_mlps: nn.Sequential, mlps: nn.Sequential, points: torch.Tensor, point_of: torch.Tensor, num_polylines: int
+) -> torch.Tensor:
     """Eval forward of the point stages, a chunk of whole polylines at a time through every layer.
 
     Args:
@@ -218,7 +238,7 @@ def streamed_point_stages(pre_mlps: nn.Sequential, mlps: nn.Sequential, points: 
             pooled = _pool_(points.new_zeros(g1 - g0, width), x, local)
             y = torch.addmm(post[0][1], x, w_point, out=bufs[len(pre)][:n])
             x = y.add_(torch.index_select(pooled.mm(w_pool), 0, local, out=spread[:n])).clamp_min_(0.0)
-            for (w, b), buf in zip(post[1:], bufs[len(pre) + 1:]):
+            for (w, b), buf in zip(post[1:], bufs[len(pre) + 1 :]):
                 x = torch.addmm(b, x, w, out=buf[:n]).clamp_min_(0.0)
             _pool_(out[g0:g1], x, local)
 
@@ -232,8 +252,9 @@ def _grouped(point_of: torch.Tensor) -> bool:
 
 
 # ------------------------------------------------------------------------------------------- training
-def fused_point_path(pre_mlps: nn.Sequential, mlps: nn.Sequential, points: torch.Tensor, point_of: torch.Tensor,
-                     num_polylines: int) -> torch.Tensor:
+def fused_point_path(
+    pre_mlps: nn.Sequential, mlps: nn.Sequential, points: torch.Tensor, point_of: torch.Tensor, num_polylines: int
+) -> torch.Tensor:
     """Training forward of the point stages of :class:`PointNetPolylineEncoder` in one autograd node.
 
     Args:
@@ -251,14 +272,16 @@ def fused_point_path(pre_mlps: nn.Sequential, mlps: nn.Sequential, points: torch
     """
     if not _grouped(point_of):
         order = stable_argsort(point_of)
-        return fused_point_path(pre_mlps, mlps, points.index_select(0, order), point_of.index_select(0, order),
-                                num_polylines)
+        return fused_point_path(
+            pre_mlps, mlps, points.index_select(0, order), point_of.index_select(0, order), num_polylines
+        )
     blocks = _blocks(pre_mlps) + _blocks(mlps)
     params = []
     for lin, bn in blocks:
         params += [lin.weight, bn.weight, bn.bias]
-    return _StreamedPointPath.apply(points, point_of, int(num_polylines), len(pre_mlps) // 3,
-                                    [bn for _, bn in blocks], *params)
+    return _StreamedPointPath.apply(
+        points, point_of, int(num_polylines), len(pre_mlps) // 3, [bn for _, bn in blocks], *params
+    )
 
 
 def _momentum(bn: nn.BatchNorm1d) -> float:
@@ -295,7 +318,7 @@ class _FirstLinear:
         self.points, self.weight_t = points, weight.t()
 
     def __call__(self, r0: int, r1: int, buf: torch.Tensor) -> torch.Tensor:
-        return torch.mm(self.points[r0:r1], self.weight_t, out=buf[:r1 - r0])
+        return torch.mm(self.points[r0:r1], self.weight_t, out=buf[: r1 - r0])
 
 
 class _StreamedPointPath(torch.autograd.Function):
@@ -315,7 +338,7 @@ class _StreamedPointPath(torch.autograd.Function):
         last = len(norms) - 1  # >= 1: both stacks hold a block
         ys, scales, shifts, means, invstds = [], [], [], [], []
         for i, bn in enumerate(norms):
-            weight, gamma, beta = params[3 * i: 3 * i + 3]
+            weight, gamma, beta = params[3 * i : 3 * i + 3]
             width = weight.shape[0]
             y = None if i in (0, last) else _chunk_tensors(chunks, width, points)  # the first and last: not kept
             stats = points.new_empty(num_chunks, 2, width)
@@ -324,8 +347,9 @@ class _StreamedPointPath(torch.autograd.Function):
                 y_max = points.new_full((num_polylines, width), float("-inf"))
                 y_min = points.new_full((num_polylines, width), float("inf"))
                 y_first = points.new_zeros(num_polylines, width)
-                first_row = torch.searchsorted(point_of, torch.arange(num_polylines, device=point_of.device,
-                                                                      dtype=point_of.dtype))
+                first_row = torch.searchsorted(
+                    point_of, torch.arange(num_polylines, device=point_of.device, dtype=point_of.dtype)
+                )
 
             def run(part, i=i, weight=weight, width=width, y=y, stats=stats):
                 k_max = _max_rows(part)
@@ -339,15 +363,15 @@ class _StreamedPointPath(torch.autograd.Function):
                         x = points[r0:r1]
                     else:
                         below = first(r0, r1, y_buf) if i == 1 else ys[-1][j]
-                        x = _affine_relu(below, scales[-1], shifts[-1], tmp[:r1 - r0])
+                        x = _affine_relu(below, scales[-1], shifts[-1], tmp[: r1 - r0])
                     if i == 0:
                         yc = first(r0, r1, y_buf)  # only for the statistics
                     else:
-                        yc = last_buf[:r1 - r0] if i == last else y[j]
+                        yc = last_buf[: r1 - r0] if i == last else y[j]
                         pool = _pool_(pooled[g0:g1], x, local) if i == num_pre else None
-                        _linear_rows(x, weight.t(), yc, pool, local, tmp2[:r1 - r0])  # tmp2: free until the statistics
+                        _linear_rows(x, weight.t(), yc, pool, local, tmp2[: r1 - r0])  # tmp2: free until the statistics
                     mean = torch.sum(yc, dim=0, out=stats[j, 0]).div_(r1 - r0)
-                    dev = torch.sub(yc, mean, out=tmp2[:r1 - r0])
+                    dev = torch.sub(yc, mean, out=tmp2[: r1 - r0])
                     torch.sum(dev.mul_(dev), dim=0, out=stats[j, 1])  # (var_mean along rows is 10x slower)
                     if i == last:
                         where = local[:, None].expand(yc.shape)
@@ -386,26 +410,32 @@ class _StreamedPointPath(torch.autograd.Function):
     def backward(ctx, grad_out):
         ys, chunks, num_pre, first = ctx.ys, ctx.chunks, ctx.num_pre, ctx.first
         if ys is None:
-            raise RuntimeError("fused_point_path: backward ran twice through the same graph (retain_graph is not "
-                               "supported); set polyline_encoder.USE_FUSED_POINT_PATH = False for that")
+            raise RuntimeError(
+                "fused_point_path: backward ran twice through the same graph (retain_graph is not "
+                "supported); set polyline_encoder.USE_FUSED_POINT_PATH = False for that"
+            )
         ctx.ys = ctx.first = None
         n = len(ys)
         last = n - 1
         saved = ctx.saved_tensors
         points, pooled, passes, y_routed = saved[:4]
-        params = saved[4:4 + 3 * n]
-        scales, shifts, means, invstds = (saved[4 + 3 * n + k * n: 4 + 3 * n + (k + 1) * n] for k in range(4))
+        params = saved[4 : 4 + 3 * n]
+        scales, shifts, means, invstds = (saved[4 + 3 * n + k * n : 4 + 3 * n + (k + 1) * n] for k in range(4))
         rows, num_chunks = points.shape[0], len(chunks.ranges)
         grad_out = grad_out.contiguous()
         grads: list[Optional[torch.Tensor]] = [None] * (3 * n)
         width = params[3 * last].shape[0]
-        g = _chunk_tensors(chunks, width, points)  # the gradient of the current block's ReLU output, then of its BatchNorm output
+        g = _chunk_tensors(
+            chunks, width, points
+        )  # the gradient of the current block's ReLU output, then of its BatchNorm output
         sums = points.new_empty(num_chunks, 2, width)  # per chunk: sum(g'), sum(g' * (y - mean))
         # The last block's two column sums need no pass over the rows: its ReLU-output gradient is the pooled
         # gradient at one row per polyline and channel (where the pooled output is positive), and y there is
         # the extreme kept by the forward.
         pooled_grad = torch.where(passes, grad_out, 0.0)
-        last_sums = torch.stack([pooled_grad.sum(0), (pooled_grad * torch.where(passes, y_routed - means[-1], 0.0)).sum(0)])
+        last_sums = torch.stack(
+            [pooled_grad.sum(0), (pooled_grad * torch.where(passes, y_routed - means[-1], 0.0)).sum(0)]
+        )
 
         def mask_and_sum(j, gc, h, yc, mean, tmp):
             """ReLU backward on ``gc`` (``h > 0`` where the BatchNorm output is positive), then the sums."""
@@ -430,8 +460,18 @@ class _StreamedPointPath(torch.autograd.Function):
             if want_points:
                 grad_points = torch.empty_like(points)
 
-            def run(part, i=i, weight=weight, y=y, a=a, coef_y=coef_y, coef_0=coef_0, partial=partial,
-                    partial_pool=partial_pool, want_points=want_points):
+            def run(
+                part,
+                i=i,
+                weight=weight,
+                y=y,
+                a=a,
+                coef_y=coef_y,
+                coef_0=coef_0,
+                partial=partial,
+                partial_pool=partial_pool,
+                want_points=want_points,
+            ):
                 k_max = _max_rows(part)
                 dy_buf = points.new_empty(k_max, width)
                 h_buf = points.new_empty(k_max, h_in) if i else None
@@ -457,11 +497,14 @@ class _StreamedPointPath(torch.autograd.Function):
                         # y recomputed as the forward computed it; the pooled gradient to the first row attaining
                         # the recomputed rows' maximum (the forward's, unless the product differs in a last bit)
                         pool = pooled[g0:g1] if i == num_pre else None
-                        yc = _linear_rows(h, weight.t(), y_buf[:k], pool, local, spread[:k] if pool is not None else None)
+                        yc = _linear_rows(
+                            h, weight.t(), y_buf[:k], pool, local, spread[:k] if pool is not None else None
+                        )
                         act = _affine_relu(yc, scales[i], shifts[i], act_buf[:k])
                         maxima = _pool_(act.new_zeros(g1 - g0, width), act, local)
-                        g_in = segment_max_backward(grad_out[g0:g1], act, maxima, local, buffer=g_last[:k],
-                                                    scratch=dy_buf)  # dy is not yet computed
+                        g_in = segment_max_backward(
+                            grad_out[g0:g1], act, maxima, local, buffer=g_last[:k], scratch=dy_buf
+                        )  # dy is not yet computed
                     else:
                         yc, g_in = y[j], gc
                     dy = torch.addcmul(coef_0, yc, coef_y, out=dy_buf[:k]).addcmul_(g_in, a)
@@ -472,8 +515,9 @@ class _StreamedPointPath(torch.autograd.Function):
                         per_poly = dy.new_zeros(g1 - g0, dy.shape[1]).index_add_(0, local, dy)
                         torch.mm(pool.t(), per_poly, out=partial_pool[j])
                         torch.mm(dy, w_point, out=gc)
-                        gc += segment_max_backward(per_poly.mm(w_pool), h, pool, local, buffer=extra[:k],
-                                                   scratch=dy_buf)  # dy is spent
+                        gc += segment_max_backward(
+                            per_poly.mm(w_pool), h, pool, local, buffer=extra[:k], scratch=dy_buf
+                        )  # dy is spent
                     else:
                         torch.mm(dy, weight, out=gc)
                     mask_and_sum(j, gc, h, below, means[i - 1], dy_buf[:k])  # dy is spent

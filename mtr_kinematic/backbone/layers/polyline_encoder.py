@@ -1,4 +1,5 @@
 """PointNet-style polyline encoder (MTR's agent-history and map-polyline encoders)."""
+
 from __future__ import annotations
 
 from typing import Optional
@@ -8,11 +9,16 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .. import kernels
+from ..ops.segment_max import dense_max_pool, segment_max
 from .masked_rows import masked_rows, put_rows, take_rows
 from .mlp import apply_to_valid, build_mlps
-from ..ops.segment_max import dense_max_pool, segment_max
-from .point_mlp import (folded_linear_bn, fused_path_applies, fused_point_path, streamed_eval_applies,
-                        streamed_point_stages)
+from .point_mlp import (
+    folded_linear_bn,
+    fused_path_applies,
+    fused_point_path,
+    streamed_eval_applies,
+    streamed_point_stages,
+)
 
 __all__ = ["PointNetPolylineEncoder", "run_mlp"]
 
@@ -32,8 +38,14 @@ class PointNetPolylineEncoder(nn.Module):
         out_channels: width of the output MLP (``None``: no output MLP, features of width ``hidden_dim``).
     """
 
-    def __init__(self, in_channels: int, hidden_dim: int, num_layers: int = 3, num_pre_layers: int = 1,
-                 out_channels: Optional[int] = None) -> None:
+    def __init__(
+        self,
+        in_channels: int,
+        hidden_dim: int,
+        num_layers: int = 3,
+        num_pre_layers: int = 1,
+        out_channels: Optional[int] = None,
+    ) -> None:
         super().__init__()
         if num_pre_layers < 1 or num_layers <= num_pre_layers:
             raise ValueError(
@@ -43,8 +55,9 @@ class PointNetPolylineEncoder(nn.Module):
         self.pre_mlps = build_mlps(c_in=in_channels, mlp_channels=[hidden_dim] * num_pre_layers)
         self.mlps = build_mlps(c_in=2 * hidden_dim, mlp_channels=[hidden_dim] * (num_layers - num_pre_layers))
         if out_channels is not None:
-            self.out_mlps = build_mlps(c_in=hidden_dim, mlp_channels=[hidden_dim, out_channels],
-                                       ret_before_act=True, without_norm=True)
+            self.out_mlps = build_mlps(
+                c_in=hidden_dim, mlp_channels=[hidden_dim, out_channels], ret_before_act=True, without_norm=True
+            )
         else:
             self.out_mlps = None
 
@@ -79,20 +92,28 @@ class PointNetPolylineEncoder(nn.Module):
         if path == "cpu":
             poly_feat = _point_stages(self, points, point_of, batch * num_poly)  # (B*P, H)
         else:
-            poly_feat = self._point_stages_plain(points, rows, batch * num_poly, num_points,
-                                                 split_first_linear=path == "device")
+            poly_feat = self._point_stages_plain(
+                points, rows, batch * num_poly, num_points, split_first_linear=path == "device"
+            )
         if self.out_mlps is not None:
             has_points = polylines_mask.any(dim=-1).reshape(-1)  # (B*P,)
             if path == "cpu":  # the polylines with a valid point gathered (a host sync), mapped, scattered back
                 poly_rows = masked_rows(has_points)
-                poly_feat = put_rows(run_mlp(self.out_mlps, poly_feat.index_select(0, poly_rows)), poly_rows,
-                                     (batch * num_poly,))
+                poly_feat = put_rows(
+                    run_mlp(self.out_mlps, poly_feat.index_select(0, poly_rows)), poly_rows, (batch * num_poly,)
+                )
             else:  # out_mlps has no BatchNorm: every row mapped, the empty polylines zeroed (device: no host sync)
                 poly_feat = apply_to_valid(self.out_mlps, poly_feat, has_points)
         return poly_feat.view(batch, num_poly, -1)
 
-    def _point_stages_plain(self, points: torch.Tensor, rows: torch.Tensor, num_polylines: int,
-                            num_points: int, split_first_linear: bool = False) -> torch.Tensor:
+    def _point_stages_plain(
+        self,
+        points: torch.Tensor,
+        rows: torch.Tensor,
+        num_polylines: int,
+        num_points: int,
+        split_first_linear: bool = False,
+    ) -> torch.Tensor:
         """The ``reference`` / ``device`` point stages: ``(M, C)`` valid points (flat rows ``rows`` of the ``(G, N)``
         dense layout) -> ``(G, H)``, upstream's algorithm with autograd throughout: ``pre_mlps`` on the valid
         points, the max over each polyline's dense zero-filled ``(N, H)`` slots, ``mlps`` on
@@ -114,8 +135,9 @@ class PointNetPolylineEncoder(nn.Module):
         return dense_max_pool(point_feat, rows, num_polylines, num_points)
 
 
-def _point_stages(enc: "PointNetPolylineEncoder", points: torch.Tensor, point_of: torch.Tensor,
-                  num_polylines: int) -> torch.Tensor:
+def _point_stages(
+    enc: "PointNetPolylineEncoder", points: torch.Tensor, point_of: torch.Tensor, num_polylines: int
+) -> torch.Tensor:
     """The ``cpu`` point stages: ``(M, C)`` valid points -> ``(G, H)`` pooled features after both per-point stacks.
 
     Through :mod:`.point_mlp` where it applies: in training :func:`.point_mlp.fused_point_path` (one autograd node,
@@ -132,12 +154,22 @@ def _point_stages(enc: "PointNetPolylineEncoder", points: torch.Tensor, point_of
 
 
 def _foldable(layer: nn.Module, nxt: Optional[nn.Module]) -> bool:
-    return (isinstance(layer, nn.Linear) and isinstance(nxt, nn.BatchNorm1d) and not nxt.training
-            and nxt.running_mean is not None and nxt.running_var is not None)
+    return (
+        isinstance(layer, nn.Linear)
+        and isinstance(nxt, nn.BatchNorm1d)
+        and not nxt.training
+        and nxt.running_mean is not None
+        and nxt.running_var is not None
+    )
 
 
-def run_mlp(mlp: nn.Sequential, x: torch.Tensor, pooled: Optional[torch.Tensor] = None,
-            pooled_index: Optional[torch.Tensor] = None, consume_input: bool = False) -> torch.Tensor:
+def run_mlp(
+    mlp: nn.Sequential,
+    x: torch.Tensor,
+    pooled: Optional[torch.Tensor] = None,
+    pooled_index: Optional[torch.Tensor] = None,
+    consume_input: bool = False,
+) -> torch.Tensor:
     """Apply a :func:`build_mlps` stack to rows ``x (M, C)`` with in-place ReLUs (no extra temporaries).
 
     With ``pooled (G, C')`` and ``pooled_index (M,)``, the first layer, a ``Linear(C + C', ...)``, sees the
@@ -184,8 +216,9 @@ def run_mlp(mlp: nn.Sequential, x: torch.Tensor, pooled: Optional[torch.Tensor] 
     return x
 
 
-def _linear(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor],
-            out: Optional[torch.Tensor]) -> torch.Tensor:
+def _linear(
+    x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor], out: Optional[torch.Tensor]
+) -> torch.Tensor:
     """``F.linear(x, weight, bias)``, written into ``out`` when it has the result's shape and dtype."""
     shape = (x.shape[0], weight.shape[0])
     if out is None or x.dim() != 2 or out.shape != shape or out.dtype != x.dtype or not out.is_contiguous():

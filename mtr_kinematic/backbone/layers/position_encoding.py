@@ -6,6 +6,7 @@ sin(2*pi*u / t_2), cos(2*pi*u / t_3), ...]`` (even slots sine, odd slots cosine;
 The embeddings of the coordinates are concatenated in the order ``(y, x)`` for 2-D input and
 ``(y, x, w, h)`` for 4-D input; this order is fixed by trained checkpoints.
 """
+
 from __future__ import annotations
 
 import math

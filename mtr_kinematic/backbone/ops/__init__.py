@@ -1,5 +1,6 @@
 """Pure-PyTorch replacements for MTR's two compiled CUDA ops (kNN and local attention), and the decoder's
 waypoint-to-polyline distances."""
+
 from .knn import batch_offsets_from_counts, knn_batch_mlogk, knn_dense, knn_stacked
 from .local_attention import (
     DENSE_RATIO,

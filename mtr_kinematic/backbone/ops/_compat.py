@@ -9,6 +9,7 @@
 - :func:`autocast_off`: ``torch.autocast(device_type, enabled=False)`` where the device type has autocast, else a
   no-op (``meta`` has none: ``torch.autocast('meta', ...)`` raises).
 """
+
 from __future__ import annotations
 
 import contextlib

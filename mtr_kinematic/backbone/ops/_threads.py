@@ -11,6 +11,7 @@ contiguous parts as ``torch.get_num_threads()``, each part runs on its own Pytho
 thread takes the first) with one intra-op thread; ATen releases the GIL inside each op. The split depends
 only on the number of blocks and threads, so results are reproducible for a given thread count.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -94,7 +95,7 @@ def spread_blocks(fn: Callable[[Sequence[T]], R], blocks: Sequence[T], enabled: 
             return [fn(blocks)]
     parts = min(threads, len(blocks))
     bounds = [len(blocks) * i // parts for i in range(parts + 1)]
-    chunks = [blocks[bounds[i]:bounds[i + 1]] for i in range(parts)]
+    chunks = [blocks[bounds[i] : bounds[i + 1]] for i in range(parts)]
     grad = torch.is_grad_enabled()
     with single_intra_op_thread():
         pool = _executor(threads - 1)  # sized by the thread count, not by this call's parts: no churn

@@ -30,6 +30,7 @@ Ties: two candidates at exactly the same squared distance are ordered by ``torch
 not promise an order between equal values (neither does the CUDA op's heap); when such a tie sits at
 the k-th place, which of the two is returned is unspecified.
 """
+
 from __future__ import annotations
 
 import torch
@@ -62,7 +63,7 @@ def _squared_distances(a: torch.Tensor, b: torch.Tensor, buf: torch.Tensor | Non
     size = shape[0] * shape[1] * shape[2]
     if buf is None:
         buf = a.new_empty(2 * size)
-    out, diff = buf[:size].view(shape), buf[size:2 * size].view(shape)
+    out, diff = buf[:size].view(shape), buf[size : 2 * size].view(shape)
     torch.sub(a[:, 0, :, None], b[:, 0, None, :], out=out)
     out.mul_(out)
     for c in range(1, a.shape[1]):
@@ -134,8 +135,9 @@ def _knn_padded(query: torch.Tensor, base: torch.Tensor, base_mask: torch.Tensor
     return out
 
 
-def _knn_padded_whole(query: torch.Tensor, base: torch.Tensor, base_mask: torch.Tensor, k: int,
-                      blocked: bool = False) -> torch.Tensor:
+def _knn_padded_whole(
+    query: torch.Tensor, base: torch.Tensor, base_mask: torch.Tensor, k: int, blocked: bool = False
+) -> torch.Tensor:
     """The ``reference`` / ``device`` form of :func:`_knn_padded` (same arguments and result): the ``(B, Nq, Nb)``
     squared distances of the whole batch (``dx*dx + dy*dy + dz*dz``, the cpu form's arithmetic), missing columns
     at ``+inf``, one ``topk`` per row. ``blocked``: cut the batch into blocks of whole samples sized by
@@ -146,8 +148,11 @@ def _knn_padded_whole(query: torch.Tensor, base: torch.Tensor, base_mask: torch.
     kk = min(k, nb)
     if kk == 0 or nq == 0:
         return torch.full((num_samples, nq, k), -1, dtype=torch.long, device=query.device)
-    ranges = (kernels.sample_blocks(num_samples, 3 * nq * nb * query.element_size(), query.device) if blocked
-              else [(0, num_samples)])
+    ranges = (
+        kernels.sample_blocks(num_samples, 3 * nq * nb * query.element_size(), query.device)
+        if blocked
+        else [(0, num_samples)]
+    )
     parts = []
     for s0, s1 in ranges:
         q, b = query[s0:s1], base[s0:s1]
@@ -179,8 +184,10 @@ def knn_dense(pos: torch.Tensor, mask: torch.Tensor, k: int) -> torch.Tensor:
     if pos.dim() != 3 or pos.shape[-1] != 3:
         raise ValueError(f"knn_dense: pos must be (B, N, 3), got {tuple(pos.shape)}")
     if mask.shape != pos.shape[:2] or mask.dtype != torch.bool:
-        raise ValueError(f"knn_dense: mask must be a bool (B, N) = {tuple(pos.shape[:2])} tensor, "
-                         f"got {mask.dtype} {tuple(mask.shape)}")
+        raise ValueError(
+            f"knn_dense: mask must be a bool (B, N) = {tuple(pos.shape[:2])} tensor, "
+            f"got {mask.dtype} {tuple(mask.shape)}"
+        )
     if k <= 0:
         raise ValueError(f"knn_dense: k must be positive, got {k}")
     path = kernels.kernel_path(pos)
@@ -206,8 +213,9 @@ def _rank_within_group(group: torch.Tensor, num_groups: int) -> tuple[torch.Tens
 
 
 @eager_only  # data-dependent shapes and Python loops: always eager (a graph break)
-def knn_stacked(query_xyz: torch.Tensor, query_batch: torch.Tensor, base_xyz: torch.Tensor,
-                base_offsets: torch.Tensor, k: int) -> torch.Tensor:
+def knn_stacked(
+    query_xyz: torch.Tensor, query_batch: torch.Tensor, base_xyz: torch.Tensor, base_offsets: torch.Tensor, k: int
+) -> torch.Tensor:
     """kNN for stacked points (the layout of MTR's op).
 
     Args:
@@ -222,8 +230,10 @@ def knn_stacked(query_xyz: torch.Tensor, query_batch: torch.Tensor, base_xyz: to
         row), sorted by distance, -1 padded.
     """
     if query_xyz.dim() != 2 or query_xyz.shape[-1] != 3 or base_xyz.dim() != 2 or base_xyz.shape[-1] != 3:
-        raise ValueError(f"knn_stacked: query_xyz and base_xyz must be (n, 3) and (m, 3), got "
-                         f"{tuple(query_xyz.shape)} and {tuple(base_xyz.shape)}")
+        raise ValueError(
+            f"knn_stacked: query_xyz and base_xyz must be (n, 3) and (m, 3), got "
+            f"{tuple(query_xyz.shape)} and {tuple(base_xyz.shape)}"
+        )
     if k <= 0:
         raise ValueError(f"knn_stacked: k must be positive, got {k}")
     device = query_xyz.device
@@ -231,8 +241,10 @@ def knn_stacked(query_xyz: torch.Tensor, query_batch: torch.Tensor, base_xyz: to
     query_batch = query_batch.to(device=device, dtype=torch.long)
     num_samples = base_offsets.numel() - 1
     if int(base_offsets[-1]) != base_xyz.shape[0]:
-        raise ValueError(f"knn_stacked: base_offsets[-1]={int(base_offsets[-1])} must equal the number of "
-                         f"base points {base_xyz.shape[0]}")
+        raise ValueError(
+            f"knn_stacked: base_offsets[-1]={int(base_offsets[-1])} must equal the number of "
+            f"base points {base_xyz.shape[0]}"
+        )
     base_counts = base_offsets[1:] - base_offsets[:-1]
     base_batch = torch.repeat_interleave(torch.arange(num_samples, device=device), base_counts)
     base_rank = torch.arange(base_xyz.shape[0], device=device) - base_offsets[base_batch]
@@ -253,8 +265,9 @@ def knn_stacked(query_xyz: torch.Tensor, query_batch: torch.Tensor, base_xyz: to
     return cols[query_batch, q_rank]
 
 
-def knn_batch_mlogk(xyz: torch.Tensor, query_xyz: torch.Tensor, batch_idxs: torch.Tensor,
-                    query_batch_offsets: torch.Tensor, k: int) -> torch.Tensor:
+def knn_batch_mlogk(
+    xyz: torch.Tensor, query_xyz: torch.Tensor, batch_idxs: torch.Tensor, query_batch_offsets: torch.Tensor, k: int
+) -> torch.Tensor:
     """Drop-in for upstream's ``knn_utils.knn_batch_mlogk`` (same argument order and names).
 
     Args:

@@ -27,6 +27,7 @@ dense case as masked per-sample products: each query's list becomes a ``(Kmax,)`
 listed key, -inf elsewhere), so nothing is gathered or scattered, and the heads are taken as strided
 views of the stacked ``(Q, H, D)`` / ``(K, H, D)`` tensors (no transposed copies).
 """
+
 from __future__ import annotations
 
 from typing import Callable, Literal, Optional
@@ -36,8 +37,8 @@ import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
 from .. import kernels
-from ._threads import autocast_on, spread_blocks
 from ._compat import eager_only, stable_argsort
+from ._threads import autocast_on, spread_blocks
 from .masked_scale import masked_scale
 
 __all__ = [
@@ -62,13 +63,15 @@ DENSE_RATIO = 8
 class _Layout:
     """Index bookkeeping shared by the weight and value products of one call."""
 
-    def __init__(self, index_pair: torch.Tensor, index_pair_batch: torch.Tensor, key_batch_cnt: torch.Tensor,
-                 num_keys: int) -> None:
+    def __init__(
+        self, index_pair: torch.Tensor, index_pair_batch: torch.Tensor, key_batch_cnt: torch.Tensor, num_keys: int
+    ) -> None:
         if index_pair.dim() != 2:
             raise ValueError(f"index_pair must be (Q, L), got {tuple(index_pair.shape)}")
         if index_pair_batch.shape != index_pair.shape[:1]:
-            raise ValueError(f"index_pair_batch must be (Q,) = ({index_pair.shape[0]},), "
-                             f"got {tuple(index_pair_batch.shape)}")
+            raise ValueError(
+                f"index_pair_batch must be (Q,) = ({index_pair.shape[0]},), got {tuple(index_pair_batch.shape)}"
+            )
         device = index_pair.device
         self.valid = index_pair >= 0
         self.local = index_pair.long().clamp_min(0)
@@ -109,8 +112,9 @@ class _Layout:
         return self._dense
 
 
-def _pad_rows(x: torch.Tensor, batch: torch.Tensor, rank: torch.Tensor, num_samples: int, width: int,
-              equal: bool) -> torch.Tensor:
+def _pad_rows(
+    x: torch.Tensor, batch: torch.Tensor, rank: torch.Tensor, num_samples: int, width: int, equal: bool
+) -> torch.Tensor:
     """Stacked ``(R, ...)`` -> padded ``(B, width, ...)`` (a view when every sample has ``width`` rows)."""
     if equal:
         return x.reshape(num_samples, width, *x.shape[1:])
@@ -136,7 +140,7 @@ def _block_buffer(x: torch.Tensor, rows: torch.Tensor, part) -> torch.Tensor:
 def _gather_block(x: torch.Tensor, rows: torch.Tensor, r0: int, r1: int, buf: torch.Tensor) -> torch.Tensor:
     """Rows ``x[rows[r0:r1]]`` of ``x (K, H, C)`` as an ``(r1 - r0, L, H, C)`` view of ``buf``."""
     index = rows[r0:r1].reshape(-1)
-    out = buf[:index.numel() * x.shape[1] * x.shape[2]].view(index.numel(), *x.shape[1:])
+    out = buf[: index.numel() * x.shape[1] * x.shape[2]].view(index.numel(), *x.shape[1:])
     return torch.index_select(x, 0, index, out=out).view(r1 - r0, rows.shape[1], *x.shape[1:])
 
 
@@ -187,7 +191,9 @@ class _BlockedGather(torch.autograd.Function):
                 if acc is not None:
                     other = a[r0:r1, None] if weights else a[r0:r1, :, :, None]
                     n = (r1 - r0) * length
-                    term = torch.mul(g, other, out=buf[:n * x.shape[1] * x.shape[2]].view(r1 - r0, length, *x.shape[1:]))
+                    term = torch.mul(
+                        g, other, out=buf[: n * x.shape[1] * x.shape[2]].view(r1 - r0, length, *x.shape[1:])
+                    )
                     acc.index_add_(0, rows[r0:r1].reshape(-1), term.view(n, *x.shape[1:]))
             return acc
 
@@ -223,9 +229,15 @@ def choose_kernel(kernel: LocalAttentionKernel, list_len: int, key_batch_cnt: to
 
 
 @eager_only  # data-dependent shapes and Python loops: always eager (a graph break)
-def local_attention_weights(q: torch.Tensor, k: torch.Tensor, index_pair: torch.Tensor,
-                            index_pair_batch: torch.Tensor, key_batch_cnt: torch.Tensor,
-                            kernel: LocalAttentionKernel = "auto", zero_invalid: bool = True) -> torch.Tensor:
+def local_attention_weights(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    index_pair: torch.Tensor,
+    index_pair_batch: torch.Tensor,
+    key_batch_cnt: torch.Tensor,
+    kernel: LocalAttentionKernel = "auto",
+    zero_invalid: bool = True,
+) -> torch.Tensor:
     """Dot products of every query with its listed keys.
 
     Args:
@@ -242,8 +254,10 @@ def local_attention_weights(q: torch.Tensor, k: torch.Tensor, index_pair: torch.
         ``(Q, L, H)`` with 0 at -1 entries (as the CUDA op). Differentiable in ``q`` and ``k``.
     """
     if q.dim() != 3 or k.dim() != 3 or q.shape[1:] != k.shape[1:]:
-        raise ValueError(f"local_attention_weights: q (Q, H, D) and k (K, H, D) must share (H, D), got "
-                         f"{tuple(q.shape)} and {tuple(k.shape)}")
+        raise ValueError(
+            f"local_attention_weights: q (Q, H, D) and k (K, H, D) must share (H, D), got "
+            f"{tuple(q.shape)} and {tuple(k.shape)}"
+        )
     path = kernels.kernel_path(q)
     if path != "cpu":
         rows, valid = _stacked_rows(index_pair, index_pair_batch, key_batch_cnt, k.shape[0])
@@ -274,9 +288,14 @@ def _key_index(layout: _Layout, heads: int) -> torch.Tensor:
 
 
 @eager_only  # data-dependent shapes and Python loops: always eager (a graph break)
-def local_attention_values(weights: torch.Tensor, v: torch.Tensor, index_pair: torch.Tensor,
-                           index_pair_batch: torch.Tensor, key_batch_cnt: torch.Tensor,
-                           kernel: LocalAttentionKernel = "auto") -> torch.Tensor:
+def local_attention_values(
+    weights: torch.Tensor,
+    v: torch.Tensor,
+    index_pair: torch.Tensor,
+    index_pair_batch: torch.Tensor,
+    key_batch_cnt: torch.Tensor,
+    kernel: LocalAttentionKernel = "auto",
+) -> torch.Tensor:
     """Weighted sums of every query's listed values.
 
     Args:
@@ -289,12 +308,16 @@ def local_attention_values(weights: torch.Tensor, v: torch.Tensor, index_pair: t
         twice (as in the CUDA op).
     """
     if weights.dim() != 3 or v.dim() != 3 or weights.shape[2] != v.shape[1]:
-        raise ValueError(f"local_attention_values: weights (Q, L, H) and v (K, H, Dv) must share H, got "
-                         f"{tuple(weights.shape)} and {tuple(v.shape)}")
+        raise ValueError(
+            f"local_attention_values: weights (Q, L, H) and v (K, H, Dv) must share H, got "
+            f"{tuple(weights.shape)} and {tuple(v.shape)}"
+        )
     path = kernels.kernel_path(weights)
     if path != "cpu":
         rows, valid = _stacked_rows(index_pair, index_pair_batch, key_batch_cnt, v.shape[0])
-        return _gathered_values(weights * valid[:, :, None].to(weights.dtype), v, rows, gather_by_index=path == "device")
+        return _gathered_values(
+            weights * valid[:, :, None].to(weights.dtype), v, rows, gather_by_index=path == "device"
+        )
     layout = _Layout(index_pair, index_pair_batch, key_batch_cnt, v.shape[0])
     mode = choose_kernel(kernel, index_pair.shape[1], layout.key_counts)
     w = weights.masked_fill(~layout.valid[:, :, None], 0.0)
@@ -366,11 +389,17 @@ class _MaskedDense(torch.autograd.Function):
 
 
 @eager_only  # data-dependent checks: always eager (a graph break)
-def masked_dense_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, index_pair: torch.Tensor,
-                           index_pair_batch: torch.Tensor, key_batch_cnt: torch.Tensor,
-                           blocked: Optional[torch.Tensor] = None, dropout_p: float = 0.0,
-                           draw_mask: Optional[Callable[[tuple[int, ...]], torch.Tensor]] = None,
-                           ) -> Optional[torch.Tensor]:
+def masked_dense_attention(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    index_pair: torch.Tensor,
+    index_pair_batch: torch.Tensor,
+    key_batch_cnt: torch.Tensor,
+    blocked: Optional[torch.Tensor] = None,
+    dropout_p: float = 0.0,
+    draw_mask: Optional[Callable[[tuple[int, ...]], torch.Tensor]] = None,
+) -> Optional[torch.Tensor]:
     """Softmax attention of every query over its listed keys, as masked dense per-sample products.
 
     The same result (up to float summation order) as ``softmax`` over the ``(Q, L, H)`` logits of
@@ -396,9 +425,19 @@ def masked_dense_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, in
         autocast, unequal per-sample counts, or a key listed twice with dropout (whose entries would need
         separate masks).
     """
-    if (q.device.type != "cpu" or q.dtype not in (torch.float32, torch.float64) or k.dtype != q.dtype
-            or v.dtype != q.dtype or autocast_on() or q.dim() != 3 or k.dim() != 3 or v.dim() != 3
-            or q.shape[1:] != k.shape[1:] or v.shape[:2] != k.shape[:2] or k.shape[0] == 0):
+    if (
+        q.device.type != "cpu"
+        or q.dtype not in (torch.float32, torch.float64)
+        or k.dtype != q.dtype
+        or v.dtype != q.dtype
+        or autocast_on()
+        or q.dim() != 3
+        or k.dim() != 3
+        or v.dim() != 3
+        or q.shape[1:] != k.shape[1:]
+        or v.shape[:2] != k.shape[:2]
+        or k.shape[0] == 0
+    ):
         return None
     layout = _Layout(index_pair, index_pair_batch, key_batch_cnt, k.shape[0])
     _, _, kmax, _, qmax, eq_k, eq_q = layout.dense()
@@ -407,7 +446,8 @@ def masked_dense_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, in
     listed = layout.valid if blocked is None else layout.valid & ~blocked.bool()
     column = torch.where(listed, layout.local, torch.full_like(layout.local, kmax))  # kmax: a spare column
     counts = q.new_zeros(index_pair.shape[0], kmax + 1).scatter_add_(
-        1, column, torch.ones(column.shape, dtype=q.dtype, device=q.device))[:, :kmax]
+        1, column, torch.ones(column.shape, dtype=q.dtype, device=q.device)
+    )[:, :kmax]
     use_dropout = dropout_p > 0.0 and draw_mask is not None
     if bool((counts > 1).any()):
         if use_dropout:
@@ -422,16 +462,22 @@ def masked_dense_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, in
         keep = (~no_key).to(q.dtype).view(layout.num_samples, qmax, 1)
     b, heads = layout.num_samples, q.shape[1]
     drop = draw_mask((heads, b, qmax, kmax)) if use_dropout else None
-    out = _MaskedDense.apply(q.reshape(b, qmax, heads, q.shape[2]), k.reshape(b, kmax, heads, k.shape[2]),
-                             v.reshape(b, kmax, heads, v.shape[2]), bias.reshape(b, qmax, kmax), keep, drop,
-                             1.0 / (1.0 - dropout_p) if use_dropout else 1.0)
+    out = _MaskedDense.apply(
+        q.reshape(b, qmax, heads, q.shape[2]),
+        k.reshape(b, kmax, heads, k.shape[2]),
+        v.reshape(b, kmax, heads, v.shape[2]),
+        bias.reshape(b, qmax, kmax),
+        keep,
+        drop,
+        1.0 / (1.0 - dropout_p) if use_dropout else 1.0,
+    )
     return out.permute(1, 2, 0, 3).reshape(q.shape[0], heads, v.shape[2])
 
 
-
 # ------------------------------------------------------------------------------------ reference / device forms
-def _stacked_rows(index_pair: torch.Tensor, index_pair_batch: torch.Tensor, key_batch_cnt: torch.Tensor,
-                  num_keys: int) -> tuple[torch.Tensor, torch.Tensor]:
+def _stacked_rows(
+    index_pair: torch.Tensor, index_pair_batch: torch.Tensor, key_batch_cnt: torch.Tensor, num_keys: int
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``(rows (Q, L) int64, valid (Q, L) bool)``: the stacked key row of every listed entry (``offset[b] + index``)
     and which entries are listed; a -1 entry points at its sample's first key row (any row would do: it is masked),
     or at row 0 when there are no keys at all (the caller's products then see an empty key set)."""
@@ -439,8 +485,9 @@ def _stacked_rows(index_pair: torch.Tensor, index_pair_batch: torch.Tensor, key_
     counts = key_batch_cnt.to(device=device, dtype=torch.long).reshape(-1)
     offsets = counts.cumsum(0) - counts
     valid = index_pair >= 0
-    rows = offsets.index_select(0, index_pair_batch.to(device=device, dtype=torch.long))[:, None] + \
-        index_pair.long().clamp_min(0)
+    rows = offsets.index_select(0, index_pair_batch.to(device=device, dtype=torch.long))[
+        :, None
+    ] + index_pair.long().clamp_min(0)
     if num_keys == 0:
         rows = torch.zeros_like(rows)
     return rows, valid
@@ -471,11 +518,20 @@ def _gathered_values(w: torch.Tensor, v: torch.Tensor, rows: torch.Tensor, gathe
     return (w.to(dtype)[..., None] * values).sum(dim=1)
 
 
-def gathered_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, index_pair: torch.Tensor,
-                       index_pair_batch: torch.Tensor, key_batch_cnt: torch.Tensor,
-                       blocked: Optional[torch.Tensor] = None, relative_weights: Optional[torch.Tensor] = None,
-                       dropout_p: float = 0.0, training: bool = False, gather_by_index: bool = False,
-                       recompute: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+def gathered_attention(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    index_pair: torch.Tensor,
+    index_pair_batch: torch.Tensor,
+    key_batch_cnt: torch.Tensor,
+    blocked: Optional[torch.Tensor] = None,
+    relative_weights: Optional[torch.Tensor] = None,
+    dropout_p: float = 0.0,
+    training: bool = False,
+    gather_by_index: bool = False,
+    recompute: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Softmax attention of every query over its listed keys, by gathering them (the ``reference`` form of local
     attention, and the ``device`` form where the layout is not the decoder's regular one).
 
@@ -500,8 +556,11 @@ def gathered_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, index_
     """
     rows, valid = _stacked_rows(index_pair, index_pair_batch, key_batch_cnt, k.shape[0])
     recompute = recompute and torch.is_grad_enabled()
-    logits = (checkpoint(_gathered_weights, q, k, rows, gather_by_index, use_reentrant=False) if recompute
-              else _gathered_weights(q, k, rows, gather_by_index))
+    logits = (
+        checkpoint(_gathered_weights, q, k, rows, gather_by_index, use_reentrant=False)
+        if recompute
+        else _gathered_weights(q, k, rows, gather_by_index)
+    )
     if relative_weights is not None:
         logits = logits + relative_weights
     masked = ~valid if blocked is None else ~valid | blocked.bool()
@@ -510,14 +569,25 @@ def gathered_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, index_
     probs = torch.softmax(logits, dim=1) * (~no_key).to(logits.dtype)[:, None, None]
     if training and dropout_p > 0.0:
         probs = F.dropout(probs, p=dropout_p, training=True)
-    out = (checkpoint(_gathered_values, probs, v, rows, gather_by_index, use_reentrant=False) if recompute
-           else _gathered_values(probs, v, rows, gather_by_index))
+    out = (
+        checkpoint(_gathered_values, probs, v, rows, gather_by_index, use_reentrant=False)
+        if recompute
+        else _gathered_values(probs, v, rows, gather_by_index)
+    )
     return out, probs
 
 
-def dense_layout_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, index_pair: torch.Tensor,
-                           queries_per_sample: int, keys_per_sample: int, blocked: Optional[torch.Tensor] = None,
-                           dropout_p: float = 0.0, training: bool = False) -> torch.Tensor:
+def dense_layout_attention(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    index_pair: torch.Tensor,
+    queries_per_sample: int,
+    keys_per_sample: int,
+    blocked: Optional[torch.Tensor] = None,
+    dropout_p: float = 0.0,
+    training: bool = False,
+) -> torch.Tensor:
     """Local attention on the regular layout of MTR's map decoder as batched dense products (the ``device`` form).
 
     Every one of ``B`` samples holds exactly ``Qm = queries_per_sample`` queries (sorted by sample) and
@@ -543,7 +613,9 @@ def dense_layout_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, in
     counts = q.new_zeros(num_q, km + 1).scatter_add_(1, column, ones)[:, :km]
     no_key = ~listed.any(dim=1)  # (B * Qm,)
     bias = counts.log_().masked_fill_(no_key[:, None], 0.0).view(b, 1, qm, km)
-    logits = torch.matmul(q.reshape(b, qm, heads, dim).transpose(1, 2), k.reshape(b, km, heads, dim).permute(0, 2, 3, 1))
+    logits = torch.matmul(
+        q.reshape(b, qm, heads, dim).transpose(1, 2), k.reshape(b, km, heads, dim).permute(0, 2, 3, 1)
+    )
     probs = torch.softmax(logits + bias, dim=-1) * (~no_key).to(q.dtype).view(b, 1, qm, 1)
     if training and dropout_p > 0.0:
         probs = F.dropout(probs, p=dropout_p, training=True)
@@ -551,17 +623,33 @@ def dense_layout_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, in
     return out.transpose(1, 2).reshape(num_q, heads, v.shape[2])
 
 
-def attention_weight_computation(query_batch_cnt, key_batch_cnt, index_pair_batch, index_pair,
-                                 query_features, key_features, kernel: LocalAttentionKernel = "auto"):
+def attention_weight_computation(
+    query_batch_cnt,
+    key_batch_cnt,
+    index_pair_batch,
+    index_pair,
+    query_features,
+    key_features,
+    kernel: LocalAttentionKernel = "auto",
+):
     """Upstream ``attention_utils_v2.attention_weight_computation`` argument order; see
     :func:`local_attention_weights`. ``query_batch_cnt`` is not needed and is ignored."""
-    return local_attention_weights(query_features, key_features, index_pair, index_pair_batch, key_batch_cnt,
-                                   kernel=kernel)
+    return local_attention_weights(
+        query_features, key_features, index_pair, index_pair_batch, key_batch_cnt, kernel=kernel
+    )
 
 
-def attention_value_computation(query_batch_cnt, key_batch_cnt, index_pair_batch, index_pair,
-                                attn_weight, value_features, kernel: LocalAttentionKernel = "auto"):
+def attention_value_computation(
+    query_batch_cnt,
+    key_batch_cnt,
+    index_pair_batch,
+    index_pair,
+    attn_weight,
+    value_features,
+    kernel: LocalAttentionKernel = "auto",
+):
     """Upstream ``attention_utils_v2.attention_value_computation`` argument order; see
     :func:`local_attention_values`. ``query_batch_cnt`` is not needed and is ignored."""
-    return local_attention_values(attn_weight, value_features, index_pair, index_pair_batch, key_batch_cnt,
-                                  kernel=kernel)
+    return local_attention_values(
+        attn_weight, value_features, index_pair, index_pair_batch, key_batch_cnt, kernel=kernel
+    )

@@ -30,13 +30,14 @@ every chosen point's upper bound (value plus bound) is below every other point's
 row is recomputed exactly. Its ``max_distance`` (the decoder's test for polylines pushed far away) is
 decided from the same bounds, the distance computed elementwise only where they do not decide.
 """
+
 from __future__ import annotations
 
 import torch
 
 from .. import kernels
-from ._threads import spread_blocks
 from ._compat import autocast_off, eager_only, smallest_k
+from ._threads import spread_blocks
 
 __all__ = ["min_waypoint_distance", "nearest_set_to_waypoints", "nearest_to_waypoints"]
 
@@ -69,8 +70,9 @@ def _min_distance_whole(waypoints: torch.Tensor, points: torch.Tensor, blocked: 
         return torch.linalg.vector_norm(waypoints[:, :, None, :, :] - points[:, None, :, None, :], dim=-1).amin(dim=-1)
     parts = []
     for s0, s1 in kernels.sample_blocks(n, q * t * p * waypoints.element_size(), waypoints.device):
-        d = torch.cdist(waypoints[s0:s1].reshape(s1 - s0, q * t, 2), points[s0:s1],
-                        compute_mode="donot_use_mm_for_euclid_dist")
+        d = torch.cdist(
+            waypoints[s0:s1].reshape(s1 - s0, q * t, 2), points[s0:s1], compute_mode="donot_use_mm_for_euclid_dist"
+        )
         parts.append(d.view(s1 - s0, q, t, p).amin(dim=2))
     return parts[0] if len(parts) == 1 else torch.cat(parts, dim=0)
 
@@ -87,10 +89,14 @@ def min_waypoint_distance(waypoints: torch.Tensor, points: torch.Tensor) -> torc
         ``(N, Q, P)``: ``min_t ||waypoints[n, q, t] - points[n, p]||``, same dtype. No gradient.
     """
     if waypoints.dim() != 4 or waypoints.shape[-1] != 2 or points.dim() != 3 or points.shape[-1] != 2:
-        raise ValueError(f"min_waypoint_distance: waypoints must be (N, Q, T, 2) and points (N, P, 2), got "
-                         f"{tuple(waypoints.shape)} and {tuple(points.shape)}")
+        raise ValueError(
+            f"min_waypoint_distance: waypoints must be (N, Q, T, 2) and points (N, P, 2), got "
+            f"{tuple(waypoints.shape)} and {tuple(points.shape)}"
+        )
     if waypoints.shape[0] != points.shape[0]:
-        raise ValueError(f"min_waypoint_distance: {waypoints.shape[0]} waypoint samples vs {points.shape[0]} point samples")
+        raise ValueError(
+            f"min_waypoint_distance: {waypoints.shape[0]} waypoint samples vs {points.shape[0]} point samples"
+        )
     n, q, t, _ = waypoints.shape
     p = points.shape[1]
     path = kernels.kernel_path(waypoints)
@@ -108,16 +114,20 @@ def min_waypoint_distance(waypoints: torch.Tensor, points: torch.Tensor) -> torc
             step = max(1, _BLOCK_ELEMS // per_sample)
             for s0 in range(0, n, step):
                 s1 = min(n, s0 + step)
-                d = torch.cdist(waypoints[s0:s1].view(s1 - s0, q * t, 2), points[s0:s1],
-                                compute_mode="donot_use_mm_for_euclid_dist")
+                d = torch.cdist(
+                    waypoints[s0:s1].view(s1 - s0, q * t, 2), points[s0:s1], compute_mode="donot_use_mm_for_euclid_dist"
+                )
                 torch.amin(d.view(s1 - s0, q, t, p), dim=2, out=out[s0:s1])
             return out
         rows = max(1, _BLOCK_ELEMS // (t * p))  # queries per block
         for s in range(n):
             for r0 in range(0, q, rows):
                 r1 = min(q, r0 + rows)
-                d = torch.cdist(waypoints[s, r0:r1].reshape((r1 - r0) * t, 2), points[s],
-                                compute_mode="donot_use_mm_for_euclid_dist")
+                d = torch.cdist(
+                    waypoints[s, r0:r1].reshape((r1 - r0) * t, 2),
+                    points[s],
+                    compute_mode="donot_use_mm_for_euclid_dist",
+                )
                 torch.amin(d.view(r1 - r0, t, p), dim=1, out=out[s, r0:r1])
         return out
 
@@ -157,7 +167,7 @@ def _min_squared_blocked(waypoints: torch.Tensor, points: torch.Tensor) -> torch
             dy = torch.empty_like(dx)
             for t0 in range(0, t, steps):
                 t1 = min(t, t0 + steps)
-                ddx, ddy = dx[:, :, :t1 - t0], dy[:, :, :t1 - t0]
+                ddx, ddy = dx[:, :, : t1 - t0], dy[:, :, : t1 - t0]
                 torch.sub(w[:, :, t0:t1, 0:1], bx, out=ddx).mul_(ddx)
                 torch.sub(w[:, :, t0:t1, 1:2], by, out=ddy).mul_(ddy)
                 ddx.add_(ddy)
@@ -215,7 +225,7 @@ def _min_squared_expanded(waypoints: torch.Tensor, points: torch.Tensor) -> tupl
             best = approx[s]
             for t0 in range(0, t, steps):
                 t1 = min(t, t0 + steps)
-                e = torch.mm(w_aug[s, :, t0:t1].reshape(-1, 3), p_aug[s], out=buf[:q * (t1 - t0)])
+                e = torch.mm(w_aug[s, :, t0:t1].reshape(-1, 3), p_aug[s], out=buf[: q * (t1 - t0)])
                 m = e.view(q, t1 - t0, p).amin(dim=1)
                 if t0 == 0:
                     best.copy_(m)
@@ -232,8 +242,10 @@ def _min_squared_expanded(waypoints: torch.Tensor, points: torch.Tensor) -> tupl
 
 def _check_nearest_args(name: str, waypoints: torch.Tensor, points: torch.Tensor, k: int) -> None:
     if waypoints.dim() != 4 or waypoints.shape[-1] != 2 or points.dim() != 3 or points.shape[-1] != 2:
-        raise ValueError(f"{name}: waypoints must be (N, Q, T, 2) and points (N, P, 2), got "
-                         f"{tuple(waypoints.shape)} and {tuple(points.shape)}")
+        raise ValueError(
+            f"{name}: waypoints must be (N, Q, T, 2) and points (N, P, 2), got "
+            f"{tuple(waypoints.shape)} and {tuple(points.shape)}"
+        )
     num_points = points.shape[1]
     if not 1 <= k <= num_points:
         raise ValueError(f"{name}: k must be in [1, {num_points}] (the number of points), got {k}")
@@ -241,8 +253,9 @@ def _check_nearest_args(name: str, waypoints: torch.Tensor, points: torch.Tensor
         raise ValueError(f"{name}: every query needs at least one waypoint (T >= 1)")
 
 
-def _ranked(waypoints: torch.Tensor, points: torch.Tensor, k: int
-            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, bool]:
+def _ranked(
+    waypoints: torch.Tensor, points: torch.Tensor, k: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, bool]:
     """The fast ranking shared by :func:`nearest_to_waypoints` and :func:`nearest_set_to_waypoints`.
 
     Args:
@@ -269,14 +282,20 @@ def _ranked(waypoints: torch.Tensor, points: torch.Tensor, k: int
     return approx, bound, lower, idx, expanded
 
 
-def _recheck_(waypoints: torch.Tensor, points: torch.Tensor, k: int, unsure: torch.Tensor, idx: torch.Tensor,
-              vals: torch.Tensor | None = None) -> None:
+def _recheck_(
+    waypoints: torch.Tensor,
+    points: torch.Tensor,
+    k: int,
+    unsure: torch.Tensor,
+    idx: torch.Tensor,
+    vals: torch.Tensor | None = None,
+) -> None:
     """Replace the rows of ``idx`` (and ``vals``) where ``unsure (N, Q)`` by the exact top-k of
     :func:`min_waypoint_distance` (in place)."""
     rows = unsure.nonzero()  # (R, 2): (sample, query)
     for s in rows[:, 0].unique().tolist():
         qs = rows[rows[:, 0] == s, 1]
-        full = min_waypoint_distance(waypoints[s:s + 1, qs], points[s:s + 1])  # (1, R_s, P)
+        full = min_waypoint_distance(waypoints[s : s + 1, qs], points[s : s + 1])  # (1, R_s, P)
         v, i = smallest_k(full, k, sorted=False)
         idx[s, qs] = i[0]
         if vals is not None:
@@ -321,8 +340,9 @@ def nearest_to_waypoints(waypoints: torch.Tensor, points: torch.Tensor, k: int) 
 
 
 @eager_only  # data-dependent shapes and Python loops: always eager (a graph break)
-def nearest_set_to_waypoints(waypoints: torch.Tensor, points: torch.Tensor, k: int,
-                             max_distance: float | None = None) -> torch.Tensor:
+def nearest_set_to_waypoints(
+    waypoints: torch.Tensor, points: torch.Tensor, k: int, max_distance: float | None = None
+) -> torch.Tensor:
     """The *set* of :func:`nearest_to_waypoints` (what the decoder's map collection needs: it sorts the
     indices itself), without computing the chosen points' distances.
 

@@ -9,6 +9,7 @@ the maximum, as a dense ``max(dim)`` on CPU routes it to the first maximal slot.
 is 0 passes no gradient: every row of that segment holds 0 there, i.e. sits at a ReLU's zero, where the
 ReLU's own backward would zero it anyway.
 """
+
 from __future__ import annotations
 
 from typing import Optional
@@ -30,10 +31,10 @@ def segment_max(x: torch.Tensor, segment_of: torch.Tensor, num_segments: int) ->
         ``(G, H)``: ``max(0, max of the segment's rows)``; 0 for a segment without rows.
     """
     if x.dim() != 2 or segment_of.shape != x.shape[:1]:
-        raise ValueError(f"segment_max: need x (M, H) and segment_of (M,), got {tuple(x.shape)} and "
-                         f"{tuple(segment_of.shape)}")
+        raise ValueError(
+            f"segment_max: need x (M, H) and segment_of (M,), got {tuple(x.shape)} and {tuple(segment_of.shape)}"
+        )
     return _SegmentMax.apply(x, segment_of, int(num_segments))
-
 
 
 def dense_max_pool(x: torch.Tensor, rows: torch.Tensor, num_segments: int, segment_len: int) -> torch.Tensor:
@@ -51,6 +52,7 @@ def dense_max_pool(x: torch.Tensor, rows: torch.Tensor, num_segments: int, segme
     dense = x.new_zeros(num_segments * segment_len, x.shape[1]).index_copy(0, rows, x)
     return dense.view(num_segments, segment_len, x.shape[1]).max(dim=1).values
 
+
 def _forward(x: torch.Tensor, segment_of: torch.Tensor, num_segments: int) -> torch.Tensor:
     out = x.new_zeros(num_segments, x.shape[1])
     if x.shape[0]:
@@ -58,8 +60,14 @@ def _forward(x: torch.Tensor, segment_of: torch.Tensor, num_segments: int) -> to
     return out
 
 
-def segment_max_backward(grad_out: torch.Tensor, x: torch.Tensor, out: torch.Tensor, segment_of: torch.Tensor,
-                         buffer: Optional[torch.Tensor] = None, scratch: Optional[torch.Tensor] = None) -> torch.Tensor:
+def segment_max_backward(
+    grad_out: torch.Tensor,
+    x: torch.Tensor,
+    out: torch.Tensor,
+    segment_of: torch.Tensor,
+    buffer: Optional[torch.Tensor] = None,
+    scratch: Optional[torch.Tensor] = None,
+) -> torch.Tensor:
     """Gradient of :func:`segment_max` with respect to ``x``.
 
     Args:
@@ -85,19 +93,23 @@ def segment_max_backward(grad_out: torch.Tensor, x: torch.Tensor, out: torch.Ten
     if _matches(buffer) != _matches(out > 0):  # a positive maximum attained by two rows of a segment
         _keep_first_hits_(buffer, segment_of, out.shape[0])
     width = grad_out.shape[1]
-    usable = (scratch is not None and scratch.is_contiguous() and scratch.dtype == grad_out.dtype
-              and scratch.numel() >= min(x.shape[0], _CHUNK_ROWS) * width)
+    usable = (
+        scratch is not None
+        and scratch.is_contiguous()
+        and scratch.dtype == grad_out.dtype
+        and scratch.numel() >= min(x.shape[0], _CHUNK_ROWS) * width
+    )
     flat = scratch.view(-1) if usable else grad_out.new_empty(min(x.shape[0], _CHUNK_ROWS) * width)
     for start in range(0, x.shape[0], _CHUNK_ROWS):  # times the pooled gradient, a cache-sized chunk at a time
-        rows = segment_of[start:start + _CHUNK_ROWS]
-        picked = torch.index_select(grad_out, 0, rows, out=flat[:rows.shape[0] * width].view(rows.shape[0], width))
-        buffer[start:start + rows.shape[0]].mul_(picked)
+        rows = segment_of[start : start + _CHUNK_ROWS]
+        picked = torch.index_select(grad_out, 0, rows, out=flat[: rows.shape[0] * width].view(rows.shape[0], width))
+        buffer[start : start + rows.shape[0]].mul_(picked)
     return buffer
 
 
 def _matches(hit: torch.Tensor) -> list[int]:
     """Per channel, the number of non-zeros of ``hit (R, H)`` (0/1 floats or bools)."""
-    if hit.dtype in (torch.float32, torch.float64) and hit.shape[0] < 2 ** 24:
+    if hit.dtype in (torch.float32, torch.float64) and hit.shape[0] < 2**24:
         return hit.sum(0).tolist()  # sums of 0/1 below 2**24: exact, and 3x faster than counting
     return torch.count_nonzero(hit, dim=0).tolist()
 

@@ -3,6 +3,7 @@
 Every check here raises :class:`UserError` (exit code 2, one line on stderr, see
 :mod:`~mtr_kinematic.engine.commands.runner`) for a problem the user can fix.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -18,15 +19,38 @@ import numpy as np
 import torch
 
 from mtr_kinematic.backbone import acceleration, kernels
-from mtr_kinematic.config import (ROOT_DIR, ConfigError, experiment_group_and_tag, key_description, load_config,
-                                  log_config_to_file, require, resolve_path)
+from mtr_kinematic.config import (
+    ROOT_DIR,
+    ConfigError,
+    experiment_group_and_tag,
+    key_description,
+    load_config,
+    log_config_to_file,
+    require,
+    resolve_path,
+)
 from mtr_kinematic.engine.backend import BACKENDS
 from mtr_kinematic.evaluation.report import input_noise_of
 from mtr_kinematic.utils.safe_pickle import add_trust_argument
 
-__all__ = ["AMP_MODES", "UserError", "add_common_args", "dist_timeout", "check_choices", "load_cfg", "config_path",
-           "log_args", "record_meta", "run_output_dir", "run_stamp", "per_process_batch", "worker_count",
-           "seed_everything", "maybe_tune_allocator", "amp_tools"]
+__all__ = [
+    "AMP_MODES",
+    "UserError",
+    "add_common_args",
+    "dist_timeout",
+    "check_choices",
+    "load_cfg",
+    "config_path",
+    "log_args",
+    "record_meta",
+    "run_output_dir",
+    "run_stamp",
+    "per_process_batch",
+    "worker_count",
+    "seed_everything",
+    "maybe_tune_allocator",
+    "amp_tools",
+]
 
 #: The values of ``--amp``.
 AMP_MODES = ("off", "bf16", "fp16")
@@ -41,18 +65,31 @@ def add_common_args(p: argparse.ArgumentParser, workers: int) -> None:
     """The flags of both launchers (upstream's names, defaults and semantics, plus ours); ``workers`` is the
     default of ``--workers``."""
     p.add_argument("--cfg_file", type=str, default=None, help="config file, e.g. cfgs/waymo/mtr_f3_100pct.yaml")
-    p.add_argument("--batch_size", type=int, default=None,
-                   help="TOTAL batch (scenes) over all processes; default OPTIMIZATION.BATCH_SIZE_PER_GPU per process")
+    p.add_argument(
+        "--batch_size",
+        type=int,
+        default=None,
+        help="TOTAL batch (scenes) over all processes; default OPTIMIZATION.BATCH_SIZE_PER_GPU per process",
+    )
     p.add_argument("--workers", type=int, default=workers, help=f"data loader workers per process (default {workers})")
     p.add_argument("--extra_tag", type=str, default="default", help="last folder of the output path")
     p.add_argument("--ckpt", type=str, default=None, help="checkpoint to start from")
     p.add_argument("--launcher", choices=["none", "pytorch", "slurm"], default="none")
     p.add_argument("--tcp_port", type=int, default=18888, help="master port (slurm)")
-    p.add_argument("--dist_timeout_min", type=float, default=30.0,
-                   help="minutes a collective may wait for the other processes before this one fails (default 30): "
-                        "under tools/dist_train.sh a hung process group then restarts from the newest checkpoint")
-    p.add_argument("--local_rank", "--local-rank", type=int, default=None,
-                   help="local rank (default: $LOCAL_RANK; --local-rank is what torch.distributed.launch passes)")
+    p.add_argument(
+        "--dist_timeout_min",
+        type=float,
+        default=30.0,
+        help="minutes a collective may wait for the other processes before this one fails (default 30): "
+        "under tools/dist_train.sh a hung process group then restarts from the newest checkpoint",
+    )
+    p.add_argument(
+        "--local_rank",
+        "--local-rank",
+        type=int,
+        default=None,
+        help="local rank (default: $LOCAL_RANK; --local-rank is what torch.distributed.launch passes)",
+    )
     p.add_argument("--fix_random_seed", action="store_true", default=False, help="seed 666 (upstream's)")
     p.add_argument("--max_waiting_mins", type=int, default=0)
     p.add_argument("--start_epoch", type=int, default=0)
@@ -62,11 +99,16 @@ def add_common_args(p: argparse.ArgumentParser, workers: int) -> None:
     p.add_argument("--amp", default="off", help="mixed precision: off (default), bf16 or fp16")
     p.add_argument("--output_root", type=str, default=None, help="root of the output tree (default <repo>/output)")
     p.set_defaults(tune_cpu_allocator=True)  # on CPU, glibc reuses freed memory (acceleration.tune_cpu_allocator)
-    p.add_argument("--tune_cpu_allocator", dest="tune_cpu_allocator", action="store_const", const=True,
-                   help=argparse.SUPPRESS)  # the default; accepted for the command lines that spelled it out
-    p.add_argument("--no_tune_cpu_allocator", dest="tune_cpu_allocator", action="store_false",
-                   help="on CPU, leave glibc's allocator as it is (default: let it reuse freed memory instead of "
-                        "faulting fresh pages in every step: acceleration.tune_cpu_allocator)")
+    p.add_argument(
+        "--tune_cpu_allocator", dest="tune_cpu_allocator", action="store_const", const=True, help=argparse.SUPPRESS
+    )  # the default; accepted for the command lines that spelled it out
+    p.add_argument(
+        "--no_tune_cpu_allocator",
+        dest="tune_cpu_allocator",
+        action="store_false",
+        help="on CPU, leave glibc's allocator as it is (default: let it reuse freed memory instead of "
+        "faulting fresh pages in every step: acceleration.tune_cpu_allocator)",
+    )
     add_trust_argument(p)
 
 
@@ -91,14 +133,17 @@ def _check_kernels(cfg: Any, device: str) -> None:
     """``MODEL.KERNELS`` and ``$MTR_KINEMATIC_KERNELS`` are valid, and the ``cpu`` kernels are not asked for a GPU run
     (one-line errors before anything is built)."""
     try:
-        configured = kernels.check_kernels(cfg.MODEL.get("KERNELS", "auto"),
-                                           where=key_description(cfg.MODEL, "KERNELS"))
+        configured = kernels.check_kernels(
+            cfg.MODEL.get("KERNELS", "auto"), where=key_description(cfg.MODEL, "KERNELS")
+        )
         requested = kernels.requested_kernels() if os.environ.get(kernels.ENV_VAR) else configured
     except ValueError as err:
         raise UserError(str(err)) from err
     if requested == "cpu" and device not in ("cpu", "auto"):
-        raise UserError(f"MODEL.KERNELS / {kernels.ENV_VAR} = cpu runs CPU tensors only, but --device {device} was "
-                        "given; use auto (the device kernels on a GPU), device or reference")
+        raise UserError(
+            f"MODEL.KERNELS / {kernels.ENV_VAR} = cpu runs CPU tensors only, but --device {device} was "
+            "given; use auto (the device kernels on a GPU), device or reference"
+        )
 
 
 def load_cfg(args: argparse.Namespace) -> Any:
@@ -120,8 +165,9 @@ def load_cfg(args: argparse.Namespace) -> Any:
     decoder = cfg.MODEL.MOTION_DECODER
     if decoder.get("INTENTION_POINTS_FILE") is not None:  # absolute, for upstream's ROOT_DIR join too
         if not isinstance(decoder.INTENTION_POINTS_FILE, str):
-            raise UserError(f"MODEL.MOTION_DECODER.INTENTION_POINTS_FILE must be a path, got "
-                            f"{decoder.INTENTION_POINTS_FILE!r}")
+            raise UserError(
+                f"MODEL.MOTION_DECODER.INTENTION_POINTS_FILE must be a path, got {decoder.INTENTION_POINTS_FILE!r}"
+            )
         decoder.INTENTION_POINTS_FILE = str(resolve_path(decoder.INTENTION_POINTS_FILE))
     return cfg
 
@@ -169,8 +215,10 @@ def per_process_batch(args: argparse.Namespace, cfg: Any, world_size: int) -> in
             raise UserError(f"OPTIMIZATION.BATCH_SIZE_PER_GPU must be a positive int; got {bs!r}")
         return bs
     if args.batch_size < 1 or args.batch_size % world_size:
-        raise UserError(f"--batch_size {args.batch_size} (the total batch) is not divisible by the {world_size} "
-                        f"process(es) of this job; use a multiple of {world_size}")
+        raise UserError(
+            f"--batch_size {args.batch_size} (the total batch) is not divisible by the {world_size} "
+            f"process(es) of this job; use a multiple of {world_size}"
+        )
     return args.batch_size // world_size
 
 

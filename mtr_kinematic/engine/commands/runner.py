@@ -6,6 +6,7 @@ value, a checkpoint of another model, a pickle refused as unsafe), with one line
 ``SIGUSR1`` after writing a checkpoint (restart to resume; the command returns it); 130 interrupted;
 1 anything else (traceback).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,8 +28,18 @@ from mtr_kinematic.utils.safe_pickle import PickleLoadError, set_trust
 __all__ = ["run_command"]
 
 #: What a command raises for a problem the user can fix: exit code 2 and one line on stderr.
-_USER_ERRORS = (UserError, ConfigError, PreflightError, LaunchError, BackendError, CheckpointMismatch,
-                KinematicsConfigError, PickleLoadError, DataFileError, FileNotFoundError)
+_USER_ERRORS = (
+    UserError,
+    ConfigError,
+    PreflightError,
+    LaunchError,
+    BackendError,
+    CheckpointMismatch,
+    KinematicsConfigError,
+    PickleLoadError,
+    DataFileError,
+    FileNotFoundError,
+)
 
 #: The class names of :data:`_USER_ERRORS` that a data-loader worker's re-raised error may carry in its message.
 _USER_ERROR_NAMES = ("DataFileError", "UnsafePickleError", "CorruptPickleError", "FileNotFoundError")
@@ -50,8 +61,9 @@ def _one_line(err: BaseException) -> str:
     return " ".join((original[1] if original else str(err)).split())
 
 
-def run_command(main: Callable[[argparse.Namespace], int], parser: argparse.ArgumentParser,
-                argv: Optional[Sequence[str]]) -> int:
+def run_command(
+    main: Callable[[argparse.Namespace], int], parser: argparse.ArgumentParser, argv: Optional[Sequence[str]]
+) -> int:
     """Parse ``argv`` with ``parser``, apply ``--trust_pickles``, return ``main(args)`` or the exit code of what
     it raised (see the module's docstring); errors are reported on stderr, prefixed with ``parser.prog``."""
     args = parser.parse_args(argv)

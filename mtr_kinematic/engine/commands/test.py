@@ -4,6 +4,7 @@ Writes ``<output_root>/<EXP_GROUP_PATH>/<TAG>/<extra_tag>/eval/epoch_<N>/<eval_t
 result.pkl,eval_metrics.json}`` (with ``--submission`` also ``submission.tar.gz``), with ``--eval_all``
 ``eval/eval_all_default/<eval_tag>/...``. Exit codes: :mod:`~mtr_kinematic.engine.commands.runner`'s.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -14,10 +15,22 @@ from torch import nn
 
 from mtr_kinematic.engine import checkpoint as ck
 from mtr_kinematic.engine.backend import build_model
-from mtr_kinematic.engine.commands.common import (UserError, add_common_args, amp_tools, check_choices, dist_timeout,
-                                                  load_cfg, log_args, maybe_tune_allocator, per_process_batch,
-                                                  record_meta, run_output_dir, run_stamp, seed_everything,
-                                                  worker_count)
+from mtr_kinematic.engine.commands.common import (
+    UserError,
+    add_common_args,
+    amp_tools,
+    check_choices,
+    dist_timeout,
+    load_cfg,
+    log_args,
+    maybe_tune_allocator,
+    per_process_batch,
+    record_meta,
+    run_output_dir,
+    run_stamp,
+    seed_everything,
+    worker_count,
+)
 from mtr_kinematic.engine.commands.runner import run_command
 from mtr_kinematic.engine.data import build_eval_loader
 from mtr_kinematic.engine.distributed import init_distributed, shutdown
@@ -38,8 +51,13 @@ def build_test_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval_tag", type=str, default="default")
     p.add_argument("--eval_all", action="store_true", default=False, help="evaluate every checkpoint in --ckpt_dir")
     p.add_argument("--ckpt_dir", type=str, default=None)
-    p.add_argument("--submission", type=str, default=None, metavar="META.yaml",
-                   help="also write a Waymo MotionChallengeSubmission tar.gz next to result.pkl")
+    p.add_argument(
+        "--submission",
+        type=str,
+        default=None,
+        metavar="META.yaml",
+        help="also write a Waymo MotionChallengeSubmission tar.gz next to result.pkl",
+    )
     p.add_argument("--set", dest="set_cfgs", default=None, nargs=argparse.REMAINDER, help="KEY VALUE ... (last)")
     return p
 
@@ -80,17 +98,41 @@ def _test(args: argparse.Namespace) -> int:
         evaluator = default_evaluator()
         if args.eval_all:
             ckpt_dir = Path(args.ckpt_dir) if args.ckpt_dir else output_dir / "ckpt"
-            repeat_eval_ckpt(model, test_loader, test_set, info, eval_dir, ckpt_dir, start_epoch=args.start_epoch,
-                             max_waiting_mins=args.max_waiting_mins, logger=logger, evaluator=evaluator,
-                             autocast=autocast, record_meta=record_meta(cfg, args))
+            repeat_eval_ckpt(
+                model,
+                test_loader,
+                test_set,
+                info,
+                eval_dir,
+                ckpt_dir,
+                start_epoch=args.start_epoch,
+                max_waiting_mins=args.max_waiting_mins,
+                logger=logger,
+                evaluator=evaluator,
+                autocast=autocast,
+                record_meta=record_meta(cfg, args),
+            )
             every_rank_done = True
             return 0
         ckpt = ck.read_checkpoint(args.ckpt)
         ck.load_model_state(model, ckpt["model_state"], args.ckpt)
-        logger.info("*************** LOAD MODEL (epoch=%s, iter=%s) for EVALUATION *****************",
-                    ckpt.get("epoch"), ckpt.get("it"))
-        result = eval_one_epoch(model, test_loader, test_set, info, eval_dir, ck.epoch_id_from_path(args.ckpt), logger,
-                                evaluator, autocast=autocast, record_meta=record_meta(cfg, args))
+        logger.info(
+            "*************** LOAD MODEL (epoch=%s, iter=%s) for EVALUATION *****************",
+            ckpt.get("epoch"),
+            ckpt.get("it"),
+        )
+        result = eval_one_epoch(
+            model,
+            test_loader,
+            test_set,
+            info,
+            eval_dir,
+            ck.epoch_id_from_path(args.ckpt),
+            logger,
+            evaluator,
+            autocast=autocast,
+            record_meta=record_meta(cfg, args),
+        )
         if result.write_error is not None:
             raise UserError(result.write_error)
         if info.is_main and args.submission is not None:
@@ -106,8 +148,9 @@ def _submission_meta(args: argparse.Namespace) -> Optional[Dict[str, Any]]:
     if args.submission is None:
         return None
     if not Path(args.submission).is_file():
-        raise UserError(f"--submission {args.submission} does not exist (a META yaml, see "
-                        "cfgs/submission_meta_example.yaml)")
+        raise UserError(
+            f"--submission {args.submission} does not exist (a META yaml, see cfgs/submission_meta_example.yaml)"
+        )
     try:
         return load_meta(args.submission)
     except (ValueError, KeyError, TypeError) as err:
@@ -125,15 +168,21 @@ def _eval_dir(args: argparse.Namespace, output_dir: Path) -> Path:
     return eval_dir
 
 
-def _write_submission(result: EvalResult, meta: Dict[str, Any], model: nn.Module, test_set: Any, eval_dir: Path,
-                      logger: Any) -> None:
+def _write_submission(
+    result: EvalResult, meta: Dict[str, Any], model: nn.Module, test_set: Any, eval_dir: Path, logger: Any
+) -> None:
     """``submission.tar.gz`` in ``eval_dir`` from the evaluation's ``result.pkl`` (on the main process)."""
     pred_dicts = load_result_file(result.result_path)
     # the split's whole info file: scenes left out by SAMPLE_INTERVAL or INFO_FILTER_DICT count as missing
     count = None if meta.get("num_model_parameters") else sum(p.numel() for p in model.parameters())
     try:
-        out = write_submission(pred_dicts, meta, eval_dir / "submission.tar.gz",
-                               infos=getattr(test_set, "info_path", None), num_model_parameters=count)
+        out = write_submission(
+            pred_dicts,
+            meta,
+            eval_dir / "submission.tar.gz",
+            infos=getattr(test_set, "info_path", None),
+            num_model_parameters=count,
+        )
     except ValueError as err:
         raise UserError(f"submission not written: {err}") from err
     logger.info("submission written to %s", out)

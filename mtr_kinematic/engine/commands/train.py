@@ -10,6 +10,7 @@ A run resumes from ``--ckpt`` or the run's newest checkpoint; ``SIGTERM`` / ``SI
 current iteration with a checkpoint (exit code 75, :mod:`~mtr_kinematic.engine.preemption`); the other exit
 codes are :mod:`~mtr_kinematic.engine.commands.runner`'s.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,10 +29,23 @@ from mtr_kinematic.backbone import acceleration
 from mtr_kinematic.config import BASE_KEY, config_to_yaml
 from mtr_kinematic.engine import checkpoint as ck
 from mtr_kinematic.engine.backend import build_model
-from mtr_kinematic.engine.commands.common import (UserError, add_common_args, amp_tools, check_choices, config_path,
-                                                  dist_timeout, load_cfg, log_args, maybe_tune_allocator,
-                                                  per_process_batch, record_meta, run_output_dir, run_stamp,
-                                                  seed_everything, worker_count)
+from mtr_kinematic.engine.commands.common import (
+    UserError,
+    add_common_args,
+    amp_tools,
+    check_choices,
+    config_path,
+    dist_timeout,
+    load_cfg,
+    log_args,
+    maybe_tune_allocator,
+    per_process_batch,
+    record_meta,
+    run_output_dir,
+    run_stamp,
+    seed_everything,
+    worker_count,
+)
 from mtr_kinematic.engine.commands.runner import run_command
 from mtr_kinematic.engine.data import build_eval_loader, build_train_loader
 from mtr_kinematic.engine.distributed import DistInfo, init_distributed, shutdown
@@ -42,8 +56,13 @@ from mtr_kinematic.engine.preemption import PREEMPTED_EXIT_CODE, PreemptionWatch
 from mtr_kinematic.engine.preflight import check_inputs
 from mtr_kinematic.engine.step_guard import max_nonfinite_steps
 from mtr_kinematic.engine.sync_bn import convert_sync_batchnorm
-from mtr_kinematic.engine.train_loop import (TrainSettings, TrainState, iterations_per_epoch, resume_counters,
-                                             train_model)
+from mtr_kinematic.engine.train_loop import (
+    TrainSettings,
+    TrainState,
+    iterations_per_epoch,
+    resume_counters,
+    train_model,
+)
 
 __all__ = ["build_train_parser", "train_main"]
 
@@ -64,14 +83,27 @@ def build_train_parser() -> argparse.ArgumentParser:
     p.add_argument("--logger_iter_interval", type=int, default=50)
     p.add_argument("--ckpt_save_time_interval", type=int, default=300, help="seconds between latest_model.pth saves")
     p.add_argument("--add_worker_init_fn", action="store_true", default=False)
-    p.add_argument("--compile", action="store_true", default=False,
-                   help="torch.compile the model (or OPTIMIZATION.COMPILE)")
-    p.add_argument("--max_iters", type=int, default=None,
-                   help="stop after this many iterations in total (saves latest_model.pth); default: all epochs")
-    p.add_argument("--max_minutes", type=float, default=None,
-                   help="time budget: the epoch that ends after this many minutes becomes the last (saved, evaluated)")
-    p.add_argument("--sync_check_interval", type=int, default=0,
-                   help="every N iterations check that all ranks hold identical parameters (debugging; 0: off)")
+    p.add_argument(
+        "--compile", action="store_true", default=False, help="torch.compile the model (or OPTIMIZATION.COMPILE)"
+    )
+    p.add_argument(
+        "--max_iters",
+        type=int,
+        default=None,
+        help="stop after this many iterations in total (saves latest_model.pth); default: all epochs",
+    )
+    p.add_argument(
+        "--max_minutes",
+        type=float,
+        default=None,
+        help="time budget: the epoch that ends after this many minutes becomes the last (saved, evaluated)",
+    )
+    p.add_argument(
+        "--sync_check_interval",
+        type=int,
+        default=0,
+        help="every N iterations check that all ranks hold identical parameters (debugging; 0: off)",
+    )
     p.add_argument("--seed", type=int, default=None, help="run seed (default: 666 with --fix_random_seed, else random)")
     p.add_argument("--set", dest="set_cfgs", default=None, nargs=argparse.REMAINDER, help="KEY VALUE ... (last)")
     return p
@@ -109,16 +141,41 @@ def _train_watched(args: argparse.Namespace, watch: PreemptionWatch, hook: Hook 
         net, autocast, scaler = _training_net(run, model, state, resumed)
         evaluator, test_set, test_loader, evaluate, evaluated = _eval_with_train(run, model, autocast)
         settings = _train_settings(args, cfg, run.epochs, max_nonfinite)
-        run.logger.info("**********************Start training %s/%s(%s)**********************", cfg.EXP_GROUP_PATH,
-                        cfg.TAG, args.extra_tag)
-        train_model(net, optimizer, train_loader, sampler, schedule, state, settings, info, run.ckpt_dir, iters,
-                    run.tb_log, run.logger, evaluate if test_loader is not None else None, run.eval_dir, autocast,
-                    scaler, hook, preempt=lambda: watch.requested)
+        run.logger.info(
+            "**********************Start training %s/%s(%s)**********************",
+            cfg.EXP_GROUP_PATH,
+            cfg.TAG,
+            args.extra_tag,
+        )
+        train_model(
+            net,
+            optimizer,
+            train_loader,
+            sampler,
+            schedule,
+            state,
+            settings,
+            info,
+            run.ckpt_dir,
+            iters,
+            run.tb_log,
+            run.logger,
+            evaluate if test_loader is not None else None,
+            run.eval_dir,
+            autocast,
+            scaler,
+            hook,
+            preempt=lambda: watch.requested,
+        )
         if state.preempted:
             every_rank_done = True
             return _report_preempted(run, watch, state)
-        run.logger.info("**********************End training %s/%s(%s)**********************", cfg.EXP_GROUP_PATH,
-                        cfg.TAG, args.extra_tag)
+        run.logger.info(
+            "**********************End training %s/%s(%s)**********************",
+            cfg.EXP_GROUP_PATH,
+            cfg.TAG,
+            args.extra_tag,
+        )
         epochs = settings.total_epochs  # a time budget may have shortened the run
         if test_loader is not None and state.epoch >= epochs:
             _final_evaluation(run, model, test_loader, test_set, evaluator, evaluated, epochs, autocast)
@@ -191,8 +248,14 @@ def _open_train_run(args: argparse.Namespace, cfg: Any, info: DistInfo) -> _Trai
             d.mkdir(parents=True, exist_ok=True)
     logger = create_logger(output_dir / f"log_train_{run_stamp()}.txt", rank=info.rank)
     log_args(logger, args, cfg)
-    logger.info("processes: %d (backend %s, device %s), batch %d per process, total batch %d",
-                info.world_size, info.backend or "none", info.device, batch_size, batch_size * info.world_size)
+    logger.info(
+        "processes: %d (backend %s, device %s), batch %d per process, total batch %d",
+        info.world_size,
+        info.backend or "none",
+        info.device,
+        batch_size,
+        batch_size * info.world_size,
+    )
     if info.is_main:
         _write_config_copies(cfg, args, output_dir)
     tb_log = None
@@ -202,8 +265,9 @@ def _open_train_run(args: argparse.Namespace, cfg: Any, info: DistInfo) -> _Trai
 
         tb_log = SummaryWriter(log_dir=str(output_dir / "tensorboard"))
     workers = worker_count(args.workers, logger)
-    return _TrainRun(args, cfg, info, batch_size, epochs, output_dir, ckpt_dir, eval_dir, logger, tb_log, workers,
-                     _seed(args))
+    return _TrainRun(
+        args, cfg, info, batch_size, epochs, output_dir, ckpt_dir, eval_dir, logger, tb_log, workers, _seed(args)
+    )
 
 
 def _write_config_copies(cfg: Any, args: argparse.Namespace, output_dir: Path) -> None:
@@ -219,8 +283,9 @@ def _write_config_copies(cfg: Any, args: argparse.Namespace, output_dir: Path) -
     (output_dir / "config_merged.yaml").write_text(yaml.safe_dump(merged, sort_keys=False))
 
 
-def _build_model_and_optimizer(args: argparse.Namespace, cfg: Any, info: DistInfo,
-                               logger: Any) -> Tuple[nn.Module, torch.optim.Optimizer]:
+def _build_model_and_optimizer(
+    args: argparse.Namespace, cfg: Any, info: DistInfo, logger: Any
+) -> Tuple[nn.Module, torch.optim.Optimizer]:
     """``(model, optimizer)``: the model on its device (SyncBatchNorm under a launcher unless
     ``--without_sync_bn``), the optimizer, and ``--pretrained_model``'s weights loaded."""
     model = build_model(cfg.MODEL, args.backend)
@@ -249,8 +314,13 @@ def _resume_candidates(ckpt_dir: Path, given: Optional[Path], logger: Any) -> Li
     return (own + [given]) if restarts and own else [given]
 
 
-def _resume(run: _TrainRun, model: nn.Module, optimizer: torch.optim.Optimizer, candidates: List[Path],
-            resume_path: Optional[Path]) -> Tuple[Tuple[int, int], Dict[str, Any]]:
+def _resume(
+    run: _TrainRun,
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    candidates: List[Path],
+    resume_path: Optional[Path],
+) -> Tuple[Tuple[int, int], Dict[str, Any]]:
     """Load the first candidate checkpoint that loads (model, optimizer; its seed replaces ``run.seed``).
 
     Returns ``((accumulated_iter, epoch), resumed)`` (``((0, 0), {})`` with no candidate), ``resumed`` the
@@ -282,7 +352,8 @@ def _train_data_and_schedule(run: _TrainRun, optimizer: torch.optim.Optimizer, s
     cfg, logger = run.cfg, run.logger
     it, start_epoch = start
     train_set, train_loader, sampler = build_train_loader(
-        cfg.DATA_CONFIG, run.batch_size, run.info, run.workers, run.seed, logger, run.args.add_worker_init_fn)
+        cfg.DATA_CONFIG, run.batch_size, run.info, run.workers, run.seed, logger, run.args.add_worker_init_fn
+    )
     drop_last = bool(cfg.DATA_CONFIG.get("DATALOADER_DROP_LAST", False))
     iters = iterations_per_epoch(sampler, drop_last)
     try:
@@ -292,8 +363,13 @@ def _train_data_and_schedule(run: _TrainRun, optimizer: torch.optim.Optimizer, s
     state = TrainState(seed=run.seed, accumulated_iter=int(it), epoch=max(int(start_epoch), 0))
     if state.accumulated_iter == (state.epoch + 1) * iters:  # a latest_model.pth written at an epoch's end
         state.epoch += 1
-    logger.info("run seed %d; starting at epoch %d, iteration %d (%d iterations per epoch)", run.seed, state.epoch,
-                state.accumulated_iter, iters)
+    logger.info(
+        "run seed %d; starting at epoch %d, iteration %d (%d iterations per epoch)",
+        run.seed,
+        state.epoch,
+        state.accumulated_iter,
+        iters,
+    )
     return train_loader, sampler, iters, schedule, state
 
 
@@ -309,8 +385,11 @@ def _training_net(run: _TrainRun, model: nn.Module, state: TrainState, resumed: 
     autocast, scaler = amp_tools(args.amp, info.device)
     resume_counters(state, resumed, scaler)
     if state.skipped_steps:
-        logger.info("%d non-finite steps were skipped before (%d in a row at the checkpoint)",
-                    state.skipped_steps, state.nonfinite_streak)
+        logger.info(
+            "%d non-finite steps were skipped before (%d in a row at the checkpoint)",
+            state.skipped_steps,
+            state.nonfinite_streak,
+        )
     model.train()
     net: Any = model
     if compiled:
@@ -325,11 +404,17 @@ def _training_net(run: _TrainRun, model: nn.Module, state: TrainState, resumed: 
 def _train_settings(args: argparse.Namespace, cfg: Any, epochs: int, max_nonfinite: int) -> TrainSettings:
     """The loop's :class:`~mtr_kinematic.engine.train_loop.TrainSettings` from the flags and ``OPTIMIZATION``."""
     return TrainSettings(
-        total_epochs=epochs, ckpt_save_interval=args.ckpt_save_interval, max_ckpt_save_num=args.max_ckpt_save_num,
-        ckpt_save_time_interval=args.ckpt_save_time_interval, logger_iter_interval=args.logger_iter_interval,
-        grad_norm_clip=float(cfg.OPTIMIZATION.get("GRAD_NORM_CLIP", 1000.0)), max_iterations=args.max_iters,
-        sync_check_interval=args.sync_check_interval, max_nonfinite_steps=max_nonfinite,
-        time_budget_s=None if args.max_minutes is None else 60.0 * args.max_minutes)
+        total_epochs=epochs,
+        ckpt_save_interval=args.ckpt_save_interval,
+        max_ckpt_save_num=args.max_ckpt_save_num,
+        ckpt_save_time_interval=args.ckpt_save_time_interval,
+        logger_iter_interval=args.logger_iter_interval,
+        grad_norm_clip=float(cfg.OPTIMIZATION.get("GRAD_NORM_CLIP", 1000.0)),
+        max_iterations=args.max_iters,
+        sync_check_interval=args.sync_check_interval,
+        max_nonfinite_steps=max_nonfinite,
+        time_budget_s=None if args.max_minutes is None else 60.0 * args.max_minutes,
+    )
 
 
 # ------------------------------------------------------------------------------------------------ evaluation
@@ -346,8 +431,18 @@ def _eval_with_train(run: _TrainRun, model: nn.Module, autocast: Callable[[], An
     evaluated: Dict[int, Dict[str, Any]] = {}
 
     def evaluate(trained_epoch: int) -> Dict[str, Any]:
-        metrics = eval_one_epoch(model, test_loader, test_set, info, run.eval_dir, trained_epoch, run.logger,
-                                 evaluator, autocast=autocast, record_meta=record_meta(cfg, args))
+        metrics = eval_one_epoch(
+            model,
+            test_loader,
+            test_set,
+            info,
+            run.eval_dir,
+            trained_epoch,
+            run.logger,
+            evaluator,
+            autocast=autocast,
+            record_meta=record_meta(cfg, args),
+        )
         if metrics.write_error is None:  # else the final evaluation runs again instead of reusing it
             evaluated[trained_epoch] = dict(metrics)
         else:
@@ -359,17 +454,40 @@ def _eval_with_train(run: _TrainRun, model: nn.Module, autocast: Callable[[], An
     return evaluator, test_set, test_loader, evaluate, evaluated
 
 
-def _final_evaluation(run: _TrainRun, model: nn.Module, test_loader: Any, test_set: Any, evaluator: Any,
-                      evaluated: Dict[int, Dict[str, Any]], epochs: int, autocast: Callable[[], Any]) -> None:
+def _final_evaluation(
+    run: _TrainRun,
+    model: nn.Module,
+    test_loader: Any,
+    test_set: Any,
+    evaluator: Any,
+    evaluated: Dict[int, Dict[str, Any]],
+    epochs: int,
+    autocast: Callable[[], Any],
+) -> None:
     """After the last epoch: file the last in-training evaluation as ``epoch_N``, then evaluate every
     checkpoint from ``epochs`` on that has no result yet (upstream's ``repeat_eval_ckpt``)."""
     cfg, args = run.cfg, run.args
-    run.logger.info("**********************Start evaluation %s/%s(%s)**********************",
-                    cfg.EXP_GROUP_PATH, cfg.TAG, args.extra_tag)
+    run.logger.info(
+        "**********************Start evaluation %s/%s(%s)**********************",
+        cfg.EXP_GROUP_PATH,
+        cfg.TAG,
+        args.extra_tag,
+    )
     _reuse_in_training_eval(evaluated, run.eval_dir, run.info)
-    repeat_eval_ckpt(model, test_loader, test_set, run.info, run.eval_dir, run.ckpt_dir, start_epoch=epochs,
-                     logger=run.logger, evaluator=evaluator, wait_for_new=False, autocast=autocast,
-                     record_meta=record_meta(cfg, args))
+    repeat_eval_ckpt(
+        model,
+        test_loader,
+        test_set,
+        run.info,
+        run.eval_dir,
+        run.ckpt_dir,
+        start_epoch=epochs,
+        logger=run.logger,
+        evaluator=evaluator,
+        wait_for_new=False,
+        autocast=autocast,
+        record_meta=record_meta(cfg, args),
+    )
 
 
 def _reuse_in_training_eval(evaluated: Dict[int, Dict[str, Any]], eval_dir: Path, info: DistInfo) -> None:
@@ -399,9 +517,13 @@ def _reuse_in_training_eval(evaluated: Dict[int, Dict[str, Any]], eval_dir: Path
 
 def _report_preempted(run: _TrainRun, watch: PreemptionWatch, state: TrainState) -> int:
     """Log the stop by signal (the checkpoint is written by the loop), close TensorBoard, return the exit code."""
-    run.logger.warning("stopped by %s after iteration %d with a checkpoint in %s; exit code %d: restart the same "
-                       "command to resume", watch.received.name if watch.received else "a signal on another rank",
-                       state.accumulated_iter, run.ckpt_dir, PREEMPTED_EXIT_CODE)
+    run.logger.warning(
+        "stopped by %s after iteration %d with a checkpoint in %s; exit code %d: restart the same command to resume",
+        watch.received.name if watch.received else "a signal on another rank",
+        state.accumulated_iter,
+        run.ckpt_dir,
+        PREEMPTED_EXIT_CODE,
+    )
     if run.tb_log is not None:
         run.tb_log.close()
     return PREEMPTED_EXIT_CODE
