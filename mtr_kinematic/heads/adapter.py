@@ -15,6 +15,15 @@ from mtr_kinematic.heads.config import KinematicsConfig, TypeRollout
 from mtr_kinematic.kinematics import InitialState, decode_raw
 
 
+def _row_tensor(init: InitialState, field: str) -> torch.Tensor:
+    """``init.<field>`` ``(N,)``: the decoder always sets tensors (no conversion: ``torch.as_tensor`` would move a
+    tensor to the default device)."""
+    value = getattr(init, field)
+    if not isinstance(value, torch.Tensor):
+        raise TypeError(f"KinematicAdapter: initial state field {field} must be a tensor of shape (N,), got {value!r}")
+    return value
+
+
 class KinematicAdapter(nn.Module):
     """Map (R, F * P) raw outputs to (R, F * 7) = (mu_x, mu_y, log sigma_x, log sigma_y, rho, vx, vy) per step.
 
@@ -90,17 +99,13 @@ class KinematicAdapter(nn.Module):
                 "set_initial_state(init, types)"
             )
         rows = raw.shape[0]
-        n = torch.as_tensor(init.vx0).shape[0]
+        fields = {f: _row_tensor(init, f) for f in ("vx0", "vy0", "heading0", "length")}
+        n = fields["vx0"].shape[0]
         if n == 0 or rows % n != 0:
             raise ValueError(f"KinematicAdapter: {rows} rows are not a multiple of {n} initial states")
         repeat = rows // n
         if repeat != 1:
-            init = InitialState(
-                **{
-                    f: torch.as_tensor(getattr(init, f)).repeat_interleave(repeat, dim=0)
-                    for f in ("vx0", "vy0", "heading0", "length")
-                }
-            )
+            init = InitialState(**{f: t.repeat_interleave(repeat, dim=0) for f, t in fields.items()})
             if types is not None:
                 types = types.repeat_interleave(repeat, dim=0)
         raw = raw.view(rows, self.num_future_frames, self.num_raw)
