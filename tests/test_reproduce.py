@@ -419,3 +419,31 @@ def test_scenes_flag_draws_the_finished_runs_side_by_side_and_trains_nothing(smo
     assert reproduce.main([*common, "--scenes", sid, "--methods", "f2"]) == 2  # a run that was never trained
     err = capsys.readouterr().err
     assert "f2_100pct_s0: no clean predictions of its last epoch" in err and "--methods f2 --seeds 0" in err
+
+
+def test_tables_only_rebuilds_the_tables_from_the_records_and_trains_nothing(smoke, tmp_path, capsys):
+    out, _ = smoke
+    sys.path.insert(0, str(REPO_ROOT / "tools"))
+    import reproduce
+
+    records = tmp_path / "records"
+    records.mkdir()
+    for path in (out / "records").iterdir():
+        if path.name != "f3_100pct_s0.json":  # one run without a record: left out, not trained
+            shutil.copy(path, records / path.name)
+    ckpts = sorted((out / "runs").rglob("*.pth"))
+    mtimes = [p.stat().st_mtime_ns for p in ckpts]
+    common = ["--suite", "smoke", "--out", str(out)]
+    assert reproduce.main([*common, "--records", str(records), "--tables-only"]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["runs"]) == {"base_100pct_s0"} and results["runs"]["base_100pct_s0"]["status"] == "ok"
+    assert "base_100pct_s0: recorded (skipped" in capsys.readouterr().out
+    assert "base" in (out / "tables.md").read_text()
+    assert sorted((out / "runs").rglob("*.pth")) == ckpts and [p.stat().st_mtime_ns for p in ckpts] == mtimes
+    with pytest.raises(SystemExit):  # the smoke suite has no default records folder
+        reproduce.main([*common, "--tables-only"])
+    assert "--tables-only builds the tables from records: give --records DIR" in capsys.readouterr().err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert reproduce.main([*common, "--records", str(empty), "--tables-only"]) == 2
+    assert "holds no record of the smoke suite's runs" in capsys.readouterr().err

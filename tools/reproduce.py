@@ -70,6 +70,12 @@ def build_parser() -> argparse.ArgumentParser:
         "docs/results/converged/, the other suites none)",
     )
     p.add_argument(
+        "--tables-only",
+        action="store_true",
+        help="rebuild the tables, curves and results.json from the records alone and exit; trains nothing "
+        "(the runs without a record are left out)",
+    )
+    p.add_argument(
         "--scenes",
         nargs="+",
         default=None,
@@ -87,7 +93,7 @@ def main(argv=None) -> int:
         parser.error(f"--jobs must be >= 1, got {args.jobs}")
     if args.jobs is not None and args.jobs > 1 and args.gpus > 1:
         parser.error(f"--jobs {args.jobs} with --gpus {args.gpus}: each run already uses all the GPUs; use --jobs 1")
-    from mtr_kinematic.study import RecordError, build_suite, records_folder, run_suite, scene_figures
+    from mtr_kinematic.study import RecordError, build_suite, recorded_only, records_folder, run_suite, scene_figures
 
     out = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -105,7 +111,13 @@ def main(argv=None) -> int:
             print(f"wrote {path}")
         return 0
     suite = build_suite(args.suite, out, gpus=args.gpus, methods=args.methods, seeds=args.seeds)
+    if args.tables_only and records is None:
+        parser.error(
+            f"--tables-only builds the tables from records: give --records DIR (--suite {args.suite} has none)"
+        )
     try:
+        if args.tables_only:
+            suite = recorded_only(suite, out, records.resolve())
         results = run_suite(suite, out, jobs=args.jobs, records=None if records is None else records.resolve())
     except RecordError as err:
         print(f"reproduce: {err}", file=sys.stderr)

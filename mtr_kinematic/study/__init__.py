@@ -24,7 +24,7 @@ from __future__ import annotations
 
 from .figures import scene_figures
 from .records import CONSTANT_VELOCITY, RecordError, records_folder
-from .runner import best_epoch, run_suite
+from .runner import best_epoch, recorded_only, run_suite
 from .suites import (
     ALL_METHODS,
     CONDITIONS,
@@ -55,6 +55,7 @@ __all__ = [
     "build_suite",
     "mean_entry",
     "records_folder",
+    "recorded_only",
     "run_suite",
     "scene_figures",
     "verdicts",

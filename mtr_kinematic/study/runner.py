@@ -16,6 +16,7 @@ its record when it finishes (:mod:`~mtr_kinematic.study.records`).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -33,6 +34,7 @@ from mtr_kinematic.engine.checkpoint import epoch_checkpoint_name, epoch_of, las
 from .records import (
     CONSTANT_VELOCITY,
     CONSTANT_VELOCITY_RECORD,
+    RecordError,
     constant_velocity_record,
     load_constant_velocity,
     load_run_record,
@@ -42,7 +44,7 @@ from .records import (
 from .reports import write_reports
 from .suites import CONDITIONS, REPO_ROOT, RunSpec, SuiteSpec, run_folder
 
-__all__ = ["SPEC_FILE", "best_epoch", "run_suite"]
+__all__ = ["SPEC_FILE", "best_epoch", "recorded_only", "run_suite"]
 
 _Recorded = Dict[str, Tuple[Path, Dict[str, Any]]]  # run name -> (its record's path, the record)
 _Done = Dict[str, Tuple[Dict[str, Any], Optional[Dict[str, Any]]]]  # run name -> (status entry, record or None)
@@ -220,6 +222,18 @@ def _recorded_runs(suite: SuiteSpec, out: Path, folder: Path) -> _Recorded:
         if path.is_file():
             recorded[run.name] = (path, load_run_record(suite, run, out, path))
     return recorded
+
+
+def recorded_only(suite: SuiteSpec, out: Path, folder: Path) -> SuiteSpec:
+    """``suite`` with only the runs that have a (checked) record in ``folder``: what ``--tables-only`` tables.
+
+    Raises:
+        RecordError: a record was written with other settings, or ``folder`` holds no record of the suite's runs.
+    """
+    recorded = _recorded_runs(suite, out, folder)
+    if not recorded:
+        raise RecordError(f"{folder} holds no record of the {suite.name} suite's runs ({len(suite.runs)} asked for)")
+    return dataclasses.replace(suite, runs=[run for run in suite.runs if run.name in recorded])
 
 
 def _recorded_constant_velocity(suite: SuiteSpec, out: Path, folder: Path) -> Optional[Dict[str, Any]]:
