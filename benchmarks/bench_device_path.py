@@ -1,7 +1,7 @@
 """What a GPU would launch and wait for: ops, host synchronisations and live tensors of the ``device`` kernel path.
 
 Measured on the CPU (no GPU needed): a training step (forward + loss + backward) and an eval forward of the portable
-MTR with the ``device`` kernels forced (``use_kernels('device')`` on CPU tensors), and, with ``MTR_ROOT`` set,
+MTR with the ``device`` kernels forced (``set_kernels(model, 'device')`` on CPU tensors), and, with ``MTR_ROOT`` set,
 the same for upstream MTR's model with its two compiled ops replaced by stand-ins that count as the CUDA
 extension's launches: per call one kernel plus the ``zero_`` of each buffer upstream's Python wrapper allocates (kNN
 and the attention forwards: 2 ops, the attention backwards: 3). Per step:
@@ -53,7 +53,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from mtr_kinematic.backbone import MotionTransformer  # noqa: E402
-from mtr_kinematic.backbone.kernels import use_kernels  # noqa: E402
+from mtr_kinematic.backbone.kernels import set_kernels  # noqa: E402
 from mtr_kinematic.config import load_config  # noqa: E402
 from mtr_kinematic.testing import make_random_batch, write_random_intention_points  # noqa: E402
 
@@ -242,9 +242,8 @@ def memory_fit(model: torch.nn.Module, args: argparse.Namespace, scene_counts) -
             pad_scenes=False,
             seed=0,
         )
-        with use_kernels(args.kernels):
-            _step(model, batch, "train")
-            peaks.append(live_peak(model, batch, "train"))
+        _step(model, batch, "train")
+        peaks.append(live_peak(model, batch, "train"))
         print(f"memory fit   {scenes:3d} scenes: live-tensor peak {peaks[-1] / 2**30:.3f} GiB", flush=True)
     n = len(peaks)
     mx, my = sum(scene_counts) / n, sum(peaks) / n
@@ -329,7 +328,7 @@ def main() -> None:
         seed=0,
     )
     torch.manual_seed(0)
-    ours = MotionTransformer(copy.deepcopy(cfg))
+    ours = set_kernels(MotionTransformer(copy.deepcopy(cfg)), args.kernels)
     n_params = sum(p.numel() for p in ours.parameters())
     rows = len(batch["input_dict"]["center_objects_type"])
     print(f"config     {'upstream full MTR' if args.full else args.config} ({n_params:,} parameters)")
@@ -360,7 +359,7 @@ def main() -> None:
             f"{'model':18s} {'step':5s} {'compute':>8s} {'views':>7s} {'allocs':>7s} {'syncs':>6s} {'live peak':>12s}  "
             f"{'time':>8s}"
         )
-        measure(f"ours ({args.kernels})", ours, lambda: use_kernels(args.kernels))
+        measure(f"ours ({args.kernels})", ours, contextlib.nullcontext)
         if os.environ.get("MTR_ROOT") and not args.no_upstream:
             with upstream_model(cfg, points, ours) as theirs:
                 measure("upstream", theirs, contextlib.nullcontext)

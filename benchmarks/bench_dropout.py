@@ -3,8 +3,8 @@
     python benchmarks/bench_dropout.py [--threads 2] [--rows 28672] [--cols 512] [--repeats 10] [--no-tune-allocator]
 
 Prints, for an ``(rows, cols)`` float32 tensor (default: the 2M config's encoder FFN hidden layer at the
-``bench_backbone.py`` batch), the median time of ``layers.dropout.draw_drop_mask``, of applying the mask
-(``ops.masked_scale``), of ``layers.dropout.dropout`` forward + backward, and of ``F.dropout`` forward + backward;
+``bench_backbone.py`` batch), the median time of ``kernels.cpu.dropout.draw_drop_mask``, of applying the mask
+(``kernels.cpu.masked_scale``), of ``kernels.cpu.dropout.dropout`` forward + backward, and of ``F.dropout`` forward + backward;
 then the cost of 2**20 64-bit random words from torch's ``random_`` on one generator and from NumPy's ``PCG64``
 ``random_raw`` (the part streams of large masks). Like the CPU tools, it first calls
 ``acceleration.tune_cpu_allocator()`` (``--no-tune-allocator``: glibc as it is, where fresh pages for every
@@ -25,8 +25,8 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from mtr_kinematic.backbone.acceleration import tune_cpu_allocator  # noqa: E402
-from mtr_kinematic.backbone.layers.dropout import draw_drop_mask, dropout  # noqa: E402
-from mtr_kinematic.backbone.ops.masked_scale import masked_scale  # noqa: E402
+from mtr_kinematic.backbone.kernels.cpu.dropout import draw_drop_mask, dropout  # noqa: E402
+from mtr_kinematic.backbone.kernels.cpu.masked_scale import masked_scale  # noqa: E402
 
 
 def median_ms(fn, repeats: int) -> float:

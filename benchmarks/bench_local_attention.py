@@ -28,8 +28,8 @@ import time
 
 import torch
 
+from mtr_kinematic.backbone.kernels.cpu.local_attention import masked_dense_attention
 from mtr_kinematic.backbone.ops import DENSE_RATIO, choose_kernel, local_attention_values, local_attention_weights
-from mtr_kinematic.backbone.ops.local_attention import masked_dense_attention
 
 KERNELS = ("gather", "dense", "masked")
 

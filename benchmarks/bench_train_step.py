@@ -40,7 +40,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from mtr_kinematic.backbone import MotionTransformer  # noqa: E402
-from mtr_kinematic.backbone.kernels import requested_kernels, use_kernels  # noqa: E402
+from mtr_kinematic.backbone.kernels import set_kernels  # noqa: E402
 from mtr_kinematic.config import load_config  # noqa: E402
 from mtr_kinematic.testing import make_random_batch, write_random_intention_points  # noqa: E402
 
@@ -171,9 +171,11 @@ def main() -> None:
         f"{args.scenes} scenes x {args.centers} centres, {args.objects} agents, {args.polylines} polylines"
     )
     results: Dict[str, Optional[Dict[str, Any]]] = {}
-    label = f"ours ({args.kernels or requested_kernels()})"
-    with use_kernels(args.kernels) if args.kernels else contextlib.nullcontext():
-        results[label] = time_steps(copy.deepcopy(ours).to(device), batch, device, args.steps, args.warmup)
+    model = copy.deepcopy(ours).to(device)
+    if args.kernels:
+        set_kernels(model, args.kernels)
+    label = f"ours ({model.kernels})"
+    results[label] = time_steps(model, batch, device, args.steps, args.warmup)
     note = "skipped (--no-upstream)"
     if not args.no_upstream:
         with contextlib.ExitStack() as stack:

@@ -16,7 +16,7 @@ from typing import Any, Dict, Tuple
 import torch
 
 from mtr_kinematic.backbone import MotionTransformer
-from mtr_kinematic.backbone.kernels import use_kernels
+from mtr_kinematic.backbone.kernels import set_kernels
 from mtr_kinematic.config import ROOT_DIR, load_config
 from mtr_kinematic.testing import make_random_batch, write_random_intention_points
 
@@ -38,25 +38,24 @@ def model_and_batch(
 def run_model(
     model: MotionTransformer, batch: dict, path: str, device: str = "cpu", dtype: torch.dtype = torch.float64
 ) -> Dict[str, Any]:
-    """A copy of ``model`` on ``device`` in ``dtype`` under ``use_kernels(path)``: an eval forward, then one training
-    step; results on the CPU (the batch stays on the CPU, as a DataLoader gives it)."""
-    model = copy.deepcopy(model).to(device=device, dtype=dtype)
-    with use_kernels(path):
-        model.eval()
-        with torch.no_grad():
-            out = model(copy.deepcopy(batch))
-        ret = model.motion_decoder.forward_ret_dict
-        result: Dict[str, Any] = {
-            f"eval {k}": out[k].detach().cpu()
-            for k in ("pred_trajs", "pred_scores", "obj_feature", "map_feature", "center_objects_feature")
-        }
-        result["eval pred_dense_trajs"] = ret["pred_dense_trajs"].detach().cpu()
-        for layer, (scores, trajs) in enumerate(ret["pred_list"]):
-            result[f"eval layer {layer} scores"] = scores.detach().cpu()
-            result[f"eval layer {layer} trajs"] = trajs.detach().cpu()
-        model.train()
-        loss, tb_dict, _ = model(copy.deepcopy(batch))
-        loss.backward()
+    """A copy of ``model`` on ``device`` in ``dtype`` on the kernels ``path`` (:func:`set_kernels`): an eval forward,
+    then one training step; results on the CPU (the batch stays on the CPU, as a DataLoader gives it)."""
+    model = set_kernels(copy.deepcopy(model).to(device=device, dtype=dtype), path)
+    model.eval()
+    with torch.no_grad():
+        out = model(copy.deepcopy(batch))
+    ret = model.motion_decoder.forward_ret_dict
+    result: Dict[str, Any] = {
+        f"eval {k}": out[k].detach().cpu()
+        for k in ("pred_trajs", "pred_scores", "obj_feature", "map_feature", "center_objects_feature")
+    }
+    result["eval pred_dense_trajs"] = ret["pred_dense_trajs"].detach().cpu()
+    for layer, (scores, trajs) in enumerate(ret["pred_list"]):
+        result[f"eval layer {layer} scores"] = scores.detach().cpu()
+        result[f"eval layer {layer} trajs"] = trajs.detach().cpu()
+    model.train()
+    loss, tb_dict, _ = model(copy.deepcopy(batch))
+    loss.backward()
     result["loss"] = loss.detach().cpu()
     result["tb"] = tb_dict
     result["grads"] = {n: p.grad.detach().cpu() for n, p in model.named_parameters() if p.grad is not None}

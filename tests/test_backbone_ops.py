@@ -407,7 +407,7 @@ def test_blocked_gather_kernel_forward_and_gradcheck(monkeypatch, block):
     """The gather kernel works on blocks of query rows and re-gathers in backward: every block size gives
     the loop reference, and the hand-written backward passes gradcheck, with repeated keys, -1 entries, a
     sample with fewer keys than the list length and a sample without keys."""
-    import mtr_kinematic.backbone.ops.local_attention as la
+    import mtr_kinematic.backbone.kernels.cpu.local_attention as la
 
     monkeypatch.setattr(la, "_GATHER_BLOCK_ELEMS", block)
     q, k, v, ip, qb, kc = make_local_problem([6, 2, 0, 9], [3, 2, 2, 4], list_len=5, duplicates=False)
@@ -434,7 +434,7 @@ def test_blocked_gather_kernel_mixed_dtypes_follow_promotion():
 
 @pytest.mark.parametrize("block", [1, 30, 1 << 20])  # query rows of one sample per block, or several samples
 def test_knn_blocking_does_not_change_the_result(monkeypatch, block):
-    import mtr_kinematic.backbone.ops.knn as knn_module
+    import mtr_kinematic.backbone.kernels.cpu.knn as knn_module
 
     counts = [7, 1, 3, 12, 0]
     n, k = 12, 5
@@ -454,7 +454,7 @@ def test_knn_blocking_does_not_change_the_result(monkeypatch, block):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_knn_two_stage_selection_equals_the_full_ranking(monkeypatch, dtype):
-    import mtr_kinematic.backbone.ops.knn as knn_module
+    import mtr_kinematic.backbone.kernels.cpu.knn as knn_module
 
     widths = []
     ranked = knn_module.smallest_k
@@ -490,7 +490,7 @@ def test_knn_dense_on_large_samples_with_ties_returns_k_nearest(monkeypatch, blo
     # integer coordinates: squared distances exact in float32 and full of ties; samples of 300 (whole groups
     # after padding to 304), 257, exactly k and fewer than k tokens, an empty one; 1000 floats per block: many
     # row blocks per sample, of unequal sizes
-    import mtr_kinematic.backbone.ops.knn as knn_module
+    import mtr_kinematic.backbone.kernels.cpu.knn as knn_module
 
     monkeypatch.setattr(knn_module, "_BLOCK_ELEMS", block)
     counts, n, k = [300, 10, 0, 257, 16], 300, 16
@@ -534,7 +534,7 @@ def _broadcast_min_distance(waypoints, points):
 
 @pytest.mark.parametrize("shape", [(3, 5, 7, 40), (2, 3, 1, 50), (1, 70, 80, 20)])
 def test_min_waypoint_distance_is_bit_identical_to_the_broadcast(monkeypatch, shape):
-    import mtr_kinematic.backbone.ops.point_distance as pd
+    import mtr_kinematic.backbone.kernels.cpu.point_distance as pd
     from mtr_kinematic.backbone.ops import min_waypoint_distance
 
     n, q, t, p = shape
@@ -570,7 +570,7 @@ def test_nearest_to_waypoints_selects_exactly_the_broadcast_set(monkeypatch, dty
     """The fast ranking plus the exact re-check of unsure rows returns the exact top-k set, including rows
     whose k-th and (k+1)-th distances tie exactly (duplicated points) and the k == P case; the set-only
     variant proves its sets from the ranking's bounds alone (no chosen distances) and finds the same sets."""
-    import mtr_kinematic.backbone.ops.point_distance as pd
+    import mtr_kinematic.backbone.kernels.cpu.point_distance as pd
     from mtr_kinematic.backbone.ops import nearest_set_to_waypoints, nearest_to_waypoints
 
     g = torch.Generator().manual_seed(4)
@@ -580,8 +580,8 @@ def test_nearest_to_waypoints_selects_exactly_the_broadcast_set(monkeypatch, dty
     points[0, 1::2] = points[0, 0::2]  # sample 0: every point twice -> exact ties at the boundary
     ref = _broadcast_min_distance(waypoints, points)
     calls = []
-    real_exact = pd.min_waypoint_distance
-    monkeypatch.setattr(pd, "min_waypoint_distance", lambda w, pts: calls.append(w.shape[1]) or real_exact(w, pts))
+    real_exact = pd.waypoint_distance
+    monkeypatch.setattr(pd, "waypoint_distance", lambda w, pts: calls.append(w.shape[1]) or real_exact(w, pts))
     monkeypatch.setattr(pd, "_BLOCK_ELEMS", 100)  # several blocks in the fast pass too
     if set_only:
         idx = nearest_set_to_waypoints(waypoints, points, k)
@@ -591,7 +591,7 @@ def test_nearest_to_waypoints_selects_exactly_the_broadcast_set(monkeypatch, dty
     assert calls, "the tied rows of sample 0 must have been re-checked exactly"
     _assert_exact_top_k_sets(idx, ref, k)
     if set_only:
-        monkeypatch.setattr(pd, "min_waypoint_distance", real_exact)
+        monkeypatch.setattr(pd, "waypoint_distance", real_exact)
         full_idx = nearest_to_waypoints(waypoints, points, k)[1]
         assert torch.equal(idx[1:].sort(dim=-1).values, full_idx[1:].sort(dim=-1).values)  # no ties there
         all_idx = nearest_set_to_waypoints(waypoints, points, p)
@@ -651,7 +651,7 @@ def test_waypoint_distances_of_16_bit_waypoints_are_computed_in_float32():
 
 
 def test_single_intra_op_thread_restores_the_thread_count():
-    from mtr_kinematic.backbone.ops._threads import single_intra_op_thread
+    from mtr_kinematic.backbone.kernels.cpu.threads import single_intra_op_thread
 
     before = torch.get_num_threads()
     torch.set_num_threads(2)
@@ -672,7 +672,7 @@ def test_single_intra_op_thread_restores_the_thread_count():
 def test_expanded_waypoint_ranking_stays_within_its_error_bound():
     """The matrix-product ranking of nearest_to_waypoints: |approx - exact squared distance| <= bound, with
     map coordinates up to 200 m, near-zero distances and far-away (invalid) points at 1e7."""
-    import mtr_kinematic.backbone.ops.point_distance as pd
+    import mtr_kinematic.backbone.kernels.cpu.point_distance as pd
 
     g = torch.Generator().manual_seed(9)
     waypoints = torch.cumsum(torch.randn(3, 5, 40, 2, generator=g), dim=2) * 3 + 100
@@ -707,7 +707,7 @@ def test_nearest_to_waypoints_same_sets_with_reduced_precision_matmuls():
 
 
 def test_min_squared_blocked_with_per_query_points_equals_the_shared_points():
-    import mtr_kinematic.backbone.ops.point_distance as pd
+    import mtr_kinematic.backbone.kernels.cpu.point_distance as pd
 
     g = torch.Generator().manual_seed(11)
     waypoints = torch.randn(2, 3, 17, 2, generator=g) * 10
@@ -734,7 +734,7 @@ def test_masked_dense_attention_matches_listed_softmax_and_its_gradients(duplica
     """Equal per-sample counts (the map decoder's layout): forward and the hand-written backward against
     softmax over the listed entries, with -1 entries, blocked entries, a query without any key and (with
     ``duplicates``) keys listed several times, which weigh as several entries; gradcheck in float64."""
-    from mtr_kinematic.backbone.ops.local_attention import masked_dense_attention
+    from mtr_kinematic.backbone.kernels.cpu.local_attention import masked_dense_attention
 
     q, k, v, ip, qb, kc = make_local_problem(
         [7, 7, 7], [4, 4, 4], list_len=5, duplicates=duplicates, shuffle_queries=False
@@ -765,7 +765,7 @@ def test_masked_dense_attention_applies_the_drawn_mask_and_declines_what_it_cann
     """With dropout the drawn ``(H, B, Qm, Km)`` mask drops exactly those probabilities (the result equals the
     listed softmax with the same entries zeroed and the rest scaled); the path returns ``None`` for unequal
     per-sample counts, other dtypes, and keys listed twice under dropout."""
-    from mtr_kinematic.backbone.ops.local_attention import masked_dense_attention
+    from mtr_kinematic.backbone.kernels.cpu.local_attention import masked_dense_attention
 
     q, k, v, ip, qb, kc = make_local_problem([6, 6], [3, 3], list_len=4, shuffle_queries=False)
     p = 0.3

@@ -13,7 +13,7 @@ import torch
 from easydict import EasyDict
 
 from mtr_kinematic.backbone.context_encoder import ENCODER_CONFIG_KEYS, MTREncoder
-from mtr_kinematic.backbone.kernels import use_kernels
+from mtr_kinematic.backbone.kernels import set_kernels
 from mtr_kinematic.testing import make_random_batch
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
@@ -197,8 +197,8 @@ def test_input_errors_name_the_field():
     bad["input_dict"]["map_polylines_mask"][0] = False
     with pytest.raises(ValueError, match=r"rows \[0\] have no valid"):
         enc(bad)
-    with use_kernels("device"), pytest.raises(RuntimeError, match="have no valid"):  # a device assert, no sync
-        enc(bad)
+    with pytest.raises(RuntimeError, match="have no valid"):  # a device assert, no sync
+        set_kernels(enc, "device")(bad)
 
 
 @pytest.mark.parametrize("name, stem", [("full", "full"), ("2M", "2m")])
@@ -305,7 +305,7 @@ def _dense_polyline_reference(enc, polylines, mask):
 
 
 @pytest.mark.parametrize("train", [True, False])
-def test_compact_polyline_encoder_equals_the_dense_formulation(train):
+def test_compact_polyline_encoder_equals_the_dense_formulation(train, kernels="auto"):
     """The compact-layout encoder (valid points only, split first post-pooling Linear, segment max) gives the
     dense zero-filled formulation's output and gradients in float64, BatchNorm statistics included, with
     partly valid polylines, polylines without a valid point and a row without any."""
@@ -313,6 +313,7 @@ def test_compact_polyline_encoder_equals_the_dense_formulation(train):
 
     torch.manual_seed(0)
     enc = PointNetPolylineEncoder(in_channels=5, hidden_dim=8, num_layers=4, num_pre_layers=2, out_channels=6).double()
+    set_kernels(enc, kernels)
     ref = copy.deepcopy(enc)
     enc.train(train), ref.train(train)
     polylines = torch.randn(3, 7, 5, 5, dtype=torch.float64)
@@ -337,8 +338,7 @@ def test_compact_polyline_encoder_equals_the_dense_formulation(train):
 @pytest.mark.parametrize("path", ["cpu", "reference", "device"])
 def test_compact_polyline_encoder_every_kernel_path(path):
 
-    with use_kernels(path):
-        test_compact_polyline_encoder_equals_the_dense_formulation(train=True)
+    test_compact_polyline_encoder_equals_the_dense_formulation(train=True, kernels=path)
 
 
 def _polyline_encoder_pair(seed: int, gamma: str = "positive", layers: tuple = (5, 3)):
@@ -397,7 +397,7 @@ def test_fused_point_path_equals_the_module_path(monkeypatch, gamma, chunk_rows,
     in float64: output, input and parameter gradients, running statistics and num_batches_tracked; BatchNorm
     weights away from their initial values (negative and zero ones too), tied maxima, polylines without
     points, one chunk or many (6 rows: shorter than a polyline), three block layouts."""
-    import mtr_kinematic.backbone.layers.point_mlp as pm
+    import mtr_kinematic.backbone.kernels.cpu.point_mlp as pm
 
     monkeypatch.setattr(pm, "CHUNK_ROWS", chunk_rows)
     enc, ref = _polyline_encoder_pair(3, gamma, layers)
@@ -406,8 +406,7 @@ def test_fused_point_path_equals_the_module_path(monkeypatch, gamma, chunk_rows,
     assert pm.fused_path_applies(enc.pre_mlps, enc.mlps, x1.reshape(-1, 6))
     for _ in range(2):  # the second step runs on updated running statistics
         out = enc(x1, mask)
-        with use_kernels("reference"):
-            want = ref(x2, mask)
+        want = set_kernels(ref, "reference")(x2, mask)
         torch.testing.assert_close(out, want, rtol=1e-12, atol=1e-12)
         g = torch.randn_like(out)
         (out * g).sum().backward()
@@ -429,7 +428,7 @@ def test_fused_point_path_keeps_only_the_inner_linear_outputs(layers):
     """For backward the node keeps each block's Linear output (as one ``(rows, H)`` tensor per chunk of whole
     polylines, ``M`` rows in all) but the first block's (recomputed from the input points) and the last one's
     (recomputed from the block below; the forward pools from its per-polyline extremes)."""
-    from mtr_kinematic.backbone.layers.point_mlp import fused_point_path
+    from mtr_kinematic.backbone.kernels.cpu.point_mlp import fused_point_path
 
     enc, _ = _polyline_encoder_pair(5, "negative", layers)
     polylines, mask = _tied_polylines(seed=9)
@@ -452,8 +451,8 @@ def test_streamed_eval_equals_the_module_path(monkeypatch, chunk_rows):
     """In eval without autograd the point stages run a chunk of whole polylines through every layer (BatchNorm
     folded): same output as the modules and as upstream's dense formulation (float64), ties and empty
     polylines included."""
-    import mtr_kinematic.backbone.layers.point_mlp as pm
-    import mtr_kinematic.backbone.layers.polyline_encoder as pe
+    import mtr_kinematic.backbone.kernels.cpu.point_mlp as pm
+    import mtr_kinematic.backbone.kernels.cpu.polyline as pe
 
     monkeypatch.setattr(pm, "CHUNK_ROWS", chunk_rows)
     enc, ref = _polyline_encoder_pair(4, "negative")
@@ -463,8 +462,7 @@ def test_streamed_eval_equals_the_module_path(monkeypatch, chunk_rows):
     monkeypatch.setattr(pe, "streamed_point_stages", lambda *a: calls.append(1) or pm.streamed_point_stages(*a))
     with torch.no_grad():
         out = enc(polylines, mask)
-        with use_kernels("reference"):
-            want = ref(polylines, mask)
+        want = set_kernels(ref, "reference")(polylines, mask)
         dense = _dense_polyline_reference(ref, polylines, mask)
     assert calls == [1]
     torch.testing.assert_close(out, want, rtol=1e-12, atol=1e-12)
@@ -474,7 +472,7 @@ def test_streamed_eval_equals_the_module_path(monkeypatch, chunk_rows):
 def test_point_paths_sort_rows_not_grouped_by_polyline():
     """Rows of ``point_of`` in any order: the same pooled features, and each row's gradient as in the grouped
     order (a stable sort keeps the first row of a tie the first)."""
-    from mtr_kinematic.backbone.layers.point_mlp import fused_point_path, streamed_point_stages
+    from mtr_kinematic.backbone.kernels.cpu.point_mlp import fused_point_path, streamed_point_stages
 
     enc, _ = _polyline_encoder_pair(5)
     polylines, mask = _tied_polylines(seed=7)
@@ -507,7 +505,7 @@ def test_point_paths_sort_rows_not_grouped_by_polyline():
 
 def test_point_paths_do_not_depend_on_the_thread_count(monkeypatch):
     """Per-chunk partial sums are reduced in chunk order: 1 and 2 threads give bit-identical float32 results."""
-    import mtr_kinematic.backbone.layers.point_mlp as pm
+    import mtr_kinematic.backbone.kernels.cpu.point_mlp as pm
     from mtr_kinematic.backbone.layers import PointNetPolylineEncoder
 
     monkeypatch.setattr(pm, "CHUNK_ROWS", 256)
@@ -534,8 +532,8 @@ def test_point_paths_do_not_depend_on_the_thread_count(monkeypatch):
 
 
 def test_fused_point_path_applies_only_where_exact():
+    from mtr_kinematic.backbone.kernels.cpu.point_mlp import fused_path_applies, streamed_eval_applies
     from mtr_kinematic.backbone.layers.mlp import build_mlps
-    from mtr_kinematic.backbone.layers.point_mlp import fused_path_applies, streamed_eval_applies
 
     enc, _ = _polyline_encoder_pair(0)
     x = torch.randn(40, 6, dtype=torch.float64)
@@ -568,8 +566,8 @@ def test_fused_point_path_applies_only_where_exact():
 
 def test_eval_batchnorm_folding_equals_the_modules():
     """In eval mode run_mlp folds each BatchNorm into its Linear: same output as the modules (float64)."""
+    from mtr_kinematic.backbone.kernels.cpu.polyline import run_mlp
     from mtr_kinematic.backbone.layers.mlp import build_mlps
-    from mtr_kinematic.backbone.layers.polyline_encoder import run_mlp
 
     torch.manual_seed(4)
     mlp = build_mlps(c_in=6, mlp_channels=[5, 4, 3], ret_before_act=True).double()

@@ -53,12 +53,13 @@ def test_cuda_equals_the_cpu_float64_reference(path, method, dtype, tmp_path: Pa
 def test_auto_is_the_device_path_on_cuda(tmp_path: Path, monkeypatch):
     """``MODEL.KERNELS: auto`` picks the device kernels for a CUDA model: no cpu kernel is called (on the CPU the
     dry run forces the device kernels with the environment variable instead)."""
-    from mtr_kinematic.backbone.layers import polyline_encoder
-    from mtr_kinematic.backbone.ops import knn
+    from mtr_kinematic.backbone import kernels
 
     model, batch = model_and_batch(tmp_path, "f3")
-    for owner, name in ((polyline_encoder, "fused_point_path"), (knn, "_knn_padded")):
-        monkeypatch.setattr(owner, name, lambda *a, **k: (_ for _ in ()).throw(AssertionError("cpu kernel on CUDA")))
+    for op in kernels.registered_forms():
+        monkeypatch.setitem(
+            kernels._FORMS, (op, "cpu"), lambda *a, **k: (_ for _ in ()).throw(AssertionError("cpu kernel on CUDA"))
+        )
     model = model.to(DEVICE).train()
     assert model.motion_decoder.intention_points_table.device == torch.device(DEVICE)
     loss, _, _ = model(copy.deepcopy(batch))

@@ -8,9 +8,10 @@ import math
 import pytest
 import torch
 
-from mtr_kinematic.backbone.layers import feed_forward as ff
-from mtr_kinematic.backbone.layers.dropout import Dropout, draw_drop_mask, dropout, relu_dropout_
-from mtr_kinematic.backbone.ops.segment_max import segment_max, segment_max_backward
+from mtr_kinematic.backbone.kernels.cpu import feed_forward as ff
+from mtr_kinematic.backbone.kernels.cpu.dropout import draw_drop_mask, dropout, relu_dropout_
+from mtr_kinematic.backbone.kernels.cpu.segment_max import segment_max, segment_max_backward
+from mtr_kinematic.backbone.layers.dropout import Dropout
 
 
 def _dense_max(x: torch.Tensor, segment_of: torch.Tensor, num_segments: int, width: int) -> torch.Tensor:
@@ -111,7 +112,7 @@ def test_drop_mask_frequency_and_reproducibility():
 def test_large_drop_masks_in_parts_do_not_depend_on_the_thread_count(monkeypatch):
     """Masks above PART_ELEMS are drawn in independently seeded parts spread over the threads: same frequency,
     no repeated part, the same mask for 1 and 2 threads under the same seed."""
-    import mtr_kinematic.backbone.layers.dropout as dr
+    import mtr_kinematic.backbone.kernels.cpu.dropout as dr
 
     monkeypatch.setattr(dr, "PART_ELEMS", 4096)
     n, p = 40 * 4096 + 3, 0.2  # 41 parts, the last one of 3 entries
@@ -140,7 +141,7 @@ def test_large_drop_masks_in_parts_do_not_depend_on_the_thread_count(monkeypatch
 def test_part_streams_give_the_same_mask_for_any_draw_size(monkeypatch):
     """A part's stream is read in steps of _DRAW_ELEMS entries: any even step size gives the same mask, a mask
     just above STREAM_MIN_ELEMS (one part) has the drop frequency, and the small-mask path below it is kept."""
-    import mtr_kinematic.backbone.layers.dropout as dr
+    import mtr_kinematic.backbone.kernels.cpu.dropout as dr
 
     monkeypatch.setattr(dr, "PART_ELEMS", 8192)
     n, p = 5 * 8192 + 11, 0.3
@@ -216,7 +217,7 @@ def test_smallest_k_equals_topk_on_non_negative_values(dtype):
 
 
 def test_spread_blocks_splits_in_order_and_keeps_grad_mode_and_errors():
-    from mtr_kinematic.backbone.ops._threads import spread_blocks
+    from mtr_kinematic.backbone.kernels.cpu.threads import spread_blocks
 
     previous = torch.get_num_threads()
     torch.set_num_threads(3)
@@ -252,7 +253,7 @@ def test_spread_blocks_splits_in_order_and_keeps_grad_mode_and_errors():
 def test_blocked_gather_gradients_do_not_depend_on_the_thread_split():
     """The gather kernel's backward sums the key gradients per thread part: the same up to float rounding
     for 1, 2 and 3 parts (float64)."""
-    from mtr_kinematic.backbone.ops import local_attention as la
+    from mtr_kinematic.backbone.kernels.cpu import local_attention as la
 
     torch.manual_seed(6)
     q = torch.randn(300, 2, 8, dtype=torch.float64, requires_grad=True)
@@ -279,7 +280,7 @@ def test_blocked_gather_gradients_do_not_depend_on_the_thread_split():
 def test_masked_scale_equals_multiply_then_masked_fill(dtype):
     """The chunked byte-mask application gives x * scale where kept and 0 where dropped, bit for bit as
     ``x.mul(scale).masked_fill_(drop, 0)`` (16-bit inputs take that path itself), over several chunks."""
-    from mtr_kinematic.backbone.ops.masked_scale import CHUNK_ELEMS, masked_scale
+    from mtr_kinematic.backbone.kernels.cpu.masked_scale import CHUNK_ELEMS, masked_scale
 
     torch.manual_seed(12)
     x = torch.randn(3 * CHUNK_ELEMS + 17).to(dtype)
@@ -419,14 +420,13 @@ def test_feed_forward_inference_by_chunks_equals_the_modules(dtype, monkeypatch)
 def test_feed_forward_recomputes_on_the_cpu_kernels_only(path):
     """The recomputing FFN node is the ``cpu`` kernels' (its grad_fn says which path ran); ``reference`` and
     ``device`` run ``linear2(dropout(relu(linear1(x))))`` with autograd, with the same output without dropout."""
-    from mtr_kinematic.backbone.kernels import use_kernels
+    from mtr_kinematic.backbone.layers.feed_forward import feed_forward
 
     l1, l2 = _ffn_pair(torch.float64, d=8, f=32)
     x = torch.randn(10, 8, dtype=torch.float64, requires_grad=True)
     assert ff.recompute_applies(x, 0.1, training=True)
-    with use_kernels(path):
-        out = ff.feed_forward(x, l1, l2, 0.1, training=True)
-        plain = ff.feed_forward(x, l1, l2, 0.0, training=True)
+    out = feed_forward(x, l1, l2, 0.1, training=True, kernels=path)
+    plain = feed_forward(x, l1, l2, 0.0, training=True, kernels=path)
     recomputed = type(out.grad_fn).__name__.startswith("_RecomputedFeedForward")
     assert recomputed == (path == "cpu"), type(out.grad_fn).__name__
     torch.testing.assert_close(plain, l2(l1(x).relu()), rtol=1e-13, atol=1e-13)

@@ -24,7 +24,7 @@ import pytest
 import torch
 
 from mtr_kinematic.backbone import MotionTransformer
-from mtr_kinematic.backbone.kernels import use_kernels
+from mtr_kinematic.backbone.kernels import set_kernels
 from mtr_kinematic.config import ROOT_DIR, load_config
 from mtr_kinematic.kinematics import VARIANCE_MODES, InitialState, decode_raw, num_raw_channels
 from mtr_kinematic.testing import make_random_batch, write_random_intention_points
@@ -134,13 +134,13 @@ def test_decoder_layers_on_meta(local, on_meta):
 @pytest.mark.parametrize("split", [False, True])
 def test_polyline_point_stages_after_compaction_on_meta(split, on_meta):
     from mtr_kinematic.backbone.layers import PointNetPolylineEncoder
+    from mtr_kinematic.backbone.layers.polyline_encoder import split_point_stages
 
     enc = PointNetPolylineEncoder(in_channels=9, hidden_dim=32, num_layers=5, num_pre_layers=3, out_channels=64)
     enc = enc.to(META).train()
     points = _meta_randn(300, 9, requires_grad=True)
     rows = torch.empty(300, dtype=torch.long, device=META)
-    with use_kernels("device"):
-        out = enc._point_stages_plain(points, rows, num_polylines=40, num_points=20, split_first_linear=split)
+    out = split_point_stages(enc, points, rows, num_polylines=40, num_points=20, split_first_linear=split)
     assert out.device == META and out.shape == (40, 32)
     _backward(out, points)
 
@@ -163,9 +163,9 @@ def test_losses_and_nms_on_meta(on_meta):
 def test_knn_and_map_collection_run_on_meta(on_meta):
     from mtr_kinematic.backbone.ops import knn_dense, nearest_set_to_waypoints
 
-    with use_kernels("device"):
-        idx = knn_dense(_meta_randn(3, 50, 3), torch.empty(3, 50, dtype=torch.bool, device=META), 16)
-        sets = nearest_set_to_waypoints(_meta_randn(3, 64, 80, 2), _meta_randn(3, 100, 2), 32, max_distance=1e7)
+    idx = knn_dense(_meta_randn(3, 50, 3), torch.empty(3, 50, dtype=torch.bool, device=META), 16, kernels="device")
+    pts = _meta_randn(3, 100, 2)
+    sets = nearest_set_to_waypoints(_meta_randn(3, 64, 80, 2), pts, 32, max_distance=1e7, kernels="device")
     assert idx.device == sets.device == META and idx.shape == (3, 50, 16) and sets.shape == (3, 64, 32)
 
 
@@ -187,7 +187,8 @@ def test_whole_model_makes_no_tensor_off_its_device(method, tmp_path: Path, no_n
     torch.manual_seed(0)
     model = MotionTransformer(cfg)
     batch = make_random_batch(num_scenes=2, centers_per_scene=(2, 1), num_objects=12, num_polylines=40, seed=1)
-    with use_kernels("device"), torch.device(META):
+    set_kernels(model, "device")
+    with torch.device(META):
         model.train()
         loss, tb_dict, _ = model(copy.deepcopy(batch))
         loss.backward()

@@ -320,6 +320,10 @@ REMOVED = [
     "mtr_kinematic.kinematics.stepwise",
     "mtr_kinematic.data.workspace",
     "mtr_kinematic.utils.dispatch_count",
+    "mtr_kinematic.backbone.ops._threads",
+    "mtr_kinematic.backbone.ops.masked_scale",
+    "mtr_kinematic.backbone.ops.segment_max",
+    "mtr_kinematic.backbone.layers.point_mlp",
 ]
 
 

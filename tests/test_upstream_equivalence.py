@@ -363,7 +363,7 @@ def test_reference_kernels_equal_upstream_on_random_weights(mtr_root, upstream_i
     64 query scores of a centre agent agree to ~1e-7, so the float32 rounding of the ``cpu`` kernels (pre-NMS outputs
     within 5e-7 of upstream's) can swap two near-tied modes in NMS's order: what a "1.1e-4 from upstream" on such
     weights measures (benchmarks/bench_backbone.py's eval diff at 10 scenes)."""
-    from mtr_kinematic.backbone.kernels import use_kernels
+    from mtr_kinematic.backbone.kernels import set_kernels
 
     batch = make_random_batch(num_scenes=2, centers_per_scene=8, num_objects=32, num_polylines=300, seed=4)
     with import_upstream_mtr(mtr_root, upstream_intention_points_path) as up:
@@ -371,6 +371,5 @@ def test_reference_kernels_equal_upstream_on_random_weights(mtr_root, upstream_i
         theirs, ours = _build_pair(up, model_cfg, seed_up=0, seed_ours=1)
         ours.load_state_dict(theirs.state_dict(), strict=True)
         report: dict = {}
-        with use_kernels("reference"):
-            _compare_eval(theirs, ours, batch, report, rtol=1e-6)
+        _compare_eval(theirs, set_kernels(ours, "reference"), batch, report, rtol=1e-6)
     _print("2M, random weights, reference kernels, float32", report)

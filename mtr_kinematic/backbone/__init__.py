@@ -61,4 +61,6 @@ def build_motion_decoder(in_channels: int, config: Any) -> nn.Module:
     return cls(in_channels=in_channels, config=config)
 
 
+from .kernels import cpu as _cpu_forms  # noqa: E402, F401  (registers the cpu forms of the ops)
+from .kernels import device as _device_forms  # noqa: E402, F401  (registers the device forms)
 from .model import MotionTransformer  # noqa: E402  (uses the builders above at construction time)

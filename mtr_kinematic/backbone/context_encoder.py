@@ -19,7 +19,7 @@ from typing import Any, Mapping
 import torch
 import torch.nn as nn
 
-from . import kernels
+from .kernels import UsesKernels, form, register_form, resolve_path
 from .layers.encoder_layer import TransformerEncoderLayer
 from .layers.masked_rows import masked_rows, put_rows, take_rows
 from .layers.polyline_encoder import PointNetPolylineEncoder
@@ -118,24 +118,28 @@ def validate_encoder_config(config: Mapping[str, Any]) -> dict[str, Any]:
     return cfg
 
 
-_EMPTY_ROWS = (
+EMPTY_ROWS = (
     "have no valid agent or map token (obj_trajs_mask and map_polylines_mask are all False); every "
     "centre-object row needs one"
 )
 
 
-def _check_rows_have_tokens(token_mask: torch.Tensor) -> None:
-    """Every row of ``token_mask (N, T)`` has a valid token. On the ``device`` kernels an asynchronous device assert
-    (no host sync; on a GPU a failure surfaces as a device-side assert); elsewhere a ``ValueError`` naming the rows."""
-    if kernels.kernel_path(token_mask) == "device":
-        torch._assert_async(token_mask.any(dim=1).all(), f"MTREncoder: some centre-object rows {_EMPTY_ROWS}")
-        return
+def check_rows_have_tokens(token_mask: torch.Tensor, kernels: str = "auto") -> None:
+    """Every row of ``token_mask (N, T)`` has a valid token: a ``ValueError`` naming the rows (``reference``, ``cpu``)
+    or an asynchronous device assert (``device``: no host sync; on a GPU a failure surfaces as a device-side
+    assert). ``kernels``: the requested kernel path (one of :data:`.kernels.KERNELS`)."""
+    form("check_rows_have_tokens", resolve_path(kernels, token_mask))(token_mask)
+
+
+@register_form("check_rows_have_tokens", "reference")
+def rows_have_tokens_or_raise(token_mask: torch.Tensor) -> None:
+    """``ValueError`` naming the first rows of ``token_mask (N, T)`` without a valid token (a host sync)."""
     empty = (~token_mask.any(dim=1)).nonzero().flatten()
     if empty.numel():
-        raise ValueError(f"MTREncoder: centre-object rows {empty.tolist()[:10]} {_EMPTY_ROWS}")
+        raise ValueError(f"MTREncoder: centre-object rows {empty.tolist()[:10]} {EMPTY_ROWS}")
 
 
-class MTREncoder(nn.Module):
+class MTREncoder(UsesKernels, nn.Module):
     """Context encoder: agent/map polyline encoders and ``NUM_ATTN_LAYERS`` transformer encoder layers.
 
     Args:
@@ -201,7 +205,9 @@ class MTREncoder(nn.Module):
         """
         batch_size, num_tokens, d_model = x.shape
         rows = masked_rows(x_mask)  # (T,) flat rows of the valid tokens, row-major order of (sample, token)
-        neighbours = take_rows(knn_dense(x_pos, x_mask, num_of_neighbors), rows, 2)  # (T, k), local to the sample
+        neighbours = take_rows(
+            knn_dense(x_pos, x_mask, num_of_neighbors, kernels=self.kernels), rows, 2
+        )  # (T, k), local to the sample
         tokens = take_rows(x, rows, 2)  # (T, d)
         token_batch = torch.div(rows, num_tokens, rounding_mode="floor")
         counts = x_mask.sum(dim=1).int()
@@ -215,7 +221,9 @@ class MTREncoder(nn.Module):
                 key_batch_cnt=counts,
                 index_pair_batch=token_batch,
             )
-        return put_rows(tokens, rows, (batch_size, num_tokens))  # tokens' dtype (bf16/fp16 under autocast)
+        return put_rows(
+            tokens, rows, (batch_size, num_tokens), kernels=self.kernels
+        )  # tokens' dtype (bf16/fp16 under autocast)
 
     def apply_global_attn(self, x: torch.Tensor, x_mask: torch.Tensor, x_pos: torch.Tensor) -> torch.Tensor:
         """Dense self-attention over the valid tokens of each sample (``USE_LOCAL_ATTN: False``).
@@ -309,7 +317,7 @@ class MTREncoder(nn.Module):
         token_feat = torch.cat([obj_feat, map_feat], dim=1)
         token_mask = torch.cat([obj_valid, map_valid], dim=1)
         token_pos = torch.cat([t["obj_trajs_last_pos"], t["map_polylines_center"]], dim=1)
-        _check_rows_have_tokens(token_mask)
+        check_rows_have_tokens(token_mask, kernels=self.kernels)
         if self.use_local_attn:
             token_feat = self.apply_local_attn(
                 token_feat, token_mask, token_pos, num_of_neighbors=self._cfg["NUM_OF_ATTN_NEIGHBORS"]

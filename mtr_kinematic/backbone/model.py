@@ -54,14 +54,15 @@ def load_checkpoint(
     return dict(checkpoint)
 
 
-class MotionTransformer(nn.Module):
+class MotionTransformer(kernels.UsesKernels, nn.Module):
     """The MTR model.
 
     Args:
         config: the ``MODEL`` EasyDict with ``CONTEXT_ENCODER`` and ``MOTION_DECODER`` sections; their
             ``NAME`` selects the class in :data:`mtr_kinematic.backbone.ENCODERS` / ``DECODERS``. The optional
-            ``KERNELS`` key (ours; upstream ignores it) picks the kernel path of the forward pass (``auto``, ``cpu``,
-            ``device`` or ``reference``; see :mod:`mtr_kinematic.backbone.kernels`).
+            ``KERNELS`` key (ours; upstream ignores it) picks the kernel path of every op (``auto``, ``cpu``,
+            ``device`` or ``reference``; ``$MTR_KINEMATIC_KERNELS`` overrides it): set once here on every submodule
+            (``kernels.set_kernels(model, name)`` changes it later; see :mod:`mtr_kinematic.backbone.kernels`).
     """
 
     def __init__(self, config: Any) -> None:
@@ -72,24 +73,24 @@ class MotionTransformer(nn.Module):
             if not isinstance(config, Mapping) or section not in config:
                 raise KeyError(f"MODEL.{section} is missing; MotionTransformer needs the MODEL section of the config")
         self.model_cfg = config
-        self.kernels = kernels.check_kernels(config.get("KERNELS", "auto"), where="MODEL.KERNELS")
         self.context_encoder = backbone.build_context_encoder(config.CONTEXT_ENCODER)
         self.motion_decoder = backbone.build_motion_decoder(
             in_channels=self.context_encoder.num_out_channels, config=config.MOTION_DECODER
         )
+        # MODEL.KERNELS (or the environment's override) into every module that runs an op, once
+        kernels.set_kernels(self, kernels.requested_kernels(config.get("KERNELS", "auto"), where="MODEL.KERNELS"))
 
     def forward(self, batch_dict: Dict[str, Any]):
-        """Encoder then decoder (under ``MODEL.KERNELS``); training: ``(loss, tb_dict, disp_dict)``, eval: ``batch_dict``."""
-        with kernels.configured_kernels(self.kernels):
-            batch_dict = self.context_encoder(batch_dict)
-            batch_dict = self.motion_decoder(batch_dict)
-            if self.training:
-                loss, tb_dict, disp_dict = self.get_loss()
-                value = tb_dict.get("loss")  # the decoder's get_loss reads it back with its other scalars
-                if value is None:
-                    value = loss.item()
-                tb_dict["loss"] = disp_dict["loss"] = value
-                return loss, tb_dict, disp_dict
+        """Encoder then decoder; training: ``(loss, tb_dict, disp_dict)``, eval: ``batch_dict``."""
+        batch_dict = self.context_encoder(batch_dict)
+        batch_dict = self.motion_decoder(batch_dict)
+        if self.training:
+            loss, tb_dict, disp_dict = self.get_loss()
+            value = tb_dict.get("loss")  # the decoder's get_loss reads it back with its other scalars
+            if value is None:
+                value = loss.item()
+            tb_dict["loss"] = disp_dict["loss"] = value
+            return loss, tb_dict, disp_dict
         return batch_dict
 
     def get_loss(self) -> Tuple[Tensor, Dict[str, float], Dict[str, float]]:

@@ -35,7 +35,8 @@ from torch import Tensor, nn
 
 from mtr_kinematic.data.intention_points import load_intention_points as _load_intention_table
 
-from . import kernels, losses, motion_utils
+from . import losses, motion_utils
+from .kernels import UsesKernels, form, register_form, resolve_path
 from .layers.decoder_layer import TransformerDecoderLayer
 from .layers.masked_rows import masked_rows, put_rows, take_rows
 from .layers.mlp import apply_to_valid, build_mlps
@@ -56,39 +57,29 @@ _GT_KEYS = (
 )
 
 
-def sorted_union(indices: Tensor, num_points: int) -> Tensor:
+def sorted_union(indices: Tensor, num_points: int, kernels: str = "auto") -> Tensor:
     """``indices.sort(dim=-1).values`` with every repeat of a value (after its first copy) set to -1.
 
     Args:
         indices: ``(..., L)`` integers in ``[-1, num_points)`` (-1: none).
         num_points: ``P``.
+        kernels: the requested kernel path (one of :data:`.kernels.KERNELS`).
 
     Returns:
         ``(..., L)`` of ``indices``' dtype: the sorted values, the repeats (and all -1s) as -1, as sorting and
         masking ``sorted[..., 1:] == sorted[..., :-1]`` give. ``reference`` / ``device`` kernels: exactly that
-        sort. ``cpu`` kernels: without a sort (a CPU sort of short rows costs about 9 us a row): per row, the
-        copies of each value are counted into a ``(P + 1)`` histogram, whose cumulative sum is where each value's
-        first copy lands in the sorted row.
+        sort; ``cpu`` (:mod:`.kernels.cpu.map_collection`): a histogram instead of the sort.
     """
-    lead, length = indices.shape[:-1], indices.shape[-1]
-    if kernels.kernel_path(indices) != "cpu":  # reference / device: upstream's sort, repeats masked
-        ordered = indices.sort(dim=-1).values
-        repeat = torch.zeros_like(ordered, dtype=torch.bool)
-        repeat[..., 1:] = ordered[..., 1:] == ordered[..., :-1]
-        return ordered.masked_fill_(repeat | (ordered < 0), -1)
-    shifted = indices.reshape(-1, length).long() + 1  # 0: a -1, 1 + p: the value p (int64: scatter indices)
-    rows = shifted.shape[0]
-    counts = torch.zeros(rows, num_points + 1, dtype=torch.int32, device=shifted.device)
-    counts.scatter_add_(1, shifted, torch.ones(1, 1, dtype=torch.int32, device=shifted.device).expand(rows, length))
-    # target[:, 1 + p]: where the first copy of p lands, after every -1 and every copy of the smaller values;
-    # target[:, 0]: column L, where the -1s go (dropped). Every copy of p is written to the first one's place (the
-    # same value), so the places of the repeats keep their -1.
-    target = torch.empty(rows, num_points + 1, dtype=torch.int64, device=shifted.device)
-    target[:, 0] = length
-    torch.cumsum(counts[:, :num_points], dim=1, dtype=torch.int64, out=target[:, 1:])
-    out = torch.full((rows, length + 1), -1, dtype=indices.dtype, device=shifted.device)
-    out.scatter_(1, target.gather(1, shifted), (shifted - 1).to(indices.dtype))
-    return out[:, :length].reshape(*lead, length)
+    return form("sorted_union", resolve_path(kernels, indices))(indices, num_points)
+
+
+@register_form("sorted_union", "reference")
+def sort_and_mask_repeats(indices: Tensor, num_points: int) -> Tensor:
+    """:func:`sorted_union` as upstream: the sort, then the repeats and the -1s masked."""
+    ordered = indices.sort(dim=-1).values
+    repeat = torch.zeros_like(ordered, dtype=torch.bool)
+    repeat[..., 1:] = ordered[..., 1:] == ordered[..., :-1]
+    return ordered.masked_fill_(repeat | (ordered < 0), -1)
 
 
 def _loss_precision(t: Tensor) -> Tensor:
@@ -144,7 +135,7 @@ def _positive_int(config: Mapping, key: str, default: Any = None) -> int:
     return int(value)
 
 
-class MTRDecoder(nn.Module):
+class MTRDecoder(UsesKernels, nn.Module):
     """MTR motion decoder (``MODEL.MOTION_DECODER``, ``NAME: MTRDecoder``).
 
     Args:
@@ -449,8 +440,10 @@ class MTRDecoder(nn.Module):
         future_input = dense[..., [0, 1, 5, 6]].flatten(1)  # (valid, 4F): x, y, vx, vy per step
         fused = self.traj_fusion_mlps(torch.cat([feat, self.future_traj_mlps(future_input)], dim=-1))
 
-        out_feature = put_rows(fused, rows, (num_center, num_obj))  # dtypes of the computed rows (autocast)
-        out_dense = put_rows(dense, rows, (num_center, num_obj))
+        out_feature = put_rows(
+            fused, rows, (num_center, num_obj), kernels=self.kernels
+        )  # dtypes of the computed rows (autocast)
+        out_dense = put_rows(dense, rows, (num_center, num_obj), kernels=self.kernels)
         self.forward_ret_dict["pred_dense_trajs"] = out_dense
         return out_feature, out_dense
 
@@ -571,12 +564,14 @@ class MTRDecoder(nn.Module):
             # the k_dyn polylines nearest to any waypoint: exactly upstream's set (see ops.point_distance), in
             # no order (sorted below), invalid ones (pushed to _FAR_AWAY) as -1
             if k_dyn > 0:
-                dyn_i = nearest_set_to_waypoints(pred_waypoints[..., 0:2], pos, k_dyn, max_distance=_FAR_AWAY)
+                dyn_i = nearest_set_to_waypoints(
+                    pred_waypoints[..., 0:2], pos, k_dyn, max_distance=_FAR_AWAY, kernels=self.kernels
+                )
             else:  # no polylines at all
                 dyn_i = pos.new_zeros(num_center, num_query, 0, dtype=torch.long)
             dynamic = F.pad(dyn_i, (0, num_waypoint_polylines - k_dyn), value=-1)
 
-            collected = sorted_union(torch.cat([base_map_idxs, dynamic], dim=-1), num_poly)
+            collected = sorted_union(torch.cat([base_map_idxs, dynamic], dim=-1), num_poly, kernels=self.kernels)
         return collected.int(), base_map_idxs
 
     def _fuse_queries(
@@ -871,8 +866,12 @@ class MTRDecoder(nn.Module):
         obj_mask, obj_pos = batch_dict["obj_mask"], batch_dict["obj_pos"]
         map_mask, map_pos = batch_dict["map_mask"], batch_dict["map_pos"]
         center_objects_feature = self.in_proj_center_obj(batch_dict["center_objects_feature"])
-        obj_feature = apply_to_valid(self.in_proj_obj, batch_dict["obj_feature"], obj_mask)  # (N, A, D)
-        map_feature = apply_to_valid(self.in_proj_map, batch_dict["map_feature"], map_mask)  # (N, P, C_map)
+        obj_feature = apply_to_valid(
+            self.in_proj_obj, batch_dict["obj_feature"], obj_mask, kernels=self.kernels
+        )  # (N, A, D)
+        map_feature = apply_to_valid(
+            self.in_proj_map, batch_dict["map_feature"], map_mask, kernels=self.kernels
+        )  # (N, P, C_map)
 
         obj_feature, _ = self.apply_dense_future_prediction(obj_feature=obj_feature, obj_mask=obj_mask, obj_pos=obj_pos)
         pred_list = self.apply_transformer_decoder(

@@ -22,18 +22,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch.nn.init import constant_, xavier_normal_, xavier_uniform_
 
-from .. import kernels
-from ..ops.local_attention import (
-    LocalAttentionKernel,
-    choose_kernel,
-    dense_layout_attention,
-    gathered_attention,
-    local_attention_values,
-    local_attention_weights,
-    masked_dense_attention,
-)
-from .dropout import draw_drop_mask
-from .dropout import dropout as _dropout
+from ..kernels import UsesKernels, form
+from ..ops.local_attention import LocalAttentionCall, LocalAttentionKernel
+from .dropout import dropout
 
 __all__ = ["MultiheadAttention", "MultiheadAttentionLocal"]
 
@@ -56,7 +47,7 @@ def _as_additive_mask(mask: Tensor, dtype: torch.dtype) -> Tensor:
     return mask.to(dtype)
 
 
-class MultiheadAttention(nn.Module):
+class MultiheadAttention(UsesKernels, nn.Module):
     """Dense multi-head attention (sequence-first by default).
 
     Args:
@@ -242,7 +233,7 @@ class MultiheadAttention(nn.Module):
             logits = logits + mask
         probs = F.softmax(logits, dim=-1)
         if self.training and self.dropout > 0.0:
-            probs = _dropout(probs, self.dropout)
+            probs = dropout(probs, self.dropout, kernels=self.kernels)
         out = torch.bmm(probs, v).transpose(0, 1).reshape(tgt_len, bsz, self.vdim)
         out = self.out_proj(out)
         weights = probs.view(bsz, h, tgt_len, src_len).sum(dim=1) / h if need_weights else None
@@ -251,7 +242,7 @@ class MultiheadAttention(nn.Module):
         return out, weights
 
 
-class MultiheadAttentionLocal(nn.Module):
+class MultiheadAttentionLocal(UsesKernels, nn.Module):
     """Multi-head attention of each query over its own list of keys (MTR's local attention).
 
     Queries and keys are *stacked* over the samples of a batch: query ``i`` belongs to sample
@@ -346,12 +337,12 @@ class MultiheadAttentionLocal(nn.Module):
             ctx_rpe_*, rpe_distance: contextual relative position encodings; not supported (MTR does not
                 use them).
             need_weights: also return the weights. ``False`` lets the dense kernel's case run as one masked
-                dense attention (:func:`~mtr_kinematic.backbone.ops.local_attention.masked_dense_attention`:
+                dense attention (:func:`~mtr_kinematic.backbone.kernels.cpu.local_attention.masked_dense_attention`:
                 no gathered logits, same outputs up to float summation order) and returns ``None`` weights.
             dense_layout: ``(queries per sample, keys per sample)`` when every sample holds exactly that many
                 queries (sorted by sample) and keys and no query lists a key twice (the map decoder's layout); the
                 ``device`` kernels then run the attention as batched dense products
-                (:func:`~mtr_kinematic.backbone.ops.local_attention.dense_layout_attention`). Ours; upstream ignores it.
+                (:func:`~mtr_kinematic.backbone.kernels.device.local_attention.dense_layout_attention`). Ours; upstream ignores it.
             **kwargs: ignored (e.g. ``key_padding_mask=None`` passed by encoder layers).
 
         Returns:
@@ -374,7 +365,7 @@ class MultiheadAttentionLocal(nn.Module):
             raise ValueError(f"MultiheadAttentionLocal: vdim={vdim} must be a multiple of num_heads={self.num_heads}")
         h = self.num_heads
         scaling = float(self.head_dim) ** -0.5
-        path = kernels.kernel_path(query)
+        path = self.kernel_path(query)
         if self.without_weight:
             q, k, v = query * scaling, key, value
         elif path == "reference":  # upstream's order: project, then scale
@@ -395,81 +386,21 @@ class MultiheadAttentionLocal(nn.Module):
         k = k.reshape(-1, h, self.head_dim)
         v = v.reshape(-1, h, vdim // h)
 
-        if path != "cpu":
-            p = self.dropout if self.training else 0.0
-            if path == "device" and dense_layout is not None and not need_weights and relative_atten_weights is None:
-                out, probs = (
-                    dense_layout_attention(
-                        q,
-                        k,
-                        v,
-                        index_pair,
-                        dense_layout[0],
-                        dense_layout[1],
-                        blocked=attn_mask,
-                        dropout_p=p,
-                        training=self.training,
-                    ),
-                    None,
-                )
-            else:
-                out, probs = gathered_attention(
-                    q,
-                    k,
-                    v,
-                    index_pair,
-                    index_pair_batch,
-                    key_batch_cnt,
-                    blocked=attn_mask,
-                    relative_weights=relative_atten_weights,
-                    dropout_p=p,
-                    training=self.training,
-                    gather_by_index=path == "device",
-                    recompute=path == "device",
-                )
-            out = F.linear(out.reshape(total_q, vdim), self.out_proj.weight, self.out_proj.bias)
-            return out, (probs.sum(dim=-1) / h if need_weights else None)
-
-        if (
-            not need_weights
-            and relative_atten_weights is None
-            and choose_kernel(self.kernel, index_pair.shape[1], key_batch_cnt) == "dense"
-        ):
-            p = self.dropout if self.training else 0.0
-            out = masked_dense_attention(
-                q,
-                k,
-                v,
-                index_pair,
-                index_pair_batch,
-                key_batch_cnt,
-                blocked=attn_mask,
-                dropout_p=p,
-                draw_mask=lambda shape: draw_drop_mask(shape, p, q.device),
-            )
-            if out is not None:
-                return F.linear(out.reshape(total_q, vdim), self.out_proj.weight, self.out_proj.bias), None
-
-        blocked = index_pair < 0
-        if attn_mask is not None:
-            blocked = blocked | attn_mask.bool()
-        logits = local_attention_weights(
-            q, k, index_pair, index_pair_batch, key_batch_cnt, kernel=self.kernel, zero_invalid=False
+        call = LocalAttentionCall(
+            q,
+            k,
+            v,
+            index_pair,
+            index_pair_batch,
+            key_batch_cnt,
+            blocked=attn_mask,
+            relative_weights=relative_atten_weights,
+            dropout_p=self.dropout,
+            training=self.training,
+            need_weights=need_weights,
+            dense_layout=dense_layout,
+            kernel=self.kernel,
         )
-        if relative_atten_weights is not None:
-            logits = logits + relative_atten_weights
-        # blocked entries -inf through one broadcast add (a bool masked_fill over (Q, L, H) is a scalar loop, in
-        # backward too): they get probability exactly 0. A row with no key at all keeps finite logits (no NaN
-        # in forward or backward) and is set to 0 afterwards (the kernel skips it).
-        no_key = blocked.all(dim=1)
-        any_empty = bool(no_key.any())
-        to_block = blocked & ~no_key[:, None] if any_empty else blocked
-        minus_inf = torch.zeros(blocked.shape + (1,), dtype=logits.dtype, device=logits.device)
-        probs = F.softmax(logits + minus_inf.masked_fill_(to_block.unsqueeze(-1), float("-inf")), dim=1)
-        if any_empty:
-            probs = probs.masked_fill(no_key[:, None, None], 0.0)
-        if self.training and self.dropout > 0.0:
-            probs = _dropout(probs, self.dropout)
-        out = local_attention_values(probs, v, index_pair, index_pair_batch, key_batch_cnt, kernel=self.kernel)
+        out, probs = form("local_attention", path)(call)
         out = F.linear(out.reshape(total_q, vdim), self.out_proj.weight, self.out_proj.bias)
-        return out, (probs.sum(dim=-1) / h if need_weights else None)
+        return out, (probs.sum(dim=-1) / h if need_weights and probs is not None else None)

@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ..kernels import UsesKernels
 from .attention import MultiheadAttention, MultiheadAttentionLocal
 from .dropout import Dropout, relu_dropout_
 from .mlp import apply_to_valid
@@ -37,7 +38,7 @@ def _interleave_heads(first: Tensor, second: Tensor, nhead: int) -> Tensor:
     return torch.cat([a, b], dim=-1).reshape(*lead, 2 * width)
 
 
-class TransformerDecoderLayer(nn.Module):
+class TransformerDecoderLayer(UsesKernels, nn.Module):
     """Decoder layer with self-attention, (local) cross-attention and a feed-forward block.
 
     Args:
@@ -180,7 +181,7 @@ class TransformerDecoderLayer(nn.Module):
             valid = None
 
         def keys(layer: nn.Linear, x: Tensor) -> Tensor:  # invalid local keys: zero, not the bias
-            return layer(x) if valid is None else apply_to_valid(layer, x, valid)
+            return layer(x) if valid is None else apply_to_valid(layer, x, valid, kernels=self.kernels)
 
         q_content = self.ca_qcontent_proj(tgt)
         k_content = keys(self.ca_kcontent_proj, memory)
@@ -226,7 +227,7 @@ class TransformerDecoderLayer(nn.Module):
         tgt = self.norm2(tgt + self.dropout2(attended))
         hidden = self.linear1(tgt)  # fresh: the fused ReLU + dropout may overwrite it
         if self.activation is F.relu:
-            ffn = self.linear2(relu_dropout_(hidden, self.dropout.p, self.dropout.training))
+            ffn = self.linear2(relu_dropout_(hidden, self.dropout.p, self.dropout.training, kernels=self.kernels))
         else:
             ffn = self.linear2(self.dropout(self.activation(hidden)))
         return self.norm3(tgt + self.dropout3(ffn))

@@ -1,134 +1,46 @@
-"""Dropout for the ``cpu`` kernels: 1-byte masks from cheap random bits (``F.dropout`` on the other paths).
-
-:func:`dropout` draws 31 random bits per element (two elements per 64-bit word: ``random_`` on int64 for small
-masks; large ones in parts of :data:`PART_ELEMS` entries, each from its own NumPy ``PCG64`` stream seeded by torch's
-default generator, spread over the threads) and keeps a 1-byte mask for backward (``F.dropout`` on CPU keeps a
-4-byte float one). An element is dropped with probability ``floor(p * 2**31) / 2**31`` (within 5e-10 of ``p``) and
-the kept ones are scaled by ``1 / (1 - p)``, as ``F.dropout`` does. The masks differ from ``F.dropout``'s for the
-same seed (a different draw, the same distribution); runs stay reproducible under ``torch.manual_seed`` and do not
-depend on the thread count. Where the kernel path (:mod:`..kernels`) is not ``cpu``, for ``p`` of 0 or 1 and
-outside training it is ``F.dropout``. Speed and memory: ``benchmarks/bench_dropout.py``.
-"""
+"""Dropout in the kernel path's form (:mod:`..kernels`): ``F.dropout`` (``reference``, ``device``) or 1-byte masks
+from cheap random bits (``cpu``, :mod:`..kernels.cpu.dropout`; speed and memory: ``benchmarks/bench_dropout.py``)."""
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .. import kernels
-from ..ops._threads import spread_blocks
-from ..ops.masked_scale import masked_scale
+from ..kernels import UsesKernels, form, register_form, resolve_path
 
-__all__ = ["Dropout", "dropout", "draw_drop_mask", "relu_dropout_"]
-
-_BITS = 31
+__all__ = ["Dropout", "dropout", "relu_dropout_"]
 
 
-#: Entries per independently seeded part of a large CPU mask (even; fixed, so that a mask depends on the seed
-#: only, not on the thread count).
-PART_ELEMS = 1 << 21
-
-#: CPU masks above this many entries take the part streams (below it, one ``random_`` on the default generator).
-STREAM_MIN_ELEMS = 1 << 16
-
-#: Entries drawn at a time from a part's stream (even: one stream read in any such steps gives the same bits).
-_DRAW_ELEMS = 1 << 18
+def dropout(x: torch.Tensor, p: float, training: bool = True, kernels: str = "auto") -> torch.Tensor:
+    """``F.dropout(x, p, training)`` (the masks of the ``cpu`` form differ for the same seed: another draw, the same
+    distribution). ``kernels``: the requested kernel path (one of :data:`..kernels.KERNELS`)."""
+    return form("dropout", resolve_path(kernels, x))(x, p, training)
 
 
-def draw_drop_mask(shape: torch.Size | tuple[int, ...], p: float, device: torch.device | str = "cpu") -> torch.Tensor:
-    """A bool tensor of ``shape``, each entry True (drop) with probability ``floor(p * 2**31) / 2**31``.
-
-    On CPU a mask of more than :data:`STREAM_MIN_ELEMS` entries is drawn in parts of :data:`PART_ELEMS`
-    entries, each from its own NumPy ``PCG64`` stream seeded by one draw of torch's default generator (so
-    ``torch.manual_seed`` still fixes it), the parts spread over the intra-op threads and read in cache-sized
-    steps (:data:`_DRAW_ELEMS`)."""
-    n = 1
-    for s in shape:
-        n *= int(s)
-    threshold = int(p * (1 << _BITS))
-    if torch.device(device).type != "cpu" or n <= STREAM_MIN_ELEMS:
-        words = torch.empty((n + 1) // 2, dtype=torch.int64, device=device).random_()  # 63 uniform bits each
-        bits = words.view(torch.int32)[:n].bitwise_and_((1 << _BITS) - 1)  # the low 31 bits of each half
-        return (bits < threshold).view(shape)
-    parts = -(-n // PART_ELEMS)
-    seeds = torch.randint(0, 1 << 62, (parts,), dtype=torch.int64).tolist()
-    drop = torch.empty(n, dtype=torch.bool)
-    # the bits stay in NumPy arrays (NumPy's ufuncs, which release the GIL, write into the mask's memory): a torch
-    # tensor over NumPy-allocated memory would confuse torch.profiler's memory timeline
-    drop_np = drop.numpy()
-
-    def run(part):
-        for k in part:
-            stream = np.random.PCG64(seeds[k])
-            for lo in range(k * PART_ELEMS, min(n, (k + 1) * PART_ELEMS), _DRAW_ELEMS):
-                hi = min(n, (k + 1) * PART_ELEMS, lo + _DRAW_ELEMS)
-                halves = stream.random_raw((hi - lo + 1) // 2).view(np.int32)[: hi - lo]  # two per 64-bit word
-                np.less(np.bitwise_and(halves, (1 << _BITS) - 1, out=halves), threshold, out=drop_np[lo:hi])
-
-    spread_blocks(run, range(parts))
-    return drop.view(shape)
+def relu_dropout_(x: torch.Tensor, p: float, training: bool = True, kernels: str = "auto") -> torch.Tensor:
+    """``dropout(relu(x), p, training)``, computed in ``x``'s own storage where the form allows (``x`` must not be
+    needed elsewhere, e.g. a fresh Linear output): ``reference`` out of place, ``device`` with an in-place ReLU,
+    ``cpu`` keeping only its output for backward."""
+    return form("relu_dropout", resolve_path(kernels, x))(x, p, training)
 
 
-def dropout(x: torch.Tensor, p: float, training: bool = True) -> torch.Tensor:
-    """``F.dropout(x, p, training)``, with the 1-byte-mask CPU path described in the module docstring."""
-    if not training or not 0.0 < p < 1.0 or not x.is_floating_point() or kernels.kernel_path(x) != "cpu":
-        return F.dropout(x, p=p, training=training)
-    return _MaskedScale.apply(x, draw_drop_mask(x.shape, p, x.device), 1.0 / (1.0 - p))
+@register_form("dropout", "reference")
+def plain_dropout(x: torch.Tensor, p: float, training: bool = True) -> torch.Tensor:
+    """``F.dropout``."""
+    return F.dropout(x, p=p, training=training)
 
 
-def relu_dropout_(x: torch.Tensor, p: float, training: bool = True) -> torch.Tensor:
-    """``dropout(relu(x), p, training)`` computed in ``x``'s own storage (``x`` must not be needed elsewhere,
-    e.g. a fresh Linear output). Keeps only its output for backward: an element passes gradient iff its
-    output is positive (ReLU active and not dropped), so neither the ReLU output nor the mask is stored.
-    ``reference`` kernels: ``F.dropout(F.relu(x))`` out of place."""
-    path = kernels.kernel_path(x)
-    if path == "reference":
-        return F.dropout(F.relu(x), p=p, training=training)
-    if not training or path != "cpu" or not 0.0 < p < 1.0 or not x.is_floating_point():
-        return F.dropout(F.relu(x, inplace=True), p=p, training=training)
-    return _ReluDropout.apply(x, draw_drop_mask(x.shape, p, x.device), 1.0 / (1.0 - p))
+@register_form("relu_dropout", "reference")
+def plain_relu_dropout(x: torch.Tensor, p: float, training: bool = True) -> torch.Tensor:
+    """``F.dropout(F.relu(x))`` out of place."""
+    return F.dropout(F.relu(x), p=p, training=training)
 
 
-class _MaskedScale(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, x, drop, scale):
-        ctx.save_for_backward(drop)
-        ctx.scale = scale
-        return masked_scale(x, drop, scale, torch.empty_like(x, memory_format=torch.contiguous_format))
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, grad):
-        (drop,) = ctx.saved_tensors
-        return (
-            masked_scale(grad, drop, ctx.scale, torch.empty_like(grad, memory_format=torch.contiguous_format)),
-            None,
-            None,
-        )
-
-
-class _ReluDropout(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, x, drop, scale):
-        ctx.mark_dirty(x)
-        out = masked_scale(x.clamp_min_(0.0), drop, scale, x)
-        ctx.save_for_backward(out)
-        ctx.scale = scale
-        return out
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, grad):
-        (out,) = ctx.saved_tensors
-        return torch.ops.aten.threshold_backward(grad, out, 0.0).mul_(ctx.scale), None, None
-
-
-class Dropout(nn.Dropout):
-    """``nn.Dropout`` (same attributes and state dict, i.e. none) running :func:`dropout`."""
+class Dropout(UsesKernels, nn.Dropout):
+    """``nn.Dropout`` (same attributes and state dict, i.e. none) running :func:`dropout` on its kernel path."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.inplace:
             return super().forward(x)
-        return dropout(x, self.p, self.training)
+        return dropout(x, self.p, self.training, kernels=self.kernels)

@@ -13,6 +13,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ..kernels import UsesKernels
 from .attention import MultiheadAttention, MultiheadAttentionLocal
 from .dropout import Dropout
 from .feed_forward import feed_forward
@@ -30,7 +31,7 @@ def get_activation_fn(activation: str) -> Callable[[torch.Tensor], torch.Tensor]
         raise ValueError(f"activation must be one of {sorted(_ACTIVATIONS)}, got {activation!r}") from None
 
 
-class TransformerEncoderLayer(nn.Module):
+class TransformerEncoderLayer(UsesKernels, nn.Module):
     """Post-norm (default) or pre-norm transformer encoder layer.
 
     Args:
@@ -106,7 +107,9 @@ class TransformerEncoderLayer(nn.Module):
 
     def _feed_forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.activation is F.relu:  # the hidden layer recomputed in backward instead of kept (feed_forward.py)
-            return feed_forward(x, self.linear1, self.linear2, self.dropout.p, self.dropout.training)
+            return feed_forward(
+                x, self.linear1, self.linear2, self.dropout.p, self.dropout.training, kernels=self.kernels
+            )
         return self.linear2(self.dropout(self.activation(self.linear1(x))))
 
     def forward(

@@ -4,15 +4,15 @@
 entries), but on CPU their backward passes are an accumulating ``index_put_`` and an advanced-indexing gather,
 elementwise loops on one thread; the gradients of ``index_select`` and ``index_copy`` are an ``index_add_``
 and an ``index_select`` of whole rows. One :func:`masked_rows` call serves several gathers and scatters with the
-same mask. :func:`put_rows` keeps only the rows for backward on the ``cpu`` kernels (an ``index_copy_`` node of its
-own) and is autograd's ``index_copy`` elsewhere.
+same mask. :func:`put_rows` is autograd's ``index_copy`` (``reference``, ``device``); its ``cpu`` form
+(:mod:`..kernels.cpu.rows`) keeps only the rows for backward (an ``index_copy_`` node of its own).
 """
 
 from __future__ import annotations
 
 import torch
 
-from .. import kernels
+from ..kernels import form, register_form, resolve_path
 
 __all__ = ["masked_rows", "put_rows", "take_rows"]
 
@@ -30,28 +30,21 @@ def take_rows(x: torch.Tensor, rows: torch.Tensor, lead_dims: int) -> torch.Tens
     return x.reshape(-1, *x.shape[lead_dims:]).index_select(0, rows)
 
 
-def put_rows(values: torch.Tensor, rows: torch.Tensor, lead_shape: torch.Size | tuple[int, ...]) -> torch.Tensor:
+def put_rows(
+    values: torch.Tensor, rows: torch.Tensor, lead_shape: torch.Size | tuple[int, ...], kernels: str = "auto"
+) -> torch.Tensor:
     """The tensor ``out`` of shape ``(*lead_shape, *values.shape[1:])``, zeros but ``out[mask] = values`` (``rows =
-    masked_rows(mask)``, ``mask`` of shape ``lead_shape``); ``values``' dtype and device. Keeps only ``rows`` for
-    backward (out-of-place ``index_copy`` would keep ``values`` too: its gradient formula reads their shape)."""
+    masked_rows(mask)``, ``mask`` of shape ``lead_shape``); ``values``' dtype and device. ``kernels``: the requested
+    kernel path (one of :data:`..kernels.KERNELS`)."""
     total = 1
     for s in lead_shape:
         total *= int(s)
-    if kernels.kernel_path(values) != "cpu":  # autograd's index_copy (its backward an index_select)
-        return (
-            values.new_zeros(total, *values.shape[1:]).index_copy(0, rows, values).view(*lead_shape, *values.shape[1:])
-        )
-    return _PutRows.apply(values, rows, total).view(*lead_shape, *values.shape[1:])
+    flat = form("put_rows", resolve_path(kernels, values))(values, rows, total)
+    return flat.view(*lead_shape, *values.shape[1:])
 
 
-class _PutRows(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, values: torch.Tensor, rows: torch.Tensor, total: int) -> torch.Tensor:
-        ctx.save_for_backward(rows)
-        return values.new_zeros(total, *values.shape[1:]).index_copy_(0, rows, values)
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, grad: torch.Tensor):
-        (rows,) = ctx.saved_tensors
-        return grad.index_select(0, rows), None, None
+@register_form("put_rows", "reference")
+def index_copy_rows(values: torch.Tensor, rows: torch.Tensor, total: int) -> torch.Tensor:
+    """``(total, *values.shape[1:])`` zeros with ``values`` at ``rows``: autograd's ``index_copy`` (its backward an
+    ``index_select``)."""
+    return values.new_zeros(total, *values.shape[1:]).index_copy(0, rows, values)

@@ -13,35 +13,42 @@ from typing import Sequence
 import torch
 import torch.nn as nn
 
-from .. import kernels
+from ..kernels import form, register_form, resolve_path
 from .masked_rows import masked_rows, put_rows, take_rows
 
-__all__ = ["build_mlps", "apply_to_valid"]
+__all__ = ["apply_to_valid", "build_mlps", "gather_map_scatter", "gathered_apply", "has_batch_norm"]
 
 
-def apply_to_valid(module: nn.Module, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def apply_to_valid(module: nn.Module, x: torch.Tensor, mask: torch.Tensor, kernels: str = "auto") -> torch.Tensor:
     """Run ``module`` on the rows ``x[mask]`` only (BatchNorm statistics see valid rows only); zeros elsewhere.
 
     Args:
         module: maps ``(M, C)`` to ``(M, C_out)``.
         x: ``(*mask.shape, C)``.
         mask: bool, the leading dims of ``x``.
+        kernels: the requested kernel path (one of :data:`..kernels.KERNELS`).
 
     Returns:
         ``(*mask.shape, C_out)``, same dtype/device as ``x``; rows outside ``mask`` are 0 (no bias added).
-
-    ``device`` kernels, for a module without BatchNorm (whose rows are independent): ``module(x)`` on every row with
-    the rows outside ``mask`` set to 0 (no gather, no scatter, no host sync); the same values and gradients.
-    Elsewhere the valid rows are gathered (a host sync for their count), mapped and scattered back.
     """
-    if kernels.kernel_path(x) == "device" and not _has_batch_norm(module):
-        return module(x).masked_fill(~mask[..., None], 0.0)
+    return form("apply_to_valid", resolve_path(kernels, x))(module, x, mask)
+
+
+def gather_map_scatter(module: nn.Module, x: torch.Tensor, mask: torch.Tensor, kernels: str) -> torch.Tensor:
+    """:func:`apply_to_valid` by gathering the valid rows (a host sync for their count), mapping them and scattering
+    them back with :func:`.masked_rows.put_rows` on ``kernels``."""
     rows = masked_rows(mask)
     valid_out = module(take_rows(x, rows, mask.dim()))
-    return put_rows(valid_out, rows, mask.shape)  # the module's output dtype (autocast)
+    return put_rows(valid_out, rows, mask.shape, kernels=kernels)  # the module's output dtype (autocast)
 
 
-def _has_batch_norm(module: nn.Module) -> bool:
+@register_form("apply_to_valid", "reference")
+def gathered_apply(module: nn.Module, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The ``reference`` form: :func:`gather_map_scatter`."""
+    return gather_map_scatter(module, x, mask, kernels="reference")
+
+
+def has_batch_norm(module: nn.Module) -> bool:
     return any(isinstance(m, nn.modules.batchnorm._BatchNorm) for m in module.modules())
 
 

@@ -10,7 +10,6 @@ from .local_attention import (
     choose_kernel,
     local_attention_values,
     local_attention_weights,
-    masked_dense_attention,
 )
 from .point_distance import min_waypoint_distance, nearest_set_to_waypoints, nearest_to_waypoints
 
@@ -26,7 +25,6 @@ __all__ = [
     "knn_stacked",
     "local_attention_values",
     "local_attention_weights",
-    "masked_dense_attention",
     "min_waypoint_distance",
     "nearest_set_to_waypoints",
     "nearest_to_waypoints",

@@ -5,44 +5,27 @@ query's current trajectory: ``min_t ||waypoint_t - centre_p||`` for all (query, 
 as one broadcast (upstream's way) this materialises an ``(N, Q, P, T, 2)`` difference tensor and an
 ``(N, Q, P, T)`` norm tensor (hundreds of MiB at MTR's sizes) and is bound by memory traffic.
 
-Here the pairs are visited in blocks of a few queries of one sample (or a few whole samples when
-trajectories are short), each block through ``torch.cdist`` in its exact (non matrix-product) mode,
-which computes ``sqrt(dx*dx + dy*dy)`` without temporaries; a block holds about ``_BLOCK_ELEMS`` floats
-and stays in cache. The values are bit-identical to ``torch.linalg.vector_norm(diff, dim=-1)`` of the
-broadcast difference (tested), so the polylines a query collects are exactly upstream's, ties included.
-
-:func:`nearest_to_waypoints` (what the decoder calls) is faster still. It ranks all pairs by
-``min_t (|w_t|^2 - 2 w_t . p) + |p|^2``, a few waypoints at a time as one small matrix product per sample
-(in cache), whose rounding error is at most about ``8 u (max_t |w_t| + |p|)^2`` (``u`` the unit roundoff;
-the bound used is 32 u, which also covers the few ulps between the elementwise and the exact values);
-takes the ``k`` best; computes their distances elementwise (``dx*dx + dy*dy``, then the minimum); and
-proves the set: wherever some other point's lower bound (value minus error bound) is not above every
-chosen point's exact value, the query's row is recomputed with :func:`min_waypoint_distance`. So the
-*set* of returned indices is always the one exact distances give, and the distances are those of the
-elementwise path (a few ulps from :func:`min_waypoint_distance`); only the order of exactly equal
-distances at the k-th place is up to ``torch.topk`` (as upstream). With fewer than 8 waypoints, or where
-matrix products may run in reduced precision (CUDA, or ``torch.set_float32_matmul_precision`` other than
-``"highest"``), the ranking uses the elementwise running minimum instead, with a relative bound of 64 ulps.
-
-:func:`nearest_set_to_waypoints` is the decoder's variant: the same ranking and the same proven set, in no
-order and without the chosen points' distances (the decoder sorts the indices itself). A set stands where
-every chosen point's upper bound (value plus bound) is below every other point's lower bound; elsewhere the
-row is recomputed exactly. Its ``max_distance`` (the decoder's test for polylines pushed far away) is
-decided from the same bounds, the distance computed elementwise only where they do not decide.
-"""
+The forms (:mod:`..kernels`): ``reference`` (here) upstream's expression, the ``(N, Q, P, T)`` norms of the
+broadcast difference, then the minimum over T, and ``topk`` of those for the nearest points; ``device``
+(:mod:`..kernels.device.point_distance`) ``torch.cdist`` in its exact mode on the whole batch, then ``topk``; ``cpu``
+(:mod:`..kernels.cpu.point_distance`) cache-sized blocks and a ranking whose set is proven exact. Every form returns
+the set of points exact distances give (ties at the k-th place aside: ``torch.topk``'s choice)."""
 
 from __future__ import annotations
 
 import torch
 
-from .. import kernels
-from ._compat import autocast_off, eager_only, smallest_k
-from ._threads import spread_blocks
+from ..kernels import form, register_form, resolve_path
+from ._compat import autocast_off, eager_only
 
-__all__ = ["min_waypoint_distance", "nearest_set_to_waypoints", "nearest_to_waypoints"]
-
-#: Floats in one (rows x points) distance block.
-_BLOCK_ELEMS = 1 << 18
+__all__ = [
+    "min_waypoint_distance",
+    "nearest_by_distance",
+    "nearest_set_by_distance",
+    "nearest_set_to_waypoints",
+    "nearest_to_waypoints",
+    "waypoint_distance",
+]
 
 
 def _common_precision(waypoints: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -54,36 +37,36 @@ def _common_precision(waypoints: torch.Tensor, points: torch.Tensor) -> tuple[to
     return waypoints.detach().to(dtype).contiguous(), points.detach().to(dtype).contiguous()
 
 
-def _min_distance_whole(waypoints: torch.Tensor, points: torch.Tensor, blocked: bool) -> torch.Tensor:
-    """The ``reference`` / ``device`` forms of :func:`min_waypoint_distance` (same arguments, inputs in their common
-    precision; no gradient).
+@register_form("waypoint_distance", "reference")
+def waypoint_distance(waypoints: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """The op ``waypoint_distance`` (what :func:`min_waypoint_distance` runs on inputs checked, non-empty and in
+    their common precision; no gradient): ``(N, Q, T, 2)``, ``(N, P, 2)`` -> ``(N, Q, P)``, upstream's expression."""
+    return torch.linalg.vector_norm(waypoints[:, :, None, :, :] - points[:, None, :, None, :], dim=-1).amin(dim=-1)
 
-    ``reference`` (``blocked=False``): upstream's expression, the ``(N, Q, P, T)`` norms of the broadcast difference,
-    then the minimum over T. ``device``: ``torch.cdist`` in its exact (elementwise, ``sqrt(dx*dx + dy*dy)``) mode on
-    ``(N, Q * T, 2)`` x ``(N, P, 2)``, then the minimum over T: the same values without the ``(N, Q, P, T, 2)``
-    difference, in blocks of whole samples sized by :func:`..kernels.sample_blocks` (one block unless the
-    ``(Q * T, P)`` distances of the batch exceed the device's share).
-    """
-    n, q, t, _ = waypoints.shape
-    p = points.shape[1]
-    if not blocked:
-        return torch.linalg.vector_norm(waypoints[:, :, None, :, :] - points[:, None, :, None, :], dim=-1).amin(dim=-1)
-    parts = []
-    for s0, s1 in kernels.sample_blocks(n, q * t * p * waypoints.element_size(), waypoints.device):
-        d = torch.cdist(
-            waypoints[s0:s1].reshape(s1 - s0, q * t, 2), points[s0:s1], compute_mode="donot_use_mm_for_euclid_dist"
-        )
-        parts.append(d.view(s1 - s0, q, t, p).amin(dim=2))
-    return parts[0] if len(parts) == 1 else torch.cat(parts, dim=0)
+
+@register_form("nearest_to_waypoints", "reference")
+def nearest_by_distance(waypoints: torch.Tensor, points: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The op ``nearest_to_waypoints``: ``topk`` of :func:`waypoint_distance` (ascending)."""
+    return waypoint_distance(waypoints, points).topk(k, dim=-1, largest=False)
+
+
+@register_form("nearest_set_to_waypoints", "reference")
+def nearest_set_by_distance(
+    waypoints: torch.Tensor, points: torch.Tensor, k: int, max_distance: float | None
+) -> torch.Tensor:
+    """The op ``nearest_set_to_waypoints``: :func:`nearest_by_distance`'s indices, -1 beyond ``max_distance``."""
+    dist, idx = nearest_by_distance(waypoints, points, k)
+    return idx if max_distance is None else idx.masked_fill_(dist > max_distance, -1)
 
 
 @eager_only  # data-dependent shapes and Python loops: always eager (a graph break)
-def min_waypoint_distance(waypoints: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+def min_waypoint_distance(waypoints: torch.Tensor, points: torch.Tensor, kernels: str = "auto") -> torch.Tensor:
     """For every query and point, the Euclidean distance to the query's nearest waypoint.
 
     Args:
         waypoints: ``(N, Q, T, 2)`` float, T waypoints (x, y) of each of Q queries per sample.
         points: ``(N, P, 2)`` float, P points (x, y) per sample, same frame and unit.
+        kernels: the requested kernel path (one of :data:`..kernels.KERNELS`).
 
     Returns:
         ``(N, Q, P)``: ``min_t ||waypoints[n, q, t] - points[n, p]||``, same dtype. No gradient.
@@ -99,7 +82,7 @@ def min_waypoint_distance(waypoints: torch.Tensor, points: torch.Tensor) -> torc
         )
     n, q, t, _ = waypoints.shape
     p = points.shape[1]
-    path = kernels.kernel_path(waypoints)
+    path = resolve_path(kernels, waypoints)
     with torch.no_grad(), autocast_off(waypoints.device.type):
         waypoints, points = _common_precision(waypoints, points)
         out = waypoints.new_empty(n, q, p)
@@ -107,137 +90,7 @@ def min_waypoint_distance(waypoints: torch.Tensor, points: torch.Tensor) -> torc
             return out
         if t == 0:
             raise ValueError("min_waypoint_distance: every query needs at least one waypoint (T >= 1)")
-        if path != "cpu":
-            return _min_distance_whole(waypoints, points, blocked=path == "device")
-        per_sample = q * t * p
-        if per_sample <= _BLOCK_ELEMS:  # short trajectories: several whole samples per block
-            step = max(1, _BLOCK_ELEMS // per_sample)
-            for s0 in range(0, n, step):
-                s1 = min(n, s0 + step)
-                d = torch.cdist(
-                    waypoints[s0:s1].view(s1 - s0, q * t, 2), points[s0:s1], compute_mode="donot_use_mm_for_euclid_dist"
-                )
-                torch.amin(d.view(s1 - s0, q, t, p), dim=2, out=out[s0:s1])
-            return out
-        rows = max(1, _BLOCK_ELEMS // (t * p))  # queries per block
-        for s in range(n):
-            for r0 in range(0, q, rows):
-                r1 = min(q, r0 + rows)
-                d = torch.cdist(
-                    waypoints[s, r0:r1].reshape((r1 - r0) * t, 2),
-                    points[s],
-                    compute_mode="donot_use_mm_for_euclid_dist",
-                )
-                torch.amin(d.view(r1 - r0, t, p), dim=1, out=out[s, r0:r1])
-        return out
-
-
-def _min_squared_blocked(waypoints: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-    """Running ``min_t (dx*dx + dy*dy)`` on cache-sized blocks, spread over the intra-op threads
-    (:func:`._threads.spread_blocks`; each block writes its own rows).
-
-    Args:
-        waypoints: ``(N, Q, T, 2)``.
-        points: ``(N, P, 2)`` (shared by the queries of a sample) or ``(N, Q, P, 2)`` (per query).
-
-    Returns:
-        ``(N, Q, P)``, the same float operations as the exact path (``dx*dx + dy*dy``, then the minimum).
-    """
-    n, q, t, _ = waypoints.shape
-    per_query = points.dim() == 4
-    p = points.shape[-2]
-    out = waypoints.new_empty(n, q, p)
-    px, py = (points[..., 0], points[..., 1]) if per_query else (points[:, None, :, 0], points[:, None, :, 1])
-    per_sample = q * p
-    if per_sample <= _BLOCK_ELEMS:  # whole samples per block; at least 4 blocks to spread when there are 4 samples
-        step_n = max(1, min(_BLOCK_ELEMS // per_sample, -(-n // 4)))
-        blocks = [(s0, min(n, s0 + step_n), 0, q) for s0 in range(0, n, step_n)]
-    else:
-        rows = max(1, _BLOCK_ELEMS // p)
-        blocks = [(s, s + 1, r0, min(q, r0 + rows)) for s in range(n) for r0 in range(0, q, rows)]
-
-    def run(part):
-        for s0, s1, r0, r1 in part:
-            w = waypoints[s0:s1, r0:r1]  # (n, r, T, 2)
-            bx, by = (px[s0:s1, r0:r1], py[s0:s1, r0:r1]) if per_query else (px[s0:s1], py[s0:s1])
-            bx, by = bx[:, :, None, :], by[:, :, None, :]  # (n, 1 or r, 1, P)
-            best = out[s0:s1, r0:r1]
-            steps = max(1, min(t, _BLOCK_ELEMS // best.numel()))  # waypoints per op, the block in cache
-            dx = best.new_empty(*best.shape[:2], steps, p)
-            dy = torch.empty_like(dx)
-            for t0 in range(0, t, steps):
-                t1 = min(t, t0 + steps)
-                ddx, ddy = dx[:, :, : t1 - t0], dy[:, :, : t1 - t0]
-                torch.sub(w[:, :, t0:t1, 0:1], bx, out=ddx).mul_(ddx)
-                torch.sub(w[:, :, t0:t1, 1:2], by, out=ddy).mul_(ddy)
-                ddx.add_(ddy)
-                step_min = ddx[:, :, 0] if t1 - t0 == 1 else ddx.amin(dim=2)
-                if t0 == 0:
-                    best.copy_(step_min)
-                else:
-                    torch.minimum(best, step_min, out=best)
-
-    spread_blocks(run, blocks, enabled=waypoints.device.type == "cpu")
-    return out
-
-
-#: Relative separation (in units of the dtype's epsilon) that covers the elementwise ranking's rounding.
-_SEPARATION_EPS = 64.0
-
-
-def _expansion_is_float_exact(x: torch.Tensor) -> bool:
-    """Whether matrix products of ``x``'s dtype and device run in full precision (the expanded ranking's
-    error bound assumes it): CPU with the default ``float32_matmul_precision``, or float64."""
-    if x.dtype == torch.float64:
-        return x.device.type == "cpu"
-    return x.device.type == "cpu" and torch.get_float32_matmul_precision() == "highest"
-
-
-#: Waypoints per matrix product of the expanded ranking (a block of Q * _STEPS_PER_PRODUCT x P stays in cache).
-_STEPS_PER_PRODUCT = 8
-#: Factor on ``u * (|w| + |p|)**2`` that bounds the rounding error of the expanded squared distance.
-_EXPANSION_ERROR = 32.0
-
-
-def _min_squared_expanded(waypoints: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``min_t |w_t - p|^2`` as ``min_t (|w_t|^2 - 2 w_t . p) + |p|^2``: the first term of a few waypoints at a
-    time as one small matrix product (``[|w|^2, -2w] @ [1, p]``), in cache, per sample.
-
-    Args:
-        waypoints: ``(N, Q, T, 2)``; points: ``(N, P, 2)``.
-
-    Returns:
-        ``(approx (N, Q, P), bound (N, Q, P))``: ``|approx - min_t |w_t - p|^2| <= bound`` with
-        ``bound = 32 u (max_t |w_t| + |p|)^2`` (``u`` the unit roundoff; the expansion's error is at most
-        about ``8 u (|w| + |p|)^2`` whatever the summation order of the 3-term products).
-    """
-    n, q, t, _ = waypoints.shape
-    p = points.shape[1]
-    approx = waypoints.new_empty(n, q, p)
-    w_aug = torch.cat([(waypoints * waypoints).sum(-1, keepdim=True), -2.0 * waypoints], dim=-1)  # (N, Q, T, 3)
-    p_aug = torch.cat([torch.ones_like(points[..., :1]), points], dim=-1).transpose(1, 2).contiguous()  # (N, 3, P)
-    p_sq = (points * points).sum(-1)  # (N, P)
-    steps = min(t, _STEPS_PER_PRODUCT)
-
-    def run(part):
-        buf = waypoints.new_empty(q * steps, p)
-        for s in part:
-            best = approx[s]
-            for t0 in range(0, t, steps):
-                t1 = min(t, t0 + steps)
-                e = torch.mm(w_aug[s, :, t0:t1].reshape(-1, 3), p_aug[s], out=buf[: q * (t1 - t0)])
-                m = e.view(q, t1 - t0, p).amin(dim=1)
-                if t0 == 0:
-                    best.copy_(m)
-                else:
-                    torch.minimum(best, m, out=best)
-            best.add_(p_sq[s])
-
-    spread_blocks(run, list(range(n)), enabled=waypoints.device.type == "cpu")
-    radius = torch.linalg.vector_norm(waypoints, dim=-1).amax(dim=-1)  # (N, Q)
-    bound = (radius[:, :, None] + torch.linalg.vector_norm(points, dim=-1)[:, None, :]).square_()
-    bound.mul_(_EXPANSION_ERROR * torch.finfo(waypoints.dtype).eps / 2)
-    return approx, bound
+        return form("waypoint_distance", path)(waypoints, points)
 
 
 def _check_nearest_args(name: str, waypoints: torch.Tensor, points: torch.Tensor, k: int) -> None:
@@ -253,63 +106,17 @@ def _check_nearest_args(name: str, waypoints: torch.Tensor, points: torch.Tensor
         raise ValueError(f"{name}: every query needs at least one waypoint (T >= 1)")
 
 
-def _ranked(
-    waypoints: torch.Tensor, points: torch.Tensor, k: int
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, bool]:
-    """The fast ranking shared by :func:`nearest_to_waypoints` and :func:`nearest_set_to_waypoints`.
-
-    Args:
-        waypoints: ``(N, Q, T, 2)``, points: ``(N, P, 2)``, both in their common precision (contiguous).
-
-    Returns:
-        ``(approx (N, Q, P), bound (N, Q, P), lower (N, Q), idx (N, Q, k), expanded)``: squared distances
-        within ``bound`` of the exact ones (clamped at 0), the smallest lower bound of the points *not* chosen
-        (``+inf`` when ``k == P``), the ``k`` points of smallest ``approx`` (unordered) and which ranking ran.
-    """
-    q, t = waypoints.shape[1:3]
-    expanded = t >= _STEPS_PER_PRODUCT and _expansion_is_float_exact(waypoints)
-    if expanded:
-        approx, bound = _min_squared_expanded(waypoints, points)
-    else:  # few waypoints, or reduced-precision matmuls: the elementwise running minimum
-        approx = _min_squared_blocked(waypoints, points)
-        bound = approx * (_SEPARATION_EPS * torch.finfo(approx.dtype).eps)
-    # clamped at 0: still within the bound of the (non-negative) exact value; smallest_k needs >= 0
-    idx = smallest_k(approx.clamp_min_(0.0), k, sorted=False)[1]  # (N, Q, k), approximately the nearest
-    if k < points.shape[1]:  # the smallest lower bound among the points left out
-        lower = (approx - bound).scatter_(-1, idx, float("inf")).amin(dim=-1)
-    else:
-        lower = approx.new_full(approx.shape[:2], float("inf"))
-    return approx, bound, lower, idx, expanded
-
-
-def _recheck_(
-    waypoints: torch.Tensor,
-    points: torch.Tensor,
-    k: int,
-    unsure: torch.Tensor,
-    idx: torch.Tensor,
-    vals: torch.Tensor | None = None,
-) -> None:
-    """Replace the rows of ``idx`` (and ``vals``) where ``unsure (N, Q)`` by the exact top-k of
-    :func:`min_waypoint_distance` (in place)."""
-    rows = unsure.nonzero()  # (R, 2): (sample, query)
-    for s in rows[:, 0].unique().tolist():
-        qs = rows[rows[:, 0] == s, 1]
-        full = min_waypoint_distance(waypoints[s : s + 1, qs], points[s : s + 1])  # (1, R_s, P)
-        v, i = smallest_k(full, k, sorted=False)
-        idx[s, qs] = i[0]
-        if vals is not None:
-            vals[s, qs] = v[0]
-
-
 @eager_only  # data-dependent shapes and Python loops: always eager (a graph break)
-def nearest_to_waypoints(waypoints: torch.Tensor, points: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+def nearest_to_waypoints(
+    waypoints: torch.Tensor, points: torch.Tensor, k: int, kernels: str = "auto"
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The ``k`` points nearest to any waypoint of each query (MTR's dynamic map collection).
 
     Args:
         waypoints: ``(N, Q, T, 2)`` float, T >= 1.
         points: ``(N, P, 2)`` float.
         k: points per query, ``1 <= k <= P``.
+        kernels: the requested kernel path (one of :data:`..kernels.KERNELS`).
 
     Returns:
         ``(distances (N, Q, k), indices (N, Q, k) int64)``, ascending; the index set is exactly the top-k
@@ -318,30 +125,19 @@ def nearest_to_waypoints(waypoints: torch.Tensor, points: torch.Tensor, k: int) 
         skips the chosen points' distances and the sort.
     """
     _check_nearest_args("nearest_to_waypoints", waypoints, points, k)
-    path = kernels.kernel_path(waypoints)
+    path = resolve_path(kernels, waypoints)
     with torch.no_grad(), autocast_off(waypoints.device.type):
         waypoints, points = _common_precision(waypoints, points)
-        if path != "cpu":
-            return _min_distance_whole(waypoints, points, blocked=path == "device").topk(k, dim=-1, largest=False)
-        q = waypoints.shape[1]
-        approx, _, lower, idx, expanded = _ranked(waypoints, points, k)
-        if expanded:  # the chosen points' distances, elementwise (the values of the exact path up to ulps)
-            chosen = points[:, None].expand(-1, q, -1, -1).gather(2, idx[..., None].expand(-1, -1, -1, 2))
-            exact_sq = _min_squared_blocked(waypoints, chosen)  # (N, Q, k)
-        else:
-            exact_sq = approx.gather(-1, idx)
-        # the set is exact where every other point is provably farther than every chosen one
-        unsure = exact_sq.amax(dim=-1) >= lower
-        vals = exact_sq.sqrt_()
-        if bool(unsure.any()):
-            _recheck_(waypoints, points, k, unsure, idx, vals)
-        vals, order = vals.sort(dim=-1)
-        return vals, idx.gather(-1, order)
+        return form("nearest_to_waypoints", path)(waypoints, points, k)
 
 
 @eager_only  # data-dependent shapes and Python loops: always eager (a graph break)
 def nearest_set_to_waypoints(
-    waypoints: torch.Tensor, points: torch.Tensor, k: int, max_distance: float | None = None
+    waypoints: torch.Tensor,
+    points: torch.Tensor,
+    k: int,
+    max_distance: float | None = None,
+    kernels: str = "auto",
 ) -> torch.Tensor:
     """The *set* of :func:`nearest_to_waypoints` (what the decoder's map collection needs: it sorts the
     indices itself), without computing the chosen points' distances.
@@ -358,33 +154,13 @@ def nearest_set_to_waypoints(
         max_distance: when given, chosen points whose distance exceeds it are returned as -1 (as
             ``idx.masked_fill(dist > max_distance, -1)`` on :func:`nearest_to_waypoints`' output; decided from
             the bounds, the exact distance computed where they do not decide).
+        kernels: the requested kernel path (one of :data:`..kernels.KERNELS`).
 
     Returns:
         ``(N, Q, k)`` int64 indices into ``points``, in no particular order. No gradient.
     """
     _check_nearest_args("nearest_set_to_waypoints", waypoints, points, k)
-    path = kernels.kernel_path(waypoints)
+    path = resolve_path(kernels, waypoints)
     with torch.no_grad(), autocast_off(waypoints.device.type):
         waypoints, points = _common_precision(waypoints, points)
-        if path != "cpu":  # the exact distances of every pair, then topk: no bounds, no host sync
-            dist, idx = _min_distance_whole(waypoints, points, blocked=path == "device").topk(k, dim=-1, largest=False)
-            return idx if max_distance is None else idx.masked_fill_(dist > max_distance, -1)
-        approx, bound, lower, idx, _ = _ranked(waypoints, points, k)
-        chosen_approx, chosen_bound = approx.gather(-1, idx), bound.gather(-1, idx)
-        unsure = (chosen_approx + chosen_bound).amax(dim=-1) >= lower
-        if bool(unsure.any()):
-            _recheck_(waypoints, points, k, unsure, idx)
-        if max_distance is None:
-            return idx
-        limit = float(max_distance) ** 2
-        far = chosen_approx - chosen_bound > limit  # surely beyond max_distance (rechecked rows: see below)
-        undecided = (chosen_approx + chosen_bound >= limit) & ~far
-        if bool(unsure.any()):  # rows replaced by the exact path: decide them exactly
-            undecided |= unsure[..., None]
-        if bool(undecided.any()):
-            n, q, _ = idx.shape
-            rows = undecided.any(dim=-1)  # (N, Q)
-            chosen = points[:, None].expand(-1, q, -1, -1).gather(2, idx[..., None].expand(-1, -1, -1, 2))
-            sq = _min_squared_blocked(waypoints[rows][None], chosen[rows][None])[0]  # (R, k), elementwise
-            far[rows] = sq.sqrt_() > max_distance
-        return idx.masked_fill_(far, -1)
+        return form("nearest_set_to_waypoints", path)(waypoints, points, k, max_distance)

@@ -133,10 +133,9 @@ def _check_kernels(cfg: Any, device: str) -> None:
     """``MODEL.KERNELS`` and ``$MTR_KINEMATIC_KERNELS`` are valid, and the ``cpu`` kernels are not asked for a GPU run
     (one-line errors before anything is built)."""
     try:
-        configured = kernels.check_kernels(
+        requested = kernels.requested_kernels(
             cfg.MODEL.get("KERNELS", "auto"), where=key_description(cfg.MODEL, "KERNELS")
         )
-        requested = kernels.requested_kernels() if os.environ.get(kernels.ENV_VAR) else configured
     except ValueError as err:
         raise UserError(str(err)) from err
     if requested == "cpu" and device not in ("cpu", "auto"):

@@ -24,9 +24,9 @@ before moving on:
   neither that ``y`` nor its gradient is ever an ``(M, H)`` tensor.
 
 Max-pooling needs no care at chunk edges: a chunk holds whole polylines. The chunks of a pass are spread
-over the intra-op threads (:func:`..ops._threads.spread_blocks`); per-chunk partial sums (statistics,
+over the intra-op threads (:func:`.threads.spread_blocks`); per-chunk partial sums (statistics,
 weight gradients) are reduced in chunk order, so results do not depend on the thread count. Results equal the
-``reference`` point stages up to float rounding (tested in float64, and against upstream). Maxima and their gradient follow :mod:`..ops.segment_max`
+``reference`` point stages up to float rounding (tested in float64, and against upstream). Maxima and their gradient follow :mod:`.segment_max`
 (ties: the first row). The training path applies where it is exact to do so (:func:`fused_path_applies`):
 training with autograd, no autocast, not under ``torch.compile``, blocks of exactly that form.
 """
@@ -38,9 +38,9 @@ from typing import Optional, Sequence
 import torch
 import torch.nn as nn
 
-from ..ops._compat import compiling, stable_argsort
-from ..ops._threads import spread_blocks
-from ..ops.segment_max import segment_max_backward  # no graph inside forward
+from ...ops._compat import compiling, stable_argsort
+from .segment_max import segment_max_backward  # no graph inside forward
+from .threads import spread_blocks
 
 __all__ = [
     "CHUNK_ROWS",

@@ -1,4 +1,5 @@
-"""Per-polyline max-pooling of non-negative point features in the compact (valid points only) layout.
+"""The ``cpu`` kernels' per-polyline max-pooling of non-negative point features in the compact (valid points only)
+layout.
 
 The polyline encoders pool ReLU outputs (``>= 0``) of the points of each polyline. Upstream pools a
 zero-filled dense layout, so a polyline's maximum is at least 0 and a polyline without points pools to 0;
@@ -16,7 +17,7 @@ from typing import Optional
 
 import torch
 
-__all__ = ["dense_max_pool", "segment_max", "segment_max_backward"]
+__all__ = ["segment_max", "segment_max_backward"]
 
 
 def segment_max(x: torch.Tensor, segment_of: torch.Tensor, num_segments: int) -> torch.Tensor:
@@ -35,22 +36,6 @@ def segment_max(x: torch.Tensor, segment_of: torch.Tensor, num_segments: int) ->
             f"segment_max: need x (M, H) and segment_of (M,), got {tuple(x.shape)} and {tuple(segment_of.shape)}"
         )
     return _SegmentMax.apply(x, segment_of, int(num_segments))
-
-
-def dense_max_pool(x: torch.Tensor, rows: torch.Tensor, num_segments: int, segment_len: int) -> torch.Tensor:
-    """The ``reference`` / ``device`` form of the pooling (upstream's): the rows in a zero-filled dense layout, then
-    ``max`` over each segment's slots (autograd's: the gradient goes to the index ``max`` returns).
-
-    Args:
-        x: ``(M, H)`` features of the valid slots; rows: ``(M,)`` int64 flat slot of each row in the ``(G, S)`` dense
-            layout (``rows // S`` is the segment); num_segments: ``G``; segment_len: ``S``.
-
-    Returns:
-        ``(G, H)``: ``max(0, max of the segment's rows)`` for non-negative ``x`` (the same values as
-        :func:`segment_max`; 0 for a segment without rows).
-    """
-    dense = x.new_zeros(num_segments * segment_len, x.shape[1]).index_copy(0, rows, x)
-    return dense.view(num_segments, segment_len, x.shape[1]).max(dim=1).values
 
 
 def _forward(x: torch.Tensor, segment_of: torch.Tensor, num_segments: int) -> torch.Tensor:
