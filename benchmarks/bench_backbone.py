@@ -9,7 +9,7 @@ same initial weights for every variant. Variants (``--variants``, comma separate
 - ``compile``: ``acceleration.compile_model`` (``--compile-backend``, default inductor; the first steps
   compile and are reported separately);
 - ``upstream``: upstream MTR's model (``MTR_ROOT`` set) with the pure-torch reference stand-ins of its
-  CUDA ops from ``tests/upstream_support.py`` (CPU only), weights copied from ``portable``.
+  CUDA ops from ``mtr_kinematic/testing/upstream.py`` (CPU only), weights copied from ``portable``.
 
 Timing alternates between the variants (variant A step, variant B step, ... repeated ``--steps``
 times) so that load from other processes hits all of them alike; best and median are printed. Each
@@ -261,11 +261,10 @@ def _build_upstream(stack: contextlib.ExitStack, cfg: Any, portable: MotionTrans
     root = os.environ.get("MTR_ROOT")
     if not root:
         return None, "MTR_ROOT is not set"
-    sys.path.insert(0, str(REPO / "tests"))
     try:
-        from upstream_support import import_upstream_mtr
+        from mtr_kinematic.testing.upstream import import_upstream_mtr
     except ImportError as err:
-        return None, f"tests/upstream_support.py not importable ({err})"
+        return None, f"mtr_kinematic/testing/upstream.py not importable ({err})"
     up = stack.enter_context(import_upstream_mtr(root, points))
     model = up.MotionTransformer(config=copy.deepcopy(cfg))
     model.load_state_dict(portable.state_dict(), strict=True)

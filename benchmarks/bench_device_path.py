@@ -160,8 +160,7 @@ def _upstream_knn(xyz, query_xyz, batch_idxs, query_batch_offsets, k):
 @contextlib.contextmanager
 def upstream_model(cfg: Any, points: str, like: MotionTransformer):
     """Upstream's ``MotionTransformer`` (``MTR_ROOT``) on the CPU with the counted stand-ins, ``like``'s weights."""
-    sys.path.insert(0, str(REPO / "tests"))
-    from upstream_support import import_upstream_mtr
+    from mtr_kinematic.testing.upstream import import_upstream_mtr
 
     with import_upstream_mtr(os.environ["MTR_ROOT"], points) as up:
         import importlib

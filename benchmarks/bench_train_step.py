@@ -98,8 +98,7 @@ def upstream_compiled(
         return None, "upstream's compiled ops run on CUDA only"
     if not root:
         return None, "MTR_ROOT is not set"
-    sys.path.insert(0, str(REPO / "tests"))
-    from upstream_support import import_upstream_mtr
+    from mtr_kinematic.testing.upstream import import_upstream_mtr
 
     up = stack.enter_context(import_upstream_mtr(root, points, ops="compiled"))
     try:

@@ -150,11 +150,10 @@ def test_one_mode_equals_six_modes_padded_with_zero_score_copies():
 
 
 def test_dataset_rows_are_the_models_rows(tmp_path):
-    from engine_support import make_workspace
-
     from mtr_kinematic.config import load_config
     from mtr_kinematic.data.dataset import WaymoDataset
     from mtr_kinematic.synthetic.workspace import workspace_overrides
+    from mtr_kinematic.testing.launchers import make_workspace
 
     ws = make_workspace(tmp_path / "ws", num_train=2, num_val=2)
     data_cfg = load_config("cfgs/waymo/demo/mtr_base_demo.yaml", workspace_overrides(ws)).DATA_CONFIG

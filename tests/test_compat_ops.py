@@ -1,6 +1,6 @@
 """mtr_kinematic.compat.upstream_ops: upstream's op-wrapper contract (what patch 0001 substitutes).
 
-Checked against the plain-gather reference semantics in tests/upstream_support.py (written from the CUDA
+Checked against the plain-gather reference semantics in mtr_kinematic/testing/upstream.py (written from the CUDA
 kernels' documented behaviour), on several samples of different sizes, with -1 padding.
 """
 
@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import pytest
 import torch
-from upstream_support import (
+
+from mtr_kinematic.compat import upstream_ops
+from mtr_kinematic.testing.upstream import (
     reference_attention_value_computation,
     reference_attention_weight_computation,
     reference_knn_batch_mlogk,
 )
-
-from mtr_kinematic.compat import upstream_ops
 
 
 def _stacked(seed: int = 0, counts=(7, 3, 12)):

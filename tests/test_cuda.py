@@ -20,7 +20,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from kernel_support import assert_matches, model_and_batch, run_model
+
+from mtr_kinematic.testing.kernel_paths import assert_matches, model_and_batch, run_model
 
 DEVICE = os.environ.get("MTR_KINEMATIC_TEST_DEVICE", "cuda")
 pytestmark = pytest.mark.skipif(DEVICE.startswith("cuda") and not torch.cuda.is_available(), reason="no CUDA device")

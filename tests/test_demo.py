@@ -10,7 +10,8 @@ import json
 from pathlib import Path
 
 import pytest
-from engine_support import REPO_ROOT, run_tool
+
+from mtr_kinematic.testing.launchers import REPO_ROOT, run_tool
 
 
 def _demo_module():

@@ -8,7 +8,6 @@ import time
 import numpy as np
 import pytest
 import torch
-from engine_support import CFG, eval_args, load_ckpt, make_workspace, run_dir, train_args
 
 from mtr_kinematic.engine import checkpoint as ck
 from mtr_kinematic.engine.commands.test import build_test_parser
@@ -18,6 +17,7 @@ from mtr_kinematic.engine.data import EpochSampler, ShardSampler
 from mtr_kinematic.engine.eval_loop import merge_shards
 from mtr_kinematic.engine.optimization import build_optimizer, build_scheduler
 from mtr_kinematic.engine.train_loop import should_save_epoch, update_best_record
+from mtr_kinematic.testing.launchers import CFG, eval_args, load_ckpt, make_workspace, run_dir, train_args
 
 
 @pytest.fixture(scope="module")

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import pytest
 import torch
-from engine_support import REPO_ROOT, load_ckpt, make_workspace, run_dir, train_args
 
 from mtr_kinematic.engine.checkpoint import TEMP_PREFIX, list_resume_candidates
 from mtr_kinematic.engine.commands.train import train_main
+from mtr_kinematic.testing.launchers import REPO_ROOT, load_ckpt, make_workspace, run_dir, train_args
 
 WRITER = textwrap.dedent("""
     import sys, torch

@@ -12,9 +12,17 @@ import pytest
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
-from engine_support import NO_DROPOUT, eval_args, load_ckpt, make_workspace, run_dir, run_tool, train_args
 
 from mtr_kinematic.engine.sync_bn import DistributedBatchNorm, convert_sync_batchnorm
+from mtr_kinematic.testing.launchers import (
+    NO_DROPOUT,
+    eval_args,
+    load_ckpt,
+    make_workspace,
+    run_dir,
+    run_tool,
+    train_args,
+)
 
 #: upstream's loss sums the classification CE over centre objects, so data-parallel averaging weights it 1/W
 #: against one process with the same total batch (as in upstream MTR); with it at 0 the two must agree.

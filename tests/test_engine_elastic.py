@@ -19,7 +19,10 @@ import time
 from pathlib import Path
 
 import pytest
-from engine_support import (
+from fault_report import record
+
+from mtr_kinematic.engine.preemption import PREEMPTED_EXIT_CODE
+from mtr_kinematic.testing.launchers import (
     REPO_ROOT,
     assert_same_checkpoint,
     kill_tree,
@@ -29,9 +32,6 @@ from engine_support import (
     run_dir,
     train_args,
 )
-from fault_report import record
-
-from mtr_kinematic.engine.preemption import PREEMPTED_EXIT_CODE
 
 SEED = int(os.environ.get("MTRK_FAULT_SEED", random.SystemRandom().randrange(10**6)))
 COMMON = (

@@ -25,13 +25,21 @@ import pytest
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
-from engine_support import REPO_ROOT, assert_same_checkpoint, eval_args, load_ckpt, make_workspace, run_dir, train_args
 from fault_report import record
 
 from mtr_kinematic.engine.commands.test import test_main as eval_main  # not test_*: pytest would collect it
 from mtr_kinematic.engine.commands.train import train_main
 from mtr_kinematic.engine.preemption import PREEMPTED_EXIT_CODE
 from mtr_kinematic.engine.step_guard import NONFINITE_EXIT_CODE
+from mtr_kinematic.testing.launchers import (
+    REPO_ROOT,
+    assert_same_checkpoint,
+    eval_args,
+    load_ckpt,
+    make_workspace,
+    run_dir,
+    train_args,
+)
 
 SEED = int(os.environ.get("MTRK_FAULT_SEED", random.SystemRandom().randrange(10**6)))
 ITERS_PER_EPOCH = 4  # 8 scenes, batch 2

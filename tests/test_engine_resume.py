@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import pytest
-from engine_support import assert_same_checkpoint, load_ckpt, make_workspace, run_dir, train_args
 
 from mtr_kinematic.engine.commands.train import train_main
+from mtr_kinematic.testing.launchers import assert_same_checkpoint, load_ckpt, make_workspace, run_dir, train_args
 
 
 @pytest.fixture(scope="module")

@@ -12,11 +12,11 @@ import math
 
 import pytest
 import torch
-from engine_support import load_ckpt, make_workspace, run_dir, train_args
-from upstream_support import import_upstream_mtr
 
 from mtr_kinematic.engine import checkpoint as ck
 from mtr_kinematic.engine.commands.train import train_main
+from mtr_kinematic.testing.launchers import load_ckpt, make_workspace, run_dir, train_args
+from mtr_kinematic.testing.upstream import import_upstream_mtr
 
 pytestmark = pytest.mark.upstream
 

@@ -11,11 +11,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from evaluation_support import SCORES, real_predictions
 
 from mtr_kinematic.evaluation import evaluate_predictions, waymo_metrics
 from mtr_kinematic.evaluation import official_metrics as wm
 from mtr_kinematic.testing import synthetic_result
+from mtr_kinematic.testing.womd_predictions import SCORES, real_predictions
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -9,9 +9,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from evaluation_support import real_predictions
 
 from mtr_kinematic.testing import synthetic_result
+from mtr_kinematic.testing.womd_predictions import real_predictions
 from mtr_kinematic.visualization.curves import plot_training_curves, read_scalars
 from mtr_kinematic.visualization.scenario import plot_result_file, plot_scenario, plot_scenario_panels
 

@@ -24,12 +24,12 @@ import numpy as np
 import pytest
 import yaml
 from easydict import EasyDict
-from engine_support import CFG, REPO_ROOT, make_workspace, train_args
 from fault_report import record
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from mtr_kinematic.config import ConfigError, cfg_from_list, load_config
+from mtr_kinematic.testing.launchers import CFG, REPO_ROOT, make_workspace, train_args
 
 sys.path.insert(0, str(REPO_ROOT / "tools"))
 import evaluate as evaluate_tool  # noqa: E402

@@ -309,11 +309,10 @@ def test_mixed_residual_trains_evaluates_and_reloads_through_the_tools(tmp_path)
     """tools/train.py and tools/test.py with cfgs/waymo/mtr_mixed_100pct.yaml and RESIDUAL (in-process; ~30 s)."""
     import json
 
-    from engine_support import eval_args, make_workspace, train_args
-
     from mtr_kinematic.engine import checkpoint as ck
     from mtr_kinematic.engine.commands.test import test_main as eval_main
     from mtr_kinematic.engine.commands.train import train_main
+    from mtr_kinematic.testing.launchers import eval_args, make_workspace, train_args
 
     ws = make_workspace(tmp_path / "ws", num_train=4, num_val=2)
     out = tmp_path / "out"

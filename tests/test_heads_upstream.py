@@ -6,12 +6,12 @@ from pathlib import Path
 
 import pytest
 import torch
-from upstream_support import STOCK_INTENTION_POINTS, import_upstream_mtr
 
 import mtr_kinematic
 from mtr_kinematic.config import load_config
 from mtr_kinematic.heads.adapter import KinematicAdapter
 from mtr_kinematic.testing import make_random_batch
+from mtr_kinematic.testing.upstream import STOCK_INTENTION_POINTS, import_upstream_mtr
 
 CFG_DIR = Path(__file__).resolve().parents[1] / "cfgs" / "waymo"
 

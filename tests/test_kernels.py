@@ -21,12 +21,12 @@ from pathlib import Path
 
 import pytest
 import torch
-from kernel_support import assert_matches, model_and_batch, run_model
 
 from mtr_kinematic.backbone import MotionTransformer, kernels
 from mtr_kinematic.backbone.kernels import ENV_VAR, UsesKernels, requested_kernels, resolve_path, set_kernels
 from mtr_kinematic.config import ROOT_DIR, cfg_from_list, load_config
 from mtr_kinematic.testing import write_random_intention_points
+from mtr_kinematic.testing.kernel_paths import assert_matches, model_and_batch, run_model
 
 #: float32 tolerances (measured on this batch: eval <= 6e-7, loss <= 5e-6, gradients <= 5e-4 G; train-mode BatchNorm
 #: over the few rows of a small batch amplifies the rounding of random weights in the gradients)

@@ -8,10 +8,10 @@ import sys
 import numpy as np
 import pytest
 import torch
-from engine_support import REPO_ROOT
 
 from mtr_kinematic.evaluation import representation as rep
 from mtr_kinematic.kinematics import InitialState, rollout
+from mtr_kinematic.testing.launchers import REPO_ROOT
 
 F64 = torch.float64
 

@@ -238,7 +238,7 @@ def test_the_launcher_commands_are_the_top_layer():
 def test_the_package_imports_no_repository_scripts():
     """The data flow is one-way: ``tools/``, ``benchmarks/``, ``scripts/`` and ``tests/`` import the package, never
     the reverse (they are not packages; an import of them works only from a checkout, by accident of sys.path)."""
-    scripts = {"tools", "benchmarks", "scripts", "tests", "engine_support", "conftest"}
+    scripts = {"tools", "benchmarks", "scripts", "tests", "conftest"}
     offences = []
     for name, (path, is_pkg) in _modules().items():
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
@@ -324,6 +324,11 @@ REMOVED = [
     "mtr_kinematic.backbone.ops.masked_scale",
     "mtr_kinematic.backbone.ops.segment_max",
     "mtr_kinematic.backbone.layers.point_mlp",
+    "upstream_support",  # tests/*_support.py: now mtr_kinematic/testing/{upstream,kernel_paths,launchers,...}.py
+    "kernel_support",
+    "engine_support",
+    "evaluation_support",
+    "synthetic_support",
 ]
 
 

@@ -10,7 +10,6 @@ import subprocess
 import sys
 
 import pytest
-from engine_support import REPO_ROOT
 
 from mtr_kinematic.evaluation.tables import EvalEntry
 from mtr_kinematic.study import (
@@ -31,6 +30,7 @@ from mtr_kinematic.study import (
     run_suite,
     verdicts,
 )
+from mtr_kinematic.testing.launchers import REPO_ROOT
 
 
 @pytest.fixture(scope="module")

@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 import torch
 from easydict import EasyDict
-from engine_support import REPO_ROOT, make_workspace
 from fault_report import record
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from mtr_kinematic.testing.launchers import REPO_ROOT, make_workspace
 from mtr_kinematic.utils import safe_pickle
 from mtr_kinematic.utils.safe_pickle import (
     CorruptPickleError,
@@ -178,9 +178,8 @@ def test_tools_refuse_a_result_pkl_that_would_run_a_command(tmp_path, tool):
 
 
 def test_training_refuses_an_unsafe_intention_point_file(tmp_path_factory, tmp_path, capsys):
-    from engine_support import train_args
-
     from mtr_kinematic.engine.commands.train import train_main
+    from mtr_kinematic.testing.launchers import train_args
 
     ws = make_workspace(tmp_path_factory.mktemp("ws_unsafe"), num_train=2, num_val=1)
     marker = tmp_path / "ran"

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from evaluation_support import real_predictions
 
 from mtr_kinematic.evaluation import load_meta, write_submission
 from mtr_kinematic.evaluation.submission import META_FIELDS, count_checkpoint_parameters, read_submission
 from mtr_kinematic.testing import synthetic_result
+from mtr_kinematic.testing.womd_predictions import real_predictions
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE_META = REPO / "cfgs" / "submission_meta_example.yaml"

@@ -20,7 +20,7 @@ from mtr_kinematic.data.tfrecord import iter_tfrecord
 from mtr_kinematic.synthetic import SCENE_RANGES, MotionRealism
 
 sys.path.insert(0, str(Path(__file__).resolve().parent / "fixtures"))
-from synthetic_support import fingerprint_differences, scenario_fingerprint  # noqa: E402
+from mtr_kinematic.testing.fingerprints import fingerprint_differences, scenario_fingerprint  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SEED = 11
@@ -91,7 +91,7 @@ def test_scenarios_match_their_fingerprints(name, args):
     """A regression check, not a property: today's scenarios against the fingerprints written by
     ``tests/fixtures/make_synthetic_fingerprints.py`` (the generator of commit c2e3235, whose bytes these are on the
     machine that wrote them). Non-float fields must match exactly, floats to a tolerance that holds across BLAS
-    kernels (``tests/synthetic_support.py`` says why it is enough). A change that alters the scenarios on purpose
+    kernels (``mtr_kinematic/testing/fingerprints.py`` says why it is enough). A change that alters the scenarios on purpose
     reruns that script and says so in its commit message."""
     want = json.loads(FINGERPRINTS.read_text())[name]
     assert fingerprint_differences(scenario_fingerprint(syn.generate_scenario(*args)), want) == []

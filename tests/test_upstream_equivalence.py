@@ -18,15 +18,15 @@ from pathlib import Path
 
 import pytest
 import torch
-from upstream_support import (
+
+from mtr_kinematic.testing import make_random_batch
+from mtr_kinematic.testing.upstream import (
     UPSTREAM_100PCT_YAML,
     count_parameters,
     import_upstream_mtr,
     two_m_model_config,
     without_dropout,
 )
-
-from mtr_kinematic.testing import make_random_batch
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
 RTOL = 1e-4  # eval outputs and the total train loss (the bar)

@@ -1,4 +1,6 @@
-"""Test fixtures that need no data: random MTR batches, intention-point files and ``result.pkl`` contents.
+"""The test helpers, in one place (tests, benchmarks and tools import them from here; ``tests/`` holds tests only).
+
+Fixtures that need no data:
 
 - :mod:`.batches`: :func:`make_random_batch` (a collated ``batch_dict`` as the dataset makes it),
   :func:`num_agent_attributes`, :data:`MAP_TYPE_IDS`, :data:`WOMD_PREDICTED_TYPES`;
@@ -6,7 +8,15 @@
 - :mod:`.results`: :func:`synthetic_result`, :func:`synthetic_track`, :func:`synthetic_predictions`;
 - :mod:`.stepwise`: :func:`~.stepwise.rollout_stepwise`, the per-step oracle of the kinematic rollouts.
 
-Nothing here imports TensorFlow.
+Helpers of particular tests (imported by their module name; not re-exported here):
+
+- :mod:`.kernel_paths`: one model run per kernel path and its comparison (tests/test_kernels.py, test_cuda.py);
+- :mod:`.launchers`: a tiny synthetic workspace and the launchers' argument lists, run as subprocesses;
+- :mod:`.upstream`: upstream MTR importable on the CPU (stand-ins for its two compiled ops), its 2M config;
+- :mod:`.womd_predictions`: prediction dicts from the real WOMD scenario in ``../shared`` (the evaluation tests);
+- :mod:`.fingerprints`: float-tolerant fingerprints of synthetic scenarios (the generator's regression test).
+
+Nothing here imports TensorFlow on import.
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ import torch
 
 from mtr_kinematic.synthetic.workspace import SyntheticWorkspace, build_synthetic_workspace, workspace_overrides
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[2]
 CFG = "cfgs/waymo/mtr_f3_100pct.yaml"
 
 #: A ~120k-parameter model of the same structure: the engine's behaviour, not the model's, is under test.

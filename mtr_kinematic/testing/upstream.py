@@ -106,7 +106,7 @@ def reference_attention_value_computation(
 
 def _stub_extension(name: str) -> types.ModuleType:
     module = types.ModuleType(name)
-    module.__doc__ = "stand-in for an unbuilt MTR CUDA extension (tests/upstream_support.py)"
+    module.__doc__ = "stand-in for an unbuilt MTR CUDA extension (mtr_kinematic/testing/upstream.py)"
 
     def __getattr__(attr: str):
         if attr.startswith("__"):
@@ -115,7 +115,7 @@ def _stub_extension(name: str) -> types.ModuleType:
         def _refuse(*args, **kwargs):
             raise RuntimeError(
                 f"{name}.{attr} is a stand-in: the CUDA extension was not built; "
-                "upstream_support should have replaced the Python wrapper calling it"
+                "mtr_kinematic.testing.upstream should have replaced the Python wrapper calling it"
             )
 
         return _refuse
