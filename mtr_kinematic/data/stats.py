@@ -143,12 +143,29 @@ def scene_stats(sample: Mapping[str, Any]) -> SceneStats:
     valid = trajs[..., 9] > 0 if n else np.zeros((0, 0), dtype=bool)
     xy = trajs[..., 0:2]
 
-    # Moving / static.
+    moving = _moving(xy, valid)
+    _count_tracks(sc, types, moving)
+    _count_tracks_to_predict(sc, sample, types, moving)
+    _count_validity(sc, valid)
+    lane_xy = _count_map(sc, sample)
+    _pool_motion(pooled, trajs, types, valid, moving, lane_xy)
+    return st
+
+
+def _moving(xy: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """``(N,)`` bool: tracks whose valid positions ``xy (N, T, 2)`` span at least :data:`MOVING_EXTENT_M`."""
+    n = len(xy)
     moving = np.zeros(n, dtype=bool)
     for i in range(n):
         if valid[i].any():
             p = xy[i, valid[i]]
             moving[i] = float(np.linalg.norm(p.max(axis=0) - p.min(axis=0))) >= MOVING_EXTENT_M
+    return moving
+
+
+def _count_tracks(sc: Dict[str, float], types: List[str], moving: np.ndarray) -> None:
+    """``tracks``, ``tracks_/moving_/static_<type>``, ``static_share`` (and of vehicles) into ``sc``."""
+    n = len(types)
     sc["tracks"] = n
     for t in TRACK_TYPES:
         of_type = np.array([x == t for x in types], dtype=bool)
@@ -158,7 +175,11 @@ def scene_stats(sample: Mapping[str, Any]) -> SceneStats:
     sc["static_share"] = float((~moving).mean()) if n else 0.0
     sc["static_share_vehicle"] = (sc["static_vehicle"] / sc["tracks_vehicle"]) if sc["tracks_vehicle"] else 0.0
 
-    # Tracks to predict.
+
+def _count_tracks_to_predict(
+    sc: Dict[str, float], sample: Mapping[str, Any], types: List[str], moving: np.ndarray
+) -> None:
+    """``ttp``, ``ttp_<type>``, ``ttp_moving_share`` and ``objects_of_interest`` into ``sc``."""
     ttp = sample.get("tracks_to_predict", {"track_index": []})
     idx = list(ttp["track_index"])
     sc["ttp"] = len(idx)
@@ -167,7 +188,10 @@ def scene_stats(sample: Mapping[str, Any]) -> SceneStats:
     sc["ttp_moving_share"] = float(np.mean([moving[i] for i in idx])) if idx else 0.0
     sc["objects_of_interest"] = len(sample.get("objects_of_interest", []))
 
-    # Validity.
+
+def _count_validity(sc: Dict[str, float], valid: np.ndarray) -> None:
+    """``valid_share`` and the counts of late, early-ending, gapped and fully valid tracks of ``valid (N, T)``."""
+    n = len(valid)
     if n:
         any_valid = valid.any(axis=1)
         first = np.argmax(valid, axis=1)
@@ -183,7 +207,10 @@ def scene_stats(sample: Mapping[str, Any]) -> SceneStats:
         for k in ("valid_share", "tracks_late", "tracks_early_end", "tracks_with_gap", "tracks_fully_valid"):
             sc[k] = 0
 
-    # Map.
+
+def _count_map(sc: Dict[str, float], sample: Mapping[str, Any]) -> np.ndarray:
+    """The ``map_*`` counts, ``polylines_20``, ``map_extent_m`` and ``signals_current`` into ``sc``; returns the lane
+    points ``(L, 2)``."""
     map_infos = sample["map_infos"]
     polylines = np.asarray(map_infos["all_polylines"])
     sc["map_features"] = sum(len(map_infos.get(k, [])) for k in MAP_KINDS)
@@ -201,8 +228,20 @@ def scene_stats(sample: Mapping[str, Any]) -> SceneStats:
     dyn = sample.get("dynamic_map_infos", {}).get("lane_id", [])
     cur = int(sample.get("current_time_index", 10))
     sc["signals_current"] = int(np.asarray(dyn[cur]).size) if len(dyn) > cur else 0
+    return lane_xy
 
-    # Pooled motion statistics of moving tracks, per type.
+
+def _pool_motion(
+    pooled: Dict[str, np.ndarray],
+    trajs: np.ndarray,
+    types: List[str],
+    valid: np.ndarray,
+    moving: np.ndarray,
+    lane_xy: np.ndarray,
+) -> None:
+    """Pooled motion statistics per type (speed, acceleration, yaw rate, curvature, jitter, distance to the nearest
+    lane point) of moving tracks, and jitter and lane distance of static ones, into ``pooled``."""
+    n = len(trajs)
     for t in _POOLED_TYPES:
         name = _SHORT[t]
         rows = [i for i in range(n) if types[i] == t]
@@ -246,7 +285,6 @@ def scene_stats(sample: Mapping[str, Any]) -> SceneStats:
             for key, parts in ((f"lane_dist_moving_{name}", ld_m), (f"lane_dist_static_{name}", ld_s)):
                 q = np.concatenate(parts) if parts else np.zeros((0, 2))
                 pooled[key] = _thin(_nearest_distance(q, lane_xy) if len(q) else np.zeros(0))
-    return st
 
 
 # --------------------------------------------------------------------------------------------------
