@@ -189,10 +189,12 @@ def test_default_channels_on_a_fork_layout_fail_naming_the_key():
         r"input_dict\['agent_states'\] has 8 channels",
     ):
         model(_batch())
-    with pytest.raises(
-        KeyError, match=r"no 'obj_trajs' \(set by MODEL.MOTION_DECODER.KINEMATICS.INITIAL_STATE.TRAJS_KEY\)"
+    with pytest.raises(  # a fork's decoder config section is not guessed
+        KeyError, match=r"no 'obj_trajs' \(set by <your decoder config>.KINEMATICS.INITIAL_STATE.TRAJS_KEY\)"
     ):
         make_kinematic_decoder(ForkDecoder)(C_IN, _config())(_batch())
+    with pytest.raises(KeyError, match=r"\(set by MODEL.DECODER.KINEMATICS.INITIAL_STATE.TRAJS_KEY\)"):
+        make_kinematic_decoder(ForkDecoder, config_path="MODEL.DECODER.KINEMATICS")(C_IN, _config())(_batch())
 
 
 def test_initial_state_from_a_function(tmp_path, monkeypatch):
@@ -281,3 +283,168 @@ def test_make_kinematic_decoder_contract():
         make_kinematic_decoder(NoHeads)
     with pytest.raises(TypeError, match="expects a decoder class"):
         make_kinematic_decoder(ForkDecoder(C_IN, _config()))
+
+
+# ------------------------------------------------------------------ a standalone fork: its own builders and registry
+class StandaloneDecoder(nn.Module):
+    """A fork's decoder that is its own ``nn.Module`` (no MTRDecoder): builders with extra arguments
+    (``actor_d_model``, ``head_dropout``), config under ``MODEL.DECODER``, a registry of its own."""
+
+    def __init__(self, config) -> None:
+        super().__init__()
+        self.model_cfg = config
+        self.num_future_frames = config.NUM_FUTURE_FRAMES
+        self.num_modes = config.NUM_MODES
+        self.in_proj = nn.Linear(C_IN, D)
+        self.mode_query = nn.Parameter(torch.randn(self.num_modes, D) * 0.1)
+        self.build_dense_future_prediction_layers(
+            hidden_dim=D, num_future_frames=self.num_future_frames, actor_d_model=C_IN
+        )
+        self.motion_reg_heads, self.motion_cls_heads, self.motion_vel_heads = self.build_motion_head(
+            D, D, LAYERS, head_dropout=0.0
+        )
+
+    def build_motion_head(self, in_channels, hidden_size, num_decoder_layers, head_dropout):
+        reg = nn.Sequential(
+            nn.Linear(in_channels, hidden_size),
+            nn.Dropout(head_dropout),
+            nn.ReLU(),
+            nn.Linear(hidden_size, self.num_future_frames * 7),
+        )
+        cls = nn.Sequential(nn.Linear(in_channels, hidden_size), nn.ReLU(), nn.Linear(hidden_size, 1))
+        return (
+            nn.ModuleList([copy.deepcopy(reg) for _ in range(num_decoder_layers)]),
+            nn.ModuleList([copy.deepcopy(cls) for _ in range(num_decoder_layers)]),
+            None,
+        )
+
+    def build_dense_future_prediction_layers(self, hidden_dim, num_future_frames, actor_d_model):
+        self.actor_proj = nn.Linear(actor_d_model, hidden_dim)
+        self.dense_future_head = nn.Sequential(nn.ReLU(), nn.Linear(hidden_dim, num_future_frames * 7))
+
+    def forward(self, batch_dict):
+        feature = batch_dict["center_feature"]
+        n = feature.shape[0]
+        x = self.in_proj(feature)[:, None, :] + self.mode_query[None]
+        pred_list = []
+        for reg, cls in zip(self.motion_reg_heads, self.motion_cls_heads):
+            pred_list.append((cls(x).squeeze(-1), reg(x.reshape(n * self.num_modes, D)).view(n, self.num_modes, -1, 7)))
+        objects = batch_dict["obj_feature"]  # (N, A, C_IN)
+        dense = self.dense_future_head(self.actor_proj(objects).flatten(0, 1)).view(*objects.shape[:2], -1, 7)
+        self.forward_ret_dict = {
+            "pred_list": pred_list,
+            "dense": dense,
+            "gt": batch_dict["input_dict"]["center_gt_trajs"],
+        }
+        return pred_list
+
+    def get_loss(self) -> torch.Tensor:
+        gt = self.forward_ret_dict["gt"]
+        loss = sum(((trajs[..., 0:2] - gt[:, None]) ** 2).mean() for _, trajs in self.forward_ret_dict["pred_list"])
+        return loss + self.forward_ret_dict["dense"][..., 0:2].square().mean() * 1e-3
+
+
+def _fork_model_config(dense_head: bool = True, **kinematics):
+    kin = {"FORMULATION": "F2", "RESIDUAL": True, "DENSE_HEAD": dense_head, "INITIAL_STATE": FORK_STATE, **kinematics}
+    return EasyDict(
+        {
+            "MODEL": {
+                "DECODER": {
+                    "NAME": "KinematicStandaloneDecoder",
+                    "NUM_FUTURE_FRAMES": N_FUT,
+                    "NUM_MODES": N_MODES,
+                    "KINEMATICS": kin,
+                }
+            }
+        }
+    )
+
+
+def _dense_batch(seed: int = 2) -> dict:
+    batch = _batch(seed=seed)
+    states = batch["input_dict"]["agent_states"]
+    batch["obj_feature"] = torch.randn(states.shape[0], states.shape[1], C_IN)
+    batch["obj_mask"] = torch.ones(states.shape[:2], dtype=torch.bool)
+    batch["input_dict"]["obj_trajs_mask"] = torch.ones(states.shape[:3], dtype=torch.bool)
+    return batch
+
+
+def test_a_standalone_fork_registers_builds_and_trains_with_its_own_builders_and_key():
+    """The fork's registry gets ``KinematicStandaloneDecoder``; built by name from the fork's yaml (its own
+    ``MODEL.DECODER`` key), with DENSE_HEAD, without a user-side subclass; zero reg output is constant velocity
+    (F2 + RESIDUAL) and a training step moves the weights."""
+    from mtr_kinematic.heads import register_kinematic_decoders
+
+    registry = {"StandaloneDecoder": StandaloneDecoder}
+    (cls,) = register_kinematic_decoders(registry, "StandaloneDecoder", config_path="MODEL.DECODER.KINEMATICS")
+    assert registry["KinematicStandaloneDecoder"] is cls and issubclass(cls, StandaloneDecoder)
+    cfg = _fork_model_config()
+    torch.manual_seed(0)
+    model = registry[cfg.MODEL.DECODER.NAME](cfg.MODEL.DECODER)
+    assert isinstance(model.dense_future_head[-1], KinematicAdapter) and hasattr(model, "actor_proj")
+    batch = _dense_batch()
+    for head in model.motion_reg_heads:  # zero raw output: constant-velocity extrapolation
+        nn.init.zeros_(head[-2].weight), nn.init.zeros_(head[-2].bias)
+    trajs = model(batch)[-1][1]  # (N, Q, F, 7)
+    init = _expected_init(batch)
+    steps = torch.arange(1, N_FUT + 1) * model.kinematics.dt
+    want = torch.stack([init.vx0[:, None] * steps, init.vy0[:, None] * steps], dim=-1)  # (N, F, 2)
+    torch.testing.assert_close(trajs[..., 0:2], want[:, None].expand_as(trajs[..., 0:2]), rtol=1e-5, atol=1e-5)
+    model.train()
+    optimizer = torch.optim.SGD(model.parameters(), lr=1e-2)
+    before = [p.detach().clone() for p in model.parameters()]
+    model(batch)
+    loss = model.get_loss()
+    loss.backward()
+    optimizer.step()
+    assert torch.isfinite(loss)
+    assert any(not torch.equal(a, b) for a, b in zip(before, model.parameters()))
+    with pytest.raises(KinematicsConfigError, match=r"MODEL.DECODER.KINEMATICS.VARIANCE='wide' is not allowed"):
+        registry["KinematicStandaloneDecoder"](_fork_model_config(VARIANCE="wide").MODEL.DECODER)
+
+
+def test_register_kinematic_decoders_into_a_module_registry_and_refusals():
+    import types as pytypes
+
+    from mtr_kinematic.heads import register_kinematic_decoders
+
+    module = pytypes.ModuleType("fork_decoders")
+    module.__all__ = {"StandaloneDecoder": StandaloneDecoder}
+    (cls,) = register_kinematic_decoders(module, "StandaloneDecoder")
+    assert module.__all__["KinematicStandaloneDecoder"] is cls is module.KinematicStandaloneDecoder
+    assert register_kinematic_decoders(module, "StandaloneDecoder") == [cls]  # the same class again: fine
+    with pytest.raises(KeyError, match=r"'Missing' is not registered; registered: \['KinematicStandaloneDecoder'"):
+        register_kinematic_decoders(module, "Missing")
+    clash = {"StandaloneDecoder": StandaloneDecoder, "KinematicStandaloneDecoder": ForkDecoder}
+    with pytest.raises(ValueError, match="'KinematicStandaloneDecoder' is already registered as .*ForkDecoder"):
+        register_kinematic_decoders(clash, "StandaloneDecoder")
+    with pytest.raises(TypeError, match="a dict of decoder classes or a module whose __all__ is one"):
+        register_kinematic_decoders(pytypes.ModuleType("no_registry"), "StandaloneDecoder")
+    with pytest.raises(TypeError, match="name the decoders"):
+        register_kinematic_decoders({})
+
+
+def test_a_fork_that_bypasses_the_builders_or_mtrs_layout_is_refused_with_the_fix():
+    class BuildsInline(StandaloneDecoder):
+        def __init__(self, config) -> None:
+            super().__init__(config)
+            self.motion_reg_heads = nn.ModuleList([nn.Sequential(nn.Linear(D, N_FUT * 7))])  # not via the builder
+
+    with pytest.raises(TypeError, match=r"were not built by self.build_motion_head\(...\).*build the reg heads"):
+        make_kinematic_decoder(BuildsInline)(_fork_model_config().MODEL.DECODER)
+
+    class WrongWidth(StandaloneDecoder):
+        def build_motion_head(self, in_channels, hidden_size, num_decoder_layers, head_dropout):
+            heads = super().build_motion_head(in_channels, hidden_size, num_decoder_layers, head_dropout)
+            return (nn.ModuleList([nn.Sequential(nn.Linear(D, 5))] * num_decoder_layers), *heads[1:])
+
+    with pytest.raises(TypeError, match=r"ends in nn.Linear\(..., 5\); MTR's layout is F \* 7 = 12 \* 7"):
+        make_kinematic_decoder(WrongWidth)(_fork_model_config().MODEL.DECODER)
+
+    class NoConfigYet(StandaloneDecoder):
+        def __init__(self, config) -> None:
+            nn.Module.__init__(self)
+            self.build_motion_head(D, D, LAYERS, head_dropout=0.0)
+
+    with pytest.raises(TypeError, match=r"read self.model_cfg, which the decoder's __init__ has not set"):
+        make_kinematic_decoder(NoConfigYet)(_fork_model_config().MODEL.DECODER)

@@ -20,7 +20,13 @@ from .config import (
     KinematicsConfigError,
     parse_kinematics_config,
 )
-from .decoder import REQUIRED_METHODS, KinematicDecoderMixin, make_kinematic_decoder
+from .decoder import (
+    REQUIRED_METHODS,
+    UNKNOWN_SECTION,
+    KinematicDecoderMixin,
+    make_kinematic_decoder,
+    register_kinematic_decoders,
+)
 
 __all__ = [
     "InitialStateConfig",
@@ -30,6 +36,8 @@ __all__ = [
     "KinematicsConfigError",
     "REQUIRED_METHODS",
     "WHEELBASE_RULES",
+    "UNKNOWN_SECTION",
     "make_kinematic_decoder",
     "parse_kinematics_config",
+    "register_kinematic_decoders",
 ]

@@ -83,6 +83,8 @@ class InitialStateConfig:
     heading_channels: Tuple[int, int] = (23, 24)
     function_path: Optional[str] = None
     function: Optional[Callable[..., Any]] = dataclasses.field(default=None, compare=False, repr=False)
+    #: the block's key path as the user's config spells it (what errors at run time name)
+    where: str = dataclasses.field(default=CONFIG_PATH + ".INITIAL_STATE", compare=False)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,6 +123,8 @@ class KinematicsConfig:
     initial_state: InitialStateConfig = InitialStateConfig()
     residual: bool = False
     per_type: Optional[Tuple[TypeRollout, ...]] = None
+    #: the block's key path as the user's config spells it (what errors at run time name)
+    where: str = dataclasses.field(default=CONFIG_PATH, compare=False)
 
     @property
     def default_rollout(self) -> TypeRollout:
@@ -216,7 +220,7 @@ def load_function(path: str, key: str) -> Callable[..., Any]:
 def parse_initial_state_config(block: Mapping[str, Any] | None, where: str) -> InitialStateConfig:
     """Validate ``KINEMATICS.INITIAL_STATE`` (None: upstream's layout). Errors name the key."""
     if block is None:
-        return InitialStateConfig()
+        return InitialStateConfig(where=where)
     if not isinstance(block, Mapping):
         raise KinematicsConfigError(f"{where} must be a mapping, got {type(block).__name__}")
     unknown = sorted(set(block) - set(_STATE_KEYS))
@@ -234,9 +238,10 @@ def parse_initial_state_config(block: Mapping[str, Any] | None, where: str) -> I
                 f"{where}.FUNCTION replaces the channel reader: drop {channel_keys} or FUNCTION"
             )
         return InitialStateConfig(
-            trajs_key=trajs_key, function_path=path, function=load_function(path, f"{where}.FUNCTION")
+            trajs_key=trajs_key, function_path=path, function=load_function(path, f"{where}.FUNCTION"), where=where
         )
     return InitialStateConfig(
+        where=where,
         trajs_key=trajs_key,
         velocity_channels=_channel_pair(
             block.get("VELOCITY_CHANNELS", list(default.velocity_channels)), f"{where}.VELOCITY_CHANNELS"
@@ -387,4 +392,5 @@ def parse_kinematics_config(block: Mapping[str, Any] | None, where: str = CONFIG
         initial_state=initial_state,
         residual=top.residual,
         per_type=per_type,
+        where=where,
     )

@@ -14,11 +14,10 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
-from mtr_kinematic.heads.config import CONFIG_PATH, OBJECT_TYPES, InitialStateConfig, KinematicsConfig, canonical_type
+from mtr_kinematic.heads.config import OBJECT_TYPES, InitialStateConfig, KinematicsConfig, canonical_type
 from mtr_kinematic.kinematics import InitialState
 
 _FIELDS = ("vx0", "vy0", "heading0", "length")
-_WHERE = CONFIG_PATH + ".INITIAL_STATE"
 
 
 def _rule(box_length: torch.Tensor, rule: str, value: float) -> torch.Tensor:
@@ -40,7 +39,9 @@ def _wheelbase(box_length: torch.Tensor, cfg: KinematicsConfig, types: torch.Ten
     return out
 
 
-def center_type_rows(input_dict: Mapping[str, Any], device: torch.device) -> torch.Tensor:
+def center_type_rows(
+    input_dict: Mapping[str, Any], device: torch.device, where: str = "MODEL.MOTION_DECODER.KINEMATICS"
+) -> torch.Tensor:
     """(N,) int64 on ``device``: each centre object's type as an index into
     :data:`~mtr_kinematic.heads.config.OBJECT_TYPES`, from ``input_dict['center_objects_type']`` (host strings, as
     MTR's own intention-point lookup reads them; looked up once per distinct type).
@@ -48,10 +49,12 @@ def center_type_rows(input_dict: Mapping[str, Any], device: torch.device) -> tor
     Raises:
         KeyError: ``input_dict`` has no ``center_objects_type``.
         ValueError: a centre object of a type ``KINEMATICS.PER_TYPE`` has no rollout for (named).
+
+    ``where``: the ``KINEMATICS`` block's key path, as the errors name it.
     """
     if "center_objects_type" not in input_dict:
         raise KeyError(
-            f"{CONFIG_PATH}.PER_TYPE needs input_dict['center_objects_type'] (the centre objects' types); "
+            f"{where}.PER_TYPE needs input_dict['center_objects_type'] (the centre objects' types); "
             f"its keys: {sorted(input_dict)}"
         )
     names, inverse = np.unique(np.asarray(input_dict["center_objects_type"]).astype(str), return_inverse=True)
@@ -59,7 +62,7 @@ def center_type_rows(input_dict: Mapping[str, Any], device: torch.device) -> tor
     for name in names:  # once per distinct type, not per row
         canon = canonical_type(name)
         if canon is None:
-            raise ValueError(f"{CONFIG_PATH}.PER_TYPE: centre object type {name!r} is not one of {list(OBJECT_TYPES)}")
+            raise ValueError(f"{where}.PER_TYPE: centre object type {name!r} is not one of {list(OBJECT_TYPES)}")
         index.append(OBJECT_TYPES.index(canon))
     rows = np.asarray(index, dtype=np.int64)[inverse.reshape(-1)]
     return torch.as_tensor(rows, dtype=torch.long, device=device)  # one small host-to-device copy
@@ -75,7 +78,7 @@ def _agent_features(input_dict: Mapping[str, Any], spec: InitialStateConfig, hea
     """``input_dict[TRAJS_KEY]`` as a tensor (N, N_obj, T, C), the channels it will read checked."""
     if spec.trajs_key not in input_dict:
         raise KeyError(
-            f"input_dict has no {spec.trajs_key!r} (set by {_WHERE}.TRAJS_KEY); its keys: {sorted(input_dict)}"
+            f"input_dict has no {spec.trajs_key!r} (set by {spec.where}.TRAJS_KEY); its keys: {sorted(input_dict)}"
         )
     trajs: torch.Tensor = input_dict[spec.trajs_key]
     if isinstance(trajs, np.ndarray):
@@ -89,8 +92,8 @@ def _agent_features(input_dict: Mapping[str, Any], spec: InitialStateConfig, hea
     for key, used in checks:
         if max(used) >= channels:
             raise ValueError(
-                f"{_WHERE}.{key}={list(used) if len(used) > 1 else used[0]} is out of range: "
-                f"input_dict[{spec.trajs_key!r}] has {channels} channels; set {_WHERE}.{key} "
+                f"{spec.where}.{key}={list(used) if len(used) > 1 else used[0]} is out of range: "
+                f"input_dict[{spec.trajs_key!r}] has {channels} channels; set {spec.where}.{key} "
                 "to your layout's channels"
             )
     return trajs
@@ -109,7 +112,7 @@ def _from_function(
     fields = {f: getattr(out, f) for f in _FIELDS} if isinstance(out, InitialState) else out
     if not isinstance(fields, Mapping) or any(f not in fields for f in _FIELDS):
         raise TypeError(
-            f"{_WHERE}.FUNCTION={spec.function_path!r} must return an InitialState or a mapping "
+            f"{spec.where}.FUNCTION={spec.function_path!r} must return an InitialState or a mapping "
             f"with {list(_FIELDS)}, got {type(out).__name__}"
         )
     values = {f: _as_tensor(fields[f], device, dtype) for f in _FIELDS}
@@ -117,7 +120,7 @@ def _from_function(
     bad = [f for f in _FIELDS if values[f].shape != n or values[f].dim() != 1]
     if bad:
         raise ValueError(
-            f"{_WHERE}.FUNCTION={spec.function_path!r}: {bad} must be 1-D of the same length "
+            f"{spec.where}.FUNCTION={spec.function_path!r}: {bad} must be 1-D of the same length "
             f"(one value per centre agent), got {[tuple(values[f].shape) for f in _FIELDS]}"
         )
     values["length"] = _wheelbase(values["length"], cfg, types)
