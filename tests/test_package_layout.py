@@ -126,6 +126,7 @@ LAYERS = {
     "testing": 4,
     "mtr_kinematic": 5,  # the package's __init__: registers the plugin
     "engine": 6,
+    "forks": 6,  # the fork check command: heads, testing and compat joined for a fork
     "study": 7,
 }
 
