@@ -128,6 +128,25 @@ def test_the_portable_decoder_and_argument_errors(capsys):
     assert "--formulation 'F9': allowed values" in capsys.readouterr().err
 
 
+def test_a_subclass_of_mtrdecoder_with_its_own_loop_passes(tmp_path, capsys):
+    import json
+
+    import yaml
+
+    from mtr_kinematic.config import load_config
+
+    decoder = json.loads(
+        json.dumps(load_config(str(ROOT_DIR / "cfgs" / "waymo" / "mtr_base_100pct.yaml")).MODEL.MOTION_DECODER)
+    )
+    decoder["NAME"] = "LoopDecoder"
+    cfg = tmp_path / "loop.yaml"
+    cfg.write_text(yaml.safe_dump({"MODEL": {"MOTION_DECODER": decoder}}))
+    code, out = _run(capsys, "--decoder", "loopfork.decoder:LoopDecoder", "--cfg", str(cfg), "--root",
+                     str(Path(__file__).parent / "fixtures"), "--formulation", "F3")  # fmt: skip
+    assert code == 0, out
+    assert all(f"ok     {s}:" in out for s in STEPS)
+
+
 def test_find_section_by_name():
     cfg = {"MODEL": {"CONTEXT_ENCODER": {"NAME": "E"}, "MOTION_DECODER": {"NAME": "D"}}, "OTHER": {"NAME": "X"}}
     assert find_section(cfg, "D") == "MODEL.MOTION_DECODER" and find_section(cfg, "X") == "OTHER"
