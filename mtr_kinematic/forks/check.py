@@ -46,7 +46,7 @@ import yaml
 from easydict import EasyDict
 
 from mtr_kinematic.config import load_config
-from mtr_kinematic.heads import KinematicAdapter, register_kinematic_decoders
+from mtr_kinematic.heads import KinematicAdapter, KinematicsConfigError, register_kinematic_decoders
 from mtr_kinematic.kinematics import formulation_names
 from mtr_kinematic.testing import make_random_batch
 
@@ -262,6 +262,50 @@ def _step_velocity_channels(model: torch.nn.Module, batch: Dict[str, Any]) -> st
     return f"shifting vx in channel {spec.velocity_channels[0]} by 1 m/s moves waypoint t by t metres"
 
 
+def _import_decoder(decoder: str) -> Tuple[type, str]:
+    module_name, _, class_name = decoder.partition(":")
+    if not class_name:
+        raise CheckFailed(f"--decoder {decoder!r} must be PKG.MODULE:CLASS, e.g. mtr.models.motion_decoder:MTRDecoder")
+    try:
+        return getattr(importlib.import_module(module_name), class_name), class_name
+    except (ImportError, AttributeError) as err:
+        missing = getattr(err, "name", None) if isinstance(err, ModuleNotFoundError) else None
+        hint = f"; or --stub {missing.split('.')[0]} if the decoder does not use it" if missing else ""
+        raise CheckFailed(
+            f"--decoder {decoder}: cannot import it ({type(err).__name__}: {err}); give --root the fork's checkout "
+            f"and install the fork's own requirements{hint}"
+        ) from err
+
+
+def _build_pair(cls: type, kinematic_cls: type, cfg: EasyDict, out: Callable[[str], None]) -> Tuple[Any, Any]:
+    """The fork's decoder (its yaml's section, no ``KINEMATICS``) and the kinematic one; prints the heads' layout."""
+    plain_cfg = copy.deepcopy(cfg)
+    plain_cfg.pop("KINEMATICS")
+    plain = _build(cls, plain_cfg, cls)
+    kinematic = _build(kinematic_cls, copy.deepcopy(cfg), cls)
+    adapters = all(isinstance(h[-1], KinematicAdapter) for h in kinematic.motion_reg_heads)
+    spec = kinematic.kinematics.initial_state
+    out(
+        f"heads      {len(kinematic.motion_reg_heads)} reg heads with adapters: {adapters}; F = "
+        f"{kinematic.num_future_frames}; initial state from input_dict[{spec.trajs_key!r}], velocity channels "
+        f"{list(spec.velocity_channels)}, length {spec.length_channel}, heading {list(spec.heading_channels)}"
+    )
+    return plain, kinematic
+
+
+def _attempt(name: str, step: Callable[[], str], results: List[Tuple[str, bool, str]]) -> bool:
+    """Run one step into ``results`` (its message, or what failed with the fix, or the exception and its line)."""
+    try:
+        results.append((name, True, step()))
+        return True
+    except Exception as err:  # noqa: BLE001 - reported with the fix, not raised
+        detail = str(err) if isinstance(err, CheckFailed) else f"{type(err).__name__}: {err}"
+        if not isinstance(err, (CheckFailed, TypeError, KeyError)):
+            detail += " (" + traceback.format_exc(limit=-1).strip().splitlines()[-2].strip() + ")"
+        results.append((name, False, detail))
+        return False
+
+
 def check_fork(
     decoder: str,
     cfg_file: Path,
@@ -274,21 +318,10 @@ def check_fork(
     out: Callable[[str], None] = print,
 ) -> bool:
     """Run the checks of the module docstring; prints one line per step; True when every step passed."""
-    module_name, _, class_name = decoder.partition(":")
-    if not class_name:
-        raise CheckFailed(f"--decoder {decoder!r} must be PKG.MODULE:CLASS, e.g. mtr.models.motion_decoder:MTRDecoder")
     torch.manual_seed(0)
     results: List[Tuple[str, bool, str]] = []
     with compiled_op_stand_ins(str(root) if root else None, stubs) as stood_in:
-        try:
-            cls = getattr(importlib.import_module(module_name), class_name)
-        except (ImportError, AttributeError) as err:
-            missing = getattr(err, "name", None) if isinstance(err, ModuleNotFoundError) else None
-            hint = f"; or --stub {missing.split('.')[0]} if the decoder does not use it" if missing else ""
-            raise CheckFailed(
-                f"--decoder {decoder}: cannot import it ({type(err).__name__}: {err}); give --root the fork's checkout "
-                f"and install the fork's own requirements{hint}"
-            ) from err
+        cls, class_name = _import_decoder(decoder)
         raw = _load_yaml(cfg_file)
         path = section or find_section(raw, class_name)
         if path is None:
@@ -301,45 +334,25 @@ def check_fork(
         out(f"decoder    {cls.__module__}.{cls.__qualname__}; its config: {path} of {cfg_file}")
         out(f"registry   Kinematic{class_name} (register_kinematic_decoders(<the fork's registry>, {class_name!r}, "
             f"config_path={path + '.KINEMATICS'!r}))")  # fmt: skip
-        try:
-            plain_cfg = copy.deepcopy(cfg)
-            plain_cfg.pop("KINEMATICS")  # the fork's own decoder, as its yaml has it
-            plain = _build(cls, plain_cfg, cls)
-            kinematic = _build(registry[f"Kinematic{class_name}"], copy.deepcopy(cfg), cls)
-            adapters = all(isinstance(h[-1], KinematicAdapter) for h in kinematic.motion_reg_heads)
-            spec = kinematic.kinematics.initial_state
-            out(
-                f"heads      {len(kinematic.motion_reg_heads)} reg heads with adapters: {adapters}; F = "
-                f"{kinematic.num_future_frames}; initial state from input_dict[{spec.trajs_key!r}], velocity channels "
-                f"{list(spec.velocity_channels)}, length {spec.length_channel}, heading {list(spec.heading_channels)}"
-            )
-            results.append(("build", True, "the fork's decoder and its kinematic version built from its yaml"))
-        except Exception as err:  # noqa: BLE001 - reported with the fix, not raised
-            results.append(("build", False, f"{type(err).__name__}: {err}"))
-            plain = kinematic = None
-        batch = None
-        if kinematic is not None:
-            try:
-                batch = _batch(cfg)
-                if batch_hook:
-                    from mtr_kinematic.heads.config import load_function
+        pair: List[Any] = []
+        built = _attempt(
+            "build",
+            lambda: (
+                pair.extend(_build_pair(cls, registry[f"Kinematic{class_name}"], cfg, out))
+                or "the fork's decoder and its kinematic version built from its yaml"
+            ),
+            results,
+        )
+        if built:
+            plain, kinematic = pair
+            batch = _batch(cfg)
+            if batch_hook:
+                from mtr_kinematic.heads.config import load_function
 
-                    batch = load_function(batch_hook, "--batch-hook")(batch)
-            except Exception as err:  # noqa: BLE001 - reported with the fix, not raised
-                results.append(("batch", False, f"{type(err).__name__}: {err}"))
-        if batch is not None:
-            for name, step in (
-                ("forward+backward", lambda: _step_forward_backward(plain, kinematic, batch)),
-                ("constant velocity", lambda: _step_constant_velocity(kinematic, batch)),
-                ("velocity channels", lambda: _step_velocity_channels(kinematic, batch)),
-            ):
-                try:
-                    results.append((name, True, step()))
-                except Exception as err:  # noqa: BLE001 - reported with the fix, not raised
-                    detail = str(err) if isinstance(err, CheckFailed) else f"{type(err).__name__}: {err}"
-                    if not isinstance(err, CheckFailed):
-                        detail += " (" + traceback.format_exc(limit=-1).strip().splitlines()[-2].strip() + ")"
-                    results.append((name, False, detail))
+                batch = load_function(batch_hook, "--batch-hook")(batch)
+            _attempt("forward+backward", lambda: _step_forward_backward(plain, kinematic, batch), results)
+            _attempt("constant velocity", lambda: _step_constant_velocity(kinematic, batch), results)
+            _attempt("velocity channels", lambda: _step_velocity_channels(kinematic, batch), results)
         out(f"stand-ins  {', '.join(stood_in) if stood_in else 'none needed (no compiled MTR op imported)'}")
     for name, ok, detail in results:
         out(f"{'ok    ' if ok else 'FAILED'} {name}: {detail}")
@@ -371,7 +384,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         ok = check_fork(
             args.decoder, args.cfg, args.root, args.formulation, args.section, sets, args.stub, args.batch_hook
         )
-    except CheckFailed as err:
+    except (CheckFailed, KinematicsConfigError) as err:  # a bad argument or file, named
         print(f"FAILED {err}", file=sys.stderr)
         return 1
     return 0 if ok else 1
