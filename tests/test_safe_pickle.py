@@ -259,6 +259,18 @@ def test_torn_files_are_one_clear_error(tmp_path):
         load_torch(torn)
 
 
+def test_a_multi_line_pickle_error_is_still_one_line(tmp_path):
+    """pickle's own message for a persistent id (found by the entry-point fuzzer) spans two lines: the error naming
+    the file stays one line."""
+    path = tmp_path / "persistent.pkl"
+    path.write_bytes(b"P0\n.")  # PERSID without a persistent_load
+    with pytest.raises(CorruptPickleError) as info:
+        load_file(path)
+    message = str(info.value)
+    assert str(path) in message and "\n" not in message
+    assert "persistent id instruction was encountered, but no persistent_load" in message
+
+
 # ----------------------------------------------------------------------------------- what must still load
 def _every_file_of(root: Path) -> list:
     return sorted(p for p in root.rglob("*.pkl"))

@@ -209,8 +209,8 @@ def _unpickle(file: BinaryIO, source: str, trusted: Optional[bool]) -> Any:
         raise
     except Exception as err:  # noqa: BLE001 - whatever the bytes make pickle raise: one message naming the file
         raise CorruptPickleError(
-            f"{source}: not a readable pickle ({type(err).__name__}: {str(err)[:200]}); is the file truncated "
-            "or not a pickle?"
+            f"{source}: not a readable pickle ({type(err).__name__}: {' '.join(str(err).split())[:200]}); is the file "
+            "truncated or not a pickle?"
         ) from err
 
 
