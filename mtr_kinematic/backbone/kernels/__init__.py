@@ -137,7 +137,7 @@ def register_form(op: str, path: str) -> Callable[[F], F]:
         if (op, path) in _FORMS:
             raise ValueError(
                 f"kernel form {op!r} / {path!r} is already registered ({_FORMS[op, path].__module__}."
-                f"{_FORMS[op, path].__qualname__}); unregister-free by design: name the new op differently"
+                f"{_FORMS[op, path].__qualname__}); register the new form under another op name"
             )
         _FORMS[op, path] = fn
         return fn
